@@ -1,0 +1,124 @@
+"""STConfig: the adapter's hyper-parameters, saved as JSON beside its weights."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+DEFAULT_WINDOW = 20  # frames: 2 s of history at 10 Hz
+DEFAULT_INTERVAL = 10  # frames: slots at now and 1 s ago (the paper's best)
+
+MissingSlots = Literal["mask", "repeat"]
+HistoryFallback = Literal["current", "duplicate"]
+
+
+class ConfigError(ValueError):
+    """An STConfig value outside what the adapter supports."""
+
+
+@dataclass(frozen=True)
+class STConfig:
+    """Configuration of the spatio-temporal adapter.
+
+    fusion          name of a registered fusion: "sum" (Proj(concat(Q0, sum of
+                    valid slots)), the paper's) or "attention" (Q0 attends over
+                    its slots); see ``stplug.fusion.register_fusion``.
+    interval        frames between two slots: slots are frames 0, -interval, ...
+                    inside the window. interval == window keeps the current
+                    frame only; interval 1 keeps every frame.
+    window          frames of history a stream keeps (20 = 2 s at 10 Hz).
+    missing         what a slot with no frame yet holds (an episode's start):
+                    "mask" leaves it out, "repeat" fills it with the nearest
+                    newer frame (ultimately the current one).
+    history         the history used when the model is called with neither
+                    ``streams()`` nor ``replay()``: "current" (past slots are
+                    missing) or "duplicate" (every slot is the current
+                    embedding, as the paper's training code does).
+    decoder_layers  depth of the spatio-temporal decoder (the paper mirrors the
+                    planner's 4; 2 by default here, see README for the cost).
+    heads           attention heads in fusion and decoder.
+    ffn_ratio       feed-forward width as a multiple of d.
+    dropout         dropout inside the adapter while training.
+    d_model         feature size of the planning embedding; None infers it
+                    from the planner's modules (checked on the first call).
+    scene_dim       feature size of the scene tokens; None means d_model.
+    train_modules   planner modules trained (and saved) together with the
+                    adapter, like PEFT's modules_to_save (e.g. the heads). They
+                    are copied: the planner itself is never changed.
+    check_finite    raise on NaN or inf in any captured tensor.
+    """
+
+    fusion: str = "sum"
+    interval: int = DEFAULT_INTERVAL
+    window: int = DEFAULT_WINDOW
+    missing: MissingSlots = "mask"
+    history: HistoryFallback = "current"
+    decoder_layers: int = 2
+    heads: int = 4
+    ffn_ratio: int = 4
+    dropout: float = 0.1
+    d_model: int | None = None
+    scene_dim: int | None = None
+    train_modules: tuple[str, ...] = field(default=())
+    check_finite: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "train_modules", tuple(self.train_modules))
+        for name in ("interval", "window", "heads", "ffn_ratio"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"STConfig.{name} must be a positive integer, got {value!r}")
+        if not isinstance(self.decoder_layers, int) or self.decoder_layers < 0:
+            raise ConfigError(f"STConfig.decoder_layers must be >= 0, got {self.decoder_layers!r}")
+        if self.interval > self.window:
+            raise ConfigError(
+                f"STConfig.interval ({self.interval}) cannot exceed the window ({self.window}): "
+                "interval == window already keeps only the current frame"
+            )
+        if self.missing not in ("mask", "repeat"):
+            raise ConfigError(f"STConfig.missing must be 'mask' or 'repeat', got {self.missing!r}")
+        if self.history not in ("current", "duplicate"):
+            raise ConfigError(f"STConfig.history must be 'current' or 'duplicate', got {self.history!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"STConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("d_model", "scene_dim"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ConfigError(f"STConfig.{name} must be a positive integer or None, got {value!r}")
+        d = self.d_model
+        if d is not None and d % self.heads:
+            raise ConfigError(f"STConfig.d_model ({d}) must be divisible by heads ({self.heads})")
+
+    @property
+    def n_slots(self) -> int:
+        """Slots 0, -interval, -2*interval, ... strictly inside the window."""
+        return math.ceil(self.window / self.interval)
+
+    @property
+    def slot_offsets(self) -> tuple[int, ...]:
+        """Frame offsets of the slots, newest first: (0, -interval, ...)."""
+        return tuple(-k * self.interval for k in range(self.n_slots))
+
+    @property
+    def span(self) -> int:
+        """Past frames a stream must keep to fill every slot (<= window - 1)."""
+        return (self.n_slots - 1) * self.interval
+
+    def replace(self, **changes: Any) -> "STConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data["train_modules"] = list(self.train_modules)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "STConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ConfigError(f"unknown STConfig fields {sorted(unknown)}; known: {sorted(names)}")
+        return cls(**data)

@@ -1,0 +1,130 @@
+"""Comfort loss: a differentiable hinge on nuPlan's comfort limits.
+
+From trajectory points p_t (..., T, 2) at spacing dt and, optionally, their
+headings psi_t (..., T) (unwrapped here: each step's change is wrapped into
+(-pi, pi], so crossing +-pi is not a jump):
+
+    speed        v      = |p_{t+1} - p_t| / dt                      (T-1, half steps)
+    yaw rate     omega  = wrap(psi_{t+1} - psi_t) / dt              (T-1, half steps)
+    lon. acc.    a_lon  = (v_{t+1} - v_t) / dt                      (T-2)
+    lat. acc.    a_lat  = v * omega (the paper's code's definition)  (T-1)
+    yaw acc.     alpha  = (omega_{t+1} - omega_t) / dt              (T-2)
+    lon. jerk    j_lon  = (a_lon_{t+1} - a_lon_t) / dt              (T-3)
+    jerk mag.    j      = (|a|_{t+1} - |a|_t) / dt, |a| = hypot(a_lon, a_lat at the same steps)
+
+Without headings, psi is the direction of travel of each step, and the yaw
+terms are one step shorter. The loss per trajectory is, as in the paper,
+sum over the seven limits of mean_t relu(excess).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+DEFAULT_DT = 0.1  # s, nuPlan's and Pluto's trajectory spacing
+_EPS = 1e-6  # m^2/s^2, keeps sqrt differentiable at rest
+
+
+@dataclass(frozen=True)
+class ComfortLimits:
+    """nuPlan's ego_is_comfortable bounds (the paper's comfort-loss table)."""
+
+    lon_acc_min: float = -4.05  # m/s^2
+    lon_acc_max: float = 2.40  # m/s^2
+    lat_acc: float = 4.89  # m/s^2, absolute
+    yaw_acc: float = 1.93  # rad/s^2, absolute
+    yaw_rate: float = 0.95  # rad/s, absolute
+    lon_jerk: float = 4.13  # m/s^3, absolute
+    jerk: float = 8.37  # m/s^3, absolute magnitude
+
+
+NUPLAN_LIMITS = ComfortLimits()
+TERMS = ("lon_acc_max", "lon_acc_min", "lat_acc", "yaw_acc", "yaw_rate", "lon_jerk", "jerk")
+
+
+def wrap_angle(angle: Tensor) -> Tensor:
+    """Angles wrapped into (-pi, pi], differentiably."""
+    return torch.atan2(torch.sin(angle), torch.cos(angle))
+
+
+def unwrap(heading: Tensor) -> Tensor:
+    """Headings (..., T) made continuous: each step's change wrapped into (-pi, pi]."""
+    steps = wrap_angle(heading.diff(dim=-1))
+    return torch.cat([heading[..., :1], heading[..., :1] + steps.cumsum(dim=-1)], dim=-1)
+
+
+def _midpoint(x: Tensor) -> Tensor:
+    return 0.5 * (x[..., 1:] + x[..., :-1])
+
+
+def kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT) -> dict[str, Tensor]:
+    """The signals the limits apply to, each (..., T_k) along its own time grid.
+
+    xy (..., T, 2) positions in m; heading (..., T) in rad or None.
+    """
+    if xy.shape[-1] != 2:
+        raise ValueError(f"comfort needs positions (..., T, 2), got shape {tuple(xy.shape)}")
+    if xy.shape[-2] < 4:
+        raise ValueError(f"comfort needs at least 4 trajectory points for jerk, got {xy.shape[-2]}")
+    if heading is not None and heading.shape != xy.shape[:-1]:
+        raise ValueError(f"heading shape {tuple(heading.shape)} does not match positions {tuple(xy.shape[:-1])}")
+    step = xy.diff(dim=-2)  # (..., T-1, 2)
+    speed = torch.sqrt((step**2).sum(-1) + _EPS) / dt  # (..., T-1) at half steps
+    if heading is not None:
+        psi = unwrap(heading)  # (..., T) at the points
+        yaw_rate = psi.diff(dim=-1) / dt  # (..., T-1) at half steps, aligned with speed
+        lat_acc_half = speed * yaw_rate
+        lat_acc = _midpoint(lat_acc_half)  # (..., T-2) at the points 1..T-2
+    else:
+        psi = unwrap(torch.atan2(step[..., 1], step[..., 0]))  # (..., T-1) at half steps
+        yaw_rate = psi.diff(dim=-1) / dt  # (..., T-2) at the points 1..T-2
+        lat_acc_half = lat_acc = _midpoint(speed) * yaw_rate
+    lon_acc = speed.diff(dim=-1) / dt  # (..., T-2) at the points 1..T-2
+    acc_mag = torch.sqrt(lon_acc**2 + lat_acc**2 + _EPS)
+    return {
+        "speed": speed,
+        "yaw_rate": yaw_rate,
+        "yaw_acc": yaw_rate.diff(dim=-1) / dt,
+        "lon_acc": lon_acc,
+        "lat_acc": lat_acc_half,
+        "lon_jerk": lon_acc.diff(dim=-1) / dt,
+        "jerk": acc_mag.diff(dim=-1) / dt,
+    }
+
+
+def comfort_excess(
+    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS
+) -> dict[str, Tensor]:
+    """Per-limit mean hinge over time, each (...,)."""
+    k = kinematics(xy, heading, dt)
+    return {
+        "lon_acc_max": F.relu(k["lon_acc"] - limits.lon_acc_max).mean(-1),
+        "lon_acc_min": F.relu(limits.lon_acc_min - k["lon_acc"]).mean(-1),
+        "lat_acc": F.relu(k["lat_acc"].abs() - limits.lat_acc).mean(-1),
+        "yaw_acc": F.relu(k["yaw_acc"].abs() - limits.yaw_acc).mean(-1),
+        "yaw_rate": F.relu(k["yaw_rate"].abs() - limits.yaw_rate).mean(-1),
+        "lon_jerk": F.relu(k["lon_jerk"].abs() - limits.lon_jerk).mean(-1),
+        "jerk": F.relu(k["jerk"].abs() - limits.jerk).mean(-1),
+    }
+
+
+def comfort_loss(
+    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS
+) -> Tensor:
+    """Sum over the seven limits of the mean hinge: (...,)."""
+    return torch.stack(list(comfort_excess(xy, heading, dt, limits).values())).sum(0)
+
+
+def heading_from_channels(trajectory: Tensor, channels: tuple[str, ...]) -> Tensor | None:
+    """The heading (..., T) from 'heading'/'yaw' or 'cos'+'sin' channels, else None."""
+    for name in ("heading", "yaw"):
+        if name in channels:
+            return trajectory[..., channels.index(name)]
+    if "cos" in channels and "sin" in channels:
+        return torch.atan2(trajectory[..., channels.index("sin")], trajectory[..., channels.index("cos")])
+    return None
+

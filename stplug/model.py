@@ -1,0 +1,471 @@
+"""STModel: a planner wrapped with the historical-intention adapter.
+
+``stplug.attach(planner, tap, config)`` returns an STModel. Calling it calls
+the planner with the same arguments and returns the planner's own output;
+for the duration of that call, hooks read the tapped sites and replace the
+planning embedding by the adapter's. The planner object is never edited:
+outside the wrapper (and inside ``disabled()``) it is exactly the backbone.
+Its parameters are frozen (requires_grad False) while attached; ``unload()``
+restores the flags it had.
+
+History comes from one of three places, per call:
+- ``with model.streams(ids)``: the intention pool, one stream per batch row;
+- ``with model.replay(past)``: the backbone run on logged past frames;
+- neither: ``STConfig.history`` ("current" or "duplicate").
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from einops import rearrange, reduce, repeat
+from torch import Tensor, nn
+
+from .access import find_module
+from .adapter import STAdapter
+from .capture import CaptureSession
+from .config import STConfig
+from .history import assemble_slots, duplicate_slots
+from .pool import Frame, IntentionPool, StreamId, detach_frame, normalise_ids
+from .tap import Binding, Tap, TapError
+
+FRAME_ROLES = ("planning", "query_mask", "keys")
+ADAPT_ROLES = ("planning", "queries", "scene", "scene_mask", "query_mask", "keys", "trajectory", "score")
+
+
+@dataclass
+class Captured:
+    """What one wrapped call saw, in canonical shapes.
+
+    planning      (b, *Q, d)    the backbone's planning embedding
+    adapted       (b, *Q, d)    the adapter's replacement (None when disabled)
+    trajectory    (b, K, T, C)  candidates, K = product of the mode axes
+    score         (b, K)
+    mode_padding  (b, K)        True for padded candidates (from query_mask)
+    sites         every tapped role's raw value
+    """
+
+    planning: Tensor
+    adapted: Tensor | None
+    trajectory: Tensor | None
+    score: Tensor | None
+    mode_padding: Tensor | None
+    sites: dict[str, Any] = field(default_factory=dict)
+
+    def best(self) -> Tensor:
+        """The best-scoring valid candidate per row: (b, T, C)."""
+        if self.trajectory is None or self.score is None:
+            raise TapError("selecting a trajectory needs the tap's trajectory and score sites")
+        score = self.score
+        if self.mode_padding is not None:
+            score = score.masked_fill(self.mode_padding, float("-inf"))
+        index = score.argmax(dim=1)
+        return self.trajectory[torch.arange(index.shape[0], device=index.device), index]
+
+
+@dataclass
+class _Streams:
+    ids: list[StreamId]
+
+
+@dataclass
+class _Replay:
+    past: dict[int, Any]
+    valid: dict[int, Tensor]
+
+
+def _infer_dim(module: nn.Module, output: bool) -> int | None:
+    """Feature size at a module's output (last layer) or input (first layer)."""
+    candidates: list[int] = []
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            candidates.append(m.out_features if output else m.in_features)
+        elif isinstance(m, nn.LayerNorm) and m.normalized_shape:
+            candidates.append(int(m.normalized_shape[-1]))
+        elif isinstance(m, nn.MultiheadAttention):
+            candidates.append(m.embed_dim)
+        elif isinstance(m, nn.Embedding):
+            candidates.append(m.embedding_dim)
+    if not candidates:
+        return None
+    return candidates[-1] if output else candidates[0]
+
+
+class STModel(nn.Module):
+    """A planner plus the spatio-temporal adapter; see the module docstring."""
+
+    def __init__(self, planner: nn.Module, tap: Tap, config: STConfig, d_model: int, scene_dim: int | None) -> None:
+        super().__init__()
+        self.planner = planner
+        self.tap = tap
+        self.config = config
+        self.d_model = d_model
+        self.scene_dim = scene_dim
+        self.adapter = STAdapter(tap, config, d_model, scene_dim)
+        self.trained = nn.ModuleDict()
+        self._original_flags = {name: p.requires_grad for name, p in planner.named_parameters()}
+        for p in planner.parameters():
+            p.requires_grad_(False)
+        for path in config.train_modules:
+            module = find_module(planner, path, role=f"STConfig.train_modules {path!r}")
+            if path == "":
+                raise TapError("STConfig.train_modules cannot name the whole planner ('')")
+            twin = copy.deepcopy(module)
+            for p in twin.parameters():
+                p.requires_grad_(True)
+            self.trained[path.replace(".", "__")] = twin
+        self.pool = IntentionPool(config.span)
+        self.captured: Captured | None = None
+        self._enabled = True
+        self._context: _Streams | _Replay | None = None
+        self._staged: list[Frame] | None = None
+        self.train(planner.training)
+
+    # ----------------------------------------------------------- nn.Module
+    def train(self, mode: bool = True) -> "STModel":
+        """Adapter (and train_modules) follow ``mode``; the frozen planner stays in eval mode."""
+        self.training = mode
+        self.adapter.train(mode)
+        self.trained.train(mode)
+        self.planner.eval()
+        return self
+
+    def adapter_state_dict(self) -> dict[str, Tensor]:
+        """Adapter weights and train_modules copies only: what save_adapter writes."""
+        state = {f"adapter.{k}": v for k, v in self.adapter.state_dict().items()}
+        state.update({f"trained.{k}": v for k, v in self.trained.state_dict().items()})
+        return state
+
+    def load_adapter_state_dict(self, state: Mapping[str, Tensor]) -> None:
+        """Load adapter weights; every key must be present with the same shape."""
+        own = self.adapter_state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        wrong = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+        if missing or unexpected or wrong:
+            lines = []
+            if missing:
+                lines.append(f"missing keys: {missing[:8]}{' ...' if len(missing) > 8 else ''}")
+            if unexpected:
+                lines.append(f"unexpected keys: {unexpected[:8]}{' ...' if len(unexpected) > 8 else ''}")
+            for k in wrong[:8]:
+                lines.append(f"{k}: expected shape {tuple(own[k].shape)}, found {tuple(state[k].shape)}")
+            raise KeyError("adapter weights do not fit this model: " + "; ".join(lines))
+        with torch.no_grad():
+            for k, v in own.items():
+                v.copy_(state[k])
+
+    def save_adapter(self, path: str | os.PathLike[str]) -> Path:
+        """Write the adapter folder atomically (see ``stplug.save_adapter``)."""
+        from .files import save_adapter
+
+        return save_adapter(self, path)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def print_trainable_parameters(self) -> str:
+        """Prints (and returns) 'trainable params: N || all params: M || trainable%: X'."""
+        trainable = sum(p.numel() for p in self.trainable_parameters())
+        total = sum(p.numel() for p in self.parameters())
+        line = f"trainable params: {trainable:,} || all params: {total:,} || trainable%: {100 * trainable / max(total, 1):.4f}"
+        print(line)
+        return line
+
+    def unload(self) -> nn.Module:
+        """The planner with its original requires_grad flags; the adapter is dropped."""
+        for name, p in self.planner.named_parameters():
+            p.requires_grad_(self._original_flags.get(name, p.requires_grad))
+        return self.planner
+
+    # ------------------------------------------------------------ contexts
+    @contextmanager
+    def disabled(self) -> Iterator["STModel"]:
+        """Inside the block the model is exactly the backbone (no hooks, no copies)."""
+        previous = self._enabled
+        self._enabled = False
+        try:
+            yield self
+        finally:
+            self._enabled = previous
+
+    def _enter(self, context: _Streams | _Replay) -> None:
+        if self._context is not None:
+            raise RuntimeError("streams() and replay() blocks cannot be nested")
+        self._context = context
+
+    @contextmanager
+    def streams(self, ids: Iterable[object]) -> Iterator["STModel"]:
+        """Closed loop: each call in the block is one step of the streams ``ids`` (one per batch row)."""
+        self._enter(_Streams(normalise_ids(ids)))
+        try:
+            yield self
+        finally:
+            self._context = None
+
+    def end_streams(self, ids: Iterable[object]) -> None:
+        """Forget the streams (episodes ended); an id used again starts empty."""
+        self.pool.end(ids)
+
+    @contextmanager
+    def replay(
+        self, past: Mapping[int, Any] | Sequence[Any], valid: Mapping[int, Tensor] | None = None
+    ) -> Iterator["STModel"]:
+        """Training: history from logged past frames, run through the frozen backbone.
+
+        past   {offset: batch} with offsets among the slot offsets (e.g. {-10: batch});
+               or a sequence of consecutive past batches, oldest first, the last
+               being frame -1 (only those at slot offsets are run).
+               A batch of None means that frame is missing for every row.
+        valid  optional {offset: bool tensor (b,)}: False marks rows with no such frame.
+        """
+        offsets = self.config.slot_offsets[1:]
+        if isinstance(past, Mapping):
+            chosen = dict(past)
+            wrong = [o for o in chosen if o not in offsets]
+            if wrong:
+                raise ValueError(f"replay offsets {wrong} are not slot offsets; the slots are {list(offsets)}")
+        elif isinstance(past, Sequence) and not isinstance(past, (str, bytes)):
+            chosen = {o: past[len(past) + o] for o in offsets if -o <= len(past)}
+        else:
+            raise TypeError(f"replay() takes a mapping {{offset: batch}} or a sequence of batches, got {type(past).__name__}")
+        valid_map = {int(k): torch.as_tensor(v, dtype=torch.bool) for k, v in (valid or {}).items()}
+        self._enter(_Replay(chosen, valid_map))
+        try:
+            yield self
+        finally:
+            self._context = None
+
+    @contextmanager
+    def _trained_copies(self) -> Iterator[None]:
+        """Swap the train_modules copies into the planner for one call."""
+        swapped: list[tuple[nn.Module, str, nn.Module]] = []
+        try:
+            for path in self.config.train_modules:
+                parent_path, _, child = path.rpartition(".")
+                parent = find_module(self.planner, parent_path)
+                swapped.append((parent, child, parent._modules[child]))  # type: ignore[arg-type]
+                parent._modules[child] = self.trained[path.replace(".", "__")]
+            yield
+        finally:
+            for parent, child, original in reversed(swapped):
+                parent._modules[child] = original
+
+    # ------------------------------------------------------------- forward
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        if not self._enabled:
+            self.captured = None
+            return self.planner(*args, **kwargs)
+        context = self._context
+        with self._trained_copies():
+            replayed = self._replay_frames(context) if isinstance(context, _Replay) else None
+            self._staged = None
+            session = CaptureSession(
+                self.planner, self.tap, ADAPT_ROLES, self.config.check_finite,
+                on_planning=lambda s, q: self._adapt(s, q, context, replayed),
+            )
+            try:
+                output = session.run(*args, **kwargs)
+                session.require()
+            except BaseException:
+                self._staged = None
+                raise
+        if isinstance(context, _Streams) and self._staged is not None:
+            self.pool.push(context.ids, self._staged)
+        self._staged = None
+        self.captured = self._collect(session)
+        return output
+
+    def _frame(self, session: CaptureSession, q: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """(aligned embedding (b,*A,d), aligned padding (b,*A), keys (b,K) or None, full padding (b,*Q))."""
+        padding = self._query_padding(session, q)
+        emb, pad = self.adapter.frame(q, padding)
+        keys = session.value("keys")
+        return emb, pad, (keys.long() if keys is not None else None), padding
+
+    def _query_padding(self, session: CaptureSession, q: Tensor) -> Tensor:
+        axes = self.tap.query_axes
+        mask = session.value("query_mask")
+        if mask is None:
+            return torch.zeros(q.shape[:-1], dtype=torch.bool, device=q.device)
+        mask_axes = self.tap.query_mask.layout.axes  # type: ignore[union-attr]
+        sizes = dict(zip(axes, q.shape[1:-1]))
+        pattern = f"{' '.join(mask_axes)} -> b {' '.join(axes)}"
+        return repeat(mask.bool().to(q.device), pattern, **{a: sizes[a] for a in axes if a not in mask_axes})
+
+    def _require_before_planning(self, session: CaptureSession) -> None:
+        late = [r for r in ("queries", "scene", "scene_mask", "query_mask", "keys")
+                if r in session.bindings and session.value(r) is None]
+        if late:
+            plan = self.tap.planning.site.text
+            where = ", ".join(f"{r}={session.bindings[r].site.text!r}" for r in late)
+            raise TapError(
+                f"site(s) {where} had not been reached when the planning site {plan!r} fired; the adapter "
+                "needs them before the planning embedding (tap an earlier module or argument)"
+            )
+
+    def _adapt(self, session: CaptureSession, q: Tensor, context: Any, replayed: Any) -> Tensor:
+        self._require_before_planning(session)
+        if q.shape[-1] != self.d_model:
+            raise TapError(
+                f"site planning={self.tap.planning.site.text!r} has d={q.shape[-1]} but the adapter was built "
+                f"for d_model={self.d_model}; pass STConfig(d_model={q.shape[-1]})"
+            )
+        b = q.shape[0]
+        emb, pad, keys, padding = self._frame(session, q)
+        key_dim = self._key_dim()
+        n_past = self.config.n_slots - 1
+        if isinstance(context, _Streams):
+            if len(context.ids) != b:
+                raise ValueError(f"streams() got {len(context.ids)} ids but the batch has {b} rows")
+            past = self.pool.lookup(context.ids, self.config.slot_offsets[1:]) if n_past else []
+            slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
+            self._staged = [
+                detach_frame(Frame(emb[i], pad[i], keys[i] if keys is not None else None)) for i in range(b)
+            ]
+        elif isinstance(context, _Replay):
+            past = [replayed.get(offset, [None] * b) for offset in self.config.slot_offsets[1:]]
+            if any(len(rows) != b for rows in past):
+                raise ValueError(f"replay() batches have {[len(r) for r in past]} rows but the batch has {b}")
+            slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
+        elif self.config.history == "duplicate":
+            slots, missing = duplicate_slots(emb, self.config.n_slots)
+        else:
+            past = [[None] * b for _ in range(n_past)]
+            slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
+        q0 = session.value("queries") if self.tap.queries is not None else q
+        scene = session.value("scene")
+        scene_padding = session.value("scene_mask")
+        if scene is not None and self.scene_dim is not None and scene.shape[-1] != self.scene_dim:
+            raise TapError(
+                f"site scene={self.tap.scene.site.text!r} has d={scene.shape[-1]} but the adapter was built "  # type: ignore[union-attr]
+                f"for scene_dim={self.scene_dim}; pass STConfig(scene_dim={scene.shape[-1]})"
+            )
+        adapted = self.adapter(
+            q, q0, padding, slots, missing, scene, scene_padding.bool() if scene_padding is not None else None
+        )
+        session.values["adapted"] = adapted
+        return adapted
+
+    def _key_dim(self) -> int | None:
+        if self.tap.keys is None:
+            return None
+        return self.tap.aligned_axes.index(self.tap.keys.layout.axes[1])
+
+    def _replay_frames(self, context: _Replay) -> dict[int, list[Frame | None]]:
+        """Run the frozen backbone on each past batch: {offset: per-row frames}."""
+        frames: dict[int, list[Frame | None]] = {}
+        for offset, batch in context.past.items():
+            if batch is None:
+                continue
+            session = CaptureSession(self.planner, self.tap, FRAME_ROLES, self.config.check_finite, stop_early=True)
+            with torch.no_grad():
+                session.run(batch)
+            session.require(FRAME_ROLES)
+            q = session.value("planning")
+            emb, pad, keys, _ = self._frame(session, q)
+            valid = context.valid.get(offset)
+            if valid is not None and valid.shape != (q.shape[0],):
+                raise ValueError(f"replay valid[{offset}] has shape {tuple(valid.shape)}, expected ({q.shape[0]},)")
+            frames[offset] = [
+                Frame(emb[i], pad[i], keys[i] if keys is not None else None)
+                if valid is None or bool(valid[i]) else None
+                for i in range(q.shape[0])
+            ]
+        return frames
+
+    def _collect(self, session: CaptureSession) -> Captured:
+        sites = dict(session.values)
+        planning = sites["planning"]
+        modes = self.tap.mode_axes
+        traj = sites.get("trajectory")
+        score = sites.get("score")
+        joined = " ".join(modes)
+        if traj is not None:
+            traj = rearrange(traj, f"b {joined} t c -> b ({joined}) t c")
+        if score is not None:
+            score = rearrange(score, f"b {joined} -> b ({joined})")
+        mode_padding = None
+        if modes and set(modes) <= set(self.tap.query_axes) and self.tap.query_mask is not None:
+            # A candidate is padding when every query position it covers is.
+            padding = self._query_padding(session, planning).to(torch.uint8)
+            query = " ".join(self.tap.query_axes)
+            mode_padding = reduce(padding, f"b {query} -> b ({joined})", "min").bool()
+        return Captured(planning, sites.get("adapted"), traj, score, mode_padding, sites)
+
+
+def attach(
+    planner: nn.Module,
+    tap: Tap | None = None,
+    config: STConfig | None = None,
+    example: Any = None,
+) -> STModel:
+    """Wrap ``planner`` with a fresh (identity) adapter.
+
+    tap      where the planner's tensors live; None looks the planner's class
+             up in the registry of bundled backbones (stplug.register_tap).
+    config   STConfig; default STConfig().
+    example  optional input batch: one call of the planner (read only) gives
+             the exact feature sizes instead of inferring them from modules.
+    """
+    if not isinstance(planner, nn.Module):
+        raise TypeError(f"attach() needs a torch.nn.Module planner, got {type(planner).__name__}")
+    if isinstance(planner, STModel):
+        raise TypeError("this planner already carries an adapter; attach to model.planner instead")
+    if tap is None:
+        from .registry import tap_for
+
+        tap = tap_for(planner)
+    config = config or STConfig()
+    for role, binding in tap.bindings().items():
+        find_module(planner, binding.site.module, role=f"site {role}={binding.site.text!r}")
+    d_model, scene_dim = _feature_sizes(planner, tap, config, example)
+    if d_model % config.heads:
+        raise TapError(f"d_model {d_model} is not divisible by STConfig.heads={config.heads}")
+    return STModel(planner, tap, config, d_model, scene_dim)
+
+
+def _feature_sizes(planner: nn.Module, tap: Tap, config: STConfig, example: Any) -> tuple[int, int | None]:
+    if example is not None:
+        roles = ("planning", "scene") if tap.scene is not None else ("planning",)
+        session = CaptureSession(planner, tap, roles, config.check_finite, stop_early=True)
+        was_training = planner.training
+        planner.eval()
+        try:
+            with torch.no_grad():
+                session.run(example)
+        finally:
+            planner.train(was_training)
+        session.require(roles)
+        d = int(session.value("planning").shape[-1])
+        scene = session.value("scene")
+        found_scene = int(scene.shape[-1]) if scene is not None else None
+        for name, given, found in (("d_model", config.d_model, d), ("scene_dim", config.scene_dim, found_scene)):
+            if given is not None and found is not None and given != found:
+                raise TapError(f"STConfig.{name}={given} but the example batch gives {found}")
+        return d, found_scene
+    d_model = config.d_model or _site_dim(planner, tap.planning)
+    if d_model is None:
+        raise TapError(
+            f"cannot infer the feature size at planning={tap.planning.site.text!r}; pass STConfig(d_model=...) "
+            "or attach(..., example=batch)"
+        )
+    scene_dim: int | None = None
+    if tap.scene is not None:
+        # An argument's size cannot be read off its module reliably: assume the
+        # planner's one feature size there (checked on the first call).
+        inferred = _site_dim(planner, tap.scene) if tap.scene.site.is_output else None
+        scene_dim = config.scene_dim or inferred or d_model
+    return d_model, scene_dim
+
+
+def _site_dim(planner: nn.Module, binding: Binding) -> int | None:
+    module = find_module(planner, binding.site.module)
+    return _infer_dim(module, output=binding.site.is_output)

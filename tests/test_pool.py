@@ -1,0 +1,88 @@
+"""The intention pool: ring-buffer semantics against a reference model (hypothesis)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import stplug
+from stplug.pool import Frame, IntentionPool, normalise_ids
+
+
+def frame(value: float) -> Frame:
+    return Frame(torch.full((2, 3), float(value)), torch.zeros(2, dtype=torch.bool))
+
+
+@pytest.mark.parametrize(
+    ("interval", "window", "offsets", "span"),
+    [(10, 20, (0, -10), 10), (20, 20, (0,), 0), (1, 20, tuple(-k for k in range(20)), 19), (7, 20, (0, -7, -14), 14)],
+)
+def test_slot_offsets(interval: int, window: int, offsets: tuple[int, ...], span: int) -> None:
+    config = stplug.STConfig(interval=interval, window=window)
+    assert config.slot_offsets == offsets
+    assert config.n_slots == len(offsets)
+    assert config.span == span <= window - 1
+
+
+def test_interval_larger_than_window_is_an_error() -> None:
+    with pytest.raises(stplug.ConfigError, match="cannot exceed the window"):
+        stplug.STConfig(interval=30, window=20)
+
+
+# One operation: ("step", streams in batch order) or ("end", streams).
+operation = st.one_of(
+    st.tuples(st.just("step"), st.lists(st.integers(0, 4), min_size=1, max_size=5, unique=True)),
+    st.tuples(st.just("end"), st.lists(st.integers(0, 6), min_size=1, max_size=3, unique=True)),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    ops=st.lists(operation, min_size=1, max_size=40),
+    interval=st.integers(1, 6),
+    window=st.integers(1, 12),
+)
+def test_pool_matches_a_reference_model(ops: list[tuple[str, list[int]]], interval: int, window: int) -> None:
+    interval = min(interval, window)
+    config = stplug.STConfig(interval=interval, window=window)
+    pool = IntentionPool(config.span)
+    reference: dict[int, list[float]] = {}
+    counter = 0.0
+    for kind, ids in ops:
+        if kind == "end":
+            pool.end(ids)
+            for i in ids:
+                reference.pop(i, None)
+            continue
+        looked_up = pool.lookup(ids, config.slot_offsets[1:])
+        for s, offset in enumerate(config.slot_offsets[1:]):
+            for row, stream in enumerate(ids):
+                history = reference.get(stream, [])
+                expected = history[offset] if -offset <= len(history) else None
+                got = looked_up[s][row]
+                if expected is None:
+                    assert got is None
+                else:
+                    assert got is not None and float(got.embedding[0, 0]) == expected
+        frames = []
+        for stream in ids:
+            counter += 1
+            frames.append(frame(counter))
+            reference.setdefault(stream, []).append(counter)
+        pool.push(ids, frames)
+        for stream in ids:
+            # Memory per stream is bounded by the window.
+            assert pool.history_length(stream) == min(len(reference[stream]), config.span) <= window - 1
+            assert pool.nbytes(stream) == pool.history_length(stream) * frame(0).nbytes
+    assert set(pool.stream_ids) == set(reference)
+
+
+def test_ids_are_normalised_and_must_be_distinct() -> None:
+    assert normalise_ids(torch.tensor([3, 1])) == [3, 1]
+    assert normalise_ids(["a", 2]) == ["a", 2]
+    with pytest.raises(ValueError, match="repeated: \\[1\\]"):
+        normalise_ids([1, 2, 1])
+    with pytest.raises(TypeError, match="hashable"):
+        normalise_ids([[1]])
