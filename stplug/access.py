@@ -26,6 +26,10 @@ def find_module(root: nn.Module, path: str, role: str = "site") -> nn.Module:
     """The submodule at ``path`` ("" is ``root``); an error lists the nearest names."""
     if path == "":
         return root
+    try:
+        return root.get_submodule(path)  # O(depth); the full scan below only builds the error
+    except AttributeError:
+        pass
     modules = dict(root.named_modules())
     if path in modules:
         return modules[path]

@@ -78,7 +78,8 @@ class CaptureSession:
                     f"{other.site.text!r} (layout '{other.layout.text}') gave {known[0]}"
                 )
             self.sizes.setdefault(axis, (size, role))
-        if self.check_finite and value.is_floating_point():
+        # One reduction: a NaN or inf anywhere makes the sum non-finite.
+        if self.check_finite and value.is_floating_point() and not bool(torch.isfinite(value.sum())):
             bad = int((~torch.isfinite(value)).sum())
             if bad:
                 raise FloatingPointError(

@@ -37,8 +37,10 @@ class STConfig:
                     ``streams()`` nor ``replay()``: "current" (past slots are
                     missing) or "duplicate" (every slot is the current
                     embedding, as the paper's training code does).
-    decoder_layers  depth of the spatio-temporal decoder (the paper mirrors the
-                    planner's 4; 2 by default here, see README for the cost).
+    decoder_layers  depth of the spatio-temporal decoder. The paper mirrors the
+                    planner's 4 layers; 1 by default here, which keeps the
+                    adapter's cost within 1.25x of a Pluto-sized backbone on a
+                    CPU (benchmarks/overhead.py, figures in the README).
     heads           attention heads in fusion and decoder.
     ffn_ratio       feed-forward width as a multiple of d.
     dropout         dropout inside the adapter while training.
@@ -56,7 +58,7 @@ class STConfig:
     window: int = DEFAULT_WINDOW
     missing: MissingSlots = "mask"
     history: HistoryFallback = "current"
-    decoder_layers: int = 2
+    decoder_layers: int = 1
     heads: int = 4
     ffn_ratio: int = 4
     dropout: float = 0.1

@@ -194,7 +194,6 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
     config = STConfig.from_dict(data["config"])
     tap = Tap.from_dict(data["tap"])
     saved = data["fingerprint"]
-    config = config.replace(d_model=saved.get("d_model"), scene_dim=saved.get("scene_dim"))
     model = attach(planner, tap, config)
     if check_fingerprint:
         diffs = _fingerprint_differences(saved, fingerprint(model))

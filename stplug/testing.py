@@ -27,7 +27,7 @@ def max_abs_diff(a: Any, b: Any) -> float:
     for x, y in zip(la, lb):
         if x.shape != y.shape:
             raise ValueError(f"outputs differ in shape: {tuple(x.shape)} vs {tuple(y.shape)}")
-    return max(float((x - y).abs().max()) for x, y in zip(la, lb))
+    return max(float((x.detach() - y.detach()).abs().max()) for x, y in zip(la, lb))
 
 
 def randomise_adapter(model: STModel, seed: int = 123, scale: float = 0.3) -> None:

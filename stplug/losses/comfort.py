@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 DEFAULT_DT = 0.1  # s, nuPlan's and Pluto's trajectory spacing
-_EPS = 1e-6  # m^2/s^2, keeps sqrt differentiable at rest
+_EPS = 1e-9  # squared units of the rooted quantity; keeps sqrt differentiable at rest
 
 
 @dataclass(frozen=True)

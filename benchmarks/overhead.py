@@ -1,0 +1,100 @@
+"""Cost of the adapter per planning step, as ratios against the backbone in the same run.
+
+A Pluto-sized toy planner (D 128, 4 encoder + 4 decoder layers, 6 x 12
+queries, 193 scene tokens) on this machine's CPU, eval mode, no grad. For
+batch 1 and 32 it prints the median time per step of
+
+  backbone           planner(batch)
+  wrapped @10        closed loop through model.streams(ids), interval 10 (2 slots), pool full
+  wrapped @1         the same at interval 1 (20 slots)
+  replay @10         history recomputed from the past frame (what LHPF's code does)
+
+and the pool's bytes per stream. Run: python benchmarks/overhead.py [--repeats N]
+Targets (issue 2): wrapped@10 / backbone <= 1.25; wrapped@1 / wrapped@10 <= 1.10.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+import stplug
+from stplug.toys import PLUTO_SIZED, TOYS
+
+WARMUP_CALLS = 3
+
+
+def round_robin(variants: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
+    """Median seconds per call of each variant, calling them in turn so that drift hits all alike."""
+    for fn in variants.values():
+        for _ in range(WARMUP_CALLS):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(repeats):
+        for name, fn in variants.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def closed_loop_step(model: stplug.STModel, ids: list[int], batch: object) -> Callable[[], None]:
+    def step() -> None:
+        with model.streams(ids):
+            model(batch)
+
+    return step
+
+
+def measure(batch_size: int, repeats: int, decoder_layers: int) -> dict[str, float]:
+    toy = TOYS["pluto"]
+    torch.manual_seed(0)
+    planner = toy.build(PLUTO_SIZED).eval()
+    batch = toy.inputs(PLUTO_SIZED, batch_size, seed=1)
+    ids = list(range(batch_size))
+    variants: dict[str, Callable[[], object]] = {"backbone": lambda: planner(batch)}
+    pool_bytes: dict[str, float] = {}
+    with torch.no_grad():
+        for interval in (10, 1):
+            config = stplug.STConfig(interval=interval, window=20, decoder_layers=decoder_layers)
+            model = stplug.attach(planner, toy.tap(PLUTO_SIZED), config).eval()
+            for _ in range(config.span):  # fill the pool: every slot has a frame
+                closed_loop_step(model, ids, batch)()
+            variants[f"wrapped@{interval}"] = closed_loop_step(model, ids, batch)
+            pool_bytes[f"pool_bytes@{interval}"] = float(model.pool.nbytes(ids[0]))
+            if interval == 10:
+                def replay(model: stplug.STModel = model) -> None:
+                    with model.replay({-10: batch}):
+                        model(batch)
+
+                variants["replay@10"] = replay
+        result = round_robin(variants, repeats)
+    return {**result, **pool_bytes}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--decoder-layers", type=int, default=stplug.STConfig().decoder_layers)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 32])
+    args = parser.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, decoder_layers={args.decoder_layers}")
+    header = ("batch", "backbone ms", "wrapped@10 ms", "x backbone", "wrapped@1 ms", "@1 / @10",
+              "replay@10 ms", "replay / pool", "pool B/stream @10", "@1")
+    print(" | ".join(header))
+    for b in args.batches:
+        r = measure(b, args.repeats, args.decoder_layers)
+        print(" | ".join([
+            str(b), f"{1e3 * r['backbone']:.1f}", f"{1e3 * r['wrapped@10']:.1f}",
+            f"{r['wrapped@10'] / r['backbone']:.3f}", f"{1e3 * r['wrapped@1']:.1f}",
+            f"{r['wrapped@1'] / r['wrapped@10']:.3f}", f"{1e3 * r['replay@10']:.1f}",
+            f"{r['replay@10'] / r['wrapped@10']:.3f}", f"{r['pool_bytes@10']:.0f}", f"{r['pool_bytes@1']:.0f}",
+        ]))
+
+
+if __name__ == "__main__":
+    main()

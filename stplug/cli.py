@@ -1,0 +1,40 @@
+"""The ``stplug`` command line: ``stplug quickstart``, ``stplug info``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _info(_: list[str]) -> None:
+    import torch
+
+    import stplug
+    from stplug.fusion import FUSIONS
+
+    print(f"stplug {stplug.__version__} (torch {torch.__version__})")
+    print(f"fusions: {', '.join(sorted(FUSIONS))}")
+
+
+def _quickstart(argv: list[str]) -> None:
+    from stplug.quickstart import main
+
+    main(argv)
+
+
+COMMANDS = {
+    "quickstart": (_quickstart, "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),
+    "info": (_info, "version and registered fusions"),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="stplug", description="historical-intention adapters for planners")
+    parser.add_argument("command", choices=sorted(COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in COMMANDS.items()))
+    args, rest = parser.parse_known_args(argv[:1])
+    COMMANDS[args.command][0](rest + argv[1:])
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Adapter folders: round trip, fingerprint and corruption checks, atomic writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+import stplug
+from stplug.files import CONFIG_NAME, WEIGHTS_NAME, atomic_folder
+from stplug.testing import max_abs_diff, randomise_adapter
+from stplug.toys import TINY, TOYS, Toy, ToySize
+
+
+def trained_model(toy: Toy, config: stplug.STConfig | None = None) -> stplug.STModel:
+    torch.manual_seed(0)
+    model = stplug.attach(toy.build(TINY), toy.tap(TINY), config or stplug.STConfig())
+    randomise_adapter(model)
+    return model.eval()
+
+
+def test_round_trip_reproduces_outputs_exactly(toy: Toy, fusion: str, tmp_path: Path) -> None:
+    model = trained_model(toy, stplug.STConfig(fusion=fusion))
+    batch = toy.inputs(TINY, 3, seed=1)
+    with torch.no_grad():
+        expected = model(batch)
+    assert max_abs_diff(expected, model.planner(batch)) > 1e-4
+    path = model.save_adapter(tmp_path / "adapter")
+    assert sorted(p.name for p in path.iterdir()) == sorted([CONFIG_NAME, WEIGHTS_NAME])
+    torch.manual_seed(99)  # another seed: a fresh adapter would differ
+    other = stplug.load_adapter(model.planner, path).eval()
+    with torch.no_grad():
+        assert max_abs_diff(other(batch), expected) == 0.0
+    assert other.config == model.config
+    assert other.tap == model.tap
+    assert all(p.requires_grad for p in other.adapter.parameters())
+
+
+def test_train_modules_are_saved_and_restored(tmp_path: Path) -> None:
+    toy = TOYS["pluto"]
+    model = trained_model(toy, stplug.STConfig(train_modules=("trajectory_head",)))
+    batch = toy.inputs(TINY, 2, seed=2)
+    with torch.no_grad():
+        expected = model(batch)
+    model.save_adapter(tmp_path / "a")
+    fresh_planner = toy.build(TINY).eval()
+    fresh_planner.load_state_dict(model.planner.state_dict())
+    with torch.no_grad():
+        assert max_abs_diff(stplug.load_adapter(fresh_planner, tmp_path / "a")(batch), expected) == 0.0
+
+
+def test_saved_config_is_readable_json(tmp_path: Path) -> None:
+    model = trained_model(TOYS["upstream_pluto"])
+    model.save_adapter(tmp_path / "a")
+    data = json.loads((tmp_path / "a" / CONFIG_NAME).read_text())
+    assert data["stplug_version"] == stplug.__version__
+    assert stplug.Tap.from_dict(data["tap"]) == model.tap
+    assert data["fingerprint"]["planner"] == "UpstreamPlutoShaped"
+    assert data["config"]["fusion"] == "sum"
+
+
+def test_adapter_for_another_backbone_is_rejected(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"])
+    model.save_adapter(tmp_path / "a")
+    bigger = TOYS["pluto"].build(ToySize(d=32))
+    with pytest.raises(stplug.AdapterFileError, match=r"saved for another planner: d_model: adapter made for 16, this planner has 32.*module 'decoder'"):
+        stplug.load_adapter(bigger, tmp_path / "a")
+    assert all(p.requires_grad for p in bigger.parameters())  # a failed load leaves the planner as it was
+    with pytest.raises(stplug.AdapterFileError, match="planner: adapter made for 'PlutoShaped', this planner has 'PlanTFShaped'"):
+        stplug.load_adapter(TOYS["plantf"].build(TINY), tmp_path / "a")
+    with pytest.raises(stplug.TapError, match="'decoder' does not exist"):
+        stplug.load_adapter(TOYS["single"].build(TINY), tmp_path / "a")
+    wider = TOYS["pluto"].build(ToySize(decoder_layers=2))
+    with pytest.raises(stplug.AdapterFileError, match="module 'decoder'"):
+        stplug.load_adapter(wider, tmp_path / "a")
+
+
+def test_corrupt_or_incomplete_folders_are_errors(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"])
+    planner = model.planner
+    path = model.save_adapter(tmp_path / "a")
+    with pytest.raises(stplug.AdapterFileError, match="not an adapter folder"):
+        stplug.load_adapter(planner, tmp_path / "missing")
+    weights = (path / WEIGHTS_NAME).read_bytes()
+    (path / WEIGHTS_NAME).write_bytes(weights[:100])
+    with pytest.raises(stplug.AdapterFileError, match="corrupt"):
+        stplug.load_adapter(planner, path)
+    (path / WEIGHTS_NAME).write_bytes(weights)
+    (path / CONFIG_NAME).write_text("{not json")
+    with pytest.raises(stplug.AdapterFileError, match="not valid JSON"):
+        stplug.load_adapter(planner, path)
+
+
+def test_missing_keys_are_named(tmp_path: Path) -> None:
+    from safetensors.torch import load_file, save_file
+    import hashlib
+
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    state = load_file(str(path / WEIGHTS_NAME))
+    dropped = sorted(state)[0]
+    del state[dropped]
+    save_file(state, str(path / WEIGHTS_NAME))
+    config = json.loads((path / CONFIG_NAME).read_text())
+    config["weights_sha256"] = hashlib.sha256((path / WEIGHTS_NAME).read_bytes()).hexdigest()
+    (path / CONFIG_NAME).write_text(json.dumps(config))
+    with pytest.raises(stplug.AdapterFileError, match=f"missing keys: \\['{dropped}'\\]"):
+        stplug.load_adapter(model.planner, path)
+
+
+def test_saving_over_an_adapter_is_atomic(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    before = (path / WEIGHTS_NAME).read_bytes()
+    with pytest.raises(RuntimeError, match="disk full"):
+        with atomic_folder(path, {CONFIG_NAME, WEIGHTS_NAME}) as tmp:
+            (tmp / WEIGHTS_NAME).write_bytes(b"partial")
+            raise RuntimeError("disk full")
+    assert (path / WEIGHTS_NAME).read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]  # no temporary folder left behind
+    randomise_adapter(model, seed=5)
+    model.save_adapter(path)
+    assert (path / WEIGHTS_NAME).read_bytes() != before
+
+
+def test_refuses_to_replace_a_folder_with_other_files(tmp_path: Path) -> None:
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "notes.txt").write_text("precious")
+    with pytest.raises(FileExistsError, match="holds other files"):
+        trained_model(TOYS["single"]).save_adapter(tmp_path / "results")
+    assert (tmp_path / "results" / "notes.txt").read_text() == "precious"
