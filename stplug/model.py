@@ -25,11 +25,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from einops import rearrange, reduce, repeat
 from torch import Tensor, nn
 
 from .access import find_module
 from .adapter import STAdapter
+from .candidates import candidates, query_padding
 from .capture import CaptureSession
 from .config import STConfig
 from .history import assemble_slots, duplicate_slots
@@ -291,14 +291,7 @@ class STModel(nn.Module):
         return emb, pad, (keys.long() if keys is not None else None), padding
 
     def _query_padding(self, session: CaptureSession, q: Tensor) -> Tensor:
-        axes = self.tap.query_axes
-        mask = session.value("query_mask")
-        if mask is None:
-            return torch.zeros(q.shape[:-1], dtype=torch.bool, device=q.device)
-        mask_axes = self.tap.query_mask.layout.axes  # type: ignore[union-attr]
-        sizes = dict(zip(axes, q.shape[1:-1]))
-        pattern = f"{' '.join(mask_axes)} -> b {' '.join(axes)}"
-        return repeat(mask.bool().to(q.device), pattern, **{a: sizes[a] for a in axes if a not in mask_axes})
+        return query_padding(self.tap, session.value("query_mask"), session.axis_sizes(), q.device)
 
     def _require_before_planning(self, session: CaptureSession) -> None:
         late = [r for r in ("queries", "scene", "scene_mask", "query_mask", "keys")
@@ -383,22 +376,8 @@ class STModel(nn.Module):
 
     def _collect(self, session: CaptureSession) -> Captured:
         sites = dict(session.values)
-        planning = sites["planning"]
-        modes = self.tap.mode_axes
-        traj = sites.get("trajectory")
-        score = sites.get("score")
-        joined = " ".join(modes)
-        if traj is not None:
-            traj = rearrange(traj, f"b {joined} t c -> b ({joined}) t c")
-        if score is not None:
-            score = rearrange(score, f"b {joined} -> b ({joined})")
-        mode_padding = None
-        if modes and set(modes) <= set(self.tap.query_axes) and self.tap.query_mask is not None:
-            # A candidate is padding when every query position it covers is.
-            padding = self._query_padding(session, planning).to(torch.uint8)
-            query = " ".join(self.tap.query_axes)
-            mode_padding = reduce(padding, f"b {query} -> b ({joined})", "min").bool()
-        return Captured(planning, sites.get("adapted"), traj, score, mode_padding, sites)
+        found = candidates(self.tap, sites, session.axis_sizes())
+        return Captured(sites["planning"], sites.get("adapted"), found.trajectory, found.score, found.mode_padding, sites)
 
 
 def attach(

@@ -17,6 +17,7 @@ import torch
 import stplug
 from stplug.testing import max_abs_diff
 from stplug.toys import TINY, TOYS, PlutoShaped, examples, stream_inputs
+from stplug.toys.pretrain import pretrain
 
 CLOSED_LOOP_STEPS = 15  # planning steps of the little closed-loop demo (1.5 s at 10 Hz)
 
@@ -25,11 +26,16 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug quickstart", description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=256, help="fine-tuning examples (default 256)")
     parser.add_argument("--epochs", type=int, default=5, help="fine-tuning epochs (default 5, as the paper)")
+    parser.add_argument("--pretrain-epochs", type=int, default=15, help="phase-1 epochs of the toy backbone")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
     torch.manual_seed(args.seed)
-    planner = PlutoShaped(TINY).eval()  # stands for your own trained planner
+    toy = TOYS["pluto"]
+    planner = PlutoShaped(TINY)  # stands for your own trained planner: a quick phase 1 first
+    losses = pretrain(planner, toy.tap(TINY), examples(toy, TINY, args.examples, seed=args.seed + 9, past_offset=None),
+                      epochs=args.pretrain_epochs, seed=args.seed)
+    print(f"phase 1 (whole planner, {args.pretrain_epochs} epochs): loss {losses[0]:.2f} -> {losses[-1]:.2f}")
 
     # The three lines.
     tap = stplug.Tap(
@@ -41,7 +47,6 @@ def main(argv: list[str] | None = None) -> None:
     model = stplug.attach(planner, tap, stplug.STConfig(fusion="sum", interval=10, window=20))
     model.print_trainable_parameters()
 
-    toy = TOYS["pluto"]
     batch = toy.inputs(TINY, 4, seed=args.seed + 1)
     with torch.no_grad():
         print(f"max |wrapped - backbone| at init: {max_abs_diff(model.eval()(batch), planner(batch)):.3g}")

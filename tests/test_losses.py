@@ -8,6 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from stplug.candidates import Candidates
+
 from stplug.losses import (
     NUPLAN_LIMITS,
     PlanningLoss,
@@ -141,7 +143,7 @@ def test_planning_loss_adds_comfort_on_the_target_mode() -> None:
     fast = torch.stack([20 * t + 1.5 * t**2, torch.zeros_like(t), torch.zeros_like(t)], -1)  # acc 3.0
     far = fast + 50.0
     traj = torch.stack([far, fast]).unsqueeze(0)  # (1, 2, T, 3)
-    captured = type("C", (), {"trajectory": traj, "score": torch.zeros(1, 2), "mode_padding": None})()
+    captured = Candidates(traj, torch.zeros(1, 2), None)
     loss = PlanningLoss(("x", "y", "heading"))
     total, logs = loss(None, captured, {"target": fast.unsqueeze(0)})
     assert logs["reg"] == pytest.approx(0.0, abs=1e-6)

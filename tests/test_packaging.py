@@ -21,7 +21,7 @@ def test_backbones_and_adapters_only_under_stplug(tmp_path: Path) -> None:
 
 def test_quickstart_example_runs(tmp_path: Path) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "stplug.quickstart", "--examples", "32", "--epochs", "1"],
+        [sys.executable, "-m", "stplug.quickstart", "--examples", "32", "--epochs", "1", "--pretrain-epochs", "1"],
         cwd=tmp_path, capture_output=True, text=True, timeout=300,
     )
     assert done.returncode == 0, done.stderr[-2000:]

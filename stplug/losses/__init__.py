@@ -38,7 +38,8 @@ class PlanningLoss:
     """imitation_weight * imitation + comfort_weight * comfort, for ``finetune``.
 
     Called as loss(output, captured, batch) with ``captured`` the model's
-    Captured (trajectory (b,K,T,C), score (b,K)) and ``batch`` a mapping with
+    Captured (or any object with trajectory (b,K,T,C), score (b,K) and
+    mode_padding (b,K), such as stplug.candidates.Candidates) and ``batch`` a mapping with
     "target" (b, T, C) and optionally "target_mask" (b, T). Channels are named
     by the tap's ``trajectory_channels``; the comfort term reads x, y and the
     heading ("heading"/"yaw" or "cos"+"sin") of the supervised candidate.
