@@ -1,0 +1,141 @@
+"""Plane geometry on numpy arrays: polylines, projections, oriented boxes, polygons.
+
+Conventions: positions in m, headings in rad (counter-clockwise from +x), arrays
+batched over leading dims "...". A box is (x, y, heading, length, width) about
+its centre.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+Array = np.ndarray
+
+
+def wrap_angle(angle: Array | float) -> Array:
+    """Angles wrapped into [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def arc_length(points: Array) -> Array:
+    """Cumulative length along a polyline (P, 2) -> (P,), starting at 0."""
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def resample(points: Array, spacing: float) -> Array:
+    """A polyline (P, 2) resampled at equal arc-length spacing (m), keeping both ends."""
+    s = arc_length(points)
+    n = max(int(np.ceil(s[-1] / spacing)), 1)
+    targets = np.linspace(0.0, s[-1], n + 1)
+    return np.stack([np.interp(targets, s, points[:, 0]), np.interp(targets, s, points[:, 1])], axis=1)
+
+
+def headings(points: Array) -> Array:
+    """Heading of a polyline at each point (P,), from its neighbouring segments."""
+    d = np.gradient(points, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+class Polyline:
+    """A resampled polyline with arc length, headings and (s, d) projection."""
+
+    def __init__(self, points: Array) -> None:
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 2 or len(points) < 2:
+            raise ValueError(f"a polyline needs (P >= 2, 2) points, got shape {points.shape}")
+        self.points = points
+        self.s = arc_length(points)
+        self.heading = headings(points)
+        self.length = float(self.s[-1])
+
+    def interpolate(self, s: Array | float) -> tuple[Array, Array]:
+        """Positions (..., 2) and headings (...) at arc lengths s (clamped to the ends, then extrapolated)."""
+        s = np.asarray(s, dtype=np.float64)
+        inside = np.clip(s, 0.0, self.length)
+        x = np.interp(inside, self.s, self.points[:, 0])
+        y = np.interp(inside, self.s, self.points[:, 1])
+        heading = np.interp(inside, self.s, np.unwrap(self.heading))
+        beyond = s - inside  # straight extrapolation past either end
+        x = x + beyond * np.cos(heading)
+        y = y + beyond * np.sin(heading)
+        return np.stack([x, y], axis=-1), heading
+
+    def project(self, xy: Array) -> tuple[Array, Array]:
+        """(s, d) of points (..., 2): arc length of the nearest point and signed lateral offset (left +)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        flat = xy.reshape(-1, 2)
+        a, b = self.points[:-1], self.points[1:]
+        ab = b - a
+        seg_len2 = np.maximum((ab**2).sum(-1), 1e-12)
+        rel = flat[:, None, :] - a[None]
+        t = np.clip((rel * ab[None]).sum(-1) / seg_len2[None], 0.0, 1.0)
+        nearest = a[None] + t[..., None] * ab[None]
+        dist2 = ((flat[:, None, :] - nearest) ** 2).sum(-1)
+        k = dist2.argmin(axis=1)
+        rows = np.arange(len(flat))
+        seg_len = np.sqrt(seg_len2[k])
+        t_k = t[rows, k]
+        s = self.s[k] + t_k * seg_len
+        # Beyond the ends, keep the along-track coordinate linear.
+        rel_k = rel[rows, k]
+        along = (rel_k * ab[k]).sum(-1) / seg_len
+        s = np.where((k == 0) & (along < 0), along, s)
+        last = len(a) - 1
+        s = np.where((k == last) & (along > seg_len), self.s[last] + along, s)
+        cross = (ab[k, 0] * rel_k[:, 1] - ab[k, 1] * rel_k[:, 0]) / seg_len
+        return s.reshape(xy.shape[:-1]), cross.reshape(xy.shape[:-1])
+
+
+def box_corners(x: Array, y: Array, heading: Array, length: Array, width: Array) -> Array:
+    """Corners (..., 4, 2) of oriented boxes: front-left, front-right, rear-right, rear-left."""
+    x, y, heading, length, width = np.broadcast_arrays(*map(np.asarray, (x, y, heading, length, width)))
+    c, s = np.cos(heading), np.sin(heading)
+    hl, hw = length / 2, width / 2
+    local = np.stack([
+        np.stack([hl, hw], -1), np.stack([hl, -hw], -1), np.stack([-hl, -hw], -1), np.stack([-hl, hw], -1)
+    ], axis=-2)  # (..., 4, 2)
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=-2)  # (..., 2, 2)
+    return np.einsum("...ij,...kj->...ki", rot, local) + np.stack([x, y], -1)[..., None, :]
+
+
+def boxes_overlap(a: Array, b: Array) -> Array:
+    """Separating-axis test for convex quads a, b (..., 4, 2): True where they intersect."""
+    overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=-2) - poly
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., 4, 2)
+        for k in range(4):
+            n = normals[..., k, :][..., None, :]
+            pa = (a * n).sum(-1)
+            pb = (b * n).sum(-1)
+            separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+            overlap &= ~separated
+    return overlap
+
+
+def point_in_polygon(points: Array, polygon: Array) -> Array:
+    """Even-odd rule: points (..., 2) inside a simple polygon (V, 2)."""
+    x, y = points[..., 0, None], points[..., 1, None]
+    xa, ya = polygon[:, 0], polygon[:, 1]
+    xb, yb = np.roll(xa, -1), np.roll(ya, -1)
+    crosses = (ya > y) != (yb > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_at = xa + (y - ya) * (xb - xa) / (yb - ya)
+    return (crosses & (x < x_at)).sum(-1) % 2 == 1
+
+
+def to_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float) -> tuple[Array, Array]:
+    """World points and headings expressed in a frame at origin (x forward, y left)."""
+    c, s = np.cos(origin_heading), np.sin(origin_heading)
+    rel = np.asarray(xy) - origin_xy
+    local = np.stack([rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c], axis=-1)
+    return local, wrap_angle(np.asarray(heading) - origin_heading)
+
+
+def from_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float) -> tuple[Array, Array]:
+    """Points and headings given in a frame at origin, back in the world frame."""
+    c, s = np.cos(origin_heading), np.sin(origin_heading)
+    xy = np.asarray(xy)
+    world = np.stack([xy[..., 0] * c - xy[..., 1] * s, xy[..., 0] * s + xy[..., 1] * c], axis=-1) + origin_xy
+    return world, wrap_angle(np.asarray(heading) + origin_heading)

@@ -1,0 +1,47 @@
+"""Savitzky-Golay smoothing and differentiation (scipy's "interp" edge mode), numpy only.
+
+nuPlan filters the ego's signals with Savitzky-Golay filters before its comfort checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Array = np.ndarray
+
+
+def _fit_weights(offsets: Array, order: int, deriv: int, delta: float) -> Array:
+    """Weights w such that w @ window = the fitted polynomial's deriv-th derivative at offset 0."""
+    vander = np.vander(offsets, order + 1, increasing=True)  # (W, order+1)
+    coeffs = np.linalg.pinv(vander)  # (order+1, W)
+    return coeffs[deriv] * math.factorial(deriv) / delta**deriv
+
+
+def savgol(x: Array, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> Array:
+    """The filtered signal (N,), like scipy.signal.savgol_filter(x, window, order, deriv, delta, mode="interp")."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    window = min(window, n)
+    order = min(order, window - 1)
+    if window < 2:
+        return np.zeros_like(x) if deriv else x.copy()
+    centre = (window - 1) / 2  # between two samples for an even window, as scipy does
+    weights = _fit_weights(np.arange(window) - centre, order, deriv, delta)
+    out = np.empty(n)
+    windows = np.lib.stride_tricks.sliding_window_view(x, window)  # (n - window + 1, W)
+    first = int(math.floor(centre))
+    out[first : first + len(windows)] = windows @ weights
+    # Edges ("interp"): the polynomial fitted to the first / last window, evaluated at the
+    # first and last window // 2 samples.
+    half = window // 2
+    vander = np.vander(np.arange(window, dtype=float), order + 1, increasing=True)
+    for positions, segment, target in (
+        (np.arange(half), x[:window], slice(0, half)),
+        (np.arange(window - half, window), x[n - window:], slice(n - half, n)),
+    ):
+        poly = np.linalg.lstsq(vander, segment, rcond=None)[0]
+        derived = np.polynomial.polynomial.polyder(poly, deriv) if deriv else poly
+        out[target] = np.polynomial.polynomial.polyval(positions.astype(float), derived) / delta**deriv
+    return out

@@ -1,0 +1,82 @@
+"""What a planner sees at one step, and the planner interface of the closed loop.
+
+A planner is any object with
+
+    plan(observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray  # (B, 80, 3)
+
+returning, for each observation, 8 s of [x, y, heading] at 0.1 s steps in the
+**ego frame at planning time** (origin at the rear axle, x forward, y left,
+heading relative to the ego's). It is called once per simulation step with
+every active scenario; ``stream_ids`` name the episodes (this is how
+stplug's intention pool follows each one). ``end(stream_ids)``, if the
+planner has it, is called when episodes finish.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .geometry import Array
+from .roadmap import RoadMap
+
+HISTORY_STEPS = 20  # 2 s of history at 10 Hz, plus the present frame
+AGENT_FIELDS = ("x", "y", "heading", "v", "valid")  # agent state channels
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One scenario at one step, world frame.
+
+    ego        (H+1, 6)     x, y, heading, v, a, steer of the rear axle; last row is now
+    agents     (H+1, A, 5)  x, y, heading, v, valid per agent and frame (box centres)
+    kind       (A,)         0 vehicle, 1 pedestrian, 2 static object
+    size       (A, 2)       length, width (m)
+    """
+
+    scenario: str
+    t: float  # s since the scenario's start
+    ego: Array
+    agents: Array
+    kind: Array
+    size: Array
+    roadmap: RoadMap
+    route: tuple[int, ...]
+
+    @property
+    def ego_now(self) -> Array:
+        return self.ego[-1]
+
+
+class Planner(Protocol):
+    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray: ...
+
+
+class PlannerError(RuntimeError):
+    """A planner's output that the simulator cannot use (wrong shape, NaN), naming the scenario."""
+
+
+def check_plans(plans: object, observations: Sequence[Observation], steps: int) -> list[Array | PlannerError]:
+    """Each plan as a (steps, 3) float array, or the error for that scenario."""
+    out: list[Array | PlannerError] = []
+    try:
+        array = np.asarray(plans, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        return [PlannerError(f"scenario {o.scenario}: planner output is not numeric ({err})") for o in observations]
+    if array.ndim != 3 or array.shape[0] != len(observations) or array.shape[1:] != (steps, 3):
+        return [
+            PlannerError(
+                f"scenario {o.scenario}: planner returned shape {array.shape}, expected "
+                f"({len(observations)}, {steps}, 3) [x, y, heading] in the ego frame"
+            )
+            for o in observations
+        ]
+    for plan, obs in zip(array, observations):
+        if not np.isfinite(plan).all():
+            out.append(PlannerError(f"scenario {obs.scenario}: planner returned NaN or inf at t={obs.t:.1f} s"))
+        else:
+            out.append(plan)
+    return out

@@ -1,0 +1,187 @@
+"""The lane graph: lanes, connectors, crosswalks, stop lines, drivable area, routes.
+
+Lanes carry a centreline resampled at LANE_SPACING, a width, a speed limit,
+successors / predecessors, and left / right neighbours (same direction).
+Lane connectors are lanes inside an intersection (``is_connector``). The
+drivable area is the union of the lanes and of extra drivable polygons (the
+intersection boxes). ``RoadMap.validate`` raises on a dangling link or a
+successor that does not start where its predecessor ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import Array, Polyline, point_in_polygon, resample
+
+LANE_SPACING = 1.0  # m between centreline points
+CONNECTION_TOLERANCE = 0.5  # m between a lane's end and its successor's start
+PREFERENCE_MARGIN = 1.0  # m by which a preferred lane may be further than another and still win
+
+
+class MapError(ValueError):
+    """A road map that is not a consistent lane graph."""
+
+
+@dataclass
+class Lane:
+    id: int
+    centerline: Polyline
+    width: float  # m
+    speed_limit: float  # m/s
+    successors: list[int] = field(default_factory=list)
+    predecessors: list[int] = field(default_factory=list)
+    left: int | None = None
+    right: int | None = None
+    is_connector: bool = False
+
+    @classmethod
+    def from_points(cls, id: int, points: Array, width: float, speed_limit: float, **kwargs: object) -> "Lane":
+        return cls(id, Polyline(resample(np.asarray(points, float), LANE_SPACING)), width, speed_limit, **kwargs)  # type: ignore[arg-type]
+
+    def boundaries(self) -> tuple[Array, Array]:
+        """Left and right boundary polylines (P, 2)."""
+        normal = np.stack([-np.sin(self.centerline.heading), np.cos(self.centerline.heading)], -1)
+        half = self.width / 2
+        return self.centerline.points + half * normal, self.centerline.points - half * normal
+
+
+@dataclass
+class Crosswalk:
+    polygon: Array  # (V, 2)
+
+
+@dataclass
+class StopLine:
+    lane: int
+    s: float  # m along the lane where vehicles stop
+
+
+def _distance_to_polygon(points: Array, polygon: Array) -> Array:
+    """Distance (m) from points (N, 2) to a polygon: 0 inside."""
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    rel = points[:, None, :] - a[None]
+    t = np.clip((rel * ab).sum(-1) / np.maximum((ab**2).sum(-1), 1e-12), 0, 1)
+    d = np.linalg.norm(rel - t[..., None] * ab, axis=-1).min(axis=1)
+    return np.where(point_in_polygon(points, polygon), 0.0, d)
+
+
+@dataclass
+class RoadMap:
+    lanes: dict[int, Lane]
+    crosswalks: list[Crosswalk] = field(default_factory=list)
+    stop_lines: list[StopLine] = field(default_factory=list)
+    drivable_polygons: list[Array] = field(default_factory=list)
+    name: str = "map"
+
+    def validate(self) -> "RoadMap":
+        for lane in self.lanes.values():
+            for kind, links in (("successor", lane.successors), ("predecessor", lane.predecessors)):
+                for other in links:
+                    if other not in self.lanes:
+                        raise MapError(f"map {self.name!r}: lane {lane.id} has a dangling {kind} {other}")
+            for kind, other in (("left", lane.left), ("right", lane.right)):
+                if other is not None and other not in self.lanes:
+                    raise MapError(f"map {self.name!r}: lane {lane.id} has a dangling {kind} neighbour {other}")
+            for succ in lane.successors:
+                gap = float(np.linalg.norm(lane.centerline.points[-1] - self.lanes[succ].centerline.points[0]))
+                if gap > CONNECTION_TOLERANCE:
+                    raise MapError(
+                        f"map {self.name!r}: lane {lane.id} ends {gap:.2f} m from the start of its successor {succ}"
+                    )
+                if lane.id not in self.lanes[succ].predecessors:
+                    self.lanes[succ].predecessors.append(lane.id)
+        return self
+
+    # ------------------------------------------------------------- queries
+    def lane_offsets(self, xy: Array) -> tuple[Array, Array, Array]:
+        """For points (N, 2) and every lane: s (N, L), d (N, L), and lane ids (L,)."""
+        ids = np.array(sorted(self.lanes))
+        s = np.empty((len(xy), len(ids)))
+        d = np.empty((len(xy), len(ids)))
+        for j, lane_id in enumerate(ids):
+            s[:, j], d[:, j] = self.lanes[lane_id].centerline.project(xy)
+        return s, d, ids
+
+    def lanes_containing(self, xy: Array, margin: float = 0.0) -> list[list[int]]:
+        """Ids of the lanes each point (N, 2) lies in (within ``margin`` m of the edge)."""
+        s, d, ids = self.lane_offsets(np.atleast_2d(xy))
+        widths = np.array([self.lanes[i].width for i in ids])
+        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        inside = (np.abs(d) <= widths / 2 + margin) & (s >= -margin) & (s <= lengths + margin)
+        return [list(ids[row]) for row in inside]
+
+    def outside_distance(self, xy: Array) -> Array:
+        """How far (m) each point (N, 2) lies outside the drivable area (0 inside)."""
+        xy = np.atleast_2d(np.asarray(xy, float))
+        s, d, ids = self.lane_offsets(xy)
+        widths = np.array([self.lanes[i].width for i in ids])
+        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        lateral = np.maximum(np.abs(d) - widths / 2, 0.0)
+        longitudinal = np.maximum(np.maximum(-s, s - lengths), 0.0)
+        distance = np.hypot(lateral, longitudinal).min(axis=1)
+        for polygon in self.drivable_polygons:
+            distance = np.minimum(distance, _distance_to_polygon(xy, polygon))
+        return distance
+
+    def nearest_lane(self, xy: Array, heading: float | None = None, prefer: Sequence[int] = ()) -> int:
+        """The lane whose centreline is nearest to a point (ties broken by heading agreement).
+
+        Lanes in ``prefer`` (e.g. the route) win over others within PREFERENCE_MARGIN m:
+        connectors leaving one lane overlap where they start.
+        """
+        s, d, ids = self.lane_offsets(np.atleast_2d(xy))
+        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        cost = np.abs(d[0]) + np.maximum(np.maximum(-s[0], s[0] - lengths), 0.0)
+        if heading is not None:
+            lane_heading = np.array([
+                self.lanes[i].centerline.interpolate(np.clip(s[0, j], 0, lengths[j]))[1] for j, i in enumerate(ids)
+            ])
+            cost = cost + 5.0 * (1 - np.cos(lane_heading - heading))
+        if prefer:
+            cost = cost + PREFERENCE_MARGIN * ~np.isin(ids, list(prefer))
+        return int(ids[int(np.argmin(cost))])
+
+    def speed_limit_at(self, lane_ids: Sequence[int]) -> float:
+        """The limit on a set of lanes; on a connector, the larger of the incoming and outgoing lanes'."""
+        limits = []
+        for i in lane_ids:
+            lane = self.lanes[i]
+            if lane.is_connector:
+                around = [self.lanes[j].speed_limit for j in lane.predecessors + lane.successors]
+                limits.append(max(around + [lane.speed_limit]))
+            else:
+                limits.append(lane.speed_limit)
+        return max(limits) if limits else float("inf")
+
+    def path(self, lane_ids: Sequence[int]) -> Polyline:
+        """One polyline through consecutive lanes (e.g. a route's baseline)."""
+        if not lane_ids:
+            raise MapError(f"map {self.name!r}: an empty lane sequence has no path")
+        pieces = [self.lanes[lane_ids[0]].centerline.points]
+        for prev, nxt in zip(lane_ids, lane_ids[1:]):
+            if nxt not in self.lanes[prev].successors:
+                raise MapError(f"map {self.name!r}: lane {nxt} does not follow lane {prev}")
+            pieces.append(self.lanes[nxt].centerline.points[1:])
+        return Polyline(np.concatenate(pieces))
+
+    def extended_path(self, lane_ids: Sequence[int], extension: float, spacing: float = LANE_SPACING) -> Array:
+        """The lanes' path resampled every ``spacing`` m and continued straight for ``extension`` m."""
+        path = self.path(lane_ids)
+        end, heading = path.points[-1], path.heading[-1]
+        tail = end + np.outer(np.arange(1, int(extension) + 1), [np.cos(heading), np.sin(heading)])
+        return resample(np.concatenate([path.points, tail]), spacing)
+
+    def follow(self, start: int, length: float, choose: int = 0) -> list[int]:
+        """Lanes from ``start`` onwards covering ``length`` m, taking successor ``choose`` (mod count)."""
+        lanes, total, current = [start], self.lanes[start].centerline.length, start
+        while total < length and self.lanes[current].successors:
+            succ = self.lanes[current].successors
+            current = succ[choose % len(succ)]
+            lanes.append(current)
+            total += self.lanes[current].centerline.length
+        return lanes

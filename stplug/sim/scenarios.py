@@ -1,0 +1,285 @@
+"""Scenario types modelled on Val14's 14, each a pure function of (type, seed).
+
+A Scenario holds the map, the ego's route and start, and the other agents'
+starting states, paths and driver parameters; stplug.sim.log runs it with the
+expert to make the log. The state given is the one at the log's first frame,
+2 s (HISTORY) before the closed-loop start.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import maps
+from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
+from .ego import REAR_AXLE_TO_CENTER, EgoState
+from .geometry import Array, Polyline, resample
+from .roadmap import Crosswalk, RoadMap
+
+SCENARIO_TYPES = (
+    "following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle", "changing_lane",
+    "near_multiple_vehicles", "stationary_in_traffic", "high_magnitude_speed", "low_magnitude_speed",
+    "high_lateral_acceleration", "starting_left_turn", "starting_right_turn",
+    "starting_straight_intersection_traversal", "waiting_for_pedestrian_to_cross", "traversing_pickup_dropoff",
+)
+DURATION = 15.0  # s of closed loop, like nuPlan
+CAR = (4.7, 1.9)  # m length, width
+TRUCK = (12.0, 2.6)
+PEDESTRIAN_SIZE = (0.6, 0.6)
+PATH_EXTENSION = 400.0  # m of straight path added past a lane sequence's end
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    kind: int
+    size: tuple[float, float]  # length, width (m)
+    path: Array  # (P, 2) every PATH_SPACING m
+    s: float  # m along the path
+    v: float  # m/s
+    v0: float = 10.0  # desired speed, m/s
+    headway: float = 1.5  # s
+    min_gap: float = 2.0  # m
+    a_max: float = 1.5  # m/s^2
+    b: float = 2.5  # m/s^2
+    start_delay: float = 0.0  # s (pedestrians)
+    neighbours: tuple[Array | None, Array | None] = (None, None)  # left, right lane paths for lane changes
+
+
+@dataclass
+class Scenario:
+    type: str
+    seed: int
+    roadmap: RoadMap
+    route: tuple[int, ...]
+    ego: EgoState
+    agents: list[AgentSpec] = field(default_factory=list)
+    duration: float = DURATION
+
+    @property
+    def name(self) -> str:
+        return f"{self.type}-{self.seed}"
+
+
+def lane_path(roadmap: RoadMap, lanes: list[int]) -> Array:
+    """A lane sequence as a path every PATH_SPACING m, extended straight past its end."""
+    return roadmap.extended_path(lanes, PATH_EXTENSION, PATH_SPACING)
+
+
+def _ego_on(roadmap: RoadMap, lane: int, s: float, v: float) -> EgoState:
+    xy, heading = roadmap.lanes[lane].centerline.interpolate(s)
+    rear = xy - REAR_AXLE_TO_CENTER * np.array([np.cos(heading), np.sin(heading)])
+    return EgoState(float(rear[0]), float(rear[1]), float(heading), v)
+
+
+class _Builder:
+    """Small helpers shared by the scenario functions."""
+
+    def __init__(self, roadmap: RoadMap, rng: np.random.Generator) -> None:
+        self.roadmap, self.rng, self.agents = roadmap, rng, []  # type: ignore[var-annotated]
+
+    def human(self, limit: float) -> dict[str, float]:
+        r = self.rng
+        return dict(v0=limit * r.uniform(0.8, 1.05), headway=r.uniform(1.0, 2.0), min_gap=r.uniform(1.5, 3.0),
+                    a_max=r.uniform(0.8, 2.0), b=r.uniform(1.5, 3.0))
+
+    def vehicle(self, lanes: list[int], s: float, v: float, size: tuple[float, float] = CAR, **params: float) -> None:
+        lane = self.roadmap.lanes[lanes[0]]
+        limit = lane.speed_limit
+        neighbours = tuple(
+            lane_path(self.roadmap, [n]) if n is not None else None for n in (lane.left, lane.right)
+        )
+        spec = {**self.human(limit), **params}
+        self.agents.append(AgentSpec(VEHICLE, size, lane_path(self.roadmap, lanes), s, v,
+                                     neighbours=neighbours, **spec))  # type: ignore[arg-type]
+
+    def static(self, xy: Array, heading: float, size: tuple[float, float] = CAR) -> None:
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        path = np.stack([xy, xy + direction * PATH_SPACING])
+        self.agents.append(AgentSpec(STATIC, size, path, 0.0, 0.0, v0=0.0))
+
+    def pedestrian(self, start: Array, end: Array, speed: float, delay: float) -> None:
+        path = resample(np.stack([start, end, end + (end - start)]), PATH_SPACING)
+        self.agents.append(AgentSpec(PEDESTRIAN, PEDESTRIAN_SIZE, path, 0.0, speed, v0=speed, start_delay=delay))
+
+    def traffic(self, lanes: list[int], count: int, avoid: tuple[int, float] | None, spread: tuple[float, float]) -> None:
+        """``count`` vehicles on random lanes at random gaps, keeping clear of ``avoid`` = (lane, s)."""
+        placed: dict[int, list[float]] = {}
+        if avoid is not None:
+            placed.setdefault(avoid[0], []).append(avoid[1])
+        for _ in range(count * 4):
+            if sum(len(v) for v in placed.values()) >= count + (avoid is not None):
+                break
+            lane = int(self.rng.choice(lanes))
+            s = float(self.rng.uniform(*spread))
+            if any(abs(s - other) < 12.0 for other in placed.get(lane, [])):
+                continue
+            placed.setdefault(lane, []).append(s)
+            limit = self.roadmap.lanes[lane].speed_limit
+            self.vehicle([lane], s, float(self.rng.uniform(0.5, 0.9) * limit))
+
+
+def _road(rng: np.random.Generator, n_lanes: int, limit: float) -> RoadMap:
+    if rng.random() < 0.5:
+        return maps.straight_road(400.0, n_lanes, limit)
+    return maps.curved_road(float(rng.uniform(80, 140)), float(rng.uniform(0.6, 1.2)), n_lanes, limit, lead_in=120.0)
+
+
+def following_lane_with_lead(rng: np.random.Generator) -> tuple[RoadMap, int, float, float, _Builder, tuple[int, ...]]:
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    b.vehicle([1], 40 + rng.uniform(18, 30), rng.uniform(6, 9), v0=rng.uniform(7, 10))
+    b.traffic([0], 2, None, (20, 160))
+    return roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,)
+
+
+def stopping_with_lead(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    lead_s = 40 + rng.uniform(18, 28)
+    b.vehicle([1], lead_s, rng.uniform(7, 9), v0=11.0)
+    xy, heading = roadmap.lanes[1].centerline.interpolate(lead_s + rng.uniform(45, 70))
+    b.static(xy, float(heading))  # a stalled car: the lead and the ego must stop
+    return roadmap, 1, 40.0, float(rng.uniform(8, 10)), b, (1,)
+
+
+def behind_long_vehicle(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    b.vehicle([1], 40 + rng.uniform(20, 28), rng.uniform(5, 7), size=TRUCK, v0=rng.uniform(5, 7))
+    b.traffic([0], 2, None, (0, 200))
+    return roadmap, 1, 40.0, float(rng.uniform(6, 8)), b, (1,)
+
+
+def changing_lane(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    if rng.random() < 0.5:
+        roadmap = maps.on_ramp()
+        b = _Builder(roadmap, rng)
+        b.traffic([0], 2, None, (30, 200))
+        b.vehicle([1, 2], rng.uniform(10, 40), rng.uniform(12, 16))
+        return roadmap, 3, 10.0, float(rng.uniform(10, 13)), b, (3, 2)
+    roadmap = maps.straight_road(400.0, 3, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    b.traffic([0, 1], 3, (1, 40.0), (10, 200))
+    return roadmap, 2, 40.0, float(rng.uniform(8, 11)), b, (1,)
+
+
+def near_multiple_vehicles(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = maps.straight_road(400.0, 3, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    b.traffic([0, 1, 2], int(rng.integers(10, 16)), (1, 60.0), (20, 180))
+    return roadmap, 1, 60.0, float(rng.uniform(6, 9)), b, (1,)
+
+
+def stationary_in_traffic(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    s = 40.0 + CAR[0] + rng.uniform(2.5, 4.0)
+    for k in range(int(rng.integers(3, 6))):
+        b.vehicle([1], s, 0.0, v0=rng.uniform(3, 6) if k == 0 else rng.uniform(8, 11))
+        s += CAR[0] + rng.uniform(2.5, 4.0)
+    b.traffic([0], 3, None, (0, 200))
+    return roadmap, 1, 40.0, 0.0, b, (1,)
+
+
+def high_magnitude_speed(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = maps.straight_road(600.0, 3, 25.0)
+    b = _Builder(roadmap, rng)
+    b.traffic([0, 2], 3, None, (40, 400))
+    b.vehicle([1], 40 + rng.uniform(70, 100), rng.uniform(18, 21), v0=rng.uniform(19, 22))
+    return roadmap, 1, 40.0, float(rng.uniform(17, 21)), b, (1,)
+
+
+def low_magnitude_speed(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    b.vehicle([1], 40 + rng.uniform(10, 15), rng.uniform(1.5, 3), v0=rng.uniform(2, 3.5))
+    b.traffic([0], 2, None, (0, 200))
+    return roadmap, 1, 40.0, float(rng.uniform(1.5, 3)), b, (1,)
+
+
+def high_lateral_acceleration(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    radius = float(rng.uniform(28, 40))
+    limit = float(np.sqrt(3.5 * radius))  # about 3.5 m/s^2 at the limit
+    roadmap = maps.curved_road(radius, float(rng.uniform(1.8, 2.6)), 2, limit, lead_in=60.0)
+    b = _Builder(roadmap, rng)
+    b.traffic([0], 2, None, (0, 120))
+    return roadmap, 1, 20.0, float(rng.uniform(0.8, 1.0) * limit), b, (1,)
+
+
+def _turn(rng: np.random.Generator, turn: str):  # type: ignore[no-untyped-def]
+    roadmap = maps.intersection(crosswalks=False)
+    b = _Builder(roadmap, rng)
+    entry = 10  # ego comes from the east arm, heading west
+    exit_arm = {"straight": 2, "left": 3, "right": 1}[turn]
+    connector = 100 + exit_arm
+    route = (entry, connector, 20 + exit_arm)
+    incoming = roadmap.lanes[entry].centerline.length
+    ego_s = incoming - float(rng.uniform(30, 40))
+    # Oncoming traffic from the west arm, going straight or turning; cross traffic arriving later.
+    b.vehicle([12, 120 + 0, 20], incoming - rng.uniform(35, 55), rng.uniform(6, 9))
+    b.vehicle([11, 110 + 3, 23], incoming - rng.uniform(60, 80), rng.uniform(5, 8))
+    b.vehicle([13, 130 + 1, 21], incoming - rng.uniform(70, 90), rng.uniform(5, 8))
+    b.vehicle([entry, connector, 20 + exit_arm], ego_s - rng.uniform(18, 25), rng.uniform(5, 8))
+    return roadmap, entry, ego_s, float(rng.uniform(5, 8)), b, route
+
+
+def starting_left_turn(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    return _turn(rng, "left")
+
+
+def starting_right_turn(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    return _turn(rng, "right")
+
+
+def starting_straight_intersection_traversal(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    return _turn(rng, "straight")
+
+
+def waiting_for_pedestrian_to_cross(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = maps.straight_road(400.0, 2, maps.URBAN_LIMIT)
+    x = 40.0 + float(rng.uniform(35, 50))
+    y_top, y_bottom = maps.LANE_WIDTH / 2 + 1.0, -1.5 * maps.LANE_WIDTH - 1.0
+    roadmap.crosswalks.append(Crosswalk(np.array([[x, y_bottom], [x + 4, y_bottom], [x + 4, y_top], [x, y_top]])))
+    b = _Builder(roadmap, rng)
+    for k in range(int(rng.integers(1, 3))):
+        start = np.array([x + 1 + 2 * k, y_top + 1.0])
+        b.pedestrian(start, np.array([x + 1 + 2 * k, y_bottom - 1.0]), float(rng.uniform(1.0, 1.5)),
+                     float(rng.uniform(0.5, 3.0)))
+    b.traffic([0], 1, None, (0, 150))
+    return roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,)
+
+
+def traversing_pickup_dropoff(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+    roadmap = maps.straight_road(400.0, 2, 8.0)
+    b = _Builder(roadmap, rng)
+    for k in range(int(rng.integers(2, 4))):
+        x = 40.0 + 25 + 18 * k + float(rng.uniform(0, 6))
+        b.static(np.array([x, -1.5 * maps.LANE_WIDTH - 1.0]), 0.0)  # parked at the kerb, just off the lane
+    b.pedestrian(np.array([60.0, -2 * maps.LANE_WIDTH - 1.5]), np.array([160.0, -2 * maps.LANE_WIDTH - 1.5]), 1.2, 0.0)
+    b.vehicle([1], 40 + rng.uniform(20, 30), rng.uniform(3, 5), v0=rng.uniform(4, 6))
+    return roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,)
+
+
+BUILDERS: dict[str, Callable[[np.random.Generator], tuple]] = {
+    name: globals()[name] for name in SCENARIO_TYPES
+}
+
+
+def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> Scenario:
+    """The scenario of this type and seed (bit-for-bit reproducible)."""
+    if scenario_type not in BUILDERS:
+        raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(SCENARIO_TYPES)}")
+    rng = np.random.default_rng([SCENARIO_TYPES.index(scenario_type), seed])
+    roadmap, lane, s, v, builder, route = BUILDERS[scenario_type](rng)
+    roadmap.name = f"{scenario_type}-{seed}"
+    roadmap.validate()
+    ego = _ego_on(roadmap, lane, s, v)
+    return Scenario(scenario_type, seed, roadmap, tuple(route), ego, builder.agents, duration)
+
+
+def route_baseline(scenario: Scenario) -> Polyline:
+    """The route's lane centrelines as one polyline (progress is measured along it)."""
+    return Polyline(lane_path(scenario.roadmap, list(scenario.route)))

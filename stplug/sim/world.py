@@ -1,0 +1,269 @@
+"""Expert logs and the batched closed loop.
+
+A Log is what nuPlan's database holds for one scenario: every agent's and the
+ego's states at 10 Hz from 2 s before the scenario's start (frame HISTORY) to
+8 s after its end, written by driving the expert among human-like agents.
+
+``run_closed_loop`` steps many scenarios together: at each step the planner is
+called once with the observations of every active scenario, each plan is
+tracked by the ego's controller, and the other agents either replay the log
+(non-reactive) or drive with nuPlan's IDM settings along the paths they had
+in the log (reactive). A planner failure in one scenario ends that scenario
+with an error and leaves the others running.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import agents as ag
+from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, EgoState, plan_to_world, track
+from .expert import ExpertPlanner
+from .geometry import Array
+from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans
+from .scenarios import Scenario
+
+DT = 0.1  # s per step (10 Hz)
+FUTURE_STEPS = 80  # 8 s of future kept after the scenario's end (training targets)
+EXPERT_REPLAN_STEPS = 5  # the logging expert replans every 0.5 s and tracks its plan in between
+LOG_SPEED_NOISE = 0.3  # m/s^2, human-like acceleration noise of log agents
+REACTIVE_RADIUS = 100.0  # m: reactive agents further from the ego replay the log
+REACTIVE_DEFAULT_SPEED = 10.0  # m/s, nuPlan's IDM target where a lane has no limit
+
+
+@dataclass
+class Log:
+    scenario: Scenario
+    ego: Array  # (F, 6) x, y, heading, v, a, steer (rear axle)
+    agents: Array  # (F, A, 5) x, y, heading, v, valid (box centres)
+    kind: Array  # (A,)
+    size: Array  # (A, 2) length, width
+    paths: Array  # (A, P, 2) each agent's path at the scenario's start (frame HISTORY)
+    s0: Array  # (A,) arc length on it at the start
+    d0: Array  # (A,)
+
+    @property
+    def start(self) -> int:
+        return HISTORY_STEPS
+
+    def observation(self, frame: int) -> Observation:
+        """What a planner sees at a log frame (>= HISTORY)."""
+        lo = frame - HISTORY_STEPS
+        return Observation(self.scenario.name, (frame - self.start) * DT, self.ego[lo:frame + 1],
+                           self.agents[lo:frame + 1], self.kind, self.size, self.scenario.roadmap,
+                           self.scenario.route)
+
+
+def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
+    """Agents arrays from AgentSpecs; paths padded to one length by straight extension."""
+    n = len(specs)
+    if n == 0:
+        empty = np.zeros(0)
+        return ag.Agents(np.zeros(0, int), empty, empty, np.zeros((0, 2, 2)), empty, empty, empty,
+                         ag.IDMParams(empty, empty, empty, empty, empty), empty, [], lane_changes)
+    longest = max(len(s.path) for s in specs)
+
+    def pad(path: Array) -> Array:
+        if len(path) >= longest:
+            return path[:longest]
+        direction = path[-1] - path[-2]
+        direction = direction / max(np.linalg.norm(direction), 1e-9) * ag.PATH_SPACING
+        return np.concatenate([path, path[-1] + np.outer(np.arange(1, longest - len(path) + 1), direction)])
+
+    paths = np.stack([pad(s.path) for s in specs])
+    field_ = lambda name: np.array([getattr(s, name) for s in specs], float)  # noqa: E731
+    idm = ag.IDMParams(field_("v0"), field_("headway"), field_("min_gap"), field_("a_max"), field_("b"))
+    lane_paths = [[pad(p) if p is not None else None for p in s.neighbours] for s in specs]
+    return ag.Agents(np.array([s.kind for s in specs]), np.array([s.size[0] for s in specs], float),
+                     np.array([s.size[1] for s in specs], float), paths, field_("s"), np.zeros(n), field_("v"),
+                     idm, field_("start_delay"), lane_paths, lane_changes)
+
+
+def _agent_frame(agents: ag.Agents) -> Array:
+    xy, heading = agents.poses()
+    return np.concatenate([xy, heading[:, None], agents.v[:, None], np.ones((len(agents), 1))], axis=1)
+
+
+def _blocking(agents: ag.Agents, ego: EgoState) -> tuple[Array, Array, Array, Array, Array]:
+    """Every box that can block a vehicle: the agents, then the ego."""
+    xy, _ = agents.poses()
+    all_xy = np.concatenate([xy, ego.center[None]], axis=0)
+    v = np.concatenate([agents.v, [ego.v]])
+    half_w = np.concatenate([agents.width / 2, [EGO_WIDTH / 2]])
+    half_l = np.concatenate([agents.length / 2, [EGO_LENGTH / 2]])
+    return all_xy, v, half_w, half_l, np.arange(len(agents))
+
+
+def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
+    """Drive the scenario with the expert among human-like agents; reproducible from the scenario's seed."""
+    expert = expert or ExpertPlanner()
+    rng = np.random.default_rng([scenario.seed, 7919])
+    agents = build_agents(scenario.agents, lane_changes=True)
+    ego = scenario.ego
+    frames = HISTORY_STEPS + int(round(scenario.duration / DT)) + FUTURE_STEPS + 1
+    ego_log = np.zeros((frames, 6))
+    agent_log = np.zeros((frames, len(agents), 5))
+    ego_log[0], agent_log[0] = ego.as_array(), _agent_frame(agents)
+    # Before frame 0 nothing is known: the first planning call sees a repeated present.
+    plan_world, since = None, 0
+    paths0 = s0 = d0 = None
+    for f in range(frames - 1):
+        if f == HISTORY_STEPS:
+            paths0, s0, d0 = agents.paths.copy(), agents.s.copy(), agents.d.copy()
+        if plan_world is None or since >= EXPERT_REPLAN_STEPS:
+            lo = max(f - HISTORY_STEPS, 0)
+            pad = HISTORY_STEPS - (f - lo)
+            obs = Observation(scenario.name, (f - HISTORY_STEPS) * DT,
+                              np.concatenate([np.repeat(ego_log[:1], pad, 0), ego_log[lo:f + 1]]),
+                              np.concatenate([np.repeat(agent_log[:1], pad, 0), agent_log[lo:f + 1]]),
+                              agents.kind, np.stack([agents.length, agents.width], 1), scenario.roadmap,
+                              scenario.route)
+            plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
+        blocking = _blocking(agents, ego)
+        if f % ag.MOBIL_PERIOD == 0:
+            agents = ag.mobil(agents, *blocking)
+        agents = ag.step(agents, DT, *blocking, scenario.roadmap, (f - HISTORY_STEPS) * DT, rng, LOG_SPEED_NOISE)
+        ego = track(ego, plan_world, DT, elapsed=since)
+        since += 1
+        ego_log[f + 1], agent_log[f + 1] = ego.as_array(), _agent_frame(agents)
+    expert.end([scenario.name])
+    assert paths0 is not None and s0 is not None and d0 is not None
+    return Log(scenario, ego_log, agent_log, agents.kind, np.stack([agents.length, agents.width], 1), paths0, s0, d0)
+
+
+@dataclass
+class Rollout:
+    """One scenario driven in closed loop, from its start (frame 0 = log frame HISTORY)."""
+
+    log: Log
+    reactive: bool
+    ego: Array  # (N+1, 6)
+    agents: Array  # (N+1, A, 5)
+    plans: list[Array] = field(default_factory=list)  # ego-frame plans, one per step
+    error: str | None = None
+    planner_seconds: float = 0.0
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.log.scenario
+
+
+class _Episode:
+    """Closed-loop state of one scenario."""
+
+    def __init__(self, log: Log, reactive: bool, steps: int) -> None:
+        self.log, self.reactive, self.steps = log, reactive, steps
+        start = log.start
+        self.ego = EgoState(*log.ego[start])
+        self.ego_history = [row for row in log.ego[: start + 1]]
+        self.agent_history = [row for row in log.agents[: start + 1]]
+        self.k = 0
+        self.error: str | None = None
+        self.plans: list[Array] = []
+        if reactive:
+            specs_agents = build_agents(log.scenario.agents, lane_changes=False)
+            specs_agents.paths = log.paths.copy()
+            specs_agents.s, specs_agents.d = log.s0.copy(), log.d0.copy()
+            specs_agents.v = log.agents[start, :, 3].copy()
+            vehicles = specs_agents.kind == ag.VEHICLE
+            roadmap = log.scenario.roadmap
+            limit = np.array([roadmap.lanes[roadmap.nearest_lane(xy)].speed_limit for xy in log.agents[start, :, :2]])
+            v0 = np.where(np.isfinite(limit), limit, REACTIVE_DEFAULT_SPEED) if len(limit) else np.zeros(0)
+            specs_agents.idm = ag.IDMParams.nuplan(len(vehicles), np.where(vehicles, v0, 0.0))
+            self.agents = specs_agents
+
+    @property
+    def done(self) -> bool:
+        return self.error is not None or self.k >= self.steps
+
+    def observation(self) -> Observation:
+        return Observation(self.log.scenario.name, self.k * DT, np.stack(self.ego_history[-HISTORY_STEPS - 1:]),
+                           np.stack(self.agent_history[-HISTORY_STEPS - 1:]), self.log.kind, self.log.size,
+                           self.log.scenario.roadmap, self.log.scenario.route)
+
+    def advance(self, plan: Array) -> None:
+        self.plans.append(plan)
+        frame = self.log.start + self.k + 1
+        if self.reactive:
+            blocking = _blocking(self.agents, self.ego)
+            stepped = ag.step(self.agents, DT, *blocking, self.log.scenario.roadmap, self.k * DT)
+            states = _agent_frame(stepped)
+            # Pedestrians, static objects and far agents replay the log.
+            far = np.linalg.norm(states[:, :2] - self.ego.center, axis=1) > REACTIVE_RADIUS
+            replay = (stepped.kind != ag.VEHICLE) | far
+            states[replay] = self.log.agents[frame][replay]
+            self.agents = stepped
+        else:
+            states = self.log.agents[frame]
+        self.ego = track(self.ego, plan_to_world(plan, self.ego), DT)
+        self.ego_history.append(self.ego.as_array())
+        self.agent_history.append(states)
+        self.k += 1
+
+    def rollout(self, seconds: float) -> Rollout:
+        start = self.log.start
+        return Rollout(self.log, self.reactive, np.stack(self.ego_history[start:]),
+                       np.stack(self.agent_history[start:]), self.plans, self.error, seconds)
+
+
+def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None) -> list[Rollout]:
+    """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring)."""
+    episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
+    ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
+    seconds = [0.0] * len(episodes)
+    while True:
+        active = [i for i, e in enumerate(episodes) if not e.done]
+        if not active:
+            break
+        observations = [episodes[i].observation() for i in active]
+        start = time.perf_counter()
+        results = _plan_isolating_failures(planner, observations, [ids[i] for i in active])
+        elapsed = (time.perf_counter() - start) / len(active)
+        for i, result in zip(active, results):
+            seconds[i] += elapsed
+            if isinstance(result, PlannerError):
+                episodes[i].error = str(result)
+            else:
+                episodes[i].advance(result)
+    end = getattr(planner, "end", None)
+    if callable(end):
+        end(ids)
+    return [e.rollout(s) for e, s in zip(episodes, seconds)]
+
+
+def _plan_isolating_failures(planner: Planner, observations: list[Observation], ids: list[str]) -> list[Array | PlannerError]:
+    try:
+        return check_plans(planner.plan(observations, ids), observations, PLAN_STEPS)
+    except Exception as batch_error:  # noqa: BLE001 - find which scenario fails, keep the others
+        if len(observations) == 1:
+            return [PlannerError(f"scenario {observations[0].scenario}: planner raised {batch_error!r}")]
+        out: list[Array | PlannerError] = []
+        for obs, i in zip(observations, ids):
+            out += _plan_isolating_failures(planner, [obs], [i])
+        return out
+
+
+class LogReplayPlanner:
+    """The expert's own log as a plan: what nuPlan's "log replay" row drives."""
+
+    def __init__(self, logs: Sequence[Log]) -> None:
+        self.logs = {log.scenario.name: log for log in logs}
+
+    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+        from .geometry import to_frame
+
+        plans = []
+        for obs in observations:
+            log = self.logs[obs.scenario]
+            frame = log.start + int(round(obs.t / DT))
+            future = log.ego[frame + 1: frame + 1 + PLAN_STEPS]
+            if len(future) < PLAN_STEPS:
+                future = np.concatenate([future, np.repeat(future[-1:], PLAN_STEPS - len(future), 0)])
+            x, y, h = obs.ego_now[:3]
+            local, heading = to_frame(future[:, :2], future[:, 2], np.array([x, y]), float(h))
+            plans.append(np.concatenate([local, heading[:, None]], 1))
+        return np.stack(plans)
