@@ -6,11 +6,11 @@
 from .expert import ExpertPlanner, IDMPlanner
 from .observation import Observation, Planner, PlannerError
 from .roadmap import Lane, MapError, RoadMap
-from .scenarios import SCENARIO_TYPES, Scenario, make_scenario
+from .scenarios import SCENARIO_TYPES, Scenario, ScenarioError, make_scenario
 from .world import Log, LogReplayPlanner, Rollout, generate_log, run_closed_loop
 
 __all__ = [
     "ExpertPlanner", "IDMPlanner", "Lane", "Log", "LogReplayPlanner", "MapError", "Observation", "Planner",
-    "PlannerError", "RoadMap", "Rollout", "SCENARIO_TYPES", "Scenario", "generate_log", "make_scenario",
+    "PlannerError", "RoadMap", "Rollout", "SCENARIO_TYPES", "Scenario", "ScenarioError", "generate_log", "make_scenario",
     "run_closed_loop",
 ]

@@ -85,14 +85,14 @@ class Agents:
     def _point(self, s: Array) -> tuple[Array, Array]:
         """Path positions (A, 2) and headings (A,) at arc lengths s (extrapolated past the end)."""
         n = self.paths.shape[1]
-        f = np.clip(s / PATH_SPACING, 0, n - 1.000001)
+        f = np.minimum(np.maximum(s / PATH_SPACING, 0), n - 1.000001)
         i = np.floor(f).astype(int)
         frac = (f - i)[:, None]
         rows = np.arange(len(s))
         a, b = self.paths[rows, i], self.paths[rows, np.minimum(i + 1, n - 1)]
         seg = b - a
         heading = np.arctan2(seg[:, 1], seg[:, 0])
-        beyond = (s - np.clip(s, 0, (n - 1) * PATH_SPACING))[:, None]
+        beyond = (s - np.minimum(np.maximum(s, 0), (n - 1) * PATH_SPACING))[:, None]
         direction = np.stack([np.cos(heading), np.sin(heading)], -1)
         return a + frac * seg + beyond * direction, heading
 

@@ -47,7 +47,8 @@ EMERGENCY_SPEED = 5.0  # m/s
 TTC_BOUND = 0.95  # s
 COMFORT_DECEL = 4.05  # m/s^2
 CURVE_LATERAL_ACC = 2.5  # m/s^2 the expert allows itself in curves
-CURVE_PREVIEW_TIME = 3.0  # s of path ahead whose curvature limits the speed now
+CURVE_PREVIEW_DISTANCE = 30.0  # m of path ahead whose curvature limits the speed now
+FORECAST_PROJECTION_STRIDE = 5  # steps between exact projections of the forecast (linear in between)
 
 
 @dataclass(frozen=True)
@@ -190,10 +191,7 @@ class RulePlanner:
         v = np.empty((k, steps + 1))
         acc = np.zeros((k, steps + 1))
         s[:, 0], v[:, 0] = cand.s0, v_ego
-        if xy_f.shape[1]:
-            s_f, d_f = cand.path.project(xy_f)  # (T, A)
-        else:
-            s_f = d_f = np.zeros((steps, 0))
+        s_f, d_f = _project_forecast(cand.path, xy_f, steps)
         half_w = size_f[:, 1] / 2 if len(size_f) else np.zeros(0)
         half_l = size_f[:, 0] / 2 if len(size_f) else np.zeros(0)
         curve_speed = self._curve_speeds(cand.path) if self.slows_for_curves else None
@@ -207,10 +205,9 @@ class RulePlanner:
             lv = v_f[j] if gap.shape[1] else np.zeros(k)
             v0 = v_targets
             if curve_speed is not None:
-                lo = np.clip((s[:, t] / PATH_SPACING_M).astype(int), 0, len(curve_speed) - 1)
-                hi = np.clip(((s[:, t] + np.maximum(v[:, t], 1.0) * CURVE_PREVIEW_TIME) / PATH_SPACING_M).astype(int), 0, len(curve_speed) - 1)
-                v0 = np.minimum(v_targets, [curve_speed[a:b + 1].min() for a, b in zip(lo, hi)])
-            a = np.clip(_idm(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -9.0, self.idm.a_max)
+                index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), len(curve_speed) - 1)
+                v0 = np.minimum(v_targets, curve_speed[index])
+            a = np.minimum(np.maximum(_idm(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -9.0), self.idm.a_max)
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
@@ -222,10 +219,14 @@ class RulePlanner:
 
     @staticmethod
     def _curve_speeds(path: Polyline) -> Array:
-        """The speed (m/s) at each path point that keeps lateral acceleration at CURVE_LATERAL_ACC."""
+        """Per path point, the lowest speed (m/s) that keeps lateral acceleration at CURVE_LATERAL_ACC
+        over the next CURVE_PREVIEW_DISTANCE m (so that the rollout slows before a curve)."""
         heading = np.unwrap(path.heading)
         curvature = np.abs(np.gradient(heading, path.s))
-        return np.sqrt(CURVE_LATERAL_ACC / np.maximum(curvature, 1e-4))
+        speed = np.sqrt(CURVE_LATERAL_ACC / np.maximum(curvature, 1e-4))
+        window = int(CURVE_PREVIEW_DISTANCE / PATH_SPACING_M)
+        padded = np.concatenate([speed, np.full(window, speed[-1])])
+        return np.lib.stride_tricks.sliding_window_view(padded, window + 1)[: len(speed)].min(axis=1)
 
     def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> Array:
         xy_f, heading_f, size_f, v_f = forecast
@@ -292,6 +293,18 @@ class RulePlanner:
         x, y, h = obs.ego_now[:3]
         local, local_h = to_frame(rear, heading, np.array([x, y]), float(h))
         return np.concatenate([local, local_h[:, None]], axis=1)
+
+
+def _project_forecast(path: Polyline, xy_f: Array, steps: int) -> tuple[Array, Array]:
+    """(s, d) on the path of forecast positions (T, A, 2), projected every few steps: (steps, A) each."""
+    if xy_f.shape[1] == 0:
+        return np.zeros((steps, 0)), np.zeros((steps, 0))
+    exact = np.unique(np.append(np.arange(0, steps, FORECAST_PROJECTION_STRIDE), steps - 1))
+    s_k, d_k = path.project(xy_f[exact])  # (K, A)
+    t = np.arange(steps)
+    s_f = np.stack([np.interp(t, exact, s_k[:, a]) for a in range(xy_f.shape[1])], axis=1)
+    d_f = np.stack([np.interp(t, exact, d_k[:, a]) for a in range(xy_f.shape[1])], axis=1)
+    return s_f, d_f
 
 
 def _decay(distance: Array) -> Array:

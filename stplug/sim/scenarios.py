@@ -17,7 +17,7 @@ from . import maps
 from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
 from .ego import REAR_AXLE_TO_CENTER, EgoState
 from .geometry import Array, Polyline, resample
-from .roadmap import Crosswalk, RoadMap
+from .roadmap import Crosswalk, MapError, RoadMap
 
 SCENARIO_TYPES = (
     "following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle", "changing_lane",
@@ -30,6 +30,13 @@ CAR = (4.7, 1.9)  # m length, width
 TRUCK = (12.0, 2.6)
 PEDESTRIAN_SIZE = (0.6, 0.6)
 PATH_EXTENSION = 400.0  # m of straight path added past a lane sequence's end
+
+
+AGENT_LANE_MARGIN = 0.5  # m a vehicle's start may lie outside a lane's edge
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be simulated (names the scenario)."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,22 @@ class Scenario:
     @property
     def name(self) -> str:
         return f"{self.type}-{self.seed}"
+
+    def validate(self) -> "Scenario":
+        """Raise ScenarioError for a broken map, a route that is no lane chain, or a vehicle off every lane."""
+        try:
+            self.roadmap.validate()
+            if self.route:
+                self.roadmap.path(list(self.route))
+        except MapError as err:
+            raise ScenarioError(f"scenario {self.name}: {err}") from err
+        for i, agent in enumerate(self.agents):
+            if agent.kind != VEHICLE:
+                continue
+            xy = agent.path[min(int(agent.s / PATH_SPACING), len(agent.path) - 1)]
+            if not self.roadmap.lanes_containing(xy[None], margin=AGENT_LANE_MARGIN)[0]:
+                raise ScenarioError(f"scenario {self.name}: vehicle {i} starts at {xy.round(2).tolist()}, outside every lane")
+        return self
 
 
 def lane_path(roadmap: RoadMap, lanes: list[int]) -> Array:
@@ -275,9 +298,8 @@ def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> 
     rng = np.random.default_rng([SCENARIO_TYPES.index(scenario_type), seed])
     roadmap, lane, s, v, builder, route = BUILDERS[scenario_type](rng)
     roadmap.name = f"{scenario_type}-{seed}"
-    roadmap.validate()
     ego = _ego_on(roadmap, lane, s, v)
-    return Scenario(scenario_type, seed, roadmap, tuple(route), ego, builder.agents, duration)
+    return Scenario(scenario_type, seed, roadmap, tuple(route), ego, builder.agents, duration).validate()
 
 
 def route_baseline(scenario: Scenario) -> Polyline:

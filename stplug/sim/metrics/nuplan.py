@@ -18,7 +18,7 @@ import numpy as np
 from ..agents import PEDESTRIAN, STATIC
 from ..ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
 from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
-from ..roadmap import RoadMap
+from ..roadmap import PREFERENCE_MARGIN, RoadMap
 from .savgol import savgol
 
 DT = 0.1  # s
@@ -141,17 +141,28 @@ def drivable_area(ego: Array, roadmap: RoadMap) -> float:
     return float(roadmap.outside_distance(corners.reshape(-1, 2)).max() <= DRIVABLE_TOLERANCE)
 
 
+def lane_directions(roadmap: RoadMap, xy: Array, route: Sequence[int] = ()) -> tuple[Array, list[list[int]]]:
+    """For points (N, 2): the heading of the nearest lane (route lanes preferred) and the lanes holding each."""
+    s, d, ids = roadmap.lane_offsets(xy)
+    lengths = np.array([roadmap.lanes[i].centerline.length for i in ids])
+    widths = np.array([roadmap.lanes[i].width for i in ids])
+    cost = np.abs(d) + np.maximum(np.maximum(-s, s - lengths), 0.0)
+    if route:
+        cost = cost + PREFERENCE_MARGIN * ~np.isin(ids, list(route))[None]
+    nearest = cost.argmin(axis=1)
+    heading = np.array([
+        roadmap.lanes[ids[j]].centerline.interpolate(np.clip(s[n, j], 0, lengths[j]))[1] for n, j in enumerate(nearest)
+    ])
+    inside = (np.abs(d) <= widths / 2) & (s >= 0) & (s <= lengths)
+    return heading, [list(ids[row]) or [int(ids[j])] for row, j in zip(inside, nearest)]
+
+
 def wrong_way_distance(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> Array:
     """Per step, the distance (m) driven against the direction of the lane under the ego (N-1,)."""
     centre, _ = ego_boxes(ego)
+    heading, _ = lane_directions(roadmap, centre[:-1], route)
     step = np.diff(centre, axis=0)
-    against = np.zeros(len(step))
-    for k in range(len(step)):
-        lane = roadmap.lanes[roadmap.nearest_lane(centre[k], None, prefer=route)]
-        s, _ = lane.centerline.project(centre[k])
-        _, heading = lane.centerline.interpolate(s)
-        against[k] = max(0.0, -float(step[k] @ np.array([np.cos(heading), np.sin(heading)])))
-    return against
+    return np.maximum(0.0, -(step * np.stack([np.cos(heading), np.sin(heading)], -1)).sum(-1))
 
 
 def driving_direction(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> float:
@@ -191,31 +202,34 @@ def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found
     if any(c.at_fault for c in found):
         return 0.0
     centre, _ = ego_boxes(ego)
-    steps = np.arange(1, int(round(TTC_HORIZON / TTC_STEP)) + 1) * TTC_STEP  # (H,)
+    steps = np.arange(1, int(np.floor(TTC_BOUND / TTC_STEP + 1e-9)) + 1) * TTC_STEP  # only TTC <= bound matters
     heading = ego[:, 2]
     direction = np.stack([np.cos(heading), np.sin(heading)], -1)
-    ego_future = centre[:, None] + ego[:, 3, None, None] * steps[None, :, None] * direction[:, None]  # (N, H, 2)
-    ego_b = box_corners(ego_future[..., 0], ego_future[..., 1], heading[:, None], EGO_LENGTH, EGO_WIDTH)
-    a_dir = np.stack([np.cos(agents[..., 2]), np.sin(agents[..., 2])], -1)  # (N, A, 2)
-    a_future = agents[:, None, :, :2] + (agents[:, None, :, 3, None] * steps[None, :, None, None]) * a_dir[:, None]
-    a_b = box_corners(a_future[..., 0], a_future[..., 1], agents[:, None, :, 2], size[None, None, :, 0],
-                      size[None, None, :, 1])  # (N, H, A, 4, 2)
     rel = agents[..., :2] - centre[:, None]
     along = (rel * direction[:, None]).sum(-1)
-    considered = (agents[..., 4] > 0.5) & (along > -EGO_LENGTH / 2)  # not behind the ego
-    hits = boxes_overlap(ego_b[:, :, None], a_b) & considered[:, None]  # (N, H, A)
-    moving = ego[:, 3] > TTC_MIN_SPEED
-    early = hits[:, : int(np.floor(TTC_BOUND / TTC_STEP + 1e-9))].any(axis=(1, 2))
-    return float(not (early & moving).any())
+    # Pairs that can meet within the horizon: in front, valid, near enough, ego moving.
+    reach = (ego[:, 3, None] + agents[..., 3]) * steps[-1] + EGO_LENGTH + size[None, :, 0]
+    candidates = ((agents[..., 4] > 0.5) & (along > -EGO_LENGTH / 2) & (np.linalg.norm(rel, axis=-1) < reach)
+                  & (ego[:, 3] > TTC_MIN_SPEED)[:, None])
+    n_idx, a_idx = np.nonzero(candidates)
+    if len(n_idx) == 0:
+        return 1.0
+    ego_future = centre[n_idx, None] + (ego[n_idx, 3, None] * steps[None])[..., None] * direction[n_idx, None]
+    ego_b = box_corners(ego_future[..., 0], ego_future[..., 1], heading[n_idx, None], EGO_LENGTH, EGO_WIDTH)
+    track = agents[n_idx, a_idx]  # (P, 5)
+    t_dir = np.stack([np.cos(track[:, 2]), np.sin(track[:, 2])], -1)
+    t_future = track[:, None, :2] + (track[:, 3, None] * steps[None])[..., None] * t_dir[:, None]
+    t_b = box_corners(t_future[..., 0], t_future[..., 1], track[:, 2, None], size[a_idx, 0, None], size[a_idx, 1, None])
+    early = boxes_overlap(ego_b, t_b).any(axis=1)
+    return float(not early.any())
 
 
 def speed_limit(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> float:
     """max(0, 1 - integral(overspeed dt) / (SPEED_TOLERANCE * duration))."""
     centre, _ = ego_boxes(ego)
-    over = 0.0
-    for k in range(len(ego)):
-        lanes = roadmap.lanes_containing(centre[k : k + 1])[0] or [roadmap.nearest_lane(centre[k], None, route)]
-        over += max(0.0, float(ego[k, 3]) - roadmap.speed_limit_at(lanes)) * DT
+    _, lanes = lane_directions(roadmap, centre, route)
+    limits = np.array([roadmap.speed_limit_at(held) for held in lanes])
+    over = float(np.maximum(ego[:, 3] - limits, 0.0).sum() * DT)
     duration = max((len(ego) - 1) * DT, DT)
     return max(0.0, 1.0 - over / (SPEED_TOLERANCE * duration))
 

@@ -1,0 +1,135 @@
+"""The embedded world: maps, scenarios, logs, the batched closed loop and its errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stplug.sim import (
+    SCENARIO_TYPES,
+    ExpertPlanner,
+    IDMPlanner,
+    LogReplayPlanner,
+    MapError,
+    ScenarioError,
+    generate_log,
+    make_scenario,
+    run_closed_loop,
+)
+from stplug.sim import maps
+from stplug.sim.agents import VEHICLE
+from stplug.sim.metrics import score_rollout
+from stplug.sim.roadmap import Lane
+from stplug.sim.scenarios import AgentSpec
+
+SHORT = 4.0  # s of closed loop in these tests
+
+
+@pytest.fixture(scope="module")
+def logs() -> list:
+    return [generate_log(make_scenario(t, 0, duration=SHORT))
+            for t in ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")]
+
+
+@pytest.mark.parametrize("scenario_type", SCENARIO_TYPES)
+def test_every_scenario_type_is_valid_and_reproducible(scenario_type: str) -> None:
+    a, b = make_scenario(scenario_type, 3), make_scenario(scenario_type, 3)
+    assert a.name == f"{scenario_type}-3"
+    assert np.array_equal(a.ego.as_array(), b.ego.as_array())
+    assert len(a.agents) == len(b.agents)
+    for x, y in zip(a.agents, b.agents):
+        assert np.array_equal(x.path, y.path) and x.s == y.s and x.v == y.v
+    assert a.roadmap.outside_distance(a.ego.center[None])[0] == 0.0
+
+
+def test_same_scenario_gives_identical_logs_and_scores() -> None:
+    first = generate_log(make_scenario("near_multiple_vehicles", 2, duration=SHORT))
+    second = generate_log(make_scenario("near_multiple_vehicles", 2, duration=SHORT))
+    assert np.array_equal(first.ego, second.ego) and np.array_equal(first.agents, second.agents)
+    r1 = run_closed_loop([first], ExpertPlanner(), reactive=True)[0]
+    r2 = run_closed_loop([second], ExpertPlanner(), reactive=True)[0]
+    assert score_rollout(r1).metrics == score_rollout(r2).metrics
+
+
+@pytest.mark.parametrize("reactive", [False, True])
+def test_batched_equals_one_by_one(logs: list, reactive: bool) -> None:
+    together = run_closed_loop(logs, ExpertPlanner(), reactive)
+    for log, batched in zip(logs, together):
+        alone = run_closed_loop([log], ExpertPlanner(), reactive)[0]
+        assert np.array_equal(batched.ego, alone.ego)
+        assert np.array_equal(batched.agents, alone.agents)
+
+
+def test_log_replay_matches_the_log_non_reactively(logs: list) -> None:
+    rollout = run_closed_loop(logs[:1], LogReplayPlanner(logs), reactive=False)[0]
+    log = logs[0]
+    expert = log.ego[log.start : log.start + len(rollout.ego)]
+    assert np.abs(rollout.ego[:, :2] - expert[:, :2]).max() < 1.0  # the tracker follows the log within a metre
+    assert np.array_equal(rollout.agents, log.agents[log.start : log.start + len(rollout.agents)])
+
+
+def test_expert_and_baselines_score_in_closed_loop(logs: list) -> None:
+    for planner in (ExpertPlanner(), IDMPlanner()):
+        for reactive in (False, True):
+            scores = [score_rollout(r).score for r in run_closed_loop(logs, planner, reactive)]
+            assert all(0.0 <= s <= 1.0 for s in scores)
+    expert = [score_rollout(r).score for r in run_closed_loop(logs, ExpertPlanner(), True)]
+    assert np.mean(expert) > 0.8
+
+
+class Failing:
+    """Plans like the expert, except in one scenario, where it returns NaN or the wrong shape."""
+
+    def __init__(self, bad: str, how: str) -> None:
+        self.expert, self.bad, self.how = ExpertPlanner(), bad, how
+
+    def plan(self, observations: list, stream_ids: list) -> np.ndarray:
+        plans = self.expert.plan(observations, stream_ids)
+        for k, obs in enumerate(observations):
+            if obs.scenario == self.bad:
+                if self.how == "raise":
+                    raise RuntimeError("planner crashed")
+                plans[k, 3] = np.nan
+        if self.how == "shape" and any(o.scenario == self.bad for o in observations):
+            return plans[:, :10]
+        return plans
+
+
+@pytest.mark.parametrize("how", ["nan", "shape", "raise"])
+def test_a_failing_scenario_does_not_lose_the_others(logs: list, how: str) -> None:
+    bad = logs[1].scenario.name
+    rollouts = run_closed_loop(logs, Failing(bad, how), reactive=False)
+    by_name = {r.scenario.name: r for r in rollouts}
+    assert by_name[bad].error is not None and bad in by_name[bad].error
+    expected = {"nan": "NaN", "shape": "shape", "raise": "planner crashed"}[how]
+    assert expected in by_name[bad].error
+    assert score_rollout(by_name[bad]).score == 0.0
+    if how != "shape":  # a wrong shape for the whole batch fails every scenario in it
+        for name, rollout in by_name.items():
+            if name != bad:
+                assert rollout.error is None and len(rollout.ego) == int(SHORT * 10) + 1
+
+
+def test_map_with_a_dangling_successor_is_an_error() -> None:
+    road = maps.straight_road(100.0, 1)
+    road.lanes[0].successors.append(99)
+    with pytest.raises(MapError, match="lane 0 has a dangling successor 99"):
+        road.validate()
+    gap = maps.straight_road(100.0, 1)
+    gap.lanes[1] = Lane.from_points(1, np.array([[110.0, 0.0], [150.0, 0.0]]), 3.5, 10.0)
+    gap.lanes[0].successors.append(1)
+    with pytest.raises(MapError, match="ends 10.00 m from the start of its successor 1"):
+        gap.validate()
+
+
+def test_an_agent_outside_every_lane_is_an_error() -> None:
+    scenario = make_scenario("following_lane_with_lead", 0)
+    stray = AgentSpec(VEHICLE, (4.7, 1.9), np.stack([np.linspace(0, 50, 51), np.full(51, 30.0)], -1), 5.0, 5.0)
+    scenario.agents.append(stray)
+    with pytest.raises(ScenarioError, match=r"scenario following_lane_with_lead-0: vehicle \d+ starts at .* outside every lane"):
+        scenario.validate()
+
+
+def test_unknown_scenario_type() -> None:
+    with pytest.raises(ValueError, match="unknown scenario type 'nope'"):
+        make_scenario("nope", 0)
