@@ -22,7 +22,14 @@ def _quickstart(argv: list[str]) -> None:
     main(argv)
 
 
+def _sim_eval(argv: list[str]) -> None:
+    from stplug.sim.evaluate import main
+
+    main(argv)
+
+
 COMMANDS = {
+    "sim-eval": (_sim_eval, "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": (_quickstart, "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),
     "info": (_info, "version and registered fusions"),
 }

@@ -12,7 +12,7 @@ Shapes: A agents, P path points.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -21,7 +21,11 @@ from .roadmap import RoadMap
 
 VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 PATH_SPACING = 1.0  # m between path points
-LOOKAHEAD_POINTS = 80  # path points searched for a leader (80 m)
+LOOKAHEAD = 80.0  # m of path searched for a leader
+LOOKBEHIND = 40.0  # m of path searched for a follower
+WINDOW_STRIDE = 4  # path points between samples of the search window (exact along-track offsets in between)
+LATERAL_MARGIN = 0.3  # m added to half widths when deciding that two boxes share a path
+LANE_CHANGE_SETTLED = 0.5  # m: a vehicle still further off its lane's centre is mid-change
 LANE_CHANGE_TIME = 1.2  # s, time constant of the lateral offset's decay
 MOBIL_PERIOD = 10  # steps between lane-change decisions
 MOBIL_GAIN = 0.3  # m/s^2, advantage needed to change lanes
@@ -71,7 +75,8 @@ class Agents:
     v: Array  # (A,) m/s
     idm: IDMParams
     start_delay: Array  # (A,) s a pedestrian waits before walking
-    lane_paths: list[list[Array]] = field(default_factory=list)  # per agent: [left, right] path or None
+    side_paths: Array | None = None  # (2, A, P, 2) left and right neighbour-lane paths
+    has_side: Array | None = None  # (2, A) whether that neighbour exists
     lane_changes: bool = True
 
     def __len__(self) -> int:
@@ -79,7 +84,8 @@ class Agents:
 
     def copy(self) -> "Agents":
         return replace(self, s=self.s.copy(), d=self.d.copy(), v=self.v.copy(), paths=self.paths.copy(),
-                       lane_paths=[list(x) for x in self.lane_paths])
+                       side_paths=None if self.side_paths is None else self.side_paths.copy(),
+                       has_side=None if self.has_side is None else self.has_side.copy())
 
     # ----------------------------------------------------------- geometry
     def _point(self, s: Array) -> tuple[Array, Array]:
@@ -110,14 +116,66 @@ class Agents:
         return self.v[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
 
 
-def _path_frames(agents: Agents) -> tuple[Array, Array, Array]:
-    """Each agent's path ahead: points (A, L, 2), headings (A, L), arc lengths (A, L)."""
-    n = agents.paths.shape[1]
-    start = np.clip(np.floor(agents.s / PATH_SPACING).astype(int), 0, n - 2)
-    idx = np.clip(start[:, None] + np.arange(LOOKAHEAD_POINTS + 1)[None], 0, n - 1)
-    pts = np.take_along_axis(agents.paths, idx[..., None].repeat(2, -1), axis=1)
-    seg = np.diff(pts, axis=1, append=pts[:, -1:] + (pts[:, -1:] - pts[:, -2:-1]))
+def _window(paths: Array, s: Array, behind: float, ahead: float) -> tuple[Array, Array, Array]:
+    """Samples of each path around arc length s, every WINDOW_STRIDE points: pts (A, L, 2), heading (A, L), s (A, L)."""
+    n = paths.shape[1]
+    offsets = np.arange(-int(behind / PATH_SPACING), int(ahead / PATH_SPACING) + 1, WINDOW_STRIDE)
+    base = np.floor(s / PATH_SPACING).astype(int)
+    idx = np.minimum(np.maximum(base[:, None] + offsets[None], 0), n - 2)
+    rows = np.arange(len(s))[:, None]
+    pts = paths[rows, idx]
+    seg = paths[rows, idx + 1] - pts
     return pts, np.arctan2(seg[..., 1], seg[..., 0]), idx * PATH_SPACING
+
+
+def locate(paths: Array, s: Array, xy: Array, behind: float = LOOKBEHIND, ahead: float = LOOKAHEAD) -> tuple[Array, Array, Array]:
+    """Where points xy (O, 2) lie along each path near s: arc length (A, O), lateral offset (A, O), in-window (A, O).
+
+    Only pairs closer than the search reach are projected (sparse); the others are out of the window.
+    """
+    n_a, n_o = len(s), len(xy)
+    s_out = np.zeros((n_a, n_o))
+    lat_out = np.full((n_a, n_o), np.inf)
+    inside = np.zeros((n_a, n_o), dtype=bool)
+    if n_a == 0 or n_o == 0:
+        return s_out, lat_out, inside
+    pts, heading, s_pts = _window(paths, s, behind, ahead)
+    centre = pts[:, int(behind / PATH_SPACING) // WINDOW_STRIDE]
+    reach = max(behind, ahead) + WINDOW_STRIDE * PATH_SPACING
+    dx = xy[None, :, 0] - centre[:, None, 0]
+    dy = xy[None, :, 1] - centre[:, None, 1]
+    a_idx, o_idx = np.nonzero(dx * dx + dy * dy < reach**2)
+    if len(a_idx) == 0:
+        return s_out, lat_out, inside
+    rel = xy[o_idx][:, None, :] - pts[a_idx]  # (pairs, L, 2)
+    k = np.einsum("plc,plc->pl", rel, rel).argmin(axis=1)
+    pair = np.arange(len(a_idx))
+    h = heading[a_idx, k]
+    rel_k = rel[pair, k]
+    c, sn = np.cos(h), np.sin(h)
+    along = rel_k[:, 0] * c + rel_k[:, 1] * sn
+    last = pts.shape[1] - 1
+    s_out[a_idx, o_idx] = s_pts[a_idx, k] + along
+    lat_out[a_idx, o_idx] = -rel_k[:, 0] * sn + rel_k[:, 1] * c
+    inside[a_idx, o_idx] = ((k > 0) | (along >= 0)) & ((k < last) | (along <= WINDOW_STRIDE * PATH_SPACING))
+    return s_out, lat_out, inside
+
+
+def nearest_along(paths: Array, s: Array, d: Array, length: Array, width: Array, others_xy: Array,
+                  others_half_width: Array, others_half_length: Array, self_index: Array,
+                  ahead: bool = True) -> tuple[Array, Array]:
+    """Bumper gap (m, inf if none) and index of the nearest box ahead of (or behind) each agent on its path."""
+    s_o, lat_o, inside = locate(paths, s, others_xy)
+    delta = s_o - s[:, None] if ahead else s[:, None] - s_o
+    overlap = np.abs(lat_o - d[:, None]) < width[:, None] / 2 + others_half_width[None] + LATERAL_MARGIN
+    candidate = overlap & inside & (delta > 0)
+    rows = np.arange(len(s))
+    has_self = self_index >= 0
+    candidate[rows[has_self], self_index[has_self]] = False
+    gap = np.where(candidate, delta - length[:, None] / 2 - others_half_length[None], np.inf)
+    j = gap.argmin(axis=1) if gap.shape[1] else np.zeros(len(s), int)
+    best = gap[rows, j] if gap.shape[1] else np.full(len(s), np.inf)
+    return best, j
 
 
 def leaders(agents: Agents, others_xy: Array, others_v: Array, others_half_width: Array,
@@ -127,25 +185,9 @@ def leaders(agents: Agents, others_xy: Array, others_v: Array, others_half_width
     others_* describe every box that can block (agents, ego, static objects), (O,);
     self_index (A,) gives each agent's own row among the others (-1 if absent).
     """
-    pts, heading, s_pts = _path_frames(agents)
-    rel = others_xy[None, None, :, :] - pts[:, :, None, :]  # (A, L, O, 2)
-    dist2 = (rel**2).sum(-1)
-    k = dist2.argmin(axis=1)  # (A, O) nearest path point
-    a_idx = np.arange(len(agents))[:, None]
-    h = heading[a_idx, k]
-    rel_k = rel[a_idx, k, np.arange(others_xy.shape[0])[None]]
-    along = rel_k[..., 0] * np.cos(h) + rel_k[..., 1] * np.sin(h)
-    lateral = -rel_k[..., 0] * np.sin(h) + rel_k[..., 1] * np.cos(h)
-    s_other = s_pts[a_idx, k] + along  # (A, O)
-    ahead = s_other - agents.s[:, None]
-    blocking = (np.abs(lateral - agents.d[:, None]) < agents.width[:, None] / 2 + others_half_width[None] + 0.3)
-    blocking &= ahead > 0
-    blocking &= k < LOOKAHEAD_POINTS  # the nearest point is not just the window's end
-    blocking[np.arange(len(agents)), np.maximum(self_index, 0)] &= self_index < 0
-    gap = np.where(blocking, ahead - agents.length[:, None] / 2 - others_half_length[None], np.inf)
-    j = gap.argmin(axis=1)
-    rows = np.arange(len(agents))
-    return np.maximum(gap[rows, j], 0.0), np.where(np.isfinite(gap[rows, j]), others_v[j], 0.0)
+    gap, j = nearest_along(agents.paths, agents.s, agents.d, agents.length, agents.width, others_xy,
+                           others_half_width, others_half_length, self_index)
+    return np.maximum(gap, 0.0), np.where(np.isfinite(gap), others_v[j], 0.0)
 
 
 def crosswalk_stops(agents: Agents, roadmap: RoadMap, pedestrians_xy: Array) -> Array:
@@ -153,7 +195,7 @@ def crosswalk_stops(agents: Agents, roadmap: RoadMap, pedestrians_xy: Array) -> 
     result = np.full(len(agents), np.inf)
     if not roadmap.crosswalks or len(pedestrians_xy) == 0:
         return result
-    pts, _, s_pts = _path_frames(agents)
+    pts, _, s_pts = _window(agents.paths, agents.s, 0.0, LOOKAHEAD)
     for walk in roadmap.crosswalks:
         centre = walk.polygon.mean(0)
         grown = centre + (walk.polygon - centre) * (1 + CROSSWALK_MARGIN / max(np.ptp(walk.polygon, 0).min(), 1.0))
@@ -170,8 +212,8 @@ def crosswalk_stops(agents: Agents, roadmap: RoadMap, pedestrians_xy: Array) -> 
 def step(agents: Agents, dt: float, blocking_xy: Array, blocking_v: Array, blocking_half_width: Array,
          blocking_half_length: Array, self_index: Array, roadmap: RoadMap, t: float,
          rng: np.random.Generator | None = None, speed_noise: float = 0.0) -> Agents:
-    """Advance every agent by dt (s); returns a new Agents."""
-    out = agents.copy()
+    """Advance every agent by dt (s); returns a new Agents (paths are shared, they do not change here)."""
+    out = replace(agents, s=agents.s.copy(), d=agents.d.copy(), v=agents.v.copy())
     vehicle = agents.kind == VEHICLE
     pedestrian = agents.kind == PEDESTRIAN
     if vehicle.any():
@@ -195,61 +237,57 @@ def step(agents: Agents, dt: float, blocking_xy: Array, blocking_v: Array, block
     return out
 
 
-def _project_onto(path: Array, xy: Array) -> tuple[float, float]:
-    """(s, d) of one point on a path (P, 2)."""
-    rel = xy - path[:-1]
-    seg = np.diff(path, axis=0)
-    t = np.clip((rel * seg).sum(-1) / np.maximum((seg**2).sum(-1), 1e-9), 0, 1)
-    dist = np.linalg.norm(rel - t[:, None] * seg, axis=-1)
-    k = int(dist.argmin())
-    length = float(np.linalg.norm(seg[k]))
-    cross = (seg[k, 0] * rel[k, 1] - seg[k, 1] * rel[k, 0]) / max(length, 1e-9)
-    return k * PATH_SPACING + float(t[k]) * length, float(cross)
-
-
 def mobil(agents: Agents, others_xy: Array, others_v: Array, others_half_width: Array,
           others_half_length: Array, self_index: Array) -> Agents:
-    """MOBIL-style lane changes: move to a neighbour lane when it is faster and safe."""
-    if not agents.lane_changes:
+    """MOBIL-style lane changes, all vehicles at once: move to a neighbour lane that is faster by
+    MOBIL_GAIN and where the new follower need not brake harder than MOBIL_SAFE_BRAKE.
+
+    After a change the lane left behind becomes the neighbour on that side; the far side is
+    unknown and not used until the next decision that has it.
+    """
+    if not agents.lane_changes or agents.side_paths is None or agents.has_side is None:
         return agents
-    out = agents.copy()
+    vehicle = (agents.kind == VEHICLE) & (np.abs(agents.d) <= LANE_CHANGE_SETTLED)
+    if not vehicle.any():
+        return agents
     gap, leader_v = leaders(agents, others_xy, others_v, others_half_width, others_half_length, self_index)
     here = idm_acceleration(agents.v, gap, leader_v, agents.idm)
-    xy, _ = agents.poses()
-    for i in np.flatnonzero(agents.kind == VEHICLE):
-        if abs(agents.d[i]) > 0.5:
-            continue  # still changing lanes
-        for target in agents.lane_paths[i] if i < len(agents.lane_paths) else []:
-            if target is None:
-                continue
-            trial = agents.copy()
-            s_new, d_new = _project_onto(target, xy[i])
-            trial.paths[i] = target
-            trial.s[i], trial.d[i] = s_new, 0.0
-            g, lv = leaders(trial, others_xy, others_v, others_half_width, others_half_length, self_index)
-            there = idm_acceleration(agents.v[i:i + 1], g[i:i + 1], lv[i:i + 1], agents.idm.take(np.array([i])))[0]
-            # Safety: the vehicle behind in the target lane must not brake harder than MOBIL_SAFE_BRAKE.
-            behind = _follower_brake(trial, i)
-            if there - here[i] > MOBIL_GAIN and behind > -MOBIL_SAFE_BRAKE:
-                out.paths[i] = target
-                out.s[i], out.d[i] = s_new, d_new
-                previous = agents.paths[i].copy()
-                out.lane_paths[i] = [previous if p is target else p for p in agents.lane_paths[i]]
-                break
-    return out
-
-
-def _follower_brake(trial: Agents, i: int) -> float:
-    """Acceleration of the nearest vehicle behind agent i on i's new path, with i as its leader."""
-    xy = trial.poses()[0]
-    worst = 0.0
-    for j in np.flatnonzero(trial.kind == VEHICLE):
-        if j == i:
+    rows = np.arange(len(agents))
+    best_gain = np.full(len(agents), -np.inf)
+    choice = np.full(len(agents), -1)
+    targets: list[tuple[Array, Array]] = []
+    for side in (0, 1):
+        paths = agents.side_paths[side]
+        s_self, d_self, _ = locate(paths, agents.s, others_xy[self_index.clip(0)])
+        s_new, d_new = s_self[rows, self_index.clip(0)], d_self[rows, self_index.clip(0)]
+        zeros = np.zeros(len(agents))
+        g, j = nearest_along(paths, s_new, zeros, agents.length, agents.width, others_xy, others_half_width,
+                             others_half_length, self_index)
+        there = idm_acceleration(agents.v, np.maximum(g, 0.0), np.where(np.isfinite(g), others_v[j], 0.0), agents.idm)
+        g_back, f = nearest_along(paths, s_new, zeros, agents.length, agents.width, others_xy, others_half_width,
+                                  others_half_length, self_index, ahead=False)
+        follower_v = others_v[f]
+        follower_params = IDMParams.nuplan(len(agents), np.maximum(follower_v, 1.0))  # a generic follower
+        follower_acc = np.where(np.isfinite(g_back),
+                                idm_acceleration(follower_v, np.maximum(g_back, 0.1), agents.v, follower_params), 0.0)
+        gain = there - here
+        ok = vehicle & agents.has_side[side] & (gain > MOBIL_GAIN) & (follower_acc > -MOBIL_SAFE_BRAKE)
+        better = ok & (gain > best_gain)
+        best_gain = np.where(better, gain, best_gain)
+        choice = np.where(better, side, choice)
+        targets.append((s_new, d_new))
+    if not (choice >= 0).any():
+        return agents
+    out = agents.copy()
+    for side in (0, 1):
+        move = choice == side
+        if not move.any():
             continue
-        s_j, d_j = _project_onto(trial.paths[i], xy[j])
-        if abs(d_j) < trial.width[i] and s_j < trial.s[i]:
-            gap = trial.s[i] - s_j - (trial.length[i] + trial.length[j]) / 2
-            acc = idm_acceleration(trial.v[j:j + 1], np.array([max(gap, 0.1)]), trial.v[i:i + 1],
-                                   trial.idm.take(np.array([j])))[0]
-            worst = min(worst, acc)
-    return worst
+        s_new, d_new = targets[side]
+        old = agents.paths[move].copy()
+        out.paths[move] = agents.side_paths[side][move]
+        out.s[move], out.d[move] = s_new[move], d_new[move]
+        out.side_paths[1 - side][move] = old  # type: ignore[index]
+        out.has_side[1 - side][move] = True  # type: ignore[index]
+        out.has_side[side][move] = False  # type: ignore[index]
+    return out

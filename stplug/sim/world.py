@@ -64,7 +64,7 @@ def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
     if n == 0:
         empty = np.zeros(0)
         return ag.Agents(np.zeros(0, int), empty, empty, np.zeros((0, 2, 2)), empty, empty, empty,
-                         ag.IDMParams(empty, empty, empty, empty, empty), empty, [], lane_changes)
+                         ag.IDMParams(empty, empty, empty, empty, empty), empty, None, None, lane_changes)
     longest = max(len(s.path) for s in specs)
 
     def pad(path: Array) -> Array:
@@ -77,10 +77,14 @@ def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
     paths = np.stack([pad(s.path) for s in specs])
     field_ = lambda name: np.array([getattr(s, name) for s in specs], float)  # noqa: E731
     idm = ag.IDMParams(field_("v0"), field_("headway"), field_("min_gap"), field_("a_max"), field_("b"))
-    lane_paths = [[pad(p) if p is not None else None for p in s.neighbours] for s in specs]
+    side_paths = np.stack([
+        np.stack([pad(s.neighbours[side]) if s.neighbours[side] is not None else paths[i] for i, s in enumerate(specs)])
+        for side in (0, 1)
+    ])
+    has_side = np.array([[s.neighbours[side] is not None for s in specs] for side in (0, 1)])
     return ag.Agents(np.array([s.kind for s in specs]), np.array([s.size[0] for s in specs], float),
                      np.array([s.size[1] for s in specs], float), paths, field_("s"), np.zeros(n), field_("v"),
-                     idm, field_("start_delay"), lane_paths, lane_changes)
+                     idm, field_("start_delay"), side_paths, has_side, lane_changes)
 
 
 def _agent_frame(agents: ag.Agents) -> Array:
@@ -133,6 +137,34 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     expert.end([scenario.name])
     assert paths0 is not None and s0 is not None and d0 is not None
     return Log(scenario, ego_log, agent_log, agents.kind, np.stack([agents.length, agents.width], 1), paths0, s0, d0)
+
+
+LOG_FORMAT = 1  # bump when the world's dynamics change, so cached logs are regenerated
+_LOG_ARRAYS = ("ego", "agents", "kind", "size", "paths", "s0", "d0")
+
+
+def cached_log(scenario_type: str, seed: int, duration: float | None = None) -> Log:
+    """The expert log of a scenario, generated once and kept under the cache directory."""
+    import io
+
+    from ..cache import cache_dir
+    from ..files import write_file_atomic
+    from ..version import __version__
+    from .scenarios import DURATION, make_scenario
+
+    scenario = make_scenario(scenario_type, seed, duration or DURATION)
+    path = cache_dir("logs", f"v{__version__}-f{LOG_FORMAT}") / f"{scenario.name}-{scenario.duration:g}s.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as data:
+                return Log(scenario, *(data[k] for k in _LOG_ARRAYS))
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)  # a corrupt cache entry is regenerated
+    log = generate_log(scenario)
+    buffer = io.BytesIO()
+    np.savez(buffer, **{k: getattr(log, k) for k in _LOG_ARRAYS})
+    write_file_atomic(path, buffer.getvalue())
+    return log
 
 
 @dataclass

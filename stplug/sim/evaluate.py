@@ -1,0 +1,52 @@
+"""``stplug sim-eval``: the rule-based baselines in closed loop, tables per planner and per scenario type.
+
+    stplug sim-eval --seeds 0 1 2 --out report/sim
+
+Log replay (the expert's own log), nuPlan's IDM planner and the PDM-like expert, each
+non-reactive and reactive, on every scenario type (or --types ...). Logs are cached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from ..files import write_file_atomic
+from ..training.progress import Progress
+from .expert import ExpertPlanner, IDMPlanner
+from .report import evaluate, markdown_table, write_csv
+from .scenarios import DURATION, SCENARIO_TYPES
+from .world import LogReplayPlanner, cached_log
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="stplug sim-eval", description=__doc__.splitlines()[0])
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--duration", type=float, default=DURATION, help="seconds of closed loop (default 15)")
+    parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
+    args = parser.parse_args(argv)
+
+    started = time.perf_counter()
+    jobs = [(t, s) for t in args.types for s in args.seeds]
+    logs = []
+    with Progress(len(jobs), "logs", enabled=True) as bar:
+        for scenario_type, seed in jobs:
+            logs.append(cached_log(scenario_type, seed, args.duration))
+            bar.update()
+    planners = {"log_replay": lambda: LogReplayPlanner(logs), "idm": IDMPlanner, "expert": ExpertPlanner}
+    rows = evaluate(planners, logs)
+    overall, per_type = markdown_table(rows), markdown_table(rows, by_type=True)
+    command = "stplug sim-eval " + " ".join(sys.argv[2:] if argv is None else argv)
+    text = (f"# Closed loop in stplug.sim\n\n`{command}` ({len(logs)} scenarios, "
+            f"{time.perf_counter() - started:.0f} s)\n\n{overall}\n\n## Per scenario type\n\n{per_type}\n")
+    print(text)
+    if args.out is not None:
+        write_file_atomic(args.out / "closed_loop.md", text.encode())
+        write_csv(rows, args.out / "closed_loop.csv")
+
+
+if __name__ == "__main__":
+    main()

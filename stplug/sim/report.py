@@ -1,0 +1,103 @@
+"""Closed-loop evaluation tables like the paper's (Score, Collisions, Drivable, Progress, Comfort, Speed, Direction).
+
+    results = evaluate({"expert": ExpertPlanner()}, logs)
+    print(markdown_table(results))            # one row per planner and mode
+    print(markdown_table(results, by_type=True))
+    write_csv(results, "report/closed_loop.csv")
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .metrics import score_rollout
+from .observation import Planner
+from .world import Log, run_closed_loop
+
+COLUMNS = {  # table column -> metric (x100)
+    "Score": "score",
+    "Collisions": "no_at_fault_collisions",
+    "Drivable": "drivable_area_compliance",
+    "Progress": "ego_progress_along_expert_route",
+    "Comfort": "ego_is_comfortable",
+    "Speed": "speed_limit_compliance",
+    "Direction": "driving_direction_compliance",
+    "TTC": "time_to_collision_within_bound",
+}
+COMMONROAD_COLUMNS = ("DIST", "JERK", "FCT", "SCT")
+
+
+@dataclass(frozen=True)
+class Row:
+    planner: str
+    reactive: bool
+    scenario: str
+    scenario_type: str
+    metrics: Mapping[str, float]
+    error: str | None
+
+
+def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequence[Log],
+             modes: Sequence[bool] = (False, True), duration: float | None = None) -> list[Row]:
+    """Every planner on every log, non-reactive and reactive; a planner factory gives a fresh one per mode."""
+    rows = []
+    for name, planner in planners.items():
+        for reactive in modes:
+            instance = planner if hasattr(planner, "plan") and not isinstance(planner, type) else planner()
+            for rollout in run_closed_loop(logs, instance, reactive, duration):  # type: ignore[arg-type]
+                result = score_rollout(rollout)
+                rows.append(Row(name, reactive, rollout.scenario.name, rollout.scenario.type,
+                                dict(result.metrics), rollout.error))
+    return rows
+
+
+def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, object]]:
+    """Mean metrics per (planner, mode[, scenario type]); nuPlan's columns x100."""
+    groups: dict[tuple, list[Row]] = {}
+    for row in rows:
+        key = (row.planner, "R" if row.reactive else "NR") + ((row.scenario_type,) if by_type else ())
+        groups.setdefault(key, []).append(row)
+    out = []
+    for key, members in groups.items():
+        entry: dict[str, object] = {"planner": key[0], "mode": key[1]}
+        if by_type:
+            entry["type"] = key[2]
+        entry["n"] = len(members)
+        for column, metric in COLUMNS.items():
+            entry[column] = 100 * float(np.mean([m.metrics[metric] for m in members]))
+        for column in COMMONROAD_COLUMNS:
+            entry[column] = float(np.mean([m.metrics[column] for m in members]))
+        entry["errors"] = sum(m.error is not None for m in members)
+        out.append(entry)
+    return out
+
+
+def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
+    entries = summarise(rows, by_type)
+    if not entries:
+        return "(no results)"
+    head = list(entries[0])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in entries:
+        lines.append("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in e.values()) + " |")
+    return "\n".join(lines)
+
+
+def write_csv(rows: Sequence[Row], path: str | os.PathLike[str]) -> None:
+    """Per-scenario rows with every metric, written atomically."""
+    from ..files import write_file_atomic
+
+    metric_names = sorted({k for r in rows for k in r.metrics})
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["planner", "mode", "scenario", "type", *metric_names, "error"])
+    for r in rows:
+        writer.writerow([r.planner, "R" if r.reactive else "NR", r.scenario, r.scenario_type,
+                         *(f"{r.metrics.get(k, float('nan')):.6g}" for k in metric_names), r.error or ""])
+    write_file_atomic(path, buffer.getvalue().encode())
