@@ -30,7 +30,7 @@ PLAN_DT = 0.1  # s between plan points
 PLAN_STEPS = 80  # 8 s
 SPEED_GAIN = 2.0  # 1/s, longitudinal feedback
 PREVIEW_STEPS = 5  # plan points (0.5 s) ahead that set the speed command
-LOOKAHEAD_TIME = 0.8  # s of the plan ahead the pure-pursuit point is taken at
+LOOKAHEAD_TIME = 0.6  # s of the plan ahead the pure-pursuit point is taken at
 MIN_LOOKAHEAD = 4.0  # m
 
 

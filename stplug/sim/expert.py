@@ -34,7 +34,8 @@ from .roadmap import RoadMap
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 PATH_SPACING_M = 1.0  # m between candidate path points (lanes are resampled at this spacing)
 SCORED_STEPS = 40  # 4 s
-LANE_CHANGE_DISTANCE = 35.0  # m over which a lateral offset decays
+LANE_CHANGE_DISTANCE = 35.0  # m over which a lateral offset decays in a lane change
+LANE_KEEP_DISTANCE = 8.0  # m over which a drift from the own lane's centre is corrected
 PATH_BEHIND = 5.0  # m of path kept behind the ego
 PATH_AHEAD = 150.0  # m of path ahead
 FORECAST_RADIUS = 70.0  # m: agents further away are ignored
@@ -78,6 +79,11 @@ class Candidate:
     d0: float  # ego lateral offset from it
     on_route: bool
     change: int  # -1 left, +1 right, 0 none
+
+    @property
+    def settle(self) -> float:
+        """Distance (m) over which the ego's offset from this path is taken back to zero."""
+        return LANE_CHANGE_DISTANCE if self.change else LANE_KEEP_DISTANCE
 
 
 def _lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: float) -> list[int]:
@@ -196,7 +202,7 @@ class RulePlanner:
         half_l = size_f[:, 0] / 2 if len(size_f) else np.zeros(0)
         curve_speed = self._curve_speeds(cand.path) if self.slows_for_curves else None
         for t in range(steps):
-            d_ego = cand.d0 * _decay(s[:, t] - cand.s0)
+            d_ego = cand.d0 * _decay(s[:, t] - cand.s0, cand.settle)
             lateral_ok = np.abs(d_f[t][None] - d_ego[:, None]) < EGO_WIDTH / 2 + half_w[None] + 0.3  # (K, A)
             ahead = s_f[t][None] - s[:, t][:, None]
             gap = np.where(lateral_ok & (ahead > 0), ahead - EGO_LENGTH / 2 - half_l[None], np.inf)
@@ -211,7 +217,7 @@ class RulePlanner:
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
-        d = cand.d0 * _decay(s - cand.s0)
+        d = cand.d0 * _decay(s - cand.s0, cand.settle)
         xy, heading = cand.path.interpolate(s)
         normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
         slope = np.gradient(d, axis=1) / np.maximum(np.gradient(s, axis=1), 1e-3)
@@ -307,9 +313,9 @@ def _project_forecast(path: Polyline, xy_f: Array, steps: int) -> tuple[Array, A
     return s_f, d_f
 
 
-def _decay(distance: Array) -> Array:
-    """1 -> 0 smoothly over LANE_CHANGE_DISTANCE (smoothstep)."""
-    u = np.clip(np.asarray(distance) / LANE_CHANGE_DISTANCE, 0.0, 1.0)
+def _decay(distance: Array, length: float) -> Array:
+    """1 -> 0 smoothly over ``length`` m (smoothstep)."""
+    u = np.clip(np.asarray(distance) / length, 0.0, 1.0)
     return 1 - u * u * (3 - 2 * u)
 
 

@@ -14,6 +14,7 @@ from .roadmap import Crosswalk, Lane, RoadMap, StopLine
 LANE_WIDTH = 3.5  # m
 CROSSWALK_DEPTH = 4.0  # m
 URBAN_LIMIT = 13.4  # m/s (30 mph)
+CORNER_FLARE = 3.0  # m the drivable square of an intersection reaches past its lanes' ends
 
 
 def _offset(points: Array, d: float) -> Array:
@@ -95,7 +96,8 @@ def intersection(arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: 
             lanes[cid] = Lane.from_points(cid, curve, LANE_WIDTH, speed_limit, is_connector=True)
             lanes[10 + i].successors.append(cid)
             lanes[cid].successors.append(20 + j)
-    square = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+    flare = half + CORNER_FLARE  # kerbs are rounded: a little more than the lanes is drivable
+    square = np.array([[-flare, -flare], [flare, -flare], [flare, flare], [-flare, flare]])
     return RoadMap(lanes, walks, stop_lines, [square], name="intersection").validate()
 
 
