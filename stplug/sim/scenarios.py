@@ -101,7 +101,8 @@ class _Builder:
     """Small helpers shared by the scenario functions."""
 
     def __init__(self, roadmap: RoadMap, rng: np.random.Generator) -> None:
-        self.roadmap, self.rng, self.agents = roadmap, rng, []  # type: ignore[var-annotated]
+        self.roadmap, self.rng = roadmap, rng
+        self.agents: list[AgentSpec] = []
 
     def human(self, limit: float) -> dict[str, float]:
         r = self.rng
@@ -144,59 +145,72 @@ class _Builder:
             self.vehicle([lane], s, float(self.rng.uniform(0.5, 0.9) * limit))
 
 
+@dataclass(frozen=True)
+class Setup:
+    """What a scenario-type function builds: the map, the ego's start lane, s (m) and speed (m/s),
+    the other agents (in the builder) and the route."""
+
+    roadmap: RoadMap
+    ego_lane: int
+    ego_s: float
+    ego_v: float
+    builder: _Builder
+    route: tuple[int, ...]
+
+
 def _road(rng: np.random.Generator, n_lanes: int, limit: float) -> RoadMap:
     if rng.random() < 0.5:
         return maps.straight_road(400.0, n_lanes, limit)
     return maps.curved_road(float(rng.uniform(80, 140)), float(rng.uniform(0.6, 1.2)), n_lanes, limit, lead_in=120.0)
 
 
-def following_lane_with_lead(rng: np.random.Generator) -> tuple[RoadMap, int, float, float, _Builder, tuple[int, ...]]:
+def following_lane_with_lead(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     b.vehicle([1], 40 + rng.uniform(18, 30), rng.uniform(6, 9), v0=rng.uniform(7, 10))
     b.traffic([0], 2, None, (20, 160))
-    return roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,))
 
 
-def stopping_with_lead(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def stopping_with_lead(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     lead_s = 40 + rng.uniform(18, 28)
     b.vehicle([1], lead_s, rng.uniform(7, 9), v0=11.0)
     xy, heading = roadmap.lanes[1].centerline.interpolate(lead_s + rng.uniform(45, 70))
     b.static(xy, float(heading))  # a stalled car: the lead and the ego must stop
-    return roadmap, 1, 40.0, float(rng.uniform(8, 10)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(8, 10)), b, (1,))
 
 
-def behind_long_vehicle(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def behind_long_vehicle(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     b.vehicle([1], 40 + rng.uniform(20, 28), rng.uniform(5, 7), size=TRUCK, v0=rng.uniform(5, 7))
     b.traffic([0], 2, None, (0, 200))
-    return roadmap, 1, 40.0, float(rng.uniform(6, 8)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(6, 8)), b, (1,))
 
 
-def changing_lane(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def changing_lane(rng: np.random.Generator) -> Setup:
     if rng.random() < 0.5:
         roadmap = maps.on_ramp()
         b = _Builder(roadmap, rng)
         b.traffic([0], 2, None, (30, 200))
         b.vehicle([1, 2], rng.uniform(10, 40), rng.uniform(12, 16))
-        return roadmap, 3, 10.0, float(rng.uniform(10, 13)), b, (3, 2)
+        return Setup(roadmap, 3, 10.0, float(rng.uniform(10, 13)), b, (3, 2))
     roadmap = maps.straight_road(400.0, 3, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     b.traffic([0, 1], 3, (1, 40.0), (10, 200))
-    return roadmap, 2, 40.0, float(rng.uniform(8, 11)), b, (1,)
+    return Setup(roadmap, 2, 40.0, float(rng.uniform(8, 11)), b, (1,))
 
 
-def near_multiple_vehicles(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def near_multiple_vehicles(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 3, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     b.traffic([0, 1, 2], int(rng.integers(10, 16)), (1, 60.0), (20, 180))
-    return roadmap, 1, 60.0, float(rng.uniform(6, 9)), b, (1,)
+    return Setup(roadmap, 1, 60.0, float(rng.uniform(6, 9)), b, (1,))
 
 
-def stationary_in_traffic(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def stationary_in_traffic(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     s = 40.0 + CAR[0] + rng.uniform(2.5, 4.0)
@@ -204,35 +218,35 @@ def stationary_in_traffic(rng: np.random.Generator):  # type: ignore[no-untyped-
         b.vehicle([1], s, 0.0, v0=rng.uniform(3, 6) if k == 0 else rng.uniform(8, 11))
         s += CAR[0] + rng.uniform(2.5, 4.0)
     b.traffic([0], 3, None, (0, 200))
-    return roadmap, 1, 40.0, 0.0, b, (1,)
+    return Setup(roadmap, 1, 40.0, 0.0, b, (1,))
 
 
-def high_magnitude_speed(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def high_magnitude_speed(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(600.0, 3, 25.0)
     b = _Builder(roadmap, rng)
     b.traffic([0, 2], 3, None, (40, 400))
     b.vehicle([1], 40 + rng.uniform(70, 100), rng.uniform(18, 21), v0=rng.uniform(19, 22))
-    return roadmap, 1, 40.0, float(rng.uniform(17, 21)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(17, 21)), b, (1,))
 
 
-def low_magnitude_speed(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def low_magnitude_speed(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
     b.vehicle([1], 40 + rng.uniform(10, 15), rng.uniform(1.5, 3), v0=rng.uniform(2, 3.5))
     b.traffic([0], 2, None, (0, 200))
-    return roadmap, 1, 40.0, float(rng.uniform(1.5, 3)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(1.5, 3)), b, (1,))
 
 
-def high_lateral_acceleration(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def high_lateral_acceleration(rng: np.random.Generator) -> Setup:
     radius = float(rng.uniform(28, 40))
     limit = float(np.sqrt(3.5 * radius))  # about 3.5 m/s^2 at the limit
     roadmap = maps.curved_road(radius, float(rng.uniform(1.8, 2.6)), 2, limit, lead_in=60.0)
     b = _Builder(roadmap, rng)
     b.traffic([0], 2, None, (0, 120))
-    return roadmap, 1, 20.0, float(rng.uniform(0.8, 1.0) * limit), b, (1,)
+    return Setup(roadmap, 1, 20.0, float(rng.uniform(0.8, 1.0) * limit), b, (1,))
 
 
-def _turn(rng: np.random.Generator, turn: str):  # type: ignore[no-untyped-def]
+def _turn(rng: np.random.Generator, turn: str) -> Setup:
     roadmap = maps.intersection(crosswalks=False)
     b = _Builder(roadmap, rng)
     entry = 10  # ego comes from the east arm, heading west
@@ -246,22 +260,22 @@ def _turn(rng: np.random.Generator, turn: str):  # type: ignore[no-untyped-def]
     b.vehicle([11, 110 + 3, 23], incoming - rng.uniform(60, 80), rng.uniform(5, 8))
     b.vehicle([13, 130 + 1, 21], incoming - rng.uniform(70, 90), rng.uniform(5, 8))
     b.vehicle([entry, connector, 20 + exit_arm], ego_s - rng.uniform(18, 25), rng.uniform(5, 8))
-    return roadmap, entry, ego_s, float(rng.uniform(5, 8)), b, route
+    return Setup(roadmap, entry, ego_s, float(rng.uniform(5, 8)), b, route)
 
 
-def starting_left_turn(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def starting_left_turn(rng: np.random.Generator) -> Setup:
     return _turn(rng, "left")
 
 
-def starting_right_turn(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def starting_right_turn(rng: np.random.Generator) -> Setup:
     return _turn(rng, "right")
 
 
-def starting_straight_intersection_traversal(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def starting_straight_intersection_traversal(rng: np.random.Generator) -> Setup:
     return _turn(rng, "straight")
 
 
-def waiting_for_pedestrian_to_cross(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def waiting_for_pedestrian_to_cross(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 2, maps.URBAN_LIMIT)
     x = 40.0 + float(rng.uniform(35, 50))
     y_top, y_bottom = maps.LANE_WIDTH / 2 + 1.0, -1.5 * maps.LANE_WIDTH - 1.0
@@ -272,10 +286,10 @@ def waiting_for_pedestrian_to_cross(rng: np.random.Generator):  # type: ignore[n
         b.pedestrian(start, np.array([x + 1 + 2 * k, y_bottom - 1.0]), float(rng.uniform(1.0, 1.5)),
                      float(rng.uniform(0.5, 3.0)))
     b.traffic([0], 1, None, (0, 150))
-    return roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,))
 
 
-def traversing_pickup_dropoff(rng: np.random.Generator):  # type: ignore[no-untyped-def]
+def traversing_pickup_dropoff(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 2, 8.0)
     b = _Builder(roadmap, rng)
     for k in range(int(rng.integers(2, 4))):
@@ -283,10 +297,10 @@ def traversing_pickup_dropoff(rng: np.random.Generator):  # type: ignore[no-unty
         b.static(np.array([x, -1.5 * maps.LANE_WIDTH - 1.0]), 0.0)  # parked at the kerb, just off the lane
     b.pedestrian(np.array([60.0, -2 * maps.LANE_WIDTH - 1.5]), np.array([160.0, -2 * maps.LANE_WIDTH - 1.5]), 1.2, 0.0)
     b.vehicle([1], 40 + rng.uniform(20, 30), rng.uniform(3, 5), v0=rng.uniform(4, 6))
-    return roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,)
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,))
 
 
-BUILDERS: dict[str, Callable[[np.random.Generator], tuple]] = {
+BUILDERS: dict[str, Callable[[np.random.Generator], Setup]] = {
     name: globals()[name] for name in SCENARIO_TYPES
 }
 
@@ -296,10 +310,10 @@ def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> 
     if scenario_type not in BUILDERS:
         raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(SCENARIO_TYPES)}")
     rng = np.random.default_rng([SCENARIO_TYPES.index(scenario_type), seed])
-    roadmap, lane, s, v, builder, route = BUILDERS[scenario_type](rng)
-    roadmap.name = f"{scenario_type}-{seed}"
-    ego = _ego_on(roadmap, lane, s, v)
-    return Scenario(scenario_type, seed, roadmap, tuple(route), ego, builder.agents, duration).validate()
+    setup = BUILDERS[scenario_type](rng)
+    setup.roadmap.name = f"{scenario_type}-{seed}"
+    ego = _ego_on(setup.roadmap, setup.ego_lane, setup.ego_s, setup.ego_v)
+    return Scenario(scenario_type, seed, setup.roadmap, tuple(setup.route), ego, setup.builder.agents, duration).validate()
 
 
 def route_baseline(scenario: Scenario) -> Polyline:
