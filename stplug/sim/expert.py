@@ -86,7 +86,7 @@ class Candidate:
         return LANE_CHANGE_DISTANCE if self.change else LANE_KEEP_DISTANCE
 
 
-def _lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: float) -> list[int]:
+def lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: float) -> list[int]:
     """Lanes from ``start`` following the route where it can, else the first successor."""
     lanes = [start]
     total = roadmap.lanes[start].centerline.length
@@ -158,7 +158,7 @@ class RulePlanner:
 
     def _candidate(self, roadmap: RoadMap, lane: int, route: Sequence[int], centre: Array, change: int) -> Candidate:
         s_on_lane, _ = roadmap.lanes[lane].centerline.project(centre)
-        lanes = _lane_sequence(roadmap, lane, route, float(s_on_lane) + PATH_AHEAD)
+        lanes = lane_sequence(roadmap, lane, route, float(s_on_lane) + PATH_AHEAD)
         full = Polyline(roadmap.extended_path(lanes, PATH_AHEAD))  # past the map's end: straight on
         s, d = full.project(centre)
         window, s_local = _window(full, float(s))

@@ -1,0 +1,188 @@
+"""Pluto-style features from stplug.sim observations, in the ego frame.
+
+Everything is expressed in the ego's rear-axle frame at planning time (x
+forward, y left) and padded to the sizes of a FeatureConfig, so samples
+collate by stacking. Per sample (numpy float32 unless noted):
+
+    ego_state      (7,)           x, y, heading (all 0), v, a, steer, yaw rate
+    agents         (A, H+1, 9)    x, y, cos, sin, vx, vy, length, width, valid per history step
+    agents_mask    (A,)   bool    True = padding (nearest first)
+    agents_kind    (A,)   int64   0 vehicle, 1 pedestrian
+    static         (S, 5)         x, y, heading, length, width
+    static_mask    (S,)   bool
+    polylines      (P, 3, L, 2)   centre, left and right line, L points each (lanes cut in pieces)
+    polyline_attr  (P, 3)         is_connector, on_route, speed limit (m/s)
+    polylines_mask (P,)   bool
+    refs           (R, Q, 3)      reference lines: x, y, heading every REF_SPACING m
+    refs_mask      (R,)   bool    True = no such line
+    refs_ids       (R,)   int64   the first lane's id (stable across frames; -1 for padding)
+
+Targets, when the future is known (from a log):
+
+    target         (T, 6)         x, y, cos, sin, vx, vy of the ego's rear axle at 0.1 .. 8 s
+    target_mask    (T,)   bool    True = valid step
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from stplug.sim.agents import PEDESTRIAN, STATIC
+from stplug.sim.ego import REAR_AXLE_TO_CENTER, WHEELBASE
+from stplug.sim.expert import lane_sequence
+from stplug.sim.geometry import Polyline, to_frame
+from stplug.sim.observation import Observation
+from stplug.sim.roadmap import RoadMap
+
+REF_SPACING = 1.0  # m between reference-line points
+DT = 0.1  # s
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    radius: float = 80.0  # m around the ego
+    max_agents: int = 16
+    max_static: int = 8
+    max_polylines: int = 48
+    polyline_points: int = 20
+    polyline_length: float = 20.0  # m of lane per polyline piece
+    max_refs: int = 4
+    ref_points: int = 120  # 120 m at 1 m
+    future_steps: int = 80
+
+
+def _frame(obs: Observation) -> tuple[np.ndarray, float]:
+    x, y, heading = obs.ego_now[:3]
+    return np.array([x, y]), float(heading)
+
+
+def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
+    now = obs.agents[-1]
+    moving = (now[:, 4] > 0.5) & (obs.kind != STATIC)
+    dist = np.linalg.norm(now[:, :2] - origin, axis=1)
+    order = [i for i in np.argsort(dist) if moving[i] and dist[i] <= cfg.radius][: cfg.max_agents]
+    h = obs.agents.shape[0]
+    out = np.zeros((cfg.max_agents, h, 9), np.float32)
+    mask = np.ones(cfg.max_agents, bool)
+    kind = np.zeros(cfg.max_agents, np.int64)
+    for row, i in enumerate(order):
+        hist = obs.agents[:, i]  # (H+1, 5)
+        xy, hd = to_frame(hist[:, :2], hist[:, 2], origin, heading)
+        v = hist[:, 3]
+        valid = hist[:, 4]
+        out[row] = np.stack([xy[:, 0], xy[:, 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd),
+                             np.full(h, obs.size[i, 0]), np.full(h, obs.size[i, 1]), valid], -1) * valid[:, None]
+        mask[row] = False
+        kind[row] = 1 if obs.kind[i] == PEDESTRIAN else 0
+    return {"agents": out, "agents_mask": mask, "agents_kind": kind}
+
+
+def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
+    now = obs.agents[-1]
+    idx = [i for i in np.argsort(np.linalg.norm(now[:, :2] - origin, axis=1))
+           if obs.kind[i] == STATIC and now[i, 4] > 0.5][: cfg.max_static]
+    out = np.zeros((cfg.max_static, 5), np.float32)
+    mask = np.ones(cfg.max_static, bool)
+    for row, i in enumerate(idx):
+        xy, hd = to_frame(now[i, :2], now[i, 2], origin, heading)
+        out[row] = [xy[0], xy[1], hd, obs.size[i, 0], obs.size[i, 1]]
+        mask[row] = False
+    return {"static": out, "static_mask": mask}
+
+
+def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origin: np.ndarray,
+               heading: float) -> dict[str, np.ndarray]:
+    pieces: list[tuple[float, np.ndarray, list[float]]] = []
+    for lane in roadmap.lanes.values():
+        left, right = lane.boundaries()
+        centre = lane.centerline.points
+        n = len(centre)
+        step = max(int(cfg.polyline_length / REF_SPACING), 2)
+        for start in range(0, n - 1, step):
+            stop = min(start + step + 1, n)
+            lines = []
+            for line in (centre, left, right):
+                chunk = line[start:stop]
+                if len(chunk) < 2:
+                    chunk = line[max(stop - 2, 0):stop]
+                samples = np.linspace(0, len(chunk) - 1, cfg.polyline_points)
+                lines.append(np.stack([np.interp(samples, np.arange(len(chunk)), chunk[:, k]) for k in (0, 1)], -1))
+            points = np.stack(lines)  # (3, L, 2) world
+            distance = float(np.linalg.norm(points[0] - origin, axis=1).min())
+            if distance <= cfg.radius:
+                attrs = [float(lane.is_connector), float(lane.id in route), lane.speed_limit]
+                pieces.append((distance, points, attrs))
+    pieces.sort(key=lambda p: p[0])
+    out = np.zeros((cfg.max_polylines, 3, cfg.polyline_points, 2), np.float32)
+    attr = np.zeros((cfg.max_polylines, 3), np.float32)
+    mask = np.ones(cfg.max_polylines, bool)
+    for row, (_, points, attrs) in enumerate(pieces[: cfg.max_polylines]):
+        local, _ = to_frame(points, np.zeros(points.shape[:-1]), origin, heading)
+        out[row], attr[row], mask[row] = local, attrs, False
+    return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask}
+
+
+def reference_lanes(obs: Observation) -> list[list[int]]:
+    """Candidate lane sequences for the ego: its lane along the route, then its neighbours'."""
+
+    x, y, heading = obs.ego_now[:3]
+    centre = np.array([x + REAR_AXLE_TO_CENTER * np.cos(heading), y + REAR_AXLE_TO_CENTER * np.sin(heading)])
+    roadmap = obs.roadmap
+    own = roadmap.nearest_lane(centre, heading, prefer=obs.route)
+    starts = [own] + [n for n in (roadmap.lanes[own].left, roadmap.lanes[own].right) if n is not None]
+    out = []
+    for lane in starts:
+        s_on, _ = roadmap.lanes[lane].centerline.project(centre)
+        out.append(lane_sequence(roadmap, lane, obs.route, float(s_on) + 130.0))
+    return out
+
+
+def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
+    out = np.zeros((cfg.max_refs, cfg.ref_points, 3), np.float32)
+    mask = np.ones(cfg.max_refs, bool)
+    ids = np.full(cfg.max_refs, -1, np.int64)
+    for row, lanes in enumerate(reference_lanes(obs)[: cfg.max_refs]):
+        path = Polyline(obs.roadmap.extended_path(lanes, 150.0, REF_SPACING))
+        s0, _ = path.project(origin)
+        s = float(s0) + np.arange(cfg.ref_points) * REF_SPACING
+        xy, hd = path.interpolate(s)
+        local, local_h = to_frame(xy, hd, origin, heading)
+        out[row] = np.concatenate([local, local_h[:, None]], -1)
+        mask[row], ids[row] = False, lanes[0]
+    return {"refs": out, "refs_mask": mask, "refs_ids": ids}
+
+
+def ego_state(obs: Observation) -> np.ndarray:
+    v, a, steer = obs.ego_now[3:6]
+    return np.array([0, 0, 0, v, a, steer, v * np.tan(steer) / WHEELBASE], np.float32)
+
+
+def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
+    """One sample's inputs (see the module docstring)."""
+    origin, heading = _frame(obs)
+    features = {"ego_state": ego_state(obs)}
+    features.update(_agents(obs, cfg, origin, heading))
+    features.update(_static(obs, cfg, origin, heading))
+    features.update(_polylines(obs.roadmap, obs.route, cfg, origin, heading))
+    features.update(_refs(obs, cfg, origin, heading))
+    return features
+
+
+def future_target(ego_future: np.ndarray, obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
+    """The ego's logged future (<= T, 6 states) as targets in the ego frame: (T, 6) and (T,) valid."""
+    origin, heading = _frame(obs)
+    n = min(len(ego_future), cfg.future_steps)
+    target = np.zeros((cfg.future_steps, 6), np.float32)
+    valid = np.zeros(cfg.future_steps, bool)
+    if n:
+        xy, hd = to_frame(ego_future[:n, :2], ego_future[:n, 2], origin, heading)
+        v = ego_future[:n, 3]
+        target[:n] = np.stack([xy[:, 0], xy[:, 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd)], -1)
+        valid[:n] = True
+    return {"target": target, "target_mask": valid}
+
+
+__all__ = ["FeatureConfig", "build_features", "future_target", "reference_lanes"]

@@ -1,0 +1,206 @@
+"""A planner shaped like Pluto (../shared/reference/pluto-and-lhpf.md), sized by PlutoConfig.
+
+    ego encoder        MLP on the ego state (velocity, acceleration, steering dropped
+                       together with probability state_dropout while training)
+    agent encoder      GRU over the differences of the agents' history steps
+    map encoder        PointNet over per-point features (p_i - p_0, p_i - p_(i-1),
+                       p_i - left_i, p_i - right_i) plus lane attributes
+    static encoder     MLP on (x, y, cos, sin, length, width)
+    + Fourier embedding of every token's (x, y, heading), type embeddings
+    encoder            pre-norm transformer over ego, agents, static, map -> (b, n, d)
+    planning decoder   lateral queries from the reference lines (PointNet + Fourier of
+                       their start) x learned longitudinal queries -> Q0 (b, r, m, d);
+                       factorised layers (across r, across m, cross-attention to the
+                       scene) -> the planning embedding (b, r, m, d)
+    heads              trajectory (b, r, m, T, 6) [x, y, cos, sin, vx, vy], score (b, r, m),
+                       a reference-free trajectory (b, T, 4) from the ego token and an
+                       agent prediction (b, a, T, 2)
+
+Modes are progress bins: mode k covers MODE_BIN * k .. MODE_BIN * (k + 1) m along a line.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from einops import rearrange, repeat
+from torch import Tensor, nn
+
+from stplug.decoder import DecoderLayer
+
+MODE_BIN = 10.0  # m of progress per longitudinal mode
+FOURIER_BANDS = 16
+AGENT_CHANNELS = 9
+EGO_CHANNELS = 7
+STATIC_CHANNELS = 6
+POINT_CHANNELS = 8
+LANE_ATTRIBUTES = 3
+TOKEN_TYPES = 4  # ego, agent, static, map
+
+
+@dataclass(frozen=True)
+class PlutoConfig:
+    d: int = 128
+    heads: int = 4
+    encoder_layers: int = 4
+    decoder_layers: int = 4
+    modes: int = 12
+    future_steps: int = 80
+    dropout: float = 0.1
+    state_dropout: float = 0.75
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+FULL = PlutoConfig()
+SMALL = PlutoConfig(d=64, heads=4, encoder_layers=2, decoder_layers=2, modes=6, dropout=0.1)
+TINY = PlutoConfig(d=32, heads=2, encoder_layers=1, decoder_layers=1, modes=4, dropout=0.0)
+PRESETS = {"full": FULL, "small": SMALL, "tiny": TINY}
+
+
+def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+class FourierEmbedding(nn.Module):
+    """(..., 3) = (x, y, heading) -> (..., d): sin/cos features at learned-free log-spaced frequencies."""
+
+    def __init__(self, d: int, bands: int = FOURIER_BANDS) -> None:
+        super().__init__()
+        self.register_buffer("freqs", 2 ** torch.linspace(-6, 2, bands) * math.pi, persistent=False)
+        self.proj = mlp(2 * 2 * bands + 2, d, d)
+
+    def forward(self, pose: Tensor) -> Tensor:
+        xy = pose[..., :2, None] * self.freqs  # (..., 2, bands)
+        feats = torch.cat([xy.sin().flatten(-2), xy.cos().flatten(-2), pose[..., 2:3].cos(), pose[..., 2:3].sin()], -1)
+        return self.proj(feats)
+
+
+class PointNet(nn.Module):
+    """(..., L, c) points -> (..., d) by an MLP and a max over points (padding ignored)."""
+
+    def __init__(self, c: int, d: int) -> None:
+        super().__init__()
+        self.point = mlp(c, d, d)
+        self.out = mlp(2 * d, d, d)
+
+    def forward(self, points: Tensor) -> Tensor:
+        h = self.point(points)
+        pooled = h.amax(dim=-2, keepdim=True).expand_as(h)
+        return self.out(torch.cat([h, pooled], -1)).amax(dim=-2)
+
+
+def point_features(polylines: Tensor) -> Tensor:
+    """(..., 3, L, 2) centre/left/right -> per-point features of the centre line (..., L, 8)."""
+    centre, left, right = polylines.unbind(-3)
+    first = centre - centre[..., :1, :]
+    step = torch.cat([torch.zeros_like(centre[..., :1, :]), centre.diff(dim=-2)], dim=-2)
+    return torch.cat([first, step, centre - left, centre - right], -1)
+
+
+class PlanningDecoder(nn.Module):
+    """Factorised decoder: Q0 (b, r, m, d) -> planning embedding (b, r, m, d)."""
+
+    def __init__(self, cfg: PlutoConfig) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(
+            [DecoderLayer(cfg.d, cfg.d, ("r", "m"), cfg.heads, 4, cfg.dropout) for _ in range(cfg.decoder_layers)]
+        )
+        self.norm = nn.LayerNorm(cfg.d)
+
+    def forward(self, query: Tensor, enc: Tensor, enc_mask: Tensor, ref_padding: Tensor) -> Tensor:
+        padding = repeat(ref_padding, "b r -> b r m", m=query.shape[2])
+        for layer in self.layers:
+            query = layer(query, padding, enc, enc_mask)
+        return self.norm(query)
+
+
+class PlutoPlanner(nn.Module):
+    """See the module docstring; ``forward(batch)`` takes the collated features of features.py."""
+
+    def __init__(self, cfg: PlutoConfig = SMALL) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d
+        self.pose_embedding = FourierEmbedding(d)
+        self.type_embedding = nn.Embedding(TOKEN_TYPES, d)
+        self.ego_encoder = mlp(EGO_CHANNELS, d, d)
+        self.agent_input = nn.Linear(AGENT_CHANNELS, d)
+        self.agent_gru = nn.GRU(d, d, batch_first=True)
+        self.static_encoder = mlp(STATIC_CHANNELS, d, d)
+        self.map_encoder = PointNet(POINT_CHANNELS, d)
+        self.lane_attributes = nn.Linear(LANE_ATTRIBUTES, d)
+        layer = nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
+        self.encoder = SceneEncoder(layer, cfg.encoder_layers, d)
+        self.ref_encoder = PointNet(3, d)
+        self.mode_queries = nn.Parameter(torch.randn(cfg.modes, d) * 0.02)
+        self.query_proj = nn.Linear(2 * d, d)
+        self.planning_decoder = PlanningDecoder(cfg)
+        self.trajectory_head = mlp(d, 2 * d, cfg.future_steps * 6)
+        self.score_head = mlp(d, d, 1)
+        self.ref_free_head = mlp(d, 2 * d, cfg.future_steps * 4)
+        self.prediction_head = mlp(d, 2 * d, cfg.future_steps * 2)
+
+    # ------------------------------------------------------------ tokens
+    def _ego(self, state: Tensor) -> Tensor:
+        if self.training and self.cfg.state_dropout > 0:
+            keep = (torch.rand(state.shape[0], 1, device=state.device) > self.cfg.state_dropout).to(state.dtype)
+            dynamic = torch.zeros_like(state)
+            dynamic[:, 3:] = 1.0
+            state = state * (1 - dynamic) + state * dynamic * keep
+        return self.ego_encoder(state)
+
+    def _agents(self, agents: Tensor) -> Tensor:
+        b, a, h, _ = agents.shape
+        diffs = torch.cat([agents[:, :, 1:, :6] - agents[:, :, :-1, :6], agents[:, :, 1:, 6:]], -1)  # (b, a, h-1, 9)
+        _, last = self.agent_gru(self.agent_input(rearrange(diffs, "b a h c -> (b a) h c")))
+        return rearrange(last[-1], "(b a) d -> b a d", b=b)
+
+    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        agents, static, polylines, refs = batch["agents"], batch["static"], batch["polylines"], batch["refs"]
+        b = agents.shape[0]
+        ego_tok = self._ego(batch["ego_state"])[:, None]
+        agent_tok = self._agents(agents)
+        static_feat = torch.cat([static[..., :2], static[..., 2:3].cos(), static[..., 2:3].sin(), static[..., 3:5]], -1)
+        static_tok = self.static_encoder(static_feat)
+        map_tok = self.map_encoder(point_features(polylines)) + self.lane_attributes(batch["polyline_attr"])
+        now = agents[:, :, -1]
+        lane_dir = polylines[:, :, 0, 1] - polylines[:, :, 0, 0]
+        poses = torch.cat([
+            torch.zeros(b, 1, 3, device=agents.device),  # the ego is the frame's origin
+            torch.stack([now[..., 0], now[..., 1], torch.atan2(now[..., 3], now[..., 2])], -1),
+            static[..., :3],
+            torch.cat([polylines[:, :, 0, 0], torch.atan2(lane_dir[..., 1], lane_dir[..., 0])[..., None]], -1),
+        ], 1)
+        types = torch.cat([torch.full((n,), t, dtype=torch.long) for t, n in
+                           enumerate((1, agent_tok.shape[1], static_tok.shape[1], map_tok.shape[1]))]).to(agents.device)
+        tokens = torch.cat([ego_tok, agent_tok, static_tok, map_tok], 1) + self.pose_embedding(poses) + self.type_embedding(types)
+        mask = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=agents.device), batch["agents_mask"],
+                          batch["static_mask"], batch["polylines_mask"]], 1)
+        enc = self.encoder(tokens, mask)
+        lateral = self.ref_encoder(refs) + self.pose_embedding(refs[:, :, 0])
+        lateral = repeat(lateral, "b r d -> b r m d", m=self.cfg.modes)
+        longitudinal = repeat(self.mode_queries, "m d -> b r m d", b=b, r=refs.shape[1])
+        query = self.query_proj(torch.cat([lateral, longitudinal], -1))
+        plan = self.planning_decoder(query=query, enc=enc, enc_mask=mask, ref_padding=batch["refs_mask"])
+        steps = self.cfg.future_steps
+        trajectory = self.trajectory_head(plan).unflatten(-1, (steps, 6))
+        score = self.score_head(plan).squeeze(-1)
+        ref_free = self.ref_free_head(enc[:, 0]).unflatten(-1, (steps, 4))
+        prediction = self.prediction_head(enc[:, 1 : 1 + agents.shape[1]]).unflatten(-1, (steps, 2))
+        return {"trajectory": trajectory, "score": score, "ref_free": ref_free, "prediction": prediction}
+
+
+class SceneEncoder(nn.Module):
+    """Pre-norm transformer layers over the scene tokens with their padding mask: (b, n, d)."""
+
+    def __init__(self, layer: nn.TransformerEncoderLayer, n_layers: int, d: int) -> None:
+        super().__init__()
+        self.layers = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, tokens: Tensor, mask: Tensor) -> Tensor:
+        return self.norm(self.layers(tokens, src_key_padding_mask=mask))

@@ -1,0 +1,107 @@
+"""The bundled Pluto-like planner: features on a known scene, shapes, attaching without a tap."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+import stplug
+from stplug.backbones.pluto import FULL, TINY, FeatureConfig, PlutoPlanner, build_features, future_target
+from stplug.sim import maps
+from stplug.sim.agents import STATIC, VEHICLE
+from stplug.sim.observation import HISTORY_STEPS, Observation
+from stplug.testing import max_abs_diff
+
+ROAD = maps.straight_road(300.0, 2, 13.4)  # lane 0 on y = 0, lane 1 on y = -3.5
+H = HISTORY_STEPS + 1
+
+
+def known_scene(heading: float = 0.0) -> Observation:
+    """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a parked car in lane 0."""
+    t = np.arange(-HISTORY_STEPS, 1) * 0.1
+    ego = np.zeros((H, 6))
+    ego[:, 0], ego[:, 1], ego[:, 2], ego[:, 3] = 50 + 10 * t, -3.5, heading, 10.0
+    agents = np.zeros((H, 2, 5))
+    agents[:, 0] = np.stack([60 + 5 * t, np.full(H, -3.5), np.zeros(H), np.full(H, 5.0), np.ones(H)], -1)
+    agents[:, 1] = [80.0, 0.0, 0.0, 0.0, 1.0]
+    return Observation("known", 0.0, ego, agents, np.array([VEHICLE, STATIC]), np.array([[4.7, 1.9], [4.7, 1.9]]),
+                       ROAD, (1,))
+
+
+def test_features_on_a_known_scene() -> None:
+    cfg = FeatureConfig()
+    f = build_features(known_scene(), cfg)
+    assert f["agents"].shape == (cfg.max_agents, H, 9) and f["refs"].shape == (cfg.max_refs, cfg.ref_points, 3)
+    assert f["agents_mask"].tolist() == [False] + [True] * (cfg.max_agents - 1)  # the parked car is static
+    now = f["agents"][0, -1]
+    assert now[:2] == pytest.approx([10.0, 0.0], abs=1e-5)  # 10 m ahead in the ego frame
+    assert now[4:6] == pytest.approx([5.0, 0.0], abs=1e-5)  # its velocity
+    assert f["agents"][0, 0, :2] == pytest.approx([0.0, 0.0], abs=1e-5)  # 2 s ago it was at x = 50, where the ego is now
+    assert f["static_mask"].tolist()[:2] == [False, True]
+    assert f["static"][0, :3] == pytest.approx([30.0, 3.5, 0.0], abs=1e-5)
+    assert f["refs_mask"].tolist() == [False, False, True, True]
+    assert f["refs_ids"].tolist()[:2] == [1, 0]  # own lane first, then its left neighbour
+    assert f["refs"][0, :, 1] == pytest.approx(np.zeros(cfg.ref_points), abs=1e-5)
+    assert f["refs"][1, :, 1] == pytest.approx(np.full(cfg.ref_points, 3.5), abs=1e-5)
+    assert f["refs"][0, 5, 0] == pytest.approx(5.0, abs=1e-5)
+    assert f["ego_state"].tolist()[:4] == pytest.approx([0, 0, 0, 10.0])
+    assert (~f["polylines_mask"]).sum() > 0 and f["polyline_attr"][~f["polylines_mask"]][:, 2].max() == pytest.approx(13.4)
+
+
+def test_features_are_in_the_ego_frame_whatever_the_heading() -> None:
+    rotated = known_scene()
+    angle = 0.7
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    ego, agents = rotated.ego.copy(), rotated.agents.copy()
+    ego[:, :2] = ego[:, :2] @ rot.T
+    ego[:, 2] += angle
+    agents[..., :2] = agents[..., :2] @ rot.T
+    agents[..., 2] += angle
+    turned = Observation("turned", 0.0, ego, agents, rotated.kind, rotated.size, ROAD, (1,))
+    a = build_features(known_scene())
+    b = build_features(turned)
+    assert np.allclose(a["agents"], b["agents"], atol=1e-4)
+    assert np.allclose(a["static"][:1, :2], b["static"][:1, :2], atol=1e-4)
+
+
+def test_future_target_in_the_ego_frame() -> None:
+    obs = known_scene()
+    t = np.arange(1, 81) * 0.1
+    future = np.stack([50 + 10 * t, np.full(80, -3.5), np.zeros(80), np.full(80, 10.0), np.zeros(80), np.zeros(80)], -1)
+    target = future_target(future[:50], obs)
+    assert target["target_mask"].sum() == 50
+    assert target["target"][9] == pytest.approx([10.0, 0, 1, 0, 10.0, 0], abs=1e-5)
+    assert not target["target"][60].any()
+
+
+def _batch(n: int = 3) -> dict[str, torch.Tensor]:
+    return default_collate([{k: torch.as_tensor(v) for k, v in build_features(known_scene()).items()} for _ in range(n)])
+
+
+@pytest.mark.parametrize("cfg", [TINY, FULL], ids=["tiny", "full"])
+def test_output_shapes(cfg: object) -> None:
+    torch.manual_seed(0)
+    planner = PlutoPlanner(cfg).eval()  # type: ignore[arg-type]
+    with torch.no_grad():
+        out = planner(_batch())
+    r, m, t = 4, cfg.modes, cfg.future_steps  # type: ignore[attr-defined]
+    assert out["trajectory"].shape == (3, r, m, t, 6) and out["score"].shape == (3, r, m)
+    assert out["ref_free"].shape == (3, t, 4) and out["prediction"].shape == (3, 16, t, 2)
+    if cfg is FULL:
+        assert (cfg.d, cfg.modes, cfg.encoder_layers, cfg.decoder_layers) == (128, 12, 4, 4)
+
+
+def test_attach_needs_no_tap_and_is_an_identity_before_fine_tuning() -> None:
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY).eval()
+    model = stplug.attach(planner).eval()
+    batch = _batch()
+    with torch.no_grad():
+        assert max_abs_diff(model(batch), planner(batch)) <= 1e-5
+        with model.streams(["a", "b", "c"]):
+            model(batch)
+    assert model.captured.mode_padding is not None
+    assert model.captured.mode_padding[0].tolist() == [False] * (2 * TINY.modes) + [True] * (2 * TINY.modes)
