@@ -105,3 +105,85 @@ def test_attach_needs_no_tap_and_is_an_identity_before_fine_tuning() -> None:
             model(batch)
     assert model.captured.mode_padding is not None
     assert model.captured.mode_padding[0].tolist() == [False] * (2 * TINY.modes) + [True] * (2 * TINY.modes)
+
+
+def test_target_selection_on_a_hand_built_reference_line() -> None:
+    from stplug.backbones.pluto.data import MAX_PROGRESS, select_targets
+
+    q = torch.arange(120, dtype=torch.float32)
+    straight = torch.stack([q, torch.zeros(120), torch.zeros(120)], -1)
+    left = torch.stack([q, torch.full((120,), 3.5), torch.zeros(120)], -1)
+    refs = torch.stack([straight, left, straight])[None]  # (1, 3, 120, 3)
+    refs_mask = torch.tensor([[False, False, True]])
+    t = torch.arange(1, 81, dtype=torch.float32) * 0.1
+    target = torch.stack([5.0 * t, 3.0 * t / 8, torch.ones(80), torch.zeros(80), torch.full((80,), 5.0), torch.zeros(80)], -1)[None]
+    modes = 6
+    r, m = select_targets(refs, refs_mask, target, torch.ones(1, 80, dtype=torch.bool), modes)
+    # After 8 s the ground truth is at (40, 3): nearest the left line, 40 m along -> bin 40 / 20 = 2.
+    assert r.item() == 1 and m.item() == int(40 // (MAX_PROGRESS / modes))
+    short = torch.zeros(1, 80, dtype=torch.bool)
+    short[0, :25] = True  # only 2.5 s known: judged at 2 s, (10, 0.75): the straight line, bin 0
+    r, m = select_targets(refs, refs_mask, target, short, modes)
+    assert (r.item(), m.item()) == (0, 0)
+
+
+@pytest.fixture(scope="module")
+def samples() -> list:
+    from stplug.backbones.pluto.data import collate_logs
+    from stplug.sim import generate_log, make_scenario
+
+    logs = [generate_log(make_scenario(t, 0, duration=3.0)) for t in ("following_lane_with_lead", "starting_right_turn")]
+    return collate_logs(logs, stride=5)
+
+
+def test_samples_from_logs(samples: list) -> None:
+    first = samples[0]
+    assert first["target"].shape == (80, 6) and first["target_mask"].all()
+    assert first["past_valid"][-10].item() is False  # the scenario's first frame has no frame 1 s earlier
+    assert samples[2]["past_valid"][-10].item() is True
+    assert first["agent_future"].shape == (16, 80, 2)
+    assert set(first["past"][-10]) == set(first["inputs"])
+
+
+def test_phase_one_loss_decreases_and_weights_round_trip(samples: list, tmp_path: object) -> None:
+    from stplug.backbones.pluto.train import load_planner, save_planner, train_backbone
+
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY)
+    history = train_backbone(planner, samples, epochs=4, batch_size=8, lr=3e-3, progress=False)
+    assert history[-1]["loss"] < history[0]["loss"]
+    path = save_planner(planner, tmp_path / "pluto.safetensors")  # type: ignore[operator]
+    again = load_planner(path)
+    batch = _batch(2)
+    with torch.no_grad():
+        assert max_abs_diff(again(batch), planner.eval()(batch)) == 0.0
+    (tmp_path / "bad.safetensors").write_bytes(b"nope")  # type: ignore[operator]
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_planner(tmp_path / "bad.safetensors")  # type: ignore[operator]
+
+
+def test_fine_tuning_the_adapter_with_pluto_targets_and_replay(samples: list) -> None:
+    from stplug.adapters.pluto import PlutoLoss
+
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY).eval()
+    model = stplug.attach(planner, config=stplug.STConfig(dropout=0.0))
+    frozen = {k: v.clone() for k, v in planner.state_dict().items()}
+    result = stplug.finetune(model, samples, PlutoLoss(TINY.modes), epochs=2, batch_size=8, progress=False)
+    assert len(result.history) == 2 and {"reg", "cls", "comfort"} <= set(result.history[0])
+    assert all(torch.equal(v, planner.state_dict()[k]) for k, v in frozen.items())
+
+
+def test_closed_loop_planner_drives_in_the_simulator() -> None:
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
+    from stplug.sim import generate_log, make_scenario, run_closed_loop
+
+    torch.manual_seed(0)
+    model = stplug.attach(PlutoPlanner(TINY).eval())
+    log = generate_log(make_scenario("following_lane_with_lead", 1, duration=1.0))
+    planner = PlutoSimPlanner(model)
+    plans = planner.plan([log.observation(log.start)], ["s"])
+    assert plans.shape == (1, 80, 3) and np.isfinite(plans).all()
+    rollout = run_closed_loop([log], planner, reactive=True)[0]
+    assert rollout.error is None and len(rollout.ego) == 11
+    assert model.pool.stream_ids == ["s"]  # the closed-loop episode's stream was ended; "s" was never ended

@@ -8,6 +8,7 @@ collate by stacking. Per sample (numpy float32 unless noted):
     agents         (A, H+1, 9)    x, y, cos, sin, vx, vy, length, width, valid per history step
     agents_mask    (A,)   bool    True = padding (nearest first)
     agents_kind    (A,)   int64   0 vehicle, 1 pedestrian
+    agents_index   (A,)   int64   the agent's column in the observation (-1 for padding)
     static         (S, 5)         x, y, heading, length, width
     static_mask    (S,)   bool
     polylines      (P, 3, L, 2)   centre, left and right line, L points each (lanes cut in pieces)
@@ -68,7 +69,9 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
     out = np.zeros((cfg.max_agents, h, 9), np.float32)
     mask = np.ones(cfg.max_agents, bool)
     kind = np.zeros(cfg.max_agents, np.int64)
+    index = np.full(cfg.max_agents, -1, np.int64)
     for row, i in enumerate(order):
+        index[row] = i
         hist = obs.agents[:, i]  # (H+1, 5)
         xy, hd = to_frame(hist[:, :2], hist[:, 2], origin, heading)
         v = hist[:, 3]
@@ -77,7 +80,7 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
                              np.full(h, obs.size[i, 0]), np.full(h, obs.size[i, 1]), valid], -1) * valid[:, None]
         mask[row] = False
         kind[row] = 1 if obs.kind[i] == PEDESTRIAN else 0
-    return {"agents": out, "agents_mask": mask, "agents_kind": kind}
+    return {"agents": out, "agents_mask": mask, "agents_kind": kind, "agents_index": index}
 
 
 def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:

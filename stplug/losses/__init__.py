@@ -71,6 +71,11 @@ class PlanningLoss:
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
         return cls(tap.channels, **kwargs)
 
+    def target_index(self, captured: Any, batch: Mapping[str, Any]) -> torch.Tensor | None:
+        """The candidate to supervise per row (b,), or None to use ``selector``. Backbones whose
+        target depends on more than the trajectories (Pluto: the reference lines) override this."""
+        return None
+
     def __call__(self, output: Any, captured: Any, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         if captured is None or captured.trajectory is None:
             raise TapError("PlanningLoss needs the tap's trajectory site (and score for the classification term)")
@@ -79,9 +84,11 @@ class PlanningLoss:
         trajectory = captured.trajectory
         target = batch["target"].to(trajectory.device, trajectory.dtype)
         mask = batch.get("target_mask")
+        fixed = self.target_index(captured, batch)
+        selector = self.selector if fixed is None else (lambda *_: fixed.to(trajectory.device))
         imitation, terms = imitation_loss(
             trajectory, captured.score, target, mask.to(trajectory.device) if mask is not None else None,
-            captured.mode_padding, self.selector,
+            captured.mode_padding, selector,
         )
         total = self.imitation_weight * imitation
         logs = {"imitation": float(imitation.detach()), "reg": float(terms["reg"].detach())}
