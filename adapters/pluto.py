@@ -21,7 +21,7 @@ from stplug.tap import Tap
 TAP = Tap(
     planning=("planning_decoder", "b r m d"),
     queries=("planning_decoder@query", "b r m d"),
-    scene=("encoder", "b n d"),
+    scene=("planning_decoder@enc", "b n d"),  # an argument: also there when the encoder is cached
     scene_mask=("planning_decoder@enc_mask", "b n"),
     query_mask=("planning_decoder@ref_padding", "b r"),
     trajectory=("[trajectory]", "b r m t c"),

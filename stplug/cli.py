@@ -28,7 +28,28 @@ def _sim_eval(argv: list[str]) -> None:
     main(argv)
 
 
+def _train_backbone(argv: list[str]) -> None:
+    from stplug.backbones.pluto.cli import train_backbone_main
+
+    train_backbone_main(argv)
+
+
+def _eval(argv: list[str]) -> None:
+    from stplug.backbones.pluto.cli import eval_main
+
+    eval_main(argv)
+
+
+def _demo(argv: list[str]) -> None:
+    from stplug.backbones.pluto.demo import main
+
+    main(argv)
+
+
 COMMANDS = {
+    "demo": (_demo, "the paper's experiment: frozen Pluto-like backbone, 5-epoch adapter, closed-loop table"),
+    "train-backbone": (_train_backbone, "phase-1 training of the Pluto-like backbone on expert logs"),
+    "eval": (_eval, "the Pluto-like backbone (and an adapter) in closed loop against the expert"),
     "sim-eval": (_sim_eval, "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": (_quickstart, "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),
     "info": (_info, "version and registered fusions"),

@@ -187,3 +187,28 @@ def test_closed_loop_planner_drives_in_the_simulator() -> None:
     rollout = run_closed_loop([log], planner, reactive=True)[0]
     assert rollout.error is None and len(rollout.ego) == 11
     assert model.pool.stream_ids == ["s"]  # the closed-loop episode's stream was ended; "s" was never ended
+
+
+def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    from stplug.adapters.pluto import PlutoLoss
+    from stplug.backbones.pluto.cache import with_encodings
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY).eval()
+    cached = with_encodings(planner, samples)
+    assert list((tmp_path / "encodings").iterdir())  # type: ignore[operator]
+    again = with_encodings(planner, samples)  # read back from the shards
+    assert torch.equal(again[3]["inputs"]["encoding"], cached[3]["inputs"]["encoding"])
+    batch = default_collate([s["inputs"] for s in samples[:4]])
+    fast = default_collate([s["inputs"] for s in cached[:4]])
+    with torch.no_grad():
+        assert max_abs_diff(planner(fast), planner(batch)) <= 1e-5
+    results = []
+    for data in (samples, cached):
+        torch.manual_seed(1)
+        model = stplug.attach(PlutoPlanner(TINY).eval(), config=stplug.STConfig(dropout=0.0))
+        model.planner.load_state_dict(planner.state_dict())
+        stplug.finetune(model, data, PlutoLoss(TINY.modes), epochs=1, batch_size=8, progress=False)
+        results.append(model.adapter_state_dict())
+    assert all(torch.allclose(results[0][k], results[1][k], atol=1e-5) for k in results[0])

@@ -159,8 +159,9 @@ class PlutoPlanner(nn.Module):
         _, last = self.agent_gru(self.agent_input(rearrange(diffs, "b a h c -> (b a) h c")))
         return rearrange(last[-1], "(b a) d -> b a d", b=b)
 
-    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        agents, static, polylines, refs = batch["agents"], batch["static"], batch["polylines"], batch["refs"]
+    def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Scene tokens through the encoder: (b, n, d) and their padding mask (b, n)."""
+        agents, static, polylines = batch["agents"], batch["static"], batch["polylines"]
         b = agents.shape[0]
         ego_tok = self._ego(batch["ego_state"])[:, None]
         agent_tok = self._agents(agents)
@@ -180,7 +181,17 @@ class PlutoPlanner(nn.Module):
         tokens = torch.cat([ego_tok, agent_tok, static_tok, map_tok], 1) + self.pose_embedding(poses) + self.type_embedding(types)
         mask = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=agents.device), batch["agents_mask"],
                           batch["static_mask"], batch["polylines_mask"]], 1)
-        enc = self.encoder(tokens, mask)
+        return self.encoder(tokens, mask), mask
+
+    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Plan from features; a batch that carries "encoding" and "encoding_mask" (the frozen
+        encoder's output, see cache.py) skips the encoder."""
+        refs, agents = batch["refs"], batch["agents"]
+        b = refs.shape[0]
+        if "encoding" in batch:
+            enc, mask = batch["encoding"], batch["encoding_mask"]
+        else:
+            enc, mask = self.encode(batch)
         lateral = self.ref_encoder(refs) + self.pose_embedding(refs[:, :, 0])
         lateral = repeat(lateral, "b r d -> b r m d", m=self.cfg.modes)
         longitudinal = repeat(self.mode_queries, "m d -> b r m d", b=b, r=refs.shape[1])

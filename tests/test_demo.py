@@ -1,0 +1,45 @@
+"""`stplug demo --quick` end to end with the shipped backbone, and the shipped weights themselves."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from stplug.backbones.pluto.cli import SHIPPED_SMALL
+from stplug.backbones.pluto.train import load_planner
+
+MAX_SHIPPED_BYTES = 5 * 2**20
+
+
+def test_shipped_weights_load_and_plan_a_valid_trajectory() -> None:
+    assert SHIPPED_SMALL.is_file() and SHIPPED_SMALL.stat().st_size < MAX_SHIPPED_BYTES
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
+    from stplug.sim import generate_log, make_scenario
+
+    planner = load_planner(SHIPPED_SMALL)
+    assert planner.cfg.d == 64 and not planner.training
+    log = generate_log(make_scenario("following_lane_with_lead", 0, duration=1.0))
+    plan = PlutoSimPlanner(planner).plan([log.observation(log.start)], ["x"])[0]
+    assert plan.shape == (80, 3) and np.isfinite(plan).all()
+    speed = np.linalg.norm(np.diff(plan[:, :2], axis=0), axis=1) / 0.1
+    assert plan[-1, 0] > 10.0 and speed.max() < 40.0  # drives forward at a road speed
+
+
+def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
+    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    out = tmp_path / "report"
+    done = subprocess.run([sys.executable, "-m", "stplug.cli", "demo", "--quick", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    table = (out / "closed_loop.md").read_text()
+    for planner in ("log_replay", "idm", "expert", "backbone", "backbone+adapter"):
+        assert f"| {planner} | NR |" in table and f"| {planner} | R |" in table
+    assert "paired bootstrap interval" in table
+    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 5 * 2 * 3
+    assert (out / "adapter" / "adapter_config.json").is_file()
+    assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
+    assert "trainable params:" in done.stdout
