@@ -2,8 +2,10 @@
 
 1. load the shipped Pluto-like backbone (frozen);
 2. write fine-tuning logs in stplug.sim (seeds disjoint from the evaluation's);
-3. fine-tune the adapter 5 epochs (sum fusion, interval 10 over 20 frames, comfort loss,
-   history by replay of the frame 1 s earlier, or --history duplicate);
+3. fine-tune the adapter for 5 epochs (sum fusion, interval 10 over 20 frames, comfort
+   loss, history by replay of the frame 1 s earlier, or --history duplicate); the backbone
+   stays frozen, and with --train-heads copies of its trajectory and score heads train too
+   (the paper's choice; measured worse here, see the README);
 4. evaluate log replay, IDM, the expert, the backbone and backbone + adapter in closed
    loop, non-reactive and reactive, on held-out scenarios of every type;
 5. print and write the table, the paired bootstrap 95 % interval of the adapter's score
@@ -37,6 +39,7 @@ FINETUNE_SEEDS = "200-203"
 EVAL_SEEDS = "0-9"
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
+HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
 
@@ -65,6 +68,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--interval", type=int, default=10)
     parser.add_argument("--comfort-weight", type=float, default=1.0)
     parser.add_argument("--history", choices=("replay", "duplicate"), default="replay")
+    parser.add_argument("--train-heads", action="store_true",
+                        help="also train (copies of) the trajectory and score heads, as the paper does")
     parser.add_argument("--out", type=Path, default=Path("stplug-demo"))
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -84,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
     samples = collate_logs(logs, past_offset=-args.interval if args.history == "replay" else None)
     torch.manual_seed(args.seed)
     config = stplug.STConfig(fusion=args.fusion, interval=args.interval, window=20,
-                             history="duplicate" if args.history == "duplicate" else "current")
+                             history="duplicate" if args.history == "duplicate" else "current",
+                             train_modules=HEADS if args.train_heads else ())
     model = stplug.attach(load_planner(args.weights), config=config)
     model.print_trainable_parameters()
     samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample
