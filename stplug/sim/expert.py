@@ -234,7 +234,8 @@ class RulePlanner:
         padded = np.concatenate([speed, np.full(window, speed[-1])])
         return np.lib.stride_tricks.sliding_window_view(padded, window + 1)[: len(speed)].min(axis=1)
 
-    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> Array:
+    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> tuple[Array, Array]:
+        """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none."""
         xy_f, heading_f, size_f, v_f = forecast
         k, steps = roll["s"].shape[0], SCORED_STEPS
         collide = np.zeros(k, dtype=bool)
@@ -266,8 +267,7 @@ class RulePlanner:
         comfort = (roll["a"][:, :steps] >= -COMFORT_DECEL).all(axis=1)
         weighted = (5 * progress_score + 5 * ttc_ok + 2 * comfort) / 12
         factor = (1.0 if cand.on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
-        self._first_collision = first_collision
-        return np.where(collide, 0.0, weighted * factor)
+        return np.where(collide, 0.0, weighted * factor), first_collision
 
     def plan_one(self, obs: Observation, stream: str) -> Array:
         v_ego = float(obs.ego_now[3])
@@ -277,11 +277,11 @@ class RulePlanner:
             limit = obs.roadmap.speed_limit_at(cand.lanes[:1])
             targets = np.array(self.speed_fractions) * limit
             roll = self.rollout(cand, v_ego, targets, forecast, PLAN_STEPS)
-            scores = self.score(obs, cand, roll, forecast)
+            scores, first_collision = self.score(obs, cand, roll, forecast)
             k = int(np.argmax(scores))
             if scores[k] > best_score:
                 best_score = float(scores[k])
-                best = (cand, roll, k, float(self._first_collision[k]))
+                best = (cand, roll, k, float(first_collision[k]))
         assert best is not None
         cand, roll, k, first_collision = best
         if cand.change and stream not in self._committed:
@@ -331,6 +331,6 @@ class IDMPlanner(RulePlanner):
     lane_changes = False
     slows_for_curves = False
 
-    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> Array:
-        self._first_collision = np.full(roll["s"].shape[0], np.inf)
-        return np.ones(roll["s"].shape[0])
+    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> tuple[Array, Array]:
+        k = roll["s"].shape[0]
+        return np.ones(k), np.full(k, np.inf)  # nothing to choose between, no emergency brake
