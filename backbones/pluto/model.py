@@ -16,7 +16,8 @@
                        a reference-free trajectory (b, T, 4) from the ego token and an
                        agent prediction (b, a, T, 2)
 
-Modes are progress bins: mode k covers MODE_BIN * k .. MODE_BIN * (k + 1) m along a line.
+Modes are progress bins along a reference line: with M modes, mode k covers
+k * B .. (k + 1) * B m, B = data.MAX_PROGRESS / M (see data.select_targets).
 """
 
 from __future__ import annotations
@@ -30,7 +31,6 @@ from torch import Tensor, nn
 
 from stplug.decoder import DecoderLayer
 
-MODE_BIN = 10.0  # m of progress per longitudinal mode
 FOURIER_BANDS = 16
 AGENT_CHANNELS = 9
 EGO_CHANNELS = 7

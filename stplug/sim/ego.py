@@ -107,11 +107,3 @@ def track(state: EgoState, plan_world: Array, dt: float, elapsed: int = 0) -> Eg
         alpha = float(wrap_angle(np.arctan2(rel[1], rel[0]) - state.heading))
     steer = float(np.arctan2(2 * WHEELBASE * np.sin(alpha), distance))
     return bicycle_step(state, accel, steer, dt)
-
-
-def rollout_plan(state: EgoState, plan_world: Array, steps: int, dt: float) -> list[EgoState]:
-    """States when tracking one fixed plan for ``steps`` steps."""
-    states = [state]
-    for k in range(steps):
-        states.append(track(states[-1], plan_world, dt, elapsed=k))
-    return states

@@ -141,7 +141,7 @@ class RulePlanner:
             return out
         if committed is not None:
             target, direction = committed
-            if target == ego_lane or abs(out[0].d0) < 0.3 and ego_lane == target:
+            if target == ego_lane:  # the lane change is done once the ego is on its target lane
                 del self._committed[stream]
             elif target in roadmap.lanes:
                 return [self._candidate(roadmap, target, route, centre, direction)]

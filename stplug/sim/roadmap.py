@@ -175,13 +175,3 @@ class RoadMap:
         end, heading = path.points[-1], path.heading[-1]
         tail = end + np.outer(np.arange(1, int(extension) + 1), [np.cos(heading), np.sin(heading)])
         return resample(np.concatenate([path.points, tail]), spacing)
-
-    def follow(self, start: int, length: float, choose: int = 0) -> list[int]:
-        """Lanes from ``start`` onwards covering ``length`` m, taking successor ``choose`` (mod count)."""
-        lanes, total, current = [start], self.lanes[start].centerline.length, start
-        while total < length and self.lanes[current].successors:
-            succ = self.lanes[current].successors
-            current = succ[choose % len(succ)]
-            lanes.append(current)
-            total += self.lanes[current].centerline.length
-        return lanes
