@@ -22,9 +22,10 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, generate_log, make_scenario, run_closed_loop
 from stplug.sim import agents as ag
 from stplug.sim import maps
-from stplug.sim.ego import EgoState, PLAN_STEPS, PLAN_DT, plan_to_world, track
+from stplug.sim.ego import PLAN_DT, PLAN_STEPS, plans_to_world, track_many
 from stplug.sim.scenarios import CAR, AgentSpec, lane_path
-from stplug.sim.world import DT, _blocking, build_agents
+from stplug.sim.geometry import Array
+from stplug.sim.world import DT, blockers, build_agents
 
 VEHICLES = 50
 LANES = 4
@@ -52,41 +53,37 @@ def highway_env_rate(steps: int) -> float | None:
     return rate
 
 
-class HighwayWorld:
-    """stplug.sim's agents on a 4-lane road with 50 vehicles, the ego tracking a straight plan."""
-
-    def __init__(self, seed: int, mobil_period: int) -> None:
-        rng = np.random.default_rng(seed)
-        self.roadmap = maps.straight_road(3000.0, LANES, 30.0)
-        specs = []
-        for k in range(VEHICLES):
-            lane = k % LANES
-            s = 60.0 + SPACING * (k // LANES) + rng.uniform(0, 5)
-            road_lane = self.roadmap.lanes[lane]
-            neighbours = tuple(lane_path(self.roadmap, [n]) if n is not None else None for n in (road_lane.left, road_lane.right))
-            specs.append(AgentSpec(ag.VEHICLE, CAR, lane_path(self.roadmap, [lane]), s, rng.uniform(20, 25),
-                                   v0=rng.uniform(22, 28), neighbours=neighbours))
-        self.agents = build_agents(specs, lane_changes=True)
-        self.ego = EgoState(40.0, -3.5, 0.0, 25.0)
-        t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
-        self.plan = np.stack([25.0 * t, np.zeros_like(t), np.zeros_like(t)], -1)
-        self.mobil_period, self.k = mobil_period, 0
-
-    def step(self) -> None:
-        blocking = _blocking(self.agents, self.ego)
-        if self.k % self.mobil_period == 0:
-            self.agents = ag.mobil(self.agents, *blocking)
-        self.agents = ag.step(self.agents, DT, *blocking, self.roadmap, self.k * DT)
-        self.ego = track(self.ego, plan_to_world(self.plan, self.ego), DT)
-        self.k += 1
+def highway_scenario(seed: int) -> tuple[ag.Agents, Array, Array]:
+    """stplug.sim's agents on a 4-lane road with 50 vehicles; the ego (6,) and its constant-speed plan (T, 3)."""
+    rng = np.random.default_rng(seed)
+    roadmap = maps.straight_road(3000.0, LANES, 30.0)
+    specs = []
+    for k in range(VEHICLES):
+        lane = k % LANES
+        s = 60.0 + SPACING * (k // LANES) + rng.uniform(0, 5)
+        road_lane = roadmap.lanes[lane]
+        neighbours = tuple(lane_path(roadmap, [n]) if n is not None else None for n in (road_lane.left, road_lane.right))
+        specs.append(AgentSpec(ag.VEHICLE, CAR, lane_path(roadmap, [lane]), s, rng.uniform(20, 25),
+                               v0=rng.uniform(22, 28), neighbours=neighbours))
+    t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
+    plan = np.stack([25.0 * t, np.zeros_like(t), np.zeros_like(t)], -1)
+    return build_agents(specs, lane_changes=True), np.array([40.0, -3.5, 0.0, 25.0, 0.0, 0.0]), plan
 
 
 def stplug_rate(steps: int, scenarios: int, mobil_period: int) -> float:
-    worlds = [HighwayWorld(seed, mobil_period) for seed in range(scenarios)]
+    """Scenario-steps per second with ``scenarios`` highway scenarios stepped as one batch."""
+    parts = [highway_scenario(seed) for seed in range(scenarios)]
+    roadmaps = [maps.straight_road(3000.0, LANES, 30.0)] * scenarios
+    agents = ag.Agents.concat([p[0] for p in parts])
+    egos = np.stack([p[1] for p in parts])
+    plans = np.stack([p[2] for p in parts])
     start = time.perf_counter()
-    for _ in range(steps):
-        for world in worlds:
-            world.step()
+    for k in range(steps):
+        boxes = blockers(agents, egos)
+        if k % mobil_period == 0:
+            agents = ag.mobil(agents, boxes)
+        agents = ag.step(agents, DT, boxes, roadmaps, k * DT)
+        egos = track_many(egos, plans_to_world(plans, egos), DT)
     return steps * scenarios / (time.perf_counter() - start)
 
 

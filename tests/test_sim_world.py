@@ -95,10 +95,11 @@ class Failing:
         return plans
 
 
+@pytest.mark.parametrize("reactive", [False, True])
 @pytest.mark.parametrize("how", ["nan", "shape", "raise"])
-def test_a_failing_scenario_does_not_lose_the_others(logs: list, how: str) -> None:
+def test_a_failing_scenario_does_not_lose_the_others(logs: list, how: str, reactive: bool) -> None:
     bad = logs[1].scenario.name
-    rollouts = run_closed_loop(logs, Failing(bad, how), reactive=False)
+    rollouts = run_closed_loop(logs, Failing(bad, how), reactive=reactive)
     by_name = {r.scenario.name: r for r in rollouts}
     assert by_name[bad].error is not None and bad in by_name[bad].error
     expected = {"nan": "NaN", "shape": "shape", "raise": "planner crashed"}[how]
@@ -108,6 +109,10 @@ def test_a_failing_scenario_does_not_lose_the_others(logs: list, how: str) -> No
         for name, rollout in by_name.items():
             if name != bad:
                 assert rollout.error is None and len(rollout.ego) == int(SHORT * 10) + 1
+        if reactive and how == "nan":  # the others go on exactly as they would have without the failing one
+            others = [log for log in logs if log.scenario.name != bad]
+            for alone in run_closed_loop(others, ExpertPlanner(), reactive=True):
+                assert np.array_equal(alone.agents, by_name[alone.scenario.name].agents)
 
 
 def test_map_with_a_dangling_successor_is_an_error() -> None:

@@ -1,4 +1,4 @@
-"""Other road users, vectorised over the agents of one scenario.
+"""Other road users, vectorised over the agents of one or many scenarios.
 
 Vehicles and pedestrians move along paths (polylines resampled every
 PATH_SPACING m), at arc length ``s`` with a lateral offset ``d``; static
@@ -7,12 +7,17 @@ leader found among all other boxes (ego included) near their path ahead,
 stop for pedestrians on crosswalks their path crosses, and (log agents only)
 change lanes MOBIL-style. Pedestrians walk at constant speed after a delay.
 
-Shapes: A agents, P path points.
+Many scenarios step together as one Agents whose ``scene`` array says which
+scenario each agent belongs to; agents only ever see boxes of their own scene
+(the pair search is sparse, so a batch costs what its scenarios cost).
+
+Shapes: A agents (of all scenes), O blocking boxes, P path points, N pairs.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -23,6 +28,8 @@ VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
 PATH_SPACING = 1.0  # m between path points
 LOOKAHEAD = 80.0  # m of path searched for a leader
 LOOKBEHIND = 40.0  # m of path searched for a follower
+SIDE_SEARCH = 20.0  # m either side of s searched when an agent finds itself on a neighbour lane's path
+LATERAL_REACH = 10.0  # m: boxes further from a path than this are never near it
 WINDOW_STRIDE = 4  # path points between samples of the search window (exact along-track offsets in between)
 LATERAL_MARGIN = 0.3  # m added to half widths when deciding that two boxes share a path
 LANE_CHANGE_SETTLED = 0.5  # m: a vehicle still further off its lane's centre is mid-change
@@ -33,6 +40,9 @@ MOBIL_SAFE_BRAKE = 3.0  # m/s^2, the most a lane change may make the new followe
 CROSSWALK_MARGIN = 1.0  # m around a crosswalk where a pedestrian makes vehicles stop
 STOP_GAP = 2.0  # m, distance kept to a crosswalk entry when stopping
 DELTA = 4.0  # IDM exponent
+
+
+IDM_FIELDS = ("v0", "headway", "min_gap", "a_max", "b_comfort")
 
 
 @dataclass(frozen=True)
@@ -51,7 +61,7 @@ class IDMParams:
         return cls(np.asarray(v0, float), np.full(n, 1.5), np.full(n, 1.0), np.full(n, 1.0), np.full(n, 2.0))
 
     def take(self, index: Array) -> "IDMParams":
-        return IDMParams(*(getattr(self, f)[index] for f in ("v0", "headway", "min_gap", "a_max", "b_comfort")))
+        return IDMParams(*(getattr(self, f)[index] for f in IDM_FIELDS))
 
 
 def idm_acceleration(v: Array, gap: Array, leader_v: Array, p: IDMParams) -> Array:
@@ -64,7 +74,7 @@ def idm_acceleration(v: Array, gap: Array, leader_v: Array, p: IDMParams) -> Arr
 
 @dataclass
 class Agents:
-    """State of every other agent in one scenario (arrays over A)."""
+    """State of every other agent (arrays over A); ``scene`` numbers the scenario each belongs to."""
 
     kind: Array  # (A,) VEHICLE / PEDESTRIAN / STATIC
     length: Array  # (A,) m
@@ -78,14 +88,52 @@ class Agents:
     side_paths: Array | None = None  # (2, A, P, 2) left and right neighbour-lane paths
     has_side: Array | None = None  # (2, A) whether that neighbour exists
     lane_changes: bool = True
+    scene: Array | None = None  # (A,) int scenario index; None means all in scene 0
+
+    def __post_init__(self) -> None:
+        if self.scene is None:
+            self.scene = np.zeros(len(self.kind), dtype=int)
 
     def __len__(self) -> int:
         return len(self.kind)
+
+    @property
+    def scenes(self) -> Array:
+        assert self.scene is not None
+        return self.scene
 
     def copy(self) -> "Agents":
         return replace(self, s=self.s.copy(), d=self.d.copy(), v=self.v.copy(), paths=self.paths.copy(),
                        side_paths=None if self.side_paths is None else self.side_paths.copy(),
                        has_side=None if self.has_side is None else self.has_side.copy())
+
+    def take(self, index: Array) -> "Agents":
+        """The agents at ``index`` (integer or boolean over A), scenes renumbered 0.. in order of first use."""
+        index = np.flatnonzero(index) if np.asarray(index).dtype == bool else np.asarray(index, dtype=int)
+        per_agent = {f.name: getattr(self, f.name)[index]
+                     for f in fields(self) if f.name in ("kind", "length", "width", "paths", "s", "d", "v", "start_delay")}
+        _, scene = np.unique(self.scenes[index], return_inverse=True)
+        return replace(self, **per_agent, idm=self.idm.take(index), scene=scene.astype(int),
+                       side_paths=None if self.side_paths is None else self.side_paths[:, index],
+                       has_side=None if self.has_side is None else self.has_side[:, index])
+
+    @classmethod
+    def concat(cls, parts: Sequence["Agents"]) -> "Agents":
+        """One Agents for many scenarios: part i becomes scene i; paths are padded to one length."""
+        if not parts:
+            raise ValueError("Agents.concat needs at least one scenario")
+        longest = max(p.paths.shape[1] for p in parts)
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        idm = IDMParams(*(np.concatenate([getattr(p.idm, f) for p in parts]) for f in IDM_FIELDS))
+        side_paths = has_side = None
+        with_agents = [p for p in parts if len(p)]
+        if with_agents and all(p.side_paths is not None and p.has_side is not None for p in with_agents):
+            side_paths = np.concatenate([pad_paths(p.side_paths, longest) for p in with_agents], axis=1)  # type: ignore[arg-type]
+            has_side = np.concatenate([p.has_side for p in with_agents], axis=1)  # type: ignore[misc]
+        return cls(cat("kind"), cat("length"), cat("width"), np.concatenate([pad_paths(p.paths, longest) for p in parts]),
+                   cat("s"), cat("d"), cat("v"), idm, cat("start_delay"), side_paths, has_side,
+                   all(p.lane_changes for p in parts),
+                   np.concatenate([np.full(len(p), i, dtype=int) for i, p in enumerate(parts)]))
 
     # ----------------------------------------------------------- geometry
     def _point(self, s: Array) -> tuple[Array, Array]:
@@ -116,6 +164,55 @@ class Agents:
         return self.v[:, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
 
 
+def pad_paths(paths: Array, length: int) -> Array:
+    """Paths (..., P, 2) extended straight along their last segment to ``length`` points (or cut to it)."""
+    n = paths.shape[-2]
+    if n >= length:
+        return paths[..., :length, :]
+    step = paths[..., -1:, :] - paths[..., -2:-1, :]
+    step = step / np.maximum(np.linalg.norm(step, axis=-1, keepdims=True), 1e-9) * PATH_SPACING
+    extra = paths[..., -1:, :] + np.arange(1, length - n + 1)[:, None] * step
+    return np.concatenate([paths, extra], axis=-2)
+
+
+@dataclass(frozen=True)
+class Blockers:
+    """Every box that can block a vehicle (arrays over O): the agents of all scenes, then each scene's ego.
+
+    Agent i is box ``self_index[i]`` (-1 if it is not among the boxes).
+    """
+
+    xy: Array  # (O, 2) box centres
+    v: Array  # (O,) m/s
+    half_width: Array  # (O,) m
+    half_length: Array  # (O,) m
+    scene: Array  # (O,) int
+    self_index: Array  # (A,) int
+
+
+@dataclass(frozen=True)
+class Located:
+    """Points projected onto agents' paths, one entry per (agent, point) pair of a scene that is near enough."""
+
+    agent: Array  # (N,) agent index
+    other: Array  # (N,) point index
+    s: Array  # (N,) m along the agent's path
+    lateral: Array  # (N,) m from it (left +)
+    inside: Array  # (N,) bool: the projection falls inside the searched window
+
+
+def scene_pairs(agent_scene: Array, other_scene: Array) -> tuple[Array, Array]:
+    """Every (agent, other) index pair of the same scene: (N,), (N,)."""
+    order = np.argsort(other_scene, kind="stable")
+    sorted_scene = other_scene[order]
+    lo = np.searchsorted(sorted_scene, agent_scene, "left")
+    count = np.searchsorted(sorted_scene, agent_scene, "right") - lo
+    agent = np.repeat(np.arange(len(agent_scene)), count)
+    first = np.repeat(np.cumsum(count) - count, count)
+    other = order[np.arange(len(agent)) - first + np.repeat(lo, count)]
+    return agent, other
+
+
 def _window(paths: Array, s: Array, behind: float, ahead: float) -> tuple[Array, Array, Array]:
     """Samples of each path around arc length s, every WINDOW_STRIDE points: pts (A, L, 2), heading (A, L), s (A, L)."""
     n = paths.shape[1]
@@ -128,101 +225,110 @@ def _window(paths: Array, s: Array, behind: float, ahead: float) -> tuple[Array,
     return pts, np.arctan2(seg[..., 1], seg[..., 0]), idx * PATH_SPACING
 
 
-def locate(paths: Array, s: Array, xy: Array, behind: float = LOOKBEHIND, ahead: float = LOOKAHEAD) -> tuple[Array, Array, Array]:
-    """Where points xy (O, 2) lie along each path near s: arc length (A, O), lateral offset (A, O), in-window (A, O).
+def locate(paths: Array, s: Array, xy: Array, agent_scene: Array, other_scene: Array,
+           behind: float, ahead: float, pairs: tuple[Array, Array] | None = None) -> Located:
+    """Where points xy (O, 2) lie along each path (A, P, 2) between s - behind and s + ahead.
 
-    Only pairs closer than the search reach are projected (sparse); the others are out of the window.
+    Only pairs of one scene (or the given ``pairs``) whose point is within reach of the window are projected.
     """
-    n_a, n_o = len(s), len(xy)
-    s_out = np.zeros((n_a, n_o))
-    lat_out = np.full((n_a, n_o), np.inf)
-    inside = np.zeros((n_a, n_o), dtype=bool)
-    if n_a == 0 or n_o == 0:
-        return s_out, lat_out, inside
+    agent, other = scene_pairs(agent_scene, other_scene) if pairs is None else pairs
+    if len(s) == 0 or len(agent) == 0:
+        empty = np.zeros(0)
+        return Located(agent[:0], other[:0], empty, empty, np.zeros(0, dtype=bool))
     pts, heading, s_pts = _window(paths, s, behind, ahead)
-    centre = pts[:, int(behind / PATH_SPACING) // WINDOW_STRIDE]
-    reach = max(behind, ahead) + WINDOW_STRIDE * PATH_SPACING
-    dx = xy[None, :, 0] - centre[:, None, 0]
-    dy = xy[None, :, 1] - centre[:, None, 1]
-    a_idx, o_idx = np.nonzero(dx * dx + dy * dy < reach**2)
-    if len(a_idx) == 0:
-        return s_out, lat_out, inside
-    rel = xy[o_idx][:, None, :] - pts[a_idx]  # (pairs, L, 2)
-    k = np.einsum("plc,plc->pl", rel, rel).argmin(axis=1)
-    pair = np.arange(len(a_idx))
-    h = heading[a_idx, k]
-    rel_k = rel[pair, k]
+    middle = pts[:, pts.shape[1] // 2]
+    reach = (behind + ahead) / 2 + WINDOW_STRIDE * PATH_SPACING + LATERAL_REACH
+    gap = xy[other] - middle[agent]  # (N, 2), relative to the window's middle
+    near = np.einsum("nc,nc->n", gap, gap) < reach**2
+    agent, other, gap = agent[near], other[near], gap[near]
+    # Nearest window sample: argmin |gap - p|^2 = argmin (|p|^2 - 2 gap.p), samples p relative to the middle.
+    samples = pts - middle[:, None]  # (A, L, 2)
+    k = (np.einsum("alc,alc->al", samples, samples)[agent] - 2 * np.einsum("nc,nlc->nl", gap, samples[agent])).argmin(1)
+    rel_k = gap - samples[agent, k]
+    h = heading[agent, k]
     c, sn = np.cos(h), np.sin(h)
     along = rel_k[:, 0] * c + rel_k[:, 1] * sn
     last = pts.shape[1] - 1
-    s_out[a_idx, o_idx] = s_pts[a_idx, k] + along
-    lat_out[a_idx, o_idx] = -rel_k[:, 0] * sn + rel_k[:, 1] * c
-    inside[a_idx, o_idx] = ((k > 0) | (along >= 0)) & ((k < last) | (along <= WINDOW_STRIDE * PATH_SPACING))
-    return s_out, lat_out, inside
+    inside = ((k > 0) | (along >= 0)) & ((k < last) | (along <= WINDOW_STRIDE * PATH_SPACING))
+    return Located(agent, other, s_pts[agent, k] + along, -rel_k[:, 0] * sn + rel_k[:, 1] * c, inside)
 
 
-def nearest_along(paths: Array, s: Array, d: Array, length: Array, width: Array, others_xy: Array,
-                  others_half_width: Array, others_half_length: Array, self_index: Array,
-                  ahead: bool = True) -> tuple[Array, Array]:
-    """Bumper gap (m, inf if none) and index of the nearest box ahead of (or behind) each agent on its path."""
-    s_o, lat_o, inside = locate(paths, s, others_xy)
-    delta = s_o - s[:, None] if ahead else s[:, None] - s_o
-    overlap = np.abs(lat_o - d[:, None]) < width[:, None] / 2 + others_half_width[None] + LATERAL_MARGIN
-    candidate = overlap & inside & (delta > 0)
-    rows = np.arange(len(s))
-    has_self = self_index >= 0
-    candidate[rows[has_self], self_index[has_self]] = False
-    gap = np.where(candidate, delta - length[:, None] / 2 - others_half_length[None], np.inf)
-    j = gap.argmin(axis=1) if gap.shape[1] else np.zeros(len(s), int)
-    best = gap[rows, j] if gap.shape[1] else np.full(len(s), np.inf)
-    return best, j
+def _first_per_agent(agent: Array, key: Array, value: Array, n: int, fill: float) -> tuple[Array, Array]:
+    """For each of n agents, the smallest key among its entries (fill if none) and that entry's value."""
+    best = np.full(n, fill)
+    chosen = np.zeros(n, dtype=int)
+    if len(agent):
+        order = np.lexsort((key, agent))
+        a = agent[order]
+        first = np.r_[True, a[1:] != a[:-1]]
+        best[a[first]] = key[order][first]
+        chosen[a[first]] = value[order][first]
+    return best, chosen
 
 
-def leaders(agents: Agents, others_xy: Array, others_v: Array, others_half_width: Array,
-            others_half_length: Array, self_index: Array) -> tuple[Array, Array]:
-    """Gap (m, bumper to bumper; inf if none) and speed of the nearest box on each vehicle's path ahead.
+def nearest_along(paths: Array, s: Array, d: Array, length: Array, width: Array, scene: Array,
+                  boxes: Blockers, ahead: bool = True) -> tuple[Array, Array]:
+    """Bumper gap (m, inf if none) and box index of the nearest box ahead of (or behind) each agent on its path."""
+    stride = WINDOW_STRIDE * PATH_SPACING
+    loc = locate(paths, s, boxes.xy, scene, boxes.scene, *((stride, LOOKAHEAD) if ahead else (LOOKBEHIND, stride)))
+    a, o = loc.agent, loc.other
+    delta = loc.s - s[a] if ahead else s[a] - loc.s
+    overlap = np.abs(loc.lateral - d[a]) < width[a] / 2 + boxes.half_width[o] + LATERAL_MARGIN
+    candidate = overlap & loc.inside & (delta > 0) & (o != boxes.self_index[a])
+    gap = delta - length[a] / 2 - boxes.half_length[o]
+    return _first_per_agent(a[candidate], gap[candidate], o[candidate], len(s), np.inf)
 
-    others_* describe every box that can block (agents, ego, static objects), (O,);
-    self_index (A,) gives each agent's own row among the others (-1 if absent).
+
+def leaders(agents: Agents, boxes: Blockers) -> tuple[Array, Array]:
+    """Gap (m, bumper to bumper; inf if none) and speed of the nearest box on each vehicle's path ahead."""
+    gap, j = nearest_along(agents.paths, agents.s, agents.d, agents.length, agents.width, agents.scenes, boxes)
+    return np.maximum(gap, 0.0), np.where(np.isfinite(gap), boxes.v[j], 0.0)
+
+
+def crosswalk_stops(agents: Agents, roadmaps: Sequence[RoadMap], pedestrian_xy: Array, pedestrian_scene: Array) -> Array:
+    """Distance (m) from each vehicle to the entry of a crosswalk ahead that a pedestrian occupies; inf if none.
+
+    roadmaps[i] is scene i's map; pedestrians (Q, 2) carry their scene (Q,).
     """
-    gap, j = nearest_along(agents.paths, agents.s, agents.d, agents.length, agents.width, others_xy,
-                           others_half_width, others_half_length, self_index)
-    return np.maximum(gap, 0.0), np.where(np.isfinite(gap), others_v[j], 0.0)
-
-
-def crosswalk_stops(agents: Agents, roadmap: RoadMap, pedestrians_xy: Array) -> Array:
-    """Distance (m) from each vehicle to the entry of a crosswalk ahead that a pedestrian occupies; inf if none."""
     result = np.full(len(agents), np.inf)
-    if not roadmap.crosswalks or len(pedestrians_xy) == 0:
-        return result
-    pts, _, s_pts = _window(agents.paths, agents.s, 0.0, LOOKAHEAD)
-    for walk in roadmap.crosswalks:
-        centre = walk.polygon.mean(0)
-        grown = centre + (walk.polygon - centre) * (1 + CROSSWALK_MARGIN / max(np.ptp(walk.polygon, 0).min(), 1.0))
-        if not point_in_polygon(pedestrians_xy, grown).any():
+    for scene in np.unique(pedestrian_scene):
+        roadmap = roadmaps[scene]
+        members = np.flatnonzero(agents.scenes == scene)
+        if not roadmap.crosswalks or len(members) == 0:
             continue
-        inside = point_in_polygon(pts.reshape(-1, 2), walk.polygon).reshape(pts.shape[:2])
-        first = np.where(inside.any(1), inside.argmax(1), -1)
-        has = first >= 0
-        entry = s_pts[np.arange(len(agents)), np.maximum(first, 0)] - agents.s
-        result = np.where(has & (entry > -1.0), np.minimum(result, np.maximum(entry - STOP_GAP, 0.0)), result)
+        walkers = pedestrian_xy[pedestrian_scene == scene]
+        pts, _, s_pts = _window(agents.paths[members], agents.s[members], 0.0, LOOKAHEAD)
+        for walk in roadmap.crosswalks:
+            centre = walk.polygon.mean(0)
+            grown = centre + (walk.polygon - centre) * (1 + CROSSWALK_MARGIN / max(np.ptp(walk.polygon, 0).min(), 1.0))
+            if not point_in_polygon(walkers, grown).any():
+                continue
+            inside = point_in_polygon(pts.reshape(-1, 2), walk.polygon).reshape(pts.shape[:2])
+            first = np.where(inside.any(1), inside.argmax(1), -1)
+            entry = s_pts[np.arange(len(members)), np.maximum(first, 0)] - agents.s[members]
+            stop = np.where((first >= 0) & (entry > -1.0), np.maximum(entry - STOP_GAP, 0.0), np.inf)
+            result[members] = np.minimum(result[members], stop)
     return result
 
 
-def step(agents: Agents, dt: float, blocking_xy: Array, blocking_v: Array, blocking_half_width: Array,
-         blocking_half_length: Array, self_index: Array, roadmap: RoadMap, t: float,
+def step(agents: Agents, dt: float, boxes: Blockers, roadmaps: RoadMap | Sequence[RoadMap], t: float,
          rng: np.random.Generator | None = None, speed_noise: float = 0.0) -> Agents:
-    """Advance every agent by dt (s); returns a new Agents (paths are shared, they do not change here)."""
+    """Advance every agent by dt (s); returns a new Agents (paths are shared, they do not change here).
+
+    roadmaps: the map of each scene (one RoadMap when there is one scene).
+    """
+    maps = [roadmaps] if isinstance(roadmaps, RoadMap) else list(roadmaps)
     out = replace(agents, s=agents.s.copy(), d=agents.d.copy(), v=agents.v.copy())
     vehicle = agents.kind == VEHICLE
     pedestrian = agents.kind == PEDESTRIAN
     if vehicle.any():
-        gap, leader_v = leaders(agents, blocking_xy, blocking_v, blocking_half_width, blocking_half_length, self_index)
-        ped_xy = blocking_xy[: len(agents)][pedestrian] if pedestrian.any() else np.zeros((0, 2))
-        stop = crosswalk_stops(agents, roadmap, ped_xy)
-        use_stop = stop < gap
-        gap = np.where(use_stop, stop, gap)
-        leader_v = np.where(use_stop, 0.0, leader_v)
+        gap, leader_v = leaders(agents, boxes)
+        if pedestrian.any():
+            ped_rows = boxes.self_index[pedestrian]
+            stop = crosswalk_stops(agents, maps, boxes.xy[ped_rows], agents.scenes[pedestrian])
+            use_stop = stop < gap
+            gap = np.where(use_stop, stop, gap)
+            leader_v = np.where(use_stop, 0.0, leader_v)
         acc = idm_acceleration(agents.v, gap, leader_v, agents.idm)
         if rng is not None and speed_noise > 0:
             acc = acc + rng.normal(0.0, speed_noise, len(agents))
@@ -237,8 +343,7 @@ def step(agents: Agents, dt: float, blocking_xy: Array, blocking_v: Array, block
     return out
 
 
-def mobil(agents: Agents, others_xy: Array, others_v: Array, others_half_width: Array,
-          others_half_length: Array, self_index: Array) -> Agents:
+def mobil(agents: Agents, boxes: Blockers) -> Agents:
     """MOBIL-style lane changes, all vehicles at once: move to a neighbour lane that is faster by
     MOBIL_GAIN and where the new follower need not brake harder than MOBIL_SAFE_BRAKE.
 
@@ -250,28 +355,30 @@ def mobil(agents: Agents, others_xy: Array, others_v: Array, others_half_width: 
     vehicle = (agents.kind == VEHICLE) & (np.abs(agents.d) <= LANE_CHANGE_SETTLED)
     if not vehicle.any():
         return agents
-    gap, leader_v = leaders(agents, others_xy, others_v, others_half_width, others_half_length, self_index)
+    gap, leader_v = leaders(agents, boxes)
     here = idm_acceleration(agents.v, gap, leader_v, agents.idm)
     rows = np.arange(len(agents))
+    own = boxes.self_index.clip(0)
     best_gain = np.full(len(agents), -np.inf)
     choice = np.full(len(agents), -1)
     targets: list[tuple[Array, Array]] = []
     for side in (0, 1):
         paths = agents.side_paths[side]
-        s_self, d_self, _ = locate(paths, agents.s, others_xy[self_index.clip(0)])
-        s_new, d_new = s_self[rows, self_index.clip(0)], d_self[rows, self_index.clip(0)]
+        # Where each vehicle stands on the neighbour lane's path.
+        found = locate(paths, agents.s, boxes.xy, agents.scenes, boxes.scene, SIDE_SEARCH, SIDE_SEARCH, (rows, own))
+        s_new, d_new = agents.s.copy(), np.full(len(agents), np.inf)
+        s_new[found.agent], d_new[found.agent] = found.s, found.lateral
         zeros = np.zeros(len(agents))
-        g, j = nearest_along(paths, s_new, zeros, agents.length, agents.width, others_xy, others_half_width,
-                             others_half_length, self_index)
-        there = idm_acceleration(agents.v, np.maximum(g, 0.0), np.where(np.isfinite(g), others_v[j], 0.0), agents.idm)
-        g_back, f = nearest_along(paths, s_new, zeros, agents.length, agents.width, others_xy, others_half_width,
-                                  others_half_length, self_index, ahead=False)
-        follower_v = others_v[f]
+        g, j = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes)
+        there = idm_acceleration(agents.v, np.maximum(g, 0.0), np.where(np.isfinite(g), boxes.v[j], 0.0), agents.idm)
+        g_back, f = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes, ahead=False)
+        follower_v = boxes.v[f]
         follower_params = IDMParams.nuplan(len(agents), np.maximum(follower_v, 1.0))  # a generic follower
         follower_acc = np.where(np.isfinite(g_back),
                                 idm_acceleration(follower_v, np.maximum(g_back, 0.1), agents.v, follower_params), 0.0)
         gain = there - here
-        ok = vehicle & agents.has_side[side] & (gain > MOBIL_GAIN) & (follower_acc > -MOBIL_SAFE_BRAKE)
+        ok = (vehicle & agents.has_side[side] & np.isfinite(d_new) & (gain > MOBIL_GAIN)
+              & (follower_acc > -MOBIL_SAFE_BRAKE))
         better = ok & (gain > best_gain)
         best_gain = np.where(better, gain, best_gain)
         choice = np.where(better, side, choice)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Array, from_frame, wrap_angle
+from .geometry import Array, wrap_angle
 
 WHEELBASE = 3.089  # m (nuPlan's Pacifica)
 EGO_LENGTH = 5.176  # m
@@ -60,50 +60,70 @@ class EgoState:
 
 def bicycle_step(state: EgoState, accel_cmd: float, steer_cmd: float, dt: float) -> EgoState:
     """Advance the kinematic bicycle with first-order actuator lags."""
-    a = state.a + (np.clip(accel_cmd, -MAX_DECEL, MAX_ACCEL) - state.a) * min(dt / ACCEL_TIME_CONSTANT, 1.0)
-    steer = state.steer + (np.clip(steer_cmd, -MAX_STEER, MAX_STEER) - state.steer) * min(dt / STEER_TIME_CONSTANT, 1.0)
-    v = max(state.v + a * dt, 0.0)
-    mean_v = (state.v + v) / 2
-    heading = state.heading + mean_v * np.tan(steer) / WHEELBASE * dt
-    mid = (state.heading + heading) / 2
-    return EgoState(state.x + mean_v * np.cos(mid) * dt, state.y + mean_v * np.sin(mid) * dt,
-                    float(wrap_angle(heading)), v, a if v > 0 or a > 0 else 0.0, steer)
+    return EgoState(*bicycle_steps(state.as_array()[None], np.array([accel_cmd]), np.array([steer_cmd]), dt)[0])
+
+
+def bicycle_steps(states: Array, accel_cmd: Array, steer_cmd: Array, dt: float) -> Array:
+    """The bicycle for B egos at once: states (B, 6) [x, y, heading, v, a, steer], commands (B,) -> (B, 6)."""
+    x, y, heading0, v0, a0, steer0 = states.T
+    a = a0 + (np.clip(accel_cmd, -MAX_DECEL, MAX_ACCEL) - a0) * min(dt / ACCEL_TIME_CONSTANT, 1.0)
+    steer = steer0 + (np.clip(steer_cmd, -MAX_STEER, MAX_STEER) - steer0) * min(dt / STEER_TIME_CONSTANT, 1.0)
+    v = np.maximum(v0 + a * dt, 0.0)
+    mean_v = (v0 + v) / 2
+    heading = heading0 + mean_v * np.tan(steer) / WHEELBASE * dt
+    mid = (heading0 + heading) / 2
+    return np.stack([x + mean_v * np.cos(mid) * dt, y + mean_v * np.sin(mid) * dt, wrap_angle(heading), v,
+                     np.where((v > 0) | (a > 0), a, 0.0), steer], axis=1)
 
 
 def plan_to_world(plan: Array, state: EgoState) -> Array:
     """An ego-frame plan (T, 3) in the world frame (T, 3)."""
-    xy, heading = from_frame(plan[:, :2], plan[:, 2], np.array([state.x, state.y]), state.heading)
-    return np.concatenate([xy, heading[:, None]], axis=1)
+    return plans_to_world(plan[None], state.as_array()[None])[0]
+
+
+def plans_to_world(plans: Array, states: Array) -> Array:
+    """B ego-frame plans (B, T, 3) in the world frame, egos (B, 6) [x, y, heading, ...]."""
+    c, s = np.cos(states[:, 2])[:, None], np.sin(states[:, 2])[:, None]
+    x = (c * plans[..., 0] - s * plans[..., 1]) + states[:, None, 0]
+    y = (s * plans[..., 0] + c * plans[..., 1]) + states[:, None, 1]
+    return np.stack([x, y, wrap_angle(plans[..., 2] + states[:, None, 2])], axis=-1)
 
 
 def track(state: EgoState, plan_world: Array, dt: float, elapsed: int = 0) -> EgoState:
-    """One tracker step along a world-frame plan (T, 3) made ``elapsed`` steps ago.
+    """One tracker step along a world-frame plan (T, 3) made ``elapsed`` steps ago (see ``track_many``)."""
+    return EgoState(*track_many(state.as_array()[None], plan_world[None], dt, elapsed)[0])
+
+
+def track_many(states: Array, plans_world: Array, dt: float, elapsed: int = 0) -> Array:
+    """One tracker step for B egos (B, 6) along world-frame plans (B, T, 3) made ``elapsed`` steps ago.
 
     The plan is read in time: the point PREVIEW_STEPS ahead sets the speed command
     (distance along the heading / its time), the plan's own speed change the
     feed-forward acceleration; pure pursuit steers towards the first plan point at
     least the lookahead distance ahead.
     """
-    plan = plan_world[min(elapsed, len(plan_world) - 2):]
-    here = np.array([state.x, state.y])
-    forward = np.array([np.cos(state.heading), np.sin(state.heading)])
-    k = min(PREVIEW_STEPS, len(plan)) - 1
-    along = (plan[:, :2] - here) @ forward  # (T,)
-    v_cmd = max(float(along[k]) / ((k + 1) * PLAN_DT), 0.0)
-    speeds = np.linalg.norm(np.diff(plan[:, :2], axis=0), axis=1) / PLAN_DT
-    a_ff = float(speeds[k: 2 * k + 1].mean() - speeds[: k + 1].mean()) / ((k + 1) * PLAN_DT) if len(speeds) > 2 * k else 0.0
-    accel = a_ff + SPEED_GAIN * (v_cmd - state.v)
-    if v_cmd < 0.05 and state.v < 0.5:
-        accel = -MAX_DECEL  # hold still
-    lookahead = max(MIN_LOOKAHEAD, state.v * LOOKAHEAD_TIME)
-    ahead = np.flatnonzero(along >= lookahead)
-    target = plan[ahead[0], :2] if len(ahead) else plan[-1, :2]
-    rel = target - here
-    distance = float(np.linalg.norm(rel))
-    if distance < 0.5 or (along[-1] < 0.5):  # nothing ahead: keep the plan's heading
-        alpha = float(wrap_angle(plan[min(k, len(plan) - 1), 2] - state.heading))
-        distance = MIN_LOOKAHEAD
+    plan = plans_world[:, min(elapsed, plans_world.shape[1] - 2):]
+    n = plan.shape[1]
+    rows = np.arange(len(states))
+    here, heading, v = states[:, :2], states[:, 2], states[:, 3]
+    forward = np.stack([np.cos(heading), np.sin(heading)], -1)
+    k = min(PREVIEW_STEPS, n) - 1
+    along = np.einsum("btc,bc->bt", plan[..., :2] - here[:, None], forward)  # (B, T)
+    v_cmd = np.maximum(along[:, k] / ((k + 1) * PLAN_DT), 0.0)
+    speeds = np.linalg.norm(np.diff(plan[..., :2], axis=1), axis=-1) / PLAN_DT
+    if speeds.shape[1] > 2 * k:
+        a_ff = (speeds[:, k: 2 * k + 1].mean(1) - speeds[:, : k + 1].mean(1)) / ((k + 1) * PLAN_DT)
     else:
-        alpha = float(wrap_angle(np.arctan2(rel[1], rel[0]) - state.heading))
-    steer = float(np.arctan2(2 * WHEELBASE * np.sin(alpha), distance))
-    return bicycle_step(state, accel, steer, dt)
+        a_ff = np.zeros(len(states))
+    accel = np.where((v_cmd < 0.05) & (v < 0.5), -MAX_DECEL, a_ff + SPEED_GAIN * (v_cmd - v))  # hold still
+    lookahead = np.maximum(MIN_LOOKAHEAD, v * LOOKAHEAD_TIME)
+    reached = along >= lookahead[:, None]
+    first = np.where(reached.any(1), reached.argmax(1), n - 1)
+    rel = plan[rows, first, :2] - here
+    distance = np.linalg.norm(rel, axis=1)
+    nothing_ahead = (distance < 0.5) | (along[:, -1] < 0.5)  # keep the plan's heading
+    alpha = np.where(nothing_ahead, wrap_angle(plan[:, min(k, n - 1), 2] - heading),
+                     wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - heading))
+    distance = np.where(nothing_ahead, MIN_LOOKAHEAD, distance)
+    steer = np.arctan2(2 * WHEELBASE * np.sin(alpha), distance)
+    return bicycle_steps(states, accel, steer, dt)

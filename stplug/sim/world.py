@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import agents as ag
-from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, EgoState, plan_to_world, track
+from .ego import (EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, REAR_AXLE_TO_CENTER, plan_to_world, plans_to_world,
+                  track, track_many)
 from .expert import ExpertPlanner
 from .geometry import Array
 from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans
@@ -66,19 +67,12 @@ def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
         return ag.Agents(np.zeros(0, int), empty, empty, np.zeros((0, 2, 2)), empty, empty, empty,
                          ag.IDMParams(empty, empty, empty, empty, empty), empty, None, None, lane_changes)
     longest = max(len(s.path) for s in specs)
-
-    def pad(path: Array) -> Array:
-        if len(path) >= longest:
-            return path[:longest]
-        direction = path[-1] - path[-2]
-        direction = direction / max(np.linalg.norm(direction), 1e-9) * ag.PATH_SPACING
-        return np.concatenate([path, path[-1] + np.outer(np.arange(1, longest - len(path) + 1), direction)])
-
-    paths = np.stack([pad(s.path) for s in specs])
+    paths = np.stack([ag.pad_paths(s.path, longest) for s in specs])
     field_ = lambda name: np.array([getattr(s, name) for s in specs], float)  # noqa: E731
     idm = ag.IDMParams(field_("v0"), field_("headway"), field_("min_gap"), field_("a_max"), field_("b"))
     side_paths = np.stack([
-        np.stack([pad(s.neighbours[side]) if s.neighbours[side] is not None else paths[i] for i, s in enumerate(specs)])
+        np.stack([ag.pad_paths(s.neighbours[side], longest) if s.neighbours[side] is not None else paths[i]
+                  for i, s in enumerate(specs)])
         for side in (0, 1)
     ])
     has_side = np.array([[s.neighbours[side] is not None for s in specs] for side in (0, 1)])
@@ -92,14 +86,20 @@ def _agent_frame(agents: ag.Agents) -> Array:
     return np.concatenate([xy, heading[:, None], agents.v[:, None], np.ones((len(agents), 1))], axis=1)
 
 
-def _blocking(agents: ag.Agents, ego: EgoState) -> tuple[Array, Array, Array, Array, Array]:
-    """Every box that can block a vehicle: the agents, then the ego."""
+def ego_centres(egos: Array) -> Array:
+    """Box centres (B, 2) of rear-axle ego states (B, 6)."""
+    return egos[:, :2] + REAR_AXLE_TO_CENTER * np.stack([np.cos(egos[:, 2]), np.sin(egos[:, 2])], -1)
+
+
+def blockers(agents: ag.Agents, egos: Array) -> ag.Blockers:
+    """Every box that can block a vehicle: the agents of all scenes, then one ego per scene (B, 6) rear-axle states."""
     xy, _ = agents.poses()
-    all_xy = np.concatenate([xy, ego.center[None]], axis=0)
-    v = np.concatenate([agents.v, [ego.v]])
-    half_w = np.concatenate([agents.width / 2, [EGO_WIDTH / 2]])
-    half_l = np.concatenate([agents.length / 2, [EGO_LENGTH / 2]])
-    return all_xy, v, half_w, half_l, np.arange(len(agents))
+    centres = ego_centres(egos)
+    n = len(egos)
+    return ag.Blockers(np.concatenate([xy, centres]), np.concatenate([agents.v, egos[:, 3]]),
+                       np.concatenate([agents.width / 2, np.full(n, EGO_WIDTH / 2)]),
+                       np.concatenate([agents.length / 2, np.full(n, EGO_LENGTH / 2)]),
+                       np.concatenate([agents.scenes, np.arange(n)]), np.arange(len(agents)))
 
 
 def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
@@ -127,10 +127,10 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
                               agents.kind, np.stack([agents.length, agents.width], 1), scenario.roadmap,
                               scenario.route)
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
-        blocking = _blocking(agents, ego)
+        boxes = blockers(agents, ego.as_array()[None])
         if f % ag.MOBIL_PERIOD == 0:
-            agents = ag.mobil(agents, *blocking)
-        agents = ag.step(agents, DT, *blocking, scenario.roadmap, (f - HISTORY_STEPS) * DT, rng, LOG_SPEED_NOISE)
+            agents = ag.mobil(agents, boxes)
+        agents = ag.step(agents, DT, boxes, scenario.roadmap, (f - HISTORY_STEPS) * DT, rng, LOG_SPEED_NOISE)
         ego = track(ego, plan_world, DT, elapsed=since)
         since += 1
         ego_log[f + 1], agent_log[f + 1] = ego.as_array(), _agent_frame(agents)
@@ -190,23 +190,26 @@ class _Episode:
     def __init__(self, log: Log, reactive: bool, steps: int) -> None:
         self.log, self.reactive, self.steps = log, reactive, steps
         start = log.start
-        self.ego = EgoState(*log.ego[start])
+        self.ego = log.ego[start].copy()  # (6,) rear-axle state now
         self.ego_history = [row for row in log.ego[: start + 1]]
         self.agent_history = [row for row in log.agents[: start + 1]]
         self.k = 0
         self.error: str | None = None
         self.plans: list[Array] = []
-        if reactive:
-            specs_agents = build_agents(log.scenario.agents, lane_changes=False)
-            specs_agents.paths = log.paths.copy()
-            specs_agents.s, specs_agents.d = log.s0.copy(), log.d0.copy()
-            specs_agents.v = log.agents[start, :, 3].copy()
-            vehicles = specs_agents.kind == ag.VEHICLE
-            roadmap = log.scenario.roadmap
-            limit = np.array([roadmap.lanes[roadmap.nearest_lane(xy)].speed_limit for xy in log.agents[start, :, :2]])
-            v0 = np.where(np.isfinite(limit), limit, REACTIVE_DEFAULT_SPEED) if len(limit) else np.zeros(0)
-            specs_agents.idm = ag.IDMParams.nuplan(len(vehicles), np.where(vehicles, v0, 0.0))
-            self.agents = specs_agents
+
+    def reactive_agents(self) -> ag.Agents:
+        """The log's agents from the scenario's start, driving with nuPlan's IDM settings along their logged paths."""
+        log, start = self.log, self.log.start
+        agents = build_agents(log.scenario.agents, lane_changes=False)
+        agents.paths = log.paths.copy()
+        agents.s, agents.d = log.s0.copy(), log.d0.copy()
+        agents.v = log.agents[start, :, 3].copy()
+        vehicles = agents.kind == ag.VEHICLE
+        roadmap = log.scenario.roadmap
+        limit = np.array([roadmap.lanes[roadmap.nearest_lane(xy)].speed_limit for xy in log.agents[start, :, :2]])
+        v0 = np.where(np.isfinite(limit), limit, REACTIVE_DEFAULT_SPEED) if len(limit) else np.zeros(0)
+        agents.idm = ag.IDMParams.nuplan(len(vehicles), np.where(vehicles, v0, 0.0))
+        return agents
 
     @property
     def done(self) -> bool:
@@ -217,22 +220,18 @@ class _Episode:
                            np.stack(self.agent_history[-HISTORY_STEPS - 1:]), self.log.kind, self.log.size,
                            self.log.scenario.roadmap, self.log.scenario.route)
 
-    def advance(self, plan: Array) -> None:
-        self.plans.append(plan)
+    def record(self, plan: Array, ego: Array, simulated: Array | None) -> None:
+        """Append one step: the plan, the tracked ego (6,), the reactive agents' states (A, 5) or None."""
         frame = self.log.start + self.k + 1
-        if self.reactive:
-            blocking = _blocking(self.agents, self.ego)
-            stepped = ag.step(self.agents, DT, *blocking, self.log.scenario.roadmap, self.k * DT)
-            states = _agent_frame(stepped)
+        states = self.log.agents[frame].copy()
+        if simulated is not None:
             # Pedestrians, static objects and far agents replay the log.
-            far = np.linalg.norm(states[:, :2] - self.ego.center, axis=1) > REACTIVE_RADIUS
-            replay = (stepped.kind != ag.VEHICLE) | far
-            states[replay] = self.log.agents[frame][replay]
-            self.agents = stepped
-        else:
-            states = self.log.agents[frame]
-        self.ego = track(self.ego, plan_to_world(plan, self.ego), DT)
-        self.ego_history.append(self.ego.as_array())
+            near = np.linalg.norm(simulated[:, :2] - ego_centres(self.ego[None])[0], axis=1) <= REACTIVE_RADIUS
+            own = (self.log.kind == ag.VEHICLE) & near
+            states[own] = simulated[own]
+        self.plans.append(plan)
+        self.ego = ego
+        self.ego_history.append(ego)
         self.agent_history.append(states)
         self.k += 1
 
@@ -242,11 +241,35 @@ class _Episode:
                        np.stack(self.agent_history[start:]), self.plans, self.error, seconds)
 
 
+class _Traffic:
+    """The reactive agents of several episodes, stepped as one batch (scene i is members[i])."""
+
+    def __init__(self, episodes: Sequence[_Episode]) -> None:
+        self.members = list(episodes)
+        self.agents = ag.Agents.concat([e.reactive_agents() for e in episodes]) if episodes else None
+
+    def step(self, episodes: Sequence[_Episode], egos: Array, t: float) -> list[Array]:
+        """Advance the agents of ``episodes`` (a subset of the members, in order) one step; their states (A_i, 5)."""
+        assert self.agents is not None
+        if [id(e) for e in episodes] != [id(e) for e in self.members]:
+            keep = [i for i, e in enumerate(self.members) if any(e is x for x in episodes)]
+            self.agents = self.agents.take(np.isin(self.agents.scenes, keep))
+            self.members = [self.members[i] for i in keep]
+        roadmaps = [e.log.scenario.roadmap for e in episodes]
+        self.agents = ag.step(self.agents, DT, blockers(self.agents, egos), roadmaps, t)
+        counts = np.bincount(self.agents.scenes, minlength=len(episodes))
+        return np.split(_agent_frame(self.agents), np.cumsum(counts)[:-1])
+
+
 def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None) -> list[Rollout]:
-    """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring)."""
+    """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring).
+
+    The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
+    """
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
     seconds = [0.0] * len(episodes)
+    traffic = _Traffic(episodes) if reactive else None
     while True:
         active = [i for i, e in enumerate(episodes) if not e.done]
         if not active:
@@ -255,12 +278,22 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
         start = time.perf_counter()
         results = _plan_isolating_failures(planner, observations, [ids[i] for i in active])
         elapsed = (time.perf_counter() - start) / len(active)
+        stepping: list[int] = []
         for i, result in zip(active, results):
             seconds[i] += elapsed
             if isinstance(result, PlannerError):
                 episodes[i].error = str(result)
             else:
-                episodes[i].advance(result)
+                stepping.append(i)
+        if not stepping:
+            continue
+        moving = [episodes[i] for i in stepping]
+        plans = np.stack([results[active.index(i)] for i in stepping])  # type: ignore[misc]
+        egos = np.stack([e.ego for e in moving])
+        simulated = traffic.step(moving, egos, moving[0].k * DT) if traffic is not None else [None] * len(moving)
+        tracked = track_many(egos, plans_to_world(plans, egos), DT)
+        for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
+            episode.record(plan, ego, states)
     end = getattr(planner, "end", None)
     if callable(end):
         end(ids)
