@@ -145,6 +145,61 @@ def test_samples_from_logs(samples: list) -> None:
     assert set(first["past"][-10]) == set(first["inputs"])
 
 
+def test_perturbed_samples_start_off_the_log_and_return_to_it() -> None:
+    from stplug.backbones.pluto.data import (PERTURB_HEADING, PERTURB_LATERAL, PERTURB_LONGITUDINAL,
+                                             RECOVERY_STEPS, perturb)
+
+    obs = known_scene(heading=0.4)
+    t = np.arange(1, 81) * 0.1
+    future = np.zeros((80, 6))
+    future[:, 0], future[:, 1] = 50 + 10 * t * np.cos(0.4), -3.5 + 10 * t * np.sin(0.4)  # straight on at 10 m/s
+    future[:, 2], future[:, 3] = 0.4, 10.0
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        moved, recovering = perturb(obs, future, rng)
+        shift = moved.ego_now[:2] - obs.ego_now[:2]
+        c, s = np.cos(0.4), np.sin(0.4)
+        along, across = shift[0] * c + shift[1] * s, -shift[0] * s + shift[1] * c
+        assert abs(along) <= PERTURB_LONGITUDINAL and abs(across) <= PERTURB_LATERAL
+        assert abs(moved.ego_now[2] - 0.4) <= PERTURB_HEADING
+        np.testing.assert_array_equal(moved.ego[:-1], obs.ego[:-1])  # only the present pose moves
+        np.testing.assert_allclose(recovering[RECOVERY_STEPS - 1:], future[RECOVERY_STEPS - 1:], atol=1e-12)
+        assert np.linalg.norm(recovering[0, :2] - future[0, :2] - shift) < 0.01 * np.linalg.norm(shift) + 1e-9
+        # headings follow the path back: towards the log's line while returning to it
+        step = np.diff(recovering[: RECOVERY_STEPS - 1, :2], axis=0)
+        np.testing.assert_allclose(recovering[1 : RECOVERY_STEPS - 1, 2], np.arctan2(step[:, 1], step[:, 0]), atol=1e-9)
+    sample_sets = [log_samples_of_known(n) for n in (0, 2)]
+    assert len(sample_sets[1]) == 3 * len(sample_sets[0])
+
+
+def log_samples_of_known(perturbed: int) -> list:
+    from stplug.backbones.pluto.data import log_samples
+    from stplug.sim import generate_log, make_scenario
+
+    return log_samples(generate_log(make_scenario("following_lane_with_lead", 1, duration=1.0)),
+                       past_offset=None, perturbed=perturbed)
+
+
+def test_map_pieces_are_computed_once_per_map() -> None:
+    from stplug.backbones.pluto.features import map_pieces
+
+    road = maps.straight_road(300.0, 2, 13.4)
+    first = map_pieces(road, FeatureConfig())
+    assert map_pieces(road, FeatureConfig()) is first
+    points, attrs, ids = first
+    assert points.shape[1:] == (3, FeatureConfig().polyline_points, 2) and len(attrs) == len(ids) == len(points)
+    f = build_features(replace_roadmap(known_scene(), road))
+    chosen = f["polylines"][~f["polylines_mask"]]
+    nearest = np.linalg.norm(chosen[:, 0], axis=-1).min(axis=1)  # the ego is the frame's origin
+    assert (np.diff(nearest) >= -1e-4).all() and nearest.max() <= FeatureConfig().radius + 1e-4
+
+
+def replace_roadmap(obs: Observation, roadmap: object) -> Observation:
+    from dataclasses import replace
+
+    return replace(obs, roadmap=roadmap)
+
+
 def test_phase_one_loss_decreases_and_weights_round_trip(samples: list, tmp_path: object) -> None:
     from stplug.backbones.pluto.train import load_planner, save_planner, train_backbone
 

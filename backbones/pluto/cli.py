@@ -24,6 +24,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_SMALL = WEIGHTS_DIR / "pluto_small.safetensors"
 DEFAULT_TRAIN_SEEDS = "100-109"
 DEFAULT_EVAL_SEEDS = "0-1"
+DEFAULT_PERTURBED = 1
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -59,12 +60,14 @@ def train_backbone_main(argv: list[str]) -> None:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--perturbed", type=int, default=DEFAULT_PERTURBED,
+                        help=f"perturbed copies of each sample, ego-state augmentation (default {DEFAULT_PERTURBED})")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("pluto_small.safetensors"))
     args = parser.parse_args(argv)
     started = time.perf_counter()
     logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")
-    samples = collate_logs(logs, past_offset=None)
+    samples = collate_logs(logs, past_offset=None, perturbed=args.perturbed)
     torch.manual_seed(args.seed)
     planner = PlutoPlanner(PRESETS[args.preset])
     history = train_backbone(planner, samples, args.epochs, args.batch_size, args.lr, seed=args.seed)

@@ -3,17 +3,25 @@
 A sample is the planner's features at one log frame plus what the log knows about
 the next 8 s (the ego's trajectory and the other agents' positions), and, for
 history by replay, the features of the frame PAST_OFFSET steps earlier.
+
+Perturbed samples (Pluto's and PlanTF's ego-state augmentation, against the drift of
+closed loop): the ego's present pose is moved by a random offset in its own frame,
+and the target leaves the moved pose and blends smoothly back into the logged
+future within RECOVERY_STEPS, so the planner sees off-centre states with their
+way back.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from stplug.sim.geometry import to_frame
+from stplug.sim.geometry import to_frame, wrap_angle
+from stplug.sim.observation import Observation
 from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, future_target
@@ -22,15 +30,23 @@ SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
 MAX_PROGRESS = 120.0  # m of progress the longitudinal modes cover together
 TARGET_HORIZON_STEPS = 80
+PERTURB_LONGITUDINAL = 0.5  # m, uniform +- along the ego's heading
+PERTURB_LATERAL = 1.0  # m, uniform +- across it
+PERTURB_HEADING = 0.1  # rad, uniform +-
+RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
+PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
+MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
 def _tensors(features: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {k: torch.as_tensor(v) for k, v in features.items()}
 
 
-def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """The chosen agents' next ``steps`` positions in the ego frame at ``frame``: (A, T, 2), valid (A, T)."""
-    x, y, heading = log.ego[frame, :3]
+def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int,
+                  origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The chosen agents' next ``steps`` positions in the ego frame (6,) ``origin`` (default: the log's ego at
+    ``frame``): (A, T, 2), valid (A, T)."""
+    x, y, heading = (log.ego[frame] if origin is None else origin)[:3]
     future = log.agents[frame + 1 : frame + 1 + steps]  # (<=T, N, 5)
     out = np.zeros((len(index), steps, 2), np.float32)
     valid = np.zeros((len(index), steps), bool)
@@ -43,27 +59,63 @@ def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int) -> tuple[
     return out, valid
 
 
+def perturb(obs: Observation, ego_future: np.ndarray, rng: np.random.Generator) -> tuple[Observation, np.ndarray]:
+    """The observation with the ego's present pose moved at random, and a future (<= T, 6) that recovers.
+
+    The offset (dx, dy, dheading) is drawn in the ego's frame; the future's positions carry
+    (1 - w) of the offset, w a smoothstep from 0 to 1 over RECOVERY_STEPS, and its headings
+    follow the blended path.
+    """
+    x, y, heading = obs.ego_now[:3]
+    dx, dy = rng.uniform(-PERTURB_LONGITUDINAL, PERTURB_LONGITUDINAL), rng.uniform(-PERTURB_LATERAL, PERTURB_LATERAL)
+    dh = rng.uniform(-PERTURB_HEADING, PERTURB_HEADING)
+    shift = np.array([dx * np.cos(heading) - dy * np.sin(heading), dx * np.sin(heading) + dy * np.cos(heading)])
+    ego = obs.ego.copy()
+    ego[-1, :2] += shift
+    ego[-1, 2] = wrap_angle(heading + dh)
+    u = np.clip(np.arange(1, len(ego_future) + 1) / RECOVERY_STEPS, 0.0, 1.0)
+    keep = 1.0 - u * u * (3 - 2 * u)  # (T,) share of the offset still carried
+    future = ego_future.copy()
+    future[:, :2] += keep[:, None] * shift
+    future[:, 2] = wrap_angle(ego_future[:, 2] + keep * dh)
+    path = np.concatenate([ego[-1:, :2], future[:, :2]])
+    step = np.diff(path, axis=0)
+    moving = (np.linalg.norm(step, axis=1) > MIN_STEP) & (keep > 0)  # after the recovery: the log's own headings
+    future[moving, 2] = np.arctan2(step[moving, 1], step[moving, 0])
+    return replace(obs, ego=ego), future
+
+
+def _sample(log: Log, frame: int, obs: Observation, ego_future: np.ndarray, cfg: FeatureConfig) -> dict[str, object]:
+    features = build_features(obs, cfg)
+    sample: dict[str, object] = {"inputs": _tensors(features)}
+    target = future_target(ego_future, obs, cfg)
+    sample["target"] = torch.as_tensor(target["target"])
+    sample["target_mask"] = torch.as_tensor(target["target_mask"])
+    futures, valid = agent_futures(log, frame, features["agents_index"], cfg.future_steps, obs.ego_now)
+    sample["agent_future"], sample["agent_future_mask"] = torch.as_tensor(futures), torch.as_tensor(valid)
+    return sample
+
+
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offset: int | None = PAST_OFFSET) -> list[dict[str, object]]:
-    """Samples every ``stride`` frames of the scenario (see the module docstring)."""
+                past_offset: int | None = PAST_OFFSET, perturbed: int = 0) -> list[dict[str, object]]:
+    """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies
+    (reproducible from the scenario's seed; see the module docstring)."""
     samples = []
     end = log.start + int(round(log.scenario.duration * 10))
+    rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
     for frame in range(log.start, end + 1, stride):
         obs = log.observation(frame)
-        features = build_features(obs, cfg)
-        sample: dict[str, object] = {"inputs": _tensors(features)}
-        target = future_target(log.ego[frame + 1 : frame + 1 + cfg.future_steps], obs, cfg)
-        sample["target"] = torch.as_tensor(target["target"])
-        sample["target_mask"] = torch.as_tensor(target["target_mask"])
-        futures, valid = agent_futures(log, frame, features["agents_index"], cfg.future_steps)
-        sample["agent_future"], sample["agent_future_mask"] = torch.as_tensor(futures), torch.as_tensor(valid)
-        if past_offset is not None:
-            past_frame = frame + past_offset
-            have = past_frame >= log.start  # an observation needs its full 2 s of history
-            past_obs = log.observation(max(past_frame, log.start))
-            sample["past"] = {past_offset: _tensors(build_features(past_obs, cfg))}
-            sample["past_valid"] = {past_offset: torch.tensor(bool(have))}
-        samples.append(sample)
+        future = log.ego[frame + 1 : frame + 1 + cfg.future_steps]
+        variants = [(obs, future)] + [perturb(obs, future, rng) for _ in range(perturbed)]
+        for view, view_future in variants:
+            sample = _sample(log, frame, view, view_future, cfg)
+            if past_offset is not None:
+                past_frame = frame + past_offset
+                have = past_frame >= log.start  # an observation needs its full 2 s of history
+                past_obs = log.observation(max(past_frame, log.start))
+                sample["past"] = {past_offset: _tensors(build_features(past_obs, cfg))}
+                sample["past_valid"] = {past_offset: torch.tensor(bool(have))}
+            samples.append(sample)
     return samples
 
 
@@ -84,8 +136,8 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offset: int | None = PAST_OFFSET) -> list[dict[str, object]]:
+                 past_offset: int | None = PAST_OFFSET, perturbed: int = 0) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offset)
+        out += log_samples(log, cfg, stride, past_offset, perturbed)
     return out

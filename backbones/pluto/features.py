@@ -39,6 +39,7 @@ from stplug.sim.observation import Observation
 from stplug.sim.roadmap import RoadMap
 
 REF_SPACING = 1.0  # m between reference-line points
+REF_EXTENSION = 150.0  # m a reference line is extended straight past its last lane
 DT = 0.1  # s
 
 
@@ -96,14 +97,18 @@ def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
     return {"static": out, "static_mask": mask}
 
 
-def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origin: np.ndarray,
-               heading: float) -> dict[str, np.ndarray]:
-    pieces: list[tuple[float, np.ndarray, list[float]]] = []
+def map_pieces(roadmap: RoadMap, cfg: FeatureConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every lane cut in pieces of cfg.polyline_length, world frame, computed once per map:
+    points (N, 3, L, 2) centre/left/right, attributes (N, 2) is_connector and speed limit, lane ids (N,)."""
+    key = ("pluto_pieces", cfg.polyline_points, cfg.polyline_length)
+    if key in roadmap.derived:
+        return roadmap.derived[key]
+    points, attrs, ids = [], [], []
+    step = max(int(cfg.polyline_length / REF_SPACING), 2)
     for lane in roadmap.lanes.values():
         left, right = lane.boundaries()
         centre = lane.centerline.points
         n = len(centre)
-        step = max(int(cfg.polyline_length / REF_SPACING), 2)
         for start in range(0, n - 1, step):
             stop = min(start + step + 1, n)
             lines = []
@@ -113,18 +118,29 @@ def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origi
                     chunk = line[max(stop - 2, 0):stop]
                 samples = np.linspace(0, len(chunk) - 1, cfg.polyline_points)
                 lines.append(np.stack([np.interp(samples, np.arange(len(chunk)), chunk[:, k]) for k in (0, 1)], -1))
-            points = np.stack(lines)  # (3, L, 2) world
-            distance = float(np.linalg.norm(points[0] - origin, axis=1).min())
-            if distance <= cfg.radius:
-                attrs = [float(lane.is_connector), float(lane.id in route), lane.speed_limit]
-                pieces.append((distance, points, attrs))
-    pieces.sort(key=lambda p: p[0])
+            points.append(np.stack(lines))
+            attrs.append([float(lane.is_connector), lane.speed_limit])
+            ids.append(lane.id)
+    pieces = (np.stack(points), np.array(attrs, float), np.array(ids))
+    roadmap.derived[key] = pieces
+    return pieces
+
+
+def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origin: np.ndarray,
+               heading: float) -> dict[str, np.ndarray]:
+    """The nearest lane pieces within cfg.radius (by their centre line's closest point), in the ego frame."""
+    points, attrs, ids = map_pieces(roadmap, cfg)
+    distance = np.linalg.norm(points[:, 0] - origin, axis=-1).min(axis=1)  # (N,)
+    order = np.argsort(distance, kind="stable")
+    chosen = order[distance[order] <= cfg.radius][: cfg.max_polylines]
+    n = len(chosen)
     out = np.zeros((cfg.max_polylines, 3, cfg.polyline_points, 2), np.float32)
     attr = np.zeros((cfg.max_polylines, 3), np.float32)
     mask = np.ones(cfg.max_polylines, bool)
-    for row, (_, points, attrs) in enumerate(pieces[: cfg.max_polylines]):
-        local, _ = to_frame(points, np.zeros(points.shape[:-1]), origin, heading)
-        out[row], attr[row], mask[row] = local, attrs, False
+    local, _ = to_frame(points[chosen], np.zeros(points[chosen].shape[:-1]), origin, heading)
+    out[:n] = local
+    attr[:n] = np.column_stack([attrs[chosen, 0], np.isin(ids[chosen], list(route)), attrs[chosen, 1]])
+    mask[:n] = False
     return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask}
 
 
@@ -143,12 +159,20 @@ def reference_lanes(obs: Observation) -> list[list[int]]:
     return out
 
 
+def _reference_path(roadmap: RoadMap, lanes: Sequence[int]) -> Polyline:
+    """A lane sequence as a polyline every REF_SPACING m, extended REF_EXTENSION past its end (cached per map)."""
+    key = ("pluto_reference", tuple(lanes))
+    if key not in roadmap.derived:
+        roadmap.derived[key] = Polyline(roadmap.extended_path(list(lanes), REF_EXTENSION, REF_SPACING))
+    return roadmap.derived[key]
+
+
 def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     out = np.zeros((cfg.max_refs, cfg.ref_points, 3), np.float32)
     mask = np.ones(cfg.max_refs, bool)
     ids = np.full(cfg.max_refs, -1, np.int64)
     for row, lanes in enumerate(reference_lanes(obs)[: cfg.max_refs]):
-        path = Polyline(obs.roadmap.extended_path(lanes, 150.0, REF_SPACING))
+        path = _reference_path(obs.roadmap, lanes)
         s0, _ = path.project(origin)
         s = float(s0) + np.arange(cfg.ref_points) * REF_SPACING
         xy, hd = path.interpolate(s)

@@ -77,6 +77,8 @@ class RoadMap:
     stop_lines: list[StopLine] = field(default_factory=list)
     drivable_polygons: list[Array] = field(default_factory=list)
     name: str = "map"
+    derived: dict = field(default_factory=dict, repr=False, compare=False)  # fixed per map, computed once by users
+
 
     def validate(self) -> "RoadMap":
         for lane in self.lanes.values():
