@@ -127,7 +127,20 @@ class RulePlanner:
             self._committed.pop(i, None)
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
-        return np.stack([self.plan_one(o, i) for o, i in zip(observations, stream_ids)])
+        """Plans for every observation; the proposals of all of them are rolled out as one batch."""
+        forecasts = [self.forecast(obs, PLAN_STEPS) for obs in observations]
+        owners, jobs = [], []
+        for i, (obs, stream) in enumerate(zip(observations, stream_ids)):
+            for cand in self.candidates(obs, stream):
+                targets = np.array(self.speed_fractions) * obs.roadmap.speed_limit_at(cand.lanes[:1])
+                owners.append(i)
+                jobs.append((cand, float(obs.ego_now[3]), targets, forecasts[i]))
+        rolls = self.rollouts(jobs, PLAN_STEPS)
+        plans = []
+        for i, (obs, stream) in enumerate(zip(observations, stream_ids)):
+            mine = [(job[0], roll) for owner, job, roll in zip(owners, jobs, rolls) if owner == i]
+            plans.append(self.choose(obs, stream, mine, forecasts[i]))
+        return np.stack(plans)
 
     # ---------------------------------------------------------------- steps
     def candidates(self, obs: Observation, stream: str) -> list[Candidate]:
@@ -189,39 +202,66 @@ class RulePlanner:
         xy = a[None, :, :2] + t * (v[:, None] * direction)[None]
         return xy, a[:, 2], obs.size[near], v
 
-    def rollout(self, cand: Candidate, v_ego: float, v_targets: Array, forecast: tuple, steps: int) -> dict[str, Array]:
-        """IDM along the path for each target speed: s, v, a (K, steps+1) and the ego poses."""
-        xy_f, _, size_f, v_f = forecast
-        k = len(v_targets)
-        s = np.empty((k, steps + 1))
-        v = np.empty((k, steps + 1))
-        acc = np.zeros((k, steps + 1))
-        s[:, 0], v[:, 0] = cand.s0, v_ego
-        s_f, d_f = _project_forecast(cand.path, xy_f, steps)
-        half_w = size_f[:, 1] / 2 if len(size_f) else np.zeros(0)
-        half_l = size_f[:, 0] / 2 if len(size_f) else np.zeros(0)
-        curve_speed = self._curve_speeds(cand.path) if self.slows_for_curves else None
+    def rollouts(self, jobs: Sequence[tuple[Candidate, float, Array, tuple]], steps: int) -> list[dict[str, Array]]:
+        """IDM along each job's path for each of its target speeds, all jobs stepped together.
+
+        A job is (candidate, ego speed, target speeds (K,), forecast); every job has the same K.
+        Returns per job s, v, a (K, steps+1) and the ego poses xy (K, steps+1, 2), heading (K, steps+1).
+        Agents are padded per job to the largest count (padding is never ahead), curve speeds to the
+        longest path (padding repeats the last value), so each row computes what it would alone.
+        """
+        k = len(jobs[0][2])
+        rows = len(jobs) * k
+        projected = [_project_forecast(c.path, f[0], steps) for c, _, _, f in jobs]
+        width = max(max(s_f.shape[1] for s_f, _ in projected), 1)
+        s_f = np.full((len(jobs), steps, width), -np.inf)
+        d_f = np.zeros((len(jobs), steps, width))
+        half_w, half_l, v_f = (np.zeros((len(jobs), width)) for _ in range(3))
+        for j, ((s_j, d_j), (_, _, _, (_, _, size, v))) in enumerate(zip(projected, jobs)):
+            n = s_j.shape[1]
+            s_f[j, :, :n], d_f[j, :, :n] = s_j, d_j
+            if n:
+                half_w[j, :n], half_l[j, :n], v_f[j, :n] = size[:, 1] / 2, size[:, 0] / 2, v
+        per_row = lambda a: np.repeat(a, k, axis=0)  # noqa: E731  (jobs, ...) -> (rows, ...)
+        s_f, d_f, half_w, half_l, v_f = map(per_row, (s_f, d_f, half_w, half_l, v_f))
+        s0, d0, settle = (per_row(np.array([getattr(c, name) for c, *_ in jobs], float)) for name in ("s0", "d0", "settle"))
+        v_targets = np.concatenate([targets for _, _, targets, _ in jobs])
+        curve_speed = None
+        if self.slows_for_curves:
+            speeds = [self._curve_speeds(c.path) for c, *_ in jobs]
+            longest = max(len(c) for c in speeds)
+            curve_speed = per_row(np.stack([np.concatenate([c, np.full(longest - len(c), c[-1])]) for c in speeds]))
+        s = np.empty((rows, steps + 1))
+        v = np.empty((rows, steps + 1))
+        acc = np.zeros((rows, steps + 1))
+        s[:, 0], v[:, 0] = s0, per_row(np.array([v_ego for _, v_ego, _, _ in jobs], float))
+        row = np.arange(rows)
         for t in range(steps):
-            d_ego = cand.d0 * _decay(s[:, t] - cand.s0, cand.settle)
-            lateral_ok = np.abs(d_f[t][None] - d_ego[:, None]) < EGO_WIDTH / 2 + half_w[None] + 0.3  # (K, A)
-            ahead = s_f[t][None] - s[:, t][:, None]
-            gap = np.where(lateral_ok & (ahead > 0), ahead - EGO_LENGTH / 2 - half_l[None], np.inf)
-            j = gap.argmin(axis=1) if gap.shape[1] else np.zeros(k, int)
-            g = gap[np.arange(k), j] if gap.shape[1] else np.full(k, np.inf)
-            lv = v_f[j] if gap.shape[1] else np.zeros(k)
+            d_ego = d0 * _decay(s[:, t] - s0, settle)
+            lateral_ok = np.abs(d_f[:, t] - d_ego[:, None]) < EGO_WIDTH / 2 + half_w + 0.3  # (rows, A)
+            ahead = s_f[:, t] - s[:, t][:, None]
+            gap = np.where(lateral_ok & (ahead > 0), ahead - EGO_LENGTH / 2 - half_l, np.inf)
+            j = gap.argmin(axis=1)
+            g, lv = gap[row, j], v_f[row, j]
             v0 = v_targets
             if curve_speed is not None:
-                index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), len(curve_speed) - 1)
-                v0 = np.minimum(v_targets, curve_speed[index])
+                index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), curve_speed.shape[1] - 1)
+                v0 = np.minimum(v_targets, curve_speed[row, index])
             a = np.minimum(np.maximum(_idm(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -9.0), self.idm.a_max)
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
-        d = cand.d0 * _decay(s - cand.s0, cand.settle)
-        xy, heading = cand.path.interpolate(s)
-        normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
-        slope = np.gradient(d, axis=1) / np.maximum(np.gradient(s, axis=1), 1e-3)
-        return {"s": s, "v": v, "a": acc, "xy": xy + d[..., None] * normal, "heading": heading + np.arctan(slope)}
+        out = []
+        for j, (cand, *_) in enumerate(jobs):
+            mine = slice(j * k, (j + 1) * k)
+            s_j = s[mine]
+            d = cand.d0 * _decay(s_j - cand.s0, cand.settle)
+            xy, heading = cand.path.interpolate(s_j)
+            normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
+            slope = np.gradient(d, axis=1) / np.maximum(np.gradient(s_j, axis=1), 1e-3)
+            out.append({"s": s_j, "v": v[mine], "a": acc[mine], "xy": xy + d[..., None] * normal,
+                        "heading": heading + np.arctan(slope)})
+        return out
 
     @staticmethod
     def _curve_speeds(path: Polyline) -> Array:
@@ -269,14 +309,12 @@ class RulePlanner:
         factor = (1.0 if cand.on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
         return np.where(collide, 0.0, weighted * factor), first_collision
 
-    def plan_one(self, obs: Observation, stream: str) -> Array:
+    def choose(self, obs: Observation, stream: str, proposals: Sequence[tuple[Candidate, dict[str, Array]]],
+               forecast: tuple) -> Array:
+        """The best-scoring proposal among the candidates' rollouts, as an ego-frame plan (T, 3)."""
         v_ego = float(obs.ego_now[3])
-        forecast = self.forecast(obs, PLAN_STEPS)
         best_score, best = -1.0, None
-        for cand in self.candidates(obs, stream):
-            limit = obs.roadmap.speed_limit_at(cand.lanes[:1])
-            targets = np.array(self.speed_fractions) * limit
-            roll = self.rollout(cand, v_ego, targets, forecast, PLAN_STEPS)
+        for cand, roll in proposals:
             scores, first_collision = self.score(obs, cand, roll, forecast)
             k = int(np.argmax(scores))
             if scores[k] > best_score:

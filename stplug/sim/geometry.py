@@ -100,17 +100,29 @@ def box_corners(x: Array, y: Array, heading: Array, length: Array, width: Array)
 
 
 def boxes_overlap(a: Array, b: Array) -> Array:
-    """Separating-axis test for convex quads a, b (..., 4, 2): True where they intersect."""
-    overlap = np.ones(np.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=bool)
-    for poly in (a, b):
+    """Separating-axis test for convex quads a, b (..., 4, 2), broadcast together: True where they intersect.
+
+    Pairs whose bounding circles are apart are decided without the test.
+    """
+    shape = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    centre_a, centre_b = a.mean(-2), b.mean(-2)
+    reach = np.linalg.norm(a - centre_a[..., None, :], axis=-1).max(-1) + np.linalg.norm(b - centre_b[..., None, :], axis=-1).max(-1)
+    near = np.broadcast_to(np.linalg.norm(centre_a - centre_b, axis=-1) <= reach, shape)
+    overlap = np.zeros(shape, dtype=bool)
+    if not near.any():
+        return overlap
+    a_near = np.broadcast_to(a, shape + a.shape[-2:])[near]  # (M, 4, 2)
+    b_near = np.broadcast_to(b, shape + b.shape[-2:])[near]
+    touching = np.ones(len(a_near), dtype=bool)
+    for poly in (a_near, b_near):
         edges = np.roll(poly, -1, axis=-2) - poly
-        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., 4, 2)
+        normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (M, 4, 2)
         for k in range(4):
-            n = normals[..., k, :][..., None, :]
-            pa = (a * n).sum(-1)
-            pb = (b * n).sum(-1)
-            separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
-            overlap &= ~separated
+            n = normals[:, k, None, :]
+            pa = (a_near * n).sum(-1)
+            pb = (b_near * n).sum(-1)
+            touching &= ~((pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1)))
+    overlap[near] = touching
     return overlap
 
 
