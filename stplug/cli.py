@@ -1,4 +1,4 @@
-"""The ``stplug`` command line: ``stplug quickstart``, ``stplug info``."""
+"""The ``stplug`` command line: ``stplug demo`` and its stages (train-backbone, finetune, eval), sim-eval, quickstart, info."""
 
 from __future__ import annotations
 
@@ -40,6 +40,12 @@ def _eval(argv: list[str]) -> None:
     eval_main(argv)
 
 
+def _finetune(argv: list[str]) -> None:
+    from stplug.backbones.pluto.finetune import main
+
+    main(argv)
+
+
 def _demo(argv: list[str]) -> None:
     from stplug.backbones.pluto.demo import main
 
@@ -49,6 +55,7 @@ def _demo(argv: list[str]) -> None:
 COMMANDS = {
     "demo": (_demo, "the paper's experiment: frozen Pluto-like backbone, 5-epoch adapter, closed-loop table"),
     "train-backbone": (_train_backbone, "phase-1 training of the Pluto-like backbone on expert logs"),
+    "finetune": (_finetune, "fine-tune an adapter on the frozen Pluto-like backbone (5 epochs, sum, comfort)"),
     "eval": (_eval, "the Pluto-like backbone (and an adapter) in closed loop against the expert"),
     "sim-eval": (_sim_eval, "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": (_quickstart, "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),

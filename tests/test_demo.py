@@ -43,3 +43,28 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     assert (out / "adapter" / "adapter_config.json").is_file()
     assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
     assert "trainable params:" in done.stdout
+
+
+def test_finetune_stage_writes_an_adapter_that_loads_and_differs_from_the_backbone(tmp_path: Path) -> None:
+    import json
+
+    import torch
+
+    import stplug
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
+    from stplug.sim import generate_log, make_scenario
+
+    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"))
+    out = tmp_path / "tuned"
+    done = subprocess.run([sys.executable, "-m", "stplug.cli", "finetune", "--types", "following_lane_with_lead",
+                           "--finetune-seeds", "200", "--epochs", "1", "--out", str(out)],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    assert len(json.loads((out / "training.json").read_text())) == 1
+    model = stplug.load_adapter(load_planner(SHIPPED_SMALL), out / "adapter")
+    log = generate_log(make_scenario("following_lane_with_lead", 3, duration=1.0))
+    obs = [log.observation(log.start + 10)]
+    torch.manual_seed(0)
+    adapted = PlutoSimPlanner(model).plan(obs, ["a"])
+    alone = PlutoSimPlanner(load_planner(SHIPPED_SMALL)).plan(obs, ["a"])
+    assert np.isfinite(adapted).all() and np.abs(adapted - alone).max() > 1e-4

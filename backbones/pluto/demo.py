@@ -16,30 +16,24 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-import stplug
 from stplug.files import write_file_atomic
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, LogReplayPlanner, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 
-from .cli import SHIPPED_SMALL, logs_for, parse_seeds
-from .cache import with_encodings
-from .data import collate_logs
+from .cli import logs_for, parse_seeds
+from .finetune import add_arguments, finetune_adapter
 from .planner import PlutoSimPlanner
 from .train import load_planner
 
-FINETUNE_SEEDS = "200-203"
 EVAL_SEEDS = "0-9"
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
-HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
 BOOTSTRAP_SAMPLES = 2000
 CONFIDENCE = 0.95
 
@@ -60,20 +54,10 @@ def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 scenario types, 1 seed each, 1 epoch (a smoke run)")
-    parser.add_argument("--weights", type=Path, default=SHIPPED_SMALL)
-    parser.add_argument("--finetune-seeds", default=FINETUNE_SEEDS)
+    add_arguments(parser)
     parser.add_argument("--eval-seeds", default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
-    parser.add_argument("--epochs", type=int, default=5)
-    parser.add_argument("--fusion", default="sum")
-    parser.add_argument("--interval", type=int, default=10)
-    parser.add_argument("--comfort-weight", type=float, default=1.0)
-    parser.add_argument("--history", choices=("replay", "duplicate"), default="replay")
-    parser.add_argument("--train-heads", action="store_true",
-                        help="also train (copies of) the trajectory and score heads, as the paper does")
     parser.add_argument("--out", type=Path, default=Path("stplug-demo"))
-    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    from stplug.adapters.pluto import PlutoLoss
 
     started = time.perf_counter()
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)
@@ -81,22 +65,9 @@ def main(argv: list[str] | None = None) -> None:
     eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds)
     epochs = 1 if args.quick else args.epochs
     duration = QUICK_DURATION if args.quick else None
-    if not Path(args.weights).is_file():
-        raise SystemExit(f"no backbone weights at {args.weights}; train some with `stplug train-backbone`")
+    tuned = finetune_adapter(args, args.out, types, ft_seeds, epochs, duration)
+    model, result = tuned.model, tuned.result
     backbone = load_planner(args.weights)
-
-    logs = logs_for(types, ft_seeds, "fine-tuning logs", duration)
-    samples = collate_logs(logs, past_offset=-args.interval if args.history == "replay" else None)
-    torch.manual_seed(args.seed)
-    config = stplug.STConfig(fusion=args.fusion, interval=args.interval, window=20,
-                             history="duplicate" if args.history == "duplicate" else "current",
-                             train_modules=HEADS if args.train_heads else ())
-    model = stplug.attach(load_planner(args.weights), config=config)
-    model.print_trainable_parameters()
-    samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample
-    result = stplug.finetune(model, samples, PlutoLoss(backbone.cfg.modes, comfort_weight=args.comfort_weight),
-                             epochs=epochs, seed=args.seed, checkpoint_dir=args.out / "checkpoints", resume=False)
-    model.save_adapter(args.out / "adapter")
 
     held_out = logs_for(types, eval_seeds, "evaluation logs", duration)
     planners = {
@@ -113,13 +84,12 @@ def main(argv: list[str] | None = None) -> None:
                      f"(95% paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
     command = "stplug demo " + " ".join(sys.argv[2:] if argv is None else argv)
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
-            f"per type), fine-tuned on {len(samples)} samples from {len(logs)} logs, {epochs} epochs, "
+            f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs, "
             f"{time.perf_counter() - started:.0f} s.\n\n{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    write_file_atomic(args.out / "training.json", json.dumps(result.history, indent=2).encode())
     _plots(args.out, result.history, held_out[0], backbone, model)
 
 
