@@ -15,7 +15,7 @@ import torch
 import stplug
 from stplug.adapters.pluto import PlutoLoss
 from stplug.backbones.pluto import SMALL, PlutoPlanner
-from stplug.backbones.pluto.cache import with_encodings
+from stplug.backbones.pluto.cache import with_encodings, with_past_frames
 from stplug.backbones.pluto.data import collate_logs
 from stplug.backbones.pluto.train import train_backbone
 from stplug.sim import SCENARIO_TYPES, cached_log
@@ -44,11 +44,19 @@ def main() -> None:
     cached: list = []
     t_encode = seconds(lambda: cached.extend(with_encodings(backbone, samples, use_disk=False)))
     t_cached = seconds(lambda: finetune(cached))
+    frames: list = []
+    probe = stplug.attach(backbone)
+    t_frames = seconds(lambda: frames.extend(with_past_frames(probe, cached)))
+    probe.unload()
+    t_frames_epoch = seconds(lambda: finetune(frames))
     print(f"{len(samples)} samples, small backbone, batch 32, CPU ({torch.get_num_threads()} threads)")
     print(f"backbone training epoch           {t_backbone:6.1f} s")
     print(f"adapter epoch, no cache           {t_plain:6.1f} s  = {t_plain / t_backbone:.2f} x backbone epoch")
     print(f"encoding once (current + past)    {t_encode:6.1f} s")
     print(f"adapter epoch, cached encodings   {t_cached:6.1f} s  = {t_cached / t_backbone:.2f} x backbone epoch")
+    print(f"past planning frames once         {t_frames:6.1f} s")
+    print(f"adapter epoch, + cached past frames {t_frames_epoch:4.1f} s  = {t_frames_epoch / t_backbone:.2f} x backbone epoch"
+          "  (what stplug finetune runs)")
 
 
 if __name__ == "__main__":

@@ -75,6 +75,11 @@ class _Streams:
     ids: list[StreamId]
 
 
+PAST_EMBEDDING = "stplug.past_embedding"  # keys of a precomputed past frame (STModel.past_frame)
+PAST_PADDING = "stplug.past_padding"
+PAST_KEYS = "stplug.past_keys"
+
+
 @dataclass
 class _Replay:
     past: dict[int, Any]
@@ -352,25 +357,44 @@ class STModel(nn.Module):
             return None
         return self.tap.aligned_axes.index(self.tap.keys.layout.axes[1])
 
+    @torch.no_grad()
+    def past_frame(self, batch: Any) -> dict[str, Tensor]:
+        """The frozen backbone's frame of a past batch, to compute history by replay once and reuse it.
+
+        Returns {PAST_EMBEDDING: (b, *A, d), PAST_PADDING: (b, *A)} (+ PAST_KEYS (b, K) with keys);
+        ``replay`` takes it (or a collated stack of its rows) in place of the batch. Valid while the
+        planner's modules up to the planning site stay frozen, as they do in fine-tuning.
+        """
+        session = CaptureSession(self.planner, self.tap, FRAME_ROLES, self.config.check_finite, stop_early=True)
+        session.run(batch)
+        session.require(FRAME_ROLES)
+        emb, pad, keys, _ = self._frame(session, session.value("planning"))
+        out = {PAST_EMBEDDING: emb, PAST_PADDING: pad}
+        if keys is not None:
+            out[PAST_KEYS] = keys
+        return out
+
     def _replay_frames(self, context: _Replay) -> dict[int, list[Frame | None]]:
-        """Run the frozen backbone on each past batch: {offset: per-row frames}."""
+        """Each past batch's frames (run through the frozen backbone unless precomputed): {offset: per-row frames}."""
         frames: dict[int, list[Frame | None]] = {}
         for offset, batch in context.past.items():
             if batch is None:
                 continue
-            session = CaptureSession(self.planner, self.tap, FRAME_ROLES, self.config.check_finite, stop_early=True)
-            with torch.no_grad():
-                session.run(batch)
-            session.require(FRAME_ROLES)
-            q = session.value("planning")
-            emb, pad, keys, _ = self._frame(session, q)
+            if isinstance(batch, Mapping) and PAST_EMBEDDING in batch:
+                emb, pad, keys = batch[PAST_EMBEDDING], batch[PAST_PADDING].bool(), batch.get(PAST_KEYS)
+                if emb.shape[-1] != self.d_model:
+                    raise ValueError(f"precomputed past frame at offset {offset} has d={emb.shape[-1]}, "
+                                     f"the adapter's d_model is {self.d_model}")
+            else:
+                computed = self.past_frame(batch)
+                emb, pad, keys = computed[PAST_EMBEDDING], computed[PAST_PADDING], computed.get(PAST_KEYS)
             valid = context.valid.get(offset)
-            if valid is not None and valid.shape != (q.shape[0],):
-                raise ValueError(f"replay valid[{offset}] has shape {tuple(valid.shape)}, expected ({q.shape[0]},)")
+            if valid is not None and valid.shape != (emb.shape[0],):
+                raise ValueError(f"replay valid[{offset}] has shape {tuple(valid.shape)}, expected ({emb.shape[0]},)")
             frames[offset] = [
-                Frame(emb[i], pad[i], keys[i] if keys is not None else None)
+                Frame(emb[i], pad[i], keys[i].long() if keys is not None else None)
                 if valid is None or bool(valid[i]) else None
-                for i in range(q.shape[0])
+                for i in range(emb.shape[0])
             ]
         return frames
 

@@ -100,8 +100,11 @@ def test_replay_equals_streams(toy: Toy, fusion: str) -> None:
             replayed = model(frames[10])
         with model.replay(frames[:10]):  # consecutive frames, the last is -1
             replayed_seq = model(frames[10])
+        with model.replay({-10: model.past_frame(frames[0])}):  # the past frame computed beforehand
+            precomputed = model(frames[10])
     assert max_abs_diff(replayed, streamed) <= 1e-5
     assert max_abs_diff(replayed_seq, streamed) <= 1e-5
+    assert max_abs_diff(precomputed, replayed) == 0.0
 
 
 def test_replay_valid_mask_and_none_mean_missing() -> None:

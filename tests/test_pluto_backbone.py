@@ -246,7 +246,7 @@ def test_closed_loop_planner_drives_in_the_simulator() -> None:
 
 def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
     from stplug.adapters.pluto import PlutoLoss
-    from stplug.backbones.pluto.cache import with_encodings
+    from stplug.backbones.pluto.cache import with_encodings, with_past_frames
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
     torch.manual_seed(0)
@@ -259,11 +259,18 @@ def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: o
     fast = default_collate([s["inputs"] for s in cached[:4]])
     with torch.no_grad():
         assert max_abs_diff(planner(fast), planner(batch)) <= 1e-5
-    results = []
-    for data in (samples, cached):
-        torch.manual_seed(1)
+    def wrapped() -> stplug.STModel:
         model = stplug.attach(PlutoPlanner(TINY).eval(), config=stplug.STConfig(dropout=0.0))
         model.planner.load_state_dict(planner.state_dict())
+        return model
+
+    framed = with_past_frames(wrapped(), cached)  # past inputs -> their frozen planning frames
+    assert set(framed[3]["past"][-10]) == {"stplug.past_embedding", "stplug.past_padding"}
+    results = []
+    for data in (samples, cached, framed):
+        torch.manual_seed(1)
+        model = wrapped()
         stplug.finetune(model, data, PlutoLoss(TINY.modes), epochs=1, batch_size=8, progress=False)
         results.append(model.adapter_state_dict())
-    assert all(torch.allclose(results[0][k], results[1][k], atol=1e-5) for k in results[0])
+    for other in results[1:]:
+        assert all(torch.allclose(results[0][k], other[k], atol=1e-5) for k in results[0])

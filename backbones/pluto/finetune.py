@@ -23,7 +23,7 @@ from stplug.files import write_file_atomic
 from stplug.sim import SCENARIO_TYPES
 from stplug.training.finetune import FinetuneResult
 
-from .cache import with_encodings
+from .cache import with_encodings, with_past_frames
 from .cli import SHIPPED_SMALL, logs_for, parse_seeds
 from .data import collate_logs
 from .train import load_planner
@@ -70,7 +70,8 @@ def finetune_adapter(args: argparse.Namespace, out: Path, types: list[str], seed
                              train_modules=HEADS if args.train_heads else ())
     model = stplug.attach(load_planner(args.weights), config=config)
     model.print_trainable_parameters()
-    samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample
+    samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample,
+    samples = with_past_frames(model, samples)  # and the past frames' planning decoder once per past frame
     loss = PlutoLoss(model.planner.cfg.modes, comfort_weight=args.comfort_weight)
     result = stplug.finetune(model, samples, loss, epochs=epochs, seed=args.seed,
                              checkpoint_dir=out / "checkpoints", resume=False)
