@@ -15,6 +15,7 @@ from stplug.losses import (
     PlanningLoss,
     comfort_excess,
     comfort_loss,
+    filtered_kinematics,
     imitation_loss,
     kinematics,
     winner_takes_all,
@@ -46,10 +47,11 @@ def test_constant_acceleration(acc: float, term: str | None, excess: float) -> N
     k = kinematics(xy, heading, DT)
     assert torch.allclose(k["lon_acc"], torch.full_like(k["lon_acc"], acc), atol=1e-6)
     assert torch.allclose(k["lon_jerk"], torch.zeros_like(k["lon_jerk"]), atol=1e-5)
-    terms = comfort_excess(xy, heading, DT)
-    for name, value in terms.items():
-        assert float(value) == pytest.approx(excess if name == term else 0.0, abs=1e-6), name
-    assert float(comfort_loss(xy, heading, DT)) == pytest.approx(excess, abs=1e-6)
+    for smoothing in ("none", "nuplan"):  # a quadratic path: both give the exact answer
+        terms = comfort_excess(xy, heading, DT, smoothing=smoothing)
+        for name, value in terms.items():
+            assert float(value) == pytest.approx(excess if name == term else 0.0, abs=1e-6), (smoothing, name)
+        assert float(comfort_loss(xy, heading, DT, smoothing=smoothing)) == pytest.approx(excess, abs=1e-6)
 
 
 def test_constant_radius_turn() -> None:
@@ -60,7 +62,12 @@ def test_constant_radius_turn() -> None:
     assert torch.allclose(k["yaw_rate"], torch.full_like(k["yaw_rate"], 1.0), atol=1e-9)
     assert torch.allclose(k["lat_acc"], torch.full_like(k["lat_acc"], chord_speed * 1.0), atol=1e-6)
     expected = (1.0 - NUPLAN_LIMITS.yaw_rate) + (chord_speed - NUPLAN_LIMITS.lat_acc)
-    assert float(comfort_loss(xy, heading, DT)) == pytest.approx(expected, abs=1e-6)
+    assert float(comfort_loss(xy, heading, DT, smoothing="none")) == pytest.approx(expected, abs=1e-6)
+    filtered = filtered_kinematics(xy, heading, DT)  # heading is linear in time: the filters are exact for it
+    assert torch.allclose(filtered["yaw_rate"], torch.full_like(filtered["yaw_rate"], 1.0), atol=1e-9)
+    assert torch.allclose(filtered["lat_acc"], torch.full_like(filtered["lat_acc"], speed), rtol=0.02)
+    smooth = (1.0 - NUPLAN_LIMITS.yaw_rate) + (speed - NUPLAN_LIMITS.lat_acc)
+    assert float(comfort_loss(xy, heading, DT)) == pytest.approx(smooth, rel=0.02)
 
 
 def test_heading_crossing_pi_is_unwrapped() -> None:
@@ -69,9 +76,10 @@ def test_heading_crossing_pi_is_unwrapped() -> None:
     reference_xy, reference_heading = circle(10.0, 20.0)
     k = kinematics(xy, heading, DT)
     assert torch.allclose(k["yaw_rate"], torch.full_like(k["yaw_rate"], 0.5), atol=1e-9)
-    assert float(comfort_loss(xy, heading, DT)) == pytest.approx(
-        float(comfort_loss(reference_xy, reference_heading, DT)), abs=1e-9
-    )
+    for smoothing in ("none", "nuplan"):
+        assert float(comfort_loss(xy, heading, DT, smoothing=smoothing)) == pytest.approx(
+            float(comfort_loss(reference_xy, reference_heading, DT, smoothing=smoothing)), abs=1e-9
+        )
     # Heading from the path itself: same yaw rate, also across the jump.
     k_path = kinematics(xy, None, DT)
     assert torch.allclose(k_path["yaw_rate"], torch.full_like(k_path["yaw_rate"], 0.5), atol=1e-6)
@@ -85,7 +93,7 @@ def test_constant_jerk() -> None:
     assert torch.allclose(k["lon_jerk"], torch.full_like(k["lon_jerk"], jerk), atol=1e-6)
     acc = k["lon_acc"].numpy()
     expected_acc_excess = sum(max(a - 2.40, 0.0) for a in acc) / len(acc)
-    terms = comfort_excess(xy, heading, DT)
+    terms = comfort_excess(xy, heading, DT, smoothing="none")
     assert float(terms["lon_jerk"]) == pytest.approx(jerk - 4.13, abs=1e-6)
     assert float(terms["jerk"]) == pytest.approx(0.0, abs=1e-9)  # 5 < 8.37
     assert float(terms["lon_acc_max"]) == pytest.approx(expected_acc_excess, abs=1e-6)
@@ -150,3 +158,27 @@ def test_planning_loss_adds_comfort_on_the_target_mode() -> None:
     assert logs["comfort"] == pytest.approx(0.6, abs=1e-4)
     assert logs["cls"] == pytest.approx(math.log(2), abs=1e-6)
     assert float(total) == pytest.approx(logs["imitation"] + logs["comfort"], abs=1e-6)
+
+
+def test_filtered_comfort_on_constant_jerk_away_from_the_ends() -> None:
+    jerk = 5.0
+    t = torch.arange(81, dtype=torch.float64) * DT  # a plan's length
+    xy, heading = straight(5.0 * t + jerk * t**3 / 6)
+    k = filtered_kinematics(xy, heading, DT)
+    inner = slice(15, -15)  # the filters' edge fits (and those they feed) are of order 2 only
+    # an even window (8) centres between samples, as scipy and nuPlan do: half a step later
+    assert torch.allclose(k["lon_acc"][inner], jerk * (t[inner] + DT / 2), atol=1e-6)
+    assert torch.allclose(k["lon_jerk"][inner], torch.full_like(k["lon_jerk"][inner], jerk), atol=1e-6)
+
+
+def test_filtered_comfort_ignores_centimetre_noise_that_dominates_raw_differences() -> None:
+    torch.manual_seed(0)
+    t = times()
+    clean, heading = straight(10.0 * t)
+    noisy = clean + 0.03 * torch.randn_like(clean)  # 3 cm of noise at 10 m/s
+    raw = float(comfort_loss(noisy, None, DT, smoothing="none"))
+    filtered = float(comfort_loss(noisy, None, DT))
+    assert raw > 50.0  # jerks of hundreds of m/s^3 from the noise alone
+    assert filtered < raw / 10
+    with pytest.raises(ValueError, match="smoothing"):
+        comfort_loss(clean, heading, DT, smoothing="scipy")  # type: ignore[arg-type]

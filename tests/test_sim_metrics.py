@@ -10,7 +10,7 @@ from stplug.sim.agents import STATIC, VEHICLE
 from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
 from stplug.sim.geometry import Polyline
 from stplug.sim.metrics import commonroad, nuplan
-from stplug.sim.metrics.savgol import savgol
+from stplug.savgol import savgol
 
 DT = 0.1
 ROAD = maps.straight_road(300.0, 2, 15.0)  # lane 0 centred on y = 0, lane 1 on y = -3.5, x in [0, 300]

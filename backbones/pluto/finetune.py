@@ -41,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fusion", default="sum")
     parser.add_argument("--interval", type=int, default=10, help="frames between pool slots")
     parser.add_argument("--comfort-weight", type=float, default=1.0, help="0 turns the comfort loss off")
+    parser.add_argument("--comfort-smoothing", choices=("nuplan", "none"), default="nuplan",
+                        help="filter the plan like nuPlan's comfort metric before the hinge (default), or not (the paper)")
     parser.add_argument("--history", choices=("replay", "duplicate"), default="replay")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the trajectory and score heads, as the paper does")
@@ -72,7 +74,7 @@ def finetune_adapter(args: argparse.Namespace, out: Path, types: list[str], seed
     model.print_trainable_parameters()
     samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample,
     samples = with_past_frames(model, samples)  # and the past frames' planning decoder once per past frame
-    loss = PlutoLoss(model.planner.cfg.modes, comfort_weight=args.comfort_weight)
+    loss = PlutoLoss(model.planner.cfg.modes, comfort_weight=args.comfort_weight, comfort_smoothing=args.comfort_smoothing)
     result = stplug.finetune(model, samples, loss, epochs=epochs, seed=args.seed,
                              checkpoint_dir=out / "checkpoints", resume=False)
     model.save_adapter(out / "adapter")

@@ -18,8 +18,10 @@ from .comfort import (
     DEFAULT_DT,
     NUPLAN_LIMITS,
     ComfortLimits,
+    Smoothing,
     comfort_excess,
     comfort_loss,
+    filtered_kinematics,
     heading_from_channels,
     kinematics,
     unwrap,
@@ -29,7 +31,7 @@ from .imitation import TargetSelector, average_displacement, imitation_loss, win
 
 __all__ = [
     "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
-    "comfort_excess", "comfort_loss", "heading_from_channels", "imitation_loss", "kinematics",
+    "comfort_excess", "comfort_loss", "filtered_kinematics", "heading_from_channels", "imitation_loss", "kinematics",
     "unwrap", "winner_takes_all", "wrap_angle",
 ]
 
@@ -44,7 +46,9 @@ class PlanningLoss:
     by the tap's ``trajectory_channels``; the comfort term reads x, y and the
     heading ("heading"/"yaw" or "cos"+"sin") of the supervised candidate.
     prepend_origin adds the current pose (0, 0, heading 0) in front of the
-    trajectory, for planners that plan in the ego frame.
+    trajectory, for planners that plan in the ego frame. comfort_smoothing "nuplan"
+    (default) filters the plan as nuPlan's comfort metric does before the hinge;
+    "none" is the paper's raw finite differences (see stplug.losses.comfort).
     """
 
     def __init__(
@@ -56,6 +60,7 @@ class PlanningLoss:
         dt: float = DEFAULT_DT,
         limits: ComfortLimits = NUPLAN_LIMITS,
         prepend_origin: bool = False,
+        comfort_smoothing: Smoothing = "nuplan",
     ) -> None:
         self.channels = tuple(channels.split()) if isinstance(channels, str) else tuple(channels)
         if "x" not in self.channels or "y" not in self.channels:
@@ -66,6 +71,7 @@ class PlanningLoss:
         self.dt = dt
         self.limits = limits
         self.prepend_origin = prepend_origin
+        self.comfort_smoothing = comfort_smoothing
 
     @classmethod
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
@@ -102,7 +108,7 @@ class PlanningLoss:
             if self.prepend_origin:
                 xy = torch.cat([xy.new_zeros(xy.shape[0], 1, 2), xy], dim=1)
                 heading = torch.cat([heading.new_zeros(heading.shape[0], 1), heading], 1) if heading is not None else None
-            comfort = comfort_loss(xy, heading, self.dt, self.limits).mean()
+            comfort = comfort_loss(xy, heading, self.dt, self.limits, self.comfort_smoothing).mean()
             total = total + self.comfort_weight * comfort
             logs["comfort"] = float(comfort.detach())
         logs["loss"] = float(total.detach())

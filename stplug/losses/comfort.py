@@ -15,17 +15,36 @@ headings psi_t (..., T) (unwrapped here: each step's change is wrapped into
 Without headings, psi is the direction of travel of each step, and the yaw
 terms are one step shorter. The loss per trajectory is, as in the paper,
 sum over the seven limits of mean_t relu(excess).
+
+That is ``smoothing="none"``, the paper's finite differences. The default,
+``smoothing="nuplan"``, first applies nuPlan's own Savitzky-Golay filters (the
+ones its comfort metric applies, stplug.savgol), all points on one grid:
+
+    velocity     (vx, vy) = SG'(x), SG'(y)            window 5, order 2
+    psi          heading, else the direction of the velocity
+    yaw rate     SG'(psi)  window 5, order 2;  yaw acc.  SG''(psi)  window 5, order 3
+    lon. acc.    SG'(|v|)  window 8, order 2;  lat. acc. SG(|v| yaw rate)  window 8, order 2
+    jerks        SG'(lon. acc.), SG'(|a|)       window 15, order 2
+
+Why it is the default: a learned planner's points carry centimetres of noise,
+which three finite differences at 0.1 s turn into jerks of hundreds of m/s^3;
+unfiltered, that noise, not the plan's real dynamics, dominates the loss (on the
+small Pluto-like backbone about 400 against an imitation loss near 1).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..savgol import ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW, savgol_matrix
+
 DEFAULT_DT = 0.1  # s, nuPlan's and Pluto's trajectory spacing
+Smoothing = Literal["nuplan", "none"]
 _EPS = 1e-9  # squared units of the rooted quantity; keeps sqrt differentiable at rest
 
 
@@ -61,17 +80,21 @@ def _midpoint(x: Tensor) -> Tensor:
     return 0.5 * (x[..., 1:] + x[..., :-1])
 
 
-def kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT) -> dict[str, Tensor]:
-    """The signals the limits apply to, each (..., T_k) along its own time grid.
-
-    xy (..., T, 2) positions in m; heading (..., T) in rad or None.
-    """
+def _check(xy: Tensor, heading: Tensor | None) -> None:
     if xy.shape[-1] != 2:
         raise ValueError(f"comfort needs positions (..., T, 2), got shape {tuple(xy.shape)}")
     if xy.shape[-2] < 4:
         raise ValueError(f"comfort needs at least 4 trajectory points for jerk, got {xy.shape[-2]}")
     if heading is not None and heading.shape != xy.shape[:-1]:
         raise ValueError(f"heading shape {tuple(heading.shape)} does not match positions {tuple(xy.shape[:-1])}")
+
+
+def kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT) -> dict[str, Tensor]:
+    """The signals the limits apply to, each (..., T_k) along its own time grid.
+
+    xy (..., T, 2) positions in m; heading (..., T) in rad or None.
+    """
+    _check(xy, heading)
     step = xy.diff(dim=-2)  # (..., T-1, 2)
     speed = torch.sqrt((step**2).sum(-1) + _EPS) / dt  # (..., T-1) at half steps
     if heading is not None:
@@ -96,11 +119,41 @@ def kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT
     }
 
 
+def _filter(x: Tensor, window: int, order: int, deriv: int = 0, dt: float = 1.0) -> Tensor:
+    """Savitzky-Golay along the last axis of x (..., T), as a fixed linear map."""
+    matrix = torch.tensor(savgol_matrix(x.shape[-1], window, order, deriv, dt), dtype=x.dtype, device=x.device)
+    return x @ matrix.T
+
+
+def filtered_kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT) -> dict[str, Tensor]:
+    """The signals after nuPlan's comfort filters (module docstring), each (..., T) on the points' grid."""
+    _check(xy, heading)
+    vx = _filter(xy[..., 0], YAW_WINDOW, YAW_ORDER, 1, dt)
+    vy = _filter(xy[..., 1], YAW_WINDOW, YAW_ORDER, 1, dt)
+    speed = torch.sqrt(vx**2 + vy**2 + _EPS)
+    psi = unwrap(heading if heading is not None else torch.atan2(vy, vx))
+    yaw_rate = _filter(psi, YAW_WINDOW, YAW_ORDER, 1, dt)
+    lon_acc = _filter(speed, ACC_WINDOW, ACC_ORDER, 1, dt)
+    lat_acc = _filter(speed * yaw_rate, ACC_WINDOW, ACC_ORDER)
+    return {
+        "speed": speed,
+        "yaw_rate": yaw_rate,
+        "yaw_acc": _filter(psi, YAW_WINDOW, YAW_ACC_ORDER, 2, dt),
+        "lon_acc": lon_acc,
+        "lat_acc": lat_acc,
+        "lon_jerk": _filter(lon_acc, JERK_WINDOW, JERK_ORDER, 1, dt),
+        "jerk": _filter(torch.sqrt(lon_acc**2 + lat_acc**2 + _EPS), JERK_WINDOW, JERK_ORDER, 1, dt),
+    }
+
+
 def comfort_excess(
-    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS
+    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    smoothing: Smoothing = "nuplan",
 ) -> dict[str, Tensor]:
     """Per-limit mean hinge over time, each (...,)."""
-    k = kinematics(xy, heading, dt)
+    if smoothing not in ("nuplan", "none"):
+        raise ValueError(f"smoothing must be 'nuplan' or 'none', got {smoothing!r}")
+    k = filtered_kinematics(xy, heading, dt) if smoothing == "nuplan" else kinematics(xy, heading, dt)
     return {
         "lon_acc_max": F.relu(k["lon_acc"] - limits.lon_acc_max).mean(-1),
         "lon_acc_min": F.relu(limits.lon_acc_min - k["lon_acc"]).mean(-1),
@@ -113,10 +166,11 @@ def comfort_excess(
 
 
 def comfort_loss(
-    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS
+    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    smoothing: Smoothing = "nuplan",
 ) -> Tensor:
     """Sum over the seven limits of the mean hinge: (...,)."""
-    return torch.stack(list(comfort_excess(xy, heading, dt, limits).values())).sum(0)
+    return torch.stack(list(comfort_excess(xy, heading, dt, limits, smoothing).values())).sum(0)
 
 
 def heading_from_channels(trajectory: Tensor, channels: tuple[str, ...]) -> Tensor | None:

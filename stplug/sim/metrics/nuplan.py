@@ -19,7 +19,8 @@ from ..agents import PEDESTRIAN, STATIC
 from ..ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
 from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
 from ..roadmap import PREFERENCE_MARGIN, RoadMap
-from .savgol import savgol
+from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW,
+                        savgol)
 
 DT = 0.1  # s
 STOPPED_SPEED = 0.05  # m/s
@@ -238,14 +239,14 @@ def comfort_signals(ego: Array) -> dict[str, Array]:
     """nuPlan's Savitzky-Golay-filtered comfort signals from rear-axle states (N, 6)."""
     heading = np.unwrap(ego[:, 2])
     v = ego[:, 3]
-    yaw_rate = savgol(heading, 5, 2, deriv=1, delta=DT)
-    yaw_acc = savgol(heading, 5, 3, deriv=2, delta=DT)
-    lon_acc = savgol(ego[:, 4], 8, 2)
-    lat_acc = savgol(v * yaw_rate, 8, 2)
+    yaw_rate = savgol(heading, YAW_WINDOW, YAW_ORDER, deriv=1, delta=DT)
+    yaw_acc = savgol(heading, YAW_WINDOW, YAW_ACC_ORDER, deriv=2, delta=DT)
+    lon_acc = savgol(ego[:, 4], ACC_WINDOW, ACC_ORDER)
+    lat_acc = savgol(v * yaw_rate, ACC_WINDOW, ACC_ORDER)
     return {
         "lon_acc": lon_acc, "lat_acc": lat_acc, "yaw_rate": yaw_rate, "yaw_acc": yaw_acc,
-        "lon_jerk": savgol(lon_acc, 15, 2, deriv=1, delta=DT),
-        "jerk": savgol(np.hypot(lon_acc, lat_acc), 15, 2, deriv=1, delta=DT),
+        "lon_jerk": savgol(lon_acc, JERK_WINDOW, JERK_ORDER, deriv=1, delta=DT),
+        "jerk": savgol(np.hypot(lon_acc, lat_acc), JERK_WINDOW, JERK_ORDER, deriv=1, delta=DT),
     }
 
 

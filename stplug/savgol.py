@@ -1,15 +1,23 @@
 """Savitzky-Golay smoothing and differentiation (scipy's "interp" edge mode), numpy only.
 
-nuPlan filters the ego's signals with Savitzky-Golay filters before its comfort checks.
+nuPlan filters the ego's signals with Savitzky-Golay filters before its comfort checks
+(the windows below); the same filters, as matrices, make stplug's comfort loss see what
+the metric sees.
 """
 
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
 Array = np.ndarray
+
+# nuPlan's comfort filters (window in samples, polynomial order)
+YAW_WINDOW, YAW_ORDER, YAW_ACC_ORDER = 5, 2, 3  # heading -> yaw rate (order 2), yaw acceleration (order 3)
+ACC_WINDOW, ACC_ORDER = 8, 2  # accelerations
+JERK_WINDOW, JERK_ORDER = 15, 2  # jerks, from the filtered accelerations
 
 
 def _fit_weights(offsets: Array, order: int, deriv: int, delta: float) -> Array:
@@ -45,3 +53,11 @@ def savgol(x: Array, window: int, order: int, deriv: int = 0, delta: float = 1.0
         derived = np.polynomial.polynomial.polyder(poly, deriv) if deriv else poly
         out[target] = np.polynomial.polynomial.polyval(positions.astype(float), derived) / delta**deriv
     return out
+
+
+@lru_cache(maxsize=64)
+def savgol_matrix(n: int, window: int, order: int, deriv: int = 0, delta: float = 1.0) -> Array:
+    """The filter as a linear map (n, n): savgol(x, ...) == savgol_matrix(len(x), ...) @ x (edges included)."""
+    matrix = np.stack([savgol(column, window, order, deriv, delta) for column in np.eye(n)], axis=1)
+    matrix.setflags(write=False)
+    return matrix
