@@ -29,7 +29,7 @@ def adapter_weights(model: stplug.STModel) -> dict[str, torch.Tensor]:
 
 def test_loss_decreases_and_model_is_left_in_eval_mode() -> None:
     model = fresh()
-    result = stplug.finetune(model, data(), epochs=5, batch_size=16, lr=1e-2, warmup_epochs=1, progress=False)
+    result = stplug.finetune(model, data(), epochs=5, batch_size=16, lr=3e-3, warmup_epochs=1, progress=False)
     losses = [h["loss"] for h in result.history]
     assert len(losses) == 5 and losses[-1] < 0.8 * losses[0]
     assert {"imitation", "reg", "cls", "comfort", "lr", "grad_norm", "seconds"} <= set(result.history[0])
