@@ -1,11 +1,13 @@
-"""Box overlap: the bounding-circle shortcut decides exactly what the full separating-axis test decides."""
+"""Geometry shortcuts that must not change answers: box overlap behind bounding circles, all-lane projection."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from stplug.sim import make_scenario
 from stplug.sim.geometry import box_corners, boxes_overlap
 
 
@@ -42,3 +44,16 @@ def test_touching_and_apart_boxes() -> None:
     assert not boxes_overlap(unit, box_corners(2.1, 0.0, 0.0, 2.0, 2.0))
     assert not boxes_overlap(unit, box_corners(1.9, 1.9, np.pi / 4, 2.0, 2.0))  # corner to corner, rotated: apart
     assert boxes_overlap(unit[None].repeat(3, 0), unit).all()
+
+
+@pytest.mark.parametrize("scenario_type", ["starting_left_turn", "high_lateral_acceleration", "changing_lane"])
+def test_offsets_to_all_lanes_at_once_equal_each_lane_projected_alone(scenario_type: str) -> None:
+    roadmap = make_scenario(scenario_type, 1).roadmap
+    points = np.concatenate([lane.centerline.points for lane in roadmap.lanes.values()])
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(points.min(0) - 20.0, points.max(0) + 20.0, (300, 2))  # inside, beside and past the lanes
+    s, d, ids = roadmap.lane_offsets(xy)
+    for j, lane_id in enumerate(ids):
+        s_alone, d_alone = roadmap.lanes[lane_id].centerline.project(xy)
+        np.testing.assert_array_equal(s[:, j], s_alone)
+        np.testing.assert_array_equal(d[:, j], d_alone)

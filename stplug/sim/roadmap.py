@@ -20,6 +20,7 @@ from .geometry import Array, Polyline, point_in_polygon, resample
 LANE_SPACING = 1.0  # m between centreline points
 CONNECTION_TOLERANCE = 0.5  # m between a lane's end and its successor's start
 PREFERENCE_MARGIN = 1.0  # m by which a preferred lane may be further than another and still win
+OFFSET_CHUNK = 128  # points projected onto all lanes at once (bounds the (N, S, 2) temporaries)
 
 
 class MapError(ValueError):
@@ -70,6 +71,45 @@ def _distance_to_polygon(points: Array, polygon: Array) -> Array:
     return np.where(point_in_polygon(points, polygon), 0.0, d)
 
 
+@dataclass(frozen=True)
+class _Segments:
+    """All lanes' centreline segments, lane after lane in id order (S segments, L lanes)."""
+
+    version: tuple  # (lane id, centreline object id) per lane: what the stack was built from
+    ids: Array  # (L,)
+    a: Array  # (S, 2) segment starts
+    ab: Array  # (S, 2) segment vectors
+    length2: Array  # (S,) squared lengths (>= 1e-12)
+    s_start: Array  # (S,) arc length of each start along its own lane
+    first: Array  # (L,) index of each lane's first segment
+    count: Array  # (L,) segments per lane
+
+
+def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array]:
+    """Polyline.project of points (N, 2) onto every lane: s (N, L), d (N, L)."""
+    rel = flat[:, None, :] - seg.a[None]  # (N, S, 2)
+    t = np.clip((rel * seg.ab[None]).sum(-1) / seg.length2[None], 0.0, 1.0)
+    nearest = seg.a[None] + t[..., None] * seg.ab[None]
+    dist2 = ((flat[:, None, :] - nearest) ** 2).sum(-1)  # (N, S)
+    # The first segment of each lane that attains the lane's smallest distance (np.argmin's choice).
+    lane_min = np.minimum.reduceat(dist2, seg.first, axis=1)  # (N, L)
+    lane_of = np.repeat(np.arange(len(seg.ids)), seg.count)
+    position = np.arange(dist2.shape[1])
+    at_min = np.where(dist2 == lane_min[:, lane_of], dist2.shape[1] - position, 0)
+    k = dist2.shape[1] - np.maximum.reduceat(at_min, seg.first, axis=1)  # (N, L) segment indices
+    rows = np.arange(len(flat))[:, None]
+    seg_len = np.sqrt(seg.length2[k])
+    s = seg.s_start[k] + t[rows, k] * seg_len
+    rel_k = rel[rows, k]  # (N, L, 2)
+    ab_k = seg.ab[k]
+    along = (rel_k * ab_k).sum(-1) / seg_len
+    s = np.where((k == seg.first) & (along < 0), along, s)
+    last = seg.first + seg.count - 1
+    s = np.where((k == last) & (along > seg_len), seg.s_start[last] + along, s)
+    cross = (ab_k[..., 0] * rel_k[..., 1] - ab_k[..., 1] * rel_k[..., 0]) / seg_len
+    return s, cross
+
+
 @dataclass
 class RoadMap:
     lanes: dict[int, Lane]
@@ -100,14 +140,34 @@ class RoadMap:
         return self
 
     # ------------------------------------------------------------- queries
+    def _segments(self) -> _Segments:
+        """Every lane's centreline segments stacked, built once (rebuilt if lanes are replaced)."""
+        ids = sorted(self.lanes)
+        version = tuple((i, id(self.lanes[i].centerline)) for i in ids)
+        cached = self.derived.get("lane_segments")
+        if cached is not None and cached.version == version:
+            return cached
+        lines = [self.lanes[i].centerline for i in ids]
+        a = np.concatenate([line.points[:-1] for line in lines])
+        ab = np.concatenate([line.points[1:] for line in lines]) - a
+        counts = np.array([len(line.points) - 1 for line in lines])
+        segments = _Segments(version, np.array(ids), a, ab, np.maximum((ab**2).sum(-1), 1e-12),
+                             np.concatenate([line.s[:-1] for line in lines]), np.cumsum(counts) - counts, counts)
+        self.derived["lane_segments"] = segments
+        return segments
+
     def lane_offsets(self, xy: Array) -> tuple[Array, Array, Array]:
-        """For points (N, 2) and every lane: s (N, L), d (N, L), and lane ids (L,)."""
-        ids = np.array(sorted(self.lanes))
-        s = np.empty((len(xy), len(ids)))
-        d = np.empty((len(xy), len(ids)))
-        for j, lane_id in enumerate(ids):
-            s[:, j], d[:, j] = self.lanes[lane_id].centerline.project(xy)
-        return s, d, ids
+        """For points (N, 2) and every lane: s (N, L), d (N, L), and lane ids (L,).
+
+        The same numbers as each lane's ``centerline.project``, computed over all lanes' segments at once.
+        """
+        seg = self._segments()
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        s = np.empty((len(xy), len(seg.ids)))
+        d = np.empty((len(xy), len(seg.ids)))
+        for lo in range(0, len(xy), OFFSET_CHUNK):
+            s[lo : lo + OFFSET_CHUNK], d[lo : lo + OFFSET_CHUNK] = _project_all(seg, xy[lo : lo + OFFSET_CHUNK])
+        return s, d, seg.ids
 
     def lanes_containing(self, xy: Array, margin: float = 0.0) -> list[list[int]]:
         """Ids of the lanes each point (N, 2) lies in (within ``margin`` m of the edge)."""
