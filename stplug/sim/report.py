@@ -44,13 +44,16 @@ class Row:
 
 
 def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequence[Log],
-             modes: Sequence[bool] = (False, True), duration: float | None = None) -> list[Row]:
-    """Every planner on every log, non-reactive and reactive; a planner factory gives a fresh one per mode."""
+             modes: Sequence[bool] = (False, True), duration: float | None = None, progress: bool = True) -> list[Row]:
+    """Every planner on every log, non-reactive and reactive; a planner factory gives a fresh one per mode.
+
+    With ``progress`` a bar per planner and mode is shown on stderr."""
     rows = []
     for name, planner in planners.items():
         for reactive in modes:
             instance = planner if hasattr(planner, "plan") and not isinstance(planner, type) else planner()
-            for rollout in run_closed_loop(logs, instance, reactive, duration):  # type: ignore[arg-type]
+            label = f"{name} {'R' if reactive else 'NR'}" if progress else None
+            for rollout in run_closed_loop(logs, instance, reactive, duration, label):  # type: ignore[arg-type]
                 result = score_rollout(rollout)
                 rows.append(Row(name, reactive, rollout.scenario.name, rollout.scenario.type,
                                 dict(result.metrics), rollout.error))

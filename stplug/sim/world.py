@@ -261,19 +261,25 @@ class _Traffic:
         return np.split(_agent_frame(self.agents), np.cumsum(counts)[:-1])
 
 
-def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None) -> list[Rollout]:
+def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None,
+                    label: str | None = None) -> list[Rollout]:
     """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring).
 
     The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
+    With ``label``, a progress bar over the steps is shown on stderr.
     """
+    from ..training.progress import Progress
+
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
     seconds = [0.0] * len(episodes)
     traffic = _Traffic(episodes) if reactive else None
+    bar = Progress(max((e.steps for e in episodes), default=0), label or "", enabled=label is not None)
     while True:
         active = [i for i, e in enumerate(episodes) if not e.done]
         if not active:
             break
+        bar.update(scenarios=len(active))
         observations = [episodes[i].observation() for i in active]
         start = time.perf_counter()
         results = _plan_isolating_failures(planner, observations, [ids[i] for i in active])
@@ -294,6 +300,7 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
         tracked = track_many(egos, plans_to_world(plans, egos), DT)
         for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
             episode.record(plan, ego, states)
+    bar.close()
     end = getattr(planner, "end", None)
     if callable(end):
         end(ids)
