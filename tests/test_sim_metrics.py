@@ -151,6 +151,17 @@ def test_ttc_ignores_cars_behind() -> None:
     assert nuplan.time_to_collision(ego, behind, np.array([VEHICLE]), CAR, []) == 1.0
 
 
+@pytest.mark.parametrize(("ego_y", "expected"), [(-3.5, 1.0), (-1.75, 0.0)])
+def test_ttc_counts_a_lateral_track_only_when_the_ego_straddles_lanes(ego_y: float, expected: float) -> None:
+    """A car beside the ego in the other lane, converging at 17 degrees (neither ahead nor crossing):
+    it would touch the ego within the bound either way, but nuPlan counts it only when the ego is across lanes."""
+    n = 3
+    ego = ego_states(np.full(n, 100.0), np.full(n, ego_y), v=10.0)
+    beside = agent_states(np.full(n, 100.5), np.full(n, 1.0), -0.3, 10.0)
+    assert nuplan.time_to_collision(ego, beside, np.array([VEHICLE]), CAR, [], ROAD) == expected
+    assert nuplan.time_to_collision(ego, beside, np.array([VEHICLE]), CAR, []) == 0.0  # no map: lateral ones count
+
+
 def test_speed_limit_score() -> None:
     n = 101
     ego = ego_states(np.linspace(0, 170, n), np.zeros(n), v=17.0)  # 2 m/s over 15 m/s for 10 s

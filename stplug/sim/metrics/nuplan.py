@@ -25,6 +25,8 @@ from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_O
 DT = 0.1  # s
 STOPPED_SPEED = 0.05  # m/s
 REAR_ANGLE = np.deg2rad(150.0)  # a track beyond this angle from the ego's heading is behind
+AHEAD_ANGLE = np.deg2rad(30.0)  # TTC: a track within this angle of the ego's heading is ahead
+CROSSING_ANGLE = np.deg2rad(30.0)  # TTC: a track heading this far from the ego's crosses its path
 FRONT_EDGE_DEPTH = 0.2  # m: the strip at the ego's front counted as its front bumper
 DRIVABLE_TOLERANCE = 0.3  # m a corner may stray outside the drivable area
 DIRECTION_WINDOW = 10  # steps (1 s)
@@ -192,26 +194,43 @@ def progress_ratio(ego_progress: float, expert_progress: float | None) -> float:
     return min(1.0, max(ego_progress, PROGRESS_TAU) / max(expert_progress, PROGRESS_TAU))
 
 
-def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found: Sequence[Collision]) -> float:
+def ego_unconstrained(roadmap: RoadMap, corners: Array) -> bool:
+    """nuPlan's condition for counting lateral tracks in TTC: the ego across lanes, off-road, or in an intersection."""
+    holders = roadmap.lanes_containing(corners)
+    if any(roadmap.lanes[i].is_connector for held in holders for i in held):
+        return True
+    return not in_single_lane(roadmap, corners)
+
+
+def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found: Sequence[Collision],
+                      roadmap: RoadMap | None = None) -> float:
     """1 if the TTC exceeds TTC_BOUND at every frame, else 0.
 
     Ego and tracks are projected at constant velocity and heading in TTC_STEP steps to
-    TTC_HORIZON; tracks behind the ego are ignored (nuPlan also drops lateral ones
-    unless the ego is across lanes or in an intersection: here they always count).
-    Frames of at-fault collisions count as TTC 0; frames with the ego at rest are skipped.
+    TTC_HORIZON. Tracks considered, as nuPlan does: ahead of the ego (bearing within
+    AHEAD_ANGLE of its heading) or crossing its path (heading apart by CROSSING_ANGLE or
+    more), and the other not-behind (lateral) ones only at frames where the ego is across
+    lanes, off-road or in an intersection (with no ``roadmap``, always). Frames of at-fault
+    collisions count as TTC 0; frames with the ego at rest are skipped.
     """
     if any(c.at_fault for c in found):
         return 0.0
-    centre, _ = ego_boxes(ego)
+    centre, corners = ego_boxes(ego)
     steps = np.arange(1, int(np.floor(TTC_BOUND / TTC_STEP + 1e-9)) + 1) * TTC_STEP  # only TTC <= bound matters
     heading = ego[:, 2]
     direction = np.stack([np.cos(heading), np.sin(heading)], -1)
     rel = agents[..., :2] - centre[:, None]
-    along = (rel * direction[:, None]).sum(-1)
-    # Pairs that can meet within the horizon: in front, valid, near enough, ego moving.
+    bearing = np.abs(wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - heading[:, None]))  # (N, A)
+    # Pairs that can meet within the horizon: not behind, valid, near enough, ego moving.
     reach = (ego[:, 3, None] + agents[..., 3]) * steps[-1] + EGO_LENGTH + size[None, :, 0]
-    candidates = ((agents[..., 4] > 0.5) & (along > -EGO_LENGTH / 2) & (np.linalg.norm(rel, axis=-1) < reach)
+    candidates = ((agents[..., 4] > 0.5) & (bearing <= REAR_ANGLE) & (np.linalg.norm(rel, axis=-1) < reach)
                   & (ego[:, 3] > TTC_MIN_SPEED)[:, None])
+    crossing = np.abs(wrap_angle(agents[..., 2] - heading[:, None])) >= CROSSING_ANGLE
+    lateral = candidates & (bearing > AHEAD_ANGLE) & ~crossing
+    if roadmap is not None and lateral.any():
+        frames = np.flatnonzero(lateral.any(axis=1))
+        counts = np.array([ego_unconstrained(roadmap, corners[n]) for n in frames])
+        candidates[frames[~counts]] &= ~lateral[frames[~counts]]
     n_idx, a_idx = np.nonzero(candidates)
     if len(n_idx) == 0:
         return 1.0
@@ -276,7 +295,7 @@ def closed_loop_score(
         "driving_direction_compliance": driving_direction(ego, roadmap, route),
         "ego_is_making_progress": float(ratio >= MIN_PROGRESS_RATIO),
         "ego_progress_along_expert_route": ratio,
-        "time_to_collision_within_bound": time_to_collision(ego, agents, kind, size, found),
+        "time_to_collision_within_bound": time_to_collision(ego, agents, kind, size, found, roadmap),
         "speed_limit_compliance": speed_limit(ego, roadmap, route),
         "ego_is_comfortable": comfort(ego),
     }
