@@ -138,3 +138,16 @@ def test_an_agent_outside_every_lane_is_an_error() -> None:
 def test_unknown_scenario_type() -> None:
     with pytest.raises(ValueError, match="unknown scenario type 'nope'"):
         make_scenario("nope", 0)
+
+
+def test_logs_written_by_worker_processes_equal_logs_written_here(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    from stplug.sim import cached_logs
+
+    jobs = [("following_lane_with_lead", 5), ("starting_right_turn", 5)]
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
+    done: list[int] = []
+    parallel = cached_logs(jobs, duration=1.0, workers=2, on_done=lambda: done.append(1))
+    assert len(done) == len(jobs)
+    for (scenario_type, seed), log in zip(jobs, parallel):
+        here = generate_log(make_scenario(scenario_type, seed, duration=1.0))
+        assert np.array_equal(log.ego, here.ego) and np.array_equal(log.agents, here.agents)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from stplug.sim import SCENARIO_TYPES, cached_log
+from stplug.sim import SCENARIO_TYPES
 from stplug.training.progress import Progress
 
 from .model import PRESETS, PlutoPlanner
@@ -39,14 +39,17 @@ def parse_seeds(text: str) -> list[int]:
     return out
 
 
-def logs_for(types: list[str], seeds: list[int], label: str, duration: float | None = None) -> list:
-    logs = []
-    with Progress(len(types) * len(seeds), label) as bar:
-        for scenario_type in types:
-            for seed in seeds:
-                logs.append(cached_log(scenario_type, seed, duration))
-                bar.update()
-    return logs
+LOG_WORKERS = 2  # processes that write missing expert logs (this machine has 2 cores)
+
+
+def logs_for(types: list[str], seeds: list[int], label: str, duration: float | None = None,
+             workers: int = LOG_WORKERS) -> list:
+    """Expert logs of every (type, seed), from the cache or written by ``workers`` processes."""
+    from stplug.sim.world import cached_logs
+
+    jobs = [(t, s) for t in types for s in seeds]
+    with Progress(len(jobs), label) as bar:
+        return cached_logs(jobs, duration, workers, on_done=bar.update)
 
 
 def train_backbone_main(argv: list[str]) -> None:

@@ -17,10 +17,10 @@ from .expert import ExpertPlanner, IDMPlanner
 from .observation import Observation, Planner, PlannerError
 from .roadmap import Lane, MapError, RoadMap
 from .scenarios import SCENARIO_TYPES, Scenario, ScenarioError, make_scenario
-from .world import Log, LogReplayPlanner, Rollout, cached_log, generate_log, run_closed_loop
+from .world import Log, LogReplayPlanner, Rollout, cached_log, cached_logs, generate_log, run_closed_loop
 
 __all__ = [
     "ExpertPlanner", "IDMPlanner", "Lane", "Log", "LogReplayPlanner", "MapError", "Observation", "Planner",
-    "PlannerError", "RoadMap", "Rollout", "SCENARIO_TYPES", "Scenario", "ScenarioError", "cached_log",
+    "PlannerError", "RoadMap", "Rollout", "SCENARIO_TYPES", "Scenario", "ScenarioError", "cached_log", "cached_logs",
     "generate_log", "make_scenario", "run_closed_loop",
 ]
