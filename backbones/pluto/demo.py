@@ -1,13 +1,15 @@
 """``stplug demo``: the paper's central experiment on a laptop.
 
-1. load the shipped Pluto-like backbone (frozen);
-2. write fine-tuning logs in stplug.sim (seeds disjoint from the evaluation's);
-3. fine-tune the adapter for 5 epochs (sum fusion, interval 10 over 20 frames, comfort
-   loss, history by replay of the frame 1 s earlier, or --history duplicate); the backbone
+1. write the held-out evaluation logs in stplug.sim (2 worker processes), and start a worker
+   process that scores log replay, IDM and the expert on them;
+2. meanwhile load the shipped Pluto-like backbone (frozen) and write fine-tuning logs
+   (seeds disjoint from the evaluation's);
+3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: sum fusion, interval 10
+   over 20 frames, comfort loss, history by replay of the frame 1 s earlier); the backbone
    stays frozen, and with --train-heads copies of its trajectory and score heads train too
-   (the paper's choice; measured worse here, see the README);
-4. evaluate log replay, IDM, the expert, the backbone and backbone + adapter in closed
-   loop, non-reactive and reactive, on held-out scenarios of every type;
+   (the paper's choice);
+4. evaluate the backbone and backbone + adapter in closed loop, non-reactive and reactive,
+   on the held-out scenarios of every type, next to the worker's rule-based rows;
 5. print and write the table, the paired bootstrap 95 % interval of the adapter's score
    difference from the backbone, the training curves, and a GIF of one scenario driven
    by both side by side.
@@ -16,14 +18,16 @@
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from stplug.files import write_file_atomic
-from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, LogReplayPlanner, run_closed_loop
+from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 
 from .cli import logs_for, parse_seeds
@@ -47,6 +51,17 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, seed: int = 0) -> tuple[float
     return float(diff.mean()), float(lo), float(hi)
 
 
+def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list[Row]:
+    """Log replay, IDM and the expert on the (cached) logs of ``jobs``: run in a worker process."""
+    started = time.perf_counter()
+    logs = cached_logs(jobs, duration)
+    rows = evaluate({"log_replay": lambda: LogReplayPlanner(logs), "idm": IDMPlanner, "expert": ExpertPlanner},
+                    logs, progress=False)
+    print(f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
+          f"{time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr)
+    return rows
+
+
 def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
     return {r.scenario: r.metrics["score"] for r in rows if r.planner == planner and r.reactive == reactive}
 
@@ -65,16 +80,17 @@ def main(argv: list[str] | None = None) -> None:
     eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds)
     epochs = 1 if args.quick else args.epochs
     duration = QUICK_DURATION if args.quick else None
-    tuned = finetune_adapter(args, args.out, types, ft_seeds, epochs, duration)
-    model, result = tuned.model, tuned.result
-    backbone = load_planner(args.weights)
-
     held_out = logs_for(types, eval_seeds, "evaluation logs", duration)
-    planners = {
-        "log_replay": lambda: LogReplayPlanner(held_out), "idm": IDMPlanner, "expert": ExpertPlanner,
-        "backbone": lambda: PlutoSimPlanner(backbone), "backbone+adapter": lambda: PlutoSimPlanner(model),
-    }
-    rows = evaluate(planners, held_out)
+    jobs = [(t, s) for t in types for s in eval_seeds]
+    # The rule-based rows need no torch: one worker process scores them while this one trains and drives.
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        baselines = pool.submit(rule_based_rows, jobs, duration)
+        tuned = finetune_adapter(args, args.out, types, ft_seeds, epochs, duration)
+        model, result = tuned.model, tuned.result
+        backbone = load_planner(args.weights)
+        learned = evaluate({"backbone": lambda: PlutoSimPlanner(backbone),
+                            "backbone+adapter": lambda: PlutoSimPlanner(model)}, held_out)
+        rows = baselines.result() + learned
     lines = []
     for reactive in (False, True):
         a, b = _scores(rows, "backbone+adapter", reactive), _scores(rows, "backbone", reactive)
