@@ -57,3 +57,21 @@ def test_offsets_to_all_lanes_at_once_equal_each_lane_projected_alone(scenario_t
         s_alone, d_alone = roadmap.lanes[lane_id].centerline.project(xy)
         np.testing.assert_array_equal(s[:, j], s_alone)
         np.testing.assert_array_equal(d[:, j], d_alone)
+
+
+def test_offsets_within_a_reach_are_exact_near_and_infinite_far() -> None:
+    roadmap = make_scenario("starting_left_turn", 2).roadmap
+    points = np.concatenate([lane.centerline.points for lane in roadmap.lanes.values()])
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(points.min(0) - 60.0, points.max(0) + 60.0, (400, 2))
+    s, d, ids = roadmap.lane_offsets(xy)
+    s_r, d_r, _ = roadmap.lane_offsets(xy, reach=10.0)
+    lengths = np.array([roadmap.lanes[i].centerline.length for i in ids])
+    distance = np.hypot(d, s - np.clip(s, 0.0, lengths))  # from the exact (s, d): distance to each centreline
+    near = distance <= 10.0
+    lost = ~near.any(axis=1)  # no lane within reach: the exact row
+    assert near.any() and lost.any() and (~near & ~lost[:, None]).any()
+    np.testing.assert_array_equal(s_r[near], s[near])
+    np.testing.assert_array_equal(d_r[near], d[near])
+    np.testing.assert_array_equal(d_r[lost], d[lost])
+    assert np.isinf(d_r[~near & ~lost[:, None]]).all()

@@ -21,6 +21,7 @@ LANE_SPACING = 1.0  # m between centreline points
 CONNECTION_TOLERANCE = 0.5  # m between a lane's end and its successor's start
 PREFERENCE_MARGIN = 1.0  # m by which a preferred lane may be further than another and still win
 OFFSET_CHUNK = 128  # points projected onto all lanes at once (bounds the (N, S, 2) temporaries)
+LANE_REACH = 25.0  # m: queries about the lanes at a point (containing, nearest, outside distance) look this far
 
 
 class MapError(ValueError):
@@ -73,7 +74,7 @@ def _distance_to_polygon(points: Array, polygon: Array) -> Array:
 
 @dataclass(frozen=True)
 class _Segments:
-    """All lanes' centreline segments, lane after lane in id order (S segments, L lanes)."""
+    """Lanes' centreline segments, lane after lane in id order (S segments, L lanes)."""
 
     version: tuple  # (lane id, centreline object id) per lane: what the stack was built from
     ids: Array  # (L,)
@@ -81,12 +82,23 @@ class _Segments:
     ab: Array  # (S, 2) segment vectors
     length2: Array  # (S,) squared lengths (>= 1e-12)
     s_start: Array  # (S,) arc length of each start along its own lane
-    first: Array  # (L,) index of each lane's first segment
-    count: Array  # (L,) segments per lane
+    first: Array  # (L,) index of each lane's first segment here
+    count: Array  # (L,) segments per lane here (>= 1)
+    opens: Array  # (S,) bool: the lane's own first segment (beyond it, s goes negative)
+    closes: Array  # (S,) bool: the lane's own last segment (beyond it, s goes past the length)
+
+    def subset(self, keep: Array) -> tuple["_Segments", Array]:
+        """The kept segments (S,) bool, and the indices (L',) of the lanes that keep any."""
+        counts = np.bincount(np.repeat(np.arange(len(self.ids)), self.count)[keep], minlength=len(self.ids))
+        lanes = np.flatnonzero(counts)
+        counts = counts[lanes]
+        return _Segments(self.version, self.ids[lanes], self.a[keep], self.ab[keep], self.length2[keep],
+                         self.s_start[keep], np.cumsum(counts) - counts, counts, self.opens[keep],
+                         self.closes[keep]), lanes
 
 
-def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array]:
-    """Polyline.project of points (N, 2) onto every lane: s (N, L), d (N, L)."""
+def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array, Array]:
+    """Polyline.project of points (N, 2) onto every lane of ``seg``: s, d and the squared distance, each (N, L)."""
     rel = flat[:, None, :] - seg.a[None]  # (N, S, 2)
     t = np.clip((rel * seg.ab[None]).sum(-1) / seg.length2[None], 0.0, 1.0)
     nearest = seg.a[None] + t[..., None] * seg.ab[None]
@@ -103,11 +115,26 @@ def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array]:
     rel_k = rel[rows, k]  # (N, L, 2)
     ab_k = seg.ab[k]
     along = (rel_k * ab_k).sum(-1) / seg_len
-    s = np.where((k == seg.first) & (along < 0), along, s)
-    last = seg.first + seg.count - 1
-    s = np.where((k == last) & (along > seg_len), seg.s_start[last] + along, s)
+    s = np.where(seg.opens[k] & (along < 0), along, s)
+    s = np.where(seg.closes[k] & (along > seg_len), seg.s_start[k] + along, s)
     cross = (ab_k[..., 0] * rel_k[..., 1] - ab_k[..., 1] * rel_k[..., 0]) / seg_len
-    return s, cross
+    return s, cross, lane_min
+
+
+def _offsets_within(seg: _Segments, flat: Array, reach: float) -> tuple[Array, Array]:
+    """s, d (N, L) exact for every (point, lane) closer than ``reach``; d = inf (s = 0) for farther pairs."""
+    lo, hi = flat.min(0) - reach, flat.max(0) + reach
+    b = seg.a + seg.ab
+    keep = ((np.maximum(seg.a, b) >= lo) & (np.minimum(seg.a, b) <= hi)).all(axis=1)  # boxes within reach
+    s = np.zeros((len(flat), len(seg.ids)))
+    d = np.full((len(flat), len(seg.ids)), np.inf)
+    if keep.any():
+        near, lanes = seg.subset(keep)
+        s_near, d_near, dist2 = _project_all(near, flat)
+        close = dist2 <= reach**2
+        s[:, lanes] = np.where(close, s_near, 0.0)
+        d[:, lanes] = np.where(close, d_near, np.inf)
+    return s, d
 
 
 @dataclass
@@ -151,36 +178,51 @@ class RoadMap:
         a = np.concatenate([line.points[:-1] for line in lines])
         ab = np.concatenate([line.points[1:] for line in lines]) - a
         counts = np.array([len(line.points) - 1 for line in lines])
+        first = np.cumsum(counts) - counts
+        opens = np.zeros(len(a), dtype=bool)
+        closes = np.zeros(len(a), dtype=bool)
+        opens[first], closes[first + counts - 1] = True, True
         segments = _Segments(version, np.array(ids), a, ab, np.maximum((ab**2).sum(-1), 1e-12),
-                             np.concatenate([line.s[:-1] for line in lines]), np.cumsum(counts) - counts, counts)
+                             np.concatenate([line.s[:-1] for line in lines]), first, counts, opens, closes)
         self.derived["lane_segments"] = segments
         return segments
 
-    def lane_offsets(self, xy: Array) -> tuple[Array, Array, Array]:
+    def lane_offsets(self, xy: Array, reach: float | None = None) -> tuple[Array, Array, Array]:
         """For points (N, 2) and every lane: s (N, L), d (N, L), and lane ids (L,).
 
-        The same numbers as each lane's ``centerline.project``, computed over all lanes' segments at once.
+        The same numbers as each lane's ``centerline.project``, computed over all lanes' segments at
+        once. With ``reach`` (m), only pairs closer than that are computed: farther ones get d = inf
+        (s = 0), except that a point with no lane within reach gets its exact row.
         """
         seg = self._segments()
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         s = np.empty((len(xy), len(seg.ids)))
         d = np.empty((len(xy), len(seg.ids)))
         for lo in range(0, len(xy), OFFSET_CHUNK):
-            s[lo : lo + OFFSET_CHUNK], d[lo : lo + OFFSET_CHUNK] = _project_all(seg, xy[lo : lo + OFFSET_CHUNK])
+            chunk = xy[lo : lo + OFFSET_CHUNK]
+            if reach is None:
+                s_c, d_c, _ = _project_all(seg, chunk)
+            else:
+                s_c, d_c = _offsets_within(seg, chunk, reach)
+                lost = np.isinf(d_c).all(axis=1)
+                if lost.any():
+                    s_c[lost], d_c[lost], _ = _project_all(seg, chunk[lost])
+            s[lo : lo + OFFSET_CHUNK], d[lo : lo + OFFSET_CHUNK] = s_c, d_c
         return s, d, seg.ids
 
     def lanes_containing(self, xy: Array, margin: float = 0.0) -> list[list[int]]:
         """Ids of the lanes each point (N, 2) lies in (within ``margin`` m of the edge)."""
-        s, d, ids = self.lane_offsets(np.atleast_2d(xy))
+        s, d, ids = self.lane_offsets(np.atleast_2d(xy), LANE_REACH)
         widths = np.array([self.lanes[i].width for i in ids])
         lengths = np.array([self.lanes[i].centerline.length for i in ids])
         inside = (np.abs(d) <= widths / 2 + margin) & (s >= -margin) & (s <= lengths + margin)
         return [list(ids[row]) for row in inside]
 
     def outside_distance(self, xy: Array) -> Array:
-        """How far (m) each point (N, 2) lies outside the drivable area (0 inside)."""
+        """How far (m) each point (N, 2) lies outside the drivable area (0 inside); exact up to
+        LANE_REACH minus half a lane width."""
         xy = np.atleast_2d(np.asarray(xy, float))
-        s, d, ids = self.lane_offsets(xy)
+        s, d, ids = self.lane_offsets(xy, LANE_REACH)
         widths = np.array([self.lanes[i].width for i in ids])
         lengths = np.array([self.lanes[i].centerline.length for i in ids])
         lateral = np.maximum(np.abs(d) - widths / 2, 0.0)
@@ -196,7 +238,7 @@ class RoadMap:
         Lanes in ``prefer`` (e.g. the route) win over others within PREFERENCE_MARGIN m:
         connectors leaving one lane overlap where they start.
         """
-        s, d, ids = self.lane_offsets(np.atleast_2d(xy))
+        s, d, ids = self.lane_offsets(np.atleast_2d(xy), LANE_REACH)
         lengths = np.array([self.lanes[i].centerline.length for i in ids])
         cost = np.abs(d[0]) + np.maximum(np.maximum(-s[0], s[0] - lengths), 0.0)
         if heading is not None:

@@ -18,7 +18,7 @@ import numpy as np
 from ..agents import PEDESTRIAN, STATIC
 from ..ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
 from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
-from ..roadmap import PREFERENCE_MARGIN, RoadMap
+from ..roadmap import LANE_REACH, PREFERENCE_MARGIN, RoadMap
 from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW,
                         savgol)
 
@@ -146,16 +146,17 @@ def drivable_area(ego: Array, roadmap: RoadMap) -> float:
 
 def lane_directions(roadmap: RoadMap, xy: Array, route: Sequence[int] = ()) -> tuple[Array, list[list[int]]]:
     """For points (N, 2): the heading of the nearest lane (route lanes preferred) and the lanes holding each."""
-    s, d, ids = roadmap.lane_offsets(xy)
+    s, d, ids = roadmap.lane_offsets(xy, LANE_REACH)
     lengths = np.array([roadmap.lanes[i].centerline.length for i in ids])
     widths = np.array([roadmap.lanes[i].width for i in ids])
     cost = np.abs(d) + np.maximum(np.maximum(-s, s - lengths), 0.0)
     if route:
         cost = cost + PREFERENCE_MARGIN * ~np.isin(ids, list(route))[None]
     nearest = cost.argmin(axis=1)
-    heading = np.array([
-        roadmap.lanes[ids[j]].centerline.interpolate(np.clip(s[n, j], 0, lengths[j]))[1] for n, j in enumerate(nearest)
-    ])
+    heading = np.empty(len(nearest))
+    for j in np.unique(nearest):  # one interpolation per lane
+        rows = np.flatnonzero(nearest == j)
+        heading[rows] = roadmap.lanes[ids[j]].centerline.interpolate(np.clip(s[rows, j], 0, lengths[j]))[1]
     inside = (np.abs(d) <= widths / 2) & (s >= 0) & (s <= lengths)
     return heading, [list(ids[row]) or [int(ids[j])] for row, j in zip(inside, nearest)]
 
