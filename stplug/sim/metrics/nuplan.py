@@ -83,7 +83,11 @@ def agent_boxes(agents: Array, size: Array) -> Array:
 
 def in_single_lane(roadmap: RoadMap, corners: Array) -> bool:
     """True if one lane, or a lane and its successors/predecessors, holds all four corners."""
-    holders = [set(ids) for ids in roadmap.lanes_containing(corners)]
+    return _one_lane_holds(roadmap, [set(ids) for ids in roadmap.lanes_containing(corners)])
+
+
+def _one_lane_holds(roadmap: RoadMap, holders: Sequence[set[int]]) -> bool:
+    """in_single_lane from the lanes holding each corner."""
     if any(not h for h in holders):
         return False
     for lane in set.union(*holders):
@@ -195,12 +199,16 @@ def progress_ratio(ego_progress: float, expert_progress: float | None) -> float:
     return min(1.0, max(ego_progress, PROGRESS_TAU) / max(expert_progress, PROGRESS_TAU))
 
 
-def ego_unconstrained(roadmap: RoadMap, corners: Array) -> bool:
-    """nuPlan's condition for counting lateral tracks in TTC: the ego across lanes, off-road, or in an intersection."""
-    holders = roadmap.lanes_containing(corners)
-    if any(roadmap.lanes[i].is_connector for held in holders for i in held):
-        return True
-    return not in_single_lane(roadmap, corners)
+def ego_unconstrained(roadmap: RoadMap, corners: Array) -> Array:
+    """nuPlan's condition for counting lateral tracks in TTC, per frame of corners (F, 4, 2): the ego
+    across lanes, off-road, or in an intersection (F,) bool."""
+    held = roadmap.lanes_containing(corners.reshape(-1, 2))
+    out = np.empty(len(corners), dtype=bool)
+    for f in range(len(corners)):
+        holders = [set(ids) for ids in held[4 * f : 4 * f + 4]]
+        connector = any(roadmap.lanes[i].is_connector for h in holders for i in h)
+        out[f] = connector or not _one_lane_holds(roadmap, holders)
+    return out
 
 
 def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found: Sequence[Collision],
@@ -230,7 +238,7 @@ def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found
     lateral = candidates & (bearing > AHEAD_ANGLE) & ~crossing
     if roadmap is not None and lateral.any():
         frames = np.flatnonzero(lateral.any(axis=1))
-        counts = np.array([ego_unconstrained(roadmap, corners[n]) for n in frames])
+        counts = ego_unconstrained(roadmap, corners[frames])
         candidates[frames[~counts]] &= ~lateral[frames[~counts]]
     n_idx, a_idx = np.nonzero(candidates)
     if len(n_idx) == 0:
