@@ -8,8 +8,10 @@ ego's states at 10 Hz from 2 s before the scenario's start (frame HISTORY) to
 called once with the observations of every active scenario, each plan is
 tracked by the ego's controller, and the other agents either replay the log
 (non-reactive) or drive with nuPlan's IDM settings along the paths they had
-in the log (reactive). A planner failure in one scenario ends that scenario
-with an error and leaves the others running.
+in the log (reactive). The egos of all scenarios are tracked as one batch,
+and so are the reactive agents (one Agents with a scene index per agent).
+A planner failure in one scenario ends that scenario with an error and
+leaves the others running.
 """
 
 from __future__ import annotations
