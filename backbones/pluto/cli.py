@@ -1,6 +1,6 @@
 """Command-line stages for the Pluto-like backbone: ``stplug train-backbone`` and ``stplug eval``.
 
-    stplug train-backbone --seeds 100-109 --epochs 20 --out pluto_small.safetensors
+    stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --out pluto_small.safetensors   # the shipped weights
     stplug eval --weights pluto_small.safetensors --seeds 0-1
 
 Training seeds and evaluation seeds are disjoint by default (100+ vs 0+).
@@ -22,9 +22,9 @@ from .model import PRESETS, PlutoPlanner
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_SMALL = WEIGHTS_DIR / "pluto_small.safetensors"
-DEFAULT_TRAIN_SEEDS = "100-109"
+DEFAULT_TRAIN_SEEDS = "100-111"
 DEFAULT_EVAL_SEEDS = "0-1"
-DEFAULT_PERTURBED = 1
+DEFAULT_PERTURBED = 2
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -60,7 +60,7 @@ def train_backbone_main(argv: list[str]) -> None:
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
     parser.add_argument("--seeds", default=DEFAULT_TRAIN_SEEDS, help=f"log seeds per type (default {DEFAULT_TRAIN_SEEDS})")
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--epochs", type=int, default=15)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--perturbed", type=int, default=DEFAULT_PERTURBED,
