@@ -58,11 +58,6 @@ class EgoState:
         return np.array([self.x, self.y, self.heading, self.v, self.a, self.steer])
 
 
-def bicycle_step(state: EgoState, accel_cmd: float, steer_cmd: float, dt: float) -> EgoState:
-    """Advance the kinematic bicycle with first-order actuator lags."""
-    return EgoState(*bicycle_steps(state.as_array()[None], np.array([accel_cmd]), np.array([steer_cmd]), dt)[0])
-
-
 def bicycle_steps(states: Array, accel_cmd: Array, steer_cmd: Array, dt: float) -> Array:
     """The bicycle for B egos at once: states (B, 6) [x, y, heading, v, a, steer], commands (B,) -> (B, 6)."""
     x, y, heading0, v0, a0, steer0 = states.T

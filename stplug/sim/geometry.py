@@ -143,11 +143,3 @@ def to_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float)
     rel = np.asarray(xy) - origin_xy
     local = np.stack([rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c], axis=-1)
     return local, wrap_angle(np.asarray(heading) - origin_heading)
-
-
-def from_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float) -> tuple[Array, Array]:
-    """Points and headings given in a frame at origin, back in the world frame."""
-    c, s = np.cos(origin_heading), np.sin(origin_heading)
-    xy = np.asarray(xy)
-    world = np.stack([xy[..., 0] * c - xy[..., 1] * s, xy[..., 0] * s + xy[..., 1] * c], axis=-1) + origin_xy
-    return world, wrap_angle(np.asarray(heading) + origin_heading)
