@@ -49,6 +49,11 @@ def _encode(planner: PlutoPlanner, inputs: list[Mapping[str, torch.Tensor]]) -> 
     return out
 
 
+def _set_past(sample: dict[str, Any], offset: int, inputs: Any) -> None:
+    """Replace one past frame of a sample (a shallow copy: the caller's samples are not changed)."""
+    sample["past"] = {**sample["past"], offset: inputs}
+
+
 def with_encodings(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], use_disk: bool = True) -> list[dict[str, Any]]:
     """Samples whose inputs (and past inputs) carry the frozen encoder's output."""
     if planner.training:
@@ -77,9 +82,7 @@ def with_encodings(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], 
             if offset is None:
                 result[i]["inputs"] = dict(samples[i]["inputs"], encoding=enc, encoding_mask=mask)
             else:
-                past = dict(result[i]["past"])
-                past[offset] = dict(samples[i]["past"][offset], encoding=enc, encoding_mask=mask)
-                result[i]["past"] = past
+                _set_past(result[i], offset, dict(samples[i]["past"][offset], encoding=enc, encoding_mask=mask))
     return result
 
 
@@ -94,9 +97,7 @@ def with_past_frames(model: stplug.STModel, samples: Sequence[Mapping[str, Any]]
             rows = have[start : start + ENCODE_BATCH]
             frame = model.past_frame(default_collate([samples[i]["past"][offset] for i in rows]))
             for j, i in enumerate(rows):
-                past = dict(result[i]["past"])
-                past[offset] = {k: v[j] for k, v in frame.items()}
-                result[i]["past"] = past
+                _set_past(result[i], offset, {k: v[j] for k, v in frame.items()})
     return result
 
 

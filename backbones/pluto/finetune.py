@@ -1,6 +1,6 @@
 """``stplug finetune``: the paper's fine-tuning of the adapter on a frozen Pluto-like backbone.
 
-    stplug finetune --weights pluto_small.safetensors --seeds 200-203 --out my-adapter
+    stplug finetune --weights pluto_small.safetensors --finetune-seeds 200-203 --out my-adapter
 
 Sum fusion, interval 10 over a 20-frame window, comfort loss, 5 epochs, AdamW 1e-3 /
 1e-4 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults). History by

@@ -135,12 +135,11 @@ class RulePlanner:
                 targets = np.array(self.speed_fractions) * obs.roadmap.speed_limit_at(cand.lanes[:1])
                 owners.append(i)
                 jobs.append((cand, float(obs.ego_now[3]), targets, forecasts[i]))
-        rolls = self.rollouts(jobs, PLAN_STEPS)
-        plans = []
-        for i, (obs, stream) in enumerate(zip(observations, stream_ids)):
-            mine = [(job[0], roll) for owner, job, roll in zip(owners, jobs, rolls) if owner == i]
-            plans.append(self.choose(obs, stream, mine, forecasts[i]))
-        return np.stack(plans)
+        proposals: list[list[tuple[Candidate, dict[str, Array]]]] = [[] for _ in observations]
+        for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
+            proposals[owner].append((job[0], roll))
+        return np.stack([self.choose(obs, stream, mine, forecast)
+                         for obs, stream, mine, forecast in zip(observations, stream_ids, proposals, forecasts)])
 
     # ---------------------------------------------------------------- steps
     def candidates(self, obs: Observation, stream: str) -> list[Candidate]:

@@ -165,17 +165,28 @@ def lane_directions(roadmap: RoadMap, xy: Array, route: Sequence[int] = ()) -> t
     return heading, [list(ids[row]) or [int(ids[j])] for row, j in zip(inside, nearest)]
 
 
-def wrong_way_distance(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> Array:
+Directions = tuple[Array, list[list[int]]]  # lane_directions of the ego's box centres at every frame
+
+
+def ego_directions(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> Directions:
+    """lane_directions at the ego's box centre of every frame (N,), shared by direction and speed limit."""
+    centre, _ = ego_boxes(ego)
+    return lane_directions(roadmap, centre, route)
+
+
+def wrong_way_distance(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
+                       directions: Directions | None = None) -> Array:
     """Per step, the distance (m) driven against the direction of the lane under the ego (N-1,)."""
     centre, _ = ego_boxes(ego)
-    heading, _ = lane_directions(roadmap, centre[:-1], route)
+    heading = (directions or ego_directions(ego, roadmap, route))[0][:-1]
     step = np.diff(centre, axis=0)
     return np.maximum(0.0, -(step * np.stack([np.cos(heading), np.sin(heading)], -1)).sum(-1))
 
 
-def driving_direction(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> float:
+def driving_direction(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
+                      directions: Directions | None = None) -> float:
     """Worst 1 s window of wrong-way distance: < 2 m -> 1, < 6 m -> 0.5, else 0."""
-    against = wrong_way_distance(ego, roadmap, route)
+    against = wrong_way_distance(ego, roadmap, route, directions)
     if len(against) == 0:
         return 1.0
     window = min(DIRECTION_WINDOW, len(against))
@@ -253,10 +264,9 @@ def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found
     return float(not early.any())
 
 
-def speed_limit(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> float:
+def speed_limit(ego: Array, roadmap: RoadMap, route: Sequence[int] = (), directions: Directions | None = None) -> float:
     """max(0, 1 - integral(overspeed dt) / (SPEED_TOLERANCE * duration))."""
-    centre, _ = ego_boxes(ego)
-    _, lanes = lane_directions(roadmap, centre, route)
+    _, lanes = directions or ego_directions(ego, roadmap, route)
     limits = np.array([roadmap.speed_limit_at(held) for held in lanes])
     over = float(np.maximum(ego[:, 3] - limits, 0.0).sum() * DT)
     duration = max((len(ego) - 1) * DT, DT)
@@ -298,14 +308,15 @@ def closed_loop_score(
     found = collisions(ego, agents, kind, size, roadmap)
     ego_progress = progress_along(baseline, ego) if baseline is not None else 0.0
     ratio = progress_ratio(ego_progress, expert_progress if baseline is not None else None)
+    directions = ego_directions(ego, roadmap, route)
     m = {
         "no_at_fault_collisions": collision_score(found),
         "drivable_area_compliance": drivable_area(ego, roadmap),
-        "driving_direction_compliance": driving_direction(ego, roadmap, route),
+        "driving_direction_compliance": driving_direction(ego, roadmap, route, directions),
         "ego_is_making_progress": float(ratio >= MIN_PROGRESS_RATIO),
         "ego_progress_along_expert_route": ratio,
         "time_to_collision_within_bound": time_to_collision(ego, agents, kind, size, found, roadmap),
-        "speed_limit_compliance": speed_limit(ego, roadmap, route),
+        "speed_limit_compliance": speed_limit(ego, roadmap, route, directions),
         "ego_is_comfortable": comfort(ego),
     }
     multiplier = (m["no_at_fault_collisions"] * m["drivable_area_compliance"]
