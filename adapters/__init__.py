@@ -1,7 +1,8 @@
-"""Bindings between stplug and bundled backbones or outside tools (installed as ``stplug.adapters``).
+"""Bindings between stplug and the bundled backbones (installed as ``stplug.adapters``).
 
-Importing this package registers the taps of the bundled backbones, so that
-``stplug.attach(planner)`` needs no tap for them (see ``stplug.register_tap``).
+One module per backbone: its registered tap, its fine-tuning loss and its
+recipe (how stplug's drivers build its samples and drive it in stplug.sim).
+Each module is announced as an entry point of the group ``stplug.adapters``
+(pyproject.toml), so ``stplug.attach(planner)`` finds its tap without the core
+ever importing a backbone; importing the module registers it directly.
 """
-
-from . import pluto  # noqa: F401  (registers the Pluto-like planner's tap)

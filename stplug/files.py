@@ -13,21 +13,18 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import uuid
-from collections.abc import Iterator
-from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
-from torch import nn
+from torch import Tensor, nn
 
 from .config import STConfig
-from .model import STModel, attach
 from .tap import Tap
+from .utils.atomic import atomic_folder, fsync_write
 from .version import __version__
 
 CONFIG_NAME = "adapter_config.json"
@@ -39,57 +36,27 @@ class AdapterFileError(ValueError):
     """An adapter folder that is missing, corrupt, or made for another planner."""
 
 
-# ------------------------------------------------------------------ atomic io
-def _fsync_write(path: Path, data: bytes) -> None:
-    with open(path, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
+class Adapted(Protocol):
+    """What an adapter folder is written from (an STModel; stplug.model owns the class)."""
+
+    planner: nn.Module
+    tap: Tap
+    config: STConfig
+    d_model: int
+    scene_dim: int | None
+
+    def adapter_state_dict(self) -> dict[str, Tensor]: ...
 
 
-def write_file_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
-        _fsync_write(tmp, data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+@dataclass(frozen=True)
+class SavedAdapter:
+    """The verified contents of an adapter folder."""
 
-
-@contextmanager
-def atomic_folder(path: str | os.PathLike[str], allowed: set[str]) -> Iterator[Path]:
-    """Yield a fresh temporary folder that replaces ``path`` when the block succeeds.
-
-    An existing ``path`` is replaced only if it holds nothing but ``allowed``
-    names (an earlier save), so unrelated files are never deleted.
-    """
-    path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise FileExistsError(f"{path} exists and is not a folder")
-        foreign = sorted(p.name for p in path.iterdir() if p.name not in allowed)
-        if foreign:
-            raise FileExistsError(f"{path} holds other files ({foreign[:5]}); refusing to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    token = uuid.uuid4().hex[:8]
-    tmp = path.with_name(f".{path.name}.tmp-{token}")
-    tmp.mkdir()
-    try:
-        yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{token}")
-            os.rename(path, old)
-            os.rename(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    folder: Path
+    config: STConfig
+    tap: Tap
+    fingerprint: dict[str, Any]
+    state: dict[str, Tensor]
 
 
 # ---------------------------------------------------------------- fingerprint
@@ -99,7 +66,7 @@ def _module_summary(module: nn.Module) -> dict[str, Any]:
     return {"parameters": sum(p.numel() for p in module.parameters()), "shapes": digest}
 
 
-def fingerprint(model: STModel) -> dict[str, Any]:
+def fingerprint(model: Adapted) -> dict[str, Any]:
     """What the adapter assumes of its backbone: class, feature sizes, tapped modules' shapes."""
     paths = {b.site.module for b in model.tap.bindings().values() if b.site.module}
     paths |= set(model.config.train_modules)
@@ -112,7 +79,7 @@ def fingerprint(model: STModel) -> dict[str, Any]:
     }
 
 
-def _fingerprint_differences(saved: dict[str, Any], found: dict[str, Any]) -> list[str]:
+def fingerprint_differences(saved: dict[str, Any], found: dict[str, Any]) -> list[str]:
     diffs = []
     for key in ("planner", "d_model", "scene_dim"):
         if saved.get(key) != found.get(key):
@@ -126,7 +93,7 @@ def _fingerprint_differences(saved: dict[str, Any], found: dict[str, Any]) -> li
 
 
 # ------------------------------------------------------------------ save/load
-def write_adapter_files(model: STModel, folder: Path) -> None:
+def write_adapter_files(model: Adapted, folder: Path) -> None:
     """Write adapter_config.json and adapter.safetensors into an existing folder."""
     state = {k: v.detach().contiguous().cpu() for k, v in model.adapter_state_dict().items()}
     weights = save_safetensors_bytes(state, metadata={"format": "stplug-adapter", "version": __version__})
@@ -138,11 +105,11 @@ def write_adapter_files(model: STModel, folder: Path) -> None:
         "fingerprint": fingerprint(model),
         "weights_sha256": hashlib.sha256(weights).hexdigest(),
     }
-    _fsync_write(folder / WEIGHTS_NAME, weights)
-    _fsync_write(folder / CONFIG_NAME, json.dumps(config, indent=2, sort_keys=True).encode())
+    fsync_write(folder / WEIGHTS_NAME, weights)
+    fsync_write(folder / CONFIG_NAME, json.dumps(config, indent=2, sort_keys=True).encode())
 
 
-def save_adapter(model: STModel, path: str | os.PathLike[str]) -> Path:
+def save_adapter(model: Adapted, path: str | os.PathLike[str]) -> Path:
     """Write the adapter folder atomically; returns its path."""
     with atomic_folder(path, {CONFIG_NAME, WEIGHTS_NAME}) as tmp:
         write_adapter_files(model, tmp)
@@ -168,12 +135,11 @@ def read_adapter_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return data
 
 
-def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerprint: bool = True) -> STModel:
-    """Attach the adapter saved at ``path`` to ``planner``; outputs equal the saved model's.
+def read_adapter(path: str | os.PathLike[str]) -> SavedAdapter:
+    """Read and verify an adapter folder (config fields, weights' SHA-256, readable safetensors).
 
-    Raises AdapterFileError for a missing or corrupt folder, or one made for a
-    planner with other shapes (the message lists what differs). The loaded
-    adapter is trainable, like a freshly attached one.
+    Raises AdapterFileError naming the file for a missing or corrupt folder;
+    ``stplug.load_adapter`` attaches what it returns to a planner.
     """
     folder = Path(path)
     data = read_adapter_config(folder)
@@ -191,19 +157,4 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
         state = load_safetensors_bytes(blob)
     except (SafetensorError, ValueError) as err:
         raise AdapterFileError(f"{weights_file} is not a readable safetensors file ({err})") from err
-    config = STConfig.from_dict(data["config"])
-    tap = Tap.from_dict(data["tap"])
-    saved = data["fingerprint"]
-    model = attach(planner, tap, config)
-    if check_fingerprint:
-        diffs = _fingerprint_differences(saved, fingerprint(model))
-        if diffs:
-            model.unload()
-            raise AdapterFileError(f"{folder} was saved for another planner: " + "; ".join(diffs))
-    try:
-        model.load_adapter_state_dict(state)
-    except KeyError as err:
-        model.unload()
-        raise AdapterFileError(f"{folder}: {err.args[0]}") from err
-    return model
-
+    return SavedAdapter(folder, STConfig.from_dict(data["config"]), Tap.from_dict(data["tap"]), data["fingerprint"], state)

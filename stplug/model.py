@@ -27,6 +27,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from . import files
 from .access import find_module
 from .adapter import STAdapter
 from .candidates import candidates, query_padding
@@ -34,6 +35,7 @@ from .capture import CaptureSession
 from .config import STConfig
 from .history import assemble_slots, duplicate_slots
 from .pool import Frame, IntentionPool, StreamId, detach_frame, normalise_ids
+from .registry import tap_for
 from .tap import Binding, Tap, TapError
 
 FRAME_ROLES = ("planning", "query_mask", "keys")
@@ -169,9 +171,7 @@ class STModel(nn.Module):
 
     def save_adapter(self, path: str | os.PathLike[str]) -> Path:
         """Write the adapter folder atomically (see ``stplug.save_adapter``)."""
-        from .files import save_adapter
-
-        return save_adapter(self, path)
+        return files.save_adapter(self, path)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
@@ -423,8 +423,6 @@ def attach(
     if isinstance(planner, STModel):
         raise TypeError("this planner already carries an adapter; attach to model.planner instead")
     if tap is None:
-        from .registry import tap_for
-
         tap = tap_for(planner)
     config = config or STConfig()
     for role, binding in tap.bindings().items():
@@ -472,3 +470,32 @@ def _feature_sizes(planner: nn.Module, tap: Tap, config: STConfig, example: Any)
 def _site_dim(planner: nn.Module, binding: Binding) -> int | None:
     module = find_module(planner, binding.site.module)
     return _infer_dim(module, output=binding.site.is_output)
+
+
+def save_adapter(model: STModel, path: str | os.PathLike[str]) -> Path:
+    """Write ``model``'s adapter folder atomically; returns its path (see stplug.files for the format)."""
+    if not isinstance(model, STModel):
+        raise TypeError(f"save_adapter() needs the model returned by stplug.attach, got {type(model).__name__}")
+    return files.save_adapter(model, path)
+
+
+def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerprint: bool = True) -> STModel:
+    """Attach the adapter saved at ``path`` to ``planner``; outputs equal the saved model's.
+
+    Raises AdapterFileError for a missing or corrupt folder, or one made for a
+    planner with other shapes (the message lists what differs). The loaded
+    adapter is trainable, like a freshly attached one.
+    """
+    saved = files.read_adapter(path)
+    model = attach(planner, saved.tap, saved.config)
+    if check_fingerprint:
+        diffs = files.fingerprint_differences(saved.fingerprint, files.fingerprint(model))
+        if diffs:
+            model.unload()
+            raise files.AdapterFileError(f"{saved.folder} was saved for another planner: " + "; ".join(diffs))
+    try:
+        model.load_adapter_state_dict(saved.state)
+    except KeyError as err:
+        model.unload()
+        raise files.AdapterFileError(f"{saved.folder}: {err.args[0]}") from err
+    return model

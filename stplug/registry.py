@@ -1,20 +1,28 @@
 """Taps registered per planner class, so that ``stplug.attach(planner)`` needs no tap.
 
-The bundled backbones register theirs in ``stplug.adapters``; users can do
-the same for their own planner classes.
+The core knows no backbone. A backbone's adapter module calls ``register_tap``
+when it is imported, and announces itself to stplug as an entry point of the
+group ``stplug.adapters`` (the bundled ones in stplug's own pyproject.toml):
+
+    [project.entry-points."stplug.adapters"]
+    my_planner = "my_package.stplug_adapter"
+
+The first lookup that finds no tap imports the announced modules once; a
+planner class registered by a plain ``register_tap`` call needs no entry point.
 """
 
 from __future__ import annotations
 
 import importlib
+from importlib.metadata import entry_points
 
 from torch import nn
 
 from .tap import Tap, TapError
 
+ENTRY_POINT_GROUP = "stplug.adapters"
 _TAPS: dict[type, Tap] = {}
-# Modules that register taps for the bundled backbones when imported.
-_BUNDLED = ("stplug.adapters",)
+_loaded_entry_points = False
 
 
 def register_tap(planner_class: type, tap: Tap) -> None:
@@ -26,15 +34,50 @@ def register_tap(planner_class: type, tap: Tap) -> None:
     _TAPS[planner_class] = tap
 
 
-def tap_for(planner: nn.Module) -> Tap:
-    """The registered tap for this planner's class (nearest base class first)."""
-    for name in _BUNDLED:
-        importlib.import_module(name)
+def registered_taps() -> dict[type, Tap]:
+    """A copy of the registry (planner class -> tap)."""
+    return dict(_TAPS)
+
+
+def restore_taps(taps: dict[type, Tap]) -> None:
+    """Replace the registry by ``taps`` (what ``registered_taps`` returned); for tests."""
+    _TAPS.clear()
+    _TAPS.update(taps)
+
+
+def load_entry_points() -> list[str]:
+    """Import every module announced under ENTRY_POINT_GROUP (once); their names."""
+    global _loaded_entry_points
+    names = []
+    for point in entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            importlib.import_module(point.value)
+        except ImportError as err:
+            raise TapError(f"the stplug adapter module {point.value!r} (entry point {point.name!r}) "
+                           f"cannot be imported: {err}") from err
+        names.append(point.name)
+    _loaded_entry_points = True
+    return names
+
+
+def _lookup(planner: nn.Module) -> Tap | None:
     for cls in type(planner).__mro__:
         if cls in _TAPS:
             return _TAPS[cls]
+    return None
+
+
+def tap_for(planner: nn.Module) -> Tap:
+    """The registered tap for this planner's class (nearest base class first)."""
+    tap = _lookup(planner)
+    if tap is None and not _loaded_entry_points:
+        load_entry_points()
+        tap = _lookup(planner)
+    if tap is not None:
+        return tap
     known = ", ".join(sorted(c.__qualname__ for c in _TAPS)) or "none"
     raise TapError(
         f"no tap is registered for {type(planner).__qualname__} (registered: {known}); pass one: "
-        "stplug.attach(planner, stplug.Tap(planning=('decoder', 'b r m d'), ...))"
+        "stplug.attach(planner, stplug.Tap(planning=('decoder', 'b r m d'), ...)), or register it with "
+        "stplug.register_tap(PlannerClass, tap)"
     )

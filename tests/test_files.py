@@ -9,7 +9,8 @@ import pytest
 import torch
 
 import stplug
-from stplug.files import CONFIG_NAME, WEIGHTS_NAME, atomic_folder
+from stplug.files import CONFIG_NAME, WEIGHTS_NAME
+from stplug.utils import atomic_folder
 from stplug.testing import max_abs_diff, randomise_adapter
 from stplug.toys import TINY, TOYS, Toy, ToySize
 

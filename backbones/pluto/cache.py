@@ -20,8 +20,8 @@ from safetensors.torch import save as save_bytes
 from torch.utils.data import default_collate
 
 import stplug
-from stplug.cache import cache_dir
-from stplug.files import write_file_atomic
+from stplug.utils import cache_dir
+from stplug.utils import write_file_atomic
 
 from .model import PlutoPlanner
 

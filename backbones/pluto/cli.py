@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from stplug.sim import SCENARIO_TYPES
-from stplug.training.progress import Progress
+from stplug.utils import Progress
 
 from .model import PRESETS, PlutoPlanner
 

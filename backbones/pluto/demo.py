@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stplug.files import write_file_atomic
+from stplug.utils import write_file_atomic
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 

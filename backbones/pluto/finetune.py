@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 import stplug
-from stplug.files import write_file_atomic
+from stplug.utils import write_file_atomic
 from stplug.sim import SCENARIO_TYPES
 from stplug.training.finetune import FinetuneResult
 

@@ -20,9 +20,9 @@ from safetensors.torch import save as save_safetensors
 from torch import Tensor
 from torch.utils.data import default_collate
 
-from stplug.files import write_file_atomic
+from stplug.utils import write_file_atomic
 from stplug.training.finetune import epoch_batches
-from stplug.training.progress import Progress
+from stplug.utils import Progress
 from stplug.training.schedule import warmup_cosine
 
 from .data import select_targets

@@ -13,8 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..files import write_file_atomic
-from ..training.progress import Progress
+from ..utils import write_file_atomic
+from ..utils import Progress
 from .expert import ExpertPlanner, IDMPlanner
 from .report import evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES

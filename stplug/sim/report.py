@@ -94,7 +94,7 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
 
 def write_csv(rows: Sequence[Row], path: str | os.PathLike[str]) -> None:
     """Per-scenario rows with every metric, written atomically."""
-    from ..files import write_file_atomic
+    from ..utils import write_file_atomic
 
     metric_names = sorted({k for r in rows for k in r.metrics})
     buffer = io.StringIO()

@@ -148,7 +148,7 @@ _LOG_ARRAYS = ("ego", "agents", "kind", "size", "paths", "s0", "d0")
 
 def _log_path(scenario_type: str, seed: int, duration: float) -> Path:
     """Where the log of Scenario(type, seed, duration) is cached (its name is "type-seed")."""
-    from ..cache import cache_dir
+    from ..utils import cache_dir
     from ..version import __version__
 
     return cache_dir("logs", f"v{__version__}-f{LOG_FORMAT}") / f"{scenario_type}-{seed}-{duration:g}s.npz"
@@ -158,7 +158,7 @@ def cached_log(scenario_type: str, seed: int, duration: float | None = None) -> 
     """The expert log of a scenario, generated once and kept under the cache directory."""
     import io
 
-    from ..files import write_file_atomic
+    from ..utils import write_file_atomic
     from .scenarios import DURATION, make_scenario
 
     scenario = make_scenario(scenario_type, seed, duration or DURATION)
@@ -305,7 +305,7 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
     With ``label``, a progress bar over the steps is shown on stderr.
     """
-    from ..training.progress import Progress
+    from ..utils import Progress
 
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]

@@ -34,11 +34,11 @@ from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import default_collate
 
-from ..files import CONFIG_NAME, WEIGHTS_NAME, atomic_folder, read_adapter_config, write_adapter_files
+from ..files import CONFIG_NAME, WEIGHTS_NAME, read_adapter_config, write_adapter_files
 from ..losses import PlanningLoss
 from ..model import STModel
 from . import distributed
-from .progress import Progress
+from ..utils import Progress, atomic_folder
 from .schedule import warmup_cosine
 
 TRAINER_STATE = "trainer_state.pt"
