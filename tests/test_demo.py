@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stplug.backbones.pluto.cli import SHIPPED_SMALL
-from stplug.backbones.pluto.train import load_planner
+from stplug.backbones.pluto.files import SHIPPED_SMALL
+from stplug.backbones.pluto.files import load_planner
 
 MAX_SHIPPED_BYTES = 5 * 2**20
 

@@ -201,7 +201,8 @@ def replace_roadmap(obs: Observation, roadmap: object) -> Observation:
 
 
 def test_phase_one_loss_decreases_and_weights_round_trip(samples: list, tmp_path: object) -> None:
-    from stplug.backbones.pluto.train import load_planner, save_planner, train_backbone
+    from stplug.backbones.pluto.files import load_planner, save_planner
+    from stplug.backbones.pluto.train import train_backbone
 
     torch.manual_seed(0)
     planner = PlutoPlanner(TINY)

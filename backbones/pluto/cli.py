@@ -18,10 +18,9 @@ import torch
 from stplug.sim import SCENARIO_TYPES
 from stplug.utils import Progress
 
+from .files import SHIPPED_SMALL
 from .model import PRESETS, PlutoPlanner
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED_SMALL = WEIGHTS_DIR / "pluto_small.safetensors"
 DEFAULT_TRAIN_SEEDS = "100-111"
 DEFAULT_EVAL_SEEDS = "0-1"
 DEFAULT_PERTURBED = 2
@@ -54,7 +53,8 @@ def logs_for(types: list[str], seeds: list[int], label: str, duration: float | N
 
 def train_backbone_main(argv: list[str]) -> None:
     from .data import collate_logs
-    from .train import save_planner, train_backbone
+    from .files import save_planner
+    from .train import train_backbone
 
     parser = argparse.ArgumentParser(prog="stplug train-backbone", description="phase-1 training on expert logs")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="small")
@@ -86,7 +86,7 @@ def eval_main(argv: list[str]) -> None:
     from stplug.sim.report import evaluate, markdown_table
 
     from .planner import PlutoSimPlanner
-    from .train import load_planner
+    from .files import load_planner
 
     parser = argparse.ArgumentParser(prog="stplug eval", description="the backbone (and an adapter) in closed loop")
     parser.add_argument("--weights", type=Path, default=SHIPPED_SMALL)

@@ -33,7 +33,7 @@ from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from .cli import logs_for, parse_seeds
 from .finetune import add_arguments, finetune_adapter
 from .planner import PlutoSimPlanner
-from .train import load_planner
+from .files import load_planner
 
 EVAL_SEEDS = "0-9"
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")

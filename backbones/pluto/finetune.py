@@ -24,9 +24,10 @@ from stplug.sim import SCENARIO_TYPES
 from stplug.training.finetune import FinetuneResult
 
 from .cache import with_encodings, with_past_frames
-from .cli import SHIPPED_SMALL, logs_for, parse_seeds
+from .cli import logs_for, parse_seeds
+from .files import SHIPPED_SMALL
 from .data import collate_logs
-from .train import load_planner
+from .files import load_planner
 
 FINETUNE_SEEDS = "200-203"  # disjoint from the backbone's training seeds (100+) and evaluation seeds (0+)
 HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)

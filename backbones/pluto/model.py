@@ -29,7 +29,7 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
-from stplug.decoder import DecoderLayer
+from .layers import PlanningDecoderLayer
 
 FOURIER_BANDS = 16
 AGENT_CHANNELS = 9
@@ -107,7 +107,7 @@ class PlanningDecoder(nn.Module):
     def __init__(self, cfg: PlutoConfig) -> None:
         super().__init__()
         self.layers = nn.ModuleList(
-            [DecoderLayer(cfg.d, cfg.d, ("r", "m"), cfg.heads, 4, cfg.dropout) for _ in range(cfg.decoder_layers)]
+            [PlanningDecoderLayer(cfg.d, cfg.heads, cfg.dropout) for _ in range(cfg.decoder_layers)]
         )
         self.norm = nn.LayerNorm(cfg.d)
 

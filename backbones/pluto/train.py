@@ -9,23 +9,21 @@ AdamW, warm-up then cosine, gradient clipping, a progress bar and a checkpoint
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save as save_safetensors
 from torch import Tensor
 from torch.utils.data import default_collate
 
-from stplug.utils import write_file_atomic
 from stplug.training.finetune import epoch_batches
 from stplug.utils import Progress
 from stplug.training.schedule import warmup_cosine
 
 from .data import select_targets
+from .files import save_planner
 from .model import PlutoPlanner
 
 WARMUP_FRACTION = 0.1
@@ -85,34 +83,3 @@ def train_backbone(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], 
             save_planner(planner, checkpoint, {"history": history})
     planner.eval()
     return history
-
-
-def save_planner(planner: PlutoPlanner, path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
-    """Weights as safetensors with the config in the metadata (atomic)."""
-    state = {k: v.detach().contiguous().cpu() for k, v in planner.state_dict().items()}
-    metadata = {"format": "stplug-pluto", "config": json.dumps(planner.cfg.to_dict()),
-                "extra": json.dumps(dict(extra or {}))}
-    return write_file_atomic(path, save_safetensors(state, metadata=metadata))
-
-
-def load_planner(path: str | Path) -> PlutoPlanner:
-    """A planner from save_planner's file; a wrong or corrupt file is an error that says so."""
-    from safetensors import SafetensorError, safe_open
-    from safetensors.torch import load_file
-
-    from .model import PlutoConfig
-
-    path = Path(path)
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            metadata = handle.metadata() or {}
-        state = load_file(str(path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{path} is not a readable safetensors file ({err})") from err
-    if metadata.get("format") != "stplug-pluto":
-        raise ValueError(f"{path} holds no stplug Pluto weights (format {metadata.get('format')!r})")
-    planner = PlutoPlanner(PlutoConfig(**json.loads(metadata["config"])))
-    missing, unexpected = planner.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{path} does not fit PlutoPlanner: missing {missing[:5]}, unexpected {unexpected[:5]}")
-    return planner.eval()
