@@ -1,20 +1,27 @@
 """stplug glue for the bundled Pluto-like planner (stplug.backbones.pluto).
 
 Importing this module registers TAP for PlutoPlanner, so ``stplug.attach(planner)``
-needs no tap argument. PlutoLoss is the fine-tuning loss with Pluto's target
+needs no tap argument, and BACKBONE, the record through which stplug's drivers
+(``stplug train-backbone / finetune / eval / demo --backbone pluto``) train,
+fine-tune and drive it. PlutoLoss is the fine-tuning loss with Pluto's target
 selection (reference line nearest to the ground truth, progress bin along it).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
 
-from stplug.backbones.pluto.data import select_targets
-from stplug.backbones.pluto.model import PlutoPlanner
+from stplug.backbones.pluto.cache import with_encodings
+from stplug.backbones.pluto.data import collate_logs, select_targets
+from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pluto.model import PRESETS, PlutoPlanner
+from stplug.backbones.pluto.planner import PlutoSimPlanner
+from stplug.backbones.pluto.train import train_backbone
 from stplug.losses import PlanningLoss
+from stplug.recipes.registry import Backbone, register_backbone
 from stplug.registry import register_tap
 from stplug.tap import Tap
 
@@ -28,6 +35,10 @@ TAP = Tap(
     score=("[score]", "b r m"),
     trajectory_channels="x y cos sin vx vy",
 )
+HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
+TRAIN_SEEDS = "100-111"  # the shipped weights' log seeds per type
+TRAIN_EPOCHS = 15
+PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbation.md)
 
 register_tap(PlutoPlanner, TAP)
 
@@ -43,3 +54,24 @@ class PlutoLoss(PlanningLoss):
         inputs = batch["inputs"]
         r, m = select_targets(inputs["refs"], inputs["refs_mask"], batch["target"], batch["target_mask"], self.modes)
         return r * self.modes + m
+
+
+def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int) -> list[dict[str, Any]]:
+    return collate_logs(logs, past_offset=past_offset, perturbed=perturbed)  # type: ignore[return-value]
+
+
+def _train(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,
+           seed: int) -> list[dict[str, float]]:
+    return train_backbone(planner, samples, epochs, batch_size, lr, seed=seed)
+
+
+def _loss(planner: PlutoPlanner, comfort_weight: float, comfort_smoothing: str) -> PlutoLoss:
+    return PlutoLoss(planner.cfg.modes, comfort_weight=comfort_weight, comfort_smoothing=comfort_smoothing)
+
+
+BACKBONE = Backbone(
+    name="pluto", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PlutoPlanner,
+    load=load_planner, save=save_planner, samples=_samples, train=_train, loss=_loss, drive=PlutoSimPlanner,
+    heads=HEADS, frozen_cache=with_encodings, train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS, perturbed=PERTURBED,
+)
+register_backbone(BACKBONE)

@@ -15,7 +15,8 @@ import torch
 import stplug
 from stplug.adapters.pluto import PlutoLoss
 from stplug.backbones.pluto import SMALL, PlutoPlanner
-from stplug.backbones.pluto.cache import with_encodings, with_past_frames
+from stplug.backbones.pluto.cache import with_encodings
+from stplug.recipes.past_frames import with_past_frames
 from stplug.backbones.pluto.data import collate_logs
 from stplug.backbones.pluto.train import train_backbone
 from stplug.sim import SCENARIO_TYPES, cached_log

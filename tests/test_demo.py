@@ -32,7 +32,7 @@ def test_shipped_weights_load_and_plan_a_valid_trajectory() -> None:
 def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
     out = tmp_path / "report"
-    done = subprocess.run([sys.executable, "-m", "stplug.cli", "demo", "--quick", "--out", str(out)],
+    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--quick", "--out", str(out)],
                           env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
@@ -56,7 +56,7 @@ def test_finetune_stage_writes_an_adapter_that_loads_and_differs_from_the_backbo
 
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"))
     out = tmp_path / "tuned"
-    done = subprocess.run([sys.executable, "-m", "stplug.cli", "finetune", "--types", "following_lane_with_lead",
+    done = subprocess.run([sys.executable, "-m", "stplug", "finetune", "--types", "following_lane_with_lead",
                            "--finetune-seeds", "200", "--epochs", "1", "--out", str(out)],
                           env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]

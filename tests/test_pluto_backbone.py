@@ -247,7 +247,8 @@ def test_closed_loop_planner_drives_in_the_simulator() -> None:
 
 def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
     from stplug.adapters.pluto import PlutoLoss
-    from stplug.backbones.pluto.cache import with_encodings, with_past_frames
+    from stplug.backbones.pluto.cache import with_encodings
+    from stplug.recipes.past_frames import with_past_frames
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
     torch.manual_seed(0)

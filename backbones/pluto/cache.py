@@ -4,8 +4,8 @@ With the backbone frozen, its scene encoding of a sample never changes, so it is
 computed once and kept (in memory, and as safetensors shards under the cache
 directory, keyed by the weights' and the samples' fingerprints); the model then
 skips its encoder for batches that carry it (PlutoPlanner.forward). Past frames
-used for history by replay get their encodings too, and then (with_past_frames)
-their planning frames, so that no past frame runs through the backbone per epoch.
+used for history by replay get their encodings too (stplug.recipes.past_frames
+then computes their planning frames once).
 """
 
 from __future__ import annotations
@@ -19,9 +19,7 @@ from safetensors.torch import load as load_bytes
 from safetensors.torch import save as save_bytes
 from torch.utils.data import default_collate
 
-import stplug
-from stplug.utils import cache_dir
-from stplug.utils import write_file_atomic
+from stplug.utils import cache_dir, write_file_atomic
 
 from .model import PlutoPlanner
 
@@ -86,19 +84,4 @@ def with_encodings(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], 
     return result
 
 
-def with_past_frames(model: stplug.STModel, samples: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Samples whose past inputs are replaced by the frozen backbone's planning frames (STModel.past_frame),
-    so that fine-tuning epochs run no backbone pass for history by replay at all (in memory)."""
-    result = [dict(s) for s in samples]
-    offsets = sorted({o for s in samples for o in s.get("past", {})})
-    for offset in offsets:
-        have = [i for i, s in enumerate(samples) if offset in s.get("past", {})]
-        for start in range(0, len(have), ENCODE_BATCH):
-            rows = have[start : start + ENCODE_BATCH]
-            frame = model.past_frame(default_collate([samples[i]["past"][offset] for i in rows]))
-            for j, i in enumerate(rows):
-                _set_past(result[i], offset, {k: v[j] for k, v in frame.items()})
-    return result
-
-
-__all__ = ["with_encodings", "with_past_frames"]
+__all__ = ["with_encodings"]

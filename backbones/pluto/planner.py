@@ -1,8 +1,9 @@
 """The Pluto-like model (alone or wrapped by stplug) as a stplug.sim closed-loop planner.
 
 Each step: features for every active scenario, one batched forward pass (inside
-``model.streams(stream_ids)`` when the model carries an adapter, so that the
-intention pool follows each episode), then per scenario the best-scoring
+``model.streams(stream_ids)`` when the model has streams, as a planner wrapped by
+stplug does, so that the intention pool follows each episode; nothing here
+imports stplug's adapter), then per scenario the best-scoring
 candidate on a real reference line, or the reference-free trajectory when the
 scene has none. Plans are [x, y, heading] in the ego frame, as stplug.sim expects.
 """
@@ -10,13 +11,13 @@ scene has none. Plans are [x, y, heading] in the ego frame, as stplug.sim expect
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import nullcontext
 
 import numpy as np
 import torch
 from torch import nn
 from torch.utils.data import default_collate
 
-from stplug.model import STModel
 from stplug.sim.observation import Observation
 
 from .features import FeatureConfig, build_features
@@ -34,10 +35,8 @@ class PlutoSimPlanner:
     @torch.no_grad()
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         batch = self.batch(observations)
-        if isinstance(self.model, STModel):
-            with self.model.streams(list(stream_ids)):
-                out = self.model(batch)
-        else:
+        streams = getattr(self.model, "streams", None)
+        with streams(list(stream_ids)) if callable(streams) else nullcontext():
             out = self.model(batch)
         score = out["score"].masked_fill(batch["refs_mask"][:, :, None], float("-inf")).flatten(1)
         best = score.argmax(dim=1)
@@ -50,5 +49,6 @@ class PlutoSimPlanner:
         return torch.cat([xy, torch.atan2(sin, cos)[..., None]], -1).double().numpy()
 
     def end(self, stream_ids: Sequence[str]) -> None:
-        if isinstance(self.model, STModel):
-            self.model.end_streams(stream_ids)
+        end_streams = getattr(self.model, "end_streams", None)
+        if callable(end_streams):
+            end_streams(stream_ids)

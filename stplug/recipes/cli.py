@@ -12,8 +12,11 @@ def _info(_: list[str]) -> None:
     import stplug
     from stplug.fusion import FUSIONS
 
+    from .registry import backbone_names
+
     print(f"stplug {stplug.__version__} (torch {torch.__version__})")
     print(f"fusions: {', '.join(sorted(FUSIONS))}")
+    print(f"backbones: {', '.join(backbone_names())}")
 
 
 def _quickstart(argv: list[str]) -> None:
@@ -29,37 +32,37 @@ def _sim_eval(argv: list[str]) -> None:
 
 
 def _train_backbone(argv: list[str]) -> None:
-    from stplug.backbones.pluto.cli import train_backbone_main
+    from .train_backbone import main
 
-    train_backbone_main(argv)
+    main(argv)
 
 
 def _eval(argv: list[str]) -> None:
-    from stplug.backbones.pluto.cli import eval_main
+    from .evaluate import main
 
-    eval_main(argv)
+    main(argv)
 
 
 def _finetune(argv: list[str]) -> None:
-    from stplug.backbones.pluto.finetune import main
+    from .finetune import main
 
     main(argv)
 
 
 def _demo(argv: list[str]) -> None:
-    from stplug.backbones.pluto.demo import main
+    from .demo import main
 
     main(argv)
 
 
 COMMANDS = {
-    "demo": (_demo, "the paper's experiment: frozen Pluto-like backbone, 5-epoch adapter, closed-loop table"),
-    "train-backbone": (_train_backbone, "phase-1 training of the Pluto-like backbone on expert logs"),
-    "finetune": (_finetune, "fine-tune an adapter on the frozen Pluto-like backbone (5 epochs, sum, comfort)"),
-    "eval": (_eval, "the Pluto-like backbone (and an adapter) in closed loop against the expert"),
+    "demo": (_demo, "the paper's experiment: frozen bundled backbone, 5-epoch adapter, closed-loop table"),
+    "train-backbone": (_train_backbone, "phase-1 training of a bundled backbone on expert logs"),
+    "finetune": (_finetune, "fine-tune an adapter on a frozen bundled backbone (5 epochs, sum, comfort)"),
+    "eval": (_eval, "a bundled backbone (and an adapter) in closed loop against the expert"),
     "sim-eval": (_sim_eval, "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": (_quickstart, "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),
-    "info": (_info, "version and registered fusions"),
+    "info": (_info, "version, registered fusions and backbones"),
 }
 
 

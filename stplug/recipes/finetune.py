@@ -1,11 +1,12 @@
-"""``stplug finetune``: the paper's fine-tuning of the adapter on a frozen Pluto-like backbone.
+"""``stplug finetune``: the paper's fine-tuning of the adapter on a frozen backbone.
 
     stplug finetune --weights pluto_small.safetensors --finetune-seeds 200-203 --out my-adapter
 
 Sum fusion, interval 10 over a 20-frame window, comfort loss, 5 epochs, AdamW 1e-3 /
 1e-4 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults). History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of the
-present (the paper's code). The frozen encoder runs once per sample (cached encodings).
+present (the paper's code). What the frozen backbone computes per sample is computed
+once (its Backbone record's frozen_cache, then the past frames' planning frames).
 Writes the adapter folder, per-epoch checkpoints and training.json under --out.
 """
 
@@ -19,24 +20,24 @@ from pathlib import Path
 import torch
 
 import stplug
-from stplug.utils import write_file_atomic
 from stplug.sim import SCENARIO_TYPES
 from stplug.training.finetune import FinetuneResult
+from stplug.utils import write_file_atomic
 
-from .cache import with_encodings, with_past_frames
-from .cli import logs_for, parse_seeds
-from .files import SHIPPED_SMALL
-from .data import collate_logs
-from .files import load_planner
+from .logs import logs_for, parse_seeds
+from .past_frames import with_past_frames
+from .registry import Backbone, get_backbone
+from .train_backbone import add_backbone_argument
 
 FINETUNE_SEEDS = "200-203"  # disjoint from the backbone's training seeds (100+) and evaluation seeds (0+)
-HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The fine-tuning options, shared by ``stplug finetune`` and ``stplug demo``."""
-    parser.add_argument("--weights", type=Path, default=SHIPPED_SMALL, help="the frozen backbone (safetensors)")
+    add_backbone_argument(parser)
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="the frozen backbone's weight file (default: the shipped weights)")
     parser.add_argument("--finetune-seeds", default=FINETUNE_SEEDS, help=f"log seeds per type (default {FINETUNE_SEEDS})")
     parser.add_argument("--epochs", type=int, default=5)
     parser.add_argument("--fusion", default="sum")
@@ -46,8 +47,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter the plan like nuPlan's comfort metric before the hinge (default), or not (the paper)")
     parser.add_argument("--history", choices=("replay", "duplicate"), default="replay")
     parser.add_argument("--train-heads", action="store_true",
-                        help="also train (copies of) the trajectory and score heads, as the paper does")
+                        help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=int, default=0)
+
+
+def resolve(args: argparse.Namespace) -> Backbone:
+    """The chosen backbone; fills in its shipped weights where --weights was not given."""
+    backbone = get_backbone(args.backbone)
+    if args.weights is None:
+        args.weights = backbone.weights
+    if not Path(args.weights).is_file():
+        raise SystemExit(f"no backbone weights at {args.weights}; train some with `stplug train-backbone`")
+    return backbone
 
 
 @dataclass
@@ -58,24 +69,20 @@ class Finetuned:
     logs: int
 
 
-def finetune_adapter(args: argparse.Namespace, out: Path, types: list[str], seeds: list[int],
+def finetune_adapter(backbone: Backbone, args: argparse.Namespace, out: Path, types: list[str], seeds: list[int],
                      epochs: int, duration: float | None = None) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone ``args.weights``; writes out/adapter, checkpoints, training.json."""
-    from stplug.adapters.pluto import PlutoLoss
-
-    if not Path(args.weights).is_file():
-        raise SystemExit(f"no backbone weights at {args.weights}; train some with `stplug train-backbone`")
     logs = logs_for(types, seeds, "fine-tuning logs", duration)
-    samples = collate_logs(logs, past_offset=-args.interval if args.history == "replay" else None)
+    samples = backbone.samples(logs, -args.interval if args.history == "replay" else None, 0)
     torch.manual_seed(args.seed)
     config = stplug.STConfig(fusion=args.fusion, interval=args.interval, window=WINDOW,
                              history="duplicate" if args.history == "duplicate" else "current",
-                             train_modules=HEADS if args.train_heads else ())
-    model = stplug.attach(load_planner(args.weights), config=config)
+                             train_modules=backbone.heads if args.train_heads else ())
+    model = stplug.attach(backbone.load(args.weights), config=config)
     model.print_trainable_parameters()
-    samples = with_encodings(model.planner, samples)  # the frozen encoder runs once per sample,
+    samples = backbone.frozen_cache(model.planner, samples)  # the frozen part runs once per sample,
     samples = with_past_frames(model, samples)  # and the past frames' planning decoder once per past frame
-    loss = PlutoLoss(model.planner.cfg.modes, comfort_weight=args.comfort_weight, comfort_smoothing=args.comfort_smoothing)
+    loss = backbone.loss(model.planner, args.comfort_weight, args.comfort_smoothing)
     result = stplug.finetune(model, samples, loss, epochs=epochs, seed=args.seed,
                              checkpoint_dir=out / "checkpoints", resume=False)
     model.save_adapter(out / "adapter")
@@ -89,11 +96,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     parser.add_argument("--out", type=Path, default=Path("stplug-adapter"))
     args = parser.parse_args(argv)
-    done = finetune_adapter(args, args.out, args.types, parse_seeds(args.finetune_seeds), args.epochs)
+    backbone = resolve(args)
+    done = finetune_adapter(backbone, args, args.out, args.types, parse_seeds(args.finetune_seeds), args.epochs)
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {args.epochs} epochs: loss {last['loss']:.3f}; "
           f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --adapter {args.out / 'adapter'})")
-
-
-if __name__ == "__main__":
-    main()

@@ -2,11 +2,11 @@
 
 1. write the held-out evaluation logs in stplug.sim (2 worker processes), and start a worker
    process that scores log replay, IDM and the expert on them;
-2. meanwhile load the shipped Pluto-like backbone (frozen) and write fine-tuning logs
+2. meanwhile load the shipped backbone (frozen) and write fine-tuning logs
    (seeds disjoint from the evaluation's);
 3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: sum fusion, interval 10
    over 20 frames, comfort loss, history by replay of the frame 1 s earlier); the backbone
-   stays frozen, and with --train-heads copies of its trajectory and score heads train too
+   stays frozen, and with --train-heads copies of its output heads train too
    (the paper's choice);
 4. evaluate the backbone and backbone + adapter in closed loop, non-reactive and reactive,
    on the held-out scenarios of every type, next to the worker's rule-based rows;
@@ -23,32 +23,22 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from stplug.utils import write_file_atomic
-from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, LogReplayPlanner, cached_logs, run_closed_loop
+from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
+from stplug.utils import write_file_atomic
 
-from .cli import logs_for, parse_seeds
-from .finetune import add_arguments, finetune_adapter
-from .planner import PlutoSimPlanner
-from .files import load_planner
+from .finetune import add_arguments, finetune_adapter, resolve
+from .logs import logs_for, parse_seeds
+from .registry import Backbone
+from .stats import CONFIDENCE, paired_bootstrap
 
 EVAL_SEEDS = "0-9"
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
-BOOTSTRAP_SAMPLES = 2000
-CONFIDENCE = 0.95
-
-
-def paired_bootstrap(a: np.ndarray, b: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of a - b over paired scenarios and its bootstrap CONFIDENCE interval (x100)."""
-    diff = 100 * (np.asarray(a) - np.asarray(b))
-    rng = np.random.default_rng(seed)
-    means = diff[rng.integers(0, len(diff), (BOOTSTRAP_SAMPLES, len(diff)))].mean(axis=1)
-    lo, hi = np.quantile(means, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
-    return float(diff.mean()), float(lo), float(hi)
 
 
 def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list[Row]:
@@ -73,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-seeds", default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
     parser.add_argument("--out", type=Path, default=Path("stplug-demo"))
     args = parser.parse_args(argv)
+    backbone = resolve(args)
 
     started = time.perf_counter()
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)
@@ -85,11 +76,11 @@ def main(argv: list[str] | None = None) -> None:
     # The rule-based rows need no torch: one worker process scores them while this one trains and drives.
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
-        tuned = finetune_adapter(args, args.out, types, ft_seeds, epochs, duration)
+        tuned = finetune_adapter(backbone, args, args.out, types, ft_seeds, epochs, duration)
         model, result = tuned.model, tuned.result
-        backbone = load_planner(args.weights)
-        learned = evaluate({"backbone": lambda: PlutoSimPlanner(backbone),
-                            "backbone+adapter": lambda: PlutoSimPlanner(model)}, held_out)
+        frozen = backbone.load(args.weights)
+        learned = evaluate({"backbone": lambda: backbone.drive(frozen),
+                            "backbone+adapter": lambda: backbone.drive(model)}, held_out)
         rows = baselines.result() + learned
     lines = []
     for reactive in (False, True):
@@ -97,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
         keys = sorted(a)
         mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
         lines.append(f"{'reactive' if reactive else 'non-reactive'}: adapter - backbone = {mean:+.2f} "
-                     f"(95% paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
+                     f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
     command = "stplug demo " + " ".join(sys.argv[2:] if argv is None else argv)
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs, "
@@ -106,10 +97,10 @@ def main(argv: list[str] | None = None) -> None:
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _plots(args.out, result.history, held_out[0], backbone, model)
+    _plots(args.out, result.history, held_out[0], backbone, frozen, model)
 
 
-def _plots(out: Path, history: list[dict[str, float]], log: object, backbone: object, model: object) -> None:
+def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backbone, frozen: Any, model: Any) -> None:
     """Training curves (PNG) and a side-by-side GIF, when matplotlib is installed."""
     try:
         import matplotlib
@@ -128,9 +119,5 @@ def _plots(out: Path, history: list[dict[str, float]], log: object, backbone: ob
     ax.legend()
     fig.savefig(out / "training.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    pair = [run_closed_loop([log], PlutoSimPlanner(m), reactive=True)[0] for m in (backbone, model)]  # type: ignore[list-item]
+    pair = [run_closed_loop([log], backbone.drive(m), reactive=True)[0] for m in (frozen, model)]
     render_gif(pair, ["backbone", "backbone + adapter"], out / "backbone_vs_adapter.gif", stride=5)
-
-
-if __name__ == "__main__":
-    main()

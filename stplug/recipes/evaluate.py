@@ -1,0 +1,39 @@
+"""``stplug eval``: a backbone (and an adapter) in closed loop next to the expert.
+
+    stplug eval --weights pluto_small.safetensors --adapter my-adapter/adapter --seeds 0-1
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import stplug
+from stplug.sim import SCENARIO_TYPES, ExpertPlanner
+from stplug.sim.report import evaluate, markdown_table
+
+from .logs import logs_for, parse_seeds
+from .registry import get_backbone
+from .train_backbone import add_backbone_argument
+
+EVAL_SEEDS = "0-1"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="stplug eval", description="the backbone (and an adapter) in closed loop")
+    add_backbone_argument(parser)
+    parser.add_argument("--weights", type=Path, default=None, help="weight file (default: the shipped weights)")
+    parser.add_argument("--adapter", type=Path, default=None, help="an adapter folder to evaluate as well")
+    parser.add_argument("--seeds", default=EVAL_SEEDS)
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    args = parser.parse_args(argv)
+    backbone = get_backbone(args.backbone)
+    weights = args.weights or backbone.weights
+    logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")
+    planners = {"expert": ExpertPlanner, "backbone": lambda: backbone.drive(backbone.load(weights))}
+    if args.adapter is not None:
+        planners["backbone+adapter"] = lambda: backbone.drive(stplug.load_adapter(backbone.load(weights), args.adapter))
+    rows = evaluate(planners, logs)
+    print(markdown_table(rows))
+    print()
+    print(markdown_table(rows, by_type=True))

@@ -1,0 +1,101 @@
+"""Backbone records: what stplug's drivers need to know of one planner family.
+
+An adapter module (``stplug.adapters.pluto`` for the bundled Pluto-like planner)
+builds one ``Backbone`` and calls ``register_backbone``; the drivers look it up by
+name (``--backbone``), importing the modules announced under the entry-point group
+``stplug.adapters`` on the first miss, as the tap registry does.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any
+
+ENTRY_POINT_GROUP = "stplug.adapters"
+Example = dict[str, Any]
+
+
+def _unchanged(planner: Any, samples: list[Example]) -> list[Example]:
+    return samples
+
+
+@dataclass(frozen=True)
+class Backbone:
+    """One planner family as the drivers see it (every callable is the backbone's own code).
+
+    name          the ``--backbone`` name
+    weights       the shipped weight file (the default ``--weights``)
+    presets       ``train-backbone --preset`` name -> model config; ``default_preset`` among them
+    new           config -> an untrained planner
+    load          weight file -> the frozen planner in eval mode (a clear ValueError for a wrong file)
+    save          (planner, path, extra metadata) -> path, atomically
+    samples       (logs, past_offset or None, perturbed copies) -> training examples
+                  {"inputs", "target", "target_mask", "past"?: {offset: inputs}, ...}
+    train         phase 1: (planner, examples, epochs, batch_size, lr, seed) -> per-epoch logs
+    loss          (frozen planner, comfort_weight, comfort_smoothing) -> stplug.finetune loss_fn
+    drive         planner or STModel -> a stplug.sim planner (plan(observations, stream_ids))
+    heads         modules that ``--train-heads`` trains as copies alongside the adapter
+    frozen_cache  (frozen planner, examples) -> examples carrying outputs of the frozen part that
+                  never change during fine-tuning (e.g. its scene encoding); default: none
+    train_seeds, train_epochs, perturbed   the defaults of ``stplug train-backbone``
+    """
+
+    name: str
+    weights: Path
+    presets: Mapping[str, Any]
+    default_preset: str
+    new: Callable[[Any], Any]
+    load: Callable[[Path], Any]
+    save: Callable[[Any, Path, Mapping[str, Any]], Path]
+    samples: Callable[[Sequence[Any], int | None, int], list[Example]]
+    train: Callable[..., list[dict[str, float]]]
+    loss: Callable[[Any, float, str], Callable[..., Any]]
+    drive: Callable[[Any], Any]
+    heads: tuple[str, ...] = ()
+    frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
+    train_seeds: str = "100-111"
+    train_epochs: int = 15
+    perturbed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.default_preset not in self.presets:
+            raise ValueError(f"backbone {self.name!r}: default preset {self.default_preset!r} "
+                             f"is not among its presets {sorted(self.presets)}")
+
+
+_BACKBONES: dict[str, Backbone] = {}
+_loaded = False
+
+
+def register_backbone(backbone: Backbone) -> None:
+    """Make ``backbone`` available to the drivers under ``backbone.name``."""
+    if not isinstance(backbone, Backbone):
+        raise TypeError(f"register_backbone needs a Backbone, got {type(backbone).__name__}")
+    _BACKBONES[backbone.name] = backbone
+
+
+def _load_entry_points() -> None:
+    global _loaded
+    for point in entry_points(group=ENTRY_POINT_GROUP):
+        importlib.import_module(point.value)
+    _loaded = True
+
+
+def backbone_names() -> list[str]:
+    """Every registered backbone's name (the announced adapter modules imported first)."""
+    if not _loaded:
+        _load_entry_points()
+    return sorted(_BACKBONES)
+
+
+def get_backbone(name: str) -> Backbone:
+    """The registered backbone called ``name``; an unknown name is a ValueError listing the known ones."""
+    if name not in _BACKBONES and not _loaded:
+        _load_entry_points()
+    if name not in _BACKBONES:
+        raise ValueError(f"no backbone {name!r} is registered (known: {', '.join(sorted(_BACKBONES)) or 'none'})")
+    return _BACKBONES[name]

@@ -1,0 +1,58 @@
+"""``stplug train-backbone``: phase-1 training of a bundled backbone on expert logs.
+
+    stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --out pluto_small.safetensors   # the shipped weights
+
+Training seeds and evaluation seeds are disjoint by default (100+ vs 0+). The
+defaults of --seeds, --epochs and --perturbed are the backbone's own (its Backbone record).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from stplug.sim import SCENARIO_TYPES
+
+from .logs import logs_for, parse_seeds
+from .registry import backbone_names, get_backbone
+
+DEFAULT_BACKBONE = "pluto"
+
+
+def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backbone", default=DEFAULT_BACKBONE, choices=backbone_names(),
+                        help=f"the bundled planner (default {DEFAULT_BACKBONE})")
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(argv or [])
+    pre = argparse.ArgumentParser(add_help=False)
+    add_backbone_argument(pre)
+    backbone = get_backbone(pre.parse_known_args(argv)[0].backbone)
+    parser = argparse.ArgumentParser(prog="stplug train-backbone", description="phase-1 training on expert logs")
+    add_backbone_argument(parser)
+    parser.add_argument("--preset", choices=sorted(backbone.presets), default=backbone.default_preset)
+    parser.add_argument("--seeds", default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--epochs", type=int, default=backbone.train_epochs)
+    parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--perturbed", type=int, default=backbone.perturbed,
+                        help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
+    args = parser.parse_args(argv)
+    started = time.perf_counter()
+    logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")
+    samples = backbone.samples(logs, None, args.perturbed)
+    torch.manual_seed(args.seed)
+    planner = backbone.new(backbone.presets[args.preset])
+    history = backbone.train(planner, samples, args.epochs, args.batch_size, args.lr, args.seed)
+    command = "stplug train-backbone " + " ".join(argv)
+    backbone.save(planner, args.out, {"command": command, "samples": len(samples), "history": history,
+                                      "seconds": time.perf_counter() - started})
+    print(f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f}; "
+          f"wrote {args.out} in {time.perf_counter() - started:.0f} s")
