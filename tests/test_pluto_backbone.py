@@ -12,6 +12,7 @@ from stplug.backbones.pluto import FULL, TINY, FeatureConfig, PlutoPlanner, buil
 from stplug.sim import maps
 from stplug.sim.agents import STATIC, VEHICLE
 from stplug.sim.observation import HISTORY_STEPS, Observation
+from stplug.sim.state import AgentStates, EgoStates
 from stplug.testing import max_abs_diff
 
 ROAD = maps.straight_road(300.0, 2, 13.4)  # lane 0 on y = 0, lane 1 on y = -3.5
@@ -21,11 +22,10 @@ H = HISTORY_STEPS + 1
 def known_scene(heading: float = 0.0) -> Observation:
     """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a parked car in lane 0."""
     t = np.arange(-HISTORY_STEPS, 1) * 0.1
-    ego = np.zeros((H, 6))
-    ego[:, 0], ego[:, 1], ego[:, 2], ego[:, 3] = 50 + 10 * t, -3.5, heading, 10.0
-    agents = np.zeros((H, 2, 5))
-    agents[:, 0] = np.stack([60 + 5 * t, np.full(H, -3.5), np.zeros(H), np.full(H, 5.0), np.ones(H)], -1)
-    agents[:, 1] = [80.0, 0.0, 0.0, 0.0, 1.0]
+    ego = EgoStates.from_fields(x=50 + 10 * t, y=-3.5, heading=heading, v=10.0, acc=0.0, steer=0.0)
+    lead = AgentStates.from_fields(x=60 + 5 * t, y=-3.5, heading=0.0, v=5.0, valid=1.0)
+    parked = AgentStates.from_fields(x=np.full(H, 80.0), y=0.0, heading=0.0, v=0.0, valid=1.0)
+    agents = AgentStates.stack([lead, parked], axis=1)
     return Observation("known", 0.0, ego, agents, np.array([VEHICLE, STATIC]), np.array([[4.7, 1.9], [4.7, 1.9]]),
                        ROAD, (1,))
 
@@ -55,11 +55,10 @@ def test_features_are_in_the_ego_frame_whatever_the_heading() -> None:
     angle = 0.7
     c, s = np.cos(angle), np.sin(angle)
     rot = np.array([[c, -s], [s, c]])
-    ego, agents = rotated.ego.copy(), rotated.agents.copy()
-    ego[:, :2] = ego[:, :2] @ rot.T
-    ego[:, 2] += angle
-    agents[..., :2] = agents[..., :2] @ rot.T
-    agents[..., 2] += angle
+    ego, agents = rotated.ego, rotated.agents
+    ego_xy, agent_xy = ego.xy @ rot.T, agents.xy @ rot.T
+    ego = ego.replace(x=ego_xy[..., 0], y=ego_xy[..., 1], heading=ego.heading + angle)
+    agents = agents.replace(x=agent_xy[..., 0], y=agent_xy[..., 1], heading=agents.heading + angle)
     turned = Observation("turned", 0.0, ego, agents, rotated.kind, rotated.size, ROAD, (1,))
     a = build_features(known_scene())
     b = build_features(turned)
@@ -151,23 +150,23 @@ def test_perturbed_samples_start_off_the_log_and_return_to_it() -> None:
 
     obs = known_scene(heading=0.4)
     t = np.arange(1, 81) * 0.1
-    future = np.zeros((80, 6))
-    future[:, 0], future[:, 1] = 50 + 10 * t * np.cos(0.4), -3.5 + 10 * t * np.sin(0.4)  # straight on at 10 m/s
-    future[:, 2], future[:, 3] = 0.4, 10.0
+    future = EgoStates.from_fields(x=50 + 10 * t * np.cos(0.4), y=-3.5 + 10 * t * np.sin(0.4),  # straight on at 10 m/s
+                                   heading=0.4, v=10.0, acc=0.0, steer=0.0).array
     rng = np.random.default_rng(0)
     for _ in range(20):
         moved, recovering = perturb(obs, future, rng)
-        shift = moved.ego_now[:2] - obs.ego_now[:2]
+        shift = moved.ego_now.xy - obs.ego_now.xy
         c, s = np.cos(0.4), np.sin(0.4)
         along, across = shift[0] * c + shift[1] * s, -shift[0] * s + shift[1] * c
         assert abs(along) <= PERTURB_LONGITUDINAL and abs(across) <= PERTURB_LATERAL
-        assert abs(moved.ego_now[2] - 0.4) <= PERTURB_HEADING
-        np.testing.assert_array_equal(moved.ego[:-1], obs.ego[:-1])  # only the present pose moves
-        np.testing.assert_allclose(recovering[RECOVERY_STEPS - 1:], future[RECOVERY_STEPS - 1:], atol=1e-12)
-        assert np.linalg.norm(recovering[0, :2] - future[0, :2] - shift) < 0.01 * np.linalg.norm(shift) + 1e-9
+        assert abs(moved.ego_now.heading - 0.4) <= PERTURB_HEADING
+        np.testing.assert_array_equal(moved.ego[:-1].array, obs.ego[:-1].array)  # only the present pose moves
+        np.testing.assert_allclose(recovering[RECOVERY_STEPS - 1:].array, future[RECOVERY_STEPS - 1:], atol=1e-12)
+        assert np.linalg.norm(recovering[0].xy - future[0, :2] - shift) < 0.01 * np.linalg.norm(shift) + 1e-9
         # headings follow the path back: towards the log's line while returning to it
-        step = np.diff(recovering[: RECOVERY_STEPS - 1, :2], axis=0)
-        np.testing.assert_allclose(recovering[1 : RECOVERY_STEPS - 1, 2], np.arctan2(step[:, 1], step[:, 0]), atol=1e-9)
+        step = np.diff(recovering[: RECOVERY_STEPS - 1].xy, axis=0)
+        np.testing.assert_allclose(recovering[1 : RECOVERY_STEPS - 1].heading, np.arctan2(step[:, 1], step[:, 0]),
+                                   atol=1e-9)
     sample_sets = [log_samples_of_known(n) for n in (0, 2)]
     assert len(sample_sets[1]) == 3 * len(sample_sets[0])
 

@@ -9,15 +9,16 @@ import pytest
 
 from stplug.sim import agents as ag
 from stplug.sim import maps
-from stplug.sim.ego import EgoState, PLAN_DT, PLAN_STEPS, plan_to_world, plans_to_world, track, track_many
+from stplug.conventions import DT
 from stplug.sim.scenarios import CAR, AgentSpec, lane_path
-from stplug.sim.world import DT, blockers, build_agents
+from stplug.sim.state import EgoStates
+from stplug.sim.world import blockers, build_agents
 
 ROAD = maps.straight_road(400.0, 3, 15.0)
 
 
-def scene(seed: int, vehicles: int) -> tuple[ag.Agents, np.ndarray]:
-    """A few vehicles on the 3-lane road with lane changes allowed, and an ego state (6,)."""
+def scene(seed: int, vehicles: int) -> tuple[ag.Agents, EgoStates]:
+    """A few vehicles on the 3-lane road with lane changes allowed, and an ego state (a record of shape ())."""
     rng = np.random.default_rng(seed)
     specs = []
     for k in range(vehicles):
@@ -25,10 +26,11 @@ def scene(seed: int, vehicles: int) -> tuple[ag.Agents, np.ndarray]:
         sides = tuple(lane_path(ROAD, [n]) if n is not None else None for n in (lane.left, lane.right))
         specs.append(AgentSpec(ag.VEHICLE, CAR, lane_path(ROAD, [k % 3]), 30.0 + 12.0 * k + rng.uniform(0, 4),
                                rng.uniform(5, 15), v0=rng.uniform(10, 16), neighbours=sides))
-    return build_agents(specs, lane_changes=True), np.array([10.0, -3.5 * rng.integers(0, 3), 0.0, 8.0, 0.0, 0.0])
+    ego = EgoStates.from_fields(x=10.0, y=-3.5 * rng.integers(0, 3), heading=0.0, v=8.0, acc=0.0, steer=0.0)
+    return build_agents(specs, lane_changes=True), ego
 
 
-def roll(agents: ag.Agents, egos: np.ndarray, steps: int) -> ag.Agents:
+def roll(agents: ag.Agents, egos: EgoStates, steps: int) -> ag.Agents:
     for k in range(steps):
         boxes = blockers(agents, egos)
         if k % ag.MOBIL_PERIOD == 0:
@@ -39,7 +41,7 @@ def roll(agents: ag.Agents, egos: np.ndarray, steps: int) -> ag.Agents:
 
 def test_a_batch_of_scenes_steps_exactly_as_each_scene_alone() -> None:
     parts = [scene(seed, n) for seed, n in ((0, 7), (1, 3), (2, 10))]
-    together = roll(ag.Agents.concat([p[0] for p in parts]), np.stack([p[1] for p in parts]), 60)
+    together = roll(ag.Agents.concat([p[0] for p in parts]), EgoStates.stack([p[1] for p in parts]), 60)
     for i, (agents, ego) in enumerate(parts):
         alone = roll(agents, ego[None], 60)
         mine = together.scenes == i
@@ -51,7 +53,7 @@ def test_a_batch_of_scenes_steps_exactly_as_each_scene_alone() -> None:
 def test_agents_of_different_scenes_never_block_each_other() -> None:
     lead = build_agents([AgentSpec(ag.VEHICLE, CAR, lane_path(ROAD, [1]), 50.0, 10.0)], lane_changes=False)
     box = build_agents([AgentSpec(ag.STATIC, CAR, lane_path(ROAD, [1]), 60.0, 0.0)], lane_changes=False)
-    far_egos = np.array([[300.0, 20.0, 0.0, 0.0, 0.0, 0.0]] * 2)
+    far_egos = EgoStates.from_fields(x=np.full(2, 300.0), y=20.0, heading=0.0, v=0.0, acc=0.0, steer=0.0)
     apart = ag.Agents.concat([lead, box])  # the static box 10 m ahead on the same lane, but in another scene
     gap, _ = ag.leaders(apart, blockers(apart, far_egos))
     assert np.isinf(gap[0])
@@ -66,7 +68,7 @@ def test_take_keeps_the_chosen_scenes_renumbered_in_order() -> None:
     kept = batch.take(batch.scenes != 1)
     assert kept.scenes.tolist() == [0, 0, 1, 1, 1, 1]
     np.testing.assert_array_equal(kept.s, np.concatenate([parts[0][0].s, parts[2][0].s]))
-    assert kept.side_paths is not None and kept.side_paths.shape[1] == 6 and kept.idm.v0.shape == (6,)
+    assert kept.side_paths is not None and kept.side_paths.shape[1] == 6 and kept.v0.shape == (6,)
 
 
 def test_padded_paths_go_straight_on_at_the_path_spacing() -> None:
@@ -78,28 +80,11 @@ def test_padded_paths_go_straight_on_at_the_path_spacing() -> None:
     np.testing.assert_array_equal(ag.pad_paths(padded, 2), path)
 
 
-def test_egos_tracked_together_match_each_tracked_alone() -> None:
-    rng = np.random.default_rng(4)
-    states = np.column_stack([rng.uniform(-50, 50, (5, 2)), rng.uniform(-3, 3, 5), rng.uniform(0, 15, 5),
-                              rng.uniform(-1, 1, 5), rng.uniform(-0.2, 0.2, 5)])
-    t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
-    curvature = rng.uniform(-0.05, 0.05, 5)[:, None]
-    speed = rng.uniform(0, 15, 5)[:, None]
-    arc = speed * t
-    plans = np.stack([arc, curvature * arc**2 / 2, curvature * arc], -1)
-    world = plans_to_world(plans, states)
-    together = track_many(states, world, DT)
-    for i in range(5):
-        ego = EgoState(*states[i])
-        np.testing.assert_allclose(world[i], plan_to_world(plans[i], ego), atol=1e-12)
-        np.testing.assert_allclose(together[i], track(ego, world[i], DT).as_array(), atol=1e-12)
-
-
 def test_an_empty_scene_can_join_a_batch() -> None:
     empty = build_agents([], lane_changes=True)
     full, ego = scene(0, 4)
     batch = ag.Agents.concat([empty, full])
     assert batch.scenes.tolist() == [1, 1, 1, 1]
-    stepped = roll(batch, np.stack([ego, ego]), 5)
+    stepped = roll(batch, EgoStates.stack([ego, ego]), 5)
     alone = roll(full, ego[None], 5)
     np.testing.assert_allclose(stepped.s, alone.s, atol=1e-9)

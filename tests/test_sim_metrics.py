@@ -7,31 +7,30 @@ import pytest
 
 from stplug.sim import maps
 from stplug.sim.agents import STATIC, VEHICLE
-from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
+from stplug.conventions import DT
+from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH
 from stplug.sim.geometry import Polyline
-from stplug.sim.metrics import commonroad, nuplan
+from stplug.sim.metrics import RolloutRecord, closed_loop_score, commonroad, nuplan
+from stplug.sim.state import AgentStates, EgoStates, centre_to_rear_axle
 from stplug.savgol import savgol
 
-DT = 0.1
 ROAD = maps.straight_road(300.0, 2, 15.0)  # lane 0 centred on y = 0, lane 1 on y = -3.5, x in [0, 300]
 CAR = np.array([[4.7, 1.9]])
 
 
 def ego_states(x: np.ndarray, y: np.ndarray, heading: np.ndarray | float = 0.0, v: np.ndarray | float | None = None,
-               a: np.ndarray | float = 0.0) -> np.ndarray:
-    """Rear-axle states (N, 6) from box-centre positions."""
+               a: np.ndarray | float = 0.0) -> EgoStates:
+    """Ego states (N,) from box-centre positions."""
     heading = np.broadcast_to(np.asarray(heading, float), x.shape)
     if v is None:
         v = np.gradient(x, DT) if len(x) > 1 else np.zeros_like(x)
-    v = np.broadcast_to(np.asarray(v, float), x.shape)
-    rear_x = x - REAR_AXLE_TO_CENTER * np.cos(heading)
-    rear_y = y - REAR_AXLE_TO_CENTER * np.sin(heading)
-    return np.stack([rear_x, rear_y, heading, v, np.broadcast_to(a, x.shape), np.zeros_like(x)], -1)
+    rear = centre_to_rear_axle(np.stack([x, y], -1), heading)
+    return EgoStates.from_fields(x=rear[:, 0], y=rear[:, 1], heading=heading, v=v, acc=a, steer=0.0)
 
 
-def agent_states(x: np.ndarray, y: np.ndarray, heading: float, v: float) -> np.ndarray:
-    """(N, 1, 5) states of one agent."""
-    return np.stack([x, y, np.full_like(x, heading), np.full_like(x, v), np.ones_like(x)], -1)[:, None]
+def agent_states(x: np.ndarray, y: np.ndarray, heading: float, v: float) -> AgentStates:
+    """States (N, 1) of one agent."""
+    return AgentStates.from_fields(x=x, y=y, heading=heading, v=v, valid=1.0)[:, None]
 
 
 def test_rear_end_by_another_car_is_not_at_fault() -> None:
@@ -173,7 +172,7 @@ def test_cls_combines_multipliers_and_weights() -> None:
     ego = ego_states(10 + 5 * DT * np.arange(n), np.zeros(n), v=5.0)
     far = agent_states(np.full(n, 250.0), np.full(n, -3.5), 0.0, 0.0)
     baseline = Polyline(ROAD.lanes[0].centerline.points)
-    result = nuplan.closed_loop_score(ego, far, np.array([VEHICLE]), CAR, ROAD, (0,), baseline, 2 * 24.5)
+    result = closed_loop_score(RolloutRecord(ego, far, np.array([VEHICLE]), CAR, ROAD, (0,), baseline, 2 * 24.5))
     m = result.metrics
     assert m["ego_progress_along_expert_route"] == pytest.approx(0.5, abs=0.01)
     assert m["score"] == pytest.approx((5 * m["ego_progress_along_expert_route"] + 5 + 4 + 2) / 16, abs=1e-6)
@@ -183,7 +182,7 @@ def test_commonroad_dist_jerk_and_collision_counts() -> None:
     n = 30
     t = np.arange(n) * DT
     ego = ego_states(20 + 5 * t + 0.5 * 2.0 * t**2, np.zeros(n), v=5 + 2.0 * t)
-    assert commonroad.dist(ego) == pytest.approx(float(np.sum(ego[:-1, 3]) * DT))
+    assert commonroad.dist(ego) == pytest.approx(float(np.sum(ego.v[:-1]) * DT))
     assert commonroad.jerk_cost(ego) == pytest.approx(0.0, abs=1e-9)  # constant acceleration
     wall = agent_states(np.full(n, 40.0), np.zeros(n), 0.0, 0.0)
     side = agent_states(20 + 5 * t + 0.5 * 2.0 * t**2 - 1.0, np.full(n, 2.0), np.pi, 3.0)

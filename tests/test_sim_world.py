@@ -64,8 +64,8 @@ def test_log_replay_matches_the_log_non_reactively(logs: list) -> None:
     rollout = run_closed_loop(logs[:1], LogReplayPlanner(logs), reactive=False)[0]
     log = logs[0]
     expert = log.ego[log.start : log.start + len(rollout.ego)]
-    assert np.abs(rollout.ego[:, :2] - expert[:, :2]).max() < 1.0  # the tracker follows the log within a metre
-    assert np.array_equal(rollout.agents, log.agents[log.start : log.start + len(rollout.agents)])
+    assert np.abs(rollout.ego.xy - expert.xy).max() < 1.0  # the tracker follows the log within a metre
+    assert np.array_equal(rollout.agents.array, log.agents[log.start : log.start + len(rollout.agents)].array)
 
 
 def test_expert_and_baselines_score_in_closed_loop(logs: list) -> None:

@@ -20,8 +20,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stplug.conventions import DT
 from stplug.sim.geometry import to_frame, wrap_angle
 from stplug.sim.observation import Observation
+from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, future_target
@@ -46,43 +48,43 @@ def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int,
                   origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The chosen agents' next ``steps`` positions in the ego frame (6,) ``origin`` (default: the log's ego at
     ``frame``): (A, T, 2), valid (A, T)."""
-    x, y, heading = (log.ego[frame] if origin is None else origin)[:3]
-    future = log.agents[frame + 1 : frame + 1 + steps]  # (<=T, N, 5)
+    frame_ego = log.ego[frame] if origin is None else origin
+    future = log.agents[frame + 1 : frame + 1 + steps]  # (<=T, N)
     out = np.zeros((len(index), steps, 2), np.float32)
     valid = np.zeros((len(index), steps), bool)
     for row, i in enumerate(index):
         if i < 0:
             continue
-        xy, _ = to_frame(future[:, i, :2], future[:, i, 2], np.array([x, y]), float(heading))
+        track = future[:, i]
+        xy, _ = to_frame(track.xy, track.heading, frame_ego.xy.copy(), float(frame_ego.heading))
         out[row, : len(xy)] = xy
-        valid[row, : len(xy)] = future[:, i, 4] > 0.5
+        valid[row, : len(xy)] = track.valid
     return out, valid
 
 
-def perturb(obs: Observation, ego_future: np.ndarray, rng: np.random.Generator) -> tuple[Observation, np.ndarray]:
-    """The observation with the ego's present pose moved at random, and a future (<= T, 6) that recovers.
+def perturb(obs: Observation, ego_future: EgoStates | np.ndarray, rng: np.random.Generator) -> tuple[Observation, EgoStates]:
+    """The observation with the ego's present pose moved at random, and a future (<= T,) that recovers.
 
     The offset (dx, dy, dheading) is drawn in the ego's frame; the future's positions carry
     (1 - w) of the offset, w a smoothstep from 0 to 1 over RECOVERY_STEPS, and its headings
     follow the blended path.
     """
-    x, y, heading = obs.ego_now[:3]
+    ego_future = as_ego_states(ego_future)
+    now = obs.ego_now
+    heading = now.heading
     dx, dy = rng.uniform(-PERTURB_LONGITUDINAL, PERTURB_LONGITUDINAL), rng.uniform(-PERTURB_LATERAL, PERTURB_LATERAL)
     dh = rng.uniform(-PERTURB_HEADING, PERTURB_HEADING)
     shift = np.array([dx * np.cos(heading) - dy * np.sin(heading), dx * np.sin(heading) + dy * np.cos(heading)])
-    ego = obs.ego.copy()
-    ego[-1, :2] += shift
-    ego[-1, 2] = wrap_angle(heading + dh)
+    moved = now.replace(x=now.x + shift[0], y=now.y + shift[1], heading=wrap_angle(heading + dh))
+    ego = EgoStates.concatenate([obs.ego[:-1], moved[None]])
     u = np.clip(np.arange(1, len(ego_future) + 1) / RECOVERY_STEPS, 0.0, 1.0)
     keep = 1.0 - u * u * (3 - 2 * u)  # (T,) share of the offset still carried
-    future = ego_future.copy()
-    future[:, :2] += keep[:, None] * shift
-    future[:, 2] = wrap_angle(ego_future[:, 2] + keep * dh)
-    path = np.concatenate([ego[-1:, :2], future[:, :2]])
-    step = np.diff(path, axis=0)
+    xy = ego_future.xy + keep[:, None] * shift
+    future_heading = wrap_angle(ego_future.heading + keep * dh)
+    step = np.diff(np.concatenate([moved.xy[None], xy]), axis=0)
     moving = (np.linalg.norm(step, axis=1) > MIN_STEP) & (keep > 0)  # after the recovery: the log's own headings
-    future[moving, 2] = np.arctan2(step[moving, 1], step[moving, 0])
-    return replace(obs, ego=ego), future
+    future_heading[moving] = np.arctan2(step[moving, 1], step[moving, 0])
+    return replace(obs, ego=ego), ego_future.replace(x=xy[:, 0], y=xy[:, 1], heading=future_heading)
 
 
 def _sample(log: Log, frame: int, obs: Observation, ego_future: np.ndarray, cfg: FeatureConfig) -> dict[str, object]:
@@ -101,7 +103,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies
     (reproducible from the scenario's seed; see the module docstring)."""
     samples = []
-    end = log.start + int(round(log.scenario.duration * 10))
+    end = log.start + int(round(log.scenario.duration / DT))
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
     for frame in range(log.start, end + 1, stride):
         obs = log.observation(frame)

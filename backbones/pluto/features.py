@@ -32,15 +32,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from stplug.sim.agents import PEDESTRIAN, STATIC
-from stplug.sim.ego import REAR_AXLE_TO_CENTER, WHEELBASE
+from stplug.sim.ego import WHEELBASE
 from stplug.sim.expert import lane_sequence
 from stplug.sim.geometry import Polyline, to_frame
 from stplug.sim.observation import Observation
 from stplug.sim.roadmap import RoadMap
+from stplug.sim.state import EgoStates, as_ego_states
 
 REF_SPACING = 1.0  # m between reference-line points
 REF_EXTENSION = 150.0  # m a reference line is extended straight past its last lane
-DT = 0.1  # s
 
 
 @dataclass(frozen=True)
@@ -57,14 +57,15 @@ class FeatureConfig:
 
 
 def _frame(obs: Observation) -> tuple[np.ndarray, float]:
-    x, y, heading = obs.ego_now[:3]
-    return np.array([x, y]), float(heading)
+    """The ego frame's origin (the rear axle, world frame) and heading."""
+    now = obs.ego_now
+    return now.xy.copy(), float(now.heading)
 
 
 def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
-    now = obs.agents[-1]
-    moving = (now[:, 4] > 0.5) & (obs.kind != STATIC)
-    dist = np.linalg.norm(now[:, :2] - origin, axis=1)
+    now = obs.agents_now
+    moving = now.valid & (obs.kind != STATIC)
+    dist = np.linalg.norm(now.xy - origin, axis=1)
     order = [i for i in np.argsort(dist) if moving[i] and dist[i] <= cfg.radius][: cfg.max_agents]
     h = obs.agents.shape[0]
     out = np.zeros((cfg.max_agents, h, 9), np.float32)
@@ -73,10 +74,10 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
     index = np.full(cfg.max_agents, -1, np.int64)
     for row, i in enumerate(order):
         index[row] = i
-        hist = obs.agents[:, i]  # (H+1, 5)
-        xy, hd = to_frame(hist[:, :2], hist[:, 2], origin, heading)
-        v = hist[:, 3]
-        valid = hist[:, 4]
+        hist = obs.agents[:, i]  # (H+1,)
+        xy, hd = to_frame(hist.xy, hist.heading, origin, heading)
+        v = hist.v
+        valid = hist.valid.astype(np.float64)
         out[row] = np.stack([xy[:, 0], xy[:, 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd),
                              np.full(h, obs.size[i, 0]), np.full(h, obs.size[i, 1]), valid], -1) * valid[:, None]
         mask[row] = False
@@ -85,13 +86,13 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
 
 
 def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
-    now = obs.agents[-1]
-    idx = [i for i in np.argsort(np.linalg.norm(now[:, :2] - origin, axis=1))
-           if obs.kind[i] == STATIC and now[i, 4] > 0.5][: cfg.max_static]
+    now = obs.agents_now
+    idx = [i for i in np.argsort(np.linalg.norm(now.xy - origin, axis=1))
+           if obs.kind[i] == STATIC and now.valid[i]][: cfg.max_static]
     out = np.zeros((cfg.max_static, 5), np.float32)
     mask = np.ones(cfg.max_static, bool)
     for row, i in enumerate(idx):
-        xy, hd = to_frame(now[i, :2], now[i, 2], origin, heading)
+        xy, hd = to_frame(now.xy[i], now.heading[i], origin, heading)
         out[row] = [xy[0], xy[1], hd, obs.size[i, 0], obs.size[i, 1]]
         mask[row] = False
     return {"static": out, "static_mask": mask}
@@ -147,8 +148,8 @@ def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origi
 def reference_lanes(obs: Observation) -> list[list[int]]:
     """Candidate lane sequences for the ego: its lane along the route, then its neighbours'."""
 
-    x, y, heading = obs.ego_now[:3]
-    centre = np.array([x + REAR_AXLE_TO_CENTER * np.cos(heading), y + REAR_AXLE_TO_CENTER * np.sin(heading)])
+    heading = float(obs.ego_now.heading)
+    centre = obs.ego_now.centre
     roadmap = obs.roadmap
     own = roadmap.nearest_lane(centre, heading, prefer=obs.route)
     starts = [own] + [n for n in (roadmap.lanes[own].left, roadmap.lanes[own].right) if n is not None]
@@ -183,7 +184,9 @@ def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: flo
 
 
 def ego_state(obs: Observation) -> np.ndarray:
-    v, a, steer = obs.ego_now[3:6]
+    """(7,) x, y, heading (0: the ego frame's origin), v, acc, steer, yaw rate."""
+    now = obs.ego_now
+    v, a, steer = float(now.v), float(now.acc), float(now.steer)
     return np.array([0, 0, 0, v, a, steer, v * np.tan(steer) / WHEELBASE], np.float32)
 
 
@@ -198,15 +201,18 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> di
     return features
 
 
-def future_target(ego_future: np.ndarray, obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
-    """The ego's logged future (<= T, 6 states) as targets in the ego frame: (T, 6) and (T,) valid."""
+def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
+                  cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
+    """The ego's logged future (<= T states) as targets [x, y, cos, sin, vx, vy] in the ego frame: (T, 6), (T,) valid."""
+    ego_future = as_ego_states(ego_future)
     origin, heading = _frame(obs)
     n = min(len(ego_future), cfg.future_steps)
     target = np.zeros((cfg.future_steps, 6), np.float32)
     valid = np.zeros(cfg.future_steps, bool)
     if n:
-        xy, hd = to_frame(ego_future[:n, :2], ego_future[:n, 2], origin, heading)
-        v = ego_future[:n, 3]
+        head = ego_future[:n]
+        xy, hd = to_frame(head.xy, head.heading, origin, heading)
+        v = head.v
         target[:n] = np.stack([xy[:, 0], xy[:, 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd)], -1)
         valid[:n] = True
     return {"target": target, "target_mask": valid}

@@ -34,35 +34,21 @@ small Pluto-like backbone about 400 against an imitation loss near 1).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from ..conventions import COMFORT_TERMS, DT, NUPLAN_LIMITS, ComfortLimits
 from ..savgol import ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW, savgol_matrix
 
-DEFAULT_DT = 0.1  # s, nuPlan's and Pluto's trajectory spacing
+DEFAULT_DT = DT  # s, nuPlan's and Pluto's trajectory spacing
 Smoothing = Literal["nuplan", "none"]
 _EPS = 1e-9  # squared units of the rooted quantity; keeps sqrt differentiable at rest
 
 
-@dataclass(frozen=True)
-class ComfortLimits:
-    """nuPlan's ego_is_comfortable bounds (the paper's comfort-loss table)."""
-
-    lon_acc_min: float = -4.05  # m/s^2
-    lon_acc_max: float = 2.40  # m/s^2
-    lat_acc: float = 4.89  # m/s^2, absolute
-    yaw_acc: float = 1.93  # rad/s^2, absolute
-    yaw_rate: float = 0.95  # rad/s, absolute
-    lon_jerk: float = 4.13  # m/s^3, absolute
-    jerk: float = 8.37  # m/s^3, absolute magnitude
-
-
-NUPLAN_LIMITS = ComfortLimits()
-TERMS = ("lon_acc_max", "lon_acc_min", "lat_acc", "yaw_acc", "yaw_rate", "lon_jerk", "jerk")
+TERMS = COMFORT_TERMS
 
 
 def wrap_angle(angle: Tensor) -> Tensor:

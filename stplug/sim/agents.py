@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from .geometry import Array, point_in_polygon
+from .idm import NUPLAN_IDM, IDMParams, idm_acceleration
 from .roadmap import RoadMap
 
 VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
@@ -39,37 +40,9 @@ MOBIL_GAIN = 0.3  # m/s^2, advantage needed to change lanes
 MOBIL_SAFE_BRAKE = 3.0  # m/s^2, the most a lane change may make the new follower brake
 CROSSWALK_MARGIN = 1.0  # m around a crosswalk where a pedestrian makes vehicles stop
 STOP_GAP = 2.0  # m, distance kept to a crosswalk entry when stopping
-DELTA = 4.0  # IDM exponent
-
-
-IDM_FIELDS = ("v0", "headway", "min_gap", "a_max", "b_comfort")
-
-
-@dataclass(frozen=True)
-class IDMParams:
-    """Per-agent IDM parameters (arrays over agents)."""
-
-    v0: Array  # m/s desired speed
-    headway: Array  # s
-    min_gap: Array  # m
-    a_max: Array  # m/s^2
-    b_comfort: Array  # m/s^2
-
-    @classmethod
-    def nuplan(cls, n: int, v0: Array) -> "IDMParams":
-        """nuPlan's reactive-agent settings: gap 1 m, headway 1.5 s, a 1.0, b 2.0 (exponent 4)."""
-        return cls(np.asarray(v0, float), np.full(n, 1.5), np.full(n, 1.0), np.full(n, 1.0), np.full(n, 2.0))
-
-    def take(self, index: Array) -> "IDMParams":
-        return IDMParams(*(getattr(self, f)[index] for f in IDM_FIELDS))
-
-
-def idm_acceleration(v: Array, gap: Array, leader_v: Array, p: IDMParams) -> Array:
-    """IDM: a (1 - (v/v0)^4 - (s*/s)^2), s* = s0 + v T + v dv / (2 sqrt(a b))."""
-    v0 = np.maximum(p.v0, 0.1)
-    desired = p.min_gap + np.maximum(v * p.headway + v * (v - leader_v) / (2 * np.sqrt(p.a_max * p.b_comfort)), 0.0)
-    interaction = (desired / np.maximum(gap, 0.1)) ** 2
-    return p.a_max * (1 - (v / v0) ** DELTA - np.where(np.isfinite(gap), interaction, 0.0))
+MAX_BRAKE = 9.0  # m/s^2, the hardest an agent brakes
+MAX_ACCEL_FACTOR = 1.5  # an agent accelerates at most this many times its IDM a_max (with noise)
+GENERIC_FOLLOWER_MIN_SPEED = 1.0  # m/s: the desired speed floor of the follower MOBIL imagines
 
 
 @dataclass
@@ -83,7 +56,8 @@ class Agents:
     s: Array  # (A,) m along the path
     d: Array  # (A,) m lateral offset (left +)
     v: Array  # (A,) m/s
-    idm: IDMParams
+    v0: Array  # (A,) m/s, IDM desired speed
+    idm: IDMParams  # per-agent arrays (A,)
     start_delay: Array  # (A,) s a pedestrian waits before walking
     side_paths: Array | None = None  # (2, A, P, 2) left and right neighbour-lane paths
     has_side: Array | None = None  # (2, A) whether that neighbour exists
@@ -111,7 +85,7 @@ class Agents:
         """The agents at ``index`` (integer or boolean over A), scenes renumbered 0.. in order of first use."""
         index = np.flatnonzero(index) if np.asarray(index).dtype == bool else np.asarray(index, dtype=int)
         per_agent = {f.name: getattr(self, f.name)[index]
-                     for f in fields(self) if f.name in ("kind", "length", "width", "paths", "s", "d", "v", "start_delay")}
+                     for f in fields(self) if f.name in ("kind", "length", "width", "paths", "s", "d", "v", "v0", "start_delay")}
         _, scene = np.unique(self.scenes[index], return_inverse=True)
         return replace(self, **per_agent, idm=self.idm.take(index), scene=scene.astype(int),
                        side_paths=None if self.side_paths is None else self.side_paths[:, index],
@@ -124,16 +98,17 @@ class Agents:
             raise ValueError("Agents.concat needs at least one scenario")
         longest = max(p.paths.shape[1] for p in parts)
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-        idm = IDMParams(*(np.concatenate([getattr(p.idm, f) for p in parts]) for f in IDM_FIELDS))
+        idm = IDMParams.concat([p.idm for p in parts])
         side_paths = has_side = None
         with_agents = [p for p in parts if len(p)]
         if with_agents and all(p.side_paths is not None and p.has_side is not None for p in with_agents):
             side_paths = np.concatenate([pad_paths(p.side_paths, longest) for p in with_agents], axis=1)  # type: ignore[arg-type]
             has_side = np.concatenate([p.has_side for p in with_agents], axis=1)  # type: ignore[misc]
-        return cls(cat("kind"), cat("length"), cat("width"), np.concatenate([pad_paths(p.paths, longest) for p in parts]),
-                   cat("s"), cat("d"), cat("v"), idm, cat("start_delay"), side_paths, has_side,
-                   all(p.lane_changes for p in parts),
-                   np.concatenate([np.full(len(p), i, dtype=int) for i, p in enumerate(parts)]))
+        return cls(kind=cat("kind"), length=cat("length"), width=cat("width"),
+                   paths=np.concatenate([pad_paths(p.paths, longest) for p in parts]), s=cat("s"), d=cat("d"),
+                   v=cat("v"), v0=cat("v0"), idm=idm, start_delay=cat("start_delay"), side_paths=side_paths,
+                   has_side=has_side, lane_changes=all(p.lane_changes for p in parts),
+                   scene=np.concatenate([np.full(len(p), i, dtype=int) for i, p in enumerate(parts)]))
 
     # ----------------------------------------------------------- geometry
     def _point(self, s: Array) -> tuple[Array, Array]:
@@ -329,10 +304,10 @@ def step(agents: Agents, dt: float, boxes: Blockers, roadmaps: RoadMap | Sequenc
             use_stop = stop < gap
             gap = np.where(use_stop, stop, gap)
             leader_v = np.where(use_stop, 0.0, leader_v)
-        acc = idm_acceleration(agents.v, gap, leader_v, agents.idm)
+        acc = idm_acceleration(agents.v, agents.v0, gap, leader_v, agents.idm)
         if rng is not None and speed_noise > 0:
             acc = acc + rng.normal(0.0, speed_noise, len(agents))
-        acc = np.clip(acc, -9.0, agents.idm.a_max * 1.5)
+        acc = np.clip(acc, -MAX_BRAKE, agents.idm.a_max * MAX_ACCEL_FACTOR)
         v_new = np.maximum(agents.v + acc * dt, 0.0)
         ds = (agents.v + v_new) / 2 * dt
         out.v = np.where(vehicle, v_new, out.v)
@@ -356,7 +331,7 @@ def mobil(agents: Agents, boxes: Blockers) -> Agents:
     if not vehicle.any():
         return agents
     gap, leader_v = leaders(agents, boxes)
-    here = idm_acceleration(agents.v, gap, leader_v, agents.idm)
+    here = idm_acceleration(agents.v, agents.v0, gap, leader_v, agents.idm)
     rows = np.arange(len(agents))
     own = boxes.self_index.clip(0)
     best_gain = np.full(len(agents), -np.inf)
@@ -370,12 +345,13 @@ def mobil(agents: Agents, boxes: Blockers) -> Agents:
         s_new[found.agent], d_new[found.agent] = found.s, found.lateral
         zeros = np.zeros(len(agents))
         g, j = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes)
-        there = idm_acceleration(agents.v, np.maximum(g, 0.0), np.where(np.isfinite(g), boxes.v[j], 0.0), agents.idm)
+        there = idm_acceleration(agents.v, agents.v0, np.maximum(g, 0.0), np.where(np.isfinite(g), boxes.v[j], 0.0),
+                                 agents.idm)
         g_back, f = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes, ahead=False)
         follower_v = boxes.v[f]
-        follower_params = IDMParams.nuplan(len(agents), np.maximum(follower_v, 1.0))  # a generic follower
+        follower_v0 = np.maximum(follower_v, GENERIC_FOLLOWER_MIN_SPEED)  # a generic follower with nuPlan's settings
         follower_acc = np.where(np.isfinite(g_back),
-                                idm_acceleration(follower_v, np.maximum(g_back, 0.1), agents.v, follower_params), 0.0)
+                                idm_acceleration(follower_v, follower_v0, np.maximum(g_back, 0.1), agents.v, NUPLAN_IDM), 0.0)
         gain = there - here
         ok = (vehicle & agents.has_side[side] & np.isfinite(d_new) & (gain > MOBIL_GAIN)
               & (follower_acc > -MOBIL_SAFE_BRAKE))

@@ -15,18 +15,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..conventions import DT
 from .geometry import Array, wrap_angle
+from .state import REAR_AXLE_TO_CENTER, EgoStates, rear_axle_to_centre
 
 WHEELBASE = 3.089  # m (nuPlan's Pacifica)
 EGO_LENGTH = 5.176  # m
 EGO_WIDTH = 2.297  # m
-REAR_AXLE_TO_CENTER = 1.461  # m
 MAX_STEER = np.pi / 3  # rad
 ACCEL_TIME_CONSTANT = 0.2  # s
 STEER_TIME_CONSTANT = 0.05  # s
 MAX_ACCEL = 3.0  # m/s^2
 MAX_DECEL = 8.0  # m/s^2
-PLAN_DT = 0.1  # s between plan points
+PLAN_DT = DT  # s between plan points (the world's step)
 PLAN_STEPS = 80  # 8 s
 SPEED_GAIN = 2.0  # 1/s, longitudinal feedback
 PREVIEW_STEPS = 5  # plan points (0.5 s) ahead that set the speed command
@@ -47,50 +48,60 @@ class EgoState:
 
     @property
     def center(self) -> Array:
-        return np.array([self.x + REAR_AXLE_TO_CENTER * np.cos(self.heading),
-                         self.y + REAR_AXLE_TO_CENTER * np.sin(self.heading)])
+        return rear_axle_to_centre(np.array([self.x, self.y]), np.asarray(self.heading))
 
     @property
     def yaw_rate(self) -> float:
         return self.v * np.tan(self.steer) / WHEELBASE
 
+    def as_states(self) -> EgoStates:
+        """This state as a record of shape ()."""
+        return EgoStates.from_fields(x=self.x, y=self.y, heading=self.heading, v=self.v, acc=self.a, steer=self.steer)
+
     def as_array(self) -> Array:
-        return np.array([self.x, self.y, self.heading, self.v, self.a, self.steer])
+        """This state as a row in EgoStates' layout."""
+        return self.as_states().array
+
+    @classmethod
+    def from_states(cls, states: EgoStates) -> "EgoState":
+        """From a record of shape ()."""
+        return cls(float(states.x), float(states.y), float(states.heading), float(states.v), float(states.acc),
+                   float(states.steer))
 
 
-def bicycle_steps(states: Array, accel_cmd: Array, steer_cmd: Array, dt: float) -> Array:
-    """The bicycle for B egos at once: states (B, 6) [x, y, heading, v, a, steer], commands (B,) -> (B, 6)."""
-    x, y, heading0, v0, a0, steer0 = states.T
+def bicycle_steps(states: EgoStates, accel_cmd: Array, steer_cmd: Array, dt: float) -> EgoStates:
+    """The bicycle for B egos at once: states (B,), commands (B,) -> states (B,) after dt."""
+    x, y, heading0, v0, a0, steer0 = states.x, states.y, states.heading, states.v, states.acc, states.steer
     a = a0 + (np.clip(accel_cmd, -MAX_DECEL, MAX_ACCEL) - a0) * min(dt / ACCEL_TIME_CONSTANT, 1.0)
     steer = steer0 + (np.clip(steer_cmd, -MAX_STEER, MAX_STEER) - steer0) * min(dt / STEER_TIME_CONSTANT, 1.0)
     v = np.maximum(v0 + a * dt, 0.0)
     mean_v = (v0 + v) / 2
     heading = heading0 + mean_v * np.tan(steer) / WHEELBASE * dt
     mid = (heading0 + heading) / 2
-    return np.stack([x + mean_v * np.cos(mid) * dt, y + mean_v * np.sin(mid) * dt, wrap_angle(heading), v,
-                     np.where((v > 0) | (a > 0), a, 0.0), steer], axis=1)
+    return EgoStates.from_fields(x=x + mean_v * np.cos(mid) * dt, y=y + mean_v * np.sin(mid) * dt,
+                                 heading=wrap_angle(heading), v=v, acc=np.where((v > 0) | (a > 0), a, 0.0), steer=steer)
 
 
 def plan_to_world(plan: Array, state: EgoState) -> Array:
     """An ego-frame plan (T, 3) in the world frame (T, 3)."""
-    return plans_to_world(plan[None], state.as_array()[None])[0]
+    return plans_to_world(plan[None], state.as_states()[None])[0]
 
 
-def plans_to_world(plans: Array, states: Array) -> Array:
-    """B ego-frame plans (B, T, 3) in the world frame, egos (B, 6) [x, y, heading, ...]."""
-    c, s = np.cos(states[:, 2])[:, None], np.sin(states[:, 2])[:, None]
-    x = (c * plans[..., 0] - s * plans[..., 1]) + states[:, None, 0]
-    y = (s * plans[..., 0] + c * plans[..., 1]) + states[:, None, 1]
-    return np.stack([x, y, wrap_angle(plans[..., 2] + states[:, None, 2])], axis=-1)
+def plans_to_world(plans: Array, states: EgoStates) -> Array:
+    """B ego-frame plans (B, T, 3) [x, y, heading] in the world frame, for egos (B,)."""
+    c, s = np.cos(states.heading)[:, None], np.sin(states.heading)[:, None]
+    x = (c * plans[..., 0] - s * plans[..., 1]) + states.x[:, None]
+    y = (s * plans[..., 0] + c * plans[..., 1]) + states.y[:, None]
+    return np.stack([x, y, wrap_angle(plans[..., 2] + states.heading[:, None])], axis=-1)
 
 
 def track(state: EgoState, plan_world: Array, dt: float, elapsed: int = 0) -> EgoState:
     """One tracker step along a world-frame plan (T, 3) made ``elapsed`` steps ago (see ``track_many``)."""
-    return EgoState(*track_many(state.as_array()[None], plan_world[None], dt, elapsed)[0])
+    return EgoState.from_states(track_many(state.as_states()[None], plan_world[None], dt, elapsed)[0])
 
 
-def track_many(states: Array, plans_world: Array, dt: float, elapsed: int = 0) -> Array:
-    """One tracker step for B egos (B, 6) along world-frame plans (B, T, 3) made ``elapsed`` steps ago.
+def track_many(states: EgoStates, plans_world: Array, dt: float, elapsed: int = 0) -> EgoStates:
+    """One tracker step for B egos (B,) along world-frame plans (B, T, 3) made ``elapsed`` steps ago.
 
     The plan is read in time: the point PREVIEW_STEPS ahead sets the speed command
     (distance along the heading / its time), the plan's own speed change the
@@ -100,7 +111,7 @@ def track_many(states: Array, plans_world: Array, dt: float, elapsed: int = 0) -
     plan = plans_world[:, min(elapsed, plans_world.shape[1] - 2):]
     n = plan.shape[1]
     rows = np.arange(len(states))
-    here, heading, v = states[:, :2], states[:, 2], states[:, 3]
+    here, heading, v = states.xy, states.heading, states.v
     forward = np.stack([np.cos(heading), np.sin(heading)], -1)
     k = min(PREVIEW_STEPS, n) - 1
     along = np.einsum("btc,bc->bt", plan[..., :2] - here[:, None], forward)  # (B, T)

@@ -25,11 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .agents import PEDESTRIAN, STATIC
-from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_DT, PLAN_STEPS, REAR_AXLE_TO_CENTER
+from ..conventions import NUPLAN_LIMITS, TTC_BOUND
+from .agents import MAX_BRAKE, PEDESTRIAN, STATIC
+from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_DT, PLAN_STEPS
 from .geometry import Array, Polyline, box_corners, boxes_overlap, to_frame
+from .idm import NUPLAN_IDM, PDM_IDM, IDMParams, idm_acceleration
 from .observation import Observation
 from .roadmap import RoadMap
+from .state import centre_to_rear_axle
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 PATH_SPACING_M = 1.0  # m between candidate path points (lanes are resampled at this spacing)
@@ -41,34 +44,15 @@ PATH_AHEAD = 150.0  # m of path ahead
 FORECAST_RADIUS = 70.0  # m: agents further away are ignored
 SLOW_LEADER = 0.5  # fraction of the limit below which a leader is worth overtaking
 OVERTAKE_LOOKAHEAD = 50.0  # m
+OVERTAKE_LATERAL = 1.5  # m: a leader further off the candidate's centreline is not in the way
 ROUTE_FACTOR_OFF = 0.6  # score factor of a path that leaves the route
 LANE_CHANGE_COST = 0.97  # score factor of changing lanes at all
 EMERGENCY_TIME = 2.0  # s
 EMERGENCY_SPEED = 5.0  # m/s
-TTC_BOUND = 0.95  # s
-COMFORT_DECEL = 4.05  # m/s^2
+COMFORT_DECEL = -NUPLAN_LIMITS.lon_acc_min  # m/s^2: proposals braking harder are not comfortable
 CURVE_LATERAL_ACC = 2.5  # m/s^2 the expert allows itself in curves
 CURVE_PREVIEW_DISTANCE = 30.0  # m of path ahead whose curvature limits the speed now
 FORECAST_PROJECTION_STRIDE = 5  # steps between exact projections of the forecast (linear in between)
-
-
-@dataclass(frozen=True)
-class IDMSettings:
-    min_gap: float
-    headway: float
-    a_max: float
-    b: float
-    exponent: float
-
-
-PDM_IDM = IDMSettings(1.0, 1.5, 1.5, 3.0, 10.0)
-NUPLAN_IDM = IDMSettings(1.0, 1.5, 1.0, 2.0, 4.0)
-
-
-def _idm(v: Array, v0: Array, gap: Array, leader_v: Array, p: IDMSettings) -> Array:
-    desired = p.min_gap + np.maximum(v * p.headway + v * (v - leader_v) / (2 * np.sqrt(p.a_max * p.b)), 0.0)
-    interaction = np.where(np.isfinite(gap), (desired / np.maximum(gap, 0.1)) ** 2, 0.0)
-    return p.a_max * (1 - (v / np.maximum(v0, 0.1)) ** p.exponent - interaction)
 
 
 @dataclass
@@ -86,6 +70,45 @@ class Candidate:
         return LANE_CHANGE_DISTANCE if self.change else LANE_KEEP_DISTANCE
 
 
+@dataclass(frozen=True)
+class Forecast:
+    """Constant-velocity boxes of the agents near the ego (static objects fixed), A of them over T steps."""
+
+    xy: Array  # (T, A, 2) m, box centres at steps 1..T
+    heading: Array  # (A,) rad
+    size: Array  # (A, 2) m, length and width
+    v: Array  # (A,) m/s
+
+
+@dataclass(frozen=True)
+class ProposalSet:
+    """One candidate path with the IDM target speeds to roll out along it (K proposals)."""
+
+    candidate: Candidate
+    ego_speed: float  # m/s now
+    targets: Array  # (K,) m/s
+    forecast: Forecast
+
+
+@dataclass(frozen=True)
+class ProposalRollout:
+    """K proposals of one candidate rolled out with IDM for T steps (index 0 is now)."""
+
+    s: Array  # (K, T+1) m along the candidate's path
+    v: Array  # (K, T+1) m/s
+    acc: Array  # (K, T+1) m/s^2
+    xy: Array  # (K, T+1, 2) m, box centres
+    heading: Array  # (K, T+1) rad
+
+
+@dataclass(frozen=True)
+class LaneChange:
+    """A lane change the planner has begun and carries through."""
+
+    target: int  # lane index
+    direction: int  # -1 left, +1 right
+
+
 def lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: float) -> list[int]:
     """Lanes from ``start`` following the route where it can, else the first successor."""
     lanes = [start]
@@ -101,7 +124,8 @@ def lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: fl
     return lanes
 
 
-def _window(path: Polyline, s: float) -> tuple[Polyline, float]:
+def _path_window(path: Polyline, s: float) -> tuple[Polyline, float]:
+    """The piece of ``path`` from PATH_BEHIND behind to PATH_AHEAD ahead of arc length s, and s on it."""
     lo = max(s - PATH_BEHIND, 0.0)
     keep = (path.s >= lo - 1) & (path.s <= s + PATH_AHEAD)
     pts = path.points[keep]
@@ -114,13 +138,13 @@ def _window(path: Polyline, s: float) -> tuple[Polyline, float]:
 class RulePlanner:
     """Shared machinery of the expert and the IDM planner (see the module docstring)."""
 
-    idm = PDM_IDM
+    idm: IDMParams = PDM_IDM
     speed_fractions: tuple[float, ...] = SPEED_FRACTIONS
     lane_changes = True
     slows_for_curves = True
 
     def __init__(self) -> None:
-        self._committed: dict[str, tuple[int, int]] = {}  # stream -> (target lane, direction)
+        self._committed: dict[str, LaneChange] = {}  # stream -> the lane change it carries through
 
     def end(self, stream_ids: Sequence[str]) -> None:
         for i in stream_ids:
@@ -134,29 +158,28 @@ class RulePlanner:
             for cand in self.candidates(obs, stream):
                 targets = np.array(self.speed_fractions) * obs.roadmap.speed_limit_at(cand.lanes[:1])
                 owners.append(i)
-                jobs.append((cand, float(obs.ego_now[3]), targets, forecasts[i]))
-        proposals: list[list[tuple[Candidate, dict[str, Array]]]] = [[] for _ in observations]
+                jobs.append(ProposalSet(cand, float(obs.ego_now.v), targets, forecasts[i]))
+        proposals: list[list[tuple[Candidate, ProposalRollout]]] = [[] for _ in observations]
         for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
-            proposals[owner].append((job[0], roll))
+            proposals[owner].append((job.candidate, roll))
         return np.stack([self.choose(obs, stream, mine, forecast)
                          for obs, stream, mine, forecast in zip(observations, stream_ids, proposals, forecasts)])
 
     # ---------------------------------------------------------------- steps
     def candidates(self, obs: Observation, stream: str) -> list[Candidate]:
         roadmap, route = obs.roadmap, obs.route
-        x, y, heading, v = obs.ego_now[:4]
-        centre = np.array([x + REAR_AXLE_TO_CENTER * np.cos(heading), y + REAR_AXLE_TO_CENTER * np.sin(heading)])
+        heading = float(obs.ego_now.heading)
+        centre = obs.ego_now.centre
         ego_lane = roadmap.nearest_lane(centre, heading, prefer=route)
         committed = self._committed.get(stream)
         out = [self._candidate(roadmap, ego_lane, route, centre, 0)]
         if not self.lane_changes:
             return out
         if committed is not None:
-            target, direction = committed
-            if target == ego_lane:  # the lane change is done once the ego is on its target lane
+            if committed.target == ego_lane:  # the lane change is done once the ego is on its target lane
                 del self._committed[stream]
-            elif target in roadmap.lanes:
-                return [self._candidate(roadmap, target, route, centre, direction)]
+            elif committed.target in roadmap.lanes:
+                return [self._candidate(roadmap, committed.target, route, centre, committed.direction)]
         lane = roadmap.lanes[ego_lane]
         needs_change = not out[0].on_route
         blocked = self._slow_leader_ahead(obs, out[0])
@@ -173,67 +196,66 @@ class RulePlanner:
         lanes = lane_sequence(roadmap, lane, route, float(s_on_lane) + PATH_AHEAD)
         full = Polyline(roadmap.extended_path(lanes, PATH_AHEAD))  # past the map's end: straight on
         s, d = full.project(centre)
-        window, s_local = _window(full, float(s))
+        window, s_local = _path_window(full, float(s))
         on_route = any(l in set(route) for l in lanes) if route else True
         return Candidate(lanes, window, s_local, float(d), on_route, change)
 
     def _slow_leader_ahead(self, obs: Observation, cand: Candidate) -> bool:
-        agents = obs.agents[-1]
-        valid = agents[:, 4] > 0.5
+        agents = obs.agents_now
+        valid = agents.valid
         if not valid.any():
             return False
-        s, d = cand.path.project(agents[valid, :2])
-        ahead = (s > cand.s0) & (s < cand.s0 + OVERTAKE_LOOKAHEAD) & (np.abs(d) < 1.5)
+        s, d = cand.path.project(agents.xy[valid])
+        ahead = (s > cand.s0) & (s < cand.s0 + OVERTAKE_LOOKAHEAD) & (np.abs(d) < OVERTAKE_LATERAL)
         limit = obs.roadmap.speed_limit_at(cand.lanes[:1])
-        slow = agents[valid, 3] < SLOW_LEADER * limit
+        slow = agents.v[valid] < SLOW_LEADER * limit
         vehicle_like = obs.kind[valid] != PEDESTRIAN
         return bool((ahead & slow & vehicle_like).any())
 
-    def forecast(self, obs: Observation, steps: int) -> tuple[Array, Array, Array, Array]:
-        """Constant-velocity boxes of nearby agents: xy (T, A, 2), heading (A,), size (A, 2), v (A,)."""
-        agents = obs.agents[-1]
-        ego_xy = obs.ego_now[:2]
-        near = (agents[:, 4] > 0.5) & (np.linalg.norm(agents[:, :2] - ego_xy, axis=1) < FORECAST_RADIUS)
+    def forecast(self, obs: Observation, steps: int) -> Forecast:
+        """Constant-velocity boxes of the agents within FORECAST_RADIUS of the ego, ``steps`` steps ahead."""
+        agents = obs.agents_now
+        near = agents.valid & (np.linalg.norm(agents.xy - obs.ego_now.xy, axis=1) < FORECAST_RADIUS)
         a = agents[near]
-        v = np.where(obs.kind[near] == STATIC, 0.0, a[:, 3])
+        v = np.where(obs.kind[near] == STATIC, 0.0, a.v)
         t = np.arange(1, steps + 1)[:, None, None] * PLAN_DT
-        direction = np.stack([np.cos(a[:, 2]), np.sin(a[:, 2])], -1)
-        xy = a[None, :, :2] + t * (v[:, None] * direction)[None]
-        return xy, a[:, 2], obs.size[near], v
+        xy = a.xy[None] + t * (v[:, None] * a.direction)[None]
+        return Forecast(xy, a.heading, obs.size[near], v)
 
-    def rollouts(self, jobs: Sequence[tuple[Candidate, float, Array, tuple]], steps: int) -> list[dict[str, Array]]:
+    def rollouts(self, jobs: Sequence[ProposalSet], steps: int) -> list[ProposalRollout]:
         """IDM along each job's path for each of its target speeds, all jobs stepped together.
 
-        A job is (candidate, ego speed, target speeds (K,), forecast); every job has the same K.
-        Returns per job s, v, a (K, steps+1) and the ego poses xy (K, steps+1, 2), heading (K, steps+1).
-        Agents are padded per job to the largest count (padding is never ahead), curve speeds to the
-        longest path (padding repeats the last value), so each row computes what it would alone.
+        Every job has the same number K of target speeds. Agents are padded per job to the largest
+        count (padding is never ahead), curve speeds to the longest path (padding repeats the last
+        value), so each row computes what it would alone.
         """
-        k = len(jobs[0][2])
+        k = len(jobs[0].targets)
         rows = len(jobs) * k
-        projected = [_project_forecast(c.path, f[0], steps) for c, _, _, f in jobs]
+        projected = [_project_forecast(job.candidate.path, job.forecast.xy, steps) for job in jobs]
         width = max(max(s_f.shape[1] for s_f, _ in projected), 1)
         s_f = np.full((len(jobs), steps, width), -np.inf)
         d_f = np.zeros((len(jobs), steps, width))
         half_w, half_l, v_f = (np.zeros((len(jobs), width)) for _ in range(3))
-        for j, ((s_j, d_j), (_, _, _, (_, _, size, v))) in enumerate(zip(projected, jobs)):
+        for j, ((s_j, d_j), job) in enumerate(zip(projected, jobs)):
             n = s_j.shape[1]
             s_f[j, :, :n], d_f[j, :, :n] = s_j, d_j
             if n:
-                half_w[j, :n], half_l[j, :n], v_f[j, :n] = size[:, 1] / 2, size[:, 0] / 2, v
+                size = job.forecast.size
+                half_w[j, :n], half_l[j, :n], v_f[j, :n] = size[:, 1] / 2, size[:, 0] / 2, job.forecast.v
         per_row = lambda a: np.repeat(a, k, axis=0)  # noqa: E731  (jobs, ...) -> (rows, ...)
         s_f, d_f, half_w, half_l, v_f = map(per_row, (s_f, d_f, half_w, half_l, v_f))
-        s0, d0, settle = (per_row(np.array([getattr(c, name) for c, *_ in jobs], float)) for name in ("s0", "d0", "settle"))
-        v_targets = np.concatenate([targets for _, _, targets, _ in jobs])
+        s0, d0, settle = (per_row(np.array([getattr(job.candidate, name) for job in jobs], float))
+                          for name in ("s0", "d0", "settle"))
+        v_targets = np.concatenate([job.targets for job in jobs])
         curve_speed = None
         if self.slows_for_curves:
-            speeds = [self._curve_speeds(c.path) for c, *_ in jobs]
+            speeds = [self._curve_speeds(job.candidate.path) for job in jobs]
             longest = max(len(c) for c in speeds)
             curve_speed = per_row(np.stack([np.concatenate([c, np.full(longest - len(c), c[-1])]) for c in speeds]))
         s = np.empty((rows, steps + 1))
         v = np.empty((rows, steps + 1))
         acc = np.zeros((rows, steps + 1))
-        s[:, 0], v[:, 0] = s0, per_row(np.array([v_ego for _, v_ego, _, _ in jobs], float))
+        s[:, 0], v[:, 0] = s0, per_row(np.array([job.ego_speed for job in jobs], float))
         row = np.arange(rows)
         for t in range(steps):
             d_ego = d0 * _decay(s[:, t] - s0, settle)
@@ -246,20 +268,21 @@ class RulePlanner:
             if curve_speed is not None:
                 index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), curve_speed.shape[1] - 1)
                 v0 = np.minimum(v_targets, curve_speed[row, index])
-            a = np.minimum(np.maximum(_idm(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -9.0), self.idm.a_max)
+            a = np.minimum(np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -MAX_BRAKE),
+                           self.idm.a_max)
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
         out = []
-        for j, (cand, *_) in enumerate(jobs):
+        for j, job in enumerate(jobs):
+            cand = job.candidate
             mine = slice(j * k, (j + 1) * k)
             s_j = s[mine]
             d = cand.d0 * _decay(s_j - cand.s0, cand.settle)
             xy, heading = cand.path.interpolate(s_j)
             normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
             slope = np.gradient(d, axis=1) / np.maximum(np.gradient(s_j, axis=1), 1e-3)
-            out.append({"s": s_j, "v": v[mine], "a": acc[mine], "xy": xy + d[..., None] * normal,
-                        "heading": heading + np.arctan(slope)})
+            out.append(ProposalRollout(s_j, v[mine], acc[mine], xy + d[..., None] * normal, heading + np.arctan(slope)))
         return out
 
     @staticmethod
@@ -273,45 +296,45 @@ class RulePlanner:
         padded = np.concatenate([speed, np.full(window, speed[-1])])
         return np.lib.stride_tricks.sliding_window_view(padded, window + 1)[: len(speed)].min(axis=1)
 
-    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> tuple[Array, Array]:
+    def score(self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast) -> tuple[Array, Array]:
         """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none."""
-        xy_f, heading_f, size_f, v_f = forecast
-        k, steps = roll["s"].shape[0], SCORED_STEPS
+        xy_f, heading_f, size_f, v_f = forecast.xy, forecast.heading, forecast.size, forecast.v
+        k, steps = roll.s.shape[0], SCORED_STEPS
         collide = np.zeros(k, dtype=bool)
         first_collision = np.full(k, np.inf)
         if xy_f.shape[1]:
-            ego_boxes = box_corners(roll["xy"][:, 1:steps + 1, 0], roll["xy"][:, 1:steps + 1, 1],
-                                    roll["heading"][:, 1:steps + 1], EGO_LENGTH, EGO_WIDTH)  # (K, T, 4, 2)
+            ego_boxes = box_corners(roll.xy[:, 1:steps + 1, 0], roll.xy[:, 1:steps + 1, 1],
+                                    roll.heading[:, 1:steps + 1], EGO_LENGTH, EGO_WIDTH)  # (K, T, 4, 2)
             other = box_corners(xy_f[:steps, :, 0], xy_f[:steps, :, 1], heading_f[None].repeat(steps, 0),
                                 size_f[None, :, 0], size_f[None, :, 1])  # (T, A, 4, 2)
             hits = boxes_overlap(ego_boxes[:, :, None], other[None])  # (K, T, A)
-            moving = roll["v"][:, 1:steps + 1, None] > 0.05  # a stopped ego is never at fault
+            moving = roll.v[:, 1:steps + 1, None] > 0.05  # a stopped ego is never at fault
             hits &= moving
             collide = hits.any(axis=(1, 2))
             any_t = hits.any(axis=2)
             first_collision = np.where(any_t.any(1), any_t.argmax(1) * PLAN_DT + PLAN_DT, np.inf)
-        progress = roll["s"][:, steps] - roll["s"][:, 0]
+        progress = roll.s[:, steps] - roll.s[:, 0]
         best = max(float(progress.max()), 1e-3)
         progress_score = np.clip(progress / best, 0, 1)
         # TTC proxy: time headway to the leader along the rollout.
         ttc_ok = np.ones(k, dtype=bool)
         if xy_f.shape[1]:
-            d_xy = roll["xy"][:, 1:steps + 1, None, :] - xy_f[None, :steps]
+            d_xy = roll.xy[:, 1:steps + 1, None, :] - xy_f[None, :steps]
             dist = np.linalg.norm(d_xy, axis=-1) - (EGO_LENGTH + size_f[None, None, :, 0]) / 2
-            closing = roll["v"][:, 1:steps + 1, None] - v_f[None, None]
+            closing = roll.v[:, 1:steps + 1, None] - v_f[None, None]
             ttc = np.where(closing > 0.1, dist / np.maximum(closing, 1e-3), np.inf)
-            ahead = (d_xy * np.stack([np.cos(roll["heading"][:, 1:steps + 1]), np.sin(roll["heading"][:, 1:steps + 1])], -1)[:, :, None]).sum(-1) < 0
+            ahead = (d_xy * np.stack([np.cos(roll.heading[:, 1:steps + 1]), np.sin(roll.heading[:, 1:steps + 1])], -1)[:, :, None]).sum(-1) < 0
             ttc = np.where(ahead, ttc, np.inf)
             ttc_ok = ~(ttc < TTC_BOUND).any(axis=(1, 2))
-        comfort = (roll["a"][:, :steps] >= -COMFORT_DECEL).all(axis=1)
+        comfort = (roll.acc[:, :steps] >= -COMFORT_DECEL).all(axis=1)
         weighted = (5 * progress_score + 5 * ttc_ok + 2 * comfort) / 12
         factor = (1.0 if cand.on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
         return np.where(collide, 0.0, weighted * factor), first_collision
 
-    def choose(self, obs: Observation, stream: str, proposals: Sequence[tuple[Candidate, dict[str, Array]]],
-               forecast: tuple) -> Array:
+    def choose(self, obs: Observation, stream: str, proposals: Sequence[tuple[Candidate, ProposalRollout]],
+               forecast: Forecast) -> Array:
         """The best-scoring proposal among the candidates' rollouts, as an ego-frame plan (T, 3)."""
-        v_ego = float(obs.ego_now[3])
+        v_ego = float(obs.ego_now.v)
         best_score, best = -1.0, None
         for cand, roll in proposals:
             scores, first_collision = self.score(obs, cand, roll, forecast)
@@ -322,19 +345,19 @@ class RulePlanner:
         assert best is not None
         cand, roll, k, first_collision = best
         if cand.change and stream not in self._committed:
-            self._committed[stream] = (cand.lanes[0], cand.change)
-        xy, heading = roll["xy"][k, 1:], roll["heading"][k, 1:]
+            self._committed[stream] = LaneChange(cand.lanes[0], cand.change)
+        xy, heading = roll.xy[k, 1:], roll.heading[k, 1:]
         if first_collision <= EMERGENCY_TIME and v_ego <= EMERGENCY_SPEED:
-            xy = np.repeat(roll["xy"][k, :1], PLAN_STEPS, 0)  # emergency brake: stay
-            heading = np.repeat(roll["heading"][k, :1], PLAN_STEPS)
+            xy = np.repeat(roll.xy[k, :1], PLAN_STEPS, 0)  # emergency brake: stay
+            heading = np.repeat(roll.heading[k, :1], PLAN_STEPS)
         return self._to_ego_frame(obs, xy, heading)
 
     @staticmethod
     def _to_ego_frame(obs: Observation, centre_xy: Array, heading: Array) -> Array:
         """Box-centre poses along the plan -> rear-axle poses in the ego frame (T, 3)."""
-        rear = centre_xy - REAR_AXLE_TO_CENTER * np.stack([np.cos(heading), np.sin(heading)], -1)
-        x, y, h = obs.ego_now[:3]
-        local, local_h = to_frame(rear, heading, np.array([x, y]), float(h))
+        rear = centre_to_rear_axle(centre_xy, heading)
+        now = obs.ego_now
+        local, local_h = to_frame(rear, heading, now.xy, float(now.heading))
         return np.concatenate([local, local_h[:, None]], axis=1)
 
 
@@ -368,6 +391,6 @@ class IDMPlanner(RulePlanner):
     lane_changes = False
     slows_for_curves = False
 
-    def score(self, obs: Observation, cand: Candidate, roll: dict[str, Array], forecast: tuple) -> tuple[Array, Array]:
-        k = roll["s"].shape[0]
+    def score(self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast) -> tuple[Array, Array]:
+        k = roll.s.shape[0]
         return np.ones(k), np.full(k, np.inf)  # nothing to choose between, no emergency brake

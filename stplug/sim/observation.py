@@ -22,33 +22,47 @@ import numpy as np
 
 from .geometry import Array
 from .roadmap import RoadMap
+from .state import AgentStates, EgoStates
 
 HISTORY_STEPS = 20  # 2 s of history at 10 Hz, plus the present frame
-AGENT_FIELDS = ("x", "y", "heading", "v", "valid")  # agent state channels
 
 
 @dataclass(frozen=True)
 class Observation:
-    """One scenario at one step, world frame.
+    """One scenario at one step, world frame (stplug.sim.state names the fields).
 
-    ego        (H+1, 6)     x, y, heading, v, a, steer of the rear axle; last row is now
-    agents     (H+1, A, 5)  x, y, heading, v, valid per agent and frame (box centres)
-    kind       (A,)         0 vehicle, 1 pedestrian, 2 static object
-    size       (A, 2)       length, width (m)
+    ego        EgoStates (H+1,)      the rear axle's x, y, heading, v, acc, steer; the last frame is now
+    agents     AgentStates (H+1, A)  every agent's box-centre x, y, heading, v, valid per frame
+    kind       (A,)                  0 vehicle, 1 pedestrian, 2 static object
+    size       (A, 2)                length, width (m)
+
+    Plain arrays (H+1, 6) and (H+1, A, 5) given for ego and agents are wrapped in their records.
     """
 
     scenario: str
     t: float  # s since the scenario's start
-    ego: Array
-    agents: Array
+    ego: EgoStates
+    agents: AgentStates
     kind: Array
     size: Array
     roadmap: RoadMap
     route: tuple[int, ...]
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.ego, EgoStates):
+            object.__setattr__(self, "ego", EgoStates(self.ego))
+        if not isinstance(self.agents, AgentStates):
+            object.__setattr__(self, "agents", AgentStates(self.agents))
+
     @property
-    def ego_now(self) -> Array:
+    def ego_now(self) -> EgoStates:
+        """The ego's state now (a record of shape ())."""
         return self.ego[-1]
+
+    @property
+    def agents_now(self) -> AgentStates:
+        """Every agent's state now (A,)."""
+        return self.agents[-1]
 
 
 class Planner(Protocol):

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..conventions import DT
 from .agents import PEDESTRIAN, STATIC
 from .ego import EgoState, plan_to_world
 from .geometry import box_corners
@@ -56,20 +57,20 @@ def draw_frame(ax, rollout: Rollout, frame: int, title: str = "") -> None:  # ty
     log = rollout.log
     draw_map(ax, log.scenario.roadmap, log.scenario.route)
     agents = rollout.agents[frame]
-    boxes = box_corners(agents[:, 0], agents[:, 1], agents[:, 2], log.size[:, 0], log.size[:, 1])
-    for k in np.flatnonzero(agents[:, 4] > 0.5):
+    boxes = box_corners(agents.x, agents.y, agents.heading, log.size[:, 0], log.size[:, 1])
+    for k in np.flatnonzero(agents.valid):
         ax.fill(boxes[k, :, 0], boxes[k, :, 1], color=AGENT_COLOURS.get(int(log.kind[k]), "#3b6fb6"), alpha=0.9)
     centre, corners = ego_boxes(rollout.ego[frame : frame + 1])
     ax.fill(corners[0, :, 0], corners[0, :, 1], color=EGO_COLOUR)
     if frame < len(rollout.plans):
-        plan = plan_to_world(rollout.plans[frame], EgoState(*rollout.ego[frame]))
+        plan = plan_to_world(rollout.plans[frame], EgoState.from_states(rollout.ego[frame]))
         ax.plot(plan[:, 0], plan[:, 1], color=EGO_COLOUR, linewidth=1.5, alpha=0.8)
     ax.set_xlim(centre[0, 0] - VIEW_RADIUS, centre[0, 0] + VIEW_RADIUS)
     ax.set_ylim(centre[0, 1] - VIEW_RADIUS, centre[0, 1] + VIEW_RADIUS)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_title(f"{title} t={frame / 10:.1f} s", fontsize=9)
+    ax.set_title(f"{title} t={frame * DT:.1f} s", fontsize=9)
 
 
 def render_png(rollout: Rollout, frame: int, path: str | os.PathLike[str], title: str = "") -> Path:

@@ -15,9 +15,10 @@ import numpy as np
 
 from . import maps
 from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
-from .ego import REAR_AXLE_TO_CENTER, EgoState
+from .ego import EgoState
 from .geometry import Array, Polyline, resample
 from .roadmap import Crosswalk, MapError, RoadMap
+from .state import centre_to_rear_axle
 
 SCENARIO_TYPES = (
     "following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle", "changing_lane",
@@ -93,7 +94,7 @@ def lane_path(roadmap: RoadMap, lanes: list[int]) -> Array:
 
 def _ego_on(roadmap: RoadMap, lane: int, s: float, v: float) -> EgoState:
     xy, heading = roadmap.lanes[lane].centerline.interpolate(s)
-    rear = xy - REAR_AXLE_TO_CENTER * np.array([np.cos(heading), np.sin(heading)])
+    rear = centre_to_rear_axle(xy, np.asarray(heading))
     return EgoState(float(rear[0]), float(rear[1]), float(heading), v)
 
 

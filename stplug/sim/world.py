@@ -16,6 +16,8 @@ leaves the others running.
 
 from __future__ import annotations
 
+import io
+import multiprocessing
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,15 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
+from ..conventions import DT
+from ..utils import Progress, cache_dir, write_file_atomic
+from ..version import __version__
 from . import agents as ag
-from .ego import (EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, REAR_AXLE_TO_CENTER, plan_to_world, plans_to_world,
-                  track, track_many)
+from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, plan_to_world, plans_to_world, track, track_many
 from .expert import ExpertPlanner
-from .geometry import Array
+from .geometry import Array, to_frame
+from .idm import NUPLAN_IDM, IDMParams
 from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans
-from .scenarios import Scenario
-
-DT = 0.1  # s per step (10 Hz)
+from .scenarios import DURATION, Scenario, make_scenario
+from .state import AgentStates, EgoStates
 FUTURE_STEPS = 80  # 8 s of future kept after the scenario's end (training targets)
 EXPERT_REPLAN_STEPS = 5  # the logging expert replans every 0.5 s and tracks its plan in between
 LOG_SPEED_NOISE = 0.3  # m/s^2, human-like acceleration noise of log agents
@@ -41,14 +45,20 @@ REACTIVE_DEFAULT_SPEED = 10.0  # m/s, nuPlan's IDM target where a lane has no li
 
 @dataclass
 class Log:
+    """One scenario's expert log (arrays given for ``ego`` / ``agents`` are wrapped in their records)."""
+
     scenario: Scenario
-    ego: Array  # (F, 6) x, y, heading, v, a, steer (rear axle)
-    agents: Array  # (F, A, 5) x, y, heading, v, valid (box centres)
+    ego: EgoStates  # (F,) rear-axle states
+    agents: AgentStates  # (F, A) box-centre states
     kind: Array  # (A,)
     size: Array  # (A, 2) length, width
     paths: Array  # (A, P, 2) each agent's path at the scenario's start (frame HISTORY)
     s0: Array  # (A,) arc length on it at the start
     d0: Array  # (A,)
+
+    def __post_init__(self) -> None:
+        self.ego = self.ego if isinstance(self.ego, EgoStates) else EgoStates(self.ego)
+        self.agents = self.agents if isinstance(self.agents, AgentStates) else AgentStates(self.agents)
 
     @property
     def start(self) -> int:
@@ -67,39 +77,37 @@ def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
     n = len(specs)
     if n == 0:
         empty = np.zeros(0)
-        return ag.Agents(np.zeros(0, int), empty, empty, np.zeros((0, 2, 2)), empty, empty, empty,
-                         ag.IDMParams(empty, empty, empty, empty, empty), empty, None, None, lane_changes)
+        return ag.Agents(kind=np.zeros(0, int), length=empty, width=empty, paths=np.zeros((0, 2, 2)), s=empty,
+                         d=empty, v=empty, v0=empty, idm=IDMParams(empty, empty, empty, empty), start_delay=empty,
+                         lane_changes=lane_changes)
     longest = max(len(s.path) for s in specs)
     paths = np.stack([ag.pad_paths(s.path, longest) for s in specs])
     field_ = lambda name: np.array([getattr(s, name) for s in specs], float)  # noqa: E731
-    idm = ag.IDMParams(field_("v0"), field_("headway"), field_("min_gap"), field_("a_max"), field_("b"))
+    idm = IDMParams(min_gap=field_("min_gap"), headway=field_("headway"), a_max=field_("a_max"), b_comfort=field_("b"))
     side_paths = np.stack([
         np.stack([ag.pad_paths(s.neighbours[side], longest) if s.neighbours[side] is not None else paths[i]
                   for i, s in enumerate(specs)])
         for side in (0, 1)
     ])
     has_side = np.array([[s.neighbours[side] is not None for s in specs] for side in (0, 1)])
-    return ag.Agents(np.array([s.kind for s in specs]), np.array([s.size[0] for s in specs], float),
-                     np.array([s.size[1] for s in specs], float), paths, field_("s"), np.zeros(n), field_("v"),
-                     idm, field_("start_delay"), side_paths, has_side, lane_changes)
+    return ag.Agents(kind=np.array([s.kind for s in specs]), length=np.array([s.size[0] for s in specs], float),
+                     width=np.array([s.size[1] for s in specs], float), paths=paths, s=field_("s"), d=np.zeros(n),
+                     v=field_("v"), v0=field_("v0"), idm=idm, start_delay=field_("start_delay"),
+                     side_paths=side_paths, has_side=has_side, lane_changes=lane_changes)
 
 
-def _agent_frame(agents: ag.Agents) -> Array:
+def _agent_frame(agents: ag.Agents) -> AgentStates:
+    """The agents' states now (A,), every one valid."""
     xy, heading = agents.poses()
-    return np.concatenate([xy, heading[:, None], agents.v[:, None], np.ones((len(agents), 1))], axis=1)
+    return AgentStates.from_fields(x=xy[:, 0], y=xy[:, 1], heading=heading, v=agents.v, valid=1.0)
 
 
-def ego_centres(egos: Array) -> Array:
-    """Box centres (B, 2) of rear-axle ego states (B, 6)."""
-    return egos[:, :2] + REAR_AXLE_TO_CENTER * np.stack([np.cos(egos[:, 2]), np.sin(egos[:, 2])], -1)
-
-
-def blockers(agents: ag.Agents, egos: Array) -> ag.Blockers:
-    """Every box that can block a vehicle: the agents of all scenes, then one ego per scene (B, 6) rear-axle states."""
+def blockers(agents: ag.Agents, egos: EgoStates) -> ag.Blockers:
+    """Every box that can block a vehicle: the agents of all scenes, then one ego per scene (B,)."""
     xy, _ = agents.poses()
-    centres = ego_centres(egos)
+    centres = egos.centre
     n = len(egos)
-    return ag.Blockers(np.concatenate([xy, centres]), np.concatenate([agents.v, egos[:, 3]]),
+    return ag.Blockers(np.concatenate([xy, centres]), np.concatenate([agents.v, egos.v]),
                        np.concatenate([agents.width / 2, np.full(n, EGO_WIDTH / 2)]),
                        np.concatenate([agents.length / 2, np.full(n, EGO_LENGTH / 2)]),
                        np.concatenate([agents.scenes, np.arange(n)]), np.arange(len(agents)))
@@ -112,9 +120,9 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     agents = build_agents(scenario.agents, lane_changes=True)
     ego = scenario.ego
     frames = HISTORY_STEPS + int(round(scenario.duration / DT)) + FUTURE_STEPS + 1
-    ego_log = np.zeros((frames, 6))
-    agent_log = np.zeros((frames, len(agents), 5))
-    ego_log[0], agent_log[0] = ego.as_array(), _agent_frame(agents)
+    ego_log = EgoStates.zeros(frames).array
+    agent_log = AgentStates.zeros(frames, len(agents)).array
+    ego_log[0], agent_log[0] = ego.as_array(), _agent_frame(agents).array
     # Before frame 0 nothing is known: the first planning call sees a repeated present.
     plan_world, since = None, 0
     paths0 = s0 = d0 = None
@@ -130,13 +138,13 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
                               agents.kind, np.stack([agents.length, agents.width], 1), scenario.roadmap,
                               scenario.route)
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
-        boxes = blockers(agents, ego.as_array()[None])
+        boxes = blockers(agents, EgoStates(ego.as_array()[None]))
         if f % ag.MOBIL_PERIOD == 0:
             agents = ag.mobil(agents, boxes)
         agents = ag.step(agents, DT, boxes, scenario.roadmap, (f - HISTORY_STEPS) * DT, rng, LOG_SPEED_NOISE)
         ego = track(ego, plan_world, DT, elapsed=since)
         since += 1
-        ego_log[f + 1], agent_log[f + 1] = ego.as_array(), _agent_frame(agents)
+        ego_log[f + 1], agent_log[f + 1] = ego.as_array(), _agent_frame(agents).array
     expert.end([scenario.name])
     assert paths0 is not None and s0 is not None and d0 is not None
     return Log(scenario, ego_log, agent_log, agents.kind, np.stack([agents.length, agents.width], 1), paths0, s0, d0)
@@ -148,19 +156,11 @@ _LOG_ARRAYS = ("ego", "agents", "kind", "size", "paths", "s0", "d0")
 
 def _log_path(scenario_type: str, seed: int, duration: float) -> Path:
     """Where the log of Scenario(type, seed, duration) is cached (its name is "type-seed")."""
-    from ..utils import cache_dir
-    from ..version import __version__
-
     return cache_dir("logs", f"v{__version__}-f{LOG_FORMAT}") / f"{scenario_type}-{seed}-{duration:g}s.npz"
 
 
 def cached_log(scenario_type: str, seed: int, duration: float | None = None) -> Log:
     """The expert log of a scenario, generated once and kept under the cache directory."""
-    import io
-
-    from ..utils import write_file_atomic
-    from .scenarios import DURATION, make_scenario
-
     scenario = make_scenario(scenario_type, seed, duration or DURATION)
     path = _log_path(scenario_type, seed, scenario.duration)
     if path.is_file():
@@ -171,7 +171,7 @@ def cached_log(scenario_type: str, seed: int, duration: float | None = None) -> 
             path.unlink(missing_ok=True)  # a corrupt cache entry is regenerated
     log = generate_log(scenario)
     buffer = io.BytesIO()
-    np.savez(buffer, **{k: getattr(log, k) for k in _LOG_ARRAYS})
+    np.savez(buffer, **{k: np.asarray(getattr(log, k)) for k in _LOG_ARRAYS})
     write_file_atomic(path, buffer.getvalue())
     return log
 
@@ -183,12 +183,8 @@ def _write_log(job: tuple[str, int, float | None]) -> None:
 def cached_logs(jobs: Sequence[tuple[str, int]], duration: float | None = None, workers: int = 1,
                 on_done: Callable[[], None] | None = None) -> list[Log]:
     """cached_log for many (type, seed), the missing ones generated by ``workers`` processes at once."""
-    from .scenarios import DURATION
-
     missing = [(t, s, duration) for t, s in jobs if not _log_path(t, s, duration or DURATION).is_file()]
     if workers > 1 and len(missing) > 1:
-        import multiprocessing
-
         with multiprocessing.get_context("spawn").Pool(min(workers, len(missing))) as pool:
             for _ in pool.imap_unordered(_write_log, missing):
                 if on_done is not None:
@@ -210,11 +206,15 @@ class Rollout:
 
     log: Log
     reactive: bool
-    ego: Array  # (N+1, 6)
-    agents: Array  # (N+1, A, 5)
-    plans: list[Array] = field(default_factory=list)  # ego-frame plans, one per step
+    ego: EgoStates  # (N+1,)
+    agents: AgentStates  # (N+1, A)
+    plans: list[Array] = field(default_factory=list)  # ego-frame plans (80, 3), one per step
     error: str | None = None
     planner_seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.ego = self.ego if isinstance(self.ego, EgoStates) else EgoStates(self.ego)
+        self.agents = self.agents if isinstance(self.agents, AgentStates) else AgentStates(self.agents)
 
     @property
     def scenario(self) -> Scenario:
@@ -222,14 +222,14 @@ class Rollout:
 
 
 class _Episode:
-    """Closed-loop state of one scenario."""
+    """Closed-loop state of one scenario (histories kept as the records' rows)."""
 
     def __init__(self, log: Log, reactive: bool, steps: int) -> None:
         self.log, self.reactive, self.steps = log, reactive, steps
         start = log.start
-        self.ego = log.ego[start].copy()  # (6,) rear-axle state now
-        self.ego_history = [row for row in log.ego[: start + 1]]
-        self.agent_history = [row for row in log.agents[: start + 1]]
+        self.ego = log.ego.array[start].copy()  # one rear-axle state row now
+        self.ego_history = [row for row in log.ego.array[: start + 1]]
+        self.agent_history = [row for row in log.agents.array[: start + 1]]
         self.k = 0
         self.error: str | None = None
         self.plans: list[Array] = []
@@ -240,12 +240,14 @@ class _Episode:
         agents = build_agents(log.scenario.agents, lane_changes=False)
         agents.paths = log.paths.copy()
         agents.s, agents.d = log.s0.copy(), log.d0.copy()
-        agents.v = log.agents[start, :, 3].copy()
+        now = log.agents[start]
+        agents.v = now.v.copy()
         vehicles = agents.kind == ag.VEHICLE
         roadmap = log.scenario.roadmap
-        limit = np.array([roadmap.lanes[roadmap.nearest_lane(xy)].speed_limit for xy in log.agents[start, :, :2]])
+        limit = np.array([roadmap.lanes[roadmap.nearest_lane(xy)].speed_limit for xy in now.xy])
         v0 = np.where(np.isfinite(limit), limit, REACTIVE_DEFAULT_SPEED) if len(limit) else np.zeros(0)
-        agents.idm = ag.IDMParams.nuplan(len(vehicles), np.where(vehicles, v0, 0.0))
+        agents.v0 = np.where(vehicles, v0, 0.0)
+        agents.idm = NUPLAN_IDM.per_agent(len(vehicles))
         return agents
 
     @property
@@ -253,19 +255,19 @@ class _Episode:
         return self.error is not None or self.k >= self.steps
 
     def observation(self) -> Observation:
-        return Observation(self.log.scenario.name, self.k * DT, np.stack(self.ego_history[-HISTORY_STEPS - 1:]),
-                           np.stack(self.agent_history[-HISTORY_STEPS - 1:]), self.log.kind, self.log.size,
+        return Observation(self.log.scenario.name, self.k * DT, EgoStates(np.stack(self.ego_history[-HISTORY_STEPS - 1:])),
+                           AgentStates(np.stack(self.agent_history[-HISTORY_STEPS - 1:])), self.log.kind, self.log.size,
                            self.log.scenario.roadmap, self.log.scenario.route)
 
-    def record(self, plan: Array, ego: Array, simulated: Array | None) -> None:
-        """Append one step: the plan, the tracked ego (6,), the reactive agents' states (A, 5) or None."""
+    def record(self, plan: Array, ego: Array, simulated: AgentStates | None) -> None:
+        """Append one step: the plan, the tracked ego's state row, the reactive agents' states (A,) or None."""
         frame = self.log.start + self.k + 1
-        states = self.log.agents[frame].copy()
+        states = self.log.agents.array[frame].copy()
         if simulated is not None:
             # Pedestrians, static objects and far agents replay the log.
-            near = np.linalg.norm(simulated[:, :2] - ego_centres(self.ego[None])[0], axis=1) <= REACTIVE_RADIUS
+            near = np.linalg.norm(simulated.xy - EgoStates(self.ego).centre, axis=1) <= REACTIVE_RADIUS
             own = (self.log.kind == ag.VEHICLE) & near
-            states[own] = simulated[own]
+            states[own] = simulated.array[own]
         self.plans.append(plan)
         self.ego = ego
         self.ego_history.append(ego)
@@ -274,8 +276,8 @@ class _Episode:
 
     def rollout(self, seconds: float) -> Rollout:
         start = self.log.start
-        return Rollout(self.log, self.reactive, np.stack(self.ego_history[start:]),
-                       np.stack(self.agent_history[start:]), self.plans, self.error, seconds)
+        return Rollout(self.log, self.reactive, EgoStates(np.stack(self.ego_history[start:])),
+                       AgentStates(np.stack(self.agent_history[start:])), self.plans, self.error, seconds)
 
 
 class _Traffic:
@@ -285,8 +287,8 @@ class _Traffic:
         self.members = list(episodes)
         self.agents = ag.Agents.concat([e.reactive_agents() for e in episodes]) if episodes else None
 
-    def step(self, episodes: Sequence[_Episode], egos: Array, t: float) -> list[Array]:
-        """Advance the agents of ``episodes`` (a subset of the members, in order) one step; their states (A_i, 5)."""
+    def step(self, episodes: Sequence[_Episode], egos: EgoStates, t: float) -> list[AgentStates]:
+        """Advance the agents of ``episodes`` (a subset of the members, in order) one step; their states (A_i,)."""
         assert self.agents is not None
         if [id(e) for e in episodes] != [id(e) for e in self.members]:
             keep = [i for i, e in enumerate(self.members) if any(e is x for x in episodes)]
@@ -295,7 +297,7 @@ class _Traffic:
         roadmaps = [e.log.scenario.roadmap for e in episodes]
         self.agents = ag.step(self.agents, DT, blockers(self.agents, egos), roadmaps, t)
         counts = np.bincount(self.agents.scenes, minlength=len(episodes))
-        return np.split(_agent_frame(self.agents), np.cumsum(counts)[:-1])
+        return [AgentStates(a) for a in np.split(_agent_frame(self.agents).array, np.cumsum(counts)[:-1])]
 
 
 def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None,
@@ -305,8 +307,6 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
     With ``label``, a progress bar over the steps is shown on stderr.
     """
-    from ..utils import Progress
-
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
     seconds = [0.0] * len(episodes)
@@ -332,9 +332,9 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
             continue
         moving = [episodes[i] for i in stepping]
         plans = np.stack([results[active.index(i)] for i in stepping])  # type: ignore[misc]
-        egos = np.stack([e.ego for e in moving])
+        egos = EgoStates(np.stack([e.ego for e in moving]))
         simulated = traffic.step(moving, egos, moving[0].k * DT) if traffic is not None else [None] * len(moving)
-        tracked = track_many(egos, plans_to_world(plans, egos), DT)
+        tracked = track_many(egos, plans_to_world(plans, egos), DT).array
         for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
             episode.record(plan, ego, states)
     bar.close()
@@ -363,16 +363,14 @@ class LogReplayPlanner:
         self.logs = {log.scenario.name: log for log in logs}
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
-        from .geometry import to_frame
-
         plans = []
         for obs in observations:
             log = self.logs[obs.scenario]
             frame = log.start + int(round(obs.t / DT))
             future = log.ego[frame + 1: frame + 1 + PLAN_STEPS]
             if len(future) < PLAN_STEPS:
-                future = np.concatenate([future, np.repeat(future[-1:], PLAN_STEPS - len(future), 0)])
-            x, y, h = obs.ego_now[:3]
-            local, heading = to_frame(future[:, :2], future[:, 2], np.array([x, y]), float(h))
+                future = EgoStates.concatenate([future] + [future[-1:]] * (PLAN_STEPS - len(future)))
+            now = obs.ego_now
+            local, heading = to_frame(future.xy, future.heading, now.xy, float(now.heading))
             plans.append(np.concatenate([local, heading[:, None]], 1))
         return np.stack(plans)

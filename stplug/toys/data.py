@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ..conventions import DT
 from ..tap import Tap
 from .planners import (
     AGENT_CHANNELS,
@@ -27,7 +28,6 @@ from .planners import (
     UpstreamPlutoShaped,
 )
 
-DT = 0.1  # s between trajectory points
 MAX_SPEED = 15.0  # m/s
 MAX_YAW_RATE = 0.3  # rad/s
 STEP_DRIFT = 0.05  # relative change of the ego state per planning step

@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from ...conventions import DT
 from ..ego import EGO_LENGTH, EGO_WIDTH
 from ..geometry import Array, box_corners, boxes_overlap
-from .nuplan import DT, ego_boxes
+from ..state import AgentStates, EgoStates, as_agent_states, as_ego_states
+from .base import RolloutRecord, register_metric
+from .nuplan import ego_boxes
 
 JERK_CLIP = 30.0  # m/s^3
 REAR_IGNORED = 0.25  # m
@@ -26,12 +29,12 @@ STOPPED = 0.1  # m/s
 SEGMENT_DEPTH = 0.3  # m: thickness of the ego outline segments used to name a contact
 
 
-def dist(ego: Array) -> float:
-    return float(np.sum(ego[:-1, 3]) * DT)
+def dist(ego: EgoStates | Array) -> float:
+    return float(np.sum(as_ego_states(ego).v[:-1]) * DT)
 
 
-def jerk_cost(ego: Array) -> float:
-    v = ego[:, 3]
+def jerk_cost(ego: EgoStates | Array) -> float:
+    v = as_ego_states(ego).v
     a = np.diff(v) / DT
     j = np.clip(np.diff(a) / DT, -JERK_CLIP, JERK_CLIP)
     return float(np.mean(j**2 * DT)) if len(j) else 0.0
@@ -50,26 +53,27 @@ def _segments(centre: Array, heading: float) -> dict[str, Array]:
     }
 
 
-def front_side_collisions(ego: Array, agents: Array, size: Array) -> tuple[int, int]:
-    """(FCT, SCT) over a rollout: ego (N, 6), agents (N, A, 5), size (A, 2)."""
+def front_side_collisions(ego: EgoStates | Array, agents: AgentStates | Array, size: Array) -> tuple[int, int]:
+    """(FCT, SCT) over a rollout: ego (N,), agents (N, A), size (A, 2)."""
+    ego, agents = as_ego_states(ego), as_agent_states(agents)
     centre, _ = ego_boxes(ego)
-    heading = ego[:, 2]
-    fwd = np.stack([np.cos(heading), np.sin(heading)], -1)
+    heading = ego.heading
+    fwd = ego.direction
     trimmed_centre = centre + fwd * (REAR_IGNORED / 2)
     ego_b = box_corners(trimmed_centre[:, 0], trimmed_centre[:, 1], heading, EGO_LENGTH - REAR_IGNORED, EGO_WIDTH)
     length = np.minimum(size[:, 0], OBSTACLE_MAX[0])
     width = np.minimum(size[:, 1], OBSTACLE_MAX[1])
-    obs_b = box_corners(agents[..., 0], agents[..., 1], agents[..., 2], length[None], width[None])
-    contact = boxes_overlap(ego_b[:, None], obs_b) & (agents[..., 4] > 0.5)  # (N, A)
+    obs_b = box_corners(agents.x, agents.y, agents.heading, length[None], width[None])
+    contact = boxes_overlap(ego_b[:, None], obs_b) & agents.valid  # (N, A)
     fct = sct = 0
     for track in range(contact.shape[1]):
         last = -NEW_EPISODE_STEPS
         for n in np.flatnonzero(contact[:, track]):
             new_episode = n - last >= NEW_EPISODE_STEPS
             last = n
-            if not new_episode or ego[n, 3] <= STOPPED:
+            if not new_episode or ego.v[n] <= STOPPED:
                 continue
-            if agents[n, track, 3] <= STOPPED:
+            if agents.v[n, track] <= STOPPED:
                 fct += 1
                 continue
             segs = _segments(centre[n], heading[n])
@@ -81,6 +85,31 @@ def front_side_collisions(ego: Array, agents: Array, size: Array) -> tuple[int, 
     return fct, sct
 
 
-def commonroad_metrics(ego: Array, agents: Array, size: Array) -> dict[str, float]:
+def commonroad_metrics(ego: EgoStates | Array, agents: AgentStates | Array, size: Array) -> dict[str, float]:
+    """DIST, JERK, FCT and SCT of one rollout."""
     fct, sct = front_side_collisions(ego, agents, size)
     return {"DIST": dist(ego), "JERK": jerk_cost(ego), "FCT": float(fct), "SCT": float(sct)}
+
+
+def _contacts(record: RolloutRecord) -> tuple[int, int]:
+    return front_side_collisions(record.ego, record.agents, record.size)
+
+
+@register_metric("DIST", "reported")
+def dist_metric(record: RolloutRecord) -> float:
+    return dist(record.ego)
+
+
+@register_metric("JERK", "reported")
+def jerk_metric(record: RolloutRecord) -> float:
+    return jerk_cost(record.ego)
+
+
+@register_metric("FCT", "reported")
+def front_collisions(record: RolloutRecord) -> float:
+    return float(record.memo(_contacts)[0])
+
+
+@register_metric("SCT", "reported")
+def side_collisions(record: RolloutRecord) -> float:
+    return float(record.memo(_contacts)[1])

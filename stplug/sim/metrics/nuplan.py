@@ -1,28 +1,31 @@
-"""nuPlan's closed-loop score (CLS) per scenario, following ../shared/reference/nuplan-metrics.md.
+"""nuPlan's closed-loop score (CLS) terms, following ../shared/reference/nuplan-metrics.md.
 
 score = (at-fault collisions x drivable area x driving direction x making progress)
         x (5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16
 
-Inputs are the ego's rear-axle states (N, 6) and the agents' box states
-(N, A, 5) of a rollout, at DT. Each function documents its rule; where the
-embedded world simplifies nuPlan, the docstring says how.
+Each term is a registered metric of one RolloutRecord (base.py; score.py combines
+them); the helpers below take the ego's states EgoStates (N,) and the agents'
+AgentStates (N, A) of a rollout at DT (arrays in those layouts are accepted).
+Each function documents its rule; where the embedded world simplifies nuPlan,
+the docstring says how.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..agents import PEDESTRIAN, STATIC
-from ..ego import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
-from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
-from ..roadmap import LANE_REACH, PREFERENCE_MARGIN, RoadMap
+from ...conventions import DT, NUPLAN_LIMITS, TTC_BOUND
 from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW,
                         savgol)
-
-DT = 0.1  # s
+from ..agents import PEDESTRIAN, STATIC
+from ..ego import EGO_LENGTH, EGO_WIDTH
+from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
+from ..roadmap import LANE_REACH, PREFERENCE_MARGIN, RoadMap
+from ..state import AgentStates, EgoStates, as_agent_states, as_ego_states
+from .base import RolloutRecord, register_metric
 STOPPED_SPEED = 0.05  # m/s
 REAR_ANGLE = np.deg2rad(150.0)  # a track beyond this angle from the ego's heading is behind
 AHEAD_ANGLE = np.deg2rad(30.0)  # TTC: a track within this angle of the ego's heading is ahead
@@ -35,16 +38,10 @@ PROGRESS_TAU = 2.0  # m
 MIN_PROGRESS_RATIO = 0.2
 TTC_HORIZON = 3.0  # s
 TTC_STEP = 0.1  # s
-TTC_BOUND = 0.95  # s
 TTC_MIN_SPEED = 5e-3  # m/s
 SPEED_TOLERANCE = 2.23  # m/s in the speed-limit score's normaliser
 COLLISION_THRESHOLDS = {"vru": 0, "vehicle": 0, "object": 1}
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "speed_limit": 4.0, "comfort": 2.0}
-
-LIMITS = {  # ego_is_comfortable bounds
-    "lon_acc_min": -4.05, "lon_acc_max": 2.40, "lat_acc": 4.89, "yaw_acc": 1.93, "yaw_rate": 0.95,
-    "lon_jerk": 4.13, "jerk": 8.37,
-}
 
 STOPPED_EGO, STOPPED_TRACK, ACTIVE_REAR, ACTIVE_FRONT, ACTIVE_LATERAL = (
     "stopped_ego", "stopped_track", "active_rear", "active_front", "active_lateral")
@@ -59,26 +56,17 @@ class Collision:
     kind: int
 
 
-@dataclass
-class ScenarioScore:
-    metrics: dict[str, float] = field(default_factory=dict)
-    collisions: list[Collision] = field(default_factory=list)
-
-    @property
-    def score(self) -> float:
-        return self.metrics["score"]
+def ego_boxes(ego: EgoStates | Array) -> tuple[Array, Array]:
+    """Box centres (N, 2) and corners (N, 4, 2) of the ego from its states (N,)."""
+    ego = as_ego_states(ego)
+    centre = ego.centre
+    return centre, box_corners(centre[:, 0], centre[:, 1], ego.heading, EGO_LENGTH, EGO_WIDTH)
 
 
-def ego_boxes(ego: Array) -> tuple[Array, Array]:
-    """Box centres (N, 2) and corners (N, 4, 2) of the ego from rear-axle states (N, >=3)."""
-    heading = ego[:, 2]
-    centre = ego[:, :2] + REAR_AXLE_TO_CENTER * np.stack([np.cos(heading), np.sin(heading)], -1)
-    return centre, box_corners(centre[:, 0], centre[:, 1], heading, EGO_LENGTH, EGO_WIDTH)
-
-
-def agent_boxes(agents: Array, size: Array) -> Array:
-    """Corners (N, A, 4, 2) of agents (N, A, 5) with sizes (A, 2)."""
-    return box_corners(agents[..., 0], agents[..., 1], agents[..., 2], size[None, :, 0], size[None, :, 1])
+def agent_boxes(agents: AgentStates | Array, size: Array) -> Array:
+    """Corners (N, A, 4, 2) of agents (N, A) with sizes (A, 2) [length, width]."""
+    agents = as_agent_states(agents)
+    return box_corners(agents.x, agents.y, agents.heading, size[None, :, 0], size[None, :, 1])
 
 
 def in_single_lane(roadmap: RoadMap, corners: Array) -> bool:
@@ -97,12 +85,13 @@ def _one_lane_holds(roadmap: RoadMap, holders: Sequence[set[int]]) -> bool:
     return False
 
 
-def collisions(ego: Array, agents: Array, kind: Array, size: Array, roadmap: RoadMap) -> list[Collision]:
+def collisions(ego: EgoStates | Array, agents: AgentStates | Array, kind: Array, size: Array,
+               roadmap: RoadMap) -> list[Collision]:
     """Each track's first contact with the ego, classified as nuPlan does."""
+    ego, agents = as_ego_states(ego), as_agent_states(agents)
     centre, corners = ego_boxes(ego)
     boxes = agent_boxes(agents, size)
-    valid = agents[..., 4] > 0.5
-    touching = boxes_overlap(corners[:, None], boxes) & valid  # (N, A)
+    touching = boxes_overlap(corners[:, None], boxes) & agents.valid  # (N, A)
     out = []
     for track in np.flatnonzero(touching.any(axis=0)):
         n = int(np.argmax(touching[:, track]))
@@ -113,16 +102,16 @@ def collisions(ego: Array, agents: Array, kind: Array, size: Array, roadmap: Roa
     return out
 
 
-def classify(ego: Array, centre: Array, corners: Array, track: Array, track_box: Array, kind: int) -> str:
-    """nuPlan's order: stopped ego, stopped track, rear, front, lateral."""
-    if ego[3] <= STOPPED_SPEED:
+def classify(ego: EgoStates, centre: Array, corners: Array, track: AgentStates, track_box: Array, kind: int) -> str:
+    """nuPlan's order: stopped ego, stopped track, rear, front, lateral (one frame: records of shape ())."""
+    if ego.v <= STOPPED_SPEED:
         return STOPPED_EGO
-    if kind == STATIC or track[3] <= STOPPED_SPEED:
+    if kind == STATIC or track.v <= STOPPED_SPEED:
         return STOPPED_TRACK
-    rel = track[:2] - centre
-    if abs(wrap_angle(np.arctan2(rel[1], rel[0]) - ego[2])) > REAR_ANGLE:
+    rel = track.xy - centre
+    if abs(wrap_angle(np.arctan2(rel[1], rel[0]) - ego.heading)) > REAR_ANGLE:
         return ACTIVE_REAR
-    heading = ego[2]
+    heading = ego.heading
     front_centre = centre + (EGO_LENGTH / 2 - FRONT_EDGE_DEPTH / 2) * np.array([np.cos(heading), np.sin(heading)])
     bumper = box_corners(front_centre[0], front_centre[1], heading, FRONT_EDGE_DEPTH, EGO_WIDTH)
     if bool(boxes_overlap(bumper, track_box)):
@@ -142,7 +131,7 @@ def collision_score(found: Sequence[Collision]) -> float:
     return score
 
 
-def drivable_area(ego: Array, roadmap: RoadMap) -> float:
+def drivable_area(ego: EgoStates | Array, roadmap: RoadMap) -> float:
     """0 if any corner is ever more than DRIVABLE_TOLERANCE outside the drivable area, else 1."""
     _, corners = ego_boxes(ego)
     return float(roadmap.outside_distance(corners.reshape(-1, 2)).max() <= DRIVABLE_TOLERANCE)
@@ -168,13 +157,13 @@ def lane_directions(roadmap: RoadMap, xy: Array, route: Sequence[int] = ()) -> t
 Directions = tuple[Array, list[list[int]]]  # lane_directions of the ego's box centres at every frame
 
 
-def ego_directions(ego: Array, roadmap: RoadMap, route: Sequence[int] = ()) -> Directions:
+def ego_directions(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = ()) -> Directions:
     """lane_directions at the ego's box centre of every frame (N,), shared by direction and speed limit."""
     centre, _ = ego_boxes(ego)
     return lane_directions(roadmap, centre, route)
 
 
-def wrong_way_distance(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
+def wrong_way_distance(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
                        directions: Directions | None = None) -> Array:
     """Per step, the distance (m) driven against the direction of the lane under the ego (N-1,)."""
     centre, _ = ego_boxes(ego)
@@ -183,7 +172,7 @@ def wrong_way_distance(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
     return np.maximum(0.0, -(step * np.stack([np.cos(heading), np.sin(heading)], -1)).sum(-1))
 
 
-def driving_direction(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
+def driving_direction(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
                       directions: Directions | None = None) -> float:
     """Worst 1 s window of wrong-way distance: < 2 m -> 1, < 6 m -> 0.5, else 0."""
     against = wrong_way_distance(ego, roadmap, route, directions)
@@ -194,9 +183,9 @@ def driving_direction(ego: Array, roadmap: RoadMap, route: Sequence[int] = (),
     return 1.0 if worst < DIRECTION_OK else 0.5 if worst < DIRECTION_BAD else 0.0
 
 
-def progress_along(baseline: Polyline, ego: Array) -> float:
+def progress_along(baseline: Polyline, ego: EgoStates | Array) -> float:
     """Arc length gained along a baseline between the first and last frame (m)."""
-    centre, _ = ego_boxes(ego[[0, -1]])
+    centre, _ = ego_boxes(as_ego_states(ego)[[0, -1]])
     s, _ = baseline.project(centre)
     return float(s[1] - s[0])
 
@@ -222,8 +211,8 @@ def ego_unconstrained(roadmap: RoadMap, corners: Array) -> Array:
     return out
 
 
-def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found: Sequence[Collision],
-                      roadmap: RoadMap | None = None) -> float:
+def time_to_collision(ego: EgoStates | Array, agents: AgentStates | Array, kind: Array, size: Array,
+                      found: Sequence[Collision], roadmap: RoadMap | None = None) -> float:
     """1 if the TTC exceeds TTC_BOUND at every frame, else 0.
 
     Ego and tracks are projected at constant velocity and heading in TTC_STEP steps to
@@ -235,17 +224,18 @@ def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found
     """
     if any(c.at_fault for c in found):
         return 0.0
+    ego, agents = as_ego_states(ego), as_agent_states(agents)
     centre, corners = ego_boxes(ego)
     steps = np.arange(1, int(np.floor(TTC_BOUND / TTC_STEP + 1e-9)) + 1) * TTC_STEP  # only TTC <= bound matters
-    heading = ego[:, 2]
-    direction = np.stack([np.cos(heading), np.sin(heading)], -1)
-    rel = agents[..., :2] - centre[:, None]
+    heading = ego.heading
+    direction = ego.direction
+    rel = agents.xy - centre[:, None]
     bearing = np.abs(wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - heading[:, None]))  # (N, A)
     # Pairs that can meet within the horizon: not behind, valid, near enough, ego moving.
-    reach = (ego[:, 3, None] + agents[..., 3]) * steps[-1] + EGO_LENGTH + size[None, :, 0]
-    candidates = ((agents[..., 4] > 0.5) & (bearing <= REAR_ANGLE) & (np.linalg.norm(rel, axis=-1) < reach)
-                  & (ego[:, 3] > TTC_MIN_SPEED)[:, None])
-    crossing = np.abs(wrap_angle(agents[..., 2] - heading[:, None])) >= CROSSING_ANGLE
+    reach = (ego.v[:, None] + agents.v) * steps[-1] + EGO_LENGTH + size[None, :, 0]
+    candidates = (agents.valid & (bearing <= REAR_ANGLE) & (np.linalg.norm(rel, axis=-1) < reach)
+                  & (ego.v > TTC_MIN_SPEED)[:, None])
+    crossing = np.abs(wrap_angle(agents.heading - heading[:, None])) >= CROSSING_ANGLE
     lateral = candidates & (bearing > AHEAD_ANGLE) & ~crossing
     if roadmap is not None and lateral.any():
         frames = np.flatnonzero(lateral.any(axis=1))
@@ -254,32 +244,35 @@ def time_to_collision(ego: Array, agents: Array, kind: Array, size: Array, found
     n_idx, a_idx = np.nonzero(candidates)
     if len(n_idx) == 0:
         return 1.0
-    ego_future = centre[n_idx, None] + (ego[n_idx, 3, None] * steps[None])[..., None] * direction[n_idx, None]
+    ego_future = centre[n_idx, None] + (ego.v[n_idx, None] * steps[None])[..., None] * direction[n_idx, None]
     ego_b = box_corners(ego_future[..., 0], ego_future[..., 1], heading[n_idx, None], EGO_LENGTH, EGO_WIDTH)
-    track = agents[n_idx, a_idx]  # (P, 5)
-    t_dir = np.stack([np.cos(track[:, 2]), np.sin(track[:, 2])], -1)
-    t_future = track[:, None, :2] + (track[:, 3, None] * steps[None])[..., None] * t_dir[:, None]
-    t_b = box_corners(t_future[..., 0], t_future[..., 1], track[:, 2, None], size[a_idx, 0, None], size[a_idx, 1, None])
+    track = agents[n_idx, a_idx]  # (P,)
+    t_future = track.xy[:, None] + (track.v[:, None] * steps[None])[..., None] * track.direction[:, None]
+    t_b = box_corners(t_future[..., 0], t_future[..., 1], track.heading[:, None], size[a_idx, 0, None],
+                      size[a_idx, 1, None])
     early = boxes_overlap(ego_b, t_b).any(axis=1)
     return float(not early.any())
 
 
-def speed_limit(ego: Array, roadmap: RoadMap, route: Sequence[int] = (), directions: Directions | None = None) -> float:
+def speed_limit(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
+                directions: Directions | None = None) -> float:
     """max(0, 1 - integral(overspeed dt) / (SPEED_TOLERANCE * duration))."""
+    ego = as_ego_states(ego)
     _, lanes = directions or ego_directions(ego, roadmap, route)
     limits = np.array([roadmap.speed_limit_at(held) for held in lanes])
-    over = float(np.maximum(ego[:, 3] - limits, 0.0).sum() * DT)
+    over = float(np.maximum(ego.v - limits, 0.0).sum() * DT)
     duration = max((len(ego) - 1) * DT, DT)
     return max(0.0, 1.0 - over / (SPEED_TOLERANCE * duration))
 
 
-def comfort_signals(ego: Array) -> dict[str, Array]:
-    """nuPlan's Savitzky-Golay-filtered comfort signals from rear-axle states (N, 6)."""
-    heading = np.unwrap(ego[:, 2])
-    v = ego[:, 3]
+def comfort_signals(ego: EgoStates | Array) -> dict[str, Array]:
+    """nuPlan's Savitzky-Golay-filtered comfort signals from the ego's states (N,)."""
+    ego = as_ego_states(ego)
+    heading = np.unwrap(ego.heading)
+    v = ego.v
     yaw_rate = savgol(heading, YAW_WINDOW, YAW_ORDER, deriv=1, delta=DT)
     yaw_acc = savgol(heading, YAW_WINDOW, YAW_ACC_ORDER, deriv=2, delta=DT)
-    lon_acc = savgol(ego[:, 4], ACC_WINDOW, ACC_ORDER)
+    lon_acc = savgol(ego.acc, ACC_WINDOW, ACC_ORDER)
     lat_acc = savgol(v * yaw_rate, ACC_WINDOW, ACC_ORDER)
     return {
         "lon_acc": lon_acc, "lat_acc": lat_acc, "yaw_rate": yaw_rate, "yaw_acc": yaw_acc,
@@ -288,50 +281,86 @@ def comfort_signals(ego: Array) -> dict[str, Array]:
     }
 
 
-def comfort(ego: Array) -> float:
-    """1 if every filtered signal stays within its bound at every sample, else 0."""
-    s = comfort_signals(ego)
+def comfort(ego: EgoStates | Array) -> float:
+    """1 if every filtered signal stays within nuPlan's bound (stplug.conventions) at every sample, else 0."""
+    s, lim = comfort_signals(ego), NUPLAN_LIMITS
     ok = (
-        (s["lon_acc"] >= LIMITS["lon_acc_min"]).all() and (s["lon_acc"] <= LIMITS["lon_acc_max"]).all()
-        and (np.abs(s["lat_acc"]) <= LIMITS["lat_acc"]).all() and (np.abs(s["yaw_acc"]) <= LIMITS["yaw_acc"]).all()
-        and (np.abs(s["yaw_rate"]) <= LIMITS["yaw_rate"]).all()
-        and (np.abs(s["lon_jerk"]) <= LIMITS["lon_jerk"]).all() and (np.abs(s["jerk"]) <= LIMITS["jerk"]).all()
+        (s["lon_acc"] >= lim.lon_acc_min).all() and (s["lon_acc"] <= lim.lon_acc_max).all()
+        and (np.abs(s["lat_acc"]) <= lim.lat_acc).all() and (np.abs(s["yaw_acc"]) <= lim.yaw_acc).all()
+        and (np.abs(s["yaw_rate"]) <= lim.yaw_rate).all()
+        and (np.abs(s["lon_jerk"]) <= lim.lon_jerk).all() and (np.abs(s["jerk"]) <= lim.jerk).all()
     )
     return float(ok)
 
 
-def closed_loop_score(
-    ego: Array, agents: Array, kind: Array, size: Array, roadmap: RoadMap, route: Sequence[int],
-    baseline: Polyline | None, expert_progress: float | None,
-) -> ScenarioScore:
-    """Every metric and the per-scenario CLS (in [0, 1])."""
-    found = collisions(ego, agents, kind, size, roadmap)
-    ego_progress = progress_along(baseline, ego) if baseline is not None else 0.0
-    ratio = progress_ratio(ego_progress, expert_progress if baseline is not None else None)
-    directions = ego_directions(ego, roadmap, route)
-    m = {
-        "no_at_fault_collisions": collision_score(found),
-        "drivable_area_compliance": drivable_area(ego, roadmap),
-        "driving_direction_compliance": driving_direction(ego, roadmap, route, directions),
-        "ego_is_making_progress": float(ratio >= MIN_PROGRESS_RATIO),
-        "ego_progress_along_expert_route": ratio,
-        "time_to_collision_within_bound": time_to_collision(ego, agents, kind, size, found, roadmap),
-        "speed_limit_compliance": speed_limit(ego, roadmap, route, directions),
-        "ego_is_comfortable": comfort(ego),
-    }
-    multiplier = (m["no_at_fault_collisions"] * m["drivable_area_compliance"]
-                  * m["driving_direction_compliance"] * m["ego_is_making_progress"])
-    weighted = (WEIGHTS["progress"] * m["ego_progress_along_expert_route"]
-                + WEIGHTS["ttc"] * m["time_to_collision_within_bound"]
-                + WEIGHTS["speed_limit"] * m["speed_limit_compliance"]
-                + WEIGHTS["comfort"] * m["ego_is_comfortable"]) / sum(WEIGHTS.values())
-    m["score"] = multiplier * weighted
-    m["ego_progress_m"] = ego_progress
-    return ScenarioScore(m, found)
+# ------------------------------------------------------------ the registered CLS terms
+def found_collisions(record: RolloutRecord) -> list[Collision]:
+    """The rollout's collisions, classified (memoised per record by the metrics that use them)."""
+    return collisions(record.ego, record.agents, record.kind, record.size, record.roadmap)
+
+
+def _directions_of(record: RolloutRecord) -> Directions:
+    return ego_directions(record.ego, record.roadmap, record.route)
+
+
+def ego_progress(record: RolloutRecord) -> float:
+    """Progress (m) along the route's baseline; 0 without a route."""
+    return progress_along(record.baseline, record.ego) if record.baseline is not None else 0.0
+
+
+def _progress_ratio_of(record: RolloutRecord) -> float:
+    expert = record.expert_progress if record.baseline is not None else None
+    return progress_ratio(record.memo(ego_progress), expert)
+
+
+@register_metric("no_at_fault_collisions", "multiplier")
+def no_at_fault_collisions(record: RolloutRecord) -> float:
+    return collision_score(record.memo(found_collisions))
+
+
+@register_metric("drivable_area_compliance", "multiplier")
+def drivable_area_compliance(record: RolloutRecord) -> float:
+    return drivable_area(record.ego, record.roadmap)
+
+
+@register_metric("driving_direction_compliance", "multiplier")
+def driving_direction_compliance(record: RolloutRecord) -> float:
+    return driving_direction(record.ego, record.roadmap, record.route, record.memo(_directions_of))
+
+
+@register_metric("ego_is_making_progress", "multiplier")
+def ego_is_making_progress(record: RolloutRecord) -> float:
+    return float(record.memo(_progress_ratio_of) >= MIN_PROGRESS_RATIO)
+
+
+@register_metric("ego_progress_along_expert_route", "weighted", WEIGHTS["progress"])
+def ego_progress_along_expert_route(record: RolloutRecord) -> float:
+    return record.memo(_progress_ratio_of)
+
+
+@register_metric("time_to_collision_within_bound", "weighted", WEIGHTS["ttc"])
+def time_to_collision_within_bound(record: RolloutRecord) -> float:
+    return time_to_collision(record.ego, record.agents, record.kind, record.size, record.memo(found_collisions),
+                             record.roadmap)
+
+
+@register_metric("speed_limit_compliance", "weighted", WEIGHTS["speed_limit"])
+def speed_limit_compliance(record: RolloutRecord) -> float:
+    return speed_limit(record.ego, record.roadmap, record.route, record.memo(_directions_of))
+
+
+@register_metric("ego_is_comfortable", "weighted", WEIGHTS["comfort"])
+def ego_is_comfortable(record: RolloutRecord) -> float:
+    return comfort(record.ego)
+
+
+@register_metric("ego_progress_m", "reported")
+def ego_progress_m(record: RolloutRecord) -> float:
+    return record.memo(ego_progress)
 
 
 __all__ = [
-    "ACTIVE_FRONT", "ACTIVE_LATERAL", "ACTIVE_REAR", "Collision", "STOPPED_EGO", "STOPPED_TRACK", "ScenarioScore",
-    "classify", "closed_loop_score", "collision_score", "collisions", "comfort", "comfort_signals",
-    "driving_direction", "drivable_area", "progress_ratio", "speed_limit", "time_to_collision",
+    "ACTIVE_FRONT", "ACTIVE_LATERAL", "ACTIVE_REAR", "Collision", "STOPPED_EGO", "STOPPED_TRACK",
+    "classify", "collision_score", "collisions", "comfort", "comfort_signals", "driving_direction", "drivable_area",
+    "progress_ratio", "speed_limit", "time_to_collision",
 ]

@@ -1,0 +1,56 @@
+"""The per-scenario score: every registered metric of one rollout, combined as nuPlan's CLS.
+
+score = (product of the ``multiplier`` metrics) x (weighted mean of the ``weighted`` ones)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..scenarios import route_baseline
+from ..world import Rollout
+from . import commonroad, nuplan  # noqa: F401  (register their metrics)
+from .base import METRICS, RolloutRecord
+from .nuplan import Collision, found_collisions, progress_along
+
+
+@dataclass
+class ScenarioScore:
+    metrics: dict[str, float] = field(default_factory=dict)
+    collisions: list[Collision] = field(default_factory=list)
+
+    @property
+    def score(self) -> float:
+        return self.metrics["score"]
+
+
+def closed_loop_score(record: RolloutRecord) -> ScenarioScore:
+    """Every registered metric of ``record`` (in registration order) and the CLS "score" (in [0, 1])."""
+    metrics = {name: spec.compute(record) for name, spec in METRICS.items()}
+    multiplier, weighted, total_weight = 1.0, 0.0, 0.0
+    for name, spec in METRICS.items():
+        if spec.role == "multiplier":
+            multiplier *= metrics[name]
+        elif spec.role == "weighted":
+            weighted += spec.weight * metrics[name]
+            total_weight += spec.weight
+    metrics["score"] = multiplier * (weighted / total_weight if total_weight else 1.0)
+    return ScenarioScore(metrics, record.memo(found_collisions))
+
+
+def rollout_record(rollout: Rollout) -> RolloutRecord:
+    """A rollout as the metrics read it; progress is compared with the expert's log over the same time."""
+    log, scenario = rollout.log, rollout.scenario
+    baseline = route_baseline(scenario) if scenario.route else None
+    expert = log.ego[log.start : log.start + len(rollout.ego)]
+    expert_progress = progress_along(baseline, expert) if baseline is not None else None
+    return RolloutRecord(rollout.ego, rollout.agents, log.kind, log.size, scenario.roadmap, scenario.route,
+                         baseline, expert_progress)
+
+
+def score_rollout(rollout: Rollout) -> ScenarioScore:
+    """Every metric of one rollout; a planner failure scores nothing, like a crashed nuPlan run."""
+    result = closed_loop_score(rollout_record(rollout))
+    if rollout.error is not None:
+        result.metrics["score"] = 0.0
+    return result
