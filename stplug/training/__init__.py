@@ -1,5 +1,31 @@
-"""Fine-tuning: the loop, its schedule, progress bar and torch.distributed glue."""
+"""Training: the one loop (loop.py), adapter fine-tuning on it (finetune.py), schedules, torch.distributed glue.
 
-from .finetune import FinetuneResult, epoch_batches, finetune, move_to
+Names load their modules on first use, so a backbone's phase-1 training can use the
+loop (``stplug.training.loop``) without loading the adapter.
+"""
 
-__all__ = ["FinetuneResult", "epoch_batches", "finetune", "move_to"]
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS = {
+    "FinetuneResult": "stplug.training.finetune",
+    "finetune": "stplug.training.finetune",
+    "move_to": "stplug.training.finetune",
+    "epoch_batches": "stplug.training.loop",
+    "run_epochs": "stplug.training.loop",
+}
+__all__ = sorted(_EXPORTS)
+
+if TYPE_CHECKING:
+    from .finetune import FinetuneResult, finetune, move_to
+    from .loop import epoch_batches, run_epochs
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'stplug.training' has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value

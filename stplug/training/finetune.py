@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -38,7 +37,8 @@ from ..files import CONFIG_NAME, WEIGHTS_NAME, read_adapter_config, write_adapte
 from ..losses import PlanningLoss
 from ..model import STModel
 from . import distributed
-from ..utils import Progress, atomic_folder
+from ..utils import atomic_folder
+from .loop import epoch_batches, run_epochs
 from .schedule import warmup_cosine
 
 TRAINER_STATE = "trainer_state.pt"
@@ -64,17 +64,6 @@ def move_to(value: Any, device: torch.device) -> Any:
     if isinstance(value, (list, tuple)):
         return type(value)(move_to(v, device) for v in value)
     return value
-
-
-def epoch_batches(n: int, batch_size: int, seed: int, epoch: int, world_size: int) -> list[list[int]]:
-    """Global batches of example indices for one epoch, a function of (seed, epoch) only.
-
-    A last batch too small to give every rank a sample is dropped.
-    """
-    generator = torch.Generator().manual_seed(seed * 100_003 + epoch)
-    order = torch.randperm(n, generator=generator).tolist()
-    batches = [order[i : i + batch_size] for i in range(0, n, batch_size)]
-    return [b for b in batches if len(b) >= world_size]
 
 
 def _checkpoints(folder: Path) -> list[Path]:
@@ -182,44 +171,41 @@ def _train(
     trained = (
         DistributedDataParallel(model, find_unused_parameters=False) if info.world_size > 1 else model
     )
-    for epoch in range(start_epoch, epochs):
-        model.train()
-        started = time.perf_counter()
-        sums: dict[str, float] = {}
-        batches = epoch_batches(len(data), batch_size, seed, epoch, info.world_size)
-        with Progress(len(batches), f"epoch {epoch + 1}/{epochs}", show_progress) as bar:
-            for indices in batches:
-                local = indices[info.rank :: info.world_size]
-                batch = move_to(collate([data[i] for i in local]), device)
-                if "inputs" not in batch:
-                    raise KeyError(f"each example needs an 'inputs' entry; found keys {sorted(batch)}")
-                history = model.replay(batch["past"], batch.get("past_valid")) if "past" in batch else nullcontext()
-                with history:
-                    output = trained(batch["inputs"])
-                returned = loss_fn(output, model.captured, batch)
-                loss, logs = returned if isinstance(returned, tuple) else (returned, {"loss": float(returned.detach())})
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"loss is {float(loss.detach())} at epoch {epoch + 1}; logs {logs}")
-                # Each rank's mean weighted by its share, so DDP's average is the global mean.
-                (loss * (len(local) * info.world_size / len(indices))).backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(params, clip_norm)
-                optimizer.step()
-                scheduler.step()
-                optimizer.zero_grad(set_to_none=True)
-                logs = dict(logs, grad_norm=float(grad_norm))
-                for k, v in logs.items():
-                    sums[k] = sums.get(k, 0.0) + float(v)
-                bar.update(loss=float(logs.get("loss", float(loss.detach()))), lr=scheduler.get_last_lr()[0])
-        means = distributed.mean_across({k: v / len(batches) for k, v in sums.items()}, info)
-        means.update(epoch=epoch + 1, lr=scheduler.get_last_lr()[0], seconds=time.perf_counter() - started)
-        result.history.append(means)
+    epoch_of_step = {"epoch": start_epoch}
+
+    def step(indices: list[int]) -> tuple[Tensor, dict[str, float]]:
+        local = indices[info.rank :: info.world_size]
+        batch = move_to(collate([data[i] for i in local]), device)
+        if "inputs" not in batch:
+            raise KeyError(f"each example needs an 'inputs' entry; found keys {sorted(batch)}")
+        history = model.replay(batch["past"], batch.get("past_valid")) if "past" in batch else nullcontext()
+        with history:
+            output = trained(batch["inputs"])
+        returned = loss_fn(output, model.captured, batch)
+        loss, logs = returned if isinstance(returned, tuple) else (returned, {"loss": float(returned.detach())})
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {float(loss.detach())} at epoch {epoch_of_step['epoch'] + 1}; logs {logs}")
+        logs = dict(logs)
+        logs.setdefault("loss", float(loss.detach()))
+        # Each rank's mean weighted by its share, so DDP's average is the global mean.
+        return loss * (len(local) * info.world_size / len(indices)), logs
+
+    def epoch_done(history: list[dict[str, float]]) -> None:
+        epoch_of_step["epoch"] = len(history)
+        result.history = history
         if checkpoint_dir is not None and info.is_main:
             state = {
-                "epoch": epoch + 1, "epochs": epochs, "steps_per_epoch": steps_per_epoch,
+                "epoch": len(history), "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "rng": torch.get_rng_state(), "history": json.dumps(result.history),
+                "rng": torch.get_rng_state(), "history": json.dumps(history),
             }
             result.checkpoint = _save_checkpoint(model, checkpoint_dir, state)
         distributed.barrier(info)
-    model.eval()
+
+    result.history = run_epochs(
+        model, params, len(data), step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed,
+        clip_norm=clip_norm, start_epoch=start_epoch, world_size=info.world_size, label="epoch",
+        progress=show_progress, history=result.history, reduce=lambda means: distributed.mean_across(means, info),
+        on_epoch_end=epoch_done,
+    )
     return result

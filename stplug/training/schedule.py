@@ -1,4 +1,4 @@
-"""Learning-rate schedule: linear warm-up, then cosine decay to a floor."""
+"""Learning-rate schedules: linear warm-up then cosine decay to a floor, or a constant rate."""
 
 from __future__ import annotations
 
@@ -24,3 +24,8 @@ def warmup_cosine(optimizer: Optimizer, total_steps: int, warmup_steps: int, min
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
 
     return LambdaLR(optimizer, factor)
+
+
+def constant_rate(optimizer: Optimizer) -> LambdaLR:
+    """The optimizer's own learning rate at every step."""
+    return LambdaLR(optimizer, lambda step: 1.0)
