@@ -124,7 +124,9 @@ def test_hooks_are_removed_also_when_the_planner_raises(toy: Toy) -> None:
 
 def test_planner_raising_after_planning_site_leaves_pool_untouched() -> None:
     planner, model = make(TOYS["pluto"])
-    batch = toy_batch = TOYS["pluto"].inputs(TINY, 2, seed=6)
+    randomise_adapter(model)  # so that any history left in the pool would change the next output
+    batch = TOYS["pluto"].inputs(TINY, 2, seed=6)
+    snapshot = {k: v.clone() for k, v in batch.items()}
 
     def boom(*_: object) -> None:
         raise RuntimeError("head failed")
@@ -133,7 +135,15 @@ def test_planner_raising_after_planning_site_leaves_pool_untouched() -> None:
     with pytest.raises(RuntimeError, match="head failed"), model.streams(["a", "b"]):
         model(batch)
     handle.remove()
-    assert len(model.pool) == 0 and toy_batch is batch
+    assert len(model.pool) == 0  # the failed call stored nothing
+    assert all(torch.equal(batch[k], v) for k, v in snapshot.items())  # and changed none of the planner's inputs
+    with model.streams(["a", "b"]):  # the next call runs as the first call of these streams
+        again = model(batch)
+    _, fresh = make(TOYS["pluto"])
+    fresh.load_adapter_state_dict(model.adapter_state_dict())
+    with fresh.streams(["a", "b"]):
+        first = fresh(batch)
+    assert max_abs_diff(again, first) == 0.0 and len(model.pool) == len(fresh.pool) > 0
 
 
 def test_wrong_module_path_lists_nearest_names() -> None:

@@ -21,7 +21,7 @@ import torch
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
-from stplug.training.finetune import FinetuneResult
+from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
 from .logs import logs_for, parse_seeds

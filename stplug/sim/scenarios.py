@@ -20,6 +20,7 @@ from .geometry import Array, Polyline, resample
 from .roadmap import Crosswalk, MapError, RoadMap
 from .state import centre_to_rear_axle
 
+# The 14 Val14 types; the position of a type numbers its random stream (make_scenario), so the order is fixed.
 SCENARIO_TYPES = (
     "following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle", "changing_lane",
     "near_multiple_vehicles", "stationary_in_traffic", "high_magnitude_speed", "low_magnitude_speed",
@@ -159,12 +160,23 @@ class Setup:
     route: tuple[int, ...]
 
 
+Builder = Callable[[np.random.Generator], Setup]
+BUILDERS: dict[str, Builder] = {}  # scenario type -> its builder (the function of that name)
+
+
+def _builder(build: Builder) -> Builder:
+    """Register ``build`` as the builder of the scenario type named like it."""
+    BUILDERS[build.__name__] = build
+    return build
+
+
 def _road(rng: np.random.Generator, n_lanes: int, limit: float) -> RoadMap:
     if rng.random() < 0.5:
         return maps.straight_road(400.0, n_lanes, limit)
     return maps.curved_road(float(rng.uniform(80, 140)), float(rng.uniform(0.6, 1.2)), n_lanes, limit, lead_in=120.0)
 
 
+@_builder
 def following_lane_with_lead(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -173,6 +185,7 @@ def following_lane_with_lead(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,))
 
 
+@_builder
 def stopping_with_lead(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -183,6 +196,7 @@ def stopping_with_lead(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(8, 10)), b, (1,))
 
 
+@_builder
 def behind_long_vehicle(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -191,6 +205,7 @@ def behind_long_vehicle(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(6, 8)), b, (1,))
 
 
+@_builder
 def changing_lane(rng: np.random.Generator) -> Setup:
     if rng.random() < 0.5:
         roadmap = maps.on_ramp()
@@ -204,6 +219,7 @@ def changing_lane(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 2, 40.0, float(rng.uniform(8, 11)), b, (1,))
 
 
+@_builder
 def near_multiple_vehicles(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 3, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -211,6 +227,7 @@ def near_multiple_vehicles(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 60.0, float(rng.uniform(6, 9)), b, (1,))
 
 
+@_builder
 def stationary_in_traffic(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -222,6 +239,7 @@ def stationary_in_traffic(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, 0.0, b, (1,))
 
 
+@_builder
 def high_magnitude_speed(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(600.0, 3, 25.0)
     b = _Builder(roadmap, rng)
@@ -230,6 +248,7 @@ def high_magnitude_speed(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(17, 21)), b, (1,))
 
 
+@_builder
 def low_magnitude_speed(rng: np.random.Generator) -> Setup:
     roadmap = _road(rng, 2, maps.URBAN_LIMIT)
     b = _Builder(roadmap, rng)
@@ -238,6 +257,7 @@ def low_magnitude_speed(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(1.5, 3)), b, (1,))
 
 
+@_builder
 def high_lateral_acceleration(rng: np.random.Generator) -> Setup:
     radius = float(rng.uniform(28, 40))
     limit = float(np.sqrt(3.5 * radius))  # about 3.5 m/s^2 at the limit
@@ -264,18 +284,22 @@ def _turn(rng: np.random.Generator, turn: str) -> Setup:
     return Setup(roadmap, entry, ego_s, float(rng.uniform(5, 8)), b, route)
 
 
+@_builder
 def starting_left_turn(rng: np.random.Generator) -> Setup:
     return _turn(rng, "left")
 
 
+@_builder
 def starting_right_turn(rng: np.random.Generator) -> Setup:
     return _turn(rng, "right")
 
 
+@_builder
 def starting_straight_intersection_traversal(rng: np.random.Generator) -> Setup:
     return _turn(rng, "straight")
 
 
+@_builder
 def waiting_for_pedestrian_to_cross(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 2, maps.URBAN_LIMIT)
     x = 40.0 + float(rng.uniform(35, 50))
@@ -290,6 +314,7 @@ def waiting_for_pedestrian_to_cross(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,))
 
 
+@_builder
 def traversing_pickup_dropoff(rng: np.random.Generator) -> Setup:
     roadmap = maps.straight_road(400.0, 2, 8.0)
     b = _Builder(roadmap, rng)
@@ -301,9 +326,8 @@ def traversing_pickup_dropoff(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,))
 
 
-BUILDERS: dict[str, Callable[[np.random.Generator], Setup]] = {
-    name: globals()[name] for name in SCENARIO_TYPES
-}
+if set(BUILDERS) != set(SCENARIO_TYPES):
+    raise RuntimeError(f"scenario builders {sorted(BUILDERS)} do not match SCENARIO_TYPES {SCENARIO_TYPES}")
 
 
 def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> Scenario:

@@ -112,31 +112,12 @@ class _States:
         return type(self)(out)
 
     # ------------------------------------------------------------------ fields
-    @property
-    def x(self) -> Array:
-        return self.array[..., _X]
-
-    @property
-    def y(self) -> Array:
-        return self.array[..., _Y]
-
-    @property
-    def xy(self) -> Array:
-        """(..., 2)"""
-        return self.array[..., _X : _Y + 1]
-
-    @property
-    def heading(self) -> Array:
-        return self.array[..., _HEADING]
-
-    @property
-    def pose(self) -> Array:
-        """(..., 3) x, y, heading"""
-        return self.array[..., _X : _HEADING + 1]
-
-    @property
-    def v(self) -> Array:
-        return self.array[..., _V]
+    x = property(lambda self: self.array[..., _X], doc="(...) m")
+    y = property(lambda self: self.array[..., _Y], doc="(...) m")
+    xy = property(lambda self: self.array[..., _X : _Y + 1], doc="(..., 2) m")
+    heading = property(lambda self: self.array[..., _HEADING], doc="(...) rad")
+    pose = property(lambda self: self.array[..., _X : _HEADING + 1], doc="(..., 3) x, y, heading")
+    v = property(lambda self: self.array[..., _V], doc="(...) m/s")
 
     @property
     def direction(self) -> Array:
@@ -155,13 +136,8 @@ class EgoStates(_States):
 
     FIELDS = EGO_FIELDS
 
-    @property
-    def acc(self) -> Array:
-        return self.array[..., _ACC]
-
-    @property
-    def steer(self) -> Array:
-        return self.array[..., _STEER]
+    acc = property(lambda self: self.array[..., _ACC], doc="(...) m/s^2")
+    steer = property(lambda self: self.array[..., _STEER], doc="(...) rad")
 
     @property
     def centre(self) -> Array:
@@ -175,10 +151,7 @@ class AgentStates(_States):
 
     FIELDS = AGENT_FIELDS
 
-    @property
-    def valid(self) -> Array:
-        """(...) bool"""
-        return self.array[..., _VALID] > _VALID_THRESHOLD
+    valid = property(lambda self: self.array[..., _VALID] > _VALID_THRESHOLD, doc="(...) bool")
 
 
 def as_ego_states(states: EgoStates | Array) -> EgoStates:

@@ -1,4 +1,4 @@
-"""Training: the one loop (loop.py), adapter fine-tuning on it (finetune.py), schedules, torch.distributed glue.
+"""Training: the one loop (loop.py), adapter fine-tuning on it (finetuning.py), schedules, torch.distributed glue.
 
 Names load their modules on first use, so a backbone's phase-1 training can use the
 loop (``stplug.training.loop``) without loading the adapter.
@@ -10,16 +10,16 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 _EXPORTS = {
-    "FinetuneResult": "stplug.training.finetune",
-    "finetune": "stplug.training.finetune",
-    "move_to": "stplug.training.finetune",
+    "FinetuneResult": "stplug.training.finetuning",
+    "finetune": "stplug.training.finetuning",
+    "move_to": "stplug.training.finetuning",
     "epoch_batches": "stplug.training.loop",
     "run_epochs": "stplug.training.loop",
 }
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from .finetune import FinetuneResult, finetune, move_to
+    from .finetuning import FinetuneResult, finetune, move_to
     from .loop import epoch_batches, run_epochs
 
 
