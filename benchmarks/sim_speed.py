@@ -25,7 +25,9 @@ from stplug.sim import maps
 from stplug.sim.ego import PLAN_DT, PLAN_STEPS, plans_to_world, track_many
 from stplug.sim.scenarios import CAR, AgentSpec, lane_path
 from stplug.sim.geometry import Array
-from stplug.sim.world import DT, blockers, build_agents
+from stplug.conventions import DT
+from stplug.sim.state import EgoStates
+from stplug.sim.world import blockers, build_agents
 
 VEHICLES = 50
 LANES = 4
@@ -54,7 +56,8 @@ def highway_env_rate(steps: int) -> float | None:
 
 
 def highway_scenario(seed: int) -> tuple[ag.Agents, Array, Array]:
-    """stplug.sim's agents on a 4-lane road with 50 vehicles; the ego (6,) and its constant-speed plan (T, 3)."""
+    """stplug.sim's agents on a 4-lane road with 50 vehicles; the ego (a record of shape ()) and its
+    constant-speed plan (T, 3)."""
     rng = np.random.default_rng(seed)
     roadmap = maps.straight_road(3000.0, LANES, 30.0)
     specs = []
@@ -67,7 +70,7 @@ def highway_scenario(seed: int) -> tuple[ag.Agents, Array, Array]:
                                v0=rng.uniform(22, 28), neighbours=neighbours))
     t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
     plan = np.stack([25.0 * t, np.zeros_like(t), np.zeros_like(t)], -1)
-    return build_agents(specs, lane_changes=True), np.array([40.0, -3.5, 0.0, 25.0, 0.0, 0.0]), plan
+    return build_agents(specs, lane_changes=True), EgoStates.from_fields(x=40.0, y=-3.5, heading=0.0, v=25.0, acc=0.0, steer=0.0), plan
 
 
 def stplug_rate(steps: int, scenarios: int, mobil_period: int) -> float:
@@ -75,7 +78,7 @@ def stplug_rate(steps: int, scenarios: int, mobil_period: int) -> float:
     parts = [highway_scenario(seed) for seed in range(scenarios)]
     roadmaps = [maps.straight_road(3000.0, LANES, 30.0)] * scenarios
     agents = ag.Agents.concat([p[0] for p in parts])
-    egos = np.stack([p[1] for p in parts])
+    egos = EgoStates.stack([p[1] for p in parts])
     plans = np.stack([p[2] for p in parts])
     start = time.perf_counter()
     for k in range(steps):
