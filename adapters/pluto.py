@@ -65,8 +65,11 @@ def _train(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: 
     return train_backbone(planner, samples, epochs, batch_size, lr, seed=seed)
 
 
-def _loss(planner: PlutoPlanner, comfort_weight: float, comfort_smoothing: str) -> PlutoLoss:
-    return PlutoLoss(planner.cfg.modes, comfort_weight=comfort_weight, comfort_smoothing=comfort_smoothing)
+def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
+    """The fine-tuning loss for stplug.recipes.finetune's FinetuneSettings."""
+    return PlutoLoss(planner.cfg.modes, comfort_weight=settings.comfort_weight,
+                     comfort_smoothing=settings.comfort_smoothing, comfort=settings.comfort,
+                     comfort_heading=settings.comfort_heading == "channels")
 
 
 BACKBONE = Backbone(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -36,10 +37,14 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
                           env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
-    for planner in ("log_replay", "idm", "expert", "backbone", "backbone+adapter"):
+    planners = ("log_replay", "idm", "expert", "backbone", "backbone+adapter", "adapter_no_history")
+    for planner in planners:
         assert f"| {planner} | NR |" in table and f"| {planner} | R |" in table
+    assert "adapter - backbone" in table and "adapter - adapter without history" in table
     assert "paired bootstrap interval" in table
-    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 5 * 2 * 3
+    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + len(planners) * 2 * 3
+    control = json.loads((out / "no_history" / "adapter" / "adapter_config.json").read_text())
+    assert control["config"]["interval"] == 20
     assert (out / "adapter" / "adapter_config.json").is_file()
     assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
     assert "trainable params:" in done.stdout

@@ -182,3 +182,66 @@ def test_filtered_comfort_ignores_centimetre_noise_that_dominates_raw_difference
     assert filtered < raw / 10
     with pytest.raises(ValueError, match="smoothing"):
         comfort_loss(clean, heading, DT, smoothing="scipy")  # type: ignore[arg-type]
+
+
+# ------------------------------------------------------------------------- relative comfort (LHPF's code)
+@pytest.mark.parametrize("smoothing", ["nuplan", "none"])
+def test_relative_comfort_is_zero_when_the_plan_is_as_uncomfortable_as_the_expert(smoothing: str) -> None:
+    from stplug.losses import relative_comfort_loss
+
+    t = times()
+    harsh, heading = straight(20.0 * t + 0.5 * 6.0 * t**2)  # 6 m/s^2: beyond the 2.4 limit
+    assert float(comfort_loss(harsh, heading, DT, smoothing=smoothing)) > 1.0  # the hinge penalises it
+    same = relative_comfort_loss(harsh, harsh.clone(), heading, heading.clone(), smoothing=smoothing)
+    assert float(same) == 0.0  # the relative term does not: the expert drives so too
+
+
+def test_relative_comfort_penalises_only_the_excess_the_expert_does_not_show() -> None:
+    from stplug.losses import relative_comfort_loss
+
+    t = times()
+    gentle, heading = straight(20.0 * t + 0.5 * 1.0 * t**2)
+    harsh, _ = straight(20.0 * t + 0.5 * 6.0 * t**2)
+    harsher, _ = straight(20.0 * t + 0.5 * 8.0 * t**2)
+    assert float(relative_comfort_loss(gentle, gentle, heading, heading)) == 0.0  # both within the limits
+    excess = (6.0 - NUPLAN_LIMITS.lon_acc_max) ** 2  # relu(excess)^2 of the plan, the expert's is 0
+    expected = excess - 0.5  # smooth-L1 (beta 1) of a difference above 1, one term of seven, every step
+    assert float(relative_comfort_loss(harsh, gentle, heading, heading, smoothing="none")) == pytest.approx(
+        expected, rel=1e-6)
+    further = relative_comfort_loss(harsher, harsh, heading, heading, smoothing="none")
+    assert float(further) == pytest.approx((8.0 - 2.4) ** 2 - (6.0 - 2.4) ** 2 - 0.5, rel=1e-6)
+
+
+def test_relative_comfort_ignores_invalid_target_points() -> None:
+    from stplug.losses import relative_comfort_loss
+    from stplug.losses.comfort import FILTER_REACH
+
+    t = times()
+    plan, heading = straight(10.0 * t)
+    target = plan.clone()
+    target[20:] = 0.0  # missing ground truth (padding) from step 20 on
+    valid = torch.arange(T) < 20
+    assert float(relative_comfort_loss(plan, target, heading, heading)) > 1.0  # read as real, padding is a crash stop
+    assert float(relative_comfort_loss(plan, target, heading, heading, valid)) == 0.0
+    assert 20 - FILTER_REACH > 0  # some steps were compared
+
+
+def test_planning_loss_relative_comfort_reads_the_target_and_trains() -> None:
+    t = times()[1:]
+    target = torch.stack([10.0 * t, torch.zeros_like(t)], -1)[None]  # (1, T, 2) x, y
+    trajectory = target[:, None].repeat(1, 2, 1, 1).clone().requires_grad_(True)  # (1, K=2, T, 2)
+    with torch.no_grad():
+        trajectory[0, 0, 10:, 0] += torch.linspace(0.0, 3.0, T - 11)  # a lurch forward on candidate 0
+    cand = Candidates(trajectory, torch.zeros(1, 2, requires_grad=True), None)
+    batch = {"target": target}
+    relative = PlanningLoss(("x", "y"), prepend_origin=True, comfort="relative", comfort_heading=False)
+    _, logs = relative(None, cand, batch)
+    assert logs["comfort"] == pytest.approx(0.0, abs=1e-9)  # candidate 1 (the target itself) is supervised
+    with torch.no_grad():
+        trajectory[0, 1] = trajectory[0, 0]  # now both lurch
+    loss, logs = relative(None, cand, batch)
+    assert logs["comfort"] > 0.0
+    loss.backward()
+    assert trajectory.grad is not None and trajectory.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="comfort must be one of"):
+        PlanningLoss(("x", "y"), comfort="squared")  # type: ignore[arg-type]

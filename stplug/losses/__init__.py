@@ -8,7 +8,7 @@ comfort hinge on that same candidate, each weighted 1.0 as in the paper.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
@@ -21,9 +21,11 @@ from .comfort import (
     Smoothing,
     comfort_excess,
     comfort_loss,
+    excess_series,
     filtered_kinematics,
     heading_from_channels,
     kinematics,
+    relative_comfort_loss,
     unwrap,
     wrap_angle,
 )
@@ -31,9 +33,11 @@ from .imitation import TargetSelector, average_displacement, imitation_loss, win
 
 __all__ = [
     "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
-    "comfort_excess", "comfort_loss", "filtered_kinematics", "heading_from_channels", "imitation_loss", "kinematics",
-    "unwrap", "winner_takes_all", "wrap_angle",
+    "comfort_excess", "comfort_loss", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
+    "kinematics", "relative_comfort_loss", "unwrap", "winner_takes_all", "wrap_angle",
 ]
+ComfortMode = Literal["hinge", "relative"]
+COMFORT_MODES = ("hinge", "relative")
 
 
 class PlanningLoss:
@@ -49,6 +53,10 @@ class PlanningLoss:
     trajectory, for planners that plan in the ego frame. comfort_smoothing "nuplan"
     (default) filters the plan as nuPlan's comfort metric does before the hinge;
     "none" is the paper's raw finite differences (see stplug.losses.comfort).
+    comfort "hinge" (default) penalises any excess over nuPlan's limits; "relative" is the
+    term of LHPF's code: smooth-L1 between the plan's and the ground truth's squared excess,
+    so only discomfort the expert does not show costs (relative_comfort_loss).
+    comfort_heading False derives headings from the positions instead of the heading channels.
     """
 
     def __init__(
@@ -61,6 +69,8 @@ class PlanningLoss:
         limits: ComfortLimits = NUPLAN_LIMITS,
         prepend_origin: bool = False,
         comfort_smoothing: Smoothing = "nuplan",
+        comfort: ComfortMode = "hinge",
+        comfort_heading: bool = True,
     ) -> None:
         self.channels = tuple(channels.split()) if isinstance(channels, str) else tuple(channels)
         if "x" not in self.channels or "y" not in self.channels:
@@ -72,6 +82,12 @@ class PlanningLoss:
         self.limits = limits
         self.prepend_origin = prepend_origin
         self.comfort_smoothing = comfort_smoothing
+        if comfort not in COMFORT_MODES:
+            raise ValueError(f"comfort must be one of {COMFORT_MODES}, got {comfort!r}")
+        if comfort_smoothing not in ("nuplan", "none"):
+            raise ValueError(f"comfort_smoothing must be 'nuplan' or 'none', got {comfort_smoothing!r}")
+        self.comfort = comfort
+        self.comfort_heading = comfort_heading
 
     @classmethod
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
@@ -102,14 +118,28 @@ class PlanningLoss:
             logs["cls"] = float(terms["cls"].detach())
         if self.comfort_weight:
             rows = torch.arange(trajectory.shape[0], device=trajectory.device)
-            chosen = trajectory[rows, terms["index"]]  # (b, T, C)
-            xy = chosen[..., [self.channels.index("x"), self.channels.index("y")]]
-            heading = heading_from_channels(chosen, self.channels)
-            if self.prepend_origin:
-                xy = torch.cat([xy.new_zeros(xy.shape[0], 1, 2), xy], dim=1)
-                heading = torch.cat([heading.new_zeros(heading.shape[0], 1), heading], 1) if heading is not None else None
-            comfort = comfort_loss(xy, heading, self.dt, self.limits, self.comfort_smoothing).mean()
+            xy, heading = self._poses(trajectory[rows, terms["index"]])  # the supervised candidate (b, T, C)
+            if self.comfort == "relative":
+                target_xy, target_heading = self._poses(target)
+                valid = mask.to(trajectory.device).bool() if mask is not None else None
+                if valid is not None and self.prepend_origin:
+                    valid = torch.cat([valid.new_ones(valid.shape[0], 1), valid], 1)
+                comfort = relative_comfort_loss(xy, target_xy, heading, target_heading, valid, self.dt, self.limits,
+                                                self.comfort_smoothing).mean()
+            else:
+                comfort = comfort_loss(xy, heading, self.dt, self.limits, self.comfort_smoothing).mean()
             total = total + self.comfort_weight * comfort
             logs["comfort"] = float(comfort.detach())
         logs["loss"] = float(total.detach())
         return total, logs
+
+    def _poses(self, trajectory: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Positions (b, T', 2) and headings (b, T') or None of trajectories (b, T, C) in the tap's channels;
+        T' = T + 1 with the origin in front (prepend_origin). Headings are read from the heading channels
+        when ``comfort_heading`` and the channels have them, else derived from the positions."""
+        xy = trajectory[..., [self.channels.index("x"), self.channels.index("y")]]
+        heading = heading_from_channels(trajectory, self.channels) if self.comfort_heading else None
+        if self.prepend_origin:
+            xy = torch.cat([xy.new_zeros(xy.shape[0], 1, 2), xy], dim=1)
+            heading = torch.cat([heading.new_zeros(heading.shape[0], 1), heading], 1) if heading is not None else None
+        return xy, heading

@@ -45,6 +45,9 @@ from ..savgol import ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORD
 
 DEFAULT_DT = DT  # s, nuPlan's and Pluto's trajectory spacing
 Smoothing = Literal["nuplan", "none"]
+# steps on either side of a point that its filtered (nuPlan) or finite-difference (raw) signals read
+FILTER_REACH = (YAW_WINDOW + ACC_WINDOW + JERK_WINDOW) // 2 + 1
+RAW_REACH = 3
 _EPS = 1e-9  # squared units of the rooted quantity; keeps sqrt differentiable at rest
 
 
@@ -132,23 +135,65 @@ def filtered_kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = D
     }
 
 
+def excess_series(
+    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    smoothing: Smoothing = "nuplan",
+) -> dict[str, Tensor]:
+    """Per limit, relu(signal beyond the limit) at every step of that signal's grid, each (..., T_k)."""
+    if smoothing not in ("nuplan", "none"):
+        raise ValueError(f"smoothing must be 'nuplan' or 'none', got {smoothing!r}")
+    k = filtered_kinematics(xy, heading, dt) if smoothing == "nuplan" else kinematics(xy, heading, dt)
+    return {
+        "lon_acc_max": F.relu(k["lon_acc"] - limits.lon_acc_max),
+        "lon_acc_min": F.relu(limits.lon_acc_min - k["lon_acc"]),
+        "lat_acc": F.relu(k["lat_acc"].abs() - limits.lat_acc),
+        "yaw_acc": F.relu(k["yaw_acc"].abs() - limits.yaw_acc),
+        "yaw_rate": F.relu(k["yaw_rate"].abs() - limits.yaw_rate),
+        "lon_jerk": F.relu(k["lon_jerk"].abs() - limits.lon_jerk),
+        "jerk": F.relu(k["jerk"].abs() - limits.jerk),
+    }
+
+
 def comfort_excess(
     xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
     smoothing: Smoothing = "nuplan",
 ) -> dict[str, Tensor]:
     """Per-limit mean hinge over time, each (...,)."""
-    if smoothing not in ("nuplan", "none"):
-        raise ValueError(f"smoothing must be 'nuplan' or 'none', got {smoothing!r}")
-    k = filtered_kinematics(xy, heading, dt) if smoothing == "nuplan" else kinematics(xy, heading, dt)
-    return {
-        "lon_acc_max": F.relu(k["lon_acc"] - limits.lon_acc_max).mean(-1),
-        "lon_acc_min": F.relu(limits.lon_acc_min - k["lon_acc"]).mean(-1),
-        "lat_acc": F.relu(k["lat_acc"].abs() - limits.lat_acc).mean(-1),
-        "yaw_acc": F.relu(k["yaw_acc"].abs() - limits.yaw_acc).mean(-1),
-        "yaw_rate": F.relu(k["yaw_rate"].abs() - limits.yaw_rate).mean(-1),
-        "lon_jerk": F.relu(k["lon_jerk"].abs() - limits.lon_jerk).mean(-1),
-        "jerk": F.relu(k["jerk"].abs() - limits.jerk).mean(-1),
-    }
+    return {name: e.mean(-1) for name, e in excess_series(xy, heading, dt, limits, smoothing).items()}
+
+
+def relative_comfort_loss(
+    xy: Tensor, target_xy: Tensor, heading: Tensor | None = None, target_heading: Tensor | None = None,
+    valid: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    smoothing: Smoothing = "none",
+) -> Tensor:
+    """The comfort term of LHPF's code: discomfort the ground truth does not show, (...,).
+
+    Per limit and step, e = relu(excess)^2 of the prediction and of the ground truth (the same
+    kinematics on both); the loss is the sum over the seven limits of the mean over steps of
+    smooth-L1(e_pred, e_gt). A plan exactly as (un)comfortable as the expert's costs nothing, so the
+    term never pulls a manoeuvre the expert makes (a lane change, a turn) towards driving straight.
+    ``valid`` (..., T) marks ground-truth points that exist; a step whose derivatives reach an
+    invalid point is not compared (the reach of the filters, or of three differences, is masked).
+    """
+    pred = excess_series(xy, heading, dt, limits, smoothing)
+    truth = excess_series(target_xy, target_heading, dt, limits, smoothing)
+    keep = None
+    if valid is not None:
+        reach = FILTER_REACH if smoothing == "nuplan" else RAW_REACH
+        # a step is kept when no invalid point lies within ``reach`` of it
+        invalid = (~valid.bool()).to(xy.dtype).reshape(-1, 1, valid.shape[-1])  # (N, 1, T)
+        near = F.max_pool1d(invalid, 2 * reach + 1, stride=1, padding=reach)[:, 0].reshape(valid.shape)
+        keep = near < 0.5
+    total = xy.new_zeros(xy.shape[:-2])
+    for name in pred:
+        per_step = F.smooth_l1_loss(pred[name] ** 2, truth[name] ** 2, reduction="none")
+        if keep is None:
+            total = total + per_step.mean(-1)
+        else:
+            weight = keep[..., : per_step.shape[-1]].to(per_step.dtype)
+            total = total + (per_step * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return total
 
 
 def comfort_loss(

@@ -4,15 +4,18 @@
    process that scores log replay, IDM and the expert on them;
 2. meanwhile load the shipped backbone (frozen) and write fine-tuning logs
    (seeds disjoint from the evaluation's);
-3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: sum fusion, interval 10
-   over 20 frames, comfort loss, history by replay of the frame 1 s earlier); the backbone
-   stays frozen, and with --train-heads copies of its output heads train too
-   (the paper's choice);
-4. evaluate the backbone and backbone + adapter in closed loop, non-reactive and reactive,
-   on the held-out scenarios of every type, next to the worker's rule-based rows;
-5. print and write the table, the paired bootstrap 95 % interval of the adapter's score
-   difference from the backbone, the training curves, and a GIF of one scenario driven
-   by both side by side.
+3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: the backbone's training
+   logs, sum fusion, interval 10 over 20 frames, the relative comfort term, history by replay
+   of the frame 1 s earlier), and the control: the same fine-tuning with interval 20, which
+   leaves no past slot in the window (the paper's "degenerates to the baseline", still
+   fine-tuned); the backbone stays frozen, and with --train-heads copies of its output heads
+   train too (the paper's choice);
+4. evaluate the backbone, backbone + adapter and the no-history control in closed loop,
+   non-reactive and reactive, on the held-out scenarios of every type, next to the worker's
+   rule-based rows;
+5. print and write the table, the paired bootstrap 95 % intervals of the adapter's score
+   difference from the backbone and from the control (what history itself adds), the
+   training curves, and a GIF of one scenario driven by the backbone and the adapter.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import multiprocessing
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +35,13 @@ from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplay
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from stplug.utils import write_file_atomic
 
-from .finetune import add_arguments, finetune_adapter, resolve
+from .finetune import FinetuneSettings, add_arguments, finetune_adapter, resolve
 from .logs import logs_for, parse_seeds
 from .registry import Backbone
 from .stats import CONFIDENCE, paired_bootstrap
 
 EVAL_SEEDS = "0-9"
+NO_HISTORY_INTERVAL = 20  # a slot interval as long as the window: no past slot, only the present
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
 
@@ -63,11 +68,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-seeds", default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
     parser.add_argument("--out", type=Path, default=Path("stplug-demo"))
     args = parser.parse_args(argv)
-    backbone = resolve(args)
+    settings = FinetuneSettings.from_args(args)
+    backbone, weights, train_seeds = resolve(settings)
+    control = replace(settings, interval=NO_HISTORY_INTERVAL)
 
     started = time.perf_counter()
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)
-    ft_seeds = parse_seeds("200" if args.quick else args.finetune_seeds)
+    ft_seeds = train_seeds[:1] if args.quick else train_seeds
     eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds)
     epochs = 1 if args.quick else args.epochs
     duration = QUICK_DURATION if args.quick else None
@@ -76,22 +83,26 @@ def main(argv: list[str] | None = None) -> None:
     # The rule-based rows need no torch: one worker process scores them while this one trains and drives.
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
-        tuned = finetune_adapter(backbone, args, args.out, types, ft_seeds, epochs, duration)
+        tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
+        untimed = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)
         model, result = tuned.model, tuned.result
-        frozen = backbone.load(args.weights)
+        frozen = backbone.load(weights)
         learned = evaluate({"backbone": lambda: backbone.drive(frozen),
-                            "backbone+adapter": lambda: backbone.drive(model)}, held_out)
+                            "backbone+adapter": lambda: backbone.drive(model),
+                            "adapter_no_history": lambda: backbone.drive(untimed.model)}, held_out)
         rows = baselines.result() + learned
     lines = []
     for reactive in (False, True):
-        a, b = _scores(rows, "backbone+adapter", reactive), _scores(rows, "backbone", reactive)
-        keys = sorted(a)
-        mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
-        lines.append(f"{'reactive' if reactive else 'non-reactive'}: adapter - backbone = {mean:+.2f} "
-                     f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
+        for name, other in (("adapter - backbone", "backbone"), ("adapter - adapter without history", "adapter_no_history")):
+            a, b = _scores(rows, "backbone+adapter", reactive), _scores(rows, other, reactive)
+            keys = sorted(a)
+            mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
+            lines.append(f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
+                         f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
     command = "stplug demo " + " ".join(sys.argv[2:] if argv is None else argv)
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
-            f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs, "
+            f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
+            f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
             f"{time.perf_counter() - started:.0f} s.\n\n{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
     print(text)

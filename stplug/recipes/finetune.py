@@ -1,23 +1,31 @@
-"""``stplug finetune``: the paper's fine-tuning of the adapter on a frozen backbone.
+"""``stplug finetune``: fine-tuning of the adapter on a frozen backbone.
 
-    stplug finetune --weights pluto_small.safetensors --finetune-seeds 200-203 --out my-adapter
+    stplug finetune --weights pluto_small.safetensors --out my-adapter
 
-Sum fusion, interval 10 over a 20-frame window, comfort loss, 5 epochs, AdamW 1e-3 /
+Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the paper
+fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
+weights), sum fusion, interval 10 over a 20-frame window, the comfort term of LHPF's
+code ("relative": only discomfort the expert does not show), 5 epochs, AdamW 1e-3 /
 1e-4 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults). History by
-replay of the logged frame ``interval`` steps earlier (default) or by duplication of the
-present (the paper's code). What the frozen backbone computes per sample is computed
-once (its Backbone record's frozen_cache, then the past frames' planning frames).
-Writes the adapter folder, per-epoch checkpoints and training.json under --out.
+replay of the logged frame ``interval`` steps earlier (default) or by duplication of
+the present (the paper's code); ``--history-dropout`` hides the past slot of a random
+share of the samples in every batch, so that a missing slot is not out of distribution.
+What the frozen backbone computes per sample is computed once (its Backbone record's
+frozen_cache, then the past frames' planning frames). Writes the adapter folder,
+per-epoch checkpoints and training.json under --out.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import torch
+from torch.utils.data import default_collate
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
@@ -29,36 +37,99 @@ from .past_frames import with_past_frames
 from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
 
-FINETUNE_SEEDS = "200-203"  # disjoint from the backbone's training seeds (100+) and evaluation seeds (0+)
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
+COMFORT_CHOICES = ("hinge", "relative")
+HISTORY_CHOICES = ("replay", "duplicate")
+
+
+@dataclass(frozen=True)
+class FinetuneSettings:
+    """One fine-tuning configuration (what ``stplug ablate`` varies; every field has a CLI option)."""
+
+    backbone: str = "pluto"
+    weights: str | None = None  # None: the backbone's shipped weights
+    finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
+    epochs: int = 5
+    fusion: str = "sum"
+    interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
+    comfort: str = "relative"
+    comfort_weight: float = 1.0  # 0 turns the comfort term off
+    comfort_smoothing: str = "nuplan"
+    comfort_heading: str = "channels"  # "xy": headings derived from the positions
+    history: str = "replay"
+    history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
+    train_heads: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        checks = [("epochs", self.epochs >= 1), ("interval", self.interval >= 1),
+                  ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
+                  ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
+                  ("comfort_heading", self.comfort_heading in ("channels", "xy")),
+                  ("history", self.history in HISTORY_CHOICES), ("history_dropout", 0 <= self.history_dropout < 1)]
+        bad = [name for name, ok in checks if not ok]
+        if bad:
+            raise ValueError(f"FinetuneSettings: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> "FinetuneSettings":
+        return cls(**{f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)})
+
+
+DEFAULTS = FinetuneSettings()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The fine-tuning options, shared by ``stplug finetune`` and ``stplug demo``."""
     add_backbone_argument(parser)
-    parser.add_argument("--weights", type=Path, default=None,
-                        help="the frozen backbone's weight file (default: the shipped weights)")
-    parser.add_argument("--finetune-seeds", default=FINETUNE_SEEDS, help=f"log seeds per type (default {FINETUNE_SEEDS})")
-    parser.add_argument("--epochs", type=int, default=5)
-    parser.add_argument("--fusion", default="sum")
-    parser.add_argument("--interval", type=int, default=10, help="frames between pool slots")
-    parser.add_argument("--comfort-weight", type=float, default=1.0, help="0 turns the comfort loss off")
-    parser.add_argument("--comfort-smoothing", choices=("nuplan", "none"), default="nuplan",
-                        help="filter the plan like nuPlan's comfort metric before the hinge (default), or not (the paper)")
-    parser.add_argument("--history", choices=("replay", "duplicate"), default="replay")
+    d = DEFAULTS
+    parser.add_argument("--weights", default=None, help="the frozen backbone's weight file (default: the shipped weights)")
+    parser.add_argument("--finetune-seeds", default=None,
+                        help="log seeds per type (default: the backbone's phase-1 training seeds, 100-111 for pluto)")
+    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--fusion", default=d.fusion)
+    parser.add_argument("--interval", type=int, default=d.interval, help="frames between pool slots")
+    parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
+                        help="relative (default, LHPF's code): smooth-L1 between the plan's and the ground truth's "
+                             "squared excess over nuPlan's limits; hinge: any excess")
+    parser.add_argument("--comfort-weight", type=float, default=d.comfort_weight, help="0 turns the comfort term off")
+    parser.add_argument("--comfort-smoothing", choices=("nuplan", "none"), default=d.comfort_smoothing,
+                        help="filter the plan like nuPlan's comfort metric first (default), or not (the paper)")
+    parser.add_argument("--comfort-heading", choices=("channels", "xy"), default=d.comfort_heading,
+                        help="headings for the comfort term from the heading channels (default) or from x, y")
+    parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
+    parser.add_argument("--history-dropout", type=float, default=d.history_dropout,
+                        help="share of samples per batch whose past slot is hidden (default 0)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=d.seed)
 
 
-def resolve(args: argparse.Namespace) -> Backbone:
-    """The chosen backbone; fills in its shipped weights where --weights was not given."""
-    backbone = get_backbone(args.backbone)
-    if args.weights is None:
-        args.weights = backbone.weights
-    if not Path(args.weights).is_file():
-        raise SystemExit(f"no backbone weights at {args.weights}; train some with `stplug train-backbone`")
-    return backbone
+def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
+    """The backbone, its weight file and the fine-tuning seeds (defaults filled in from the backbone)."""
+    backbone = get_backbone(settings.backbone)
+    weights = Path(settings.weights) if settings.weights else backbone.weights
+    if not weights.is_file():
+        raise SystemExit(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
+    return backbone, weights, parse_seeds(settings.finetune_seeds or backbone.train_seeds)
+
+
+def hiding_history(share: float, seed: int, collate: Callable[[list[Any]], Any] = default_collate
+                   ) -> Callable[[list[Any]], Any]:
+    """A collate that marks the past slot of each sample missing with probability ``share`` (seeded)."""
+    generator = torch.Generator().manual_seed(seed)
+
+    def hide(examples: list[Any]) -> Any:
+        batch = collate(examples)
+        valid = batch.get("past_valid") if isinstance(batch, dict) else None
+        if share > 0 and valid:
+            batch["past_valid"] = {o: v & (torch.rand(v.shape, generator=generator) >= share) for o, v in valid.items()}
+        return batch
+
+    return hide
 
 
 @dataclass
@@ -69,22 +140,28 @@ class Finetuned:
     logs: int
 
 
-def finetune_adapter(backbone: Backbone, args: argparse.Namespace, out: Path, types: list[str], seeds: list[int],
-                     epochs: int, duration: float | None = None) -> Finetuned:
-    """Fine-tune an adapter on the frozen backbone ``args.weights``; writes out/adapter, checkpoints, training.json."""
-    logs = logs_for(types, seeds, "fine-tuning logs", duration)
-    samples = backbone.samples(logs, -args.interval if args.history == "replay" else None, 0)
-    torch.manual_seed(args.seed)
-    config = stplug.STConfig(fusion=args.fusion, interval=args.interval, window=WINDOW,
-                             history="duplicate" if args.history == "duplicate" else "current",
-                             train_modules=backbone.heads if args.train_heads else ())
-    model = stplug.attach(backbone.load(args.weights), config=config)
-    model.print_trainable_parameters()
+def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
+                     epochs: int | None = None, duration: float | None = None, progress: bool = True) -> Finetuned:
+    """Fine-tune an adapter on the frozen backbone; writes out/adapter, checkpoints, training.json.
+
+    ``seeds`` and ``epochs`` override the settings' (the demo's --quick)."""
+    backbone, weights, default_seeds = resolve(settings)
+    config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
+                             history="duplicate" if settings.history == "duplicate" else "current",
+                             train_modules=backbone.heads if settings.train_heads else ())
+    logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs", duration)
+    replayed = settings.history == "replay" and len(config.slot_offsets) > 1  # interval >= window: no past slot
+    samples = backbone.samples(logs, -settings.interval if replayed else None, 0)
+    torch.manual_seed(settings.seed)
+    model = stplug.attach(backbone.load(weights), config=config)
+    if progress:
+        model.print_trainable_parameters()
     samples = backbone.frozen_cache(model.planner, samples)  # the frozen part runs once per sample,
     samples = with_past_frames(model, samples)  # and the past frames' planning decoder once per past frame
-    loss = backbone.loss(model.planner, args.comfort_weight, args.comfort_smoothing)
-    result = stplug.finetune(model, samples, loss, epochs=epochs, seed=args.seed,
-                             checkpoint_dir=out / "checkpoints", resume=False)
+    loss = backbone.loss(model.planner, settings)
+    result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, seed=settings.seed,
+                             checkpoint_dir=out / "checkpoints", resume=False, progress=progress,
+                             collate=hiding_history(settings.history_dropout, settings.seed))
     model.save_adapter(out / "adapter")
     write_file_atomic(out / "training.json", json.dumps(result.history, indent=2).encode())
     return Finetuned(model, result, len(samples), len(logs))
@@ -96,8 +173,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     parser.add_argument("--out", type=Path, default=Path("stplug-adapter"))
     args = parser.parse_args(argv)
-    backbone = resolve(args)
-    done = finetune_adapter(backbone, args, args.out, args.types, parse_seeds(args.finetune_seeds), args.epochs)
+    settings = FinetuneSettings.from_args(args)
+    done = finetune_adapter(settings, args.out, args.types)
     last = done.result.history[-1]
-    print(f"{done.samples} samples from {done.logs} logs, {args.epochs} epochs: loss {last['loss']:.3f}; "
+    print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "
           f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --adapter {args.out / 'adapter'})")

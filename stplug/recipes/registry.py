@@ -36,7 +36,7 @@ class Backbone:
     samples       (logs, past_offset or None, perturbed copies) -> training examples
                   {"inputs", "target", "target_mask", "past"?: {offset: inputs}, ...}
     train         phase 1: (planner, examples, epochs, batch_size, lr, seed) -> per-epoch logs
-    loss          (frozen planner, comfort_weight, comfort_smoothing) -> stplug.finetune loss_fn
+    loss          (frozen planner, FinetuneSettings) -> stplug.finetune loss_fn (reads the comfort_* fields)
     drive         planner or STModel -> a stplug.sim planner (plan(observations, stream_ids))
     heads         modules that ``--train-heads`` trains as copies alongside the adapter
     frozen_cache  (frozen planner, examples) -> examples carrying outputs of the frozen part that
@@ -53,7 +53,7 @@ class Backbone:
     save: Callable[[Any, Path, Mapping[str, Any]], Path]
     samples: Callable[[Sequence[Any], int | None, int], list[Example]]
     train: Callable[..., list[dict[str, float]]]
-    loss: Callable[[Any, float, str], Callable[..., Any]]
+    loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
     heads: tuple[str, ...] = ()
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
