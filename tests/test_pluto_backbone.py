@@ -275,3 +275,37 @@ def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: o
         results.append(model.adapter_state_dict())
     for other in results[1:]:
         assert all(torch.allclose(results[0][k], other[k], atol=1e-5) for k in results[0])
+
+
+def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
+    from stplug.backbones.pluto import model as pluto_model
+
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY).eval()
+    batch = _batch(3)
+    assert batch["polylines_mask"].any() and batch["agents_mask"].any()  # some padding to skip
+    with torch.no_grad():
+        compact = planner(batch)
+        planner._valid_only = lambda encode, x, padding: pluto_model.valid_only(  # type: ignore[method-assign]
+            encode, x, padding, TINY.d, enabled=False)  # every token encoded, as in training mode
+        full = planner(batch)
+    del planner._valid_only
+    refs, agents = ~batch["refs_mask"], ~batch["agents_mask"]
+    assert torch.equal(compact["trajectory"][refs], full["trajectory"][refs])
+    assert torch.equal(compact["score"][refs], full["score"][refs])
+    assert torch.equal(compact["ref_free"], full["ref_free"])
+    assert torch.equal(compact["prediction"][agents], full["prediction"][agents])
+    calls = []
+    original = pluto_model.valid_only
+
+    def spy(encode, x, padding, d, enabled=True):  # type: ignore[no-untyped-def]
+        calls.append(enabled)
+        return original(encode, x, padding, d, enabled)
+
+    pluto_model.valid_only = spy
+    try:
+        with torch.no_grad():
+            planner(batch)
+    finally:
+        pluto_model.valid_only = original
+    assert calls == [True, True, True]  # agents, map pieces, reference lines

@@ -23,10 +23,11 @@ k * B .. (k + 1) * B m, B = data.MAX_PROGRESS / M (see data.select_targets).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import torch
-from einops import rearrange, repeat
+from einops import repeat
 from torch import Tensor, nn
 
 from .layers import PlanningDecoderLayer
@@ -93,6 +94,24 @@ class PointNet(nn.Module):
         return self.out(torch.cat([h, pooled], -1)).amax(dim=-2)
 
 
+def valid_only(encode: Callable[[Tensor], Tensor], x: Tensor, padding: Tensor, d: int, enabled: bool = True) -> Tensor:
+    """encode(x[~padding]) scattered back into zeros: x (b, n, ...), padding (b, n) -> (b, n, d).
+
+    Padded tokens are masked wherever they are read (attention keys, scores), so what stands in
+    their place does not matter: the valid outputs are the same to the bit. Encoding only the valid
+    ones saves most of the per-point work (about half of the map pieces and most agent slots are
+    padding). The planner does it in eval mode only, so that phase-1 training computes exactly what
+    made the shipped weights (enabled=False encodes every token).
+    """
+    if not enabled:
+        return encode(x)
+    out = x.new_zeros(*padding.shape, d)
+    valid = ~padding
+    if valid.any():
+        out[valid] = encode(x[valid])
+    return out
+
+
 def point_features(polylines: Tensor) -> Tensor:
     """(..., 3, L, 2) centre/left/right -> per-point features of the centre line (..., L, 8)."""
     centre, left, right = polylines.unbind(-3)
@@ -153,21 +172,29 @@ class PlutoPlanner(nn.Module):
             state = state * (1 - dynamic) + state * dynamic * keep
         return self.ego_encoder(state)
 
-    def _agents(self, agents: Tensor) -> Tensor:
-        b, a, h, _ = agents.shape
+    def _agent_tokens(self, diffs: Tensor) -> Tensor:
+        """(..., h-1, 9) history differences -> (..., d) the GRU's last state."""
+        flat = diffs.reshape(-1, *diffs.shape[-2:])
+        _, last = self.agent_gru(self.agent_input(flat))
+        return last[-1].reshape(*diffs.shape[:-2], -1)
+
+    def _agents(self, agents: Tensor, padding: Tensor) -> Tensor:
         diffs = torch.cat([agents[:, :, 1:, :6] - agents[:, :, :-1, :6], agents[:, :, 1:, 6:]], -1)  # (b, a, h-1, 9)
-        _, last = self.agent_gru(self.agent_input(rearrange(diffs, "b a h c -> (b a) h c")))
-        return rearrange(last[-1], "(b a) d -> b a d", b=b)
+        return self._valid_only(self._agent_tokens, diffs, padding)
+
+    def _valid_only(self, encode: Callable[[Tensor], Tensor], x: Tensor, padding: Tensor) -> Tensor:
+        return valid_only(encode, x, padding, self.cfg.d, enabled=not self.training)
 
     def encode(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Scene tokens through the encoder: (b, n, d) and their padding mask (b, n)."""
         agents, static, polylines = batch["agents"], batch["static"], batch["polylines"]
         b = agents.shape[0]
         ego_tok = self._ego(batch["ego_state"])[:, None]
-        agent_tok = self._agents(agents)
+        agent_tok = self._agents(agents, batch["agents_mask"])
         static_feat = torch.cat([static[..., :2], static[..., 2:3].cos(), static[..., 2:3].sin(), static[..., 3:5]], -1)
         static_tok = self.static_encoder(static_feat)
-        map_tok = self.map_encoder(point_features(polylines)) + self.lane_attributes(batch["polyline_attr"])
+        map_tok = (self._valid_only(self.map_encoder, point_features(polylines), batch["polylines_mask"])
+                   + self.lane_attributes(batch["polyline_attr"]))
         now = agents[:, :, -1]
         lane_dir = polylines[:, :, 0, 1] - polylines[:, :, 0, 0]
         poses = torch.cat([
@@ -192,7 +219,7 @@ class PlutoPlanner(nn.Module):
             enc, mask = batch["encoding"], batch["encoding_mask"]
         else:
             enc, mask = self.encode(batch)
-        lateral = self.ref_encoder(refs) + self.pose_embedding(refs[:, :, 0])
+        lateral = self._valid_only(self.ref_encoder, refs, batch["refs_mask"]) + self.pose_embedding(refs[:, :, 0])
         lateral = repeat(lateral, "b r d -> b r m d", m=self.cfg.modes)
         longitudinal = repeat(self.mode_queries, "m d -> b r m d", b=b, r=refs.shape[1])
         query = self.query_proj(torch.cat([lateral, longitudinal], -1))

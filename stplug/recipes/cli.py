@@ -26,6 +26,7 @@ COMMANDS = {
     "demo": ("stplug.recipes.demo", "the paper's experiment: frozen bundled backbone, 5-epoch adapter, closed-loop table"),
     "train-backbone": ("stplug.recipes.train_backbone", "phase-1 training of a bundled backbone on expert logs"),
     "finetune": ("stplug.recipes.finetune", "fine-tune an adapter on a frozen bundled backbone (5 epochs, sum, comfort)"),
+    "ablate": ("stplug.recipes.ablate", "a grid of fine-tuning configurations x seeds in closed loop, cached, resumable"),
     "eval": ("stplug.recipes.evaluate", "a bundled backbone (and an adapter) in closed loop against the expert"),
     "sim-eval": ("stplug.sim.evaluate", "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": ("stplug.quickstart", "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),

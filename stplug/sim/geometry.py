@@ -47,6 +47,7 @@ class Polyline:
         self.points = points
         self.s = arc_length(points)
         self.heading = headings(points)
+        self.unwrapped_heading = np.unwrap(self.heading)  # continuous, for interpolation
         self.length = float(self.s[-1])
 
     def interpolate(self, s: Array | float) -> tuple[Array, Array]:
@@ -55,7 +56,7 @@ class Polyline:
         inside = np.clip(s, 0.0, self.length)
         x = np.interp(inside, self.s, self.points[:, 0])
         y = np.interp(inside, self.s, self.points[:, 1])
-        heading = np.interp(inside, self.s, np.unwrap(self.heading))
+        heading = np.interp(inside, self.s, self.unwrapped_heading)
         beyond = s - inside  # straight extrapolation past either end
         x = x + beyond * np.cos(heading)
         y = y + beyond * np.sin(heading)

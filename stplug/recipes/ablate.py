@@ -1,0 +1,390 @@
+"""``stplug ablate``: a grid of fine-tuning configurations x fine-tuning seeds, each evaluated in closed loop.
+
+    stplug ablate --grid fusion=sum,attention comfort=relative,hinge,off --seeds 0-2
+    stplug ablate --paper            # the paper's interval, epochs and fusion x comfort studies
+    stplug ablate --quick            # a 2 x 2 smoke grid (minutes)
+
+Every axis is a field of FinetuneSettings (``comfort=off`` is comfort_weight 0). Each run fine-tunes
+one adapter and drives it, non-reactive and reactive, on the evaluation scenarios; the frozen
+backbone is driven once per evaluation set as the reference. Runs are cached under --out/runs by
+the hash of what determines them (settings, seed, evaluation set, the backbone's weight file), one
+JSON record each (command, configuration, seed, commit, seconds, per-scenario scores), written
+atomically: a killed grid continues where it stopped and a finished run is never recomputed.
+Runs execute in --workers processes with one torch thread each (two threads per process fight
+over two cores). Evaluation is on the validation seeds (300-309 per type) unless --test (0-9):
+choose configurations on validation seeds and report the chosen one on the test seeds once.
+
+Output in --out: ablation.md and ablation.csv (per configuration: fine-tuning seeds, mean NR / R
+score, and the difference to the backbone with a 95 % interval that resamples both the scenarios
+and the fine-tuning seeds), and with matplotlib the paper's plots (score vs interval, vs epochs,
+fusion x comfort bars, a per-type heatmap of the difference to the backbone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import io
+import itertools
+import json
+import multiprocessing
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stplug.sim import SCENARIO_TYPES, cached_logs
+from stplug.utils import write_file_atomic
+
+from .finetune import FinetuneSettings, finetune_adapter, resolve
+from .logs import parse_seeds
+from .stats import BOOTSTRAP_SAMPLES, CONFIDENCE, PERCENT
+
+FORMAT = 1  # of the run records; part of every run's key
+VALIDATION_SEEDS = "300-309"
+TEST_SEEDS = "0-9"
+MODES = ("NR", "R")
+PAPER_GRIDS: tuple[dict[str, tuple[str, ...]], ...] = (  # the paper's ablation study, on our world
+    {"interval": ("1", "2", "5", "10", "20")},  # its interval figure
+    {"epochs": ("1", "2", "3", "4", "5")},  # its epochs figure
+    {"fusion": ("sum", "attention"), "comfort": ("off", "relative")},  # its fusion x comfort table
+)
+PAPER_SEEDS = "0-2"
+QUICK = {"types": ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross"),
+         "finetune_seeds": "100", "eval_seeds": "300", "duration": 4.0, "epochs": 1}
+
+
+@dataclass(frozen=True)
+class EvalSet:
+    """The scenarios every run of a grid is evaluated on."""
+
+    types: tuple[str, ...]
+    seeds: tuple[int, ...]
+    duration: float | None = None  # None: each scenario's own 15 s
+
+    def jobs(self) -> list[tuple[str, int]]:
+        return [(t, s) for t in self.types for s in self.seeds]
+
+
+@dataclass(frozen=True)
+class Run:
+    """One fine-tuning (settings, whose seed is the fine-tuning seed) or the backbone (settings None)."""
+
+    settings: FinetuneSettings | None
+    evaluation: EvalSet
+    train_types: tuple[str, ...]
+    weights_sha: str
+
+    def key(self) -> str:
+        described = {"format": FORMAT, "settings": self.settings.to_dict() if self.settings else None,
+                     "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
+                     "train_types": list(self.train_types), "weights": self.weights_sha}
+        return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ------------------------------------------------------------------------------------------ grid
+def parse_axis(text: str) -> tuple[str, tuple[str, ...]]:
+    """'fusion=sum,attention' -> ("fusion", ("sum", "attention")); the name must be a FinetuneSettings field."""
+    if "=" not in text:
+        raise ValueError(f"grid axis {text!r}: expected name=value1,value2,...")
+    name, values = text.split("=", 1)
+    name = name.strip().replace("-", "_")
+    known = [f.name for f in fields(FinetuneSettings) if f.name not in ("seed", "backbone", "weights")]
+    if name not in known:
+        raise ValueError(f"grid axis {name!r} is not a fine-tuning setting; known: {', '.join(known)}")
+    parsed = tuple(v.strip() for v in values.split(",") if v.strip())
+    if not parsed:
+        raise ValueError(f"grid axis {name!r} has no values")
+    return name, parsed
+
+
+def _typed(name: str, value: str) -> dict[str, Any]:
+    """A grid value as FinetuneSettings fields (comfort=off is the comfort term switched off)."""
+    if name == "comfort" and value == "off":
+        return {"comfort_weight": 0.0}
+    kind = {f.name: f.type for f in fields(FinetuneSettings)}[name]
+    if "bool" in str(kind):
+        return {name: value.lower() in ("1", "true", "yes", "on")}
+    if "int" in str(kind) and "str" not in str(kind):
+        return {name: int(value)}
+    if "float" in str(kind):
+        return {name: float(value)}
+    return {name: value}
+
+
+def configurations(base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence[str]]]) -> list[tuple[str, FinetuneSettings]]:
+    """Every (label, settings) of the grids (their union, in order, without repeats)."""
+    out: dict[FinetuneSettings, str] = {}
+    for grid in grids:
+        names = list(grid)
+        for values in itertools.product(*(grid[n] for n in names)):
+            changes: dict[str, Any] = {}
+            for name, value in zip(names, values):
+                changes.update(_typed(name, value))
+            settings = replace(base, **changes)
+            label = " ".join(f"{n}={v}" for n, v in zip(names, values)) or "default"
+            out.setdefault(settings, label)
+    return [(label, settings) for settings, label in out.items()]
+
+
+# -------------------------------------------------------------------------------------- running
+def _commit() -> str:
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
+                              cwd=Path(__file__).resolve().parent)
+        return done.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def execute(run: Run, folder: Path, command: str) -> Path:
+    """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record."""
+    from stplug.sim.report import evaluate
+
+    path = folder / f"{run.key()}.json"
+    if path.is_file():
+        return path
+    started = time.perf_counter()
+    logs = cached_logs(run.evaluation.jobs(), run.evaluation.duration)
+    settings = run.settings or FinetuneSettings()
+    backbone, weights, _ = resolve(settings)
+    training: list[dict[str, float]] = []
+    if run.settings is None:
+        model = backbone.load(weights)
+    else:
+        with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
+            done = finetune_adapter(settings, Path(tmp), run.train_types, epochs=settings.epochs,
+                                    duration=None, progress=False)
+        model, training = done.model, done.result.history
+    rows = evaluate({"planner": lambda: backbone.drive(model)}, logs,
+                    duration=run.evaluation.duration, progress=False)
+    scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
+    record = {
+        "format": FORMAT, "key": run.key(), "kind": "backbone" if run.settings is None else "adapter",
+        "command": command, "settings": run.settings.to_dict() if run.settings else None,
+        "seed": run.settings.seed if run.settings else None,
+        "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
+                       "duration": run.evaluation.duration},
+        "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
+        "seconds": time.perf_counter() - started, "training": training, "scores": scores,
+        "types": {r.scenario: r.scenario_type for r in rows},
+    }
+    write_file_atomic(path, json.dumps(record, indent=1).encode())
+    return path
+
+
+def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int) -> list[dict[str, Any]]:
+    """Every run's record; missing ones computed by ``workers`` processes of one torch thread each."""
+    folder.mkdir(parents=True, exist_ok=True)
+    todo = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
+    print(f"{len(runs) - len(todo)} of {len(runs)} runs cached in {folder}; running {len(todo)} "
+          f"with {workers} worker process(es)", file=sys.stderr)
+    if todo:
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as pool:
+            futures = {pool.submit(execute, r, folder, command): r for r in todo}
+            for n, future in enumerate(as_completed(futures), 1):
+                future.result()  # a failed run raises here, naming itself in its traceback
+                print(f"run {n}/{len(todo)} done", file=sys.stderr)
+    return [json.loads((folder / f"{r.key()}.json").read_text()) for r in runs]
+
+
+# --------------------------------------------------------------------------------------- tables
+def seed_scenario_interval(diff: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of diff (seeds, scenarios) and its CONFIDENCE bootstrap interval resampling both axes."""
+    rng = np.random.default_rng(seed)
+    n_seeds, n_scenarios = diff.shape
+    means = np.empty(BOOTSTRAP_SAMPLES)
+    for b in range(BOOTSTRAP_SAMPLES):
+        rows = rng.integers(0, n_seeds, n_seeds)
+        cols = rng.integers(0, n_scenarios, n_scenarios)
+        means[b] = diff[np.ix_(rows, cols)].mean()
+    lo, hi = np.quantile(means, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
+    return float(diff.mean()), float(lo), float(hi)
+
+
+@dataclass
+class Summary:
+    label: str
+    seeds: int
+    score: dict[str, float]  # mode -> mean score (x100)
+    delta: dict[str, tuple[float, float, float]]  # mode -> (mean, lo, hi) vs the backbone (x100)
+    per_type: dict[str, dict[str, float]]  # mode -> type -> mean difference (x100)
+
+
+def summarise(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], backbone: dict[str, Any]) -> list[Summary]:
+    out = []
+    for label, records in labelled:
+        score, delta, per_type = {}, {}, {}
+        for mode in MODES:
+            scenarios = sorted(backbone["scores"][mode])
+            base = np.array([backbone["scores"][mode][s] for s in scenarios])
+            runs = np.array([[r["scores"][mode][s] for s in scenarios] for r in records])  # (seeds, scenarios)
+            diff = PERCENT * (runs - base[None])
+            score[mode] = float(PERCENT * runs.mean())
+            delta[mode] = seed_scenario_interval(diff)
+            types = [backbone["types"][s] for s in scenarios]
+            per_type[mode] = {t: float(diff[:, [i for i, x in enumerate(types) if x == t]].mean()) for t in sorted(set(types))}
+        out.append(Summary(label, len(records), score, delta, per_type))
+    return out
+
+
+def markdown(summaries: Sequence[Summary], backbone: dict[str, Any]) -> str:
+    head = ("| configuration | seeds | NR | R | NR - backbone (95 % interval) | R - backbone (95 % interval) |\n"
+            "|---|---|---|---|---|---|")
+    base = {m: PERCENT * float(np.mean(list(backbone["scores"][m].values()))) for m in MODES}
+    lines = [head, f"| backbone | - | {base['NR']:.2f} | {base['R']:.2f} | | |"]
+    for s in summaries:
+        cells = [f"{s.delta[m][0]:+.2f} ({s.delta[m][1]:+.2f} .. {s.delta[m][2]:+.2f})" for m in MODES]
+        lines.append(f"| {s.label} | {s.seeds} | {s.score['NR']:.2f} | {s.score['R']:.2f} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
+def write_csv(summaries: Sequence[Summary], path: Path) -> None:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer)
+    writer.writerow(["configuration", "seeds", *(f"{k}_{m}" for m in MODES for k in ("score", "delta", "lo", "hi"))])
+    for s in summaries:
+        writer.writerow([s.label, s.seeds, *(f"{v:.4f}" for m in MODES for v in (s.score[m], *s.delta[m]))])
+    write_file_atomic(path, buffer.getvalue().encode())
+
+
+def plots(summaries: Sequence[Summary], out: Path) -> list[Path]:
+    """The paper's plots, for the axes the grid varied (needs matplotlib; else nothing)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    written = []
+    for axis in ("interval", "epochs"):
+        points = [(int(s.label.split("=")[1]), s) for s in summaries if s.label.startswith(f"{axis}=") and " " not in s.label]
+        if len(points) < 2:
+            continue
+        points.sort(key=lambda p: p[0])
+        fig, ax = plt.subplots(figsize=(5, 3))
+        for mode in MODES:
+            x = [p[0] for p in points]
+            mean = [p[1].delta[mode][0] for p in points]
+            err = [[p[1].delta[mode][0] - p[1].delta[mode][1] for p in points],
+                   [p[1].delta[mode][2] - p[1].delta[mode][0] for p in points]]
+            ax.errorbar(x, mean, yerr=err, marker="o", capsize=3, label=mode)
+        ax.axhline(0.0, color="grey", linewidth=0.8)
+        ax.set_xlabel(axis)
+        ax.set_ylabel("CLS - backbone")
+        ax.legend()
+        path = out / f"score_vs_{axis}.png"
+        fig.savefig(path, dpi=100, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+    bars = [s for s in summaries if s.label.startswith("fusion=")]
+    if bars:
+        fig, ax = plt.subplots(figsize=(6, 3))
+        x = np.arange(len(bars))
+        for k, mode in enumerate(MODES):
+            mean = [s.delta[mode][0] for s in bars]
+            err = [[s.delta[mode][0] - s.delta[mode][1] for s in bars], [s.delta[mode][2] - s.delta[mode][0] for s in bars]]
+            ax.bar(x + 0.4 * k, mean, 0.4, yerr=err, capsize=3, label=mode)
+        ax.set_xticks(x + 0.2, [s.label.replace(" ", "\n") for s in bars], fontsize=7)
+        ax.axhline(0.0, color="grey", linewidth=0.8)
+        ax.set_ylabel("CLS - backbone")
+        ax.legend()
+        path = out / "fusion_comfort.png"
+        fig.savefig(path, dpi=100, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+    types = sorted(summaries[0].per_type["R"]) if summaries else []
+    if types:
+        grid = np.array([[s.per_type["R"][t] for t in types] for s in summaries])
+        fig, ax = plt.subplots(figsize=(1 + 0.5 * len(types), 1 + 0.35 * len(summaries)))
+        limit = max(float(np.abs(grid).max()), 1e-6)
+        image = ax.imshow(grid, cmap="RdBu", vmin=-limit, vmax=limit, aspect="auto")
+        ax.set_xticks(range(len(types)), types, rotation=75, fontsize=6)
+        ax.set_yticks(range(len(summaries)), [s.label for s in summaries], fontsize=6)
+        fig.colorbar(image, ax=ax, label="R: CLS - backbone")
+        path = out / "per_type_reactive.png"
+        fig.savefig(path, dpi=100, bbox_inches="tight")
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+# ------------------------------------------------------------------------------------------ main
+def _weights_sha(settings: FinetuneSettings) -> str:
+    _, weights, _ = resolve(settings)
+    return hashlib.sha256(weights.read_bytes()).hexdigest()
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[2:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="stplug ablate", description=__doc__.splitlines()[0])
+    parser.add_argument("--grid", nargs="*", default=[], metavar="NAME=V1,V2", help="axes of one grid (their product)")
+    parser.add_argument("--paper", action="store_true", help="the paper's interval, epochs and fusion x comfort studies")
+    parser.add_argument("--quick", action="store_true", help="interval 10 vs 20 x 2 seeds on 3 short scenarios")
+    parser.add_argument("--seeds", default=None, help=f"fine-tuning seeds (default {PAPER_SEEDS}; --quick 0-1)")
+    parser.add_argument("--test", action="store_true", help=f"evaluate on the test seeds {TEST_SEEDS} (report once)")
+    parser.add_argument("--eval-seeds", default=None, help=f"per type (default {VALIDATION_SEEDS}, --test {TEST_SEEDS})")
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--backbone", default="pluto")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
+    args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers must be >= 1, got {args.workers}")
+
+    base = FinetuneSettings(backbone=args.backbone)
+    types = tuple(args.types)
+    if args.quick:
+        base = replace(base, finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
+        types = tuple(QUICK["types"])  # type: ignore[arg-type]
+        grids: list[dict[str, tuple[str, ...]]] = [{"interval": ("10", "20")}]
+    elif args.paper:
+        grids = list(PAPER_GRIDS)
+    else:
+        grids = [dict(parse_axis(a) for a in args.grid)]
+    seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
+    eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
+                                                   else TEST_SEEDS if args.test else VALIDATION_SEEDS))
+    evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None)  # type: ignore[arg-type]
+    sha = _weights_sha(base)
+    configs = configurations(base, grids)
+    runs = {label: [Run(replace(s, seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
+    reference = Run(None, evaluation, types, sha)
+    started = time.perf_counter()
+    # every log written once here (2 processes), then only read by the workers
+    _, _, train_seeds = resolve(base)
+    cached_logs(evaluation.jobs(), evaluation.duration, workers=2)
+    cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
+    command = "stplug ablate " + " ".join(argv)
+    folder = args.out / "runs"
+    records = run_all([reference] + [r for rs in runs.values() for r in rs], folder, command, args.workers)
+    by_key = {r["key"]: r for r in records}
+    backbone = by_key[reference.key()]
+    summaries = summarise([(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()], backbone)
+    table = markdown(summaries, backbone)
+    which = "test" if args.test else "validation"
+    text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
+            f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
+            f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
+            f"this call.\n\n{table}\n")
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_file_atomic(args.out / "ablation.md", text.encode())
+    write_csv(summaries, args.out / "ablation.csv")
+    drawn = plots(summaries, args.out)
+    print(text + ("\nplots: " + ", ".join(str(p) for p in drawn) if drawn else ""))
+

@@ -1,0 +1,83 @@
+"""`stplug ablate`: grids of configurations x seeds, cached by hash and resumable, with seed-and-scenario intervals."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stplug.recipes.ablate import EvalSet, Run, configurations, parse_axis, seed_scenario_interval
+from stplug.recipes.finetune import FinetuneSettings
+
+
+def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
+    assert parse_axis("fusion=sum,attention") == ("fusion", ("sum", "attention"))
+    with pytest.raises(ValueError, match="not a fine-tuning setting"):
+        parse_axis("speed=1,2")
+    with pytest.raises(ValueError, match="name=value"):
+        parse_axis("fusion")
+    base = FinetuneSettings()
+    grids = [{"interval": ("10", "20")}, {"fusion": ("sum", "attention"), "comfort": ("off", "relative")}]
+    configs = configurations(base, grids)
+    labels = [label for label, _ in configs]
+    # interval=10 is the default, and so is fusion=sum comfort=relative: one run, listed once
+    assert labels == ["interval=10", "interval=20", "fusion=sum comfort=off", "fusion=attention comfort=off",
+                      "fusion=attention comfort=relative"]
+    settings = dict(configs)
+    assert settings["interval=20"].interval == 20 and settings["fusion=sum comfort=off"].comfort_weight == 0.0
+
+
+def test_run_keys_change_with_what_determines_a_run() -> None:
+    evaluation = EvalSet(("changing_lane",), (300,))
+    run = Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc")
+    assert run.key() == Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc").key()
+    others = [Run(FinetuneSettings(seed=1), evaluation, ("changing_lane",), "abc"),
+              Run(FinetuneSettings(), EvalSet(("changing_lane",), (301,)), ("changing_lane",), "abc"),
+              Run(FinetuneSettings(), evaluation, ("changing_lane",), "other weights"),
+              Run(None, evaluation, ("changing_lane",), "abc")]
+    assert len({run.key(), *(o.key() for o in others)}) == 5
+
+
+def test_interval_resamples_scenarios_and_seeds() -> None:
+    mean, lo, hi = seed_scenario_interval(np.full((3, 20), 2.0))
+    assert (mean, lo, hi) == (2.0, 2.0, 2.0)
+    seeds_disagree = np.array([[4.0] * 20, [0.0] * 20, [2.0] * 20])  # every scenario the same within a seed
+    mean, lo, hi = seed_scenario_interval(seeds_disagree)
+    assert mean == pytest.approx(2.0) and lo < 1.5 and hi > 2.5  # the seed-to-seed spread widens the interval
+    scenarios_disagree = np.tile(np.linspace(-5, 5, 20), (3, 1))
+    mean, lo, hi = seed_scenario_interval(scenarios_disagree)
+    assert lo < mean < hi
+
+
+def _ablate(out: Path, cache: Path) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "stplug", "ablate", "--quick", "--out", str(out)], env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
+    out, cache = tmp_path / "grid", tmp_path / "cache"
+    first = _ablate(out, cache)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-3000:]
+    assert "0 of 5 runs cached" in first.stderr
+    table = (out / "ablation.md").read_text()
+    assert "| backbone |" in table and "| interval=10 | 2 |" in table and "| interval=20 | 2 |" in table
+    records = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
+    assert len(records) == 5 and sorted(r["kind"] for r in records) == ["adapter"] * 4 + ["backbone"]
+    adapter = next(r for r in records if r["kind"] == "adapter")
+    assert {"command", "settings", "seed", "commit", "scores", "seconds", "training"} <= set(adapter)
+    assert set(adapter["scores"]) == {"NR", "R"} and len(adapter["scores"]["R"]) == 3
+    assert (out / "ablation.csv").read_text().count("\n") == 3
+    again = _ablate(out, cache)  # nothing left to compute: the same table
+    assert again.returncode == 0 and "5 of 5 runs cached" in again.stderr
+    assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]
+    victim = next(p for p in (out / "runs").glob("*.json") if json.loads(p.read_text())["kind"] == "adapter")
+    victim.unlink()  # as if the grid had been killed before this run finished
+    resumed = _ablate(out, cache)
+    assert resumed.returncode == 0 and "4 of 5 runs cached" in resumed.stderr
+    assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]  # same seeds, same run
