@@ -81,3 +81,28 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     resumed = _ablate(out, cache)
     assert resumed.returncode == 0 and "4 of 5 runs cached" in resumed.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]  # same seeds, same run
+
+
+def test_finetune_settings_refuse_bad_values() -> None:
+    with pytest.raises(ValueError, match="comfort='squared'"):
+        FinetuneSettings(comfort="squared")
+    with pytest.raises(ValueError, match="history_dropout=1.5"):
+        FinetuneSettings(history_dropout=1.5)
+    with pytest.raises(ValueError, match="epochs=0"):
+        FinetuneSettings(epochs=0)
+
+
+def test_history_dropout_hides_the_past_slot_of_about_its_share_reproducibly() -> None:
+    import torch
+
+    from stplug.recipes.finetune import hiding_history
+
+    examples = [{"inputs": torch.zeros(2), "past": {-10: torch.zeros(2)}, "past_valid": {-10: torch.tensor(True)}}
+                for _ in range(400)]
+    hidden = hiding_history(0.25, seed=3)(examples)["past_valid"][-10]
+    assert 0.18 < 1 - hidden.float().mean() < 0.32
+    again = hiding_history(0.25, seed=3)(examples)["past_valid"][-10]
+    assert torch.equal(hidden, again)
+    assert hiding_history(0.0, seed=3)(examples)["past_valid"][-10].all()
+    examples[0]["past_valid"][-10] = torch.tensor(False)  # a slot missing in the data stays missing
+    assert not hiding_history(0.25, seed=3)(examples)["past_valid"][-10][0]
