@@ -25,11 +25,14 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
     grids = [{"interval": ("10", "20")}, {"fusion": ("sum", "attention"), "comfort": ("off", "relative")}]
     configs = configurations(base, grids)
     labels = [label for label, _ in configs]
-    # interval=10 is the default, and so is fusion=sum comfort=relative: one run, listed once
-    assert labels == ["interval=10", "interval=20", "fusion=sum comfort=off", "fusion=attention comfort=off",
+    # interval=10 is the default, and so is fusion=sum comfort=off: one run, listed once
+    assert labels == ["interval=10", "interval=20", "fusion=sum comfort=relative", "fusion=attention comfort=off",
                       "fusion=attention comfort=relative"]
-    settings = dict(configs)
-    assert settings["interval=20"].interval == 20 and settings["fusion=sum comfort=off"].comfort_weight == 0.0
+    settings = {label: s for label, s in configs}
+    assert settings["interval=20"].interval == 20 and settings["interval=10"].comfort_weight == 0.0
+    assert settings["fusion=sum comfort=relative"].comfort_weight == 1.0
+    weighted = configurations(base, [{"comfort_weight": ("0.1",), "comfort": ("hinge",)}])
+    assert [(s.comfort, s.comfort_weight) for _, s in weighted] == [("hinge", 0.1)]
 
 
 def test_run_keys_change_with_what_determines_a_run() -> None:

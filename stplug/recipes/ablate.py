@@ -4,7 +4,8 @@
     stplug ablate --paper            # the paper's interval, epochs and fusion x comfort studies
     stplug ablate --quick            # a 2 x 2 smoke grid (minutes)
 
-Every axis is a field of FinetuneSettings (``comfort=off`` is comfort_weight 0). Each run fine-tunes
+Every axis is a field of FinetuneSettings (``comfort=off`` is comfort_weight 0; ``comfort=hinge`` or
+``comfort=relative`` switches that term on with weight 1 unless the grid sets comfort_weight). Each run fine-tunes
 one adapter and drives it, non-reactive and reactive, on the evaluation scenarios; the frozen
 backbone is driven once per evaluation set as the reference. Runs are cached under --out/runs by
 the hash of what determines them (settings, seed, evaluation set, the backbone's weight file), one
@@ -49,6 +50,7 @@ from .logs import parse_seeds
 from .stats import BOOTSTRAP_SAMPLES, CONFIDENCE, PERCENT
 
 FORMAT = 1  # of the run records; part of every run's key
+DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
 MODES = ("NR", "R")
@@ -108,8 +110,8 @@ def parse_axis(text: str) -> tuple[str, tuple[str, ...]]:
 
 def _typed(name: str, value: str) -> dict[str, Any]:
     """A grid value as FinetuneSettings fields (comfort=off is the comfort term switched off)."""
-    if name == "comfort" and value == "off":
-        return {"comfort_weight": 0.0}
+    if name == "comfort":
+        return {"comfort_weight": 0.0} if value == "off" else {"comfort": value, "comfort_weight": DEFAULT_COMFORT_WEIGHT}
     kind = {f.name: f.type for f in fields(FinetuneSettings)}[name]
     if "bool" in str(kind):
         return {name: value.lower() in ("1", "true", "yes", "on")}
@@ -127,8 +129,8 @@ def configurations(base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence
         names = list(grid)
         for values in itertools.product(*(grid[n] for n in names)):
             changes: dict[str, Any] = {}
-            for name, value in zip(names, values):
-                changes.update(_typed(name, value))
+            for name, value in sorted(zip(names, values), key=lambda nv: nv[0] == "comfort_weight"):
+                changes.update(_typed(name, value))  # an explicit comfort_weight wins over comfort=...
             settings = replace(base, **changes)
             label = " ".join(f"{n}={v}" for n, v in zip(names, values)) or "default"
             out.setdefault(settings, label)

@@ -4,9 +4,12 @@
 
 Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the paper
 fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
-weights), sum fusion, interval 10 over a 20-frame window, the comfort term of LHPF's
-code ("relative": only discomfort the expert does not show), 5 epochs, AdamW 1e-3 /
-1e-4 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults). History by
+weights), sum fusion, interval 10 over a 20-frame window, 5 epochs, AdamW 1e-3 / 1e-4
+with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
+term: with weight 1 both the hinge and LHPF's relative term ("relative": only
+discomfort the expert does not show) made the shipped backbone drive worse on the
+validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight``
+switches it on. History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
 the present (the paper's code); ``--history-dropout`` hides the past slot of a random
 share of the samples in every batch, so that a missing slot is not out of distribution.
@@ -52,8 +55,8 @@ class FinetuneSettings:
     epochs: int = 5
     fusion: str = "sum"
     interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
-    comfort: str = "relative"
-    comfort_weight: float = 1.0  # 0 turns the comfort term off
+    comfort: str = "relative"  # the comfort term when comfort_weight > 0
+    comfort_weight: float = 0.0  # off by default: measured worse at 1.0 (hinge and relative)
     comfort_smoothing: str = "nuplan"
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
     history: str = "replay"
@@ -95,7 +98,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
                         help="relative (default, LHPF's code): smooth-L1 between the plan's and the ground truth's "
                              "squared excess over nuPlan's limits; hinge: any excess")
-    parser.add_argument("--comfort-weight", type=float, default=d.comfort_weight, help="0 turns the comfort term off")
+    parser.add_argument("--comfort-weight", type=float, default=d.comfort_weight,
+                        help=f"weight of the comfort term (default {d.comfort_weight}: off)")
     parser.add_argument("--comfort-smoothing", choices=("nuplan", "none"), default=d.comfort_smoothing,
                         help="filter the plan like nuPlan's comfort metric first (default), or not (the paper)")
     parser.add_argument("--comfort-heading", choices=("channels", "xy"), default=d.comfort_heading,
