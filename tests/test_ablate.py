@@ -46,6 +46,20 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     assert len({run.key(), *(o.key() for o in others)}) == 5
 
 
+def test_paired_difference_pairs_runs_by_seed() -> None:
+    from stplug.recipes.ablate import paired_difference
+
+    def record(seed: int, scores: list[float]) -> dict:
+        return {"seed": seed, "scores": {"R": {f"s{i}": v for i, v in enumerate(scores)}}}
+
+    config = [record(0, [0.9, 0.8]), record(1, [0.5, 0.5])]
+    control = [record(1, [0.4, 0.4]), record(0, [0.9, 0.7])]  # listed in another order
+    mean, lo, hi = paired_difference(config, control, "R")
+    assert mean == pytest.approx(100 * (0.0 + 0.1 + 0.1 + 0.1) / 4)
+    with pytest.raises(ValueError, match="no fine-tuning seed in common"):
+        paired_difference(config, [record(5, [0.0, 0.0])], "R")
+
+
 def test_interval_resamples_scenarios_and_seeds() -> None:
     mean, lo, hi = seed_scenario_interval(np.full((3, 20), 2.0))
     assert (mean, lo, hi) == (2.0, 2.0, 2.0)
@@ -59,7 +73,8 @@ def test_interval_resamples_scenarios_and_seeds() -> None:
 
 def _ablate(out: Path, cache: Path) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "stplug", "ablate", "--quick", "--out", str(out)], env=env,
+    return subprocess.run([sys.executable, "-m", "stplug", "ablate", "--quick", "--versus", "interval=20",
+                           "--out", str(out)], env=env,
                           capture_output=True, text=True, timeout=600)
 
 
@@ -70,6 +85,7 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     assert "0 of 5 runs cached" in first.stderr
     table = (out / "ablation.md").read_text()
     assert "| backbone |" in table and "| interval=10 | 2 |" in table and "| interval=20 | 2 |" in table
+    assert "| configuration - interval=20 |" in table  # the paired comparison with the control
     records = [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*.json"))]
     assert len(records) == 5 and sorted(r["kind"] for r in records) == ["adapter"] * 4 + ["backbone"]
     adapter = next(r for r in records if r["kind"] == "adapter")

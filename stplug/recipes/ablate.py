@@ -244,6 +244,33 @@ def summarise(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], backbone
     return out
 
 
+def paired_difference(records: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]],
+                      mode: str) -> tuple[float, float, float]:
+    """Mean and interval of (configuration - reference) x100, paired by fine-tuning seed and scenario."""
+    by_seed = {r["seed"]: r for r in reference}
+    pairs = [(r, by_seed[r["seed"]]) for r in records if r["seed"] in by_seed]
+    if not pairs:
+        raise ValueError("no fine-tuning seed in common with the reference configuration")
+    scenarios = sorted(pairs[0][0]["scores"][mode])
+    diff = np.array([[a["scores"][mode][k] - b["scores"][mode][k] for k in scenarios] for a, b in pairs])
+    return seed_scenario_interval(PERCENT * diff)
+
+
+def comparison(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], reference: str) -> str:
+    """A markdown table of every configuration minus ``reference`` (paired by seed and scenario)."""
+    records = dict(labelled)
+    if reference not in records:
+        raise ValueError(f"--versus {reference!r} is not a configuration of this grid: {sorted(records)}")
+    lines = [f"| configuration - {reference} | seeds | NR (95 % interval) | R (95 % interval) |", "|---|---|---|---|"]
+    for label, runs in labelled:
+        if label == reference:
+            continue
+        cells = [paired_difference(runs, records[reference], m) for m in MODES]
+        lines.append(f"| {label} | {len(runs)} | " + " | ".join(f"{c[0]:+.2f} ({c[1]:+.2f} .. {c[2]:+.2f})" for c in cells)
+                     + " |")
+    return "\n".join(lines)
+
+
 def markdown(summaries: Sequence[Summary], backbone: dict[str, Any]) -> str:
     head = ("| configuration | seeds | NR | R | NR - backbone (95 % interval) | R - backbone (95 % interval) |\n"
             "|---|---|---|---|---|---|")
@@ -344,6 +371,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     parser.add_argument("--backbone", default="pluto")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--versus", default=None, metavar="LABEL",
+                        help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -377,8 +406,11 @@ def main(argv: list[str] | None = None) -> None:
     records = run_all([reference] + [r for rs in runs.values() for r in rs], folder, command, args.workers)
     by_key = {r["key"]: r for r in records}
     backbone = by_key[reference.key()]
-    summaries = summarise([(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()], backbone)
+    labelled = [(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()]
+    summaries = summarise(labelled, backbone)
     table = markdown(summaries, backbone)
+    if args.versus:
+        table += "\n\n" + comparison(labelled, args.versus)
     which = "test" if args.test else "validation"
     text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
