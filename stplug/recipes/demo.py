@@ -124,7 +124,7 @@ def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backb
     from stplug.sim.render import render_gif
 
     fig, ax = plt.subplots(figsize=(5, 3))
-    for key in ("loss", "imitation", "comfort"):
+    for key in [k for k in ("loss", "imitation", "comfort") if k in history[0]]:  # comfort only when it is on
         ax.plot([h["epoch"] for h in history], [h[key] for h in history], marker="o", label=key)
     ax.set_xlabel("epoch")
     ax.legend()
