@@ -60,6 +60,12 @@ def load_entry_points() -> list[str]:
     return names
 
 
+def ensure_entry_points() -> None:
+    """load_entry_points once per process (the tap and the backbone registries share it)."""
+    if not _loaded_entry_points:
+        load_entry_points()
+
+
 def _lookup(planner: nn.Module) -> Tap | None:
     for cls in type(planner).__mro__:
         if cls in _TAPS:
@@ -71,7 +77,7 @@ def tap_for(planner: nn.Module) -> Tap:
     """The registered tap for this planner's class (nearest base class first)."""
     tap = _lookup(planner)
     if tap is None and not _loaded_entry_points:
-        load_entry_points()
+        ensure_entry_points()
         tap = _lookup(planner)
     if tap is not None:
         return tap

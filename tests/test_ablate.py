@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stplug.recipes.ablate import EvalSet, Run, configurations, parse_axis, seed_scenario_interval
+from stplug.recipes.ablate import EvalSet, Run, configurations, parse_axis
+from stplug.recipes.stats import seed_scenario_interval
 from stplug.recipes.finetune import FinetuneSettings
 
 
@@ -42,8 +43,10 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     others = [Run(FinetuneSettings(seed=1), evaluation, ("changing_lane",), "abc"),
               Run(FinetuneSettings(), EvalSet(("changing_lane",), (301,)), ("changing_lane",), "abc"),
               Run(FinetuneSettings(), evaluation, ("changing_lane",), "other weights"),
-              Run(None, evaluation, ("changing_lane",), "abc")]
+              Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc", fine_tune=False)]
     assert len({run.key(), *(o.key() for o in others)}) == 5
+    backbone_only = Run(FinetuneSettings(epochs=1), evaluation, ("changing_lane",), "abc", fine_tune=False)
+    assert backbone_only.key() == others[-1].key()  # fine-tuning settings do not change the backbone's run
 
 
 def test_paired_difference_pairs_runs_by_seed() -> None:

@@ -47,7 +47,7 @@ from stplug.utils import write_file_atomic
 
 from .finetune import FinetuneSettings, finetune_adapter, resolve
 from .logs import parse_seeds
-from .stats import BOOTSTRAP_SAMPLES, CONFIDENCE, PERCENT
+from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
 FORMAT = 1  # of the run records; part of every run's key
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
@@ -78,15 +78,18 @@ class EvalSet:
 
 @dataclass(frozen=True)
 class Run:
-    """One fine-tuning (settings, whose seed is the fine-tuning seed) or the backbone (settings None)."""
+    """One fine-tuning (its settings' seed is the fine-tuning seed), or with fine_tune False the frozen
+    backbone alone (settings name the backbone and its weights; the rest is not used)."""
 
-    settings: FinetuneSettings | None
+    settings: FinetuneSettings
     evaluation: EvalSet
     train_types: tuple[str, ...]
     weights_sha: str
+    fine_tune: bool = True
 
     def key(self) -> str:
-        described = {"format": FORMAT, "settings": self.settings.to_dict() if self.settings else None,
+        described = {"format": FORMAT, "settings": self.settings.to_dict() if self.fine_tune else None,
+                     "backbone": self.settings.backbone,
                      "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
                      "train_types": list(self.train_types), "weights": self.weights_sha}
         return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
@@ -112,13 +115,11 @@ def _typed(name: str, value: str) -> dict[str, Any]:
     """A grid value as FinetuneSettings fields (comfort=off is the comfort term switched off)."""
     if name == "comfort":
         return {"comfort_weight": 0.0} if value == "off" else {"comfort": value, "comfort_weight": DEFAULT_COMFORT_WEIGHT}
-    kind = {f.name: f.type for f in fields(FinetuneSettings)}[name]
-    if "bool" in str(kind):
+    default = getattr(FinetuneSettings(), name)  # the field's type, from its default (None: a string)
+    if isinstance(default, bool):
         return {name: value.lower() in ("1", "true", "yes", "on")}
-    if "int" in str(kind) and "str" not in str(kind):
-        return {name: int(value)}
-    if "float" in str(kind):
-        return {name: float(value)}
+    if isinstance(default, (int, float)):
+        return {name: type(default)(value)}
     return {name: value}
 
 
@@ -162,23 +163,22 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         return path
     started = time.perf_counter()
     logs = cached_logs(run.evaluation.jobs(), run.evaluation.duration)
-    settings = run.settings or FinetuneSettings()
+    settings = run.settings
     backbone, weights, _ = resolve(settings)
     training: list[dict[str, float]] = []
-    if run.settings is None:
+    if not run.fine_tune:
         model = backbone.load(weights)
     else:
         with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
-            done = finetune_adapter(settings, Path(tmp), run.train_types, epochs=settings.epochs,
-                                    duration=None, progress=False)
+            done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
         model, training = done.model, done.result.history
     rows = evaluate({"planner": lambda: backbone.drive(model)}, logs,
                     duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
     record = {
-        "format": FORMAT, "key": run.key(), "kind": "backbone" if run.settings is None else "adapter",
-        "command": command, "settings": run.settings.to_dict() if run.settings else None,
-        "seed": run.settings.seed if run.settings else None,
+        "format": FORMAT, "key": run.key(), "kind": "adapter" if run.fine_tune else "backbone",
+        "command": command, "settings": settings.to_dict() if run.fine_tune else None,
+        "seed": settings.seed if run.fine_tune else None,
         "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
                        "duration": run.evaluation.duration},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
@@ -205,19 +205,6 @@ def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int) -> li
 
 
 # --------------------------------------------------------------------------------------- tables
-def seed_scenario_interval(diff: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of diff (seeds, scenarios) and its CONFIDENCE bootstrap interval resampling both axes."""
-    rng = np.random.default_rng(seed)
-    n_seeds, n_scenarios = diff.shape
-    means = np.empty(BOOTSTRAP_SAMPLES)
-    for b in range(BOOTSTRAP_SAMPLES):
-        rows = rng.integers(0, n_seeds, n_seeds)
-        cols = rng.integers(0, n_scenarios, n_scenarios)
-        means[b] = diff[np.ix_(rows, cols)].mean()
-    lo, hi = np.quantile(means, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
-    return float(diff.mean()), float(lo), float(hi)
-
-
 @dataclass
 class Summary:
     label: str
@@ -395,7 +382,8 @@ def main(argv: list[str] | None = None) -> None:
     sha = _weights_sha(base)
     configs = configurations(base, grids)
     runs = {label: [Run(replace(s, seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
-    reference = Run(None, evaluation, types, sha)
+    reference = Run(FinetuneSettings(backbone=base.backbone, weights=base.weights), evaluation, types, sha,
+                    fine_tune=False)
     started = time.perf_counter()
     # every log written once here (2 processes), then only read by the workers
     _, _, train_seeds = resolve(base)

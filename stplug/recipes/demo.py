@@ -84,12 +84,12 @@ def main(argv: list[str] | None = None) -> None:
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
-        untimed = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)
+        without_history = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
         learned = evaluate({"backbone": lambda: backbone.drive(frozen),
                             "backbone+adapter": lambda: backbone.drive(model),
-                            "adapter_no_history": lambda: backbone.drive(untimed.model)}, held_out)
+                            "adapter_no_history": lambda: backbone.drive(without_history.model)}, held_out)
         rows = baselines.result() + learned
     lines = []
     for reactive in (False, True):

@@ -3,19 +3,18 @@
 An adapter module (``stplug.adapters.pluto`` for the bundled Pluto-like planner)
 builds one ``Backbone`` and calls ``register_backbone``; the drivers look it up by
 name (``--backbone``), importing the modules announced under the entry-point group
-``stplug.adapters`` on the first miss, as the tap registry does.
+``stplug.adapters`` on the first miss (stplug.registry.ensure_entry_points, shared with the taps).
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
-ENTRY_POINT_GROUP = "stplug.adapters"
+from stplug.registry import ensure_entry_points
+
 Example = dict[str, Any]
 
 
@@ -68,9 +67,6 @@ class Backbone:
 
 
 _BACKBONES: dict[str, Backbone] = {}
-_loaded = False
-
-
 def register_backbone(backbone: Backbone) -> None:
     """Make ``backbone`` available to the drivers under ``backbone.name``."""
     if not isinstance(backbone, Backbone):
@@ -78,24 +74,16 @@ def register_backbone(backbone: Backbone) -> None:
     _BACKBONES[backbone.name] = backbone
 
 
-def _load_entry_points() -> None:
-    global _loaded
-    for point in entry_points(group=ENTRY_POINT_GROUP):
-        importlib.import_module(point.value)
-    _loaded = True
-
-
 def backbone_names() -> list[str]:
     """Every registered backbone's name (the announced adapter modules imported first)."""
-    if not _loaded:
-        _load_entry_points()
+    ensure_entry_points()
     return sorted(_BACKBONES)
 
 
 def get_backbone(name: str) -> Backbone:
     """The registered backbone called ``name``; an unknown name is a ValueError listing the known ones."""
-    if name not in _BACKBONES and not _loaded:
-        _load_entry_points()
+    if name not in _BACKBONES:
+        ensure_entry_points()
     if name not in _BACKBONES:
         raise ValueError(f"no backbone {name!r} is registered (known: {', '.join(sorted(_BACKBONES)) or 'none'})")
     return _BACKBONES[name]
