@@ -24,8 +24,10 @@ class STConfig:
     """Configuration of the spatio-temporal adapter.
 
     fusion          name of a registered fusion: "sum" (Proj(concat(Q0, sum of
-                    valid slots)), the paper's) or "attention" (Q0 attends over
-                    its slots); see ``stplug.fusion.register_fusion``.
+                    valid slots)), the paper's), "attention" (Q0 attends over
+                    its slots) or "difference" (the change of the planning
+                    embedding since the past slots, normalised, beside Q0 and
+                    the present); see ``stplug.fusion.register_fusion``.
     interval        frames between two slots: slots are frames 0, -interval, ...
                     inside the window. interval == window keeps the current
                     frame only; interval 1 keeps every frame.
