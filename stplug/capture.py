@@ -34,6 +34,8 @@ class CaptureSession:
                  site fires; its return value replaces the embedding. None:
                  read only.
     stop_early   end the call (StopForward) as soon as every role is read.
+    tolerate_skip  a call that never reaches the planning site may leave other
+                 sites None (STConfig.skipped_calls="pass").
     """
 
     def __init__(
@@ -44,6 +46,7 @@ class CaptureSession:
         check_finite: bool,
         on_planning: Callable[["CaptureSession", Tensor], Tensor] | None = None,
         stop_early: bool = False,
+        tolerate_skip: bool = False,
     ) -> None:
         self.root = root
         self.tap = tap
@@ -51,7 +54,9 @@ class CaptureSession:
         self.check_finite = check_finite
         self.on_planning = on_planning
         self.stop_early = stop_early
+        self.tolerate_skip = tolerate_skip  # None at other sites when the planning site never fired: not an error
         self.values: dict[str, Any] = {}
+        self.originals: dict[str, Tensor] = {}
         self.sizes: dict[str, tuple[int, str]] = {}  # axis -> (size, role that set it)
 
     # ------------------------------------------------------------ recording
@@ -62,10 +67,19 @@ class CaptureSession:
                 f"site {role}={binding.site.text!r} was reached twice in one planner call; tap a module "
                 "that runs once per call"
             )
+        if value is None and "planning" in self.bindings and "planning" not in self.values:
+            if self.tolerate_skip:
+                return  # a call that skipped the planning module: the caller passes the output through
+            plan = self.bindings["planning"].site.text
+            raise TapError(
+                f"site {role}={binding.site.text!r} is None and the planning site {plan!r} was never reached in this "
+                "call: the planner skipped that module. If it does so on purpose (upstream Pluto skips its decoder "
+                "when a scene has no reference line), set STConfig(skipped_calls='pass') to pass such calls through"
+            )
         if not isinstance(value, Tensor):
             raise TapError(
                 f"site {role}={binding.site.text!r} holds a {type(value).__name__}, not a tensor; add accessors "
-                "such as [key] or [0] to reach the tensor"
+                f"such as {binding.site.text}[0] or {binding.site.text}[key] to reach the tensor"
             )
         sizes = binding.layout.sizes(role, binding.site.text, value.shape)
         for axis, size in sizes.items():
@@ -86,13 +100,17 @@ class CaptureSession:
                     f"site {role}={binding.site.text!r} holds NaN or inf in {bad} of {value.numel()} values "
                     f"(shape {tuple(value.shape)})"
                 )
-        self.values[role] = value
+        # A read-only site is kept as a copy: a planner that later modifies the tensor in place (upstream
+        # Pluto's masked_fill_ on its scores) must not change what was captured, nor what the adapter's
+        # autograd graph saved. The copy is differentiable; the planning site is replaced, not copied.
+        self.values[role] = value if role == "planning" else value.clone()
 
     def _maybe_stop(self) -> None:
         if self.stop_early and all(r in self.values for r in self.bindings):
             raise StopForward
 
     def _replace(self, value: Any) -> Any:
+        self.originals["planning"] = value  # the tensor as the planner made it (before the replacement)
         if self.on_planning is None:
             return value
         new = self.on_planning(self, value)

@@ -10,8 +10,11 @@ from typing import Any, Literal
 
 DEFAULT_WINDOW = 20  # frames: 2 s of history at 10 Hz
 DEFAULT_INTERVAL = 10  # frames: slots at now and 1 s ago (the paper's best)
+DEFAULT_DT = 0.1  # s between planning steps (nuPlan's 10 Hz)
+DEFAULT_MAX_STREAMS = 4096  # episodes the pool keeps at once (about 80 MB with the shipped Pluto-like backbone)
 
 MissingSlots = Literal["mask", "repeat"]
+SkippedCalls = Literal["error", "pass"]
 HistoryFallback = Literal["current", "duplicate"]
 
 
@@ -53,6 +56,19 @@ class STConfig:
                     adapter, like PEFT's modules_to_save (e.g. the heads). They
                     are copied: the planner itself is never changed.
     check_finite    raise on NaN or inf in any captured tensor.
+    skipped_calls   what a call that never reaches the planning site is (upstream
+                    Pluto skips its decoder when a scene has no reference line):
+                    "error" (default: a tap that is never reached is a mistake)
+                    or "pass": the call returns the backbone's own output, the
+                    adapter does nothing, and each stream gets an empty frame,
+                    so that its later slots stay aligned in time.
+    dt              seconds between two planning steps (10 Hz: 0.1). Used only
+                    by timed streams, ``model.streams(ids, t=...)``: slot k is
+                    then the frame nearest ``t - k * interval * dt``.
+    max_streams     streams the intention pool keeps at most; beyond, the least
+                    recently used one is forgotten (with a warning the first
+                    time), so memory stays bounded when streams are never ended.
+                    None: unbounded.
     """
 
     fusion: str = "sum"
@@ -68,6 +84,9 @@ class STConfig:
     scene_dim: int | None = None
     train_modules: tuple[str, ...] = field(default=())
     check_finite: bool = True
+    max_streams: int | None = DEFAULT_MAX_STREAMS
+    skipped_calls: SkippedCalls = "error"
+    dt: float = DEFAULT_DT
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_modules", tuple(self.train_modules))
@@ -86,6 +105,14 @@ class STConfig:
             raise ConfigError(f"STConfig.missing must be 'mask' or 'repeat', got {self.missing!r}")
         if self.history not in ("current", "duplicate"):
             raise ConfigError(f"STConfig.history must be 'current' or 'duplicate', got {self.history!r}")
+        if self.max_streams is not None and (
+            not isinstance(self.max_streams, int) or isinstance(self.max_streams, bool) or self.max_streams < 1
+        ):
+            raise ConfigError(f"STConfig.max_streams must be a positive integer or None, got {self.max_streams!r}")
+        if isinstance(self.dt, bool) or not isinstance(self.dt, (int, float)) or not 0 < self.dt < math.inf:
+            raise ConfigError(f"STConfig.dt must be a positive number of seconds, got {self.dt!r}")
+        if self.skipped_calls not in ("error", "pass"):
+            raise ConfigError(f"STConfig.skipped_calls must be 'error' or 'pass', got {self.skipped_calls!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"STConfig.dropout must be in [0, 1), got {self.dropout!r}")
         for name in ("d_model", "scene_dim"):

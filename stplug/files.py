@@ -1,7 +1,9 @@
 """Adapter folders: ``adapter_config.json`` + ``adapter.safetensors``.
 
 The config holds the STConfig, the Tap, the stplug version, a fingerprint of
-the backbone's relevant shapes and the SHA-256 of the weights file; the
+the backbone's relevant shapes (every parameter's shape in the tapped
+modules), the SHA-256 of the weights file and the SHA-256 of the config's own
+content (format 2), so an edited config is caught like corrupt weights; the
 weights file holds adapter parameters only (plus train_modules copies).
 A folder is written into a temporary sibling and renamed into place, so an
 interrupted save never leaves a half-written adapter and never loses the
@@ -13,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -24,12 +27,18 @@ from torch import Tensor, nn
 
 from .config import STConfig
 from .tap import Tap
-from .utils.atomic import atomic_folder, fsync_write
+from .utils.atomic import atomic_folder, fsync_write, recover_folder
 from .version import __version__
 
 CONFIG_NAME = "adapter_config.json"
 WEIGHTS_NAME = "adapter.safetensors"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: config_sha256 and per-parameter shapes in the fingerprint
+READABLE_FORMATS = (1, 2)
+_COVERED = ("format", "config", "tap", "fingerprint", "weights_sha256")  # what config_sha256 covers
+
+
+class AdapterFileWarning(UserWarning):
+    """An adapter folder was recovered from an interrupted save, or is of an older, less checked format."""
 
 
 class AdapterFileError(ValueError):
@@ -61,13 +70,12 @@ class SavedAdapter:
 
 # ---------------------------------------------------------------- fingerprint
 def _module_summary(module: nn.Module) -> dict[str, Any]:
-    shapes = [f"{name}:{tuple(p.shape)}" for name, p in module.named_parameters()]
-    digest = hashlib.sha1("\n".join(shapes).encode()).hexdigest()[:16]
-    return {"parameters": sum(p.numel() for p in module.parameters()), "shapes": digest}
+    shapes = {name: list(p.shape) for name, p in module.named_parameters()}
+    return {"parameters": sum(p.numel() for p in module.parameters()), "shapes": shapes}
 
 
 def fingerprint(model: Adapted) -> dict[str, Any]:
-    """What the adapter assumes of its backbone: class, feature sizes, tapped modules' shapes."""
+    """What the adapter assumes of its backbone: class, feature sizes, tapped modules' parameter shapes."""
     paths = {b.site.module for b in model.tap.bindings().values() if b.site.module}
     paths |= set(model.config.train_modules)
     modules = dict(model.planner.named_modules())
@@ -79,6 +87,21 @@ def fingerprint(model: Adapted) -> dict[str, Any]:
     }
 
 
+def _first_shape_difference(saved: dict[str, Any], found: dict[str, Any]) -> str:
+    """'parameter X has shape A in the adapter's planner, B here' for the first parameter that differs."""
+    a, b = saved.get("shapes"), found.get("shapes")
+    if not (isinstance(a, dict) and isinstance(b, dict)):  # format 1 stored a digest only
+        return f"adapter made for {saved}, this planner has {found}"
+    for name in list(a) + [n for n in b if n not in a]:
+        if name not in b:
+            return f"parameter {name!r} (shape {tuple(a[name])}) is missing in this planner"
+        if name not in a:
+            return f"parameter {name!r} (shape {tuple(b[name])}) was not in the adapter's planner"
+        if list(a[name]) != list(b[name]):
+            return f"parameter {name!r} has shape {tuple(a[name])} in the adapter's planner, {tuple(b[name])} here"
+    return f"adapter made for {saved.get('parameters')} parameters, this planner has {found.get('parameters')}"
+
+
 def fingerprint_differences(saved: dict[str, Any], found: dict[str, Any]) -> list[str]:
     diffs = []
     for key in ("planner", "d_model", "scene_dim"):
@@ -87,9 +110,16 @@ def fingerprint_differences(saved: dict[str, Any], found: dict[str, Any]) -> lis
     saved_modules, found_modules = saved.get("modules", {}), found.get("modules", {})
     for path in sorted(set(saved_modules) | set(found_modules)):
         a, b = saved_modules.get(path), found_modules.get(path)
-        if a != b:
+        if a is None or b is None:
             diffs.append(f"module {path!r}: adapter made for {a}, this planner has {b}")
+        elif a != b:
+            diffs.append(f"module {path!r}: {_first_shape_difference(a, b)}")
     return diffs
+
+
+def _config_digest(data: dict[str, Any]) -> str:
+    covered = {k: data[k] for k in _COVERED}
+    return hashlib.sha256(json.dumps(covered, sort_keys=True).encode()).hexdigest()
 
 
 # ------------------------------------------------------------------ save/load
@@ -105,6 +135,7 @@ def write_adapter_files(model: Adapted, folder: Path) -> None:
         "fingerprint": fingerprint(model),
         "weights_sha256": hashlib.sha256(weights).hexdigest(),
     }
+    config["config_sha256"] = _config_digest(config)
     fsync_write(folder / WEIGHTS_NAME, weights)
     fsync_write(folder / CONFIG_NAME, json.dumps(config, indent=2, sort_keys=True).encode())
 
@@ -116,9 +147,16 @@ def save_adapter(model: Adapted, path: str | os.PathLike[str]) -> Path:
     return Path(path)
 
 
+def _is_sha256(value: object) -> bool:
+    return isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+
+
 def read_adapter_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The parsed adapter_config.json of an adapter folder (validated)."""
+    """The parsed adapter_config.json of an adapter folder (validated, its checksum verified)."""
     folder = Path(path)
+    for line in recover_folder(folder):
+        if not line.startswith("removed"):
+            warnings.warn(line, AdapterFileWarning, stacklevel=3)
     file = folder / CONFIG_NAME
     if not file.is_file():
         raise AdapterFileError(f"{folder} is not an adapter folder: {CONFIG_NAME} not found")
@@ -126,12 +164,31 @@ def read_adapter_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         data = json.loads(file.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise AdapterFileError(f"{file} is not valid JSON ({err})") from err
-    needed = {"format", "config", "tap", "fingerprint", "weights_sha256"}
+    needed = set(_COVERED)
     if not isinstance(data, dict) or not needed <= set(data):
         found = sorted(data) if isinstance(data, dict) else type(data).__name__
         raise AdapterFileError(f"{file} lacks fields {sorted(needed - set(found))}; found {found}")
-    if data["format"] != FORMAT_VERSION:
-        raise AdapterFileError(f"{file} has format {data['format']!r}; this stplug reads format {FORMAT_VERSION}")
+    if data["format"] not in READABLE_FORMATS:
+        raise AdapterFileError(f"{file} has format {data['format']!r}; this stplug reads formats {list(READABLE_FORMATS)}")
+    kinds = {"config": dict, "tap": dict, "fingerprint": dict}
+    wrong = [f"{k} is {type(data[k]).__name__}, expected {t.__name__}" for k, t in kinds.items()
+             if not isinstance(data[k], t)]
+    if not _is_sha256(data["weights_sha256"]):
+        wrong.append(f"weights_sha256 is {data['weights_sha256']!r}, expected 64 hex digits")
+    if isinstance(data["fingerprint"], dict) and not isinstance(data["fingerprint"].get("modules", {}), dict):
+        wrong.append(f"fingerprint.modules is {type(data['fingerprint']['modules']).__name__}, expected dict")
+    if wrong:
+        raise AdapterFileError(f"{file} is malformed: " + "; ".join(wrong))
+    if data["format"] >= 2:
+        digest = _config_digest(data)
+        if data.get("config_sha256") != digest:
+            raise AdapterFileError(
+                f"{file} was edited or is corrupt: its content has sha256 {digest[:12]}..., the file records "
+                f"{str(data.get('config_sha256'))[:12]}... (config, tap, fingerprint and weights hash are covered)"
+            )
+    else:
+        warnings.warn(f"{file} is of format 1 (an older stplug): its config is not covered by a checksum; "
+                      "re-save it to get one", AdapterFileWarning, stacklevel=3)
     return data
 
 
@@ -157,4 +214,8 @@ def read_adapter(path: str | os.PathLike[str]) -> SavedAdapter:
         state = load_safetensors_bytes(blob)
     except (SafetensorError, ValueError) as err:
         raise AdapterFileError(f"{weights_file} is not a readable safetensors file ({err})") from err
-    return SavedAdapter(folder, STConfig.from_dict(data["config"]), Tap.from_dict(data["tap"]), data["fingerprint"], state)
+    try:
+        config, tap = STConfig.from_dict(data["config"]), Tap.from_dict(data["tap"])
+    except (TypeError, ValueError, KeyError) as err:  # ConfigError and TapError are ValueErrors
+        raise AdapterFileError(f"{folder / CONFIG_NAME}: its config or tap cannot be read ({err})") from err
+    return SavedAdapter(folder, config, tap, data["fingerprint"], state)

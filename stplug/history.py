@@ -66,7 +66,7 @@ def assemble_slots(
     sizes = tuple(current.shape[1:-1])
     slot_tensors = [current]
     slot_missing = [torch.zeros(current.shape[:-1], dtype=torch.bool, device=current.device)]
-    zeros = torch.zeros_like(current[0])
+    zeros = current.new_zeros(current.shape[1:])
     all_missing = torch.ones(sizes, dtype=torch.bool, device=current.device)
     for frames in past:
         if len(frames) != b:
@@ -81,8 +81,9 @@ def assemble_slots(
             emb, missing = _fit(frame, sizes, keys, key_dim)
             embs.append(emb.to(current.dtype))
             masks.append(missing)
-        slot_tensors.append(torch.stack(embs))
-        slot_missing.append(torch.stack(masks))
+        slot_tensors.append(torch.stack(embs) if embs else current.new_zeros(current.shape))
+        slot_missing.append(torch.stack(masks) if masks else torch.ones(current.shape[:-1], dtype=torch.bool,
+                                                                         device=current.device))
     if repeat_missing:
         for s in range(1, len(slot_tensors)):
             hole = slot_missing[s]

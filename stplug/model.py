@@ -17,7 +17,10 @@ History comes from one of three places, per call:
 from __future__ import annotations
 
 import copy
+import math
 import os
+import warnings
+import weakref
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,6 +42,12 @@ from .registry import tap_for
 from .tap import Binding, Tap, TapError
 
 FRAME_ROLES = ("planning", "query_mask", "keys")
+
+
+class PlanningSiteWarning(UserWarning):
+    """The planning site is a module argument that other modules read too (they miss the adapter)."""
+
+
 ADAPT_ROLES = ("planning", "queries", "scene", "scene_mask", "query_mask", "keys", "trajectory", "score")
 
 
@@ -75,6 +84,7 @@ class Captured:
 @dataclass
 class _Streams:
     ids: list[StreamId]
+    times: list[float] | None = None  # seconds, one per id (timed streams)
 
 
 PAST_EMBEDDING = "stplug.past_embedding"  # keys of a precomputed past frame (STModel.past_frame)
@@ -118,6 +128,8 @@ class STModel(nn.Module):
         self.adapter = STAdapter(tap, config, d_model, scene_dim)
         self.trained = nn.ModuleDict()
         self._original_flags = {name: p.requires_grad for name, p in planner.named_parameters()}
+        _OWNERS[planner] = weakref.ref(self)  # one adapter per planner (see attach)
+        self._unloaded = False
         for p in planner.parameters():
             p.requires_grad_(False)
         for path in config.train_modules:
@@ -128,7 +140,8 @@ class STModel(nn.Module):
             for p in twin.parameters():
                 p.requires_grad_(True)
             self.trained[path.replace(".", "__")] = twin
-        self.pool = IntentionPool(config.span)
+        self.pool = IntentionPool(config.span, config.max_streams)
+        self._sharing_checked = False
         self.captured: Captured | None = None
         self._enabled = True
         self._context: _Streams | _Replay | None = None
@@ -185,9 +198,16 @@ class STModel(nn.Module):
         return line
 
     def unload(self) -> nn.Module:
-        """The planner with its original requires_grad flags; the adapter is dropped."""
+        """The planner with its original requires_grad flags; the adapter is dropped.
+
+        After this the model cannot be called, and the planner can be attached to again.
+        """
         for name, p in self.planner.named_parameters():
             p.requires_grad_(self._original_flags.get(name, p.requires_grad))
+        if _owner(self.planner) is self:
+            del _OWNERS[self.planner]
+        self._unloaded = True
+        self.pool.clear()
         return self.planner
 
     # ------------------------------------------------------------ contexts
@@ -207,9 +227,24 @@ class STModel(nn.Module):
         self._context = context
 
     @contextmanager
-    def streams(self, ids: Iterable[object]) -> Iterator["STModel"]:
-        """Closed loop: each call in the block is one step of the streams ``ids`` (one per batch row)."""
-        self._enter(_Streams(normalise_ids(ids)))
+    def streams(self, ids: Iterable[object] | str, t: float | Sequence[float] | Tensor | None = None
+                ) -> Iterator["STModel"]:
+        """Closed loop: each call in the block is one step of the streams ``ids`` (one per batch row).
+
+        Without ``t``, slot k is the frame of k * interval calls ago. With ``t`` (seconds: one number
+        for all rows or one per row), frames are placed by time: slot k is the frame nearest
+        ``t - k * interval * STConfig.dt`` within half a step, else masked, so a dropped or repeated
+        call does not shift history. A stream takes t on every call or on none.
+        """
+        stream_ids = normalise_ids(ids)
+        times = None
+        if t is not None:
+            values = torch.as_tensor(t, dtype=torch.float64).flatten().tolist()
+            times = values * len(stream_ids) if len(values) == 1 else values
+            if len(times) != len(stream_ids) or not all(map(math.isfinite, times)):
+                raise ValueError(f"streams(t=...) needs one finite time for all rows or one per id "
+                                 f"({len(stream_ids)}), got {t!r}")
+        self._enter(_Streams(stream_ids, times))
         try:
             yield self
         finally:
@@ -265,6 +300,8 @@ class STModel(nn.Module):
 
     # ------------------------------------------------------------- forward
     def forward(self, *args: Any, **kwargs: Any) -> Any:
+        if self._unloaded:
+            raise RuntimeError("this STModel was unloaded (model.unload()); attach or load an adapter again")
         if not self._enabled:
             self.captured = None
             return self.planner(*args, **kwargs)
@@ -275,18 +312,103 @@ class STModel(nn.Module):
             session = CaptureSession(
                 self.planner, self.tap, ADAPT_ROLES, self.config.check_finite,
                 on_planning=lambda s, q: self._adapt(s, q, context, replayed),
+                tolerate_skip=self.config.skipped_calls == "pass",
             )
             try:
-                output = session.run(*args, **kwargs)
+                with self._sharing_check(session):
+                    output = session.run(*args, **kwargs)
+                if self.config.skipped_calls == "pass" and "planning" not in session.values:
+                    return self._skipped(output, context)
                 session.require()
             except BaseException:
                 self._staged = None
                 raise
         if isinstance(context, _Streams) and self._staged is not None:
-            self.pool.push(context.ids, self._staged)
+            self._push(context, self._staged)
         self._staged = None
         self.captured = self._collect(session)
         return output
+
+    @contextmanager
+    def _sharing_check(self, session: CaptureSession) -> Iterator[None]:
+        """On the first call with an argument planning site: warn if other modules take the same tensor.
+
+        Replacing an argument changes what that one module sees; a second head fed the same tensor
+        would decode the backbone's embedding, not the adapter's (the identity check cannot see this).
+        """
+        site = self.tap.planning.site
+        if self._sharing_checked or site.is_output:
+            yield
+            return
+        self._sharing_checked = True
+        seen: list[tuple[str, list[Tensor]]] = []
+        names = {id(m): n for n, m in self.planner.named_modules()}
+
+        def record(module: nn.Module, args: tuple) -> None:
+            if id(module) in names:
+                seen.append((names[id(module)], [a for a in args if isinstance(a, Tensor)]))
+
+        handle = nn.modules.module.register_module_forward_pre_hook(record)
+        try:
+            yield
+        finally:
+            handle.remove()
+        original = session.originals.get("planning")
+        if original is None:
+            return
+        planning_module = site.module
+        others = sorted({name for name, tensors in seen if name != planning_module
+                         and not planning_module.startswith(name + ".") and name != ""
+                         and any(t is original for t in tensors)})
+        others = [n for n in others if not any(n.startswith(o + ".") for o in others)]  # outermost modules only
+        if others:
+            warnings.warn(
+                f"the planning site {site.text!r} is an argument of {planning_module!r}, but {others} take the same "
+                "tensor: they decode the backbone's embedding, not the adapter's. Tap the module whose output it "
+                "is, so that every head reads the replacement.", PlanningSiteWarning, stacklevel=4,
+            )
+
+    def _skipped(self, output: Any, context: _Streams | _Replay | None) -> Any:
+        """A call that never reached the planning site (STConfig.skipped_calls="pass"): the backbone's output.
+
+        Each stream gets an empty frame, so that slot offsets keep counting planning steps."""
+        self._staged = None
+        self.captured = None
+        if isinstance(context, _Streams) and context.times is None:  # a timed stream needs no placeholder
+            self._push(context, [None] * len(context.ids))
+        return output
+
+    def _push(self, context: _Streams, frames: Sequence[Frame | None]) -> None:
+        if context.times is None:
+            self.pool.push(context.ids, frames)
+        else:
+            self.pool.push(context.ids, frames, context.times, self.config.dt)
+
+    def __getattr__(self, name: str) -> Any:
+        """Attributes the wrapper lacks are the planner's (its own methods, e.g. upstream Pluto's
+        ``get_list_of_required_feature``), so the wrapped model can stand where the planner stood."""
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            planner = self.__dict__.get("_modules", {}).get("planner")
+            if planner is None or name.startswith("__"):
+                raise
+            try:
+                return getattr(planner, name)
+            except AttributeError:
+                raise AttributeError(
+                    f"neither the STModel nor its planner ({type(planner).__name__}) has an attribute {name!r}"
+                ) from None
+
+    def load_planner_state_dict(self, state: Mapping[str, Tensor], strict: bool = True) -> Any:
+        """Load a backbone checkpoint into the (frozen) planner; keys may carry a ``planner.`` prefix.
+
+        ``model.load_state_dict`` would expect the wrapper's own keys (``planner.*`` and ``adapter.*``);
+        this takes the planner's checkpoint as the planner saved it. Returns torch's key report."""
+        prefix = "planner."
+        own = {k[len(prefix):] if k.startswith(prefix) else k: v for k, v in state.items()
+               if not k.startswith(("adapter.", "trained."))}
+        return self.planner.load_state_dict(own, strict=strict)
 
     def _frame(self, session: CaptureSession, q: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
         """(aligned embedding (b,*A,d), aligned padding (b,*A), keys (b,K) or None, full padding (b,*Q))."""
@@ -323,7 +445,11 @@ class STModel(nn.Module):
         if isinstance(context, _Streams):
             if len(context.ids) != b:
                 raise ValueError(f"streams() got {len(context.ids)} ids but the batch has {b} rows")
-            past = self.pool.lookup(context.ids, self.config.slot_offsets[1:]) if n_past else []
+            if context.times is not None:
+                past = (self.pool.lookup_at(context.ids, context.times, self.config.slot_offsets[1:], self.config.dt)
+                        if n_past else [])
+            else:
+                past = self.pool.lookup(context.ids, self.config.slot_offsets[1:]) if n_past else []
             slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
             self._staged = [
                 detach_frame(Frame(emb[i], pad[i], keys[i] if keys is not None else None)) for i in range(b)
@@ -404,6 +530,18 @@ class STModel(nn.Module):
         return Captured(sites["planning"], sites.get("adapted"), found.trajectory, found.score, found.mode_padding, sites)
 
 
+# planner -> a weak reference to the STModel attached to it (neither is kept alive by this table, and the
+# planner itself carries nothing, so it pickles and deep-copies as before)
+_OWNERS: "weakref.WeakKeyDictionary[nn.Module, weakref.ReferenceType[STModel]]" = weakref.WeakKeyDictionary()
+
+
+def _owner(planner: nn.Module) -> "STModel | None":
+    """The live, not unloaded STModel attached to ``planner``, if any."""
+    ref = _OWNERS.get(planner)
+    model = ref() if ref is not None else None
+    return model if model is not None and not model._unloaded and model.planner is planner else None
+
+
 def attach(
     planner: nn.Module,
     tap: Tap | None = None,
@@ -429,7 +567,18 @@ def attach(
         find_module(planner, binding.site.module, role=f"site {role}={binding.site.text!r}")
     d_model, scene_dim = _feature_sizes(planner, tap, config, example)
     if d_model % config.heads:
-        raise TapError(f"d_model {d_model} is not divisible by STConfig.heads={config.heads}")
+        guessed = example is None and config.d_model is None
+        raise TapError(
+            f"d_model {d_model} is not divisible by STConfig.heads={config.heads}"
+            + (f"; {d_model} was guessed from the last layer of planning={tap.planning.site.text!r}. If that site "
+               f"holds a tuple or dict, add an accessor ({tap.planning.site.text}[0] or [key]); or pass "
+               "attach(..., example=batch) to read the exact size, or STConfig(d_model=...)" if guessed else "")
+        )
+    if _owner(planner) is not None:
+        raise RuntimeError(
+            f"this {type(planner).__name__} already has an adapter attached (its parameters are frozen by it); "
+            "call model.unload() on that one first, or attach to a copy (copy.deepcopy(planner))"
+        )
     return STModel(planner, tap, config, d_model, scene_dim)
 
 

@@ -11,7 +11,8 @@ between streams.
 
 from __future__ import annotations
 
-from collections import deque
+import warnings
+from collections import OrderedDict, deque
 from collections.abc import Hashable, Iterable, Sequence
 from dataclasses import dataclass
 
@@ -39,10 +40,19 @@ class Frame:
 
 
 StreamId = Hashable
+TIME_TOLERANCE = 1e-6  # s: float slack when comparing frame times
+MAX_TIMED_FRAMES_PER_SLOT = 4  # a timed stream keeps at most this many frames per frame of span (calls faster than dt)
 
 
-def normalise_ids(ids: Iterable[object]) -> list[StreamId]:
-    """Stream ids as plain hashables (tensor elements become Python numbers)."""
+def normalise_ids(ids: Iterable[object] | str | bytes) -> list[StreamId]:
+    """Stream ids as plain hashables (tensor elements become Python numbers).
+
+    A bare string (or bytes) is one id, not a sequence of one-letter ids.
+    """
+    if isinstance(ids, (str, bytes)):
+        return [ids]
+    if isinstance(ids, Tensor) and ids.dim() == 0:
+        ids = ids.reshape(1)
     if isinstance(ids, Tensor):
         ids = ids.tolist()
     out: list[StreamId] = []
@@ -61,14 +71,29 @@ def normalise_ids(ids: Iterable[object]) -> list[StreamId]:
     return out
 
 
-class IntentionPool:
-    """Ring buffers of past frames, one per stream id."""
+class PoolEvictionWarning(UserWarning):
+    """More streams than ``max_streams`` were open: the least recently used ones were forgotten."""
 
-    def __init__(self, span: int) -> None:
+
+class IntentionPool:
+    """Ring buffers of past frames, one per stream id.
+
+    At most ``max_streams`` streams are kept: pushing a frame for a new stream
+    beyond that forgets the least recently used stream (looked up or pushed
+    longest ago), with a PoolEvictionWarning the first time. Memory is thus
+    bounded by max_streams x span frames, even when streams are never ended.
+    """
+
+    def __init__(self, span: int, max_streams: int | None = None) -> None:
         if span < 0:
             raise ValueError(f"span must be >= 0, got {span}")
+        if max_streams is not None and (not isinstance(max_streams, int) or max_streams < 1):
+            raise ValueError(f"max_streams must be a positive integer or None, got {max_streams!r}")
         self.span = span
-        self._streams: dict[StreamId, deque[Frame]] = {}
+        self.max_streams = max_streams
+        self.evicted = 0  # streams forgotten so far because of max_streams
+        self._streams: OrderedDict[StreamId, deque[Frame | None]] = OrderedDict()
+        self._times: dict[StreamId, deque[float]] = {}  # timed streams only: one time (s) per frame
 
     def __contains__(self, stream: StreamId) -> bool:
         return stream in self._streams
@@ -87,8 +112,9 @@ class IntentionPool:
     def lookup(self, ids: Sequence[StreamId], offsets: Sequence[int]) -> list[list[Frame | None]]:
         """Frames at each (negative) offset for each stream: result[slot][row].
 
-        Offset -k is the frame pushed k steps ago; an unknown stream or a
-        stream younger than k steps gives None.
+        Offset -k is the frame pushed k steps ago; an unknown stream, a
+        stream younger than k steps or an empty frame pushed then (None: a
+        call that skipped the planning site) gives None.
         """
         result: list[list[Frame | None]] = []
         for offset in offsets:
@@ -99,29 +125,113 @@ class IntentionPool:
                 frames = self._streams.get(stream)
                 row.append(frames[offset] if frames is not None and -offset <= len(frames) else None)
             result.append(row)
+        for stream in ids:
+            if stream in self._streams:
+                self._streams.move_to_end(stream)
         return result
 
-    def push(self, ids: Sequence[StreamId], frames: Sequence[Frame]) -> None:
-        """Append each stream's current frame (a new id starts a new stream)."""
+    def lookup_at(self, ids: Sequence[StreamId], times: Sequence[float], offsets: Sequence[int],
+                  dt: float) -> list[list[Frame | None]]:
+        """Timed lookup: for offset -k, the frame whose time is nearest ``times[i] - k * dt`` within dt / 2.
+
+        Frames are placed by time, not by call count, so a dropped or repeated call does not shift
+        history: a slot whose time has no frame is None (masked).
+        """
+        result: list[list[Frame | None]] = []
+        for offset in offsets:
+            if offset >= 0:
+                raise ValueError(f"pool offsets are past frames and must be negative, got {offset}")
+            row: list[Frame | None] = []
+            for stream, now in zip(ids, times):
+                frames, stamps = self._streams.get(stream), self._times.get(stream)
+                if frames is not None and stamps is None:
+                    raise ValueError(f"stream {stream!r} was stepped without times; give t on every call or none")
+                best: Frame | None = None
+                if frames is not None and stamps is not None:
+                    target = now + offset * dt
+                    gaps = [abs(t - target) for t in stamps]
+                    nearest = min(range(len(gaps)), key=gaps.__getitem__, default=None)
+                    if nearest is not None and gaps[nearest] <= dt / 2 + TIME_TOLERANCE:
+                        best = frames[nearest]
+                row.append(best)
+            result.append(row)
+        for stream in ids:
+            if stream in self._streams:
+                self._streams.move_to_end(stream)
+        return result
+
+    def push(self, ids: Sequence[StreamId], frames: Sequence[Frame | None],
+             times: Sequence[float] | None = None, dt: float | None = None) -> None:
+        """Append each stream's current frame (a new id starts a new stream); None is an empty step.
+
+        With ``times`` (seconds, one per stream) and ``dt``, frames are kept by time: those older than
+        ``span * dt + dt / 2`` before the newest are dropped, a frame at the newest one's time (within
+        dt / 2) replaces it (a repeated call), and a time before the newest is an error.
+        """
         if len(ids) != len(frames):
             raise ValueError(f"push got {len(ids)} ids and {len(frames)} frames")
-        for stream, frame in zip(ids, frames):
+        if times is not None and (dt is None or len(times) != len(ids)):
+            raise ValueError(f"a timed push needs one time per id ({len(ids)}) and dt; got {times!r}, dt={dt!r}")
+        for i, (stream, frame) in enumerate(zip(ids, frames)):
             buffer = self._streams.get(stream)
+            timed = times is not None
+            if buffer is not None and timed != (stream in self._times):
+                raise ValueError(f"stream {stream!r} was stepped {'without' if timed else 'with'} times before; "
+                                 "give t on every call of a stream or on none")
             if buffer is None:
-                buffer = self._streams[stream] = deque(maxlen=self.span)
+                buffer = self._streams[stream] = deque(maxlen=None if timed else self.span)
+                if timed:
+                    self._times[stream] = deque()
+            else:
+                self._streams.move_to_end(stream)
+            if not timed:
+                buffer.append(frame)
+                continue
+            assert times is not None and dt is not None
+            now, stamps = float(times[i]), self._times[stream]
+            if stamps and now < stamps[-1] - dt / 2 - TIME_TOLERANCE:
+                raise ValueError(f"stream {stream!r} got t={now} after t={stamps[-1]}: times must not go back "
+                                 "(end the stream with end_streams to start it again)")
+            if stamps and abs(now - stamps[-1]) <= dt / 2 + TIME_TOLERANCE:
+                buffer.pop()
+                stamps.pop()
             buffer.append(frame)
+            stamps.append(now)
+            oldest = now - self.span * dt - dt / 2 - TIME_TOLERANCE
+            while stamps and (stamps[0] < oldest or len(stamps) > MAX_TIMED_FRAMES_PER_SLOT * (self.span + 1)):
+                stamps.popleft()
+                buffer.popleft()
+        self._evict(keep=set(ids))
+
+    def _evict(self, keep: set[StreamId]) -> None:
+        if self.max_streams is None or len(self._streams) <= self.max_streams:
+            return
+        excess = len(self._streams) - self.max_streams
+        oldest = [s for s in self._streams if s not in keep][:excess]
+        if self.evicted == 0:
+            warnings.warn(
+                f"the intention pool holds more than max_streams={self.max_streams} streams; forgetting the least "
+                "recently used (end finished episodes with model.end_streams(ids), or raise STConfig.max_streams)",
+                PoolEvictionWarning, stacklevel=4,
+            )
+        for stream in oldest:
+            del self._streams[stream]
+            self._times.pop(stream, None)
+        self.evicted += len(oldest)
 
     def end(self, ids: Iterable[StreamId]) -> None:
         """Forget streams; an id used again later starts empty. Unknown ids are fine."""
         for stream in normalise_ids(ids):
             self._streams.pop(stream, None)
+            self._times.pop(stream, None)
 
     def clear(self) -> None:
         self._streams.clear()
+        self._times.clear()
 
     def nbytes(self, stream: StreamId) -> int:
         """Bytes held for one stream (embeddings, masks and keys)."""
-        return sum(f.nbytes for f in self._streams.get(stream, ()))
+        return sum(f.nbytes for f in self._streams.get(stream, ()) if f is not None)
 
 
 def detach_frame(frame: Frame) -> Frame:

@@ -69,9 +69,12 @@ def main(argv: list[str] | None = None) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = model.save_adapter(Path(tmp) / "adapter")
+        with torch.no_grad():
+            expected = model.eval()(batch)
+        model.unload()  # one adapter per planner at a time: give the planner back before loading onto it
         again = stplug.load_adapter(planner, path).eval()
         with torch.no_grad():
-            print(f"saved and reloaded adapter: max difference {max_abs_diff(again(batch), model(batch)):.3g}")
+            print(f"saved and reloaded adapter: max difference {max_abs_diff(again(batch), expected):.3g}")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -236,3 +238,68 @@ def test_best_trajectory_picks_the_top_valid_score() -> None:
     for i in range(4):
         assert torch.equal(best[i], captured.trajectory[i, score[i].argmax()])
         assert not captured.mode_padding[i, score[i].argmax()]
+
+
+def test_attaching_twice_to_one_planner_is_an_error_until_unloaded() -> None:
+    import copy
+
+    planner, model = make(TOYS["pluto"])
+    with pytest.raises(RuntimeError, match="already has an adapter attached"):
+        stplug.attach(planner, TOYS["pluto"].tap(TINY))
+    stplug.attach(copy.deepcopy(planner), TOYS["pluto"].tap(TINY))  # a copy is another planner
+    model.unload()
+    again = stplug.attach(planner, TOYS["pluto"].tap(TINY))
+    assert again.planner is planner
+    with pytest.raises(RuntimeError, match="unloaded"):
+        model(TOYS["pluto"].inputs(TINY, 1, seed=0))
+
+
+def test_unload_after_a_failed_load_restores_requires_grad(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    planner, model = make(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    model.unload()
+    wider = dataclasses.replace(TINY, d=2 * TINY.d)
+    other = TOYS["pluto"].build(wider)
+    flags = {n: p.requires_grad for n, p in other.named_parameters()}
+    with pytest.raises(stplug.AdapterFileError):
+        stplug.load_adapter(other, path)
+    assert {n: p.requires_grad for n, p in other.named_parameters()} == flags
+    stplug.attach(other, TOYS["pluto"].tap(wider))  # the failed load left no adapter behind
+
+
+class _MeanPlanner(torch.nn.Module):
+    """A planner that accepts an empty batch: scene (b, n, 4) -> 3 candidate plans (b, 3, 5, 2) and scores."""
+
+    def __init__(self, d: int = 8) -> None:
+        super().__init__()
+        self.encoder = torch.nn.Linear(4, d)
+        self.queries = torch.nn.Parameter(torch.randn(3, d))
+        self.decoder = torch.nn.Linear(d, d)
+        self.trajectory_head = torch.nn.Linear(d, 10)
+        self.score_head = torch.nn.Linear(d, 1)
+
+    def forward(self, scene: torch.Tensor) -> dict[str, torch.Tensor]:
+        tokens = self.encoder(scene)  # (b, n, d)
+        q = self.decoder(self.queries[None] + tokens.mean(dim=1, keepdim=True))  # (b, 3, d)
+        return {"trajectory": self.trajectory_head(q).unflatten(-1, (5, 2)), "score": self.score_head(q)[..., 0]}
+
+
+@pytest.mark.parametrize("use_streams", [False, True])
+def test_an_empty_batch_gives_an_empty_result(use_streams: bool) -> None:
+    torch.manual_seed(0)
+    planner = _MeanPlanner().eval()
+    tap = stplug.Tap(planning=("decoder", "b m d"), scene=("encoder", "b n d"),
+                     trajectory=("[trajectory]", "b m t c"), score=("[score]", "b m"), trajectory_channels="x y")
+    model = stplug.attach(planner, tap, stplug.STConfig(interval=5, heads=2))
+    randomise_adapter(model)
+    empty = torch.zeros(0, 6, 4)
+    with torch.no_grad():
+        if use_streams:
+            with model.streams([]):
+                out = model(empty)
+        else:
+            out = model(empty)
+        with model.streams(["a"]):  # a non-empty batch still works after it
+            model(torch.randn(1, 6, 4))
+    assert out["trajectory"].shape == (0, 3, 5, 2) and out["score"].shape == (0, 3)
+    assert model.pool.stream_ids == ["a"]

@@ -31,7 +31,7 @@ def test_round_trip_reproduces_outputs_exactly(toy: Toy, fusion: str, tmp_path: 
     path = model.save_adapter(tmp_path / "adapter")
     assert sorted(p.name for p in path.iterdir()) == sorted([CONFIG_NAME, WEIGHTS_NAME])
     torch.manual_seed(99)  # another seed: a fresh adapter would differ
-    other = stplug.load_adapter(model.planner, path).eval()
+    other = stplug.load_adapter(model.unload(), path).eval()
     with torch.no_grad():
         assert max_abs_diff(other(batch), expected) == 0.0
     assert other.config == model.config
@@ -106,9 +106,10 @@ def test_missing_keys_are_named(tmp_path: Path) -> None:
     save_file(state, str(path / WEIGHTS_NAME))
     config = json.loads((path / CONFIG_NAME).read_text())
     config["weights_sha256"] = hashlib.sha256((path / WEIGHTS_NAME).read_bytes()).hexdigest()
+    config["config_sha256"] = stplug.files._config_digest(config)  # a consistent, deliberately edited folder
     (path / CONFIG_NAME).write_text(json.dumps(config))
     with pytest.raises(stplug.AdapterFileError, match=f"missing keys: \\['{dropped}'\\]"):
-        stplug.load_adapter(model.planner, path)
+        stplug.load_adapter(model.unload(), path)
 
 
 def test_saving_over_an_adapter_is_atomic(tmp_path: Path) -> None:
@@ -132,3 +133,111 @@ def test_refuses_to_replace_a_folder_with_other_files(tmp_path: Path) -> None:
     with pytest.raises(FileExistsError, match="holds other files"):
         trained_model(TOYS["single"]).save_adapter(tmp_path / "results")
     assert (tmp_path / "results" / "notes.txt").read_text() == "precious"
+
+
+def test_a_crash_between_the_two_renames_is_rolled_back_and_the_error_raised(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from stplug.utils import atomic
+
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    before = (path / WEIGHTS_NAME).read_bytes()
+    real_rename = os.rename
+    calls = {"n": 0}
+
+    def failing_second_rename(src: object, dst: object) -> None:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError("injected failure between the renames")
+        real_rename(src, dst)
+
+    monkeypatch.setattr(atomic.os, "rename", failing_second_rename)
+    randomise_adapter(model, seed=3)
+    with pytest.raises(OSError, match="injected"):
+        model.save_adapter(path)
+    monkeypatch.setattr(atomic.os, "rename", real_rename)
+    assert (path / WEIGHTS_NAME).read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]
+
+
+def _killed_mid_swap(tmp_path: Path, finished_tmp: bool) -> tuple[stplug.STModel, Path, bytes, bytes]:
+    """The state a save killed (SIGKILL) between its two renames leaves: no folder, an old copy, maybe the new one."""
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    old_weights = (path / WEIGHTS_NAME).read_bytes()
+    randomise_adapter(model, seed=4)
+    staged = model.save_adapter(tmp_path / "staged")
+    new_weights = (staged / WEIGHTS_NAME).read_bytes()
+    path.rename(tmp_path / ".a.old-deadbeef")
+    if finished_tmp:
+        staged.rename(tmp_path / ".a.tmp-999999999-deadbeef")  # a pid that no process has
+    else:
+        import shutil
+
+        shutil.rmtree(staged)
+    for stale in range(3):  # temporaries of other killed saves
+        (tmp_path / f".a.tmp-99999999{stale}-0000000{stale}").mkdir()
+    return model, path, old_weights, new_weights
+
+
+@pytest.mark.parametrize("finished_tmp", [False, True])
+def test_loading_after_a_killed_save_recovers_the_folder(tmp_path: Path, finished_tmp: bool) -> None:
+    model, path, old_weights, new_weights = _killed_mid_swap(tmp_path, finished_tmp)
+    with pytest.warns(stplug.files.AdapterFileWarning, match="finished" if finished_tmp else "restored"):
+        stplug.load_adapter(TOYS["pluto"].build(TINY), path)
+    assert (path / WEIGHTS_NAME).read_bytes() == (new_weights if finished_tmp else old_weights)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]  # every stale temporary and old copy is gone
+
+
+def test_saving_after_a_killed_save_recovers_then_replaces(tmp_path: Path) -> None:
+    model, path, old_weights, _ = _killed_mid_swap(tmp_path, finished_tmp=False)
+    model.save_adapter(path)
+    assert (path / WEIGHTS_NAME).read_bytes() != old_weights
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]
+
+
+def test_a_temporary_of_a_running_save_is_left_alone(tmp_path: Path) -> None:
+    import os
+
+    model = trained_model(TOYS["pluto"])
+    running = tmp_path / f".a.tmp-{os.getppid()}-cafecafe"  # the parent process is alive
+    running.mkdir()
+    model.save_adapter(tmp_path / "a")
+    assert running.is_dir()
+
+
+def test_an_edited_config_is_caught_by_its_checksum(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"], stplug.STConfig(heads=4))
+    path = model.save_adapter(tmp_path / "a")
+    data = json.loads((path / CONFIG_NAME).read_text())
+    data["config"]["heads"] = 8
+    (path / CONFIG_NAME).write_text(json.dumps(data))
+    with pytest.raises(stplug.AdapterFileError, match="was edited or is corrupt"):
+        stplug.load_adapter(TOYS["pluto"].build(TINY), path)
+
+
+@pytest.mark.parametrize(("field", "value", "message"), [
+    ("fingerprint", "abc", "fingerprint is str, expected dict"),
+    ("weights_sha256", None, "weights_sha256 is None, expected 64 hex digits"),
+    ("config", [1, 2], "config is list, expected dict"),
+    ("tap", 3, "tap is int, expected dict"),
+])
+def test_malformed_config_fields_are_adapter_file_errors(tmp_path: Path, field: str, value: object, message: str) -> None:
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    data = json.loads((path / CONFIG_NAME).read_text())
+    data[field] = value
+    (path / CONFIG_NAME).write_text(json.dumps(data))
+    with pytest.raises(stplug.AdapterFileError, match=f"malformed: .*{message}"):
+        stplug.load_adapter(TOYS["pluto"].build(TINY), path)
+
+
+def test_fingerprint_error_names_the_first_parameter_whose_shape_differs(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"])
+    model.save_adapter(tmp_path / "a")
+    wider = TOYS["pluto"].build(ToySize(d=32))
+    with pytest.raises(stplug.AdapterFileError, match=r"module 'decoder': parameter 'blocks.0.cross_attention.in_proj_bias' "
+                                                      r"has shape \(48,\) in the adapter's planner, \(96,\) here"):
+        stplug.load_adapter(wider, tmp_path / "a")

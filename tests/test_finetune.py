@@ -82,6 +82,107 @@ def test_resume_with_another_run_length_is_an_error(tmp_path: Path) -> None:
         stplug.finetune(fresh(), data(), epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False)
 
 
+def _interrupted_after(epochs_done: int, steps_per_epoch: int = 3):  # type: ignore[no-untyped-def]
+    loss = stplug.losses.PlanningLoss.for_tap(TOY.tap(TINY))
+    calls = {"n": 0}
+
+    def interrupted(output: object, captured: object, batch: dict) -> object:
+        calls["n"] += 1
+        if calls["n"] > epochs_done * steps_per_epoch:
+            raise KeyboardInterrupt
+        return loss(output, captured, batch)
+
+    return interrupted
+
+
+@pytest.mark.parametrize("damage", ["flip weights", "truncate state", "flip state", "drop digest"])
+def test_a_damaged_checkpoint_falls_back_to_the_previous_good_epoch(tmp_path: Path, damage: str) -> None:
+    straight = fresh()
+    stplug.finetune(straight, data(), epochs=4, batch_size=16, progress=False)
+    with pytest.raises(KeyboardInterrupt):
+        stplug.finetune(fresh(), data(), _interrupted_after(3), epochs=4, batch_size=16, checkpoint_dir=tmp_path,
+                        progress=False)
+    newest = tmp_path / "epoch-0003"
+    if damage == "flip weights":
+        blob = bytearray((newest / "adapter.safetensors").read_bytes())
+        blob[-5] ^= 0x01  # one bit inside a tensor
+        (newest / "adapter.safetensors").write_bytes(bytes(blob))
+    elif damage == "truncate state":
+        state = newest / "trainer_state.pt"
+        state.write_bytes(state.read_bytes()[:200])
+    elif damage == "flip state":
+        state = newest / "trainer_state.pt"
+        blob = bytearray(state.read_bytes())
+        blob[len(blob) // 2] ^= 0x01
+        state.write_bytes(bytes(blob))
+    else:
+        (newest / "trainer_state.sha256").unlink()
+    resumed = fresh()
+    with pytest.warns(stplug.training.finetuning.CheckpointWarning, match=f"{newest}.*previous epoch"):
+        result = stplug.finetune(resumed, data(), epochs=4, batch_size=16, checkpoint_dir=tmp_path, progress=False)
+    assert [h["epoch"] for h in result.history] == [1, 2, 3, 4]  # epoch 3 re-run from epoch 2's checkpoint
+    ws, wr = adapter_weights(straight), adapter_weights(resumed)
+    assert all(torch.allclose(ws[k], wr[k], atol=1e-6) for k in ws)
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"lr": 5e-4}, "lr: checkpoint 0.001, now 0.0005"),
+    ({"seed": 3}, "seed: checkpoint 0, now 3"),
+    ({"clip_norm": 1.0}, "clip_norm: checkpoint 5.0, now 1.0"),
+    ({"other_data": True}, "data: checkpoint"),
+])
+def test_resuming_another_run_is_refused_unless_forced(tmp_path: Path, change: dict, message: str) -> None:
+    with pytest.raises(KeyboardInterrupt):
+        stplug.finetune(fresh(), data(), _interrupted_after(1), epochs=2, batch_size=16, checkpoint_dir=tmp_path,
+                        progress=False)
+    other = dict(change)
+    examples_ = examples(TOY, TINY, 48, seed=2, past_offset=-10) if other.pop("other_data", False) else data()
+    with pytest.raises(ValueError, match=f"made by another run.*{message}"):
+        stplug.finetune(fresh(), examples_, epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False, **other)
+    with pytest.warns(stplug.training.finetuning.CheckpointWarning, match="resume='force'"):
+        result = stplug.finetune(fresh(), examples_, epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False,
+                                 resume="force", **other)
+    assert [h["epoch"] for h in result.history] == [1, 2]
+
+
+@pytest.mark.parametrize(("argument", "value", "message"), [
+    ("clip_norm", -1.0, "clip_norm must be a number > 0"), ("clip_norm", 0.0, "clip_norm must be a number > 0"),
+    ("epochs", 1.5, "epochs must be an integer >= 1, got 1.5"), ("epochs", 0, "epochs must be an integer >= 1"),
+    ("batch_size", True, "batch_size must be an integer"), ("lr", float("nan"), "lr must be a number > 0"),
+    ("lr", -1e-3, "lr must be a number > 0"), ("weight_decay", -1.0, "weight_decay must be a number >= 0"),
+    ("warmup_epochs", -1, "warmup_epochs must be a number >= 0"), ("min_lr", 1.0, "min_lr .* cannot exceed lr"),
+    ("seed", -1, "seed must be an integer >= 0"), ("resume", "yes", "resume must be True, False or 'force'"),
+])
+def test_every_numeric_argument_is_validated_by_name(argument: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=f"finetune\\(\\): {message}"):
+        stplug.finetune(fresh(), data(8), progress=False, **{argument: value})
+
+
+def test_nan_in_a_masked_target_step_does_not_reach_the_loss() -> None:
+    clean = data(32)
+    poisoned = [dict(e, target=e["target"].clone(), target_mask=torch.ones(len(e["target"]), dtype=torch.bool))
+                for e in clean]
+    reference = [dict(e, target_mask=p["target_mask"].clone()) for e, p in zip(clean, poisoned)]
+    for e, r in zip(poisoned, reference):
+        e["target"][-2:] = float("nan")
+        e["target_mask"][-2:] = False
+        r["target_mask"][-2:] = False
+    a, b = fresh(), fresh()
+    ra = stplug.finetune(a, poisoned, epochs=1, batch_size=16, progress=False)
+    rb = stplug.finetune(b, reference, epochs=1, batch_size=16, progress=False)
+    assert ra.history[0]["loss"] == rb.history[0]["loss"]
+    wa, wb = adapter_weights(a), adapter_weights(b)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_a_nan_that_reaches_the_loss_names_the_example() -> None:
+    examples_ = data(32)
+    examples_[21] = dict(examples_[21], target=examples_[21]["target"].clone())
+    examples_[21]["target"][3, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="non-finite values in example 21: target"):
+        stplug.finetune(fresh(), examples_, epochs=1, batch_size=16, progress=False)
+
+
 def test_history_by_replay_or_duplicate(monkeypatch: pytest.MonkeyPatch) -> None:
     model = fresh()
     used = {"replay": 0}

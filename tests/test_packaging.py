@@ -32,7 +32,7 @@ def test_quickstart_example_runs(tmp_path: Path) -> None:
 
 def test_cli_lists_fusions(tmp_path: Path) -> None:
     done = subprocess.run(["stplug", "info"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and "fusions: attention, sum" in done.stdout
+    assert done.returncode == 0 and "fusions: attention, difference, sum" in done.stdout
 
 
 def test_ci_runs_the_readme_test_command() -> None:

@@ -309,3 +309,38 @@ def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
     finally:
         pluto_model.valid_only = original
     assert calls == [True, True, True]  # agents, map pieces, reference lines
+
+
+class _Interrupting:
+    """A sim planner that raises KeyboardInterrupt at its ``at``-th call (as a user's Ctrl-C would)."""
+
+    def __init__(self, planner: object, at: int) -> None:
+        self.inner, self.at, self.calls = planner, at, 0
+
+    def plan(self, observations: list, stream_ids: list) -> np.ndarray:
+        self.calls += 1
+        if self.calls == self.at:
+            raise KeyboardInterrupt
+        return self.inner.plan(observations, stream_ids)  # type: ignore[attr-defined]
+
+    def end(self, stream_ids: list) -> None:
+        self.inner.end(stream_ids)  # type: ignore[attr-defined]
+
+
+def test_an_interrupted_closed_loop_leaves_no_history_behind() -> None:
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
+    from stplug.sim import generate_log, make_scenario, run_closed_loop
+    from stplug.testing import randomise_adapter
+
+    torch.manual_seed(0)
+    model = stplug.attach(PlutoPlanner(TINY).eval(), config=stplug.STConfig(interval=2, window=4))
+    randomise_adapter(model)  # so that stale history would change the plans
+    logs = [generate_log(make_scenario(t, 1, duration=1.0)) for t in ("following_lane_with_lead", "starting_left_turn")]
+    planner = PlutoSimPlanner(model)
+    clean = run_closed_loop(logs, planner, reactive=False)
+    with pytest.raises(KeyboardInterrupt):
+        run_closed_loop(logs, _Interrupting(planner, at=6), reactive=False)
+    assert len(model.pool) == 0  # the interrupted run's streams were ended
+    again = run_closed_loop(logs, planner, reactive=False)
+    for a, b in zip(clean, again):
+        assert np.array_equal(a.ego.array, b.ego.array)

@@ -86,3 +86,51 @@ def test_ids_are_normalised_and_must_be_distinct() -> None:
         normalise_ids([1, 2, 1])
     with pytest.raises(TypeError, match="hashable"):
         normalise_ids([[1]])
+
+
+def test_a_bare_string_is_one_stream_id() -> None:
+    assert normalise_ids("ep0") == ["ep0"]
+    assert normalise_ids(b"ep0") == [b"ep0"]
+    assert normalise_ids(torch.tensor(7)) == [7]
+    pool = IntentionPool(span=2)
+    pool.push(["s1", "s2"], [frame(1), frame(2)])
+    pool.end("s1")
+    assert pool.stream_ids == ["s2"]
+
+
+def test_streams_and_end_streams_take_a_bare_string() -> None:
+    from stplug.toys import TINY, TOYS
+
+    toy = TOYS["pluto"]
+    model = stplug.attach(toy.build(TINY).eval(), toy.tap(TINY))
+    with torch.no_grad(), model.streams("ep0"):
+        model(toy.inputs(TINY, 1, seed=0))
+    assert model.pool.stream_ids == ["ep0"]
+    model.end_streams("ep0")
+    assert len(model.pool) == 0
+
+
+def test_pool_keeps_at_most_max_streams_forgetting_the_least_recently_used() -> None:
+    pool = IntentionPool(span=3, max_streams=3)
+    with pytest.warns(stplug.pool.PoolEvictionWarning, match="max_streams=3"):
+        for i in range(5):
+            pool.push([i], [frame(i)])
+            if i == 2:
+                pool.lookup([0], [-1])  # stream 0 was used last: stream 1 is the least recently used
+    assert pool.stream_ids == [0, 3, 4] and pool.evicted == 2
+    pool.push([0, 3, 4], [frame(9)] * 3)  # pushing streams that are kept evicts nothing
+    assert pool.evicted == 2 and pool.history_length(0) == 2
+
+
+def test_pool_memory_is_bounded_when_streams_are_never_ended() -> None:
+    pool = IntentionPool(span=4, max_streams=8)
+    with pytest.warns(stplug.pool.PoolEvictionWarning):
+        for i in range(1000):
+            pool.push([i], [frame(i)])
+    assert len(pool) == 8 and sum(pool.nbytes(s) for s in pool.stream_ids) == 8 * frame(0).nbytes
+
+
+def test_max_streams_is_validated() -> None:
+    with pytest.raises(stplug.ConfigError, match="max_streams"):
+        stplug.STConfig(max_streams=0)
+    assert stplug.STConfig(max_streams=None).max_streams is None

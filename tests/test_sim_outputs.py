@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stplug.sim import ExpertPlanner, IDMPlanner, cached_log, run_closed_loop
+from stplug.sim.world import LogCacheWarning
 from stplug.sim.report import evaluate, markdown_table, summarise, write_csv
 
 SHORT = 3.0
@@ -28,8 +30,58 @@ def test_cached_log_is_written_once_and_read_back(cache: Path) -> None:
     assert files[0].stat().st_mtime_ns == stamp
     assert np.array_equal(first.ego, again.ego) and np.array_equal(first.paths, again.paths)
     files[0].write_bytes(b"corrupt")  # a broken cache entry is regenerated, not trusted
-    third = cached_log("following_lane_with_lead", 1, SHORT)
+    with pytest.warns(LogCacheWarning, match=str(files[0])):
+        third = cached_log("following_lane_with_lead", 1, SHORT)
     assert np.array_equal(third.ego, first.ego)
+
+
+@pytest.mark.parametrize("keep", [50_000, 2_000, 100])
+def test_a_truncated_cached_log_is_reported_with_its_path_and_rewritten(cache: Path, keep: int) -> None:
+    good = cached_log("changing_lane", 0, SHORT)
+    (path,) = cache.rglob("*.npz")
+    whole = path.read_bytes()
+    assert len(whole) > keep
+    path.write_bytes(whole[:keep])  # as `head -c KEEP good.npz > path` does
+    with pytest.warns(LogCacheWarning, match=f"{path}.*regenerating"):
+        again = cached_log("changing_lane", 0, SHORT)
+    assert np.array_equal(again.ego, good.ego) and np.array_equal(again.agents, good.agents)
+    assert path.read_bytes() == whole  # rewritten whole; the next read trusts it silently
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        cached_log("changing_lane", 0, SHORT)
+
+
+def test_a_flipped_byte_in_a_cached_log_is_caught_by_its_checksum(cache: Path) -> None:
+    good = cached_log("changing_lane", 0, SHORT)
+    (path,) = cache.rglob("*.npz")
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # inside the stored arrays, not the zip directory
+    path.write_bytes(bytes(data))
+    with pytest.warns(LogCacheWarning, match="unreadable"):
+        again = cached_log("changing_lane", 0, SHORT)
+    assert np.array_equal(again.ego, good.ego)
+
+
+def test_a_cached_log_of_another_scenario_under_this_name_is_caught(cache: Path) -> None:
+    cached_log("changing_lane", 0, SHORT)
+    other = cached_log("changing_lane", 1, SHORT)
+    first, second = sorted(cache.rglob("*.npz"))
+    assert first.name.endswith("-0-3s.npz")
+    first.write_bytes(second.read_bytes())  # seed 1's log under seed 0's name
+    with pytest.warns(LogCacheWarning, match="'seed': 1"):
+        log = cached_log("changing_lane", 0, SHORT)
+    assert log.scenario.seed == 0 and not np.array_equal(log.ego, other.ego)
+
+
+@pytest.mark.parametrize(("seed", "duration", "message"), [
+    (-3, SHORT, "seed is a non-negative integer, got -3"),
+    (0, 0.0, "duration is a positive number of seconds, got 0.0"),
+    (0, -5.0, "duration is a positive number of seconds, got -5.0"),
+])
+def test_cached_log_rejects_bad_seeds_and_durations(cache: Path, seed: int, duration: float, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        cached_log("changing_lane", seed, duration)
+    assert not list(cache.rglob("*.npz"))
 
 
 def test_tables_and_csv(tmp_path: Path) -> None:

@@ -151,3 +151,22 @@ def test_logs_written_by_worker_processes_equal_logs_written_here(tmp_path: obje
     for (scenario_type, seed), log in zip(jobs, parallel):
         here = generate_log(make_scenario(scenario_type, seed, duration=1.0))
         assert np.array_equal(log.ego, here.ego) and np.array_equal(log.agents, here.agents)
+
+
+def test_a_planner_without_plan_is_refused_before_driving(logs: list) -> None:
+    class NoPlan:
+        def act(self, observations: list) -> None: ...
+
+    with pytest.raises(TypeError, match="plan\\(observations, stream_ids\\).*NoPlan has none"):
+        run_closed_loop(logs, NoPlan(), reactive=False)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="duration must be a positive number"):
+        run_closed_loop(logs, ExpertPlanner(), reactive=False, duration=0.0)
+
+
+@pytest.mark.parametrize(("seed", "duration", "message"), [
+    (-1, 4.0, "non-negative integer, got -1"), (1.5, 4.0, "non-negative integer, got 1.5"),
+    (0, 0, "positive number of seconds, got 0"), (0, float("nan"), "positive number of seconds, got nan"),
+])
+def test_make_scenario_rejects_bad_seeds_and_durations(seed: object, duration: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_scenario("changing_lane", seed, duration)  # type: ignore[arg-type]

@@ -106,6 +106,11 @@ class PlanningLoss:
         trajectory = captured.trajectory
         target = batch["target"].to(trajectory.device, trajectory.dtype)
         mask = batch.get("target_mask")
+        if mask is not None:  # masked steps never reach the loss, whatever they hold (NaN included)
+            mask = torch.as_tensor(mask, device=target.device).bool()
+            if mask.shape == target.shape[:-1]:
+                target = target.masked_fill(~mask[..., None], 0.0)
+                batch = {**batch, "target": target}
         fixed = self.target_index(captured, batch)
         selector = self.selector if fixed is None else (lambda *_: fixed.to(trajectory.device))
         imitation, terms = imitation_loss(

@@ -44,8 +44,10 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.utils import write_file_atomic
+from stplug.utils.arguments import positive_int, seeds_text
 
 from .finetune import FinetuneSettings, finetune_adapter, resolve
+from .train_backbone import add_backbone_argument
 from .logs import parse_seeds
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
@@ -352,18 +354,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--grid", nargs="*", default=[], metavar="NAME=V1,V2", help="axes of one grid (their product)")
     parser.add_argument("--paper", action="store_true", help="the paper's interval, epochs and fusion x comfort studies")
     parser.add_argument("--quick", action="store_true", help="interval 10 vs 20 x 2 seeds on 3 short scenarios")
-    parser.add_argument("--seeds", default=None, help=f"fine-tuning seeds (default {PAPER_SEEDS}; --quick 0-1)")
+    parser.add_argument("--seeds", type=seeds_text, default=None, help=f"fine-tuning seeds (default {PAPER_SEEDS}; --quick 0-1)")
     parser.add_argument("--test", action="store_true", help=f"evaluate on the test seeds {TEST_SEEDS} (report once)")
-    parser.add_argument("--eval-seeds", default=None, help=f"per type (default {VALIDATION_SEEDS}, --test {TEST_SEEDS})")
+    parser.add_argument("--eval-seeds", type=seeds_text, default=None, help=f"per type (default {VALIDATION_SEEDS}, --test {TEST_SEEDS})")
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--backbone", default="pluto")
-    parser.add_argument("--workers", type=int, default=2)
+    add_backbone_argument(parser)
+    parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--versus", default=None, metavar="LABEL",
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
     args = parser.parse_args(argv)
-    if args.workers < 1:
-        parser.error(f"--workers must be >= 1, got {args.workers}")
+    chosen = [flag for flag, on in (("--grid", bool(args.grid)), ("--quick", args.quick), ("--paper", args.paper)) if on]
+    if len(chosen) > 1:
+        parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")
 
     base = FinetuneSettings(backbone=args.backbone)
     types = tuple(args.types)
@@ -374,13 +377,22 @@ def main(argv: list[str] | None = None) -> None:
     elif args.paper:
         grids = list(PAPER_GRIDS)
     else:
-        grids = [dict(parse_axis(a) for a in args.grid)]
+        try:
+            grids = [dict(parse_axis(a) for a in args.grid)]
+        except ValueError as err:
+            parser.error(str(err))
     seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
     eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
                                                    else TEST_SEEDS if args.test else VALIDATION_SEEDS))
     evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None)  # type: ignore[arg-type]
     sha = _weights_sha(base)
-    configs = configurations(base, grids)
+    try:  # every grid value is checked as FinetuneSettings before any work starts
+        configs = configurations(base, grids)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.versus and args.versus not in dict(configs):
+        parser.error(f"--versus {args.versus!r} is not a configuration of this grid; its labels: "
+                     f"{', '.join(repr(label) for label, _ in configs)}")
     runs = {label: [Run(replace(s, seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
     reference = Run(FinetuneSettings(backbone=base.backbone, weights=base.weights), evaluation, types, sha,
                     fine_tune=False)

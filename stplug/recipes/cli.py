@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+USAGE_ERROR = 2  # argparse's exit status for bad input
+DEBUG_VARIABLE = "STPLUG_DEBUG"  # =1: tracebacks instead of one-line errors
+# What bad input raises (ConfigError, TapError and AdapterFileError are ValueErrors; a missing or foreign file an
+# OSError): one line. Anything else is a bug and keeps its traceback.
+USER_ERRORS = (ValueError, KeyError, OSError)
 
 
 def info(_: list[str]) -> None:
@@ -41,7 +48,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("command", choices=sorted(COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in COMMANDS.items()))
     args, rest = parser.parse_known_args(argv[:1])
     module = COMMANDS[args.command][0]
-    getattr(importlib.import_module(module), ENTRY.get(module, "main"))(rest + argv[1:])
+    command = getattr(importlib.import_module(module), ENTRY.get(module, "main"))
+    try:
+        command(rest + argv[1:])
+    except USER_ERRORS as err:
+        if os.environ.get(DEBUG_VARIABLE) == "1":
+            raise
+        message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+        print(f"stplug {args.command}: error: {' '.join(message.split())} (traceback: {DEBUG_VARIABLE}=1)",
+              file=sys.stderr)
+        raise SystemExit(USAGE_ERROR) from None
 
 
 if __name__ == "__main__":

@@ -35,8 +35,13 @@ from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplay
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from stplug.utils import write_file_atomic
 
-from .finetune import FinetuneSettings, add_arguments, finetune_adapter, resolve
+from stplug.utils.arguments import output_folder, seeds_text
+
+from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
+
+DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {"no_history", "closed_loop.md", "closed_loop.csv", "training.png",
+                                    "backbone_vs_adapter.gif"}
 from .registry import Backbone
 from .stats import CONFIDENCE, paired_bootstrap
 
@@ -65,10 +70,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 scenario types, 1 seed each, 1 epoch (a smoke run)")
     add_arguments(parser)
-    parser.add_argument("--eval-seeds", default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
-    parser.add_argument("--out", type=Path, default=Path("stplug-demo"))
+    parser.add_argument("--eval-seeds", type=seeds_text, default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
+    parser.add_argument("--out", type=output_folder(DEMO_OUTPUT_NAMES), default=Path("stplug-demo"))
     args = parser.parse_args(argv)
-    settings = FinetuneSettings.from_args(args)
+    settings = settings_or_exit(parser, args)
     backbone, weights, train_seeds = resolve(settings)
     control = replace(settings, interval=NO_HISTORY_INTERVAL)
 

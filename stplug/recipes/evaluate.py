@@ -12,6 +12,9 @@ import stplug
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.report import evaluate, markdown_table
 
+from stplug.files import AdapterFileError, read_adapter
+from stplug.utils.arguments import existing_file, existing_folder, seeds_text
+
 from .logs import logs_for, parse_seeds
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
@@ -22,11 +25,16 @@ EVAL_SEEDS = "0-1"
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug eval", description="the backbone (and an adapter) in closed loop")
     add_backbone_argument(parser)
-    parser.add_argument("--weights", type=Path, default=None, help="weight file (default: the shipped weights)")
-    parser.add_argument("--adapter", type=Path, default=None, help="an adapter folder to evaluate as well")
-    parser.add_argument("--seeds", default=EVAL_SEEDS)
+    parser.add_argument("--weights", type=existing_file, default=None, help="weight file (default: the shipped weights)")
+    parser.add_argument("--adapter", type=existing_folder, default=None, help="an adapter folder to evaluate as well")
+    parser.add_argument("--seeds", type=seeds_text, default=EVAL_SEEDS)
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     args = parser.parse_args(argv)
+    if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
+        try:
+            read_adapter(args.adapter)
+        except AdapterFileError as err:
+            parser.error(str(err))
     backbone = get_backbone(args.backbone)
     weights = args.weights or backbone.weights
     logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")

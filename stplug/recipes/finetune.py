@@ -37,6 +37,10 @@ from stplug.utils import write_file_atomic
 
 from .logs import logs_for, parse_seeds
 from .past_frames import with_past_frames
+from stplug.utils.arguments import (
+    existing_file, non_negative_float, non_negative_int, output_folder, positive_int, seeds_text, share,
+)
+
 from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
 
@@ -70,9 +74,13 @@ class FinetuneSettings:
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES), ("history_dropout", 0 <= self.history_dropout < 1)]
+        from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
+
+        checks.append(("fusion", self.fusion in FUSIONS))
         bad = [name for name, ok in checks if not ok]
         if bad:
-            raise ValueError(f"FinetuneSettings: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}")
+            hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
+            raise ValueError(f"FinetuneSettings: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}{hint}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -89,27 +97,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The fine-tuning options, shared by ``stplug finetune`` and ``stplug demo``."""
     add_backbone_argument(parser)
     d = DEFAULTS
-    parser.add_argument("--weights", default=None, help="the frozen backbone's weight file (default: the shipped weights)")
-    parser.add_argument("--finetune-seeds", default=None,
+    parser.add_argument("--weights", type=existing_file_text, default=None,
+                        help="the frozen backbone's weight file (default: the shipped weights)")
+    parser.add_argument("--finetune-seeds", type=seeds_text, default=None,
                         help="log seeds per type (default: the backbone's phase-1 training seeds, 100-111 for pluto)")
-    parser.add_argument("--epochs", type=int, default=d.epochs)
+    parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--fusion", default=d.fusion)
-    parser.add_argument("--interval", type=int, default=d.interval, help="frames between pool slots")
+    parser.add_argument("--interval", type=positive_int, default=d.interval, help="frames between pool slots")
     parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
                         help="relative (default, LHPF's code): smooth-L1 between the plan's and the ground truth's "
                              "squared excess over nuPlan's limits; hinge: any excess")
-    parser.add_argument("--comfort-weight", type=float, default=d.comfort_weight,
+    parser.add_argument("--comfort-weight", type=non_negative_float, default=d.comfort_weight,
                         help=f"weight of the comfort term (default {d.comfort_weight}: off)")
     parser.add_argument("--comfort-smoothing", choices=("nuplan", "none"), default=d.comfort_smoothing,
                         help="filter the plan like nuPlan's comfort metric first (default), or not (the paper)")
     parser.add_argument("--comfort-heading", choices=("channels", "xy"), default=d.comfort_heading,
                         help="headings for the comfort term from the heading channels (default) or from x, y")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
-    parser.add_argument("--history-dropout", type=float, default=d.history_dropout,
+    parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
-    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--seed", type=non_negative_int, default=d.seed)
+
+
+OUTPUT_NAMES = {"adapter", "checkpoints", "training.json"}  # what finetune_adapter writes under --out
+
+
+def existing_file_text(text: str) -> str:
+    """--weights: a file that exists (kept as text: FinetuneSettings stores it)."""
+    return str(existing_file(text))
+
+
+def settings_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> FinetuneSettings:
+    """The FinetuneSettings of parsed arguments; a combination they reject ends the command (argparse's exit 2)."""
+    try:
+        settings = FinetuneSettings.from_args(args)
+        resolve(settings)
+    except (ValueError, KeyError) as err:
+        parser.error(str(err.args[0] if err.args else err))
+    return settings
 
 
 def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
@@ -175,9 +202,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug finetune", description=__doc__.splitlines()[0])
     add_arguments(parser)
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--out", type=Path, default=Path("stplug-adapter"))
+    parser.add_argument("--out", type=output_folder(OUTPUT_NAMES), default=Path("stplug-adapter"),
+                        help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter)")
     args = parser.parse_args(argv)
-    settings = FinetuneSettings.from_args(args)
+    settings = settings_or_exit(parser, args)
     done = finetune_adapter(settings, args.out, args.types)
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "

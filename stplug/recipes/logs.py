@@ -6,23 +6,11 @@ from collections.abc import Sequence
 
 from stplug.sim import Log, cached_logs
 from stplug.utils import Progress
+from stplug.utils.arguments import parse_seeds
+
+__all__ = ["LOG_WORKERS", "logs_for", "parse_seeds"]
 
 LOG_WORKERS = 2  # processes that write missing expert logs (this machine has 2 cores)
-
-
-def parse_seeds(text: str) -> list[int]:
-    """'0-9' or '0,3,5' or '7' -> seeds; anything else is a ValueError that quotes it."""
-    out: list[int] = []
-    try:
-        for part in text.split(","):
-            if "-" in part:
-                lo, hi = part.split("-")
-                out += list(range(int(lo), int(hi) + 1))
-            else:
-                out.append(int(part))
-    except ValueError as err:
-        raise ValueError(f"seeds {text!r}: expected a range '0-9', a list '0,3,5' or one seed") from err
-    return out
 
 
 def logs_for(types: Sequence[str], seeds: Sequence[int], label: str, duration: float | None = None,

@@ -16,6 +16,8 @@ import torch
 
 from stplug.sim import SCENARIO_TYPES
 
+from stplug.utils.arguments import non_negative_int, positive_float, positive_int, seeds_text
+
 from .logs import logs_for, parse_seeds
 from .registry import backbone_names, get_backbone
 
@@ -35,14 +37,14 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug train-backbone", description="phase-1 training on expert logs")
     add_backbone_argument(parser)
     parser.add_argument("--preset", choices=sorted(backbone.presets), default=backbone.default_preset)
-    parser.add_argument("--seeds", default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
+    parser.add_argument("--seeds", type=seeds_text, default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--epochs", type=int, default=backbone.train_epochs)
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--perturbed", type=int, default=backbone.perturbed,
+    parser.add_argument("--epochs", type=positive_int, default=backbone.train_epochs)
+    parser.add_argument("--batch-size", type=positive_int, default=32)
+    parser.add_argument("--lr", type=positive_float, default=1e-3)
+    parser.add_argument("--perturbed", type=non_negative_int, default=backbone.perturbed,
                         help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
     args = parser.parse_args(argv)
     started = time.perf_counter()

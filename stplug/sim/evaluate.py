@@ -13,8 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..utils import write_file_atomic
-from ..utils import Progress
+from ..utils import Progress, write_file_atomic
+from ..utils.arguments import non_negative_int
 from .expert import ExpertPlanner, IDMPlanner
 from .report import evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
@@ -24,7 +24,7 @@ from .world import LogReplayPlanner, cached_log
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug sim-eval", description=__doc__.splitlines()[0])
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=[0, 1])
     parser.add_argument("--duration", type=float, default=DURATION, help="seconds of closed loop (default 15)")
     parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
     args = parser.parse_args(argv)

@@ -8,6 +8,8 @@ expert to make the log. The state given is the one at the log's first frame,
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -334,6 +336,11 @@ def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> 
     """The scenario of this type and seed (bit-for-bit reproducible)."""
     if scenario_type not in BUILDERS:
         raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(SCENARIO_TYPES)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"a scenario seed is a non-negative integer, got {seed!r} (scenario type {scenario_type!r})")
+    if isinstance(duration, bool) or not isinstance(duration, (int, float, np.number)) or not 0 < duration < math.inf:
+        raise ValueError(f"a scenario's duration is a positive number of seconds, got {duration!r}")
+    seed, duration = int(seed), float(duration)
     rng = np.random.default_rng([SCENARIO_TYPES.index(scenario_type), seed])
     setup = BUILDERS[scenario_type](rng)
     setup.roadmap.name = f"{scenario_type}-{seed}"

@@ -20,8 +20,12 @@ the same steps as one process would; only rank 0 writes files.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
+import math
+import numbers
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -33,7 +37,7 @@ from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import default_collate
 
-from ..files import CONFIG_NAME, WEIGHTS_NAME, read_adapter_config, write_adapter_files
+from ..files import CONFIG_NAME, WEIGHTS_NAME, AdapterFileError, read_adapter, write_adapter_files
 from ..losses import PlanningLoss
 from ..model import STModel
 from . import distributed
@@ -42,7 +46,14 @@ from .loop import epoch_batches, run_epochs
 from .schedule import warmup_cosine
 
 TRAINER_STATE = "trainer_state.pt"
+TRAINER_DIGEST = "trainer_state.sha256"  # the state file's SHA-256, checked before it is loaded
+CHECKPOINT_FILES = {CONFIG_NAME, WEIGHTS_NAME, TRAINER_STATE, TRAINER_DIGEST}
 MAX_WARMUP_FRACTION = 0.6  # of all steps, so that short runs still decay
+DATA_PROBES = 64  # examples hashed (evenly spaced) into a run's data fingerprint
+
+
+class CheckpointWarning(UserWarning):
+    """A fine-tuning checkpoint could not be used; an earlier one (or a fresh start) was taken instead."""
 
 LossFn = Callable[[Any, Any, Mapping[str, Any]], "Tensor | tuple[Tensor, dict[str, float]]"]
 
@@ -74,20 +85,127 @@ def _save_checkpoint(model: STModel, folder: Path, state: dict[str, Any]) -> Pat
     path = folder / f"epoch-{state['epoch']:04d}"
     buffer = io.BytesIO()
     torch.save(state, buffer)
-    with atomic_folder(path, {CONFIG_NAME, WEIGHTS_NAME, TRAINER_STATE}) as tmp:
+    blob = buffer.getvalue()
+    with atomic_folder(path, CHECKPOINT_FILES) as tmp:
         write_adapter_files(model, tmp)
-        (tmp / TRAINER_STATE).write_bytes(buffer.getvalue())
+        (tmp / TRAINER_STATE).write_bytes(blob)
+        (tmp / TRAINER_DIGEST).write_text(hashlib.sha256(blob).hexdigest() + "\n")
     return path
 
 
-def _load_checkpoint(model: STModel, path: Path) -> dict[str, Any]:
-    from safetensors.torch import load_file
+class CheckpointError(ValueError):
+    """A checkpoint folder that is corrupt or incomplete (the previous epoch's is tried next)."""
 
-    saved = read_adapter_config(path)
-    if saved["config"] != model.config.to_dict() or saved["tap"] != model.tap.to_dict():
-        raise ValueError(f"checkpoint {path} was written for another STConfig or Tap; use a fresh checkpoint_dir")
-    model.load_adapter_state_dict(load_file(str(path / WEIGHTS_NAME)))
-    return torch.load(path / TRAINER_STATE, weights_only=True)
+
+def _read_checkpoint(path: Path) -> tuple[dict[str, Tensor], dict[str, Any], dict[str, Any]]:
+    """(adapter state, adapter config fields, trainer state) of a checkpoint, every file verified."""
+    try:
+        saved = read_adapter(path)  # weights' and config's SHA-256 checked
+    except AdapterFileError as err:
+        raise CheckpointError(str(err)) from err
+    state_file, digest_file = path / TRAINER_STATE, path / TRAINER_DIGEST
+    if not digest_file.is_file():
+        raise CheckpointError(f"{digest_file} not found")
+    blob = state_file.read_bytes()
+    digest = hashlib.sha256(blob).hexdigest()
+    if digest != digest_file.read_text().strip():
+        raise CheckpointError(f"{state_file} is corrupt: sha256 {digest[:12]}..., {TRAINER_DIGEST} says "
+                              f"{digest_file.read_text().strip()[:12]}...")
+    try:
+        state = torch.load(io.BytesIO(blob), weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unreadable state is the same failure
+        raise CheckpointError(f"{state_file} cannot be read ({type(err).__name__}: {err})") from err
+    return saved.state, {"config": saved.config.to_dict(), "tap": saved.tap.to_dict()}, state
+
+
+def _latest_good_checkpoint(folder: Path) -> tuple[Path, dict[str, Tensor], dict[str, Any], dict[str, Any]] | None:
+    """The newest checkpoint whose files all verify; unusable newer ones are reported and skipped."""
+    for path in reversed(_checkpoints(folder)):
+        try:
+            return (path, *_read_checkpoint(path))
+        except CheckpointError as err:
+            warnings.warn(f"checkpoint {path} is not usable ({err}); trying the previous epoch", CheckpointWarning,
+                          stacklevel=4)
+    return None
+
+
+def _hash_value(digest: Any, value: Any) -> None:
+    if isinstance(value, Tensor):
+        t = value.detach().cpu().contiguous()
+        digest.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(value, Mapping):
+        for k in sorted(value, key=str):
+            digest.update(f"K{k!r}".encode())
+            _hash_value(digest, value[k])
+    elif isinstance(value, (list, tuple)):
+        digest.update(f"L{len(value)}".encode())
+        for v in value:
+            _hash_value(digest, v)
+    else:
+        digest.update(repr(value).encode())
+
+
+def data_fingerprint(data: Sequence[Any]) -> dict[str, Any]:
+    """How many examples, and the SHA-256 of up to DATA_PROBES of them (evenly spaced): what a resume must match."""
+    n = len(data)
+    picks = sorted({round(i * (n - 1) / max(DATA_PROBES - 1, 1)) for i in range(min(n, DATA_PROBES))})
+    digest = hashlib.sha256()
+    for i in picks:
+        digest.update(f"#{i}".encode())
+        _hash_value(digest, data[i])
+    return {"examples": n, "sha256": digest.hexdigest()}
+
+
+def _check_arguments(**values: Any) -> None:
+    """Every numeric argument of finetune, named in the error when it is out of range."""
+    rules = {
+        "epochs": (True, lambda v: v >= 1, "an integer >= 1"),
+        "batch_size": (True, lambda v: v >= 1, "an integer >= 1"),
+        "seed": (True, lambda v: v >= 0, "an integer >= 0"),
+        "lr": (False, lambda v: v > 0, "a number > 0"),
+        "weight_decay": (False, lambda v: v >= 0, "a number >= 0"),
+        "warmup_epochs": (False, lambda v: v >= 0, "a number >= 0"),
+        "min_lr": (False, lambda v: v >= 0, "a number >= 0"),
+        "clip_norm": (False, lambda v: v > 0, "a number > 0 (the gradient norm's ceiling)"),
+    }
+    for name, (integer, ok, what) in rules.items():
+        v = values[name]
+        kind_ok = isinstance(v, numbers.Integral) if integer else isinstance(v, numbers.Real)
+        if isinstance(v, bool) or not kind_ok or not math.isfinite(float(v)) or not ok(v):
+            raise ValueError(f"finetune(): {name} must be {what}, got {v!r}")
+    if values["min_lr"] > values["lr"]:
+        raise ValueError(f"finetune(): min_lr ({values['min_lr']!r}) cannot exceed lr ({values['lr']!r})")
+    if values["resume"] not in (True, False, "force"):
+        raise ValueError(f"finetune(): resume must be True, False or 'force', got {values['resume']!r}")
+
+
+def _non_finite_examples(examples: Sequence[Any], indices: Sequence[int]) -> list[str]:
+    """'example 17: target' for each example holding NaN or inf where the loss reads it (masked targets excluded)."""
+    found = []
+    for i, example in zip(indices, examples):
+        bad = []
+
+        def visit(value: Any, where: str, _bad: list[str] = bad) -> None:
+            if isinstance(value, Tensor):
+                if value.is_floating_point() and not torch.isfinite(value).all():
+                    _bad.append(where)
+            elif isinstance(value, Mapping):
+                for k, v in value.items():
+                    visit(v, f"{where}.{k}" if where else str(k))
+            elif isinstance(value, (list, tuple)):
+                for j, v in enumerate(value):
+                    visit(v, f"{where}[{j}]")
+
+        if isinstance(example, Mapping) and isinstance(example.get("target"), Tensor) and "target_mask" in example:
+            target, mask = example["target"], torch.as_tensor(example["target_mask"]).bool()
+            visit(target.masked_fill(~mask[..., None], 0.0) if mask.shape == target.shape[:-1] else target, "target")
+            visit({k: v for k, v in example.items() if k != "target"}, "")
+        else:
+            visit(example, "")
+        if bad:
+            found.append(f"example {i}: {', '.join(bad[:4])}")
+    return found
 
 
 def finetune(
@@ -104,7 +222,7 @@ def finetune(
     clip_norm: float = 5.0,
     seed: int = 0,
     checkpoint_dir: str | Path | None = None,
-    resume: bool = True,
+    resume: bool | str = True,
     progress: bool = True,
     collate: Callable[[list[Any]], Any] = default_collate,
 ) -> FinetuneResult:
@@ -113,12 +231,16 @@ def finetune(
     loss_fn(output, captured, batch) -> loss or (loss, logs); default
     PlanningLoss for the model's tap. With ``checkpoint_dir`` an adapter
     folder plus trainer state is written after every epoch, and (resume=True)
-    a later call continues from the newest one. The model is left in eval mode.
+    a later call continues from the newest checkpoint whose files verify (a
+    corrupt one is reported and the epoch before it is used). A resume whose
+    data fingerprint or settings (lr, schedule, batch size, seed, ...) differ
+    from the checkpoint's is refused; resume="force" continues anyway. The
+    model is left in eval mode.
     """
     if not isinstance(model, STModel):
         raise TypeError(f"finetune() needs the model returned by stplug.attach, got {type(model).__name__}")
-    if epochs < 1 or batch_size < 1:
-        raise ValueError(f"epochs and batch_size must be >= 1, got {epochs} and {batch_size}")
+    _check_arguments(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                     warmup_epochs=warmup_epochs, min_lr=min_lr, clip_norm=clip_norm, seed=seed, resume=resume)
     if not isinstance(data, Sequence) or len(data) == 0:
         raise ValueError("finetune() needs a non-empty sequence of examples (a list or a map-style dataset)")
     params = model.trainable_parameters()
@@ -141,7 +263,7 @@ def _train(
     model: STModel, data: Sequence[Mapping[str, Any]], loss_fn: LossFn, info: distributed.DistInfo,
     device: torch.device, epochs: int, batch_size: int, lr: float, weight_decay: float,
     warmup_epochs: float, min_lr: float, clip_norm: float, seed: int, checkpoint_dir: Path | None,
-    resume: bool, show_progress: bool, collate: Callable[[list[Any]], Any],
+    resume: bool | str, show_progress: bool, collate: Callable[[list[Any]], Any],
 ) -> FinetuneResult:
     torch.manual_seed(seed)
     params = model.trainable_parameters()
@@ -154,14 +276,31 @@ def _train(
     scheduler = warmup_cosine(optimizer, total_steps, warmup, min_lr)
     result = FinetuneResult()
     start_epoch = 0
-    if checkpoint_dir is not None and resume and _checkpoints(checkpoint_dir):
-        latest = _checkpoints(checkpoint_dir)[-1]
-        state = _load_checkpoint(model, latest)
+    settings = {"epochs": epochs, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
+                "warmup_epochs": warmup_epochs, "min_lr": min_lr, "clip_norm": clip_norm, "seed": seed,
+                "world_size": info.world_size}
+    fingerprint = data_fingerprint(data) if checkpoint_dir is not None else None
+    found = _latest_good_checkpoint(checkpoint_dir) if checkpoint_dir is not None and resume else None
+    if found is not None:
+        latest, adapter_state, saved, state = found
+        if saved["config"] != model.config.to_dict() or saved["tap"] != model.tap.to_dict():
+            raise ValueError(f"checkpoint {latest} was written for another STConfig or Tap; use a fresh checkpoint_dir")
         if state["steps_per_epoch"] != steps_per_epoch or state["epochs"] != epochs:
             raise ValueError(
                 f"checkpoint {latest} was made for {state['epochs']} epochs of {state['steps_per_epoch']} steps; "
                 f"this run has {epochs} of {steps_per_epoch}"
             )
+        changed = [f"{k}: checkpoint {state.get('settings', {}).get(k)!r}, now {v!r}" for k, v in settings.items()
+                   if state.get("settings", {}).get(k) != v]
+        if state.get("data") != fingerprint:
+            changed.append(f"data: checkpoint {state.get('data')}, now {fingerprint}")
+        if changed and resume != "force":
+            raise ValueError(f"checkpoint {latest} was made by another run ({'; '.join(changed)}); resuming would mix "
+                             "two runs' schedules. Use a fresh checkpoint_dir, or resume='force' to continue anyway")
+        if changed:
+            warnings.warn(f"resuming {latest} although {'; '.join(changed)} (resume='force')", CheckpointWarning,
+                          stacklevel=3)
+        model.load_adapter_state_dict(adapter_state)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["rng"])
@@ -184,7 +323,11 @@ def _train(
         returned = loss_fn(output, model.captured, batch)
         loss, logs = returned if isinstance(returned, tuple) else (returned, {"loss": float(returned.detach())})
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"loss is {float(loss.detach())} at epoch {epoch_of_step['epoch'] + 1}; logs {logs}")
+            culprits = _non_finite_examples([data[i] for i in local], local)
+            where = f"; non-finite values in {'; '.join(culprits[:8])}" if culprits else "; no input holds NaN or inf"
+            raise FloatingPointError(
+                f"loss is {float(loss.detach())} at epoch {epoch_of_step['epoch'] + 1}; logs {logs}{where}"
+            )
         logs = dict(logs)
         logs.setdefault("loss", float(loss.detach()))
         # Each rank's mean weighted by its share, so DDP's average is the global mean.
@@ -198,6 +341,7 @@ def _train(
                 "epoch": len(history), "epochs": epochs, "steps_per_epoch": steps_per_epoch,
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "rng": torch.get_rng_state(), "history": json.dumps(history),
+                "settings": settings, "data": fingerprint,
             }
             result.checkpoint = _save_checkpoint(model, checkpoint_dir, state)
         distributed.barrier(info)

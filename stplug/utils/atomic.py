@@ -37,14 +37,78 @@ def write_file_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
     return path
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def _token_parts(name: str, prefix: str) -> tuple[int | None, str]:
+    """'.a.tmp-123-abcd' -> (123, 'abcd'); a name without a pid (older stplug) -> (None, token)."""
+    rest = name[len(prefix):]
+    pid, _, token = rest.partition("-")
+    return (int(pid), token) if token and pid.isdigit() else (None, rest)
+
+
+def recover_folder(path: str | os.PathLike[str]) -> list[str]:
+    """Finish or roll back a folder swap that a killed process left half done; remove stale temporaries.
+
+    A swap renames ``path`` to ``.NAME.old-T`` and then ``.NAME.tmp-PID-T`` to ``path``. Found
+    with ``path`` missing: a complete ``tmp`` of the same token is moved into place (the swap is
+    finished), else the old copy is moved back (rolled back). Old copies next to a present ``path``
+    and temporaries of processes that no longer run are removed. Returns what was done, one line each.
+    """
+    path = Path(path)
+    parent = path.parent
+    if not parent.is_dir():
+        return []
+    done: list[str] = []
+    tmp_prefix, old_prefix = f".{path.name}.tmp-", f".{path.name}.old-"
+    temporaries = {}
+    olds = []
+    for entry in parent.iterdir():
+        if entry.name.startswith(tmp_prefix):
+            pid, token = _token_parts(entry.name, tmp_prefix)
+            if pid is None or not _pid_alive(pid) or pid == os.getpid():
+                temporaries[token] = entry
+        elif entry.name.startswith(old_prefix):
+            olds.append(entry)
+    if not path.exists() and olds:
+        newest = max(olds, key=lambda p: p.stat().st_mtime_ns)
+        token = newest.name[len(old_prefix):]
+        finished = temporaries.pop(token, None)
+        if finished is not None:
+            os.rename(finished, path)
+            done.append(f"finished the interrupted save of {path} (from {finished.name})")
+        else:
+            os.rename(newest, path)
+            olds.remove(newest)
+            done.append(f"restored {path} from {newest.name} (an interrupted save)")
+    for old in olds:
+        if old.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            done.append(f"removed the stale copy {old.name}")
+    for tmp in temporaries.values():
+        shutil.rmtree(tmp, ignore_errors=True)
+        done.append(f"removed the stale temporary {tmp.name}")
+    return done
+
+
 @contextmanager
 def atomic_folder(path: str | os.PathLike[str], allowed: set[str]) -> Iterator[Path]:
     """Yield a fresh temporary folder that replaces ``path`` when the block succeeds.
 
     An existing ``path`` is replaced only if it holds nothing but ``allowed``
-    names (an earlier save), so unrelated files are never deleted.
+    names (an earlier save), so unrelated files are never deleted. What an
+    earlier, killed save left is recovered first (``recover_folder``). If the
+    second rename fails, the old folder is put back before the error propagates.
     """
     path = Path(path)
+    recover_folder(path)
     if path.exists():
         if not path.is_dir():
             raise FileExistsError(f"{path} exists and is not a folder")
@@ -53,14 +117,18 @@ def atomic_folder(path: str | os.PathLike[str], allowed: set[str]) -> Iterator[P
             raise FileExistsError(f"{path} holds other files ({foreign[:5]}); refusing to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex[:8]
-    tmp = path.with_name(f".{path.name}.tmp-{token}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{token}")
     tmp.mkdir()
     try:
         yield tmp
         if path.exists():
             old = path.with_name(f".{path.name}.old-{token}")
             os.rename(path, old)
-            os.rename(tmp, path)
+            try:
+                os.rename(tmp, path)
+            except BaseException:
+                os.rename(old, path)  # roll back: the previous folder stays where it was
+                raise
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, path)

@@ -1,0 +1,103 @@
+"""Command-line argument types: every value is checked when it is parsed, before any work starts.
+
+Each function is an ``argparse`` ``type=``: it returns the converted value or raises
+``argparse.ArgumentTypeError``, so a bad value ends the command at once with argparse's one-line
+``error: argument --name: ...`` and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+_RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9', '0,3,5', '7' or a mix ('0-2,7') -> seeds, ascending ranges of non-negative integers.
+
+    Anything else (a negative seed, 'abc', '1-2-3', a descending range '5-1', a repeated
+    seed, an empty list) is a ValueError that quotes the text and says what is expected.
+    """
+    expected = "expected non-negative seeds as a range '0-9', a list '0,3,5' or one seed '7'"
+    out: list[int] = []
+    for part in str(text).split(","):
+        match = _RANGE.match(part.strip())
+        if match is None:
+            raise ValueError(f"seeds {text!r}: {part.strip()!r} is not a seed or a range; {expected}")
+        lo = int(match.group(1))
+        hi = int(match.group(2)) if match.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"seeds {text!r}: the range {part.strip()!r} is empty (it runs downwards); {expected}")
+        out += list(range(lo, hi + 1))
+    repeated = sorted({s for s in out if out.count(s) > 1})
+    if repeated:
+        raise ValueError(f"seeds {text!r}: seed(s) {repeated} appear more than once")
+    return out
+
+
+def seeds_text(text: str) -> str:
+    """A seed list as written (checked by parse_seeds); the text itself is kept, as configurations store it."""
+    try:
+        parse_seeds(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+    return text
+
+
+def _number(kind: Callable[[str], float], test: Callable[[float], bool], what: str) -> Callable[[str], float]:
+    def convert(text: str) -> float:
+        try:
+            value = kind(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from err
+        if not math.isfinite(value) or not test(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}")
+        return value
+
+    convert.__name__ = what.replace(" ", "_")
+    return convert
+
+
+non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
+positive_float = _number(float, lambda v: v > 0, "a number > 0")
+non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
+share = _number(float, lambda v: 0 <= v < 1, "a share in [0, 1)")
+
+
+def existing_file(text: str) -> Path:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text}: no such file" if not path.exists() else f"{text} is not a file")
+    return path
+
+
+def existing_folder(text: str) -> Path:
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: no such folder" if not path.exists() else f"{text} is not a folder")
+    return path
+
+
+def output_folder(allowed: set[str]) -> Callable[[str], Path]:
+    """A folder to write into: absent, empty, or holding only ``allowed`` names (an earlier run's output)."""
+
+    def convert(text: str) -> Path:
+        path = Path(text)
+        if path.exists() and not path.is_dir():
+            raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+        if path.is_dir():
+            foreign = sorted(p.name for p in path.iterdir() if p.name not in allowed)
+            if foreign:
+                raise argparse.ArgumentTypeError(
+                    f"{text} holds files this command does not write ({', '.join(foreign[:5])}); "
+                    "choose another --out so that nothing there is replaced"
+                )
+        return path
+
+    convert.__name__ = "output_folder"
+    return convert

@@ -1,0 +1,89 @@
+"""The command line refuses bad arguments before any work: one line on stderr, exit status 2, no traceback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from stplug.recipes.cli import main
+from stplug.utils.arguments import parse_seeds
+
+
+def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and "Traceback" not in "\n".join(err)
+    return err[-1]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["ablate", "--seeds", "abc"], "'abc' is not a seed or a range"),
+    (["ablate", "--seeds", "-3"], "'-3' is not a seed or a range"),
+    (["ablate", "--seeds", "1-2-3"], "'1-2-3' is not a seed or a range"),
+    (["ablate", "--seeds", "5-1"], "the range '5-1' is empty"),
+    (["ablate", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+    (["ablate", "--grid", "fusion=nope"], "invalid fusion='nope' \\(registered fusions: attention, difference, sum\\)"),
+    (["ablate", "--grid", "interval=0"], "invalid interval=0"),
+    (["ablate", "--grid", "colour=red"], "'colour' is not a fine-tuning setting"),
+    (["ablate", "--grid", "interval=10", "--quick"], "--grid and --quick each choose the grid"),
+    (["ablate", "--grid", "interval=10,20", "--versus", "interval=5"], "'interval=5' is not a configuration"),
+    (["eval", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
+    (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
+    (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
+    (["finetune", "--epochs", "-1"], "--epochs: '-1' is not an integer >= 1"),
+    (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
+    (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
+    (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
+    (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
+    (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
+    (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
+])
+def test_bad_arguments_end_the_command_at_once(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    import re
+
+    line = fails(argv, capsys)
+    assert re.search(message, line), line
+
+
+def test_an_output_folder_with_foreign_files_is_refused_before_training(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "notes.txt").write_text("precious")
+    line = fails(["finetune", "--out", str(tmp_path)], capsys)
+    assert "holds files this command does not write (notes.txt)" in line
+    assert (tmp_path / "notes.txt").read_text() == "precious"
+
+
+def test_a_corrupt_adapter_is_refused_before_driving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "adapter_config.json").write_text("{not json")
+    line = fails(["eval", "--adapter", str(tmp_path)], capsys)
+    assert "adapter_config.json is not valid JSON" in line
+
+
+def test_errors_after_parsing_are_one_line_unless_debugging(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    import stplug.recipes.evaluate as evaluate
+
+    def broken(*_: object, **__: object) -> None:
+        raise FileNotFoundError(f"{tmp_path}/gone.npz: no such file")
+
+    monkeypatch.setattr(evaluate, "logs_for", broken)
+    line = fails(["eval", "--seeds", "0"], capsys)
+    assert line == f"stplug eval: error: {tmp_path}/gone.npz: no such file (traceback: STPLUG_DEBUG=1)"
+    monkeypatch.setenv("STPLUG_DEBUG", "1")
+    with pytest.raises(FileNotFoundError, match="gone.npz"):
+        main(["eval", "--seeds", "0"])
+
+
+@pytest.mark.parametrize(("text", "seeds"), [("0-3", [0, 1, 2, 3]), ("0,3,5", [0, 3, 5]), ("7", [7]),
+                                             ("0-2,7", [0, 1, 2, 7]), (" 4 ", [4])])
+def test_seed_lists(text: str, seeds: list[int]) -> None:
+    assert parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["", "a", "-1", "1-", "1-2-3", "3-1", "1,1", "0-2,2", "1.5"])
+def test_bad_seed_lists(text: str) -> None:
+    with pytest.raises(ValueError, match="seeds"):
+        parse_seeds(text)
