@@ -36,7 +36,7 @@ from stplug.sim.ego import WHEELBASE
 from stplug.sim.expert import lane_sequence
 from stplug.sim.geometry import Polyline, to_frame
 from stplug.sim.observation import Observation
-from stplug.sim.roadmap import RoadMap
+from stplug.sim.roadmap import LANE_REACH, RoadMap
 from stplug.sim.state import EgoStates, as_ego_states
 
 REF_SPACING = 1.0  # m between reference-line points
@@ -151,11 +151,14 @@ def reference_lanes(obs: Observation) -> list[list[int]]:
     heading = float(obs.ego_now.heading)
     centre = obs.ego_now.centre
     roadmap = obs.roadmap
-    own = roadmap.nearest_lane(centre, heading, prefer=obs.route)
+    s_all, d_all, ids = roadmap.lane_offsets(centre[None], LANE_REACH)  # every lane's (s, d) once
+    own = roadmap.nearest_of(s_all[0], d_all[0], ids, heading, prefer=obs.route)
+    column = {int(lane): j for j, lane in enumerate(ids)}
     starts = [own] + [n for n in (roadmap.lanes[own].left, roadmap.lanes[own].right) if n is not None]
     out = []
     for lane in starts:
-        s_on, _ = roadmap.lanes[lane].centerline.project(centre)
+        j = column[lane]  # lane_offsets' s is the lane's own projection, to the bit, within reach
+        s_on = s_all[0, j] if np.isfinite(d_all[0, j]) else roadmap.lanes[lane].centerline.project(centre)[0]
         out.append(lane_sequence(roadmap, lane, obs.route, float(s_on) + 130.0))
     return out
 

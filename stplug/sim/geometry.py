@@ -62,6 +62,11 @@ class Polyline:
         y = y + beyond * np.sin(heading)
         return np.stack([x, y], axis=-1), heading
 
+    def heading_at(self, s: Array | float) -> Array:
+        """Headings (...) at arc lengths s, clamped to the ends: ``interpolate(s)[1]`` without the positions."""
+        inside = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
+        return np.interp(inside, self.s, self.unwrapped_heading)
+
     def project(self, xy: Array) -> tuple[Array, Array]:
         """(s, d) of points (..., 2): arc length of the nearest point and signed lateral offset (left +)."""
         xy = np.asarray(xy, dtype=np.float64)

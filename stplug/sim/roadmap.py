@@ -239,12 +239,18 @@ class RoadMap:
         connectors leaving one lane overlap where they start.
         """
         s, d, ids = self.lane_offsets(np.atleast_2d(xy), LANE_REACH)
+        return self.nearest_of(s[0], d[0], ids, heading, prefer)
+
+    def nearest_of(self, s: Array, d: Array, ids: Array, heading: float | None = None,
+                   prefer: Sequence[int] = ()) -> int:
+        """``nearest_lane`` from one point's row of ``lane_offsets(xy, LANE_REACH)``: s (L,), d (L,), ids (L,)."""
+        s, d = s[None], d[None]
         lengths = np.array([self.lanes[i].centerline.length for i in ids])
         cost = np.abs(d[0]) + np.maximum(np.maximum(-s[0], s[0] - lengths), 0.0)
-        if heading is not None:
-            lane_heading = np.array([
-                self.lanes[i].centerline.interpolate(np.clip(s[0, j], 0, lengths[j]))[1] for j, i in enumerate(ids)
-            ])
+        if heading is not None:  # only lanes within reach can win (the others cost inf whatever their heading)
+            lane_heading = np.zeros(len(ids))
+            for j in np.flatnonzero(np.isfinite(cost)):
+                lane_heading[j] = self.lanes[ids[j]].centerline.heading_at(np.clip(s[0, j], 0, lengths[j]))
             cost = cost + 5.0 * (1 - np.cos(lane_heading - heading))
         if prefer:
             cost = cost + PREFERENCE_MARGIN * ~np.isin(ids, list(prefer))
