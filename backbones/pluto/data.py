@@ -121,6 +121,27 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     return samples
 
 
+def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
+                    past_offset: int | None = PAST_OFFSET) -> list[dict[str, object]]:
+    """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there.
+
+    Each visit (stplug.recipes.self_rollout.Visit) holds a visited log, its sampled frames and the
+    expert's future (T,) from each; the past slot is the visited state ``-past_offset`` frames earlier
+    (the planner's own history), valid once that frame is inside the episode."""
+    samples = []
+    for visit in visits:
+        log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
+        for k, frame in enumerate(int(f) for f in frames):
+            obs = log.observation(frame)
+            sample = _sample(log, frame, obs, futures[k], cfg)
+            if past_offset is not None:
+                past_frame = frame + past_offset
+                sample["past"] = {past_offset: _tensors(build_features(log.observation(max(past_frame, log.start)), cfg))}
+                sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+            samples.append(sample)
+    return samples
+
+
 def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask: Tensor, modes: int) -> tuple[Tensor, Tensor]:
     """Pluto's target: the reference line closest to the ground truth's last valid 1 s step, and the
     progress bin of the ground truth along it. refs (b, R, Q, 3), target (b, T, C) -> r* (b,), m* (b,)."""

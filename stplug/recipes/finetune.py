@@ -11,7 +11,10 @@ discomfort the expert does not show) made the shipped backbone drive worse on th
 validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight``
 switches it on. History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
-the present (the paper's code); ``--history-dropout`` hides the past slot of a random
+the present (the paper's code), or ``self-rollout``: the log samples plus samples at
+the states the frozen backbone itself visits in closed loop on the same scenarios,
+labelled by the embedded expert's plan from there, with the backbone's own past as
+history (recipes/self_rollout.py; DAgger-style); ``--history-dropout`` hides the past slot of a random
 share of the samples in every batch, so that a missing slot is not out of distribution.
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
@@ -21,6 +24,7 @@ per-epoch checkpoints and training.json under --out.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
@@ -35,18 +39,19 @@ from stplug.sim import SCENARIO_TYPES
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
-from .logs import logs_for, parse_seeds
-from .past_frames import with_past_frames
 from stplug.utils.arguments import (
     existing_file, non_negative_float, non_negative_int, output_folder, positive_int, seeds_text, share,
 )
 
+from .logs import logs_for, parse_seeds
+from .past_frames import with_past_frames
 from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
 
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
-HISTORY_CHOICES = ("replay", "duplicate")
+HISTORY_CHOICES = ("replay", "duplicate", "self-rollout")
+SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
 
 
 @dataclass(frozen=True)
@@ -171,6 +176,17 @@ class Finetuned:
     logs: int
 
 
+def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offset: int | None) -> list[Any]:
+    """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
+    from .self_rollout import self_rollout_visits
+
+    if backbone.visited_samples is None:
+        raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
+    sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
+    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE)
+    return backbone.visited_samples(visits, past_offset)
+
+
 def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
                      epochs: int | None = None, duration: float | None = None, progress: bool = True) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone; writes out/adapter, checkpoints, training.json.
@@ -181,8 +197,11 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
                              history="duplicate" if settings.history == "duplicate" else "current",
                              train_modules=backbone.heads if settings.train_heads else ())
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs", duration)
-    replayed = settings.history == "replay" and len(config.slot_offsets) > 1  # interval >= window: no past slot
+    has_past = len(config.slot_offsets) > 1  # interval >= window: no past slot
+    replayed = settings.history in ("replay", "self-rollout") and has_past
     samples = backbone.samples(logs, -settings.interval if replayed else None, 0)
+    if settings.history == "self-rollout":
+        samples += self_rollout_samples(backbone, weights, logs, -settings.interval if replayed else None)
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:

@@ -34,6 +34,9 @@ class Backbone:
     save          (planner, path, extra metadata) -> path, atomically
     samples       (logs, past_offset or None, perturbed copies) -> training examples
                   {"inputs", "target", "target_mask", "past"?: {offset: inputs}, ...}
+    visited_samples  (visits, past_offset or None) -> examples at states the frozen backbone
+                  visited in closed loop, targets from the expert (``--history self-rollout``;
+                  see recipes/self_rollout.py); None: the backbone does not support it
     train         phase 1: (planner, examples, epochs, batch_size, lr, seed) -> per-epoch logs
     loss          (frozen planner, FinetuneSettings) -> stplug.finetune loss_fn (reads the comfort_* fields)
     drive         planner or STModel -> a stplug.sim planner (plan(observations, stream_ids))
@@ -55,6 +58,7 @@ class Backbone:
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
     heads: tuple[str, ...] = ()
+    visited_samples: Callable[[Sequence[Any], int | None], list[Example]] | None = None
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
     train_seeds: str = "100-111"
     train_epochs: int = 15

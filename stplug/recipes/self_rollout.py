@@ -1,0 +1,130 @@
+"""Self-rollout history (DAgger-style fine-tuning data): the frozen backbone's own closed loop, labelled by the expert.
+
+Replay from logs shows the adapter history that the expert made: in closed loop the history is the
+planner's own, and its states drift off the log. Here the frozen backbone drives every fine-tuning
+scenario (reactive), each visited state every ``stride`` steps is labelled with the embedded expert's
+plan from that state (our world's expert can plan from any state, which nuPlan's logs cannot), and
+the past slot replays the visited state ``-past_offset`` steps earlier (the backbone's own past).
+
+    visits = self_rollout_visits(backbone, planner, logs, stride=5)   # cached per weights and scenario
+    samples = backbone.visited_samples(visits, past_offset=-10)
+
+A Visit is one scenario's visited log (the log's history before the start, then the rollout's ego and
+agent states) with the sampled frames and the expert's future from each, world frame (T,) per frame.
+The rollouts and labels are a function of the weight file and the scenarios only, so they are cached
+under ``STPLUG_CACHE/self_rollout``; every fine-tuning seed and configuration reuses them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stplug.conventions import DT
+from stplug.sim import ExpertPlanner, Log, run_closed_loop
+from stplug.sim.ego import plans_to_world
+from stplug.sim.state import AgentStates, EgoStates
+from stplug.utils import Progress, cache_dir, write_file_atomic
+
+from .registry import Backbone
+
+FORMAT = 1  # bump when what is cached changes
+LABEL_BATCH = 64  # visited states the expert plans for in one batched call
+
+
+@dataclass(frozen=True)
+class Visit:
+    """One scenario as the frozen backbone drove it.
+
+    log      the visited log: the expert log's frames before the start, then the rollout's (F,)
+    frames   (V,) visited frames that are samples (log frame numbers, >= log.start)
+    futures  (V, T) EgoStates: the expert's plan from each such frame, world frame, rear axle
+    """
+
+    log: Log
+    frames: np.ndarray
+    futures: EgoStates
+
+
+def visited_log(log: Log, ego: EgoStates, agents: AgentStates) -> Log:
+    """The expert log's history before its start followed by the closed-loop states (from the start)."""
+    start = log.start
+    return Log(log.scenario, EgoStates.concatenate([log.ego[:start], ego]),
+               AgentStates.concatenate([log.agents[:start], agents]), log.kind, log.size, log.paths, log.s0, log.d0)
+
+
+def expert_futures(observations: Sequence[Any], names: Sequence[str]) -> EgoStates:
+    """The expert's plan from each observation as world-frame states (N, T): x, y, heading; speed from the steps."""
+    expert = ExpertPlanner()
+    plans = []
+    for lo in range(0, len(observations), LABEL_BATCH):
+        chunk, ids = list(observations[lo : lo + LABEL_BATCH]), [f"label/{n}" for n in names[lo : lo + LABEL_BATCH]]
+        plans.append(expert.plan(chunk, ids))
+        expert.end(ids)
+    plan = np.concatenate(plans)  # (N, T, 3) ego frame
+    now = EgoStates.stack([o.ego_now for o in observations])
+    world = plans_to_world(plan, now)  # (N, T, 3)
+    start = np.stack([now.x, now.y], -1)[:, None]
+    steps = np.diff(np.concatenate([start, world[..., :2]], axis=1), axis=1)
+    speed = np.linalg.norm(steps, axis=-1) / DT
+    futures = EgoStates.zeros(*world.shape[:2])
+    return futures.replace(x=world[..., 0], y=world[..., 1], heading=world[..., 2], v=speed)
+
+
+def _key(weights_sha: str, log: Log, stride: int) -> str:
+    scenario = log.scenario
+    text = json.dumps({"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
+                       "duration": float(scenario.duration), "stride": stride, "format": FORMAT}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _read(path: Path, log: Log) -> Visit | None:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            ego, agents = EgoStates(data["ego"]), AgentStates(data["agents"])
+            frames, futures = data["frames"], EgoStates(data["futures"])
+    except (OSError, ValueError, KeyError, EOFError) as err:  # a damaged entry is recomputed
+        import warnings
+
+        warnings.warn(f"self-rollout cache {path} is not usable ({err}); recomputing it", stacklevel=3)
+        return None
+    return Visit(visited_log(log, ego, agents), frames, futures)
+
+
+def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], weights_sha: str, stride: int,
+                        use_cache: bool = True) -> list[Visit]:
+    """Drive ``logs`` reactively with the frozen ``planner`` and label every ``stride``-th visited state."""
+    folder = cache_dir("self_rollout")
+    paths = [folder / f"{_key(weights_sha, log, stride)}.npz" for log in logs]
+    visits: list[Visit | None] = [_read(p, log) if use_cache and p.is_file() else None for p, log in zip(paths, logs)]
+    todo = [i for i, v in enumerate(visits) if v is None]
+    if todo:
+        rollouts = run_closed_loop([logs[i] for i in todo], backbone.drive(planner), reactive=True,
+                                   label=f"self-rollout ({len(todo)} scenarios)")
+        states, names = [], []
+        per_log: list[tuple[int, Log, np.ndarray]] = []
+        for i, rollout in zip(todo, rollouts):
+            log = visited_log(logs[i], rollout.ego, rollout.agents)
+            frames = np.arange(log.start, log.start + len(rollout.ego), stride)  # as the log samples: the end too
+            per_log.append((i, log, frames))
+            states += [log.observation(int(f)) for f in frames]
+            names += [f"{log.scenario.name}@{int(f)}" for f in frames]
+        with Progress(1, "expert labels") as bar:
+            futures = expert_futures(states, names)
+            bar.update()
+        at = 0
+        for (i, log, frames), rollout in zip(per_log, rollouts):
+            mine = futures[at : at + len(frames)]
+            at += len(frames)
+            visits[i] = Visit(log, frames, mine)
+            buffer = io.BytesIO()
+            np.savez(buffer, ego=rollout.ego.array, agents=rollout.agents.array, frames=frames, futures=mine.array)
+            write_file_atomic(paths[i], buffer.getvalue())
+    return [v for v in visits if v is not None]
