@@ -171,3 +171,9 @@ def test_lazy_names_are_the_functions_not_their_modules() -> None:
             "print(callable(stplug.finetune), callable(stplug.training.finetune), stplug.attach.__module__, "
             "stplug.load_adapter.__module__)")
     assert _fresh(code) == "True True stplug.model stplug.model"
+
+
+def test_the_world_does_not_import_commonroad_io_until_a_file_is_opened() -> None:
+    code = ("import sys, stplug.sim, stplug.sim.commonroad, stplug.sim.evaluate; "
+            "print(any(m == 'commonroad' or m.startswith('commonroad.') for m in sys.modules), 'torch' in sys.modules)")
+    assert _fresh(code) == "False False"

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..utils import Progress, write_file_atomic
-from ..utils.arguments import non_negative_int
+from ..utils.arguments import existing_file, non_negative_int, positive_float
 from .expert import ExpertPlanner, IDMPlanner
 from .report import evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
@@ -25,17 +25,27 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug sim-eval", description=__doc__.splitlines()[0])
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=[0, 1])
-    parser.add_argument("--duration", type=float, default=DURATION, help="seconds of closed loop (default 15)")
+    parser.add_argument("--duration", type=positive_float, default=DURATION, help="seconds of closed loop (default 15)")
+    parser.add_argument("--files", nargs="+", type=existing_file, default=None, metavar="XML",
+                        help="CommonRoad scenario files instead of the generated types (stplug[commonroad]); each "
+                             "runs for its recording's length")
     parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
     args = parser.parse_args(argv)
 
     started = time.perf_counter()
-    jobs = [(t, s) for t in args.types for s in args.seeds]
     logs = []
-    with Progress(len(jobs), "logs", enabled=True) as bar:
-        for scenario_type, seed in jobs:
-            logs.append(cached_log(scenario_type, seed, args.duration))
-            bar.update()
+    if args.files:
+        from .commonroad import load_commonroad
+        from .world import generate_log
+
+        scenarios = [s for path in args.files for s in load_commonroad(path)]  # every file checked before driving
+        logs = [generate_log(s) for s in scenarios]
+    else:
+        jobs = [(t, s) for t in args.types for s in args.seeds]
+        with Progress(len(jobs), "logs", enabled=True) as bar:
+            for scenario_type, seed in jobs:
+                logs.append(cached_log(scenario_type, seed, args.duration))
+                bar.update()
     planners = {"log_replay": lambda: LogReplayPlanner(logs), "idm": IDMPlanner, "expert": ExpertPlanner}
     rows = evaluate(planners, logs)
     overall, per_type = markdown_table(rows), markdown_table(rows, by_type=True)

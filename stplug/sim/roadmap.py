@@ -36,9 +36,11 @@ class Lane:
     speed_limit: float  # m/s
     successors: list[int] = field(default_factory=list)
     predecessors: list[int] = field(default_factory=list)
-    left: int | None = None
+    left: int | None = None  # the neighbour of the same direction (lane changes go there)
     right: int | None = None
     is_connector: bool = False
+    left_oncoming: int | None = None  # a neighbour driven the other way (CommonRoad's opposite-direction adjacency)
+    right_oncoming: int | None = None
 
     @classmethod
     def from_points(cls, id: int, points: Array, width: float, speed_limit: float, **kwargs: object) -> "Lane":

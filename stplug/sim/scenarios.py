@@ -12,6 +12,7 @@ import math
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +69,9 @@ class Scenario:
     ego: EgoState
     agents: list[AgentSpec] = field(default_factory=list)
     duration: float = DURATION
+    recorded: Any = None  # stplug.sim.commonroad.RecordedTraffic: agents replayed from a recording (else simulated)
+    goal: Any = None  # stplug.sim.commonroad.Goal of a CommonRoad planning problem, for reporting
+    source: str | None = None  # the file the scenario was read from
 
     @property
     def name(self) -> str:

@@ -117,8 +117,13 @@ def blockers(agents: ag.Agents, egos: EgoStates) -> ag.Blockers:
 
 
 def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
-    """Drive the scenario with the expert among human-like agents; reproducible from the scenario's seed."""
+    """Drive the scenario with the expert among human-like agents; reproducible from the scenario's seed.
+
+    A scenario with recorded traffic (a CommonRoad file) replays its recording instead, and the
+    expert drives the ego from the recorded start along the route (see ``recorded_log``)."""
     expert = expert or ExpertPlanner()
+    if scenario.recorded is not None:
+        return recorded_log(scenario, expert)
     rng = np.random.default_rng([scenario.seed, 7919])
     agents = build_agents(scenario.agents, lane_changes=True)
     ego = scenario.ego
@@ -151,6 +156,45 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     expert.end([scenario.name])
     assert paths0 is not None and s0 is not None and d0 is not None
     return Log(scenario, ego_log, agent_log, agents.kind, np.stack([agents.length, agents.width], 1), paths0, s0, d0)
+
+
+def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
+    """The log of a scenario with recorded traffic: the recording's agents, the expert's ego.
+
+    Frame HISTORY_STEPS is the recording's first step, where the ego starts; before it the ego's
+    2 s of history are its start state extrapolated backwards at constant speed and heading. The
+    expert drives from the start for the scenario's duration and FUTURE_STEPS more (training
+    targets); agents are invalid after their recording ends."""
+    expert = expert or ExpertPlanner()
+    recorded = scenario.recorded.states
+    steps = int(round(scenario.duration / DT))
+    frames = HISTORY_STEPS + steps + FUTURE_STEPS + 1
+    agent_log = AgentStates.zeros(frames, recorded.shape[1]).array
+    agent_log[: len(recorded)] = recorded.array[:frames]
+    ego_log = EgoStates.zeros(frames).array
+    ego = scenario.ego
+    back = np.arange(-HISTORY_STEPS, 0) * DT
+    ego_log[:HISTORY_STEPS] = ego.as_array()
+    ego_log[:HISTORY_STEPS, 0] = ego.x + back * ego.v * np.cos(ego.heading)
+    ego_log[:HISTORY_STEPS, 1] = ego.y + back * ego.v * np.sin(ego.heading)
+    ego_log[HISTORY_STEPS] = ego.as_array()
+    kind = np.array([a.kind for a in scenario.agents], int)
+    size = np.array([a.size for a in scenario.agents], float).reshape(-1, 2)
+    plan_world, since = None, 0
+    for f in range(HISTORY_STEPS, frames - 1):
+        if plan_world is None or since >= EXPERT_REPLAN_STEPS:
+            obs = Observation(scenario.name, (f - HISTORY_STEPS) * DT, ego_log[f - HISTORY_STEPS : f + 1],
+                              agent_log[f - HISTORY_STEPS : f + 1], kind, size, scenario.roadmap, scenario.route)
+            plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
+        ego = track(ego, plan_world, DT, elapsed=since)
+        since += 1
+        ego_log[f + 1] = ego.as_array()
+    expert.end([scenario.name])
+    longest = max((len(a.path) for a in scenario.agents), default=2)
+    paths = (np.stack([ag.pad_paths(a.path, longest) for a in scenario.agents]) if scenario.agents
+             else np.zeros((0, 2, 2)))
+    zeros = np.zeros(len(scenario.agents))
+    return Log(scenario, ego_log, agent_log, kind, size, paths, zeros, zeros.copy())
 
 
 LOG_FORMAT = 2  # bump when the world's dynamics or the file's contents change, so cached logs are regenerated
@@ -269,6 +313,9 @@ class _Episode:
         self.error: str | None = None
         self.plans: list[Array] = []
         self.seconds = 0.0  # the planner's wall time spent on this episode
+        recorded = log.scenario.recorded  # agents that only a recording knows (appearing later) always replay it
+        self.simulated_mask = (np.asarray(recorded.reactive, bool) if recorded is not None
+                               else np.ones(len(log.kind), bool))
 
     def reactive_agents(self) -> ag.Agents:
         """The log's agents from the scenario's start, driving with nuPlan's IDM settings along their logged paths."""
@@ -302,7 +349,7 @@ class _Episode:
         if simulated is not None:
             # Pedestrians, static objects and far agents replay the log.
             near = np.linalg.norm(simulated.xy - EgoStates(self.ego).centre, axis=1) <= REACTIVE_RADIUS
-            own = (self.log.kind == ag.VEHICLE) & near
+            own = (self.log.kind == ag.VEHICLE) & near & self.simulated_mask
             states[own] = simulated.array[own]
         self.plans.append(plan)
         self.ego = ego

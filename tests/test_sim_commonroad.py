@@ -1,0 +1,129 @@
+"""CommonRoad files in stplug.sim: every shared file loads, replays its recording exactly and drives in closed loop."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("commonroad", reason="commonroad-io is not installed (pip install 'stplug[commonroad]')")
+
+from stplug.sim import ExpertPlanner, IDMPlanner, LogReplayPlanner, generate_log, run_closed_loop  # noqa: E402
+from stplug.sim.commonroad import CommonRoadError, load_commonroad  # noqa: E402
+from stplug.sim.metrics import score_rollout  # noqa: E402
+from stplug.sim.observation import HISTORY_STEPS  # noqa: E402
+from stplug.sim.state import rear_axle_to_centre  # noqa: E402
+
+FOLDER = Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad"
+FILES = sorted(FOLDER.glob("*.xml")) if FOLDER.is_dir() else []
+needs_files = pytest.mark.skipif(not FILES, reason=f"the shared CommonRoad files are absent ({FOLDER})")
+
+
+def _xml(path: Path):  # type: ignore[no-untyped-def]
+    from stplug.sim.commonroad import _open
+
+    return _open(path)
+
+
+@needs_files
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.stem)
+def test_every_file_loads_with_its_lanelets_recording_and_start(path: Path) -> None:
+    (scenario,) = load_commonroad(path)
+    xml, problems = _xml(path)
+    assert len(scenario.roadmap.lanes) == len(xml.lanelet_network.lanelets)
+    assert scenario.source == str(path) and scenario.name.startswith(path.stem)
+    # the recording at the file's own time steps, to 1e-6 (DEU_A9 is at 0.2 s: every other world frame)
+    states = scenario.recorded.states
+    ratio = int(round(xml.dt / 0.1))
+    for a, obstacle in enumerate(xml.dynamic_obstacles):
+        recorded = [obstacle.initial_state] + list(obstacle.prediction.trajectory.state_list[1:])
+        for state in recorded:
+            step = int(round(float(getattr(state.time_step, "start", state.time_step))))
+            frame = HISTORY_STEPS + step * ratio
+            position = getattr(state.position, "center", state.position)
+            xy = np.array([position.x, position.y]) if hasattr(position, "x") else np.asarray(position, float)
+            assert np.abs(states[frame, a].xy - xy).max() < 1e-6
+            assert states[frame, a].valid == 1.0
+    # the ego starts at the planning problem's state (CommonRoad gives the centre; the world keeps the rear axle)
+    problem = list(problems.planning_problem_dict.values())[0]
+    ego = scenario.ego
+    centre = rear_axle_to_centre(np.array([ego.x, ego.y]), np.asarray(ego.heading))
+    start = getattr(problem.initial_state.position, "center", problem.initial_state.position)
+    start = np.array([start.x, start.y]) if hasattr(start, "x") else np.asarray(start, float)
+    assert np.abs(centre - start).max() < 1e-6
+    # the route is a chain of successors from a lanelet holding the start
+    route = list(scenario.route)
+    scenario.roadmap.path(route)
+    assert route[0] in scenario.roadmap.lanes_containing(start[None], margin=0.5)[0]
+    if scenario.goal.lanelets:
+        assert route[-1] in scenario.goal.lanelets
+
+
+@needs_files
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.stem)
+def test_closed_loop_on_every_file(path: Path) -> None:
+    (scenario,) = load_commonroad(path)
+    log = generate_log(scenario)
+    assert np.array_equal(log.agents.array[: len(scenario.recorded.states)], scenario.recorded.states.array)
+    for planner in (LogReplayPlanner([log]), ExpertPlanner(), IDMPlanner()):
+        for reactive in (False, True):
+            (rollout,) = run_closed_loop([log], planner, reactive=reactive)
+            assert rollout.error is None
+            assert len(rollout.ego) == int(round(scenario.duration / 0.1)) + 1
+            assert 0.0 <= score_rollout(rollout).score <= 1.0
+    (replayed,) = run_closed_loop([log], LogReplayPlanner([log]), reactive=False)
+    assert np.array_equal(replayed.agents.array, log.agents.array[log.start : log.start + len(replayed.agents)])
+
+
+@needs_files
+def test_a_file_at_another_time_step_is_resampled_to_the_world_s() -> None:
+    path = FOLDER / "DEU_A9-3_1_T-1.xml"
+    (scenario,) = load_commonroad(path)
+    states = scenario.recorded.states
+    a = int(np.argmax(states.valid.sum(0)))
+    track = states[HISTORY_STEPS:, a]
+    valid = track.valid == 1.0
+    step = np.linalg.norm(np.diff(track.xy[valid], axis=0), axis=1)
+    # 0.1 s frames between the 0.2 s records: about half a recorded step each, and no jumps
+    assert step.max() < 0.1 * track.v[valid].max() * 1.2 + 1e-6
+    assert np.all(np.abs(np.diff(track.heading[valid])) < 0.1)
+
+
+def test_a_missing_or_truncated_file_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(CommonRoadError, match="no such CommonRoad file"):
+        load_commonroad(tmp_path / "absent.xml")
+    if FILES:
+        broken = tmp_path / "broken.xml"
+        broken.write_text(FILES[0].read_text()[:3000])
+        with pytest.raises(CommonRoadError, match=r"broken.xml: commonroad-io cannot read it"):
+            load_commonroad(broken)
+
+
+@needs_files
+def test_a_lanelet_with_one_bound_is_a_clear_error(tmp_path: Path) -> None:
+    import re
+
+    text = (FOLDER / "USA_US101-3_3_T-1.xml").read_text()
+    first = re.search(r'<lanelet id="(\d+)">', text)
+    assert first is not None
+    start = first.end()
+    right = re.compile(r"<rightBound>.*?</rightBound>", re.S).search(text, start)
+    assert right is not None
+    broken = tmp_path / "one_bound.xml"
+    broken.write_text(text[: right.start()] + "<rightBound><point><x>0</x><y>0</y></point></rightBound>" + text[right.end():])
+    with pytest.raises(CommonRoadError, match=rf"one_bound.xml: (lanelet {first.group(1)} needs a left and a right bound"
+                                              r"|commonroad-io cannot read it)"):
+        load_commonroad(broken)
+
+
+@needs_files
+def test_a_commonroad_scene_renders_to_png(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    from stplug.sim.render import render_png
+
+    (scenario,) = load_commonroad(FOLDER / "USA_Peach-4_8_T-1.xml")
+    log = generate_log(scenario)
+    (rollout,) = run_closed_loop([log], ExpertPlanner(), reactive=False)
+    path = render_png(rollout, len(rollout.ego) // 2, tmp_path / "peach.png", title=scenario.name)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
