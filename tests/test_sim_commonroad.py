@@ -127,3 +127,26 @@ def test_a_commonroad_scene_renders_to_png(tmp_path: Path) -> None:
     (rollout,) = run_closed_loop([log], ExpertPlanner(), reactive=False)
     path = render_png(rollout, len(rollout.ego) // 2, tmp_path / "peach.png", title=scenario.name)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000
+
+
+@needs_files
+def test_sim_eval_runs_the_commonroad_protocol_on_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from stplug.sim.evaluate import main
+
+    main(["--protocol", "commonroad", "--files", str(FOLDER / "USA_US101-3_3_T-1.xml"), "--out", str(tmp_path)])
+    text = (tmp_path / "closed_loop.md").read_text()
+    assert "| planner | mode | n | DIST | JERK | FCT | SCT | failures |" in text
+    assert "| expert | NR | 1 |" in text and "| log_replay | R | 1 |" in text
+    with pytest.raises(SystemExit):
+        main(["--protocol", "commonroad"])
+    assert "give them with --files" in capsys.readouterr().err
+
+
+@needs_files
+def test_the_commonroad_protocol_runs_20_s_past_the_recording() -> None:
+    (scenario,) = load_commonroad(FOLDER / "USA_US101-3_3_T-1.xml", duration=20.0)
+    assert scenario.duration == 20.0
+    log = generate_log(scenario)
+    (rollout,) = run_closed_loop([log], ExpertPlanner(), reactive=False, protocol="commonroad")
+    assert rollout.error is None and len(rollout.ego) == 201
+    assert (rollout.agents.valid[-1] == 0).all()  # the recording (3.1 s) ended long before

@@ -170,3 +170,41 @@ def test_a_planner_without_plan_is_refused_before_driving(logs: list) -> None:
 def test_make_scenario_rejects_bad_seeds_and_durations(seed: object, duration: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         make_scenario("changing_lane", seed, duration)  # type: ignore[arg-type]
+
+
+class _Straight:
+    """Plans 80 points along the ego's heading at a fixed speed; fails (raises) on the steps in ``fail``."""
+
+    def __init__(self, speed: float, fail: set[int] = frozenset()) -> None:  # type: ignore[assignment]
+        self.speed, self.fail, self.calls = speed, fail, 0
+
+    def plan(self, observations: list, stream_ids: list) -> np.ndarray:
+        self.calls += 1
+        if self.calls in self.fail:
+            raise RuntimeError("no plan this step")
+        plan = np.zeros((len(observations), 80, 3))
+        plan[..., 0] = self.speed * 0.1 * np.arange(1, 81)
+        return plan
+
+
+def test_the_commonroad_protocol_places_the_ego_on_its_plan(logs: list) -> None:
+    log = logs[0]
+    (rollout,) = run_closed_loop([log], _Straight(6.0), reactive=False, protocol="commonroad")
+    ego = rollout.ego
+    step = np.linalg.norm(np.diff(ego.xy, axis=0), axis=1)
+    assert np.allclose(step, 0.6, atol=1e-9)  # exactly the plan's first point, no tracker lag
+    assert np.allclose(ego.v[1:], 6.0) and np.allclose(np.diff(ego.heading), 0.0, atol=1e-12)
+    (tracked,) = run_closed_loop([log], _Straight(6.0), reactive=False)  # nuPlan's: a tracker with lag
+    assert not np.allclose(np.linalg.norm(np.diff(tracked.ego.xy, axis=0), axis=1), 0.6, atol=1e-3)
+
+
+def test_a_planning_failure_brakes_in_the_commonroad_protocol(logs: list) -> None:
+    log = logs[0]
+    (rollout,) = run_closed_loop([log], _Straight(6.0, fail={3, 4, 5}), reactive=False, protocol="commonroad")
+    assert rollout.error is None and rollout.planning_failures == 3
+    v = rollout.ego.v
+    assert np.allclose(np.diff(v[2:6]), -0.4, atol=1e-9)  # -4 m/s^2 at 0.1 s while failing
+    (ended,) = run_closed_loop([log], _Straight(6.0, fail={3}), reactive=False)  # nuPlan's: the episode ends
+    assert ended.error is not None and len(ended.ego) == 3
+    with pytest.raises(ValueError, match="protocol must be one of"):
+        run_closed_loop([log], _Straight(6.0), reactive=False, protocol="carla")

@@ -367,9 +367,17 @@ def _goal(problem: Any, dt: float, first_step: int) -> Goal:
 
 
 # ------------------------------------------------------------------------------------------- load
-def load_commonroad(path: str | os.PathLike[str]) -> list[Scenario]:
-    """Every planning problem of a CommonRoad file as a Scenario (see the module docstring)."""
+COMMONROAD_PROTOCOL_DURATION = 20.0  # s: the CommonRoad protocol's closed loop (IR-STP, LHPF)
+
+
+def load_commonroad(path: str | os.PathLike[str], duration: float | None = None) -> list[Scenario]:
+    """Every planning problem of a CommonRoad file as a Scenario (see the module docstring).
+
+    duration  s of closed loop; None: the recording's length (obstacles are gone once their
+              recording ends; the CommonRoad protocol runs COMMONROAD_PROTOCOL_DURATION)."""
     path = Path(path)
+    if duration is not None and not (isinstance(duration, (int, float)) and 0 < duration < math.inf):
+        raise ValueError(f"duration must be a positive number of seconds or None, got {duration!r}")
     scenario, problems = _open(path)
     dt = float(scenario.dt)
     if not dt > 0:
@@ -392,8 +400,9 @@ def load_commonroad(path: str | os.PathLike[str]) -> list[Scenario]:
         t0 = first_step * dt
         ends = [times[-1] - t0 for times, *_ in tracks] + [0.0]
         goal = _goal(problem, dt, first_step)
-        duration = max(max(ends), goal.time[1] if goal.time else 0.0, MIN_DURATION)
-        frames = HISTORY_STEPS + int(round(duration / DT)) + 1
+        length = float(duration) if duration is not None else max(max(ends), goal.time[1] if goal.time else 0.0,
+                                                                  MIN_DURATION)
+        frames = HISTORY_STEPS + int(round(length / DT)) + 1
         states = np.zeros((frames, len(obstacles), 5))
         reactive = np.zeros(len(obstacles), bool)
         specs = []
@@ -434,6 +443,6 @@ def load_commonroad(path: str | os.PathLike[str]) -> list[Scenario]:
         route = _route(Path(where), roadmap, centre, heading, goal)
         recorded_traffic = RecordedTraffic(AgentStates(states), tuple(int(o.obstacle_id) for o in obstacles)
                                            + tuple(int(s.obstacle_id) for s in scenario.static_obstacles), reactive)
-        out.append(Scenario(benchmark, int(problem.planning_problem_id), roadmap, route, ego, specs, duration,
+        out.append(Scenario(benchmark, int(problem.planning_problem_id), roadmap, route, ego, specs, length,
                             recorded=recorded_traffic, goal=goal, source=str(path)))
     return out

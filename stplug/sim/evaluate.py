@@ -16,9 +16,9 @@ from pathlib import Path
 from ..utils import Progress, write_file_atomic
 from ..utils.arguments import existing_file, non_negative_int, positive_float
 from .expert import ExpertPlanner, IDMPlanner
-from .report import evaluate, markdown_table, write_csv
+from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
-from .world import LogReplayPlanner, cached_log
+from .world import PROTOCOLS, LogReplayPlanner, cached_log
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -29,16 +29,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--files", nargs="+", type=existing_file, default=None, metavar="XML",
                         help="CommonRoad scenario files instead of the generated types (stplug[commonroad]); each "
                              "runs for its recording's length")
+    parser.add_argument("--protocol", choices=PROTOCOLS, default="nuplan",
+                        help="nuplan (default): a tracker, CLS; commonroad: the ego placed on its plan, 20 s, "
+                             "failures brake, DIST / JERK / FCT / SCT (use with --files)")
     parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
     args = parser.parse_args(argv)
+    if args.protocol == "commonroad" and not args.files:
+        parser.error("--protocol commonroad runs CommonRoad files: give them with --files")
 
     started = time.perf_counter()
     logs = []
     if args.files:
-        from .commonroad import load_commonroad
+        from .commonroad import COMMONROAD_PROTOCOL_DURATION, load_commonroad
         from .world import generate_log
 
-        scenarios = [s for path in args.files for s in load_commonroad(path)]  # every file checked before driving
+        length = COMMONROAD_PROTOCOL_DURATION if args.protocol == "commonroad" else None
+        scenarios = [s for path in args.files for s in load_commonroad(path, length)]  # all checked before driving
         logs = [generate_log(s) for s in scenarios]
     else:
         jobs = [(t, s) for t in args.types for s in args.seeds]
@@ -47,8 +53,11 @@ def main(argv: list[str] | None = None) -> None:
                 logs.append(cached_log(scenario_type, seed, args.duration))
                 bar.update()
     planners = {"log_replay": lambda: LogReplayPlanner(logs), "idm": IDMPlanner, "expert": ExpertPlanner}
-    rows = evaluate(planners, logs)
-    overall, per_type = markdown_table(rows), markdown_table(rows, by_type=True)
+    rows = evaluate(planners, logs, protocol=args.protocol)
+    if args.protocol == "commonroad":
+        overall, per_type = commonroad_table(rows), commonroad_table(rows, by_type=True)
+    else:
+        overall, per_type = markdown_table(rows), markdown_table(rows, by_type=True)
     command = "stplug sim-eval " + " ".join(sys.argv[2:] if argv is None else argv)
     text = (f"# Closed loop in stplug.sim\n\n`{command}` ({len(logs)} scenarios, "
             f"{time.perf_counter() - started:.0f} s)\n\n{overall}\n\n## Per scenario type\n\n{per_type}\n")

@@ -44,19 +44,21 @@ class Row:
 
 
 def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequence[Log],
-             modes: Sequence[bool] = (False, True), duration: float | None = None, progress: bool = True) -> list[Row]:
+             modes: Sequence[bool] = (False, True), duration: float | None = None, progress: bool = True,
+             protocol: str = "nuplan") -> list[Row]:
     """Every planner on every log, non-reactive and reactive; a planner factory gives a fresh one per mode.
 
-    With ``progress`` a bar per planner and mode is shown on stderr."""
+    With ``progress`` a bar per planner and mode is shown on stderr; ``protocol`` as run_closed_loop's."""
     rows = []
     for name, planner in planners.items():
         for reactive in modes:
             instance = planner if hasattr(planner, "plan") and not isinstance(planner, type) else planner()
             label = f"{name} {'R' if reactive else 'NR'}" if progress else None
-            for rollout in run_closed_loop(logs, instance, reactive, duration, label):  # type: ignore[arg-type]
+            for rollout in run_closed_loop(logs, instance, reactive, duration, label,  # type: ignore[arg-type]
+                                           protocol=protocol):
                 result = score_rollout(rollout)
-                rows.append(Row(name, reactive, rollout.scenario.name, rollout.scenario.type,
-                                dict(result.metrics), rollout.error))
+                metrics = dict(result.metrics, planning_failures=float(rollout.planning_failures))
+                rows.append(Row(name, reactive, rollout.scenario.name, rollout.scenario.type, metrics, rollout.error))
     return rows
 
 
@@ -89,6 +91,26 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in entries:
         lines.append("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in e.values()) + " |")
+    return "\n".join(lines)
+
+
+def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
+    """The CommonRoad protocol's table, as LHPF reports it: mean DIST (m) and JERK, FCT and SCT counted over
+    all scenarios, and the planning failures braked through."""
+    groups: dict[tuple, list[Row]] = {}
+    for row in rows:
+        key = (row.planner, "R" if row.reactive else "NR") + ((row.scenario_type,) if by_type else ())
+        groups.setdefault(key, []).append(row)
+    if not groups:
+        return "(no results)"
+    head = ["planner", "mode"] + (["type"] if by_type else []) + ["n", "DIST", "JERK", "FCT", "SCT", "failures"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for key, members in groups.items():
+        cells = [*key, str(len(members)), f"{np.mean([m.metrics['DIST'] for m in members]):.2f}",
+                 f"{np.mean([m.metrics['JERK'] for m in members]):.2f}",
+                 str(int(sum(m.metrics["FCT"] for m in members))), str(int(sum(m.metrics["SCT"] for m in members))),
+                 str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members)))]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

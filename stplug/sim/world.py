@@ -290,6 +290,7 @@ class Rollout:
     plans: list[Array] = field(default_factory=list)  # ego-frame plans (80, 3), one per step
     error: str | None = None
     planner_seconds: float = 0.0
+    planning_failures: int = 0  # steps braked through after a failure (the CommonRoad protocol only)
 
     def __post_init__(self) -> None:
         self.ego = self.ego if isinstance(self.ego, EgoStates) else EgoStates(self.ego)
@@ -313,6 +314,7 @@ class _Episode:
         self.error: str | None = None
         self.plans: list[Array] = []
         self.seconds = 0.0  # the planner's wall time spent on this episode
+        self.failures = 0  # planning failures braked through (the CommonRoad protocol)
         recorded = log.scenario.recorded  # agents that only a recording knows (appearing later) always replay it
         self.simulated_mask = (np.asarray(recorded.reactive, bool) if recorded is not None
                                else np.ones(len(log.kind), bool))
@@ -360,7 +362,8 @@ class _Episode:
     def rollout(self, seconds: float) -> Rollout:
         start = self.log.start
         return Rollout(self.log, self.reactive, EgoStates(np.stack(self.ego_history[start:])),
-                       AgentStates(np.stack(self.agent_history[start:])), self.plans, self.error, seconds)
+                       AgentStates(np.stack(self.agent_history[start:])), self.plans, self.error, seconds,
+                       self.failures)
 
 
 class _Traffic:
@@ -383,13 +386,24 @@ class _Traffic:
         return [AgentStates(a) for a in np.split(_agent_frame(self.agents).array, np.cumsum(counts)[:-1])]
 
 
+PROTOCOLS = ("nuplan", "commonroad")
+COMMONROAD_BRAKE = -4.0  # m/s^2: the CommonRoad protocol's answer to a planning failure
+
+
 def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None,
-                    label: str | None = None) -> list[Rollout]:
+                    label: str | None = None, protocol: str = "nuplan") -> list[Rollout]:
     """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring).
 
     The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
     With ``label``, a progress bar over the steps is shown on stderr.
+
+    protocol  "nuplan" (default): a tracker follows the plan, and a planning failure ends the
+              episode (scored 0). "commonroad" (IR-STP's protocol, which LHPF follows): each step
+              the ego is placed at the next point of its plan (no tracker), and a planning failure
+              brakes at COMMONROAD_BRAKE for that step; failures are counted in the rollout.
     """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
     if not callable(getattr(planner, "plan", None)):
         raise TypeError(f"run_closed_loop needs a planner with a plan(observations, stream_ids) method; "
                         f"{type(planner).__name__} has none")
@@ -398,7 +412,7 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
     try:
-        _drive(episodes, ids, planner, reactive, label)
+        _drive(episodes, ids, planner, reactive, label, protocol)
     finally:  # an interrupted run must not leave its streams' history in the planner (e.g. an adapter's pool)
         end = getattr(planner, "end", None)
         if callable(end):
@@ -406,7 +420,26 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     return [e.rollout(e.seconds) for e in episodes]
 
 
-def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive: bool, label: str | None) -> None:
+def _braking_plan(ego: Array) -> Array:
+    """An ego-frame plan (PLAN_STEPS, 3) that brakes at COMMONROAD_BRAKE along the current heading."""
+    v = max(float(EgoStates(ego[None]).v[0]), 0.0)
+    speeds = np.maximum(v + COMMONROAD_BRAKE * DT * np.arange(1, PLAN_STEPS + 1), 0.0)
+    plan = np.zeros((PLAN_STEPS, 3))
+    plan[:, 0] = np.cumsum(speeds) * DT
+    return plan
+
+
+def place_on_plans(egos: EgoStates, plans_world: Array, dt: float) -> EgoStates:
+    """The CommonRoad protocol's step: each ego (B,) moved to the first point of its world-frame plan (B, T, 3);
+    speed from the step, acceleration from the speed change, no steering state."""
+    xy, heading = plans_world[:, 0, :2], plans_world[:, 0, 2]
+    v = np.linalg.norm(xy - egos.xy, axis=1) / dt
+    return EgoStates.from_fields(x=xy[:, 0], y=xy[:, 1], heading=heading, v=v, acc=(v - egos.v) / dt,
+                                 steer=np.zeros(len(v)))
+
+
+def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive: bool, label: str | None,
+           protocol: str = "nuplan") -> None:
     """Step every episode until all are done; planning time per episode accumulates in ``episode.seconds``."""
     traffic = _Traffic(episodes) if reactive else None
     bar = Progress(max((e.steps for e in episodes), default=0), label or "", enabled=label is not None)
@@ -420,9 +453,13 @@ def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive:
         results = _plan_isolating_failures(planner, observations, [ids[i] for i in active])
         elapsed = (time.perf_counter() - start) / len(active)
         stepping: list[int] = []
-        for i, result in zip(active, results):
+        for k, (i, result) in enumerate(zip(active, results)):
             episodes[i].seconds += elapsed
-            if isinstance(result, PlannerError):
+            if isinstance(result, PlannerError) and protocol == "commonroad":
+                episodes[i].failures += 1
+                results[k] = _braking_plan(episodes[i].ego)
+                stepping.append(i)
+            elif isinstance(result, PlannerError):
                 episodes[i].error = str(result)
             else:
                 stepping.append(i)
@@ -432,7 +469,8 @@ def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive:
         plans = np.stack([results[active.index(i)] for i in stepping])  # type: ignore[misc]
         egos = EgoStates(np.stack([e.ego for e in moving]))
         simulated = traffic.step(moving, egos, moving[0].k * DT) if traffic is not None else [None] * len(moving)
-        tracked = track_many(egos, plans_to_world(plans, egos), DT).array
+        world = plans_to_world(plans, egos)
+        tracked = (place_on_plans(egos, world, DT) if protocol == "commonroad" else track_many(egos, world, DT)).array
         for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
             episode.record(plan, ego, states)
     bar.close()
