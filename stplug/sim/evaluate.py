@@ -16,6 +16,7 @@ from pathlib import Path
 from ..utils import Progress, write_file_atomic
 from ..utils.arguments import existing_file, non_negative_int, positive_float
 from .expert import ExpertPlanner, IDMPlanner
+from .stv_search import CAPlanner, NCAPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
 from .world import PROTOCOLS, LogReplayPlanner, cached_log
@@ -53,6 +54,8 @@ def main(argv: list[str] | None = None) -> None:
                 logs.append(cached_log(scenario_type, seed, args.duration))
                 bar.update()
     planners = {"log_replay": lambda: LogReplayPlanner(logs), "idm": IDMPlanner, "expert": ExpertPlanner}
+    if args.protocol == "commonroad":  # the baselines of LHPF's CommonRoad table
+        planners.update({"CA": CAPlanner, "N-CA": NCAPlanner})
     rows = evaluate(planners, logs, protocol=args.protocol)
     if args.protocol == "commonroad":
         overall, per_type = commonroad_table(rows), commonroad_table(rows, by_type=True)
