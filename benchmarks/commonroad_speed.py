@@ -1,8 +1,9 @@
 """CommonRoad files: loading time per file, and the CommonRoad-protocol closed loop of CA on all of them.
 
 Issue 10's targets on this machine: loading a file <= 0.5 s; CA on the four shared files, 20 s each,
-<= 10 s. The figures are wall seconds; the log-replay run in the same call is the reference the CA
-time is divided by (the world's own cost without a planner that searches).
+<= 10 s; generated intersection scenes written as CommonRoad files at >= 5 per second. The figures
+are wall seconds; the log-replay run in the same call is the reference the CA time is divided by
+(the world's own cost without a planner that searches).
 
 Run: python benchmarks/commonroad_speed.py [--folder ../shared/data/commonroad]
 """
@@ -10,11 +11,12 @@ Run: python benchmarks/commonroad_speed.py [--folder ../shared/data/commonroad]
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
 from stplug.sim import LogReplayPlanner, generate_log, run_closed_loop
-from stplug.sim.commonroad import COMMONROAD_PROTOCOL_DURATION, load_commonroad
+from stplug.sim.commonroad import COMMONROAD_PROTOCOL_DURATION, intersection_scenarios, load_commonroad, to_commonroad
 from stplug.sim.stv_search import CAPlanner
 
 
@@ -40,6 +42,13 @@ def main() -> None:
     ca = time.perf_counter() - start
     print(f"CommonRoad protocol, {len(logs)} files x {COMMONROAD_PROTOCOL_DURATION:.0f} s: CA {ca:.2f} s, "
           f"log replay {replay:.2f} s (CA / replay = {ca / replay:.1f}x)")
+    generated = [generate_log(s) for s in intersection_scenarios(range(4))]
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        for i, log in enumerate(generated):
+            to_commonroad(log, Path(folder) / f"{i}.xml")
+        rate = len(generated) / (time.perf_counter() - start)
+    print(f"generated intersection scenes written: {rate:.1f} per second ({len(generated)} scenes of 20 s)")
 
 
 if __name__ == "__main__":

@@ -137,9 +137,6 @@ def test_sim_eval_runs_the_commonroad_protocol_on_files(tmp_path: Path, capsys: 
     text = (tmp_path / "closed_loop.md").read_text()
     assert "| planner | mode | n | DIST | JERK | FCT | SCT | failures |" in text
     assert "| expert | NR | 1 |" in text and "| log_replay | R | 1 |" in text
-    with pytest.raises(SystemExit):
-        main(["--protocol", "commonroad"])
-    assert "give them with --files" in capsys.readouterr().err
 
 
 @needs_files
@@ -150,3 +147,42 @@ def test_the_commonroad_protocol_runs_20_s_past_the_recording() -> None:
     (rollout,) = run_closed_loop([log], ExpertPlanner(), reactive=False, protocol="commonroad")
     assert rollout.error is None and len(rollout.ego) == 201
     assert (rollout.agents.valid[-1] == 0).all()  # the recording (3.1 s) ended long before
+
+
+@pytest.mark.parametrize("scenario_type", ["starting_left_turn", "traversing_pickup_dropoff", "changing_lane"])
+def test_a_generated_scene_round_trips_through_a_commonroad_file(tmp_path: Path, scenario_type: str) -> None:
+    from stplug.sim import make_scenario
+    from stplug.sim.commonroad import lanelet_id, to_commonroad
+    from stplug.sim.geometry import wrap_angle
+
+    scenario = make_scenario(scenario_type, 1, duration=4.0)
+    log = generate_log(scenario)
+    path = to_commonroad(log, tmp_path / f"{scenario_type}.xml")
+    (back,) = load_commonroad(path)
+    same = lambda i: None if i is None else lanelet_id(i)  # noqa: E731 - ids are written shifted by one
+    assert sorted(back.roadmap.lanes) == sorted(map(lanelet_id, scenario.roadmap.lanes))
+    assert back.route == tuple(map(lanelet_id, scenario.route))
+    for lane_id, lane in scenario.roadmap.lanes.items():
+        other = back.roadmap.lanes[lanelet_id(lane_id)]
+        assert np.abs(other.centerline.points - lane.centerline.points).max() < 1e-6
+        assert abs(other.width - lane.width) < 1e-6 and abs(other.speed_limit - lane.speed_limit) < 1e-6
+        assert (other.successors, other.left, other.right, other.is_connector) == \
+            ([lanelet_id(i) for i in lane.successors], same(lane.left), same(lane.right), lane.is_connector)
+    recorded = back.recorded.states.array[HISTORY_STEPS:]
+    logged = log.agents.array[log.start : log.start + len(recorded)]
+    valid = logged[..., 4] > 0
+    assert np.array_equal(recorded[..., 4] > 0, valid)
+    assert np.abs(recorded[..., :2] - logged[..., :2])[valid].max() < 1e-6
+    assert np.abs(wrap_angle(recorded[..., 2] - logged[..., 2]))[valid].max() < 1e-6
+    assert [a.kind for a in back.agents] == [a.kind for a in scenario.agents]
+    ego = back.ego
+    assert abs(ego.x - log.ego[log.start].x) < 1e-6 and abs(ego.y - log.ego[log.start].y) < 1e-6
+
+
+def test_the_generated_intersection_set_is_the_paper_s_54_scenes() -> None:
+    from stplug.sim.commonroad import INTERSECTION_TYPES, intersection_scenarios
+
+    scenes = intersection_scenarios()
+    assert len(scenes) == 54 and {s.type for s in scenes} == set(INTERSECTION_TYPES)
+    assert all(s.duration == 20.0 for s in scenes)
+    assert all(any(s.roadmap.lanes[i].is_connector for i in s.route) for s in scenes)  # each crosses the junction

@@ -44,6 +44,7 @@ import logging
 import math
 import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,11 +54,11 @@ import numpy as np
 from ..conventions import DT
 from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
 from .ego import EgoState
-from .geometry import Array, resample
+from .geometry import Array, Polyline, resample
 from .observation import HISTORY_STEPS
-from .roadmap import Lane, MapError, RoadMap
+from .roadmap import LANE_SPACING, Lane, MapError, RoadMap
 from .scenarios import AgentSpec, Scenario
-from .state import AgentStates, centre_to_rear_axle
+from .state import AgentStates, centre_to_rear_axle, rear_axle_to_centre
 
 URBAN_SPEED_LIMIT = 50 / 3.6  # m/s
 DEFAULT_SPEED_LIMITS = {  # m/s by CommonRoad lanelet type, where the lanelet has no MAX_SPEED sign
@@ -151,7 +152,9 @@ def _default_limit(lanelet: Any) -> float:
 
 
 def _connectors(network: Any) -> set[int]:
-    out: set[int] = set()
+    """The lanelets an intersection's incomings lead into, and those typed "intersection"."""
+    out: set[int] = {lanelet.lanelet_id for lanelet in network.lanelets
+                     if any(getattr(t, "value", str(t)) == "intersection" for t in (lanelet.lanelet_type or ()))}
     for intersection in network.intersections:
         for incoming in intersection.incomings:
             for name in ("outgoing_right", "outgoing_straight", "outgoing_left"):
@@ -174,8 +177,11 @@ def _lanes(path: Path, network: Any) -> dict[int, Lane]:
         width = float(np.linalg.norm(left - right, axis=1).mean())
         same_left = lanelet.adj_left if lanelet.adj_left is not None and lanelet.adj_left_same_direction else None
         same_right = lanelet.adj_right if lanelet.adj_right is not None and lanelet.adj_right_same_direction else None
-        lanes[lanelet.lanelet_id] = Lane.from_points(
-            lanelet.lanelet_id, centre, width, limits.get(lanelet.lanelet_id, _default_limit(lanelet)),
+        # resampled every LANE_SPACING m, unless the vertices are that dense already (a file stplug wrote)
+        dense = np.linalg.norm(np.diff(centre, axis=0), axis=1).max() <= LANE_SPACING * (1 + 1e-6)
+        lanes[lanelet.lanelet_id] = Lane(
+            lanelet.lanelet_id, Polyline(centre if dense else resample(centre, LANE_SPACING)), width,
+            limits.get(lanelet.lanelet_id, _default_limit(lanelet)),
             successors=list(lanelet.successor or ()), predecessors=list(lanelet.predecessor or ()),
             left=same_left, right=same_right, is_connector=lanelet.lanelet_id in connectors,
             left_oncoming=lanelet.adj_left if lanelet.adj_left is not None and not lanelet.adj_left_same_direction else None,
@@ -390,15 +396,18 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
     problem_list = list(problems.planning_problem_dict.values())
     if not problem_list:
         raise CommonRoadError(f"{path}: no planning problem")
-    obstacles = list(scenario.dynamic_obstacles)
-    tracks = [_obstacle_track(path, o, dt) for o in obstacles]
+    # dynamic and static obstacles in one list, ordered by id (the order a file stplug wrote keeps its agents in)
+    obstacles = sorted([*scenario.dynamic_obstacles, *scenario.static_obstacles], key=lambda o: int(o.obstacle_id))
+    static_ids = {id(o) for o in scenario.static_obstacles}
+    is_static = [id(o) in static_ids for o in obstacles]
+    tracks = [None if static else _obstacle_track(path, o, dt) for o, static in zip(obstacles, is_static)]
     out = []
     for problem in problem_list:
         where = f"{path}: planning problem {problem.planning_problem_id}"
         initial = problem.initial_state
         first_step = int(round(_value(initial.time_step)))
         t0 = first_step * dt
-        ends = [times[-1] - t0 for times, *_ in tracks] + [0.0]
+        ends = [track[0][-1] - t0 for track in tracks if track is not None] + [0.0]
         goal = _goal(problem, dt, first_step)
         length = float(duration) if duration is not None else max(max(ends), goal.time[1] if goal.time else 0.0,
                                                                   MIN_DURATION)
@@ -406,9 +415,17 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
         states = np.zeros((frames, len(obstacles), 5))
         reactive = np.zeros(len(obstacles), bool)
         specs = []
-        for a, (obstacle, (times, xy, heading, v)) in enumerate(zip(obstacles, tracks)):
-            rel = times - t0
-            track, valid = _resample_track(rel, xy, heading, v, frames - HISTORY_STEPS)
+        for a, (obstacle, recording) in enumerate(zip(obstacles, tracks)):
+            if recording is None:  # a static obstacle: where it stands, for the whole scenario
+                xy = _point(obstacle.initial_state.position)
+                heading_s = _value(obstacle.initial_state.orientation)
+                direction = np.array([np.cos(heading_s), np.sin(heading_s)])
+                specs.append(AgentSpec(STATIC, _size(path, obstacle), np.stack([xy, xy + direction * PATH_SPACING]),
+                                       0.0, 0.0, v0=0.0))
+                states[:, a, :2], states[:, a, 2], states[:, a, 4] = xy, heading_s, 1.0
+                continue
+            times, xy, heading, v = recording
+            track, valid = _resample_track(times - t0, xy, heading, v, frames - HISTORY_STEPS)
             states[HISTORY_STEPS:, a] = track
             if valid[0]:  # recorded from the start: 2 s of history extrapolated backwards
                 back = np.arange(-HISTORY_STEPS, 0) * DT
@@ -418,31 +435,175 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
                 states[:HISTORY_STEPS, a, 2:] = track[0, 2:]
             kind = _kind(obstacle)
             reactive[a] = bool(valid[0]) and kind == VEHICLE
+            if not valid.any():
+                raise CommonRoadError(f"{path}: obstacle {obstacle.obstacle_id} is recorded only outside planning "
+                                      f"problem {problem.planning_problem_id}'s time")
             recorded = track[valid, :2]
             agent_path = _continued_path(roadmap, recorded) if kind == VEHICLE else resample(
                 recorded if len(recorded) >= 2 else np.concatenate([recorded, recorded + [[0.1, 0.0]]]), PATH_SPACING)
             first = track[valid][0]
             specs.append(AgentSpec(kind, _size(path, obstacle), agent_path, 0.0, float(first[3]),
                                    v0=float(max(v.max(), 1.0))))
-        statics = list(scenario.static_obstacles)
-        if statics:
-            extra = np.zeros((frames, len(statics), 5))
-            for j, static in enumerate(statics):
-                xy = _point(static.initial_state.position)
-                heading_s = _value(static.initial_state.orientation)
-                direction = np.array([np.cos(heading_s), np.sin(heading_s)])
-                specs.append(AgentSpec(STATIC, _size(path, static), np.stack([xy, xy + direction * PATH_SPACING]),
-                                       0.0, 0.0, v0=0.0))
-                extra[:, j, :2], extra[:, j, 2], extra[:, j, 4] = xy, heading_s, 1.0
-            states = np.concatenate([states, extra], axis=1)
-            reactive = np.concatenate([reactive, np.zeros(len(statics), bool)])
         centre = _point(initial.position)
         heading = _value(initial.orientation)
         rear = centre_to_rear_axle(centre, np.asarray(heading))
         ego = EgoState(float(rear[0]), float(rear[1]), heading, _value(getattr(initial, "velocity", 0.0) or 0.0))
         route = _route(Path(where), roadmap, centre, heading, goal)
-        recorded_traffic = RecordedTraffic(AgentStates(states), tuple(int(o.obstacle_id) for o in obstacles)
-                                           + tuple(int(s.obstacle_id) for s in scenario.static_obstacles), reactive)
+        recorded_traffic = RecordedTraffic(AgentStates(states), tuple(int(o.obstacle_id) for o in obstacles), reactive)
         out.append(Scenario(benchmark, int(problem.planning_problem_id), roadmap, route, ego, specs, length,
                             recorded=recorded_traffic, goal=goal, source=str(path)))
     return out
+
+
+# ------------------------------------------------------------------- generated intersection scenes
+INTERSECTION_TYPES = ("starting_left_turn", "starting_right_turn", "starting_straight_intersection_traversal")
+INTERSECTION_SEEDS = 18  # per type: 3 x 18 = the paper's 54 intersection scenarios
+
+
+def intersection_scenarios(seeds: Sequence[int] = range(INTERSECTION_SEEDS),
+                           duration: float = COMMONROAD_PROTOCOL_DURATION) -> list[Scenario]:
+    """Generated intersection scenes for the CommonRoad protocol (LHPF evaluates L-PGP on 54 of them):
+    every intersection type of stplug.sim x ``seeds``, ``duration`` s each. ``to_commonroad`` writes any of
+    them as a CommonRoad file."""
+    from .scenarios import make_scenario
+
+    return [make_scenario(t, int(seed), duration) for t in INTERSECTION_TYPES for seed in seeds]
+
+
+# ------------------------------------------------------------------------------------------ write
+WRITE_AUTHOR = "stplug.sim"
+LANELET_ID_OFFSET = 1  # CommonRoad ids are positive: lane i of a generated map is written as lanelet i + 1
+WRITE_DECIMALS = 10  # digits after the point in written coordinates (commonroad-io's default, 4, rounds to 0.1 mm)
+
+
+def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
+    """Write a scenario (or its Log) as a CommonRoad 2020a file that CommonRoad's own tools open.
+
+    Lanes become lanelets (bounds at half the lane's width either side of the centreline;
+    connectors typed "intersection"; each lane's speed limit a virtual MAX_SPEED sign), the logged
+    agents from the scenario's start become dynamic obstacles (vehicles as cars, pedestrians;
+    static objects as static obstacles), the ego's start a planning problem whose goal is the
+    route's last lane over the scenario's duration. Lane i is written as lanelet ``lanelet_id(i)``
+    (= i + 1: commonroad-io ignores links to a lanelet 0). ``load_commonroad`` reads it back with the
+    same lanes (ids shifted so), agent states and route; the round trip is tested to 1e-6. Written
+    atomically."""
+    from .scenarios import Scenario as _Scenario
+    from .world import Log, generate_log
+
+    if isinstance(log, _Scenario):
+        log = generate_log(log)
+    if not isinstance(log, Log):
+        raise TypeError(f"to_commonroad needs a Scenario or a Log, got {type(log).__name__}")
+    _reader()  # the clear ImportError when commonroad-io is missing
+    import shapely
+    from commonroad.common.common_lanelet import LaneletType
+    from commonroad.common.file_writer import CommonRoadFileWriter, OverwriteExistingFile
+    from commonroad.common.util import FileFormat, Interval
+    from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape
+    from commonroad.geometry.occupancy.occupancy_group import OccupancyGroup
+    from commonroad.geometry.occupancy.rect_occupancy import RectOccupancy
+    from commonroad.planning.goal import GoalRegion
+    from commonroad.planning.planning_problem import PlanningProblem, PlanningProblemSet
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.lanelet import Lanelet
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType, StaticObstacle
+    from commonroad.scenario.scenario import Scenario as CRScenario
+    from commonroad.scenario.scenario import ScenarioID, Tag
+    from commonroad.scenario.state import CustomState, InitialState
+    from commonroad.scenario.traffic_sign import TrafficSign, TrafficSignElement, TrafficSignIDZamunda
+    from commonroad.scenario.trajectory import Trajectory
+
+    from ..utils import write_file_atomic
+
+    scenario = log.scenario
+    roadmap = scenario.roadmap
+    cr = CRScenario(DT, ScenarioID(country_id="ZAM", map_name=_map_name(scenario.name), map_id=1))
+    next_id = max([lanelet_id(i) for i in roadmap.lanes] + [0]) + 1
+    lanelets, signs = [], []
+    for lane in roadmap.lanes.values():
+        left, right = lane.boundaries()
+        adj_left, same_left = (lane.left, True) if lane.left is not None else (lane.left_oncoming, False)
+        adj_right, same_right = (lane.right, True) if lane.right is not None else (lane.right_oncoming, False)
+        sign_id = None
+        if np.isfinite(lane.speed_limit):
+            sign_id = next_id
+            next_id += 1
+            signs.append(TrafficSign(sign_id, [TrafficSignElement(TrafficSignIDZamunda.MAX_SPEED,
+                                                                  [repr(float(lane.speed_limit))])],
+                                     {lanelet_id(lane.id)}, lane.centerline.points[0].copy(), virtual=True))
+        lanelets.append(Lanelet(left, lane.centerline.points.copy(), right, lanelet_id(lane.id),
+                                predecessor=[lanelet_id(i) for i in lane.predecessors],
+                                successor=[lanelet_id(i) for i in lane.successors],
+                                adjacent_left=None if adj_left is None else lanelet_id(adj_left),
+                                adjacent_left_same_direction=same_left if adj_left is not None else None,
+                                adjacent_right=None if adj_right is None else lanelet_id(adj_right),
+                                adjacent_right_same_direction=same_right if adj_right is not None else None,
+                                lanelet_type={LaneletType.INTERSECTION if lane.is_connector else LaneletType.URBAN},
+                                traffic_signs={sign_id} if sign_id is not None else None))
+    cr.add_objects(lanelets)
+    for sign in signs:
+        cr.add_objects(sign, lanelet_ids=set(sign.first_occurrence))
+    start, steps = log.start, int(round(scenario.duration / DT))
+    agents = log.agents[start : start + steps + 1]
+    for a in range(agents.shape[1]):
+        track = agents[:, a]
+        valid = np.flatnonzero(track.valid > 0)
+        if not len(valid):
+            continue
+        length, width = (float(x) for x in log.size[a])
+        shape = RectObstacleShape(width=width, length=length)
+        obstacle_id = next_id
+        next_id += 1
+
+        def state(k: int, initial: bool = False) -> Any:
+            kind = InitialState if initial else CustomState
+            return kind(time_step=int(k), position=np.array([track.x[k], track.y[k]]),
+                        orientation=float(track.heading[k]), velocity=float(track.v[k]),
+                        **({"acceleration": 0.0, "yaw_rate": 0.0, "slip_angle": 0.0} if initial else {}))
+
+        if log.kind[a] == STATIC:
+            cr.add_objects(StaticObstacle(obstacle_id, ObstacleType.PARKED_VEHICLE, shape, state(valid[0], True)))
+            continue
+        obstacle_type = ObstacleType.PEDESTRIAN if log.kind[a] == PEDESTRIAN else ObstacleType.CAR
+        first = int(valid[0])
+        run = valid[: np.argmax(np.diff(np.concatenate([valid, [valid[-1] + 2]])) > 1) + 1]  # the first visible run
+        states = [state(k) for k in run[1:]]
+        prediction = TrajectoryPrediction(Trajectory(first + 1, states), shape) if states else None
+        cr.add_objects(DynamicObstacle(obstacle_id, obstacle_type, shape, state(first, True), prediction))
+    ego = log.ego[start]
+    centre = rear_axle_to_centre(np.array([ego.x, ego.y]), np.asarray(ego.heading))
+    initial = InitialState(time_step=0, position=centre, orientation=float(ego.heading), velocity=float(ego.v),
+                           acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
+    goal_lane = scenario.route[-1] if scenario.route else roadmap.nearest_lane(centre)
+    end_xy, end_heading = roadmap.lanes[goal_lane].centerline.interpolate(roadmap.lanes[goal_lane].centerline.length / 2)
+    area = OccupancyGroup((RectOccupancy(shapely.Point(*end_xy), roadmap.lanes[goal_lane].width,
+                                         roadmap.lanes[goal_lane].centerline.length, float(end_heading)),))
+    goal = GoalRegion([CustomState(time_step=Interval(0, steps), position=area)], {0: [lanelet_id(goal_lane)]})
+    problems = PlanningProblemSet([PlanningProblem(max(next_id, 1), initial, goal)])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.writing.xml")
+    try:
+        import contextlib
+        import io
+
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            CommonRoadFileWriter(cr, problems, author=WRITE_AUTHOR, affiliation=WRITE_AUTHOR,
+                                 source=f"{WRITE_AUTHOR} {scenario.name}", tags={Tag.URBAN},
+                                 decimal_precision=WRITE_DECIMALS, file_format=FileFormat.XML).write_to_file(
+                str(tmp), OverwriteExistingFile.ALWAYS)
+        write_file_atomic(path, tmp.read_bytes())
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def lanelet_id(lane: int) -> int:
+    """The CommonRoad id a written lane gets: its id + LANELET_ID_OFFSET (commonroad-io drops links to id 0)."""
+    return int(lane) + LANELET_ID_OFFSET
+
+
+def _map_name(name: str) -> str:
+    """A CommonRoad map name from a scenario name (letters only, as benchmark ids need)."""
+    return "".join(ch for ch in name.title() if ch.isalpha())[:30] or "Stplug"

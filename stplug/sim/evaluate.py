@@ -19,24 +19,25 @@ from .expert import ExpertPlanner, IDMPlanner
 from .stv_search import CAPlanner, NCAPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
-from .world import PROTOCOLS, LogReplayPlanner, cached_log
+from .world import PROTOCOLS, LogReplayPlanner, cached_log, cached_logs
+
+DEFAULT_SEEDS = (0, 1)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug sim-eval", description=__doc__.splitlines()[0])
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=[0, 1])
+    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=None,
+                        help="per type (default 0 1; the CommonRoad protocol's generated intersections: 0-17)")
     parser.add_argument("--duration", type=positive_float, default=DURATION, help="seconds of closed loop (default 15)")
     parser.add_argument("--files", nargs="+", type=existing_file, default=None, metavar="XML",
                         help="CommonRoad scenario files instead of the generated types (stplug[commonroad]); each "
                              "runs for its recording's length")
     parser.add_argument("--protocol", choices=PROTOCOLS, default="nuplan",
                         help="nuplan (default): a tracker, CLS; commonroad: the ego placed on its plan, 20 s, "
-                             "failures brake, DIST / JERK / FCT / SCT (use with --files)")
+                             "failures brake, DIST / JERK / FCT / SCT, on --files or the generated intersections")
     parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
     args = parser.parse_args(argv)
-    if args.protocol == "commonroad" and not args.files:
-        parser.error("--protocol commonroad runs CommonRoad files: give them with --files")
 
     started = time.perf_counter()
     logs = []
@@ -47,8 +48,13 @@ def main(argv: list[str] | None = None) -> None:
         length = COMMONROAD_PROTOCOL_DURATION if args.protocol == "commonroad" else None
         scenarios = [s for path in args.files for s in load_commonroad(path, length)]  # all checked before driving
         logs = [generate_log(s) for s in scenarios]
+    elif args.protocol == "commonroad":  # the generated intersection set (the paper's 54 scenes by default)
+        from .commonroad import COMMONROAD_PROTOCOL_DURATION, INTERSECTION_SEEDS, INTERSECTION_TYPES
+
+        jobs = [(t, s) for t in INTERSECTION_TYPES for s in (args.seeds or range(INTERSECTION_SEEDS))]
+        logs = cached_logs(jobs, COMMONROAD_PROTOCOL_DURATION, workers=2)
     else:
-        jobs = [(t, s) for t in args.types for s in args.seeds]
+        jobs = [(t, s) for t in args.types for s in (args.seeds or DEFAULT_SEEDS)]
         with Progress(len(jobs), "logs", enabled=True) as bar:
             for scenario_type, seed in jobs:
                 logs.append(cached_log(scenario_type, seed, args.duration))
