@@ -12,6 +12,7 @@ pytest.importorskip("commonroad", reason="commonroad-io is not installed (pip in
 from stplug.sim import ExpertPlanner, IDMPlanner, LogReplayPlanner, generate_log, run_closed_loop  # noqa: E402
 from stplug.sim.commonroad import CommonRoadError, load_commonroad  # noqa: E402
 from stplug.sim.metrics import score_rollout  # noqa: E402
+from stplug.sim.stv_search import CAPlanner, NCAPlanner  # noqa: E402
 from stplug.sim.observation import HISTORY_STEPS  # noqa: E402
 from stplug.sim.state import rear_axle_to_centre  # noqa: E402
 
@@ -66,12 +67,14 @@ def test_closed_loop_on_every_file(path: Path) -> None:
     (scenario,) = load_commonroad(path)
     log = generate_log(scenario)
     assert np.array_equal(log.agents.array[: len(scenario.recorded.states)], scenario.recorded.states.array)
-    for planner in (LogReplayPlanner([log]), ExpertPlanner(), IDMPlanner()):
+    for planner in (LogReplayPlanner([log]), ExpertPlanner(), IDMPlanner(), CAPlanner(), NCAPlanner()):
         for reactive in (False, True):
-            (rollout,) = run_closed_loop([log], planner, reactive=reactive)
-            assert rollout.error is None
-            assert len(rollout.ego) == int(round(scenario.duration / 0.1)) + 1
-            assert 0.0 <= score_rollout(rollout).score <= 1.0
+            for protocol in ("nuplan", "commonroad"):
+                (rollout,) = run_closed_loop([log], planner, reactive=reactive, protocol=protocol)
+                assert rollout.error is None
+                assert len(rollout.ego) == int(round(scenario.duration / 0.1)) + 1
+                result = score_rollout(rollout)
+                assert 0.0 <= result.score <= 1.0 and result.metrics["DIST"] >= 0.0
     (replayed,) = run_closed_loop([log], LogReplayPlanner([log]), reactive=False)
     assert np.array_equal(replayed.agents.array, log.agents.array[log.start : log.start + len(replayed.agents)])
 
