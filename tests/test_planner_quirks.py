@@ -164,34 +164,35 @@ def test_an_argument_planning_site_read_by_other_heads_warns() -> None:
         stplug.attach(Planner().eval(), tap(), stplug.STConfig(heads=2))(batch(6))  # an output site: no warning
 
 
-def test_timed_streams_place_frames_by_time_when_calls_are_dropped_or_repeated() -> None:
+def _timed(model: stplug.STModel, schedule: list[tuple[float, int]]) -> dict:
+    """Call the model once per (t, batch seed) of ``schedule`` in timed streams a, b; the last call's output."""
+    out: dict = {}
+    for t, seed in schedule:
+        with model.streams(["a", "b"], t=t):
+            out = model(batch(seed))
+    model.end_streams(["a", "b"])
+    return out
+
+
+@pytest.mark.parametrize(("schedule", "past_seed"), [
+    ([(0.0, 10), (0.2, 11), (0.4, 12)], 11),  # dropped calls at 0.1 and 0.3: 0.2 s back from 0.4 is the frame of 0.2
+    ([(0.0, 20), (0.1, 21), (0.1, 22), (0.2, 23)], 20),  # a repeated call at 0.1: 0.2 s back from 0.2 is 0.0's
+    ([(0.0, 30), (0.35, 31)], None),  # no frame within half a step of 0.15: masked, as at an episode's start
+])
+def test_timed_streams_place_frames_by_time_when_calls_are_dropped_or_repeated(
+        schedule: list[tuple[float, int]], past_seed: int | None) -> None:
     torch.manual_seed(0)
     model = stplug.attach(Planner().eval(), tap(), stplug.STConfig(heads=2, interval=2, window=4, dt=0.1))
     randomise_adapter(model)
     with torch.no_grad():
-        # dropped: t = 0.0, 0.2, 0.4 (0.1 and 0.3 missing): the slot 0.2 s back at 0.4 is the frame of 0.2
-        for t, seed in ((0.0, 10), (0.2, 11)):
-            with model.streams(["a", "b"], t=t):
-                model(batch(seed))
-        with model.streams(["a", "b"], t=0.4):
-            dropped = model(batch(12))
-        with model.replay({-2: batch(11)}):
-            assert max_abs_diff(dropped, model(batch(12))) == 0.0
-        model.end_streams(["a", "b"])
-        # repeated: t = 0.0, 0.1, 0.1, 0.2: the slot at 0.2 is the frame of 0.0, not the call two back
-        for t, seed in ((0.0, 20), (0.1, 21), (0.1, 22)):
-            with model.streams(["a", "b"], t=t):
-                model(batch(seed))
-        with model.streams(["a", "b"], t=0.2):
-            repeated = model(batch(23))
-        with model.replay({-2: batch(20)}):
-            assert max_abs_diff(repeated, model(batch(23))) == 0.0
-        model.end_streams(["a", "b"])
-        # a gap with no frame within half a step: the slot is masked, as at an episode's start
-        for t, seed in ((0.0, 30), (0.35, 31)):
-            with model.streams(["a", "b"], t=[t, t]):
-                gap = model(batch(seed))
-        assert max_abs_diff(gap, model(batch(31))) == 0.0  # no history = the default "current"
+        timed = _timed(model, schedule)
+        last = batch(schedule[-1][1])
+        if past_seed is None:
+            expected = model(last)  # no history: the default "current"
+        else:
+            with model.replay({-2: batch(past_seed)}):
+                expected = model(last)
+    assert max_abs_diff(timed, expected) == 0.0
 
 
 def test_timed_stream_errors() -> None:
