@@ -34,16 +34,16 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from stplug.utils import write_file_atomic
-
 from stplug.utils.arguments import output_folder, seeds_text
 
 from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
+from .registry import Backbone, get_backbone
+from .stats import CONFIDENCE, paired_bootstrap
 
 DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {"no_history", "closed_loop.md", "closed_loop.csv", "training.png",
                                     "backbone_vs_adapter.gif"}
-from .registry import Backbone
-from .stats import CONFIDENCE, paired_bootstrap
+EVAL_WORKERS = 2  # processes of one torch thread each that drive the learned planners (this machine: 2 cores)
 
 EVAL_SEEDS = "0-9"
 NO_HISTORY_INTERVAL = 20  # a slot interval as long as the window: no past slot, only the present
@@ -60,6 +60,26 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list
     print(f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
           f"{time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr)
     return rows
+
+
+def _one_thread() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
+                 duration: float | None, reactive: bool) -> list[Row]:
+    """One learned planner (the frozen backbone, with the adapter folder if given) in one mode on the (cached)
+    logs of ``jobs``: run in a worker process of one torch thread. Python builds each step's features while
+    torch waits, so two such processes keep both cores busy where one process with two threads would not."""
+    import stplug
+
+    record = get_backbone(backbone)
+    planner = record.load(Path(weights))
+    model = stplug.load_adapter(planner, adapter) if adapter is not None else planner
+    return evaluate({name: lambda: record.drive(model)}, cached_logs(jobs, duration), modes=(reactive,),
+                    progress=False)
 
 
 def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
@@ -85,17 +105,20 @@ def main(argv: list[str] | None = None) -> None:
     duration = QUICK_DURATION if args.quick else None
     held_out = logs_for(types, eval_seeds, "evaluation logs", duration)
     jobs = [(t, s) for t in types for s in eval_seeds]
-    # The rule-based rows need no torch: one worker process scores them while this one trains and drives.
-    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+    # The rule-based rows need no torch: a worker scores them while this process fine-tunes; then the two
+    # workers drive the learned planners, one planner and mode per job.
+    with ProcessPoolExecutor(EVAL_WORKERS, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_one_thread) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
         without_history = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
-        learned = evaluate({"backbone": lambda: backbone.drive(frozen),
-                            "backbone+adapter": lambda: backbone.drive(model),
-                            "adapter_no_history": lambda: backbone.drive(without_history.model)}, held_out)
-        rows = baselines.result() + learned
+        adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),
+                    "adapter_no_history": str(args.out / "no_history" / "adapter")}
+        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive)
+                   for name, folder in adapters.items() for reactive in (False, True)]
+        rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
     for reactive in (False, True):
         for name, other in (("adapter - backbone", "backbone"), ("adapter - adapter without history", "adapter_no_history")):
