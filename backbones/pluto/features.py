@@ -72,16 +72,20 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
     mask = np.ones(cfg.max_agents, bool)
     kind = np.zeros(cfg.max_agents, np.int64)
     index = np.full(cfg.max_agents, -1, np.int64)
-    for row, i in enumerate(order):
-        index[row] = i
-        hist = obs.agents[:, i]  # (H+1,)
-        xy, hd = to_frame(hist.xy, hist.heading, origin, heading)
+    n = len(order)
+    if n:  # every chosen agent's history at once (elementwise, the same numbers as one agent at a time)
+        chosen = np.asarray(order)
+        hist = obs.agents[:, chosen]  # (H+1, n)
+        xy, hd = to_frame(hist.xy, hist.heading, origin, heading)  # (H+1, n, 2), (H+1, n)
         v = hist.v
         valid = hist.valid.astype(np.float64)
-        out[row] = np.stack([xy[:, 0], xy[:, 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd),
-                             np.full(h, obs.size[i, 0]), np.full(h, obs.size[i, 1]), valid], -1) * valid[:, None]
-        mask[row] = False
-        kind[row] = 1 if obs.kind[i] == PEDESTRIAN else 0
+        size = np.broadcast_to(obs.size[chosen], (h, n, 2))
+        rows = np.stack([xy[..., 0], xy[..., 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd),
+                         size[..., 0], size[..., 1], valid], -1) * valid[..., None]  # (H+1, n, 9)
+        out[:n] = rows.transpose(1, 0, 2)
+        mask[:n] = False
+        kind[:n] = np.where(obs.kind[chosen] == PEDESTRIAN, 1, 0)
+        index[:n] = chosen
     return {"agents": out, "agents_mask": mask, "agents_kind": kind, "agents_index": index}
 
 
@@ -131,6 +135,10 @@ def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origi
                heading: float) -> dict[str, np.ndarray]:
     """The nearest lane pieces within cfg.radius (by their centre line's closest point), in the ego frame."""
     points, attrs, ids = map_pieces(roadmap, cfg)
+    key = ("pluto_on_route", cfg.polyline_points, cfg.polyline_length, tuple(route))
+    if key not in roadmap.derived:  # which pieces lie on the route: fixed per map and route
+        roadmap.derived[key] = np.isin(ids, list(route))
+    on_route = roadmap.derived[key]
     distance = np.linalg.norm(points[:, 0] - origin, axis=-1).min(axis=1)  # (N,)
     order = np.argsort(distance, kind="stable")
     chosen = order[distance[order] <= cfg.radius][: cfg.max_polylines]
@@ -140,7 +148,7 @@ def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origi
     mask = np.ones(cfg.max_polylines, bool)
     local, _ = to_frame(points[chosen], np.zeros(points[chosen].shape[:-1]), origin, heading)
     out[:n] = local
-    attr[:n] = np.column_stack([attrs[chosen, 0], np.isin(ids[chosen], list(route)), attrs[chosen, 1]])
+    attr[:n] = np.column_stack([attrs[chosen, 0], on_route[chosen], attrs[chosen, 1]])
     mask[:n] = False
     return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask}
 
