@@ -189,3 +189,25 @@ def test_the_generated_intersection_set_is_the_paper_s_54_scenes() -> None:
     assert len(scenes) == 54 and {s.type for s in scenes} == set(INTERSECTION_TYPES)
     assert all(s.duration == 20.0 for s in scenes)
     assert all(any(s.roadmap.lanes[i].is_connector for i in s.route) for s in scenes)  # each crosses the junction
+
+
+@needs_files
+def test_goal_reached_is_reported_for_commonroad_goals_only() -> None:
+    from dataclasses import replace
+
+    from stplug.sim import make_scenario
+    from stplug.sim.commonroad import Goal
+
+    (scenario,) = load_commonroad(FOLDER / "USA_US101-3_3_T-1.xml")
+    log = generate_log(scenario)
+    (rollout,) = run_closed_loop([log], LogReplayPlanner([log]), reactive=False)
+    reached = score_rollout(rollout).metrics["goal_reached"]
+    on_goal = any(set(scenario.goal.lanelets) & set(lanes)
+                  for lanes in scenario.roadmap.lanes_containing(rollout.ego.centre[-2:], margin=0.5))
+    assert reached == float(on_goal)
+    elsewhere = replace(scenario, goal=Goal(tuple(scenario.route[:1]), None, (0.0, 0.0)))  # the start lanelet at t=0
+    (at_start,) = run_closed_loop([replace(log, scenario=elsewhere)], LogReplayPlanner([log]), reactive=False)
+    assert score_rollout(at_start).metrics["goal_reached"] == 1.0
+    generated = generate_log(make_scenario("changing_lane", 0, duration=1.0))
+    (plain,) = run_closed_loop([generated], LogReplayPlanner([generated]), reactive=False)
+    assert np.isnan(score_rollout(plain).metrics["goal_reached"])

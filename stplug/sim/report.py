@@ -94,6 +94,12 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
     return "\n".join(lines)
 
 
+def _goal_share(values: Sequence[float]) -> str:
+    """'k / n' over the scenarios that have a goal; '-' when none has."""
+    known = [v for v in values if not np.isnan(v)]
+    return f"{int(sum(known))} / {len(known)}" if known else "-"
+
+
 def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
     """The CommonRoad protocol's table, as LHPF reports it: mean DIST (m) and JERK, FCT and SCT counted over
     all scenarios, and the planning failures braked through."""
@@ -103,13 +109,15 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
         groups.setdefault(key, []).append(row)
     if not groups:
         return "(no results)"
-    head = ["planner", "mode"] + (["type"] if by_type else []) + ["n", "DIST", "JERK", "FCT", "SCT", "failures"]
+    head = ["planner", "mode"] + (["type"] if by_type else []) + ["n", "DIST", "JERK", "FCT", "SCT", "failures",
+                                                                  "goal reached"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for key, members in groups.items():
         cells = [*key, str(len(members)), f"{np.mean([m.metrics['DIST'] for m in members]):.2f}",
                  f"{np.mean([m.metrics['JERK'] for m in members]):.2f}",
                  str(int(sum(m.metrics["FCT"] for m in members))), str(int(sum(m.metrics["SCT"] for m in members))),
-                 str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members)))]
+                 str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members))),
+                 _goal_share([m.metrics.get("goal_reached", float("nan")) for m in members])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

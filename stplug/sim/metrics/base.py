@@ -38,6 +38,7 @@ class RolloutRecord:
     roadmap, route   the scenario's map and route lanes
     baseline         the route's centreline (progress is measured along it), None without a route
     expert_progress  the expert's progress along the baseline over the same time (m), None without a route
+    goal             a CommonRoad planning problem's goal (stplug.sim.commonroad.Goal), None otherwise
     """
 
     ego: EgoStates
@@ -48,6 +49,7 @@ class RolloutRecord:
     route: tuple[int, ...] = ()
     baseline: Polyline | None = None
     expert_progress: float | None = None
+    goal: Any = None
     _memo: dict[Callable[..., Any], Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:

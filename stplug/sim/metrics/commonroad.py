@@ -113,3 +113,25 @@ def front_collisions(record: RolloutRecord) -> float:
 @register_metric("SCT", "reported")
 def side_collisions(record: RolloutRecord) -> float:
     return float(record.memo(_contacts)[1])
+
+
+GOAL_MARGIN = 0.5  # m the ego's centre may lie outside a goal lanelet's edge
+
+
+def goal_reached(record: RolloutRecord) -> float:
+    """1 if the ego's centre is on one of the goal's lanelets at some step inside the goal's time window (every
+    step when it has none), else 0; NaN for a scenario without a CommonRoad goal (or one without lanelets)."""
+    goal = record.goal
+    if goal is None or not goal.lanelets:
+        return float("nan")
+    steps = np.arange(len(record.ego)) * DT
+    window = np.ones(len(steps), bool) if goal.time is None else (steps >= goal.time[0] - DT / 2) & (
+        steps <= goal.time[1] + DT / 2)
+    if not window.any():
+        return 0.0
+    lanes = record.roadmap.lanes_containing(record.ego.centre[window], margin=GOAL_MARGIN)
+    targets = set(goal.lanelets)
+    return float(any(targets & set(here) for here in lanes))
+
+
+register_metric("goal_reached", "reported")(goal_reached)

@@ -45,7 +45,7 @@ def rollout_record(rollout: Rollout) -> RolloutRecord:
     expert = log.ego[log.start : log.start + len(rollout.ego)]
     expert_progress = progress_along(baseline, expert) if baseline is not None else None
     return RolloutRecord(rollout.ego, rollout.agents, log.kind, log.size, scenario.roadmap, scenario.route,
-                         baseline, expert_progress)
+                         baseline, expert_progress, scenario.goal)
 
 
 def score_rollout(rollout: Rollout) -> ScenarioScore:
