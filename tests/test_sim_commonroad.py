@@ -210,4 +210,4 @@ def test_goal_reached_is_reported_for_commonroad_goals_only() -> None:
     assert score_rollout(at_start).metrics["goal_reached"] == 1.0
     generated = generate_log(make_scenario("changing_lane", 0, duration=1.0))
     (plain,) = run_closed_loop([generated], LogReplayPlanner([generated]), reactive=False)
-    assert np.isnan(score_rollout(plain).metrics["goal_reached"])
+    assert "goal_reached" not in score_rollout(plain).metrics  # no CommonRoad goal: the metric does not apply

@@ -64,7 +64,7 @@ class RolloutRecord:
         return self._memo[compute]
 
 
-Metric = Callable[[RolloutRecord], float]
+Metric = Callable[[RolloutRecord], "float | None"]  # None: a reported metric that does not apply (left out)
 
 
 @dataclass(frozen=True)

@@ -118,12 +118,12 @@ def side_collisions(record: RolloutRecord) -> float:
 GOAL_MARGIN = 0.5  # m the ego's centre may lie outside a goal lanelet's edge
 
 
-def goal_reached(record: RolloutRecord) -> float:
+def goal_reached(record: RolloutRecord) -> float | None:
     """1 if the ego's centre is on one of the goal's lanelets at some step inside the goal's time window (every
-    step when it has none), else 0; NaN for a scenario without a CommonRoad goal (or one without lanelets)."""
+    step when it has none), else 0; None (left out of the metrics) without a CommonRoad goal with lanelets."""
     goal = record.goal
     if goal is None or not goal.lanelets:
-        return float("nan")
+        return None
     steps = np.arange(len(record.ego)) * DT
     window = np.ones(len(steps), bool) if goal.time is None else (steps >= goal.time[0] - DT / 2) & (
         steps <= goal.time[1] + DT / 2)

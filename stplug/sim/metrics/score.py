@@ -25,8 +25,16 @@ class ScenarioScore:
 
 
 def closed_loop_score(record: RolloutRecord) -> ScenarioScore:
-    """Every registered metric of ``record`` (in registration order) and the CLS "score" (in [0, 1])."""
-    metrics = {name: spec.compute(record) for name, spec in METRICS.items()}
+    """Every registered metric of ``record`` (in registration order) and the CLS "score" (in [0, 1]).
+
+    A reported metric that does not apply to the record returns None and is left out."""
+    metrics = {}
+    for name, spec in METRICS.items():
+        value = spec.compute(record)
+        if value is None and spec.role != "reported":
+            raise ValueError(f"metric {name!r} ({spec.role}) returned None; only reported metrics may not apply")
+        if value is not None:
+            metrics[name] = value
     multiplier, weighted, total_weight = 1.0, 0.0, 0.0
     for name, spec in METRICS.items():
         if spec.role == "multiplier":
