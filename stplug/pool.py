@@ -125,10 +125,14 @@ class IntentionPool:
                 frames = self._streams.get(stream)
                 row.append(frames[offset] if frames is not None and -offset <= len(frames) else None)
             result.append(row)
+        self._touch(ids)
+        return result
+
+    def _touch(self, ids: Sequence[StreamId]) -> None:
+        """Mark streams as used now (the least recently used are forgotten first)."""
         for stream in ids:
             if stream in self._streams:
                 self._streams.move_to_end(stream)
-        return result
 
     def lookup_at(self, ids: Sequence[StreamId], times: Sequence[float], offsets: Sequence[int],
                   dt: float) -> list[list[Frame | None]]:
@@ -155,9 +159,7 @@ class IntentionPool:
                         best = frames[nearest]
                 row.append(best)
             result.append(row)
-        for stream in ids:
-            if stream in self._streams:
-                self._streams.move_to_end(stream)
+        self._touch(ids)
         return result
 
     def push(self, ids: Sequence[StreamId], frames: Sequence[Frame | None],

@@ -29,13 +29,12 @@ import hashlib
 import io
 import itertools
 import json
-import multiprocessing
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -48,6 +47,7 @@ from stplug.utils.arguments import positive_int, seeds_text
 
 from .finetune import FinetuneSettings, finetune_adapter, resolve
 from .train_backbone import add_backbone_argument
+from .workers import worker_pool
 from .logs import parse_seeds
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
@@ -150,12 +150,6 @@ def _commit() -> str:
         return "unknown"
 
 
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def execute(run: Run, folder: Path, command: str) -> Path:
     """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record."""
     from stplug.sim.report import evaluate
@@ -198,7 +192,7 @@ def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int) -> li
     print(f"{len(runs) - len(todo)} of {len(runs)} runs cached in {folder}; running {len(todo)} "
           f"with {workers} worker process(es)", file=sys.stderr)
     if todo:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_one_thread) as pool:
+        with worker_pool(workers) as pool:
             futures = {pool.submit(execute, r, folder, command): r for r in todo}
             for n, future in enumerate(as_completed(futures), 1):
                 future.result()  # a failed run raises here, naming itself in its traceback

@@ -21,10 +21,8 @@
 from __future__ import annotations
 
 import argparse
-import multiprocessing
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -40,6 +38,7 @@ from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_ad
 from .logs import logs_for, parse_seeds
 from .registry import Backbone, get_backbone
 from .stats import CONFIDENCE, paired_bootstrap
+from .workers import worker_pool
 
 DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {"no_history", "closed_loop.md", "closed_loop.csv", "training.png",
                                     "backbone_vs_adapter.gif"}
@@ -60,12 +59,6 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list
     print(f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
           f"{time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr)
     return rows
-
-
-def _one_thread() -> None:
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
@@ -107,8 +100,7 @@ def main(argv: list[str] | None = None) -> None:
     jobs = [(t, s) for t in types for s in eval_seeds]
     # The rule-based rows need no torch: a worker scores them while this process fine-tunes; then the two
     # workers drive the learned planners, one planner and mode per job.
-    with ProcessPoolExecutor(EVAL_WORKERS, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_one_thread) as pool:
+    with worker_pool(EVAL_WORKERS) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
         without_history = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,8 +92,6 @@ def _read(path: Path, log: Log) -> Visit | None:
             ego, agents = EgoStates(data["ego"]), AgentStates(data["agents"])
             frames, futures = data["frames"], EgoStates(data["futures"])
     except (OSError, ValueError, KeyError, EOFError) as err:  # a damaged entry is recomputed
-        import warnings
-
         warnings.warn(f"self-rollout cache {path} is not usable ({err}); recomputing it", stacklevel=3)
         return None
     return Visit(visited_log(log, ego, agents), frames, futures)

@@ -39,12 +39,14 @@ the file and the element; nothing partial is returned.
 
 from __future__ import annotations
 
+import contextlib
 import heapq
+import io
 import logging
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -54,7 +56,7 @@ import numpy as np
 from ..conventions import DT
 from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
 from .ego import EgoState
-from .geometry import Array, Polyline, resample
+from .geometry import Array, Polyline, extrapolated_back, resample
 from .observation import HISTORY_STEPS
 from .roadmap import LANE_SPACING, Lane, MapError, RoadMap
 from .scenarios import AgentSpec, Scenario
@@ -109,22 +111,27 @@ def _reader() -> Any:
     return CommonRoadFileReader
 
 
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """commonroad-io's chatter silenced (printed lines, warnings, log records): it reports every deprecated tag
+    of older files, and the mapping it applies is what we want; failures still raise."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), \
+            warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        logging.disable(logging.WARNING)
+        try:
+            yield
+        finally:
+            logging.disable(logging.NOTSET)
+
+
 def _open(path: Path) -> tuple[Any, Any]:
     if not path.is_file():
         raise CommonRoadError(f"{path}: no such CommonRoad file")
     reader = _reader()
-    import contextlib
-    import io
-
-    try:  # the reader reports every deprecated tag of older files; the mapping it applies is what we want
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), \
-                warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            logging.disable(logging.WARNING)
-            try:
-                return reader(str(path)).open()
-            finally:
-                logging.disable(logging.NOTSET)
+    try:
+        with _quiet():
+            return reader(str(path)).open()
     except Exception as err:  # noqa: BLE001 - any parse failure is the file's fault
         raise CommonRoadError(f"{path}: commonroad-io cannot read it ({type(err).__name__}: {err})") from err
 
@@ -296,9 +303,10 @@ def _lanelets_at(roadmap: RoadMap, xy: Array) -> list[int]:
     return [int(i) for i in roadmap.lanes_containing(np.asarray(xy, float)[None], margin=0.5)[0]]
 
 
-def _route(path: Path, roadmap: RoadMap, start_xy: Array, heading: float, goal: Goal) -> tuple[int, ...]:
+def _route(where: str, roadmap: RoadMap, start_xy: Array, heading: float, goal: Goal) -> tuple[int, ...]:
+    """The lanelet route of a planning problem; ``where`` (file and problem) opens every error message."""
     if not _lanelets_at(roadmap, start_xy):
-        raise CommonRoadError(f"{path}: the planning problem starts at {np.round(start_xy, 2).tolist()}, "
+        raise CommonRoadError(f"{where}: the planning problem starts at {np.round(start_xy, 2).tolist()}, "
                               "off every lanelet")
     start = roadmap.nearest_lane(start_xy, heading)
     targets = set(goal.lanelets)
@@ -338,7 +346,7 @@ def _route(path: Path, roadmap: RoadMap, start_xy: Array, heading: float, goal: 
             if total < best.get(nxt, math.inf):
                 best[nxt], parent[nxt] = total, (lane, lateral)
                 heapq.heappush(queue, (total, nxt))
-    raise CommonRoadError(f"{path}: no lanelet path from the start lanelets {sources} to the goal lanelets "
+    raise CommonRoadError(f"{where}: no lanelet path from the start lanelets {sources} to the goal lanelets "
                           f"{sorted(targets)}")
 
 
@@ -428,10 +436,7 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
             track, valid = _resample_track(times - t0, xy, heading, v, frames - HISTORY_STEPS)
             states[HISTORY_STEPS:, a] = track
             if valid[0]:  # recorded from the start: 2 s of history extrapolated backwards
-                back = np.arange(-HISTORY_STEPS, 0) * DT
-                h0, v0 = track[0, 2], track[0, 3]
-                states[:HISTORY_STEPS, a, 0] = track[0, 0] + back * v0 * np.cos(h0)
-                states[:HISTORY_STEPS, a, 1] = track[0, 1] + back * v0 * np.sin(h0)
+                states[:HISTORY_STEPS, a, :2] = extrapolated_back(*track[0, :4], HISTORY_STEPS, DT)
                 states[:HISTORY_STEPS, a, 2:] = track[0, 2:]
             kind = _kind(obstacle)
             reactive[a] = bool(valid[0]) and kind == VEHICLE
@@ -448,7 +453,7 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
         heading = _value(initial.orientation)
         rear = centre_to_rear_axle(centre, np.asarray(heading))
         ego = EgoState(float(rear[0]), float(rear[1]), heading, _value(getattr(initial, "velocity", 0.0) or 0.0))
-        route = _route(Path(where), roadmap, centre, heading, goal)
+        route = _route(where, roadmap, centre, heading, goal)
         recorded_traffic = RecordedTraffic(AgentStates(states), tuple(int(o.obstacle_id) for o in obstacles), reactive)
         out.append(Scenario(benchmark, int(problem.planning_problem_id), roadmap, route, ego, specs, length,
                             recorded=recorded_traffic, goal=goal, source=str(path)))
@@ -584,11 +589,7 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.writing.xml")
     try:
-        import contextlib
-        import io
-
-        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with _quiet():
             CommonRoadFileWriter(cr, problems, author=WRITE_AUTHOR, affiliation=WRITE_AUTHOR,
                                  source=f"{WRITE_AUTHOR} {scenario.name}", tags={Tag.URBAN},
                                  decimal_precision=WRITE_DECIMALS, file_format=FileFormat.XML).write_to_file(

@@ -149,3 +149,10 @@ def to_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float)
     rel = np.asarray(xy) - origin_xy
     local = np.stack([rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c], axis=-1)
     return local, wrap_angle(np.asarray(heading) - origin_heading)
+
+
+def extrapolated_back(x: float, y: float, heading: float, speed: float, steps: int, dt: float) -> Array:
+    """Positions (steps, 2) at times -steps*dt .. -dt of a body now at (x, y) that moved at constant speed
+    and heading: the history a recording that starts now does not have."""
+    back = np.arange(-steps, 0) * dt
+    return np.stack([x + back * speed * np.cos(heading), y + back * speed * np.sin(heading)], -1)

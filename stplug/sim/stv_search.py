@@ -105,8 +105,8 @@ class STVSearchPlanner:
     def _search(self, obs: Observation, path: Polyline, s0: float, v0: float, limit: float) -> Array:
         bins = np.arange(0.0, max(limit, v0) + SPEED_BIN / 2, SPEED_BIN)  # speed bins (V,)
         n = len(bins)
-        times = (np.arange(1, LAYERS + 1) * LAYER_DT)
-        blocked = _blocked(obs, path, np.concatenate([[0.0], times]), s0) if self.collision_aware else None
+        times = np.arange(1, LAYERS + 1) * LAYER_DT  # each layer's end
+        blocked = _blocked(obs, path, times, s0) if self.collision_aware else None
         front = EGO_LENGTH / 2 + float(np.linalg.norm(rear_axle_to_centre(np.zeros(2), np.asarray(0.0))))
         rear = EGO_LENGTH - front
         cost = np.full(n, np.inf)
@@ -126,7 +126,7 @@ class STVSearchPlanner:
             step_cost = ACCELERATION_WEIGHT * ACCELERATIONS[None] ** 2 + JERK_WEIGHT * (ACCELERATIONS[None] - a_at[:, None]) ** 2
             total = cost[:, None] + step_cost - (s_new - s_at[:, None])
             if blocked is not None:
-                when = blocked[k + 1]  # where the agents are at the edge's end
+                when = blocked[k]  # where the agents are at the edge's end
                 if len(when):
                     ego_lo, ego_hi = s_new - rear - SAFETY_GAP, s_new + front + SAFETY_GAP
                     ok &= ~((ego_lo[..., None] < when[:, 1]) & (ego_hi[..., None] > when[:, 0])).any(-1)
@@ -141,40 +141,29 @@ class STVSearchPlanner:
             new_cost[flat_target[picks]] = flat_total[picks]
             choice[flat_target[picks]] = picks
             if not np.isfinite(new_cost).any():  # every edge blocked: brake as hard as the graph allows
-                return _braking_profile(s0, v0, LAYERS)
+                return _profile(s0, v0, np.full(LAYERS, ACCELERATIONS[0]), bins[-1])
             src, act = np.divmod(np.maximum(choice, 0), len(ACCELERATIONS))
-            parents.append((src, act, choice >= 0))
+            parents.append((src, act))
             s_at = np.where(choice >= 0, s_new[src, act], 0.0)
             v_now = np.where(choice >= 0, v_new[src, act], np.nan)
             a_at = np.where(choice >= 0, ACCELERATIONS[act], 0.0)
-            cost = np.where(np.isfinite(new_cost), new_cost, np.inf)
-        best = int(np.argmin(cost))
-        profile = np.zeros((LAYERS + 1, 3))
-        node = best
-        rows = []
-        for src, act, found in reversed(parents):
-            rows.append(ACCELERATIONS[act[node]])
+            cost = new_cost
+        node = int(np.argmin(cost))
+        chosen = []
+        for src, act in reversed(parents):
+            chosen.append(ACCELERATIONS[act[node]])
             node = int(src[node])
-        accelerations = np.array(list(reversed(rows)))
-        v = v0
-        s = s0
-        profile[0] = (s, v, 0.0)
-        for k, a in enumerate(accelerations):
-            v_next = min(max(v + a * LAYER_DT, 0.0), bins[-1])
-            a_eff = (v_next - v) / LAYER_DT
-            s = s + (v + v_next) / 2 * LAYER_DT
-            v = v_next
-            profile[k + 1] = (s, v, a_eff)
-        # the plan reads (s, v) at each layer's start and the next layer's acceleration
-        return profile
+        return _profile(s0, v0, np.array(chosen[::-1]), bins[-1])
 
 
-def _braking_profile(s0: float, v0: float, layers: int) -> Array:
-    profile = np.zeros((layers + 1, 3))
+def _profile(s0: float, v0: float, accelerations: Array, v_max: float) -> Array:
+    """(LAYERS + 1, 3): arc length and speed at each layer's start, and the acceleration that reached it
+    (speed kept in [0, v_max]); the plan reads (s, v) of a layer and the next row's acceleration."""
+    profile = np.zeros((len(accelerations) + 1, 3))
     s, v = s0, v0
     profile[0] = (s, v, 0.0)
-    for k in range(layers):
-        v_next = max(v + ACCELERATIONS[0] * LAYER_DT, 0.0)
+    for k, a in enumerate(accelerations):
+        v_next = min(max(v + a * LAYER_DT, 0.0), v_max)
         a_eff = (v_next - v) / LAYER_DT
         s += (v + v_next) / 2 * LAYER_DT
         v = v_next

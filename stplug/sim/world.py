@@ -34,7 +34,7 @@ from ..version import __version__
 from . import agents as ag
 from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, plan_to_world, plans_to_world, track, track_many
 from .expert import ExpertPlanner
-from .geometry import Array, to_frame
+from .geometry import Array, extrapolated_back, to_frame
 from .idm import NUPLAN_IDM, IDMParams
 from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans
 from .scenarios import DURATION, Scenario, make_scenario
@@ -173,11 +173,8 @@ def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     agent_log[: len(recorded)] = recorded.array[:frames]
     ego_log = EgoStates.zeros(frames).array
     ego = scenario.ego
-    back = np.arange(-HISTORY_STEPS, 0) * DT
-    ego_log[:HISTORY_STEPS] = ego.as_array()
-    ego_log[:HISTORY_STEPS, 0] = ego.x + back * ego.v * np.cos(ego.heading)
-    ego_log[:HISTORY_STEPS, 1] = ego.y + back * ego.v * np.sin(ego.heading)
-    ego_log[HISTORY_STEPS] = ego.as_array()
+    ego_log[: HISTORY_STEPS + 1] = ego.as_array()
+    ego_log[:HISTORY_STEPS, :2] = extrapolated_back(ego.x, ego.y, ego.heading, ego.v, HISTORY_STEPS, DT)
     kind = np.array([a.kind for a in scenario.agents], int)
     size = np.array([a.size for a in scenario.agents], float).reshape(-1, 2)
     plan_world, since = None, 0
