@@ -10,7 +10,7 @@ from torch.utils.data import default_collate
 import stplug
 from stplug.backbones.pluto import FULL, TINY, FeatureConfig, PlutoPlanner, build_features, future_target
 from stplug.sim import maps
-from stplug.sim.agents import STATIC, VEHICLE
+from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.sim.observation import HISTORY_STEPS, Observation
 from stplug.sim.state import AgentStates, EgoStates
 from stplug.testing import max_abs_diff
@@ -19,14 +19,15 @@ ROAD = maps.straight_road(300.0, 2, 13.4)  # lane 0 on y = 0, lane 1 on y = -3.5
 H = HISTORY_STEPS + 1
 
 
-def known_scene(heading: float = 0.0) -> Observation:
-    """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a parked car in lane 0."""
+def known_scene(heading: float = 0.0, box_kind: int = STATIC) -> Observation:
+    """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a car-sized box standing in
+    lane 0 (a road object, or with ``box_kind=PARKED`` a parked car)."""
     t = np.arange(-HISTORY_STEPS, 1) * 0.1
     ego = EgoStates.from_fields(x=50 + 10 * t, y=-3.5, heading=heading, v=10.0, acc=0.0, steer=0.0)
     lead = AgentStates.from_fields(x=60 + 5 * t, y=-3.5, heading=0.0, v=5.0, valid=1.0)
     parked = AgentStates.from_fields(x=np.full(H, 80.0), y=0.0, heading=0.0, v=0.0, valid=1.0)
     agents = AgentStates.stack([lead, parked], axis=1)
-    return Observation("known", 0.0, ego, agents, np.array([VEHICLE, STATIC]), np.array([[4.7, 1.9], [4.7, 1.9]]),
+    return Observation("known", 0.0, ego, agents, np.array([VEHICLE, box_kind]), np.array([[4.7, 1.9], [4.7, 1.9]]),
                        ROAD, (1,))
 
 
@@ -34,7 +35,7 @@ def test_features_on_a_known_scene() -> None:
     cfg = FeatureConfig()
     f = build_features(known_scene(), cfg)
     assert f["agents"].shape == (cfg.max_agents, H, 9) and f["refs"].shape == (cfg.max_refs, cfg.ref_points, 3)
-    assert f["agents_mask"].tolist() == [False] + [True] * (cfg.max_agents - 1)  # the parked car is static
+    assert f["agents_mask"].tolist() == [False] + [True] * (cfg.max_agents - 1)  # the box is a static object
     now = f["agents"][0, -1]
     assert now[:2] == pytest.approx([10.0, 0.0], abs=1e-5)  # 10 m ahead in the ego frame
     assert now[4:6] == pytest.approx([5.0, 0.0], abs=1e-5)  # its velocity
@@ -48,6 +49,14 @@ def test_features_on_a_known_scene() -> None:
     assert f["refs"][0, 5, 0] == pytest.approx(5.0, abs=1e-5)
     assert f["ego_state"].tolist()[:4] == pytest.approx([0, 0, 0, 10.0])
     assert (~f["polylines_mask"]).sum() > 0 and f["polyline_attr"][~f["polylines_mask"]][:, 2].max() == pytest.approx(13.4)
+
+
+def test_a_parked_car_is_an_agent_at_speed_zero_not_a_static_object() -> None:
+    cfg = FeatureConfig()
+    f = build_features(known_scene(box_kind=PARKED), cfg)
+    assert f["agents_mask"].tolist()[:3] == [False, False, True] and f["static_mask"].all()
+    assert f["agents_kind"].tolist()[:2] == [0, 0]  # both vehicles
+    assert f["agents"][1, -1, :6] == pytest.approx([30.0, 3.5, 1.0, 0.0, 0.0, 0.0], abs=1e-5)
 
 
 def test_features_are_in_the_ego_frame_whatever_the_heading() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 
 import numpy as np
@@ -158,7 +160,12 @@ def test_a_generated_scene_round_trips_through_a_commonroad_file(tmp_path: Path,
     from stplug.sim.commonroad import lanelet_id, to_commonroad
     from stplug.sim.geometry import wrap_angle
 
+    from stplug.sim.agents import STATIC
+    from stplug.sim.scenarios import AgentSpec
+
     scenario = make_scenario(scenario_type, 1, duration=4.0)
+    cone = AgentSpec(STATIC, (0.5, 0.5), np.array([[30.0, 6.0], [31.0, 6.0]]), 0.0, 0.0, v0=0.0)  # a road object
+    scenario = dataclasses.replace(scenario, agents=[*scenario.agents, cone])
     log = generate_log(scenario)
     path = to_commonroad(log, tmp_path / f"{scenario_type}.xml")
     (back,) = load_commonroad(path)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stplug.sim import maps
-from stplug.sim.agents import STATIC, VEHICLE
+from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.conventions import DT
 from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH
 from stplug.sim.geometry import Polyline
@@ -59,6 +59,15 @@ def test_stopped_track_and_static_objects() -> None:
     assert found[0].category == nuplan.STOPPED_TRACK and found[0].at_fault
     assert nuplan.collision_score(found) == 0.5  # one object: 1 - 1/2
     assert nuplan.collision_score(found * 2) == 0.0
+
+
+def test_a_parked_car_is_a_stopped_vehicle_track() -> None:
+    n = 20
+    ego = ego_states(50 + 8 * DT * np.arange(n), np.zeros(n), v=8.0)
+    parked = agent_states(np.full(n, 60.0), np.zeros(n), 0.0, 0.0)
+    found = nuplan.collisions(ego, parked, np.array([PARKED]), CAR, ROAD)
+    assert found[0].category == nuplan.STOPPED_TRACK and found[0].at_fault
+    assert nuplan.collision_score(found) == 0.0  # a vehicle, threshold 0 (nuPlan), not an object's 0.5
 
 
 @pytest.mark.parametrize(("ego_y", "at_fault"), [(-0.3, False), (-1.75, True)])

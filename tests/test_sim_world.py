@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ from stplug.sim import (
     run_closed_loop,
 )
 from stplug.sim import maps
-from stplug.sim.agents import VEHICLE
+from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.sim.metrics import score_rollout
 from stplug.sim.roadmap import Lane
 from stplug.sim.scenarios import AgentSpec
@@ -208,3 +210,25 @@ def test_a_planning_failure_brakes_in_the_commonroad_protocol(logs: list) -> Non
     assert ended.error is not None and len(ended.ego) == 3
     with pytest.raises(ValueError, match="protocol must be one of"):
         run_closed_loop([log], _Straight(6.0), reactive=False, protocol="carla")
+
+
+@pytest.mark.parametrize("reactive", [False, True])
+def test_driving_into_the_stalled_car_scores_a_vehicle_collision(reactive: bool) -> None:
+    scenario = make_scenario("stopping_with_lead", 0, duration=12.0)
+    kinds = [a.kind for a in scenario.agents]
+    assert kinds.count(PARKED) == 1 and STATIC not in kinds  # the stalled car is a vehicle at speed 0
+    stalled = next(a for a in scenario.agents if a.kind == PARKED)
+    alone = dataclasses.replace(scenario, agents=[stalled])  # no lead in the way: the ego meets the stalled car
+    log = generate_log(alone)
+    (rollout,) = run_closed_loop([log], _Straight(10.0), reactive=reactive)
+    parked = log.kind == PARKED
+    assert np.allclose(rollout.agents.v[:, parked], 0.0) and np.ptp(rollout.agents.xy[:, parked], axis=0).max() == 0.0
+    scored = score_rollout(rollout)
+    assert [(c.category, c.at_fault) for c in scored.collisions][:1] == [("stopped_track", True)]
+    assert scored.metrics["no_at_fault_collisions"] == 0.0  # a vehicle track, threshold 0; an object gave 0.5
+    assert scored.score == 0.0
+
+
+def test_parked_cars_at_the_kerb_are_vehicles() -> None:
+    scenario = make_scenario("traversing_pickup_dropoff", 0)
+    assert sum(a.kind == PARKED for a in scenario.agents) >= 2

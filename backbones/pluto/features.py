@@ -64,9 +64,9 @@ def _frame(obs: Observation) -> tuple[np.ndarray, float]:
 
 def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     now = obs.agents_now
-    moving = now.valid & (obs.kind != STATIC)
+    tracks = now.valid & (obs.kind != STATIC)  # vehicles (parked ones too) and pedestrians
     dist = np.linalg.norm(now.xy - origin, axis=1)
-    order = [i for i in np.argsort(dist) if moving[i] and dist[i] <= cfg.radius][: cfg.max_agents]
+    order = [i for i in np.argsort(dist) if tracks[i] and dist[i] <= cfg.radius][: cfg.max_agents]
     h = obs.agents.shape[0]
     out = np.zeros((cfg.max_agents, h, 9), np.float32)
     mask = np.ones(cfg.max_agents, bool)

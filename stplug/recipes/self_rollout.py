@@ -32,6 +32,7 @@ from stplug.conventions import DT
 from stplug.sim import ExpertPlanner, Log, run_closed_loop
 from stplug.sim.ego import plans_to_world
 from stplug.sim.state import AgentStates, EgoStates
+from stplug.sim.world import LOG_FORMAT
 from stplug.utils import Progress, cache_dir, write_file_atomic
 
 from .registry import Backbone
@@ -82,7 +83,8 @@ def expert_futures(observations: Sequence[Any], names: Sequence[str]) -> EgoStat
 def _key(weights_sha: str, log: Log, stride: int) -> str:
     scenario = log.scenario
     text = json.dumps({"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
-                       "duration": float(scenario.duration), "stride": stride, "format": FORMAT}, sort_keys=True)
+                       "duration": float(scenario.duration), "stride": stride, "format": FORMAT,
+                       "log_format": LOG_FORMAT}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 

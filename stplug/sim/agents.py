@@ -2,7 +2,7 @@
 
 Vehicles and pedestrians move along paths (polylines resampled every
 PATH_SPACING m), at arc length ``s`` with a lateral offset ``d``; static
-objects stand still. Vehicles follow the Intelligent Driver Model with a
+objects and parked vehicles stand still. Vehicles follow the Intelligent Driver Model with a
 leader found among all other boxes (ego included) near their path ahead,
 stop for pedestrians on crosswalks their path crosses, and (log agents only)
 change lanes MOBIL-style. Pedestrians walk at constant speed after a delay.
@@ -25,7 +25,11 @@ from .geometry import Array, point_in_polygon
 from .idm import NUPLAN_IDM, IDMParams, idm_acceleration
 from .roadmap import RoadMap
 
-VEHICLE, PEDESTRIAN, STATIC = 0, 1, 2
+# Kinds of road user. PARKED is a vehicle standing still for the whole scenario (parked or stalled):
+# a vehicle track to the features and the metrics (nuPlan scores hitting one as a vehicle collision),
+# fixed in place like a STATIC road object (a cone, a barrier) to the dynamics.
+VEHICLE, PEDESTRIAN, STATIC, PARKED = 0, 1, 2, 3
+STANDING = (STATIC, PARKED)  # kinds that never move
 PATH_SPACING = 1.0  # m between path points
 LOOKAHEAD = 80.0  # m of path searched for a leader
 LOOKBEHIND = 40.0  # m of path searched for a follower
@@ -49,7 +53,7 @@ GENERIC_FOLLOWER_MIN_SPEED = 1.0  # m/s: the desired speed floor of the follower
 class Agents:
     """State of every other agent (arrays over A); ``scene`` numbers the scenario each belongs to."""
 
-    kind: Array  # (A,) VEHICLE / PEDESTRIAN / STATIC
+    kind: Array  # (A,) VEHICLE / PEDESTRIAN / STATIC / PARKED
     length: Array  # (A,) m
     width: Array  # (A,) m
     paths: Array  # (A, P, 2) points every PATH_SPACING m

@@ -22,7 +22,9 @@ Nothing here imports commonroad-io until a file is opened. The mapping:
   bicycles are vehicles, pedestrians pedestrians. In reactive mode the vehicles recorded from the
   first step drive as IDM agents from their first state along the path their recording takes
   (continued along the lanelets' successors after it ends); the others replay their recording.
-- static obstacles -> static objects at their position.
+- static obstacles -> at their position: parked vehicles (a vehicle type: parkedVehicle, car, truck,
+  ...) as vehicles at speed 0 (agents.PARKED), the others (construction zones, pillars, unknown ...)
+  as static road objects.
 - the planning problem -> the ego's initial state (the position is the vehicle's centre, as
   CommonRoad states it; the world keeps the rear axle) and the route: the shortest lanelet chain
   by length through successors from the start lanelet to a goal lanelet (the goal's lanelets, or
@@ -54,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from ..conventions import DT
-from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
+from .agents import PARKED, PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
 from .ego import EgoState
 from .geometry import Array, Polyline, extrapolated_back, resample
 from .observation import HISTORY_STEPS
@@ -71,6 +73,7 @@ DEFAULT_SPEED_LIMITS = {  # m/s by CommonRoad lanelet type, where the lanelet ha
 VEHICLE_TYPES = {"car", "truck", "bus", "motorcycle", "bicycle", "priorityVehicle", "taxi", "parkedVehicle",
                  "unknown", "train"}
 PEDESTRIAN_TYPES = {"pedestrian"}
+PARKED_TYPES = VEHICLE_TYPES - {"unknown"}  # static obstacles of these types are parked vehicles
 MIN_DURATION = 1.0  # s
 CONTINUATION = 200.0  # m of lanelets followed past the end of a recorded path
 TIME_TOLERANCE = 1e-9  # s
@@ -266,6 +269,11 @@ def _kind(obstacle: Any) -> int:
     return PEDESTRIAN if name in PEDESTRIAN_TYPES else VEHICLE
 
 
+def _static_kind(obstacle: Any) -> int:
+    name = getattr(obstacle.obstacle_type, "value", str(obstacle.obstacle_type))
+    return PARKED if name in PARKED_TYPES else STATIC
+
+
 def _size(path: Path, obstacle: Any) -> tuple[float, float]:
     shape = obstacle.obstacle_shape
     length, width = getattr(shape, "length", None), getattr(shape, "width", None)
@@ -428,7 +436,7 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
                 xy = _point(obstacle.initial_state.position)
                 heading_s = _value(obstacle.initial_state.orientation)
                 direction = np.array([np.cos(heading_s), np.sin(heading_s)])
-                specs.append(AgentSpec(STATIC, _size(path, obstacle), np.stack([xy, xy + direction * PATH_SPACING]),
+                specs.append(AgentSpec(_static_kind(obstacle), _size(path, obstacle), np.stack([xy, xy + direction * PATH_SPACING]),
                                        0.0, 0.0, v0=0.0))
                 states[:, a, :2], states[:, a, 2], states[:, a, 4] = xy, heading_s, 1.0
                 continue
@@ -487,7 +495,7 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
     Lanes become lanelets (bounds at half the lane's width either side of the centreline;
     connectors typed "intersection"; each lane's speed limit a virtual MAX_SPEED sign), the logged
     agents from the scenario's start become dynamic obstacles (vehicles as cars, pedestrians;
-    static objects as static obstacles), the ego's start a planning problem whose goal is the
+    parked vehicles and static objects as static obstacles of types parkedVehicle and unknown), the ego's start a planning problem whose goal is the
     route's last lane over the scenario's duration. Lane i is written as lanelet ``lanelet_id(i)``
     (= i + 1: commonroad-io ignores links to a lanelet 0). ``load_commonroad`` reads it back with the
     same lanes (ids shifted so), agent states and route; the round trip is tested to 1e-6. Written
@@ -566,8 +574,9 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
                         orientation=float(track.heading[k]), velocity=float(track.v[k]),
                         **({"acceleration": 0.0, "yaw_rate": 0.0, "slip_angle": 0.0} if initial else {}))
 
-        if log.kind[a] == STATIC:
-            cr.add_objects(StaticObstacle(obstacle_id, ObstacleType.PARKED_VEHICLE, shape, state(valid[0], True)))
+        if log.kind[a] in (STATIC, PARKED):
+            obstacle_type = ObstacleType.PARKED_VEHICLE if log.kind[a] == PARKED else ObstacleType.UNKNOWN
+            cr.add_objects(StaticObstacle(obstacle_id, obstacle_type, shape, state(valid[0], True)))
             continue
         obstacle_type = ObstacleType.PEDESTRIAN if log.kind[a] == PEDESTRIAN else ObstacleType.CAR
         first = int(valid[0])

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..conventions import NUPLAN_LIMITS, TTC_BOUND
-from .agents import MAX_BRAKE, PEDESTRIAN, STATIC
+from .agents import MAX_BRAKE, PEDESTRIAN, STANDING
 from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_DT, PLAN_STEPS
 from .geometry import Array, Polyline, box_corners, boxes_overlap, to_frame
 from .idm import NUPLAN_IDM, PDM_IDM, IDMParams, idm_acceleration
@@ -217,7 +217,7 @@ class RulePlanner:
         agents = obs.agents_now
         near = agents.valid & (np.linalg.norm(agents.xy - obs.ego_now.xy, axis=1) < FORECAST_RADIUS)
         a = agents[near]
-        v = np.where(obs.kind[near] == STATIC, 0.0, a.v)
+        v = np.where(np.isin(obs.kind[near], STANDING), 0.0, a.v)
         t = np.arange(1, steps + 1)[:, None, None] * PLAN_DT
         xy = a.xy[None] + t * (v[:, None] * a.direction)[None]
         return Forecast(xy, a.heading, obs.size[near], v)

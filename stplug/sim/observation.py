@@ -33,7 +33,7 @@ class Observation:
 
     ego        EgoStates (H+1,)      the rear axle's x, y, heading, v, acc, steer; the last frame is now
     agents     AgentStates (H+1, A)  every agent's box-centre x, y, heading, v, valid per frame
-    kind       (A,)                  0 vehicle, 1 pedestrian, 2 static object
+    kind       (A,)                  0 vehicle, 1 pedestrian, 2 static object, 3 parked vehicle
     size       (A, 2)                length, width (m)
 
     Plain arrays (H+1, 6) and (H+1, A, 5) given for ego and agents are wrapped in their records.

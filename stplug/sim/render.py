@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..conventions import DT
-from .agents import PEDESTRIAN, STATIC
+from .agents import PARKED, PEDESTRIAN, STATIC
 from .ego import EgoState, plan_to_world
 from .geometry import box_corners
 from .metrics.nuplan import ego_boxes
@@ -22,7 +22,7 @@ from .roadmap import RoadMap
 from .world import Rollout
 
 VIEW_RADIUS = 45.0  # m around the ego
-AGENT_COLOURS = {0: "#3b6fb6", PEDESTRIAN: "#e08a1e", STATIC: "#8a8a8a"}
+AGENT_COLOURS = {0: "#3b6fb6", PEDESTRIAN: "#e08a1e", STATIC: "#8a8a8a", PARKED: "#6d7f99"}
 EGO_COLOUR = "#d62728"
 FRAME_INTERVAL_MS = 100  # 10 Hz
 FIGURE_INCHES = 5.0

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from . import maps
-from .agents import PATH_SPACING, PEDESTRIAN, STATIC, VEHICLE
+from .agents import PARKED, PATH_SPACING, PEDESTRIAN, VEHICLE
 from .ego import EgoState
 from .geometry import Array, Polyline, resample
 from .roadmap import Crosswalk, MapError, RoadMap
@@ -127,10 +127,11 @@ class _Builder:
         self.agents.append(AgentSpec(VEHICLE, size, lane_path(self.roadmap, lanes), s, v,
                                      neighbours=neighbours, **spec))  # type: ignore[arg-type]
 
-    def static(self, xy: Array, heading: float, size: tuple[float, float] = CAR) -> None:
+    def parked(self, xy: Array, heading: float, size: tuple[float, float] = CAR) -> None:
+        """A parked or stalled car: a vehicle at speed 0 that never moves (agents.PARKED)."""
         direction = np.array([np.cos(heading), np.sin(heading)])
         path = np.stack([xy, xy + direction * PATH_SPACING])
-        self.agents.append(AgentSpec(STATIC, size, path, 0.0, 0.0, v0=0.0))
+        self.agents.append(AgentSpec(PARKED, size, path, 0.0, 0.0, v0=0.0))
 
     def pedestrian(self, start: Array, end: Array, speed: float, delay: float) -> None:
         path = resample(np.stack([start, end, end + (end - start)]), PATH_SPACING)
@@ -198,7 +199,7 @@ def stopping_with_lead(rng: np.random.Generator) -> Setup:
     lead_s = 40 + rng.uniform(18, 28)
     b.vehicle([1], lead_s, rng.uniform(7, 9), v0=11.0)
     xy, heading = roadmap.lanes[1].centerline.interpolate(lead_s + rng.uniform(45, 70))
-    b.static(xy, float(heading))  # a stalled car: the lead and the ego must stop
+    b.parked(xy, float(heading))  # a stalled car: the lead and the ego must stop
     return Setup(roadmap, 1, 40.0, float(rng.uniform(8, 10)), b, (1,))
 
 
@@ -326,7 +327,7 @@ def traversing_pickup_dropoff(rng: np.random.Generator) -> Setup:
     b = _Builder(roadmap, rng)
     for k in range(int(rng.integers(2, 4))):
         x = 40.0 + 25 + 18 * k + float(rng.uniform(0, 6))
-        b.static(np.array([x, -1.5 * maps.LANE_WIDTH - 1.0]), 0.0)  # parked at the kerb, just off the lane
+        b.parked(np.array([x, -1.5 * maps.LANE_WIDTH - 1.0]), 0.0)  # parked at the kerb, just off the lane
     b.pedestrian(np.array([60.0, -2 * maps.LANE_WIDTH - 1.5]), np.array([160.0, -2 * maps.LANE_WIDTH - 1.5]), 1.2, 0.0)
     b.vehicle([1], 40 + rng.uniform(20, 30), rng.uniform(3, 5), v0=rng.uniform(4, 6))
     return Setup(roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,))

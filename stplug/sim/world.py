@@ -194,7 +194,7 @@ def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     return Log(scenario, ego_log, agent_log, kind, size, paths, zeros, zeros.copy())
 
 
-LOG_FORMAT = 2  # bump when the world's dynamics or the file's contents change, so cached logs are regenerated
+LOG_FORMAT = 3  # 3: parked and stalled cars are vehicles (agents.PARKED). Bump when the world's dynamics or the file's contents change, so cached logs are regenerated
 _LOG_ARRAYS = ("ego", "agents", "kind", "size", "paths", "s0", "d0")
 
 

@@ -33,7 +33,7 @@ class RolloutRecord:
 
     ego              EgoStates (N,)
     agents           AgentStates (N, A)
-    kind             (A,) VEHICLE / PEDESTRIAN / STATIC
+    kind             (A,) VEHICLE / PEDESTRIAN / STATIC / PARKED
     size             (A, 2) length, width (m)
     roadmap, route   the scenario's map and route lanes
     baseline         the route's centreline (progress is measured along it), None without a route
