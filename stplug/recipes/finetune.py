@@ -195,8 +195,9 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
                              history="duplicate" if settings.history == "duplicate" else "current",
-                             train_modules=backbone.heads if settings.train_heads else ())
-    logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs", duration)
+                             train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
+    logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
+                    duration if duration is not None else backbone.log_duration)
     has_past = len(config.slot_offsets) > 1  # interval >= window: no past slot
     replayed = settings.history in ("replay", "self-rollout") and has_past
     samples = backbone.samples(logs, -settings.interval if replayed else None, 0)
@@ -220,12 +221,14 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug finetune", description=__doc__.splitlines()[0])
     add_arguments(parser)
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="scenario types of the fine-tuning logs (default: the backbone's training types)")
     parser.add_argument("--out", type=output_folder(OUTPUT_NAMES), default=Path("stplug-adapter"),
                         help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter)")
     args = parser.parse_args(argv)
     settings = settings_or_exit(parser, args)
-    done = finetune_adapter(settings, args.out, args.types)
+    types = args.types or list(get_backbone(settings.backbone).train_types or SCENARIO_TYPES)
+    done = finetune_adapter(settings, args.out, types)
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "
           f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --adapter {args.out / 'adapter'})")

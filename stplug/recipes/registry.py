@@ -41,9 +41,14 @@ class Backbone:
     loss          (frozen planner, FinetuneSettings) -> stplug.finetune loss_fn (reads the comfort_* fields)
     drive         planner or STModel -> a stplug.sim planner (plan(observations, stream_ids))
     heads         modules that ``--train-heads`` trains as copies alongside the adapter
+    retrained     modules always trained as copies alongside the adapter, by the backbone's design
+                  (the PGP-like decoder, as the paper's L-PGP)
     frozen_cache  (frozen planner, examples) -> examples carrying outputs of the frozen part that
                   never change during fine-tuning (e.g. its scene encoding); default: none
     train_seeds, train_epochs, perturbed   the defaults of ``stplug train-backbone``
+    train_types   scenario types of its training logs (None: every type); also finetune's default --types
+    log_duration  s of each training log (None: the world's default, 15 s)
+    protocol      the closed-loop protocol it is evaluated in ("nuplan" or "commonroad")
     """
 
     name: str
@@ -58,11 +63,15 @@ class Backbone:
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
     heads: tuple[str, ...] = ()
+    retrained: tuple[str, ...] = ()
     visited_samples: Callable[[Sequence[Any], int | None], list[Example]] | None = None
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
     train_seeds: str = "100-111"
     train_epochs: int = 15
     perturbed: int = 0
+    train_types: tuple[str, ...] | None = None
+    log_duration: float | None = None
+    protocol: str = "nuplan"
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:

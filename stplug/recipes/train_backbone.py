@@ -38,7 +38,9 @@ def main(argv: list[str] | None = None) -> None:
     add_backbone_argument(parser)
     parser.add_argument("--preset", choices=sorted(backbone.presets), default=backbone.default_preset)
     parser.add_argument("--seeds", type=seeds_text, default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--types", nargs="+", default=list(backbone.train_types or SCENARIO_TYPES),
+                        choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="scenario types of the training logs (default: the backbone's)")
     parser.add_argument("--epochs", type=positive_int, default=backbone.train_epochs)
     parser.add_argument("--batch-size", type=positive_int, default=32)
     parser.add_argument("--lr", type=positive_float, default=1e-3)
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
     args = parser.parse_args(argv)
     started = time.perf_counter()
-    logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")
+    logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs", backbone.log_duration)
     samples = backbone.samples(logs, None, args.perturbed)
     torch.manual_seed(args.seed)
     planner = backbone.new(backbone.presets[args.preset])

@@ -1,0 +1,87 @@
+"""stplug glue for the bundled PGP-like planner (stplug.backbones.pgp).
+
+Importing this module registers TAP for PGPPlanner, so ``stplug.attach(planner)`` needs no tap
+argument, and BACKBONE, the record through which ``stplug train-backbone / finetune / demo
+--backbone pgp`` train, fine-tune and drive it.
+
+Where the adapter sits, and why. PGP's traversal samples are drawn afresh every frame, so the
+sample axis does not correspond from one frame to the next; what does is the target's encoding
+after it has attended to the lane graph, ``target_context`` (b, d): one vector per frame that
+the policy (which traversals are sampled), the aggregator (its attention query and half of
+every sample's encoding) and the latent-variable decoder all read. That is the planning site:
+the pool keeps it per frame, the spatio-temporal decoder fuses the present with the past and
+cross-attends to the graph's node encodings (the site's ``nodes`` argument, padding
+``node_mask``), and its output replaces ``target_context``, so everything downstream plans from
+the refined encoding. As the paper does for L-PGP, the latent-variable decoder is retrained
+with the adapter (RETRAINED: trained as a copy, the shipped weights untouched) and there is no
+comfort term. Identity at init holds exactly: the adapter's output layer starts at zero, the
+copy starts equal to the decoder, and sampling draws the same numbers (model.py), so a freshly
+attached planner plans exactly as the backbone (tested), and ``disabled()`` is the backbone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from stplug.backbones.pgp.data import collate_logs, visited_samples
+from stplug.backbones.pgp.files import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pgp.model import PRESETS, PGPPlanner
+from stplug.backbones.pgp.planner import PGPSimPlanner
+from stplug.backbones.pgp.train import pgp_loss, train_backbone
+from stplug.recipes.registry import Backbone, register_backbone
+from stplug.registry import register_tap
+from stplug.sim.commonroad import COMMONROAD_PROTOCOL_DURATION, INTERSECTION_TYPES
+from stplug.tap import Tap
+
+TAP = Tap(
+    planning=("target_context", "b d"),
+    scene=("target_context@nodes", "b n d"),
+    scene_mask=("target_context@node_mask", "b n"),
+    trajectory=("[trajectory]", "b k t c"),
+    score=("[probability]", "b k"),
+    trajectory_channels="x y",
+)
+RETRAINED = ("decoder",)  # the latent-variable decoder, retrained with the adapter (the paper's L-PGP)
+X
+TRAIN_EPOCHS = 30
+
+register_tap(PGPPlanner, TAP)
+
+
+def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int) -> list[dict[str, Any]]:
+    if perturbed:
+        raise ValueError(f"the PGP-like backbone has no perturbed samples (asked for {perturbed} per sample)")
+    return collate_logs(logs, past_offset=past_offset)  # type: ignore[return-value]
+
+
+def _visited_samples(visits: Sequence[Any], past_offset: int | None) -> list[dict[str, Any]]:
+    return visited_samples(visits, past_offset=past_offset)  # type: ignore[return-value]
+
+
+def _train(planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,
+           seed: int) -> list[dict[str, float]]:
+    return train_backbone(planner, samples, epochs, batch_size, lr, seed=seed)
+
+
+class PGPLoss:
+    """Fine-tuning loss: phase 1's (minADE_5 + minADE_10 + MR_5 + MR_10 + 0.5 pi_bc) on the wrapped output."""
+
+    def __call__(self, output: Mapping[str, Any], captured: Any, batch: Mapping[str, Any]) -> tuple[Any, dict[str, float]]:
+        return pgp_loss(output, batch)
+
+
+def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:
+    if settings.comfort_weight > 0:
+        raise ValueError("the PGP-like backbone is fine-tuned without a comfort term, as the paper's L-PGP "
+                         f"(got --comfort-weight {settings.comfort_weight})")
+    return PGPLoss()
+
+
+BACKBONE = Backbone(
+    name="pgp", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PGPPlanner,
+    load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train,
+    loss=_loss, drive=PGPSimPlanner, retrained=RETRAINED, train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS,
+    train_types=INTERSECTION_TYPES, log_duration=COMMONROAD_PROTOCOL_DURATION, protocol="commonroad",
+)
+register_backbone(BACKBONE)

@@ -1,0 +1,96 @@
+"""Training samples for the PGP-like planner from stplug.sim expert logs (the ego is the target agent).
+
+A sample is the features at one log frame, the ego's next 6 s at 0.5 s in the ego frame (the
+target, with a mask where the log ends) and the ground-truth traversal: the lane-graph edges the
+ego's logged future drives along (features.node_sequence / traversal_targets). For history by
+replay it also holds the features of the frame ``-past_offset`` steps earlier.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from stplug.conventions import DT
+from stplug.sim.geometry import to_frame
+from stplug.sim.observation import Observation
+from stplug.sim.state import as_ego_states
+from stplug.sim.world import Log
+
+from .features import FeatureConfig, build_features, node_sequence, traversal_targets
+
+SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
+FUTURE_STRIDE = 5  # world steps between target points (0.5 s)
+FUTURE_STEPS = 12  # target points: 6 s
+TRAVERSAL_MATCH = 2.5  # m: a future point belongs to a node whose poses are this near
+
+
+def _tensors(features: dict[str, np.ndarray]) -> dict[str, Tensor]:
+    return {k: torch.as_tensor(v) for k, v in features.items()}
+
+
+def future_target(future: np.ndarray, obs: Observation, features: dict[str, np.ndarray]) -> dict[str, Tensor]:
+    """From the ego's logged future (<= 60, 6) world-frame states after ``obs``: the target (12, 2) at 0.5 s,
+    its mask (12,) and the ground-truth traversal's edges (N, E + 1)."""
+    now = obs.ego_now
+    n = len(future)
+    xy = np.zeros((n, 2))
+    heading = np.zeros(n)
+    if n:
+        states = as_ego_states(future)
+        xy, heading = to_frame(states.xy, states.heading, now.xy.copy(), float(now.heading))
+    picks = np.arange(FUTURE_STRIDE - 1, FUTURE_STEPS * FUTURE_STRIDE, FUTURE_STRIDE)
+    target = np.zeros((FUTURE_STEPS, 2), np.float32)
+    mask = picks < n
+    target[mask] = xy[picks[mask]]
+    sequence = node_sequence(np.concatenate([[[0.0, 0.0]], xy]), np.concatenate([[0.0], heading]), features,
+                             TRAVERSAL_MATCH)
+    return {"target": torch.as_tensor(target), "target_mask": torch.as_tensor(mask),
+            "traversal": torch.as_tensor(traversal_targets(sequence, features))}
+
+
+def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
+                past_offset: int | None = None) -> list[dict[str, object]]:
+    """Samples every ``stride`` frames of the scenario (the last one at its end)."""
+    samples: list[dict[str, object]] = []
+    end = log.start + int(round(log.scenario.duration / DT))
+    for frame in range(log.start, end + 1, stride):
+        samples.append(frame_sample(log, frame, np.asarray(log.ego[frame + 1 : frame + 1 + FUTURE_STEPS * FUTURE_STRIDE]),
+                                    cfg, past_offset))
+    return samples
+
+
+def frame_sample(log: Log, frame: int, future: np.ndarray, cfg: FeatureConfig,
+                 past_offset: int | None) -> dict[str, object]:
+    """One sample at ``frame`` of ``log`` with the ego's ``future`` (T, 6) world-frame states."""
+    obs = log.observation(frame)
+    features = build_features(obs, cfg)
+    sample: dict[str, object] = {"inputs": _tensors(features), **future_target(future, obs, features)}
+    if past_offset is not None:
+        past_frame = frame + past_offset
+        sample["past"] = {past_offset: _tensors(build_features(log.observation(max(past_frame, log.start)), cfg))}
+        sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+    return sample
+
+
+def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
+                 past_offset: int | None = None) -> list[dict[str, object]]:
+    out: list[dict[str, object]] = []
+    for log in logs:
+        out += log_samples(log, cfg, stride, past_offset)
+    return out
+
+
+def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
+                    past_offset: int | None = None) -> list[dict[str, object]]:
+    """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there
+    (stplug.recipes.self_rollout.Visit: a visited log, its sampled frames, the expert's future from each)."""
+    samples = []
+    for visit in visits:
+        log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
+        for k, frame in enumerate(int(f) for f in frames):
+            samples.append(frame_sample(log, frame, np.asarray(futures[k]), cfg, past_offset))
+    return samples

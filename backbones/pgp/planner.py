@@ -1,0 +1,91 @@
+"""The PGP-like model (alone or wrapped by stplug) as a stplug.sim closed-loop planner.
+
+Each step: features for every active scenario, one batched forward pass (inside
+``model.streams(stream_ids)`` when the model has streams, as a planner wrapped by stplug does),
+then per scenario the plan is chosen by the *route rule*: the most probable mode whose points all
+lie on a lane of the scenario's route (within ROUTE_MARGIN of its edges); when no mode stays on the
+route, the most probable mode. The mode's 0.5 s points are resampled to the world's 0.1 s steps
+(linearly from the ego's position at t = 0), continued past the 6 s horizon at the last step's
+velocity to the world's PLAN_STEPS, with headings along the path (the last one held where the
+plan stands still). Plans are [x, y, heading] in the ego frame, as stplug.sim expects.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import default_collate
+
+from stplug.sim.ego import PLAN_STEPS
+from stplug.sim.observation import Observation
+
+from .data import FUTURE_STRIDE
+from .features import FeatureConfig, build_features
+
+ROUTE_MARGIN = 0.5  # m beyond a route lane's edges that still counts as on it
+STANDING_STEP = 1e-3  # m: shorter steps keep the previous heading
+
+
+def resample_plan(points: np.ndarray, stride: int = FUTURE_STRIDE, steps: int = PLAN_STEPS) -> np.ndarray:
+    """Ego-frame points (T, 2) every ``stride`` world steps -> a plan (steps, 3) [x, y, heading] every step."""
+    t_known = np.arange(len(points) + 1) * stride
+    known = np.concatenate([np.zeros((1, 2)), points])
+    t = np.arange(1, steps + 1)
+    xy = np.stack([np.interp(t, t_known, known[:, i]) for i in range(2)], -1)
+    beyond = t > t_known[-1]
+    if beyond.any():
+        velocity = (known[-1] - known[-2]) / stride
+        xy[beyond] = known[-1] + (t[beyond] - t_known[-1])[:, None] * velocity
+    step = np.diff(np.concatenate([np.zeros((1, 2)), xy]), axis=0)
+    heading = np.zeros(steps)
+    last = 0.0
+    for k in range(steps):
+        if np.linalg.norm(step[k]) > STANDING_STEP:
+            last = float(np.arctan2(step[k, 1], step[k, 0]))
+        heading[k] = last
+    return np.concatenate([xy, heading[:, None]], -1)
+
+
+def on_route(obs: Observation, modes: np.ndarray) -> np.ndarray:
+    """Which modes (K, T, 2), ego frame, keep every point on a lane of the observation's route: (K,) bool."""
+    now = obs.ego_now
+    c, s = np.cos(now.heading), np.sin(now.heading)
+    flat = modes.reshape(-1, 2)
+    world = now.xy + flat @ np.array([[c, s], [-s, c]])
+    route = set(obs.route)
+    holders = obs.roadmap.lanes_containing(world, margin=ROUTE_MARGIN)
+    ok = np.array([bool(route.intersection(h)) for h in holders])
+    return ok.reshape(modes.shape[:2]).all(axis=1)
+
+
+class PGPSimPlanner:
+    def __init__(self, model: nn.Module, features: FeatureConfig = FeatureConfig()) -> None:
+        self.model = model.eval()
+        self.features = features
+
+    def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
+        return default_collate([{k: torch.as_tensor(v) for k, v in build_features(o, self.features).items()}
+                                for o in observations])
+
+    @torch.no_grad()
+    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+        batch = self.batch(observations)
+        streams = getattr(self.model, "streams", None)
+        with streams(list(stream_ids)) if callable(streams) else nullcontext():
+            out = self.model(batch)
+        modes = out["trajectory"].double().numpy()  # (b, K, T, 2), most probable first
+        plans = []
+        for obs, own in zip(observations, modes):
+            keep = on_route(obs, own)
+            choice = int(np.argmax(keep)) if keep.any() else 0
+            plans.append(resample_plan(own[choice]))
+        return np.stack(plans)
+
+    def end(self, stream_ids: Sequence[str]) -> None:
+        end_streams = getattr(self.model, "end_streams", None)
+        if callable(end_streams):
+            end_streams(stream_ids)
