@@ -43,8 +43,8 @@ TAP = Tap(
     trajectory_channels="x y",
 )
 RETRAINED = ("decoder",)  # the latent-variable decoder, retrained with the adapter (the paper's L-PGP)
-X
-TRAIN_EPOCHS = 30
+TRAIN_SEEDS = "100-139"  # the shipped weights' log seeds per intersection type (3 x 40 scenes of 20 s)
+TRAIN_EPOCHS = 20
 
 register_tap(PGPPlanner, TAP)
 
