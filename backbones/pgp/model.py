@@ -205,8 +205,11 @@ class Aggregator(nn.Module):
         return torch.cat([context[:, None].expand(-1, paths.shape[1], -1), attended], -1)
 
 
+OUTPUT_SCALE = 10.0  # m per unit of the decoder's output: futures span tens of metres
+
+
 class LatentDecoder(nn.Module):
-    """MLP([aggregated, z]) -> future positions (b, S, T, 2)."""
+    """MLP([aggregated, z]) -> future positions (b, S, T, 2), OUTPUT_SCALE m per output unit."""
 
     def __init__(self, d_in: int, latent: int, hidden: int, steps: int) -> None:
         super().__init__()
@@ -215,30 +218,30 @@ class LatentDecoder(nn.Module):
                                  nn.Linear(hidden, steps * 2))
 
     def forward(self, aggregated: Tensor, z: Tensor) -> Tensor:
-        out = self.mlp(torch.cat([aggregated, z], -1))
+        out = self.mlp(torch.cat([aggregated, z], -1)) * OUTPUT_SCALE
         return out.reshape(*out.shape[:-1], self.steps, 2)
 
 
 def kmeans(points: Tensor, k: int, iterations: int) -> tuple[Tensor, Tensor]:
     """Batched Lloyd's K-means: points (b, S, F) -> centres (b, K, F) (means of their members, so
-    differentiable in the points) and sizes (b, K). Initial centres: the samples at evenly spaced
-    indices (the samples are i.i.d., so this is a random initialisation); an empty cluster keeps
-    its previous centre. No Python loop over rows or samples."""
+    differentiable in the points) and sizes (b, K), after ``iterations`` + 1 assignment steps.
+    Initial centres: the samples at evenly spaced indices (the samples are i.i.d., so this is a
+    random initialisation); an empty cluster keeps its previous centre. No Python loop over rows
+    or samples."""
     b, s, f = points.shape
     start = torch.linspace(0, s - 1, k, device=points.device).round().long()
-    centres = points[:, start].detach()
-    assign = torch.zeros(b, s, dtype=torch.long, device=points.device)
-    for _ in range(iterations):
-        assign = torch.cdist(points.detach(), centres).argmin(-1)  # (b, S)
-        one_hot = F.one_hot(assign, k).to(points.dtype)  # (b, S, K)
+    fixed = points.detach()
+    centres = fixed[:, start]
+
+    def update(values: Tensor, centres: Tensor) -> tuple[Tensor, Tensor]:
+        one_hot = F.one_hot(torch.cdist(fixed, centres).argmin(-1), k).to(points.dtype)  # (b, S, K)
         sizes = one_hot.sum(1)  # (b, K)
-        means = (one_hot.transpose(1, 2) @ points.detach()) / sizes.clamp(min=1)[..., None]
-        centres = torch.where(sizes[..., None] > 0, means, centres)
-    one_hot = F.one_hot(assign, k).to(points.dtype)
-    sizes = one_hot.sum(1)
-    centres = torch.where(sizes[..., None] > 0, (one_hot.transpose(1, 2) @ points) / sizes.clamp(min=1)[..., None],
-                          centres)
-    return centres, sizes
+        means = (one_hot.transpose(1, 2) @ values) / sizes.clamp(min=1)[..., None]
+        return torch.where(sizes[..., None] > 0, means, centres), sizes
+
+    for _ in range(iterations):
+        centres, _ = update(fixed, centres)
+    return update(points, centres)  # the last assignment's means, differentiable in the points
 
 
 class PGPPlanner(nn.Module):

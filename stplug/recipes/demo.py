@@ -34,6 +34,7 @@ from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import output_folder, seeds_text
 
+from . import demo_commonroad
 from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
 from .registry import Backbone, get_backbone
@@ -83,17 +84,22 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="3 scenario types, 1 seed each, 1 epoch (a smoke run)")
     add_arguments(parser)
-    parser.add_argument("--eval-seeds", type=seeds_text, default=EVAL_SEEDS, help=f"per type (default {EVAL_SEEDS})")
+    parser.add_argument("--eval-seeds", type=seeds_text, default=None,
+                        help=f"per type (default {EVAL_SEEDS}; {demo_commonroad.EVAL_SEEDS} for a CommonRoad backbone)")
+    demo_commonroad.add_arguments(parser)
     parser.add_argument("--out", type=output_folder(DEMO_OUTPUT_NAMES), default=Path("stplug-demo"))
     args = parser.parse_args(argv)
     settings = settings_or_exit(parser, args)
     backbone, weights, train_seeds = resolve(settings)
+    if backbone.protocol == "commonroad":  # the PGP-like backbone: LHPF's CommonRoad experiment
+        demo_commonroad.main(args, settings, backbone, weights, train_seeds, sys.argv[2:] if argv is None else argv)
+        return
     control = replace(settings, interval=NO_HISTORY_INTERVAL)
 
     started = time.perf_counter()
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)
     ft_seeds = train_seeds[:1] if args.quick else train_seeds
-    eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds)
+    eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds or EVAL_SEEDS)
     epochs = 1 if args.quick else args.epochs
     duration = QUICK_DURATION if args.quick else None
     held_out = logs_for(types, eval_seeds, "evaluation logs", duration)

@@ -1,7 +1,9 @@
 """Bootstrap intervals of score differences: paired over scenarios (one run each), or over
-fine-tuning seeds and scenarios together (stplug ablate)."""
+fine-tuning seeds and scenarios together (stplug ablate); an exact test of two event counts."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -10,9 +12,10 @@ CONFIDENCE = 0.95
 PERCENT = 100.0  # scores are fractions; differences are reported in CLS points
 
 
-def paired_bootstrap(a: np.ndarray, b: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """Mean of a - b over paired scenarios and its bootstrap CONFIDENCE interval, in points (x100)."""
-    diff = PERCENT * (np.asarray(a) - np.asarray(b))
+def paired_bootstrap(a: np.ndarray, b: np.ndarray, seed: int = 0, scale: float = PERCENT) -> tuple[float, float, float]:
+    """Mean of a - b over paired scenarios and its bootstrap CONFIDENCE interval, times ``scale``
+    (default: scores as CLS points, x100; 1.0 keeps a metric's own unit)."""
+    diff = scale * (np.asarray(a) - np.asarray(b))
     rng = np.random.default_rng(seed)
     means = diff[rng.integers(0, len(diff), (BOOTSTRAP_SAMPLES, len(diff)))].mean(axis=1)
     return _interval(float(diff.mean()), means)
@@ -35,3 +38,15 @@ def _interval(mean: float, resampled: np.ndarray) -> tuple[float, float, float]:
     """(mean, lower, upper) with the CONFIDENCE percentile interval of the resampled means."""
     lo, hi = np.quantile(resampled, [(1 - CONFIDENCE) / 2, 1 - (1 - CONFIDENCE) / 2])
     return mean, float(lo), float(hi)
+
+
+def exact_count_test(a: int, b: int) -> float:
+    """Two-sided exact p-value that two event counts over the same exposure (e.g. collisions of two planners on
+    the same scenes) come from one rate: conditional on a + b, a ~ Binomial(a + b, 1/2) under that hypothesis."""
+    if a < 0 or b < 0:
+        raise ValueError(f"counts must be non-negative, got {a} and {b}")
+    n = a + b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(0, min(a, b) + 1)) / 2.0 ** n
+    return min(1.0, 2.0 * tail)
