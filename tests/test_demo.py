@@ -73,3 +73,34 @@ def test_finetune_stage_writes_an_adapter_that_loads_and_differs_from_the_backbo
     adapted = PlutoSimPlanner(model).plan(obs, ["a"])
     alone = PlutoSimPlanner(load_planner(SHIPPED_SMALL)).plan(obs, ["a"])
     assert np.isfinite(adapted).all() and np.abs(adapted - alone).max() > 1e-4
+
+
+def test_shipped_pgp_weights_load_and_plan() -> None:
+    from stplug.backbones.pgp.files import SHIPPED_SMALL as PGP_WEIGHTS
+    from stplug.backbones.pgp.files import load_planner as load_pgp
+    from stplug.backbones.pgp.planner import PGPSimPlanner
+    from stplug.sim import generate_log, make_scenario
+
+    assert PGP_WEIGHTS.is_file() and PGP_WEIGHTS.stat().st_size < MAX_SHIPPED_BYTES
+    planner = load_pgp(PGP_WEIGHTS)
+    assert planner.cfg.samples == 1000 and not planner.training
+    log = generate_log(make_scenario("starting_straight_intersection_traversal", 0, duration=1.0))
+    plan = PGPSimPlanner(planner).plan([log.observation(log.start)], ["x"])[0]
+    assert plan.shape == (80, 3) and np.isfinite(plan).all() and plan[-1, 0] > 5.0  # drives forward
+
+
+def test_pgp_demo_quick_writes_the_commonroad_table(tmp_path: Path) -> None:
+    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    out = tmp_path / "report"
+    files = sorted(str(p) for p in (Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad").glob("*.xml"))
+    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--backbone", "pgp", "--quick", "--out", str(out),
+                           "--files", *files[:1]], env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    table = (out / "closed_loop.md").read_text()
+    for planner in ("CA", "N-CA", "PGP", "L-PGP"):
+        assert f"| {planner} | R | 3 |" in table
+    assert "DIST: L-PGP - PGP" in table and "JERK: L-PGP - PGP" in table and "exact two-sided binomial" in table
+    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 4 * (3 + (1 if files else 0))
+    config = json.loads((out / "adapter" / "adapter_config.json").read_text())
+    assert config["config"]["train_modules"] == ["decoder"]
+    assert (out / "backbone_vs_adapter.gif").is_file()

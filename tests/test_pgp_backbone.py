@@ -262,3 +262,27 @@ def test_the_plan_is_the_most_probable_mode_that_stays_on_the_route() -> None:
     np.testing.assert_allclose(plan[4::5][:12, :2], along, atol=1e-9)
     lost = PGPSimPlanner(_FixedModes(np.stack([off_route, off_route + [0.0, 1.0]]))).plan([obs], ["x"])[0]
     np.testing.assert_allclose(lost[4::5][:12, :2], off_route, atol=1e-9)  # none stays: the most probable
+
+
+def test_train_backbone_cli_writes_pgp_weights_with_their_command(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    from stplug.backbones.pgp.files import read_metadata
+    from stplug.recipes import train_backbone
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "pgp.safetensors"
+    argv = ["--backbone", "pgp", "--seeds", "100", "--types", "starting_left_turn", "--epochs", "1", "--out", str(out)]
+    train_backbone.main(argv)
+    extra = json.loads(read_metadata(out)["extra"])
+    assert extra["command"] == "stplug train-backbone " + " ".join(argv) and extra["samples"] == 41  # 20 s at 0.5 s
+    assert load_planner(out).cfg == PGPConfig()
+
+
+def test_ablate_refuses_a_commonroad_backbone(capsys: pytest.CaptureFixture[str]) -> None:
+    from stplug.recipes import ablate
+
+    with pytest.raises(SystemExit) as stop:
+        ablate.main(["--backbone", "pgp", "--quick"])
+    assert stop.value.code == 2 and "stplug demo --backbone pgp" in capsys.readouterr().err

@@ -11,11 +11,10 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file
 from safetensors.torch import save as save_safetensors
 
 from stplug.utils import write_file_atomic
+from stplug.utils.weight_files import read_metadata, read_state
 
 from .model import PGPConfig, PGPPlanner
 
@@ -33,15 +32,6 @@ def save_planner(planner: PGPPlanner, path: str | Path, extra: Mapping[str, Any]
     return write_file_atomic(path, save_safetensors(state, metadata=metadata))
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The metadata of a weight file; an unreadable file is a ValueError naming it."""
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            return handle.metadata() or {}
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{path} is not a readable safetensors file ({err})") from err
-
-
 def load_planner(path: str | Path) -> PGPPlanner:
     """A frozen-ready planner (eval mode) from save_planner's file; a wrong or corrupt file is an error that says so."""
     path = Path(path)
@@ -51,10 +41,7 @@ def load_planner(path: str | Path) -> PGPPlanner:
                          f"expected {FORMAT!r}: is it another backbone's file?)")
     if int(metadata.get("layout", "0")) != LAYOUT:
         raise ValueError(f"{path} has weight layout {metadata.get('layout')}; this stplug reads layout {LAYOUT}")
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{path} is not a readable safetensors file ({err})") from err
+    state = read_state(path)
     try:
         planner = PGPPlanner(PGPConfig(**json.loads(metadata["config"])))
     except (KeyError, TypeError, json.JSONDecodeError) as err:

@@ -13,9 +13,11 @@
     samples  = decoder(agg, z ~ N(0, I))                       (b, S, T, 2)
     modes    = kmeans(samples)                                 (b, K, T, 2), probabilities (b, K) from cluster sizes
 
-Sampling and the latent draws use a generator seeded with ``cfg.sample_seed`` at every call in eval mode
-(a frozen planner plans the same for the same inputs, and a wrapped one draws the same numbers as the
-backbone, so identity at init is exact); in training mode they use torch's global generator.
+Inference (eval mode, no gradients recorded): ``cfg.samples`` traversals, drawn with a generator seeded
+with ``cfg.sample_seed`` at every call, so a frozen planner plans the same for the same inputs and a
+wrapped one draws the same numbers as the backbone (identity at init is exact). Learning (training
+mode, or gradients recorded, as when stplug fine-tunes the retrained decoder of a frozen planner):
+``cfg.train_samples`` traversals from torch's global generator.
 """
 
 from __future__ import annotations
@@ -84,20 +86,26 @@ def masked_attention(query: Tensor, keys: Tensor, values: Tensor, mask: Tensor) 
     return (weight.unsqueeze(-2) @ values).squeeze(-2)
 
 
-class AgentNodeAttention(nn.Module):
-    """Each node attends to the agents linked to it; Linear(2 d -> d) of [node, attended]."""
+class AttendAndMix(nn.Module):
+    """Single-head attention projections and Linear(2 d -> d) of [query, attended] (with a ReLU)."""
 
     def __init__(self, d: int) -> None:
         super().__init__()
         self.q, self.k, self.v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
         self.mix = nn.Linear(2 * d, d)
 
+    def mixed(self, query: Tensor, attended: Tensor) -> Tensor:
+        return F.relu(self.mix(torch.cat([query, attended], -1)))
+
+
+class AgentNodeAttention(AttendAndMix):
+    """Each node attends to the agents linked to it."""
+
     def forward(self, nodes: Tensor, agents: Tensor, links: Tensor) -> Tensor:
         """nodes (b, N, d), agents (b, 1 + A, d), links (b, N, 1 + A) -> (b, N, d)."""
         k = self.k(agents).unsqueeze(1).expand(-1, nodes.shape[1], -1, -1)
         v = self.v(agents).unsqueeze(1).expand(-1, nodes.shape[1], -1, -1)
-        attended = masked_attention(self.q(nodes), k, v, links)
-        return F.relu(self.mix(torch.cat([nodes, attended], -1)))
+        return self.mixed(nodes, masked_attention(self.q(nodes), k, v, links))
 
 
 def gather_nodes(nodes: Tensor, index: Tensor) -> Tensor:
@@ -124,18 +132,12 @@ class GraphAttention(nn.Module):
         return nodes + F.relu(self.out(attended))
 
 
-class TargetContext(nn.Module):
-    """The target encoding after attending to the lane graph: Linear(2 d -> d) of [target, attended nodes]."""
-
-    def __init__(self, d: int) -> None:
-        super().__init__()
-        self.q, self.k, self.v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
-        self.mix = nn.Linear(2 * d, d)
+class TargetContext(AttendAndMix):
+    """The target encoding after attending to the lane graph."""
 
     def forward(self, target: Tensor, nodes: Tensor, node_mask: Tensor) -> Tensor:
         """target (b, d), nodes (b, N, d), node_mask (b, N) True = padding -> (b, d)."""
-        attended = masked_attention(self.q(target), self.k(nodes), self.v(nodes), ~node_mask)
-        return F.relu(self.mix(torch.cat([target, attended], -1)))
+        return self.mixed(target, masked_attention(self.q(target), self.k(nodes), self.v(nodes), ~node_mask))
 
 
 class Policy(nn.Module):
@@ -261,10 +263,10 @@ class PGPPlanner(nn.Module):
         self.aggregator = Aggregator(d)
         self.decoder = LatentDecoder(2 * d, cfg.latent, cfg.decoder_hidden, cfg.future_steps)
 
-    def _generator(self, device: torch.device) -> torch.Generator | None:
-        if self.training:
-            return None
-        return torch.Generator(device=device).manual_seed(self.cfg.sample_seed)
+    @property
+    def learning(self) -> bool:
+        """Training mode or gradients recorded: fewer samples, from the global generator."""
+        return self.training or torch.is_grad_enabled()
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """-> trajectory (b, K, T, 2) and probability (b, K), most probable first; samples (b, S, T, 2);
@@ -283,8 +285,8 @@ class PGPPlanner(nn.Module):
         node_mask = batch["nodes_mask"]
         context = self.target_context(target, nodes, node_mask)
         log_pi = self.policy(context, nodes, batch["edges"], batch["edge_type"], node_mask)
-        generator = self._generator(context.device)
-        samples = cfg.train_samples if self.training else cfg.samples
+        generator = None if self.learning else torch.Generator(device=context.device).manual_seed(cfg.sample_seed)
+        samples = cfg.train_samples if self.learning else cfg.samples
         paths, paths_valid = sample_traversals(log_pi, batch["edges"], batch["init_nodes"] & ~node_mask, samples,
                                                cfg.max_steps, generator)
         aggregated = self.aggregator(context, nodes, paths, paths_valid)

@@ -1,8 +1,7 @@
 """The PGP-like model (alone or wrapped by stplug) as a stplug.sim closed-loop planner.
 
-Each step: features for every active scenario, one batched forward pass (inside
-``model.streams(stream_ids)`` when the model has streams, as a planner wrapped by stplug does),
-then per scenario the plan is chosen by the *route rule*: the most probable mode whose points all
+Each step (stplug.backbones.sim_planner): features for every active scenario, one batched forward
+pass, then per scenario the plan is chosen by the *route rule*: the most probable mode whose points all
 lie on a lane of the scenario's route (within ROUTE_MARGIN of its edges); when no mode stays on the
 route, the most probable mode. The mode's 0.5 s points are resampled to the world's 0.1 s steps
 (linearly from the ego's position at t = 0), continued past the 6 s horizon at the last step's
@@ -13,13 +12,12 @@ plan stands still). Plans are [x, y, heading] in the ego frame, as stplug.sim ex
 from __future__ import annotations
 
 from collections.abc import Sequence
-from contextlib import nullcontext
 
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import default_collate
 
+from stplug.backbones.sim_planner import BatchedSimPlanner
 from stplug.sim.ego import PLAN_STEPS
 from stplug.sim.observation import Observation
 
@@ -62,21 +60,14 @@ def on_route(obs: Observation, modes: np.ndarray) -> np.ndarray:
     return ok.reshape(modes.shape[:2]).all(axis=1)
 
 
-class PGPSimPlanner:
+class PGPSimPlanner(BatchedSimPlanner):
+    build = staticmethod(build_features)
+
     def __init__(self, model: nn.Module, features: FeatureConfig = FeatureConfig()) -> None:
-        self.model = model.eval()
-        self.features = features
+        super().__init__(model, features)
 
-    def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
-        return default_collate([{k: torch.as_tensor(v) for k, v in build_features(o, self.features).items()}
-                                for o in observations])
-
-    @torch.no_grad()
-    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
-        batch = self.batch(observations)
-        streams = getattr(self.model, "streams", None)
-        with streams(list(stream_ids)) if callable(streams) else nullcontext():
-            out = self.model(batch)
+    def plans(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
+              observations: Sequence[Observation]) -> np.ndarray:
         modes = out["trajectory"].double().numpy()  # (b, K, T, 2), most probable first
         plans = []
         for obs, own in zip(observations, modes):
@@ -84,8 +75,3 @@ class PGPSimPlanner:
             choice = int(np.argmax(keep)) if keep.any() else 0
             plans.append(resample_plan(own[choice]))
         return np.stack(plans)
-
-    def end(self, stream_ids: Sequence[str]) -> None:
-        end_streams = getattr(self.model, "end_streams", None)
-        if callable(end_streams):
-            end_streams(stream_ids)

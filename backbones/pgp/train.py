@@ -6,8 +6,8 @@ loss = minADE_5 + minADE_10 + MR_5 + MR_10 + 0.5 pi_bc
               (a step function: it is reported in the loss as IR-STP weighs it, and carries no gradient)
     pi_bc     the policy's negative log-likelihood of the ground-truth traversal's edges
 The modes are the K-means centres of the decoded samples (means of their members, so the decoder
-learns through them). AdamW, warm-up then cosine, gradient clipping, a checkpoint per epoch, in
-stplug.training's loop.
+learns through them). AdamW, warm-up then cosine, gradient clipping, a checkpoint per epoch
+(stplug.training.phase1).
 """
 
 from __future__ import annotations
@@ -18,10 +18,8 @@ from typing import Any
 
 import torch
 from torch import Tensor
-from torch.utils.data import default_collate
 
-from stplug.training.loop import epoch_batches, run_epochs
-from stplug.training.schedule import warmup_cosine
+from stplug.training.phase1 import train_planner
 
 from .files import save_planner
 from .model import PGPPlanner
@@ -29,9 +27,6 @@ from .model import PGPPlanner
 MISS_DISTANCE = 2.0  # m
 TOP_K = (5, 10)
 BC_WEIGHT = 0.5
-WARMUP_FRACTION = 0.1
-MIN_LR_FRACTION = 1e-3
-CLIP_NORM = 5.0
 
 
 def _errors(modes: Tensor, target: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -73,24 +68,10 @@ def pgp_loss(out: Mapping[str, Tensor], batch: Mapping[str, Any]) -> tuple[Tenso
     return total, {k: float(v.detach()) for k, v in logs.items()}
 
 
-def train_backbone(planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int = 30,
+def train_backbone(planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int = 20,
                    batch_size: int = 32, lr: float = 1e-3, weight_decay: float = 1e-4, seed: int = 0,
                    checkpoint: str | Path | None = None, progress: bool = True) -> list[dict[str, float]]:
-    """Train every planner weight; returns per-epoch mean logs and leaves eval mode."""
-    torch.manual_seed(seed)
-    optimizer = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=weight_decay)
-    steps = len(epoch_batches(len(samples), batch_size, seed, 0, 1)) * epochs
-    schedule = warmup_cosine(optimizer, steps, int(WARMUP_FRACTION * steps), lr * MIN_LR_FRACTION)
-
-    def step(indices: list[int]) -> tuple[Tensor, dict[str, float]]:
-        batch = default_collate([{k: v for k, v in samples[i].items() if k not in ("past", "past_valid")}
-                                 for i in indices])
-        return pgp_loss(planner(batch["inputs"]), batch)
-
-    def save(history: list[dict[str, float]]) -> None:
-        if checkpoint is not None:
-            save_planner(planner, checkpoint, {"history": history})
-
-    return run_epochs(planner, list(planner.parameters()), len(samples), step, optimizer, schedule, epochs=epochs,
-                      batch_size=batch_size, seed=seed, clip_norm=CLIP_NORM, label="backbone epoch",
-                      progress=progress, on_epoch_end=save)
+    """Train every planner weight (stplug.training.phase1); returns per-epoch mean logs and leaves eval mode."""
+    save = None if checkpoint is None else lambda history: save_planner(planner, checkpoint, {"history": history})
+    return train_planner(planner, samples, pgp_loss, epochs=epochs, batch_size=batch_size, lr=lr,
+                         weight_decay=weight_decay, seed=seed, progress=progress, save=save)

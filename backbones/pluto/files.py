@@ -14,12 +14,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file
 from safetensors.torch import save as save_safetensors
 from torch import Tensor
 
 from stplug.utils import write_file_atomic
+from stplug.utils.weight_files import read_metadata, read_state
 
 from .model import PlutoConfig, PlutoPlanner
 
@@ -57,23 +56,11 @@ def rename_layout_1(state: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return out
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The metadata of a weight file (what save_planner wrote); an unreadable file is a ValueError naming it."""
-    try:
-        with safe_open(str(path), framework="pt") as handle:
-            return handle.metadata() or {}
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{path} is not a readable safetensors file ({err})") from err
-
-
 def load_planner(path: str | Path) -> PlutoPlanner:
     """A planner from save_planner's file; a wrong or corrupt file is an error that says so."""
     path = Path(path)
     metadata = read_metadata(path)
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{path} is not a readable safetensors file ({err})") from err
+    state = read_state(path)
     if metadata.get("format") != FORMAT:
         raise ValueError(f"{path} holds no stplug Pluto weights (format {metadata.get('format')!r})")
     layout = int(metadata.get("layout", "1"))

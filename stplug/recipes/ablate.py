@@ -46,6 +46,7 @@ from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
 from .finetune import FinetuneSettings, finetune_adapter, resolve
+from .registry import get_backbone
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
 from .logs import parse_seeds
@@ -358,6 +359,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
     args = parser.parse_args(argv)
+    if get_backbone(args.backbone).protocol != "nuplan":
+        parser.error(f"stplug ablate scores the nuPlan protocol (CLS); backbone {args.backbone!r} is evaluated in the "
+                     f"{get_backbone(args.backbone).protocol} protocol: use stplug demo --backbone {args.backbone}")
     chosen = [flag for flag, on in (("--grid", bool(args.grid)), ("--quick", args.quick), ("--paper", args.paper)) if on]
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import stplug
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
-from stplug.sim.report import evaluate, markdown_table
+from stplug.sim.report import commonroad_table, evaluate, markdown_table
 
 from stplug.files import AdapterFileError, read_adapter
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
@@ -28,7 +28,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--weights", type=existing_file, default=None, help="weight file (default: the shipped weights)")
     parser.add_argument("--adapter", type=existing_folder, default=None, help="an adapter folder to evaluate as well")
     parser.add_argument("--seeds", type=seeds_text, default=EVAL_SEEDS)
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
+    parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="scenario types (default: every type; a CommonRoad backbone's: its training types)")
     args = parser.parse_args(argv)
     if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
         try:
@@ -37,11 +38,14 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
     weights = args.weights or backbone.weights
-    logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs")
+    commonroad = backbone.protocol == "commonroad"  # the PGP-like backbone: CommonRoad's protocol and table
+    types = args.types or list((backbone.train_types if commonroad else None) or SCENARIO_TYPES)
+    logs = logs_for(types, parse_seeds(args.seeds), "expert logs", backbone.log_duration)
     planners = {"expert": ExpertPlanner, "backbone": lambda: backbone.drive(backbone.load(weights))}
     if args.adapter is not None:
         planners["backbone+adapter"] = lambda: backbone.drive(stplug.load_adapter(backbone.load(weights), args.adapter))
-    rows = evaluate(planners, logs)
-    print(markdown_table(rows))
+    rows = evaluate(planners, logs, protocol=backbone.protocol)
+    table = commonroad_table if commonroad else markdown_table
+    print(table(rows))
     print()
-    print(markdown_table(rows, by_type=True))
+    print(table(rows, by_type=True))
