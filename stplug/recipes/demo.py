@@ -1,5 +1,8 @@
 """``stplug demo``: the paper's central experiment on a laptop.
 
+With a backbone evaluated in the CommonRoad protocol (``--backbone pgp``) it runs the paper's
+second experiment instead (recipes/demo_commonroad.py); with the Pluto-like backbone (default):
+
 1. write the held-out evaluation logs in stplug.sim (2 worker processes), and start a worker
    process that scores log replay, IDM and the expert on them;
 2. meanwhile load the shipped backbone (frozen) and write fine-tuning logs
