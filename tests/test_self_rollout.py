@@ -10,6 +10,7 @@ import torch
 
 from stplug.recipes.finetune import SELF_ROLLOUT_STRIDE, FinetuneSettings, finetune_adapter, self_rollout_samples
 from stplug.recipes.registry import get_backbone
+from stplug.recipes.self_rollout import _key as self_rollout_key  # where a log's entry lives
 from stplug.recipes.self_rollout import expert_futures, self_rollout_visits
 from stplug.sim import generate_log, make_scenario
 
@@ -50,10 +51,12 @@ def test_visits_are_cached_per_weights_and_recomputed_when_damaged(cache: Path, 
     first = self_rollout_visits(backbone, planner, logs, "sha", stride=5)
     files = sorted((cache / "self_rollout").glob("*.npz"))
     assert len(files) == 2
-    files[0].write_bytes(b"damaged")
+    damaged = 1
+    entry = cache / "self_rollout" / f"{self_rollout_key('sha', logs[damaged], 5)}.npz"
+    assert entry in files
+    entry.write_bytes(b"damaged")
     with pytest.warns(UserWarning, match="not usable"):
         second = self_rollout_visits(backbone, planner, logs, "sha", stride=5)
-    damaged = [f.name for f in files].index(files[0].name)
     for k, (a, b) in enumerate(zip(first, second)):
         if k == damaged:  # driven again alone: the planner's batch of one rounds differently from a batch of two
             assert np.allclose(a.log.ego.array, b.log.ego.array, atol=1e-4)
