@@ -51,23 +51,16 @@ def test_front_collision_is_at_fault() -> None:
     assert nuplan.collision_score(found) == 0.0
 
 
-def test_stopped_track_and_static_objects() -> None:
+@pytest.mark.parametrize(("kind", "score"), [(STATIC, 0.5), (PARKED, 0.0)])
+def test_stopped_tracks_score_by_their_kind(kind: int, score: float) -> None:
+    """A road object is an object (threshold 1: one costs half); a parked car is a stopped vehicle (threshold 0)."""
     n = 20
     ego = ego_states(50 + 8 * DT * np.arange(n), np.zeros(n), v=8.0)
-    parked = agent_states(np.full(n, 60.0), np.zeros(n), 0.0, 0.0)
-    found = nuplan.collisions(ego, parked, np.array([STATIC]), CAR, ROAD)
+    standing = agent_states(np.full(n, 60.0), np.zeros(n), 0.0, 0.0)
+    found = nuplan.collisions(ego, standing, np.array([kind]), CAR, ROAD)
     assert found[0].category == nuplan.STOPPED_TRACK and found[0].at_fault
-    assert nuplan.collision_score(found) == 0.5  # one object: 1 - 1/2
+    assert nuplan.collision_score(found) == score
     assert nuplan.collision_score(found * 2) == 0.0
-
-
-def test_a_parked_car_is_a_stopped_vehicle_track() -> None:
-    n = 20
-    ego = ego_states(50 + 8 * DT * np.arange(n), np.zeros(n), v=8.0)
-    parked = agent_states(np.full(n, 60.0), np.zeros(n), 0.0, 0.0)
-    found = nuplan.collisions(ego, parked, np.array([PARKED]), CAR, ROAD)
-    assert found[0].category == nuplan.STOPPED_TRACK and found[0].at_fault
-    assert nuplan.collision_score(found) == 0.0  # a vehicle, threshold 0 (nuPlan), not an object's 0.5
 
 
 @pytest.mark.parametrize(("ego_y", "at_fault"), [(-0.3, False), (-1.75, True)])
