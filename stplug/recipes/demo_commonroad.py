@@ -146,7 +146,8 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
             + "\n".join(f"- {line}" for line in comparison(rows, generated_names)))
     if file_rows:
         names = {r.scenario for r in file_rows}
-        text += (f"\n\n## CommonRoad files ({len(names)} planning problems: {', '.join(sorted(names))})\n\n"
+        problems = f"{len(names)} planning problem{'' if len(names) == 1 else 's'}"
+        text += (f"\n\n## CommonRoad files ({problems}: {', '.join(sorted(names))})\n\n"
                  f"{commonroad_table(file_rows)}\n\n" + "\n".join(f"- {line}" for line in comparison(rows, names)))
     text += "\n"
     print(text)

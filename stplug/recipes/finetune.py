@@ -231,4 +231,5 @@ def main(argv: list[str] | None = None) -> None:
     done = finetune_adapter(settings, args.out, types)
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "
-          f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --adapter {args.out / 'adapter'})")
+          f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --backbone {settings.backbone} "
+          f"--adapter {args.out / 'adapter'})")
