@@ -71,17 +71,22 @@ class PGPLoss:
         return pgp_loss(output, batch)
 
 
-def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:
+def _check_settings(settings: Any) -> None:
     if settings.comfort_weight > 0:
         raise ValueError("the PGP-like backbone is fine-tuned without a comfort term, as the paper's L-PGP "
                          f"(got --comfort-weight {settings.comfort_weight})")
+
+
+def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:
+    _check_settings(settings)
     return PGPLoss()
 
 
 BACKBONE = Backbone(
     name="pgp", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PGPPlanner,
     load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train,
-    loss=_loss, drive=PGPSimPlanner, retrained=RETRAINED, train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS,
+    loss=_loss, check_settings=_check_settings, drive=PGPSimPlanner, retrained=RETRAINED,
+    train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS,
     train_types=INTERSECTION_TYPES, log_duration=COMMONROAD_PROTOCOL_DURATION, protocol="commonroad",
 )
 register_backbone(BACKBONE)

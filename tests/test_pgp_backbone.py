@@ -286,3 +286,13 @@ def test_ablate_refuses_a_commonroad_backbone(capsys: pytest.CaptureFixture[str]
     with pytest.raises(SystemExit) as stop:
         ablate.main(["--backbone", "pgp", "--quick"])
     assert stop.value.code == 2 and "stplug demo --backbone pgp" in capsys.readouterr().err
+
+
+def test_finetune_refuses_a_comfort_term_for_pgp_before_any_work(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    from stplug.recipes import finetune
+
+    with pytest.raises(SystemExit) as stop:
+        finetune.main(["--backbone", "pgp", "--comfort-weight", "1", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2 and "without a comfort term" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

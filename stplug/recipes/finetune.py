@@ -147,6 +147,7 @@ def settings_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) 
 def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
     """The backbone, its weight file and the fine-tuning seeds (defaults filled in from the backbone)."""
     backbone = get_backbone(settings.backbone)
+    backbone.check_settings(settings)
     weights = Path(settings.weights) if settings.weights else backbone.weights
     if not weights.is_file():
         raise SystemExit(f"no backbone weights at {weights}; train some with `stplug train-backbone`")

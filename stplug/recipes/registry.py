@@ -22,6 +22,10 @@ def _unchanged(planner: Any, samples: list[Example]) -> list[Example]:
     return samples
 
 
+def _any_settings(settings: Any) -> None:
+    return None
+
+
 @dataclass(frozen=True)
 class Backbone:
     """One planner family as the drivers see it (every callable is the backbone's own code).
@@ -39,6 +43,8 @@ class Backbone:
                   see recipes/self_rollout.py); None: the backbone does not support it
     train         phase 1: (planner, examples, epochs, batch_size, lr, seed) -> per-epoch logs
     loss          (frozen planner, FinetuneSettings) -> stplug.finetune loss_fn (reads the comfort_* fields)
+    check_settings  FinetuneSettings -> None, or a ValueError for settings this backbone refuses (run
+                  before any work starts)
     drive         planner or STModel -> a stplug.sim planner (plan(observations, stream_ids))
     heads         modules that ``--train-heads`` trains as copies alongside the adapter
     retrained     modules always trained as copies alongside the adapter, by the backbone's design
@@ -66,6 +72,7 @@ class Backbone:
     retrained: tuple[str, ...] = ()
     visited_samples: Callable[[Sequence[Any], int | None], list[Example]] | None = None
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
+    check_settings: Callable[[Any], None] = field(default=_any_settings)
     train_seeds: str = "100-111"
     train_epochs: int = 15
     perturbed: int = 0
