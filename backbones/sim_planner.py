@@ -22,13 +22,15 @@ from stplug.sim.observation import Observation
 
 
 class BatchedSimPlanner:
-    """Subclasses set ``build`` (observation, feature config -> arrays) and implement ``plans``."""
+    """Subclasses set ``build`` (observation, feature config -> arrays) and ``default_features`` (the
+    feature config used when none is given), and implement ``plans``."""
 
     build: Callable[[Observation, Any], Mapping[str, np.ndarray]]
+    default_features: Any
 
-    def __init__(self, model: nn.Module, features: Any) -> None:
+    def __init__(self, model: nn.Module, features: Any = None) -> None:
         self.model = model.eval()
-        self.features = features
+        self.features = self.default_features if features is None else features
 
     def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
         return default_collate([{k: torch.as_tensor(v) for k, v in type(self).build(o, self.features).items()}

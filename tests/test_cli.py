@@ -39,6 +39,7 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
     (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
     (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
+    (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
     (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
 ])
 def test_bad_arguments_end_the_command_at_once(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -19,7 +19,7 @@ Shapes (one observation; the planner collates a batch in front):
     links         (N, 1 + A)  agent (0 = the target) within LINK_DISTANCE of the node's poses
     init_nodes    (N,)        nodes a traversal may start from (within INIT_DISTANCE and INIT_ANGLE of
                               the ego; else the nearest node of a matching heading, else the nearest)
-    lane_ids      (N,)        the lane each node cuts (-1 padding), for the planner's route rule
+    lane_ids      (N,)        the lane each node cuts (-1 padding); not read by the model (for inspection)
 """
 
 from __future__ import annotations
@@ -215,7 +215,7 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> di
             out += [(keep_index[j], PROXIMAL) for j in graph.proximal[g] if j in keep_index]
             for e, (j, kind) in enumerate(out[: cfg.max_edges]):
                 edges[row, e], edge_type[row, e] = j, kind
-        links[:n, 0] = pose_dist[k].min(axis=1) <= LINK_DISTANCE
+        links[:n, 0] = node_dist[k] <= LINK_DISTANCE
         if len(chosen):
             d = np.linalg.norm(pxy[k][:, :, None] - agent_xy_now[None, None], axis=-1)  # (n, P, a)
             d = np.where(valid[..., None], d, np.inf)

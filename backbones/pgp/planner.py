@@ -15,10 +15,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
 from stplug.backbones.sim_planner import BatchedSimPlanner
-from stplug.sim.ego import PLAN_STEPS
+from stplug.sim.ego import PLAN_STEPS, plans_to_world
 from stplug.sim.observation import Observation
 
 from .data import FUTURE_STRIDE
@@ -39,21 +38,17 @@ def resample_plan(points: np.ndarray, stride: int = FUTURE_STRIDE, steps: int = 
         velocity = (known[-1] - known[-2]) / stride
         xy[beyond] = known[-1] + (t[beyond] - t_known[-1])[:, None] * velocity
     step = np.diff(np.concatenate([np.zeros((1, 2)), xy]), axis=0)
-    heading = np.zeros(steps)
-    last = 0.0
-    for k in range(steps):
-        if np.linalg.norm(step[k]) > STANDING_STEP:
-            last = float(np.arctan2(step[k, 1], step[k, 0]))
-        heading[k] = last
+    moving = np.linalg.norm(step, axis=1) > STANDING_STEP
+    last_moving = np.maximum.accumulate(np.where(moving, np.arange(steps), -1))  # forward fill over standing steps
+    tangent = np.arctan2(step[:, 1], step[:, 0])
+    heading = np.where(last_moving >= 0, tangent[np.maximum(last_moving, 0)], 0.0)
     return np.concatenate([xy, heading[:, None]], -1)
 
 
 def on_route(obs: Observation, modes: np.ndarray) -> np.ndarray:
     """Which modes (K, T, 2), ego frame, keep every point on a lane of the observation's route: (K,) bool."""
-    now = obs.ego_now
-    c, s = np.cos(now.heading), np.sin(now.heading)
-    flat = modes.reshape(-1, 2)
-    world = now.xy + flat @ np.array([[c, s], [-s, c]])
+    points = np.concatenate([modes, np.zeros((*modes.shape[:2], 1))], -1)  # headings do not matter here
+    world = plans_to_world(points, obs.ego_now[None])[..., :2].reshape(-1, 2)  # (K * T, 2)
     route = set(obs.route)
     holders = obs.roadmap.lanes_containing(world, margin=ROUTE_MARGIN)
     ok = np.array([bool(route.intersection(h)) for h in holders])
@@ -62,9 +57,7 @@ def on_route(obs: Observation, modes: np.ndarray) -> np.ndarray:
 
 class PGPSimPlanner(BatchedSimPlanner):
     build = staticmethod(build_features)
-
-    def __init__(self, model: nn.Module, features: FeatureConfig = FeatureConfig()) -> None:
-        super().__init__(model, features)
+    default_features = FeatureConfig()
 
     def plans(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
               observations: Sequence[Observation]) -> np.ndarray:

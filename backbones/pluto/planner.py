@@ -12,7 +12,6 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
 from stplug.backbones.sim_planner import BatchedSimPlanner
 from stplug.sim.observation import Observation
@@ -22,9 +21,7 @@ from .features import FeatureConfig, build_features
 
 class PlutoSimPlanner(BatchedSimPlanner):
     build = staticmethod(build_features)
-
-    def __init__(self, model: nn.Module, features: FeatureConfig = FeatureConfig()) -> None:
-        super().__init__(model, features)
+    default_features = FeatureConfig()
 
     def plans(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
               observations: Sequence[Observation]) -> np.ndarray:

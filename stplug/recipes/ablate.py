@@ -359,9 +359,10 @@ def main(argv: list[str] | None = None) -> None:
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
     args = parser.parse_args(argv)
-    if get_backbone(args.backbone).protocol != "nuplan":
+    protocol = get_backbone(args.backbone).protocol
+    if protocol != "nuplan":
         parser.error(f"stplug ablate scores the nuPlan protocol (CLS); backbone {args.backbone!r} is evaluated in the "
-                     f"{get_backbone(args.backbone).protocol} protocol: use stplug demo --backbone {args.backbone}")
+                     f"{protocol} protocol: use stplug demo --backbone {args.backbone}")
     chosen = [flag for flag, on in (("--grid", bool(args.grid)), ("--quick", args.quick), ("--paper", args.paper)) if on]
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")

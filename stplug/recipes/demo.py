@@ -70,11 +70,8 @@ def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jo
     """One learned planner (the frozen backbone, with the adapter folder if given) in one mode on the (cached)
     logs of ``jobs``: run in a worker process of one torch thread. Python builds each step's features while
     torch waits, so two such processes keep both cores busy where one process with two threads would not."""
-    import stplug
-
     record = get_backbone(backbone)
-    planner = record.load(Path(weights))
-    model = stplug.load_adapter(planner, adapter) if adapter is not None else planner
+    model = record.frozen_model(Path(weights), adapter)
     return evaluate({name: lambda: record.drive(model)}, cached_logs(jobs, duration), modes=(reactive,),
                     progress=False)
 

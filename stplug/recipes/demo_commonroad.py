@@ -28,6 +28,7 @@ import numpy as np
 from stplug.sim import Log, cached_logs, generate_log, run_closed_loop
 from stplug.sim.report import Row, commonroad_table, evaluate, write_csv
 from stplug.utils import write_file_atomic
+from stplug.utils.arguments import existing_file
 
 from .finetune import FinetuneSettings, finetune_adapter
 from .logs import logs_for, parse_seeds
@@ -45,7 +46,7 @@ CA, NCA, BACKBONE_ROW, ADAPTER_ROW = "CA", "N-CA", "PGP", "L-PGP"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--files", nargs="*", type=Path, default=None,
+    parser.add_argument("--files", nargs="*", type=existing_file, default=None,
                         help=f"CommonRoad XML files to evaluate too (default: {SHARED_FILES}/*.xml when that "
                              "folder exists; --files with no path: none)")
 
@@ -73,11 +74,8 @@ def search_rows(jobs: list[tuple[str, int]], files: list[str], duration: float |
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
                  files: list[str], duration: float | None) -> list[Row]:
     """The frozen backbone (with the adapter folder if given), reactive, CommonRoad protocol: in a worker."""
-    import stplug
-
     record = get_backbone(backbone)
-    planner = record.load(Path(weights))
-    model = stplug.load_adapter(planner, adapter) if adapter is not None else planner
+    model = record.frozen_model(Path(weights), adapter)
     return evaluate({name: lambda: record.drive(model)}, scene_logs(jobs, files, duration), modes=(True,),
                     progress=False, protocol="commonroad")
 
@@ -106,21 +104,17 @@ def comparison(rows: list[Row], names: set[str]) -> list[str]:
 
 
 def default_files(files: list[Path] | None) -> list[str]:
+    """--files (each checked to exist when parsed), or by default the shared folder's files."""
     if files is not None:
-        missing = [str(f) for f in files if not f.is_file()]
-        if missing:
-            raise SystemExit(f"stplug demo: no CommonRoad file at {', '.join(missing)}")
         return [str(f) for f in files]
     return sorted(str(f) for f in SHARED_FILES.glob("*.xml")) if SHARED_FILES.is_dir() else []
 
 
 def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbone, weights: Path,
          train_seeds: list[int], argv: list[str]) -> None:
-    from stplug.sim.commonroad import INTERSECTION_TYPES
-
     started = time.perf_counter()
     files = default_files(args.files)
-    types = list(backbone.train_types or INTERSECTION_TYPES)
+    types = list(backbone.log_types)
     eval_seeds = parse_seeds(QUICK_SEEDS if args.quick else args.eval_seeds or EVAL_SEEDS)
     ft_seeds = train_seeds[:QUICK_FINETUNE_SEEDS] if args.quick else train_seeds
     epochs = 1 if args.quick else settings.epochs

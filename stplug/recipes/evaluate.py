@@ -6,9 +6,7 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-import stplug
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.report import commonroad_table, evaluate, markdown_table
 
@@ -38,14 +36,13 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
     weights = args.weights or backbone.weights
-    commonroad = backbone.protocol == "commonroad"  # the PGP-like backbone: CommonRoad's protocol and table
-    types = args.types or list((backbone.train_types if commonroad else None) or SCENARIO_TYPES)
-    logs = logs_for(types, parse_seeds(args.seeds), "expert logs", backbone.log_duration)
-    planners = {"expert": ExpertPlanner, "backbone": lambda: backbone.drive(backbone.load(weights))}
+    logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
+                    backbone.log_duration)
+    planners = {"expert": ExpertPlanner, "backbone": lambda: backbone.drive(backbone.frozen_model(weights))}
     if args.adapter is not None:
-        planners["backbone+adapter"] = lambda: backbone.drive(stplug.load_adapter(backbone.load(weights), args.adapter))
+        planners["backbone+adapter"] = lambda: backbone.drive(backbone.frozen_model(weights, args.adapter))
     rows = evaluate(planners, logs, protocol=backbone.protocol)
-    table = commonroad_table if commonroad else markdown_table
+    table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
     print(table(rows))
     print()
     print(table(rows, by_type=True))

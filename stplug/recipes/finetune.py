@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter)")
     args = parser.parse_args(argv)
     settings = settings_or_exit(parser, args)
-    types = args.types or list(get_backbone(settings.backbone).train_types or SCENARIO_TYPES)
+    types = args.types or list(get_backbone(settings.backbone).log_types)
     done = finetune_adapter(settings, args.out, types)
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from stplug.registry import ensure_entry_points
+from stplug.sim import SCENARIO_TYPES
 
 Example = dict[str, Any]
 
@@ -79,6 +80,20 @@ class Backbone:
     train_types: tuple[str, ...] | None = None
     log_duration: float | None = None
     protocol: str = "nuplan"
+
+    @property
+    def log_types(self) -> tuple[str, ...]:
+        """The scenario types of its training logs: the default --types of the drivers."""
+        return tuple(self.train_types or SCENARIO_TYPES)
+
+    def frozen_model(self, weights: Path, adapter: str | Path | None = None) -> Any:
+        """The frozen planner of ``weights``, wrapped by the adapter folder ``adapter`` when one is given."""
+        planner = self.load(Path(weights))
+        if adapter is None:
+            return planner
+        import stplug
+
+        return stplug.load_adapter(planner, adapter)
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:

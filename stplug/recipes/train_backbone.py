@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     add_backbone_argument(parser)
     parser.add_argument("--preset", choices=sorted(backbone.presets), default=backbone.default_preset)
     parser.add_argument("--seeds", type=seeds_text, default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
-    parser.add_argument("--types", nargs="+", default=list(backbone.train_types or SCENARIO_TYPES),
+    parser.add_argument("--types", nargs="+", default=list(backbone.log_types),
                         choices=SCENARIO_TYPES, metavar="TYPE",
                         help="scenario types of the training logs (default: the backbone's)")
     parser.add_argument("--epochs", type=positive_int, default=backbone.train_epochs)

@@ -264,14 +264,16 @@ def _point(position: Any) -> Array:
     return np.asarray(position, float).reshape(2)
 
 
+def _type_name(obstacle: Any) -> str:
+    return getattr(obstacle.obstacle_type, "value", str(obstacle.obstacle_type))
+
+
 def _kind(obstacle: Any) -> int:
-    name = getattr(obstacle.obstacle_type, "value", str(obstacle.obstacle_type))
-    return PEDESTRIAN if name in PEDESTRIAN_TYPES else VEHICLE
+    return PEDESTRIAN if _type_name(obstacle) in PEDESTRIAN_TYPES else VEHICLE
 
 
 def _static_kind(obstacle: Any) -> int:
-    name = getattr(obstacle.obstacle_type, "value", str(obstacle.obstacle_type))
-    return PARKED if name in PARKED_TYPES else STATIC
+    return PARKED if _type_name(obstacle) in PARKED_TYPES else STATIC
 
 
 def _size(path: Path, obstacle: Any) -> tuple[float, float]:
