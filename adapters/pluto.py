@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from stplug.backbones.pluto.cache import with_encodings
-from stplug.backbones.pluto.data import collate_logs, select_targets, visited_samples
+from stplug.backbones.pluto.data import PAST_VIEWS, collate_logs, select_targets, visited_samples
 from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner, save_planner
 from stplug.backbones.pluto.model import PRESETS, PlutoPlanner
 from stplug.backbones.pluto.planner import PlutoSimPlanner
@@ -56,12 +56,13 @@ class PlutoLoss(PlanningLoss):
         return r * self.modes + m
 
 
-def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int) -> list[dict[str, Any]]:
-    return collate_logs(logs, past_offset=past_offset, perturbed=perturbed)  # type: ignore[return-value]
+def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int, past_view: str = "own"
+             ) -> list[dict[str, Any]]:
+    return collate_logs(logs, past_offset=past_offset, perturbed=perturbed, past_view=past_view)  # type: ignore[return-value]
 
 
-def _visited_samples(visits: Sequence[Any], past_offset: int | None) -> list[dict[str, Any]]:
-    return visited_samples(visits, past_offset=past_offset)  # type: ignore[return-value]
+def _visited_samples(visits: Sequence[Any], past_offset: int | None, past_view: str = "own") -> list[dict[str, Any]]:
+    return visited_samples(visits, past_offset=past_offset, past_view=past_view)  # type: ignore[return-value]
 
 
 def _train(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,
@@ -79,7 +80,7 @@ def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
 BACKBONE = Backbone(
     name="pluto", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PlutoPlanner,
     load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train, loss=_loss,
-    drive=PlutoSimPlanner,
+    drive=PlutoSimPlanner, past_views=PAST_VIEWS,
     heads=HEADS, frozen_cache=with_encodings, train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS, perturbed=PERTURBED,
 )
 register_backbone(BACKBONE)

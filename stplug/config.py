@@ -16,6 +16,7 @@ DEFAULT_MAX_STREAMS = 4096  # episodes the pool keeps at once (about 80 MB with 
 MissingSlots = Literal["mask", "repeat"]
 SkippedCalls = Literal["error", "pass"]
 HistoryFallback = Literal["current", "duplicate"]
+PastView = Literal["own", "current"]
 
 
 class ConfigError(ValueError):
@@ -42,6 +43,15 @@ class STConfig:
                     ``streams()`` nor ``replay()``: "current" (past slots are
                     missing) or "duplicate" (every slot is the current
                     embedding, as the paper's training code does).
+    past_view       the frame the adapter was trained to see past frames in:
+                    "own" (each past frame's planning embedding as the backbone
+                    computed it then, in its own ego frame: what ``streams()``
+                    keeps) or "current" (the past observations re-expressed in
+                    the present ego frame, as LHPF's code re-runs its past
+                    views). Such past frames change with every step, so an
+                    adapter with past_view "current" refuses ``streams()``: its
+                    driver re-runs the past views with ``replay()`` each step
+                    (stplug.backbones.sim_planner does).
     decoder_layers  depth of the spatio-temporal decoder. The paper mirrors the
                     planner's 4 layers; 1 by default here, which keeps the
                     adapter's cost within 1.25x of a Pluto-sized backbone on a
@@ -76,6 +86,7 @@ class STConfig:
     window: int = DEFAULT_WINDOW
     missing: MissingSlots = "mask"
     history: HistoryFallback = "current"
+    past_view: PastView = "own"
     decoder_layers: int = 1
     heads: int = 4
     ffn_ratio: int = 4
@@ -105,6 +116,8 @@ class STConfig:
             raise ConfigError(f"STConfig.missing must be 'mask' or 'repeat', got {self.missing!r}")
         if self.history not in ("current", "duplicate"):
             raise ConfigError(f"STConfig.history must be 'current' or 'duplicate', got {self.history!r}")
+        if self.past_view not in ("own", "current"):
+            raise ConfigError(f"STConfig.past_view must be 'own' or 'current', got {self.past_view!r}")
         if self.max_streams is not None and (
             not isinstance(self.max_streams, int) or isinstance(self.max_streams, bool) or self.max_streams < 1
         ):

@@ -236,6 +236,11 @@ class STModel(nn.Module):
         ``t - k * interval * STConfig.dt`` within half a step, else masked, so a dropped or repeated
         call does not shift history. A stream takes t on every call or on none.
         """
+        if self.config.past_view == "current" and self.config.n_slots > 1:
+            raise RuntimeError(
+                "this adapter was trained on past views re-expressed in the present ego frame "
+                "(STConfig.past_view 'current'), which a stream's stored embeddings are not: call it inside "
+                "replay({offset: past batch in the present frame}) every step instead of streams()")
         stream_ids = normalise_ids(ids)
         times = None
         if t is not None:

@@ -2,7 +2,11 @@
 
 A sample is the planner's features at one log frame plus what the log knows about
 the next 8 s (the ego's trajectory and the other agents' positions), and, for
-history by replay, the features of the frame PAST_OFFSET steps earlier.
+history by replay, the features of the frame PAST_OFFSET steps earlier: in that
+frame's own ego frame (``past_view="own"``, what a streaming pool holds) or
+re-centred in the present sample's ego frame (``past_view="current"``: the
+observation of 1 s ago seen from where the ego is now, as LHPF's code re-runs
+its past views).
 
 Perturbed samples (Pluto's and PlanTF's ego-state augmentation, against the drift of
 closed loop): the ego's present pose is moved by a random offset in its own frame,
@@ -26,7 +30,7 @@ from stplug.sim.observation import Observation
 from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
-from .features import FeatureConfig, build_features, future_target
+from .features import FeatureConfig, build_features, ego_frame, future_target
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
@@ -38,6 +42,7 @@ PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
+PAST_VIEWS = ("own", "current")  # the frame of a past frame's features: its own ego frame, or the present's
 
 
 def _tensors(features: dict[str, np.ndarray]) -> dict[str, Tensor]:
@@ -98,10 +103,28 @@ def _sample(log: Log, frame: int, obs: Observation, ego_future: np.ndarray, cfg:
     return sample
 
 
+def check_past_view(past_view: str) -> None:
+    if past_view not in PAST_VIEWS:
+        raise ValueError(f"past_view must be one of {PAST_VIEWS}, got {past_view!r}")
+
+
+def _add_past(sample: dict[str, object], log: Log, frame: int, past_offset: int, cfg: FeatureConfig,
+              present: Observation, past_view: str) -> None:
+    """The features of ``log``'s frame ``frame + past_offset`` as the sample's past slot, valid once that frame
+    has its full 2 s of history; in its own ego frame or in ``present``'s (past_view "current")."""
+    past_frame = frame + past_offset
+    past_obs = log.observation(max(past_frame, log.start))
+    view = ego_frame(present) if past_view == "current" else None
+    sample["past"] = {past_offset: _tensors(build_features(past_obs, cfg, view))}
+    sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+
+
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offset: int | None = PAST_OFFSET, perturbed: int = 0) -> list[dict[str, object]]:
+                past_offset: int | None = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
+                ) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies
     (reproducible from the scenario's seed; see the module docstring)."""
+    check_past_view(past_view)
     samples = []
     end = log.start + int(round(log.scenario.duration / DT))
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
@@ -112,22 +135,19 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
             if past_offset is not None:
-                past_frame = frame + past_offset
-                have = past_frame >= log.start  # an observation needs its full 2 s of history
-                past_obs = log.observation(max(past_frame, log.start))
-                sample["past"] = {past_offset: _tensors(build_features(past_obs, cfg))}
-                sample["past_valid"] = {past_offset: torch.tensor(bool(have))}
+                _add_past(sample, log, frame, past_offset, cfg, view, past_view)
             samples.append(sample)
     return samples
 
 
 def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
-                    past_offset: int | None = PAST_OFFSET) -> list[dict[str, object]]:
+                    past_offset: int | None = PAST_OFFSET, past_view: str = "own") -> list[dict[str, object]]:
     """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there.
 
     Each visit (stplug.recipes.self_rollout.Visit) holds a visited log, its sampled frames and the
     expert's future (T,) from each; the past slot is the visited state ``-past_offset`` frames earlier
     (the planner's own history), valid once that frame is inside the episode."""
+    check_past_view(past_view)
     samples = []
     for visit in visits:
         log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
@@ -135,9 +155,7 @@ def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig
             obs = log.observation(frame)
             sample = _sample(log, frame, obs, futures[k], cfg)
             if past_offset is not None:
-                past_frame = frame + past_offset
-                sample["past"] = {past_offset: _tensors(build_features(log.observation(max(past_frame, log.start)), cfg))}
-                sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+                _add_past(sample, log, frame, past_offset, cfg, obs, past_view)
             samples.append(sample)
     return samples
 
@@ -159,8 +177,9 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offset: int | None = PAST_OFFSET, perturbed: int = 0) -> list[dict[str, object]]:
+                 past_offset: int | None = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
+                 ) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offset, perturbed)
+        out += log_samples(log, cfg, stride, past_offset, perturbed, past_view)
     return out

@@ -2,9 +2,12 @@
 
 Everything is expressed in the ego's rear-axle frame at planning time (x
 forward, y left) and padded to the sizes of a FeatureConfig, so samples
-collate by stacking. Per sample (numpy float32 unless noted):
+collate by stacking. ``build_features(obs, cfg, frame=...)`` expresses the same
+view in another frame (a re-centred past view: the observation of 1 s ago in the
+ego frame of now); what it selects (nearest agents, lane pieces, reference lines)
+is still what the observation's own ego sees. Per sample (numpy float32 unless noted):
 
-    ego_state      (7,)           x, y, heading (all 0), v, a, steer, yaw rate
+    ego_state      (7,)           x, y, heading (0 in the ego's own frame), v, a, steer, yaw rate
     agents         (A, H+1, 9)    x, y, cos, sin, vx, vy, length, width, valid per history step
     agents_mask    (A,)   bool    True = padding (nearest first)
     agents_kind    (A,)   int64   0 vehicle, 1 pedestrian
@@ -56,16 +59,20 @@ class FeatureConfig:
     future_steps: int = 80
 
 
-def _frame(obs: Observation) -> tuple[np.ndarray, float]:
-    """The ego frame's origin (the rear axle, world frame) and heading."""
+Frame = tuple[np.ndarray, float]  # a frame's origin (2,) in world coordinates, m, and its heading, rad
+
+
+def ego_frame(obs: Observation) -> Frame:
+    """The ego frame of the observation: its origin (the rear axle, world frame) and heading."""
     now = obs.ego_now
     return now.xy.copy(), float(now.heading)
+
 
 
 def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     now = obs.agents_now
     tracks = now.valid & (obs.kind != STATIC)  # vehicles (parked ones too) and pedestrians
-    dist = np.linalg.norm(now.xy - origin, axis=1)
+    dist = np.linalg.norm(now.xy - obs.ego_now.xy, axis=1)
     order = [i for i in np.argsort(dist) if tracks[i] and dist[i] <= cfg.radius][: cfg.max_agents]
     h = obs.agents.shape[0]
     out = np.zeros((cfg.max_agents, h, 9), np.float32)
@@ -91,7 +98,7 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
 
 def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     now = obs.agents_now
-    idx = [i for i in np.argsort(np.linalg.norm(now.xy - origin, axis=1))
+    idx = [i for i in np.argsort(np.linalg.norm(now.xy - obs.ego_now.xy, axis=1))
            if obs.kind[i] == STATIC and now.valid[i]][: cfg.max_static]
     out = np.zeros((cfg.max_static, 5), np.float32)
     mask = np.ones(cfg.max_static, bool)
@@ -131,15 +138,16 @@ def map_pieces(roadmap: RoadMap, cfg: FeatureConfig) -> tuple[np.ndarray, np.nda
     return pieces
 
 
-def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, origin: np.ndarray,
+def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, centre: np.ndarray, origin: np.ndarray,
                heading: float) -> dict[str, np.ndarray]:
-    """The nearest lane pieces within cfg.radius (by their centre line's closest point), in the ego frame."""
+    """The lane pieces nearest ``centre`` within cfg.radius (by their centre line's closest point), in the frame
+    (origin, heading)."""
     points, attrs, ids = map_pieces(roadmap, cfg)
     key = ("pluto_on_route", cfg.polyline_points, cfg.polyline_length, tuple(route))
     if key not in roadmap.derived:  # which pieces lie on the route: fixed per map and route
         roadmap.derived[key] = np.isin(ids, list(route))
     on_route = roadmap.derived[key]
-    distance = np.linalg.norm(points[:, 0] - origin, axis=-1).min(axis=1)  # (N,)
+    distance = np.linalg.norm(points[:, 0] - centre, axis=-1).min(axis=1)  # (N,)
     order = np.argsort(distance, kind="stable")
     chosen = order[distance[order] <= cfg.radius][: cfg.max_polylines]
     n = len(chosen)
@@ -185,7 +193,7 @@ def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: flo
     ids = np.full(cfg.max_refs, -1, np.int64)
     for row, lanes in enumerate(reference_lanes(obs)[: cfg.max_refs]):
         path = _reference_path(obs.roadmap, lanes)
-        s0, _ = path.project(origin)
+        s0, _ = path.project(obs.ego_now.xy)
         s = float(s0) + np.arange(cfg.ref_points) * REF_SPACING
         xy, hd = path.interpolate(s)
         local, local_h = to_frame(xy, hd, origin, heading)
@@ -194,20 +202,25 @@ def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: flo
     return {"refs": out, "refs_mask": mask, "refs_ids": ids}
 
 
-def ego_state(obs: Observation) -> np.ndarray:
-    """(7,) x, y, heading (0: the ego frame's origin), v, acc, steer, yaw rate."""
+def ego_state(obs: Observation, frame: Frame | None = None) -> np.ndarray:
+    """(7,) x, y, heading (in ``frame``; 0 in the ego's own), v, acc, steer, yaw rate."""
     now = obs.ego_now
     v, a, steer = float(now.v), float(now.acc), float(now.steer)
-    return np.array([0, 0, 0, v, a, steer, v * np.tan(steer) / WHEELBASE], np.float32)
+    pose = [0.0, 0.0, 0.0]
+    if frame is not None:
+        xy, hd = to_frame(now.xy, np.asarray(now.heading), frame[0], frame[1])
+        pose = [float(xy[0]), float(xy[1]), float(hd)]
+    return np.array([*pose, v, a, steer, v * np.tan(steer) / WHEELBASE], np.float32)
 
 
-def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
-    """One sample's inputs (see the module docstring)."""
-    origin, heading = _frame(obs)
-    features = {"ego_state": ego_state(obs)}
+def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame: Frame | None = None
+                   ) -> dict[str, np.ndarray]:
+    """One sample's inputs (see the module docstring), in the observation's ego frame or in ``frame``."""
+    origin, heading = ego_frame(obs) if frame is None else (np.asarray(frame[0], float), float(frame[1]))
+    features = {"ego_state": ego_state(obs, frame)}
     features.update(_agents(obs, cfg, origin, heading))
     features.update(_static(obs, cfg, origin, heading))
-    features.update(_polylines(obs.roadmap, obs.route, cfg, origin, heading))
+    features.update(_polylines(obs.roadmap, obs.route, cfg, obs.ego_now.xy, origin, heading))
     features.update(_refs(obs, cfg, origin, heading))
     return features
 
@@ -216,7 +229,7 @@ def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
                   cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
     """The ego's logged future (<= T states) as targets [x, y, cos, sin, vx, vy] in the ego frame: (T, 6), (T,) valid."""
     ego_future = as_ego_states(ego_future)
-    origin, heading = _frame(obs)
+    origin, heading = ego_frame(obs)
     n = min(len(ego_future), cfg.future_steps)
     target = np.zeros((cfg.future_steps, 6), np.float32)
     valid = np.zeros(cfg.future_steps, bool)
@@ -229,4 +242,4 @@ def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
     return {"target": target, "target_mask": valid}
 
 
-__all__ = ["FeatureConfig", "build_features", "future_target", "reference_lanes"]
+__all__ = ["FeatureConfig", "Frame", "build_features", "ego_frame", "future_target", "reference_lanes"]

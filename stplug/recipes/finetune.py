@@ -14,7 +14,9 @@ replay of the logged frame ``interval`` steps earlier (default) or by duplicatio
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
 labelled by the embedded expert's plan from there, with the backbone's own past as
-history (recipes/self_rollout.py; DAgger-style); ``--history-dropout`` hides the past slot of a random
+history (recipes/self_rollout.py; DAgger-style), or ``recentred``: replay whose past frames are
+re-expressed in the present sample's ego frame (LHPF's code re-runs its past views so; the
+adapter then re-runs them in closed loop too, STConfig.past_view "current"); ``--history-dropout`` hides the past slot of a random
 share of the samples in every batch, so that a missing slot is not out of distribution.
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
@@ -50,7 +52,8 @@ from .train_backbone import add_backbone_argument
 
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
-HISTORY_CHOICES = ("replay", "duplicate", "self-rollout")
+HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
+PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
 SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
 
 
@@ -148,6 +151,11 @@ def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
     """The backbone, its weight file and the fine-tuning seeds (defaults filled in from the backbone)."""
     backbone = get_backbone(settings.backbone)
     backbone.check_settings(settings)
+    view = PAST_VIEW.get(settings.history, "own")
+    if view not in backbone.past_views:
+        raise ValueError(f"backbone {backbone.name!r} cannot build past views in the present frame "
+                         f"(--history {settings.history}); it supports --history "
+                         f"{', '.join(h for h in HISTORY_CHOICES if PAST_VIEW.get(h, 'own') in backbone.past_views)}")
     weights = Path(settings.weights) if settings.weights else backbone.weights
     if not weights.is_file():
         raise SystemExit(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
@@ -196,12 +204,13 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
                              history="duplicate" if settings.history == "duplicate" else "current",
+                             past_view=PAST_VIEW.get(settings.history, "own"),
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     has_past = len(config.slot_offsets) > 1  # interval >= window: no past slot
-    replayed = settings.history in ("replay", "self-rollout") and has_past
-    samples = backbone.samples(logs, -settings.interval if replayed else None, 0)
+    replayed = settings.history in ("replay", "self-rollout", "recentred") and has_past
+    samples = backbone.samples(logs, -settings.interval if replayed else None, 0, config.past_view)
     if settings.history == "self-rollout":
         samples += self_rollout_samples(backbone, weights, logs, -settings.interval if replayed else None)
     torch.manual_seed(settings.seed)
