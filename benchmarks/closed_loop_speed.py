@@ -1,13 +1,22 @@
-"""Closed-loop evaluation speed of a learned planner, as a ratio to the code before the speed-up.
+"""Closed-loop evaluation speed of a learned planner, as ratios to the code before the speed-up.
 
-The shipped Pluto-like backbone drives every held-out scenario (seeds 0-9 of each type, 140 by
-default, 15 s, reactive) twice in this run: once encoding every agent slot, map piece and reference
-line as the planner did before (padding included), once encoding only the valid ones (what it does
-in eval mode now; the plans are the same to the bit, checked here). Prints seconds of each and the
-ratio (issue 12's target: one planner over the 140 scenarios in <= 45 s on this machine, from about
-120 s).
+The shipped Pluto-like backbone drives and is scored on every held-out scenario (seeds 0-9 of each
+type, 140 by default, 15 s, reactive: what ``stplug eval`` does for one planner and mode) three
+times in this run:
 
-Run: python benchmarks/closed_loop_speed.py [--seeds 0-9] [--duration 15]
+1. encoding every agent slot, map piece and reference line as the planner did before (padding
+   included), in this process with all its torch threads: the baseline;
+2. encoding only the valid ones (what it does in eval mode now; the same rollouts to the bit,
+   checked here), in this process;
+3. as 2, with the scenarios dealt to two processes of one torch thread each (``stplug eval
+   --workers 2``, recipes/workers.py; the start of the processes is timed too). The learned
+   planner's outputs move with the other rows of its batch at the float-rounding level, so its
+   rollouts match 2's to about 1e-5 m, not to the bit: printed as the largest score difference.
+
+Prints seconds of each and the ratios (issue 12's target: one planner over the 140 scenarios in
+<= 45 s on this machine, from about 120 s).
+
+Run: python benchmarks/closed_loop_speed.py [--seeds 0-9] [--duration 15] [--workers 2]
 """
 
 from __future__ import annotations
@@ -21,33 +30,52 @@ from stplug.backbones.pluto import model as pluto_model
 from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner
 from stplug.backbones.pluto.planner import PlutoSimPlanner
 from stplug.recipes.logs import parse_seeds
+from stplug.recipes.registry import DrivenPlanner
+from stplug.recipes.workers import evaluate_in_workers
 from stplug.sim import SCENARIO_TYPES, cached_logs, run_closed_loop
+from stplug.sim.report import Row, evaluate
 
 WARM_UP = 0.2  # s of closed loop before timing
 
 
-def drive(logs: list, every_token: bool, duration: float | None) -> tuple[float, list]:
-    planner = load_planner(SHIPPED_SMALL)
-    if every_token:
+class EveryToken(PlutoSimPlanner):
+    """The shipped planner encoding padding too (the code before the speed-up)."""
+
+    def __init__(self) -> None:
+        planner = load_planner(SHIPPED_SMALL)
         planner._valid_only = lambda encode, x, padding: pluto_model.valid_only(  # type: ignore[method-assign]
             encode, x, padding, planner.cfg.d, enabled=False)
+        super().__init__(planner)
+
+
+def timed(job: object) -> tuple[float, list[Row]]:
     start = time.perf_counter()
-    rollouts = run_closed_loop(logs, PlutoSimPlanner(planner), reactive=True, duration=duration)
-    return time.perf_counter() - start, rollouts
+    rows = job()  # type: ignore[operator]
+    return time.perf_counter() - start, rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0-9")
     parser.add_argument("--duration", type=float, default=None, help="s of closed loop (default: 15)")
+    parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     logs = cached_logs([(t, s) for t in SCENARIO_TYPES for s in parse_seeds(args.seeds)], None, workers=2)
-    drive(logs, False, WARM_UP)  # the per-map feature caches are built once, outside the timing
-    before, slow = drive(logs, True, args.duration)
-    after, fast = drive(logs, False, args.duration)
-    same = all(np.array_equal(a.ego.array, b.ego.array) for a, b in zip(slow, fast))
-    print(f"{len(logs)} scenarios, reactive: every token encoded {before:.1f} s; valid tokens only {after:.1f} s "
-          f"= {after / before:.2f}x; same rollouts: {same}")
+    run_closed_loop(logs, PlutoSimPlanner(load_planner(SHIPPED_SMALL)), reactive=True, duration=WARM_UP)  # map caches
+    options = {"modes": (True,), "duration": args.duration}
+    before, slow = timed(lambda: evaluate({"planner": EveryToken}, logs, progress=False, **options))
+    after, fast = timed(lambda: evaluate({"planner": DrivenPlanner("pluto", SHIPPED_SMALL)}, logs, progress=False,
+                                         **options))
+    shared, dealt = timed(lambda: evaluate_in_workers({"planner": DrivenPlanner("pluto", SHIPPED_SMALL)}, logs,
+                                                      args.workers, **options))
+    same = all(a.metrics == b.metrics for a, b in zip(slow, fast))
+    gap = max(abs(a.metrics["score"] - b.metrics["score"]) for a, b in zip(fast, dealt))
+    moved = sum(a.metrics["score"] != b.metrics["score"] for a, b in zip(fast, dealt))
+    print(f"{len(logs)} scenarios, reactive, driven and scored: every token encoded {before:.1f} s; valid tokens "
+          f"only {after:.1f} s = {after / before:.2f}x (same scores: {same}); {args.workers} one-thread processes "
+          f"{shared:.1f} s = {shared / before:.2f}x ({moved} scenario scores differ from one process, by at most "
+          f"{gap:.3f}; mean score {100 * np.mean([r.metrics['score'] for r in fast]):.2f} vs "
+          f"{100 * np.mean([r.metrics['score'] for r in dealt]):.2f})")
 
 
 if __name__ == "__main__":

@@ -33,6 +33,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["eval", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
     (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
     (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
+    (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+    (["finetune", "--history", "later"], "invalid choice: 'later'"),
     (["finetune", "--epochs", "-1"], "--epochs: '-1' is not an integer >= 1"),
     (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
     (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
@@ -88,3 +90,26 @@ def test_seed_lists(text: str, seeds: list[int]) -> None:
 def test_bad_seed_lists(text: str) -> None:
     with pytest.raises(ValueError, match="seeds"):
         parse_seeds(text)
+
+
+def test_eval_in_worker_processes_matches_one_process(tmp_path: Path) -> None:
+    """`stplug eval --workers 2` deals the scenarios to two processes: the same rows, in the same order."""
+    from stplug.recipes.registry import DrivenPlanner, get_backbone
+    from stplug.recipes.workers import evaluate_in_workers
+    from stplug.sim import ExpertPlanner, generate_log, make_scenario
+    from stplug.sim.report import evaluate
+
+    logs = [generate_log(make_scenario(t, s, duration=1.0)) for t in ("following_lane_with_lead", "starting_left_turn")
+            for s in (0, 1)]
+    planners = {"expert": ExpertPlanner, "backbone": DrivenPlanner("pluto", get_backbone("pluto").weights)}
+    here = evaluate(planners, logs, progress=False)
+    there = evaluate_in_workers(planners, logs, 2)
+    assert [(r.planner, r.reactive, r.scenario) for r in there] == [(r.planner, r.reactive, r.scenario) for r in here]
+    for a, b in zip(here, there):
+        if a.planner == "expert":
+            assert a.metrics == b.metrics  # no batched network: the same to the bit
+        else:  # a network's rows: the same up to the float rounding of other batch sizes (about 1e-5 m)
+            assert a.metrics.keys() == b.metrics.keys()
+            assert all(b.metrics[k] == pytest.approx(v, abs=1e-3) for k, v in a.metrics.items())
+    with pytest.raises(ValueError, match="distinct scenarios"):
+        evaluate_in_workers(planners, logs[:1] * 2, 2)

@@ -37,7 +37,7 @@ import numpy as np
 from stplug.sim.agents import PEDESTRIAN, STATIC
 from stplug.sim.ego import WHEELBASE
 from stplug.sim.expert import lane_sequence
-from stplug.sim.geometry import Polyline, to_frame
+from stplug.sim.geometry import Polyline, points_to_frame, to_frame
 from stplug.sim.observation import Observation
 from stplug.sim.roadmap import LANE_REACH, RoadMap
 from stplug.sim.state import EgoStates, as_ego_states
@@ -154,8 +154,7 @@ def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, centr
     out = np.zeros((cfg.max_polylines, 3, cfg.polyline_points, 2), np.float32)
     attr = np.zeros((cfg.max_polylines, 3), np.float32)
     mask = np.ones(cfg.max_polylines, bool)
-    local, _ = to_frame(points[chosen], np.zeros(points[chosen].shape[:-1]), origin, heading)
-    out[:n] = local
+    out[:n] = points_to_frame(points[chosen], origin, heading)
     attr[:n] = np.column_stack([attrs[chosen, 0], on_route[chosen], attrs[chosen, 1]])
     mask[:n] = False
     return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask}

@@ -6,18 +6,22 @@
 from __future__ import annotations
 
 import argparse
+import os
+from typing import Any
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
-from stplug.sim.report import commonroad_table, evaluate, markdown_table
+from stplug.sim.report import commonroad_table, markdown_table
 
 from stplug.files import AdapterFileError, read_adapter
-from stplug.utils.arguments import existing_file, existing_folder, seeds_text
+from stplug.utils.arguments import existing_file, existing_folder, positive_int, seeds_text
 
 from .logs import logs_for, parse_seeds
-from .registry import get_backbone
+from .registry import DrivenPlanner, get_backbone
 from .train_backbone import add_backbone_argument
+from .workers import evaluate_in_workers
 
 EVAL_SEEDS = "0-1"
+EVAL_WORKERS = min(2, os.cpu_count() or 1)  # processes of one torch thread (benchmarks/closed_loop_speed.py)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -28,6 +32,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=seeds_text, default=EVAL_SEEDS)
     parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
                         help="scenario types (default: every type; a CommonRoad backbone's: its training types)")
+    parser.add_argument("--workers", type=positive_int, default=EVAL_WORKERS,
+                        help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS}; "
+                             "1: this process, all its threads)")
     args = parser.parse_args(argv)
     if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
         try:
@@ -38,10 +45,10 @@ def main(argv: list[str] | None = None) -> None:
     weights = args.weights or backbone.weights
     logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
                     backbone.log_duration)
-    planners = {"expert": ExpertPlanner, "backbone": lambda: backbone.drive(backbone.frozen_model(weights))}
+    planners: dict[str, Any] = {"expert": ExpertPlanner, "backbone": DrivenPlanner(backbone.name, weights)}
     if args.adapter is not None:
-        planners["backbone+adapter"] = lambda: backbone.drive(backbone.frozen_model(weights, args.adapter))
-    rows = evaluate(planners, logs, protocol=backbone.protocol)
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter)
+    rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
     print(table(rows))
     print()

@@ -104,6 +104,21 @@ class Backbone:
                              f"is not among its presets {sorted(self.presets)}")
 
 
+@dataclass(frozen=True)
+class DrivenPlanner:
+    """A picklable planner factory: the registered backbone ``backbone``'s frozen planner of ``weights``
+    (wrapped by the adapter folder ``adapter`` when given) as a stplug.sim planner (worker processes
+    build their own)."""
+
+    backbone: str
+    weights: Path
+    adapter: Path | None = None
+
+    def __call__(self) -> Any:
+        record = get_backbone(self.backbone)
+        return record.drive(record.frozen_model(self.weights, self.adapter))
+
+
 _BACKBONES: dict[str, Backbone] = {}
 def register_backbone(backbone: Backbone) -> None:
     """Make ``backbone`` available to the drivers under ``backbone.name``."""

@@ -3,13 +3,16 @@
 On this 2-core machine a process with two torch threads beside another busy process runs several times
 slower than with one (the threads spin on a core the other process holds), and closed-loop driving
 spends half of each step in single-threaded Python anyway. ``stplug demo`` and ``stplug ablate`` hand
-their jobs to such a pool.
+their jobs to such a pool; ``evaluate_in_workers`` deals one evaluation's scenarios to one (``stplug
+eval --workers``).
 """
 
 from __future__ import annotations
 
 import multiprocessing
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from typing import Any
 
 
 def one_torch_thread() -> None:
@@ -22,3 +25,31 @@ def one_torch_thread() -> None:
 def worker_pool(workers: int) -> ProcessPoolExecutor:
     """``workers`` spawned processes (no fork of a process that holds torch threads), one torch thread each."""
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=one_torch_thread)
+
+
+def evaluate_in_workers(planners: Mapping[str, Callable[[], Any]], logs: Sequence[Any], workers: int,
+                        **options: Any) -> list[Any]:
+    """``stplug.sim.report.evaluate(planners, logs, **options)`` with the logs dealt round-robin to ``workers``
+    processes of one torch thread each; the rows come back in evaluate's order (planner, mode, log).
+
+    Every episode is its own (reactive agents, the ego's tracker and the planner's history are per
+    scenario), so only the batches the planner sees are smaller. A network's outputs for one row move
+    with the other rows of its batch at the float rounding level (about 1e-5 m for the Pluto-like
+    planner, as between any two evaluation sets), so a learned planner's rows match one process's to
+    that level, not to the bit; rule-based planners match exactly. Planners must be picklable
+    factories (a class, or stplug.recipes.registry.DrivenPlanner), built afresh in each process."""
+    from stplug.sim.report import evaluate
+
+    if workers <= 1 or len(logs) < 2:
+        return evaluate(planners, logs, **options)
+    names = [log.scenario.name for log in logs]
+    if len(set(names)) != len(names):
+        raise ValueError("evaluate_in_workers needs logs of distinct scenarios (their rows are matched by name)")
+    shards = [list(logs[w::workers]) for w in range(min(workers, len(logs)))]
+    with worker_pool(len(shards)) as pool:
+        parts = [pool.submit(evaluate, planners, shard, **dict(options, progress=False)) for shard in shards]
+        rows = [row for part in parts for row in part.result()]
+    planner_at = {name: i for i, name in enumerate(planners)}
+    mode_at = {mode: i for i, mode in enumerate(options.get("modes", (False, True)))}
+    log_at = {name: i for i, name in enumerate(names)}
+    return sorted(rows, key=lambda r: (planner_at[r.planner], mode_at[r.reactive], log_at[r.scenario]))

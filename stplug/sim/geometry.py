@@ -49,6 +49,8 @@ class Polyline:
         self.heading = headings(points)
         self.unwrapped_heading = np.unwrap(self.heading)  # continuous, for interpolation
         self.length = float(self.s[-1])
+        self._start, self._segment = points[:-1], points[1:] - points[:-1]  # (P-1, 2) each, for project
+        self._segment_len2 = np.maximum((self._segment**2).sum(-1), 1e-12)
 
     def interpolate(self, s: Array | float) -> tuple[Array, Array]:
         """Positions (..., 2) and headings (...) at arc lengths s (clamped to the ends, then extrapolated)."""
@@ -71,14 +73,13 @@ class Polyline:
         """(s, d) of points (..., 2): arc length of the nearest point and signed lateral offset (left +)."""
         xy = np.asarray(xy, dtype=np.float64)
         flat = xy.reshape(-1, 2)
-        a, b = self.points[:-1], self.points[1:]
-        ab = b - a
-        seg_len2 = np.maximum((ab**2).sum(-1), 1e-12)
+        a, ab, seg_len2 = self._start, self._segment, self._segment_len2
         rel = flat[:, None, :] - a[None]
-        t = np.clip((rel * ab[None]).sum(-1) / seg_len2[None], 0.0, 1.0)
-        nearest = a[None] + t[..., None] * ab[None]
-        dist2 = ((flat[:, None, :] - nearest) ** 2).sum(-1)
-        k = dist2.argmin(axis=1)
+        rx, ry = rel[..., 0], rel[..., 1]  # (N, S): sums over x, y written out (the same numbers, fewer temporaries)
+        t = np.clip((rx * ab[:, 0] + ry * ab[:, 1]) / seg_len2, 0.0, 1.0)
+        ex = flat[:, 0, None] - (a[:, 0] + t * ab[:, 0])
+        ey = flat[:, 1, None] - (a[:, 1] + t * ab[:, 1])
+        k = (ex * ex + ey * ey).argmin(axis=1)
         rows = np.arange(len(flat))
         seg_len = np.sqrt(seg_len2[k])
         t_k = t[rows, k]
@@ -143,12 +144,16 @@ def point_in_polygon(points: Array, polygon: Array) -> Array:
     return (crosses & (x < x_at)).sum(-1) % 2 == 1
 
 
-def to_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float) -> tuple[Array, Array]:
-    """World points and headings expressed in a frame at origin (x forward, y left)."""
+def points_to_frame(xy: Array, origin_xy: Array, origin_heading: float) -> Array:
+    """World points (..., 2) expressed in a frame at origin (x forward, y left)."""
     c, s = np.cos(origin_heading), np.sin(origin_heading)
     rel = np.asarray(xy) - origin_xy
-    local = np.stack([rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c], axis=-1)
-    return local, wrap_angle(np.asarray(heading) - origin_heading)
+    return np.stack([rel[..., 0] * c + rel[..., 1] * s, -rel[..., 0] * s + rel[..., 1] * c], axis=-1)
+
+
+def to_frame(xy: Array, heading: Array, origin_xy: Array, origin_heading: float) -> tuple[Array, Array]:
+    """World points and headings expressed in a frame at origin (x forward, y left)."""
+    return points_to_frame(xy, origin_xy, origin_heading), wrap_angle(np.asarray(heading) - origin_heading)
 
 
 def extrapolated_back(x: float, y: float, heading: float, speed: float, steps: int, dt: float) -> Array:

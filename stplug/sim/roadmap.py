@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -89,9 +90,20 @@ class _Segments:
     opens: Array  # (S,) bool: the lane's own first segment (beyond it, s goes negative)
     closes: Array  # (S,) bool: the lane's own last segment (beyond it, s goes past the length)
 
+    @cached_property
+    def lane_of(self) -> Array:
+        """(S,) index into ``ids`` of each segment's lane."""
+        return np.repeat(np.arange(len(self.ids)), self.count)
+
+    @cached_property
+    def boxes(self) -> tuple[Array, Array]:
+        """Each segment's bounding box: lower and upper corners, (S, 2) each."""
+        end = self.a + self.ab
+        return np.minimum(self.a, end), np.maximum(self.a, end)
+
     def subset(self, keep: Array) -> tuple["_Segments", Array]:
         """The kept segments (S,) bool, and the indices (L',) of the lanes that keep any."""
-        counts = np.bincount(np.repeat(np.arange(len(self.ids)), self.count)[keep], minlength=len(self.ids))
+        counts = np.bincount(self.lane_of[keep], minlength=len(self.ids))
         lanes = np.flatnonzero(counts)
         counts = counts[lanes]
         return _Segments(self.version, self.ids[lanes], self.a[keep], self.ab[keep], self.length2[keep],
@@ -102,12 +114,14 @@ class _Segments:
 def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array, Array]:
     """Polyline.project of points (N, 2) onto every lane of ``seg``: s, d and the squared distance, each (N, L)."""
     rel = flat[:, None, :] - seg.a[None]  # (N, S, 2)
-    t = np.clip((rel * seg.ab[None]).sum(-1) / seg.length2[None], 0.0, 1.0)
-    nearest = seg.a[None] + t[..., None] * seg.ab[None]
-    dist2 = ((flat[:, None, :] - nearest) ** 2).sum(-1)  # (N, S)
+    ax, ay = seg.ab[:, 0], seg.ab[:, 1]  # sums over x, y written out (the same numbers, fewer temporaries)
+    t = np.clip((rel[..., 0] * ax + rel[..., 1] * ay) / seg.length2, 0.0, 1.0)
+    ex = flat[:, 0, None] - (seg.a[:, 0] + t * ax)
+    ey = flat[:, 1, None] - (seg.a[:, 1] + t * ay)
+    dist2 = ex * ex + ey * ey  # (N, S)
     # The first segment of each lane that attains the lane's smallest distance (np.argmin's choice).
     lane_min = np.minimum.reduceat(dist2, seg.first, axis=1)  # (N, L)
-    lane_of = np.repeat(np.arange(len(seg.ids)), seg.count)
+    lane_of = seg.lane_of
     position = np.arange(dist2.shape[1])
     at_min = np.where(dist2 == lane_min[:, lane_of], dist2.shape[1] - position, 0)
     k = dist2.shape[1] - np.maximum.reduceat(at_min, seg.first, axis=1)  # (N, L) segment indices
@@ -126,8 +140,8 @@ def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array, Array]:
 def _offsets_within(seg: _Segments, flat: Array, reach: float) -> tuple[Array, Array]:
     """s, d (N, L) exact for every (point, lane) closer than ``reach``; d = inf (s = 0) for farther pairs."""
     lo, hi = flat.min(0) - reach, flat.max(0) + reach
-    b = seg.a + seg.ab
-    keep = ((np.maximum(seg.a, b) >= lo) & (np.minimum(seg.a, b) <= hi)).all(axis=1)  # boxes within reach
+    low, high = seg.boxes
+    keep = ((high >= lo) & (low <= hi)).all(axis=1)  # boxes within reach
     s = np.zeros((len(flat), len(seg.ids)))
     d = np.full((len(flat), len(seg.ids)), np.inf)
     if keep.any():
@@ -169,6 +183,17 @@ class RoadMap:
         return self
 
     # ------------------------------------------------------------- queries
+    def lane_lengths(self, ids: Array) -> Array:
+        """Centreline lengths (L,) m of the lanes ``ids`` (those of ``lane_offsets``: looked up once per map)."""
+        seg = self._segments()
+        if ids is seg.ids:
+            cached = self.derived.get("lane_lengths")
+            if cached is None or cached[0] is not seg:
+                cached = (seg, np.array([self.lanes[i].centerline.length for i in seg.ids]))
+                self.derived["lane_lengths"] = cached
+            return cached[1]
+        return np.array([self.lanes[i].centerline.length for i in ids])
+
     def _segments(self) -> _Segments:
         """Every lane's centreline segments stacked, built once (rebuilt if lanes are replaced)."""
         ids = sorted(self.lanes)
@@ -216,7 +241,7 @@ class RoadMap:
         """Ids of the lanes each point (N, 2) lies in (within ``margin`` m of the edge)."""
         s, d, ids = self.lane_offsets(np.atleast_2d(xy), LANE_REACH)
         widths = np.array([self.lanes[i].width for i in ids])
-        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        lengths = self.lane_lengths(ids)
         inside = (np.abs(d) <= widths / 2 + margin) & (s >= -margin) & (s <= lengths + margin)
         return [list(ids[row]) for row in inside]
 
@@ -226,7 +251,7 @@ class RoadMap:
         xy = np.atleast_2d(np.asarray(xy, float))
         s, d, ids = self.lane_offsets(xy, LANE_REACH)
         widths = np.array([self.lanes[i].width for i in ids])
-        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        lengths = self.lane_lengths(ids)
         lateral = np.maximum(np.abs(d) - widths / 2, 0.0)
         longitudinal = np.maximum(np.maximum(-s, s - lengths), 0.0)
         distance = np.hypot(lateral, longitudinal).min(axis=1)
@@ -247,16 +272,29 @@ class RoadMap:
                    prefer: Sequence[int] = ()) -> int:
         """``nearest_lane`` from one point's row of ``lane_offsets(xy, LANE_REACH)``: s (L,), d (L,), ids (L,)."""
         s, d = s[None], d[None]
-        lengths = np.array([self.lanes[i].centerline.length for i in ids])
+        lengths = self.lane_lengths(ids)
         cost = np.abs(d[0]) + np.maximum(np.maximum(-s[0], s[0] - lengths), 0.0)
         if heading is not None:  # only lanes within reach can win (the others cost inf whatever their heading)
             lane_heading = np.zeros(len(ids))
             for j in np.flatnonzero(np.isfinite(cost)):
-                lane_heading[j] = self.lanes[ids[j]].centerline.heading_at(np.clip(s[0, j], 0, lengths[j]))
+                line = self.lanes[ids[j]].centerline  # heading_at, clamped here, for one arc length
+                lane_heading[j] = np.interp(min(max(float(s[0, j]), 0.0), float(lengths[j])), line.s,
+                                            line.unwrapped_heading)
             cost = cost + 5.0 * (1 - np.cos(lane_heading - heading))
         if prefer:
-            cost = cost + PREFERENCE_MARGIN * ~np.isin(ids, list(prefer))
+            cost = cost + PREFERENCE_MARGIN * ~self._among(ids, prefer)
         return int(ids[int(np.argmin(cost))])
+
+    def _among(self, ids: Array, chosen: Sequence[int]) -> Array:
+        """np.isin(ids, chosen) (L,) bool, kept per lane set for the ids of ``lane_offsets``."""
+        if ids is not self._segments().ids:
+            return np.isin(ids, list(chosen))
+        key = ("among", tuple(chosen))
+        cached = self.derived.get(key)
+        if cached is None or cached[0] is not ids:
+            cached = (ids, np.isin(ids, list(chosen)))
+            self.derived[key] = cached
+        return cached[1]
 
     def speed_limit_at(self, lane_ids: Sequence[int]) -> float:
         """The limit on a set of lanes; on a connector, the larger of the incoming and outgoing lanes'."""
