@@ -54,17 +54,17 @@ def _own_view_only(past_view: str) -> None:
         raise ValueError(f"the PGP-like backbone builds past frames in their own frame only (asked for {past_view!r})")
 
 
-def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int, past_view: str = "own"
+def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
              ) -> list[dict[str, Any]]:
     if perturbed:
         raise ValueError(f"the PGP-like backbone has no perturbed samples (asked for {perturbed} per sample)")
     _own_view_only(past_view)
-    return collate_logs(logs, past_offset=past_offset)  # type: ignore[return-value]
+    return collate_logs(logs, past_offsets=past_offsets)  # type: ignore[return-value]
 
 
-def _visited_samples(visits: Sequence[Any], past_offset: int | None, past_view: str = "own") -> list[dict[str, Any]]:
+def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:
     _own_view_only(past_view)
-    return visited_samples(visits, past_offset=past_offset)  # type: ignore[return-value]
+    return visited_samples(visits, past_offsets=past_offsets)  # type: ignore[return-value]
 
 
 def _train(planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,

@@ -56,13 +56,13 @@ class PlutoLoss(PlanningLoss):
         return r * self.modes + m
 
 
-def _samples(logs: Sequence[Any], past_offset: int | None, perturbed: int, past_view: str = "own"
+def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
              ) -> list[dict[str, Any]]:
-    return collate_logs(logs, past_offset=past_offset, perturbed=perturbed, past_view=past_view)  # type: ignore[return-value]
+    return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view)  # type: ignore[return-value]
 
 
-def _visited_samples(visits: Sequence[Any], past_offset: int | None, past_view: str = "own") -> list[dict[str, Any]]:
-    return visited_samples(visits, past_offset=past_offset, past_view=past_view)  # type: ignore[return-value]
+def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:
+    return visited_samples(visits, past_offsets=past_offsets, past_view=past_view)  # type: ignore[return-value]
 
 
 def _train(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -128,3 +129,30 @@ def test_history_dropout_hides_the_past_slot_of_about_its_share_reproducibly() -
     assert hiding_history(0.0, seed=3)(examples)["past_valid"][-10].all()
     examples[0]["past_valid"][-10] = torch.tensor(False)  # a slot missing in the data stays missing
     assert not hiding_history(0.25, seed=3)(examples)["past_valid"][-10][0]
+
+
+def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(monkeypatch: pytest.MonkeyPatch,
+                                                                               tmp_path: Path) -> None:
+    from stplug.recipes import finetune as finetune_module
+    from stplug.recipes.ablate import EvalSet, Run, replayed_slots
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+
+    asked: list[tuple[int, ...]] = []
+    backbone = finetune_module.get_backbone("pluto")
+    original = backbone.samples
+
+    def spying(logs: object, offsets: tuple[int, ...], perturbed: int, view: str) -> list:
+        asked.append(offsets)
+        return original(logs, offsets, perturbed, view)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(finetune_module, "get_backbone", lambda name: dataclasses.replace(backbone, samples=spying))
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    for interval in (5, 10, 20):
+        finetune_adapter(FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"), tmp_path / f"i{interval}",
+                         ["following_lane_with_lead"], duration=1.0, progress=False)
+    assert asked == [(-5, -10, -15), (-10,), ()]
+    assert [replayed_slots(FinetuneSettings(interval=i)) for i in (1, 5, 10, 20)] == [19, 3, 1, 0]
+    assert replayed_slots(FinetuneSettings(interval=5, history="duplicate")) == 0
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    key = Run(FinetuneSettings(interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
+    assert key == "b671ff7e097ddbc6"  # a one-slot run keeps the key it had before every slot was replayed

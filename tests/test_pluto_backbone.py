@@ -185,7 +185,7 @@ def log_samples_of_known(perturbed: int) -> list:
     from stplug.sim import generate_log, make_scenario
 
     return log_samples(generate_log(make_scenario("following_lane_with_lead", 1, duration=1.0)),
-                       past_offset=None, perturbed=perturbed)
+                       past_offsets=None, perturbed=perturbed)
 
 
 def test_map_pieces_are_computed_once_per_map() -> None:
@@ -353,3 +353,21 @@ def test_an_interrupted_closed_loop_leaves_no_history_behind() -> None:
     again = run_closed_loop(logs, planner, reactive=False)
     for a, b in zip(clean, again):
         assert np.array_equal(a.ego.array, b.ego.array)
+
+
+def test_samples_replay_every_past_slot_of_a_short_interval() -> None:
+    from stplug.backbones.past_frames import as_offsets
+    from stplug.backbones.pluto.data import log_samples
+    from stplug.sim import generate_log, make_scenario
+
+    log = generate_log(make_scenario("following_lane_with_lead", 1, duration=2.0))
+    samples = log_samples(log, stride=5, past_offsets=(-5, -10, -15))
+    for k, sample in enumerate(samples):  # the sample at frame start + 5k
+        assert sorted(sample["past"]) == [-15, -10, -5]
+        assert {o: bool(v) for o, v in sample["past_valid"].items()} == {o: 5 * k + o >= 0 for o in (-5, -10, -15)}
+        for offset in (-5, -10, -15):
+            expected = build_features(log.observation(max(log.start + 5 * k + offset, log.start)))
+            assert all(np.array_equal(sample["past"][offset][key].numpy(), v) for key, v in expected.items())
+    assert as_offsets(None) == () and as_offsets(-10) == (-10,)
+    with pytest.raises(ValueError, match="negative numbers of frames"):
+        as_offsets((-5, 5))

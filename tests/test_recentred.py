@@ -76,8 +76,8 @@ def test_a_view_in_another_frame_is_the_same_scene_moved_rigidly(log: object, dx
 
 
 def test_recentred_samples_see_the_past_from_the_present_pose(log: object) -> None:
-    own = log_samples(log, stride=5, past_offset=-10)  # type: ignore[arg-type]
-    recentred = log_samples(log, stride=5, past_offset=-10, past_view="current")  # type: ignore[arg-type]
+    own = log_samples(log, stride=5, past_offsets=-10)  # type: ignore[arg-type]
+    recentred = log_samples(log, stride=5, past_offsets=-10, past_view="current")  # type: ignore[arg-type]
     k = 3  # frame start + 15: its past frame (start + 5) is inside the log
     frame, past_frame = log.start + 15, log.start + 5  # type: ignore[attr-defined]
     expected = build_features(log.observation(past_frame), frame=ego_frame(log.observation(frame)))  # type: ignore[attr-defined]

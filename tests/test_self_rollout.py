@@ -68,7 +68,7 @@ def test_visits_are_cached_per_weights_and_recomputed_when_damaged(cache: Path, 
 
 def test_samples_replay_the_backbone_s_own_past(cache: Path, logs: list) -> None:
     backbone = get_backbone("pluto")
-    samples = self_rollout_samples(backbone, backbone.weights, logs, -10)
+    samples = self_rollout_samples(backbone, backbone.weights, logs, (-10,))
     per_log = len(range(0, int(SHORT / 0.1) + 1, SELF_ROLLOUT_STRIDE))
     assert len(samples) == 2 * per_log
     valid = [bool(s["past_valid"][-10]) for s in samples[:per_log]]

@@ -3,7 +3,8 @@
 A sample is the features at one log frame, the ego's next 6 s at 0.5 s in the ego frame (the
 target, with a mask where the log ends) and the ground-truth traversal: the lane-graph edges the
 ego's logged future drives along (features.node_sequence / traversal_targets). For history by
-replay it also holds the features of the frame ``-past_offset`` steps earlier.
+replay it also holds the features of the frames at the past slot offsets
+(stplug.backbones.past_frames).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets
 from stplug.conventions import DT
 from stplug.sim.geometry import to_frame
 from stplug.sim.observation import Observation
@@ -53,44 +55,41 @@ def future_target(future: np.ndarray, obs: Observation, features: dict[str, np.n
 
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offset: int | None = None) -> list[dict[str, object]]:
+                past_offsets: PastOffsets = None) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario (the last one at its end)."""
     samples: list[dict[str, object]] = []
     end = log.start + int(round(log.scenario.duration / DT))
     for frame in range(log.start, end + 1, stride):
         samples.append(frame_sample(log, frame, np.asarray(log.ego[frame + 1 : frame + 1 + FUTURE_STEPS * FUTURE_STRIDE]),
-                                    cfg, past_offset))
+                                    cfg, past_offsets))
     return samples
 
 
 def frame_sample(log: Log, frame: int, future: np.ndarray, cfg: FeatureConfig,
-                 past_offset: int | None) -> dict[str, object]:
+                 past_offsets: PastOffsets) -> dict[str, object]:
     """One sample at ``frame`` of ``log`` with the ego's ``future`` (T, 6) world-frame states."""
     obs = log.observation(frame)
     features = build_features(obs, cfg)
     sample: dict[str, object] = {"inputs": _tensors(features), **future_target(future, obs, features)}
-    if past_offset is not None:
-        past_frame = frame + past_offset
-        sample["past"] = {past_offset: _tensors(build_features(log.observation(max(past_frame, log.start)), cfg))}
-        sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+    add_past(sample, log, frame, as_offsets(past_offsets), lambda past: build_features(past, cfg))
     return sample
 
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offset: int | None = None) -> list[dict[str, object]]:
+                 past_offsets: PastOffsets = None) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offset)
+        out += log_samples(log, cfg, stride, past_offsets)
     return out
 
 
 def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
-                    past_offset: int | None = None) -> list[dict[str, object]]:
+                    past_offsets: PastOffsets = None) -> list[dict[str, object]]:
     """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there
     (stplug.recipes.self_rollout.Visit: a visited log, its sampled frames, the expert's future from each)."""
     samples = []
     for visit in visits:
         log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
         for k, frame in enumerate(int(f) for f in frames):
-            samples.append(frame_sample(log, frame, np.asarray(futures[k]), cfg, past_offset))
+            samples.append(frame_sample(log, frame, np.asarray(futures[k]), cfg, past_offsets))
     return samples

@@ -2,7 +2,8 @@
 
 A sample is the planner's features at one log frame plus what the log knows about
 the next 8 s (the ego's trajectory and the other agents' positions), and, for
-history by replay, the features of the frame PAST_OFFSET steps earlier: in that
+history by replay, the features of the frames at the past slot offsets (PAST_OFFSET, 1 s
+earlier, for the default interval; every slot of the adapter's window for shorter ones): in that
 frame's own ego frame (``past_view="own"``, what a streaming pool holds) or
 re-centred in the present sample's ego frame (``past_view="current"``: the
 observation of 1 s ago seen from where the ego is now, as LHPF's code re-runs
@@ -17,13 +18,14 @@ way back.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets
 from stplug.conventions import DT
 from stplug.sim.geometry import to_frame, wrap_angle
 from stplug.sim.observation import Observation
@@ -108,23 +110,20 @@ def check_past_view(past_view: str) -> None:
         raise ValueError(f"past_view must be one of {PAST_VIEWS}, got {past_view!r}")
 
 
-def _add_past(sample: dict[str, object], log: Log, frame: int, past_offset: int, cfg: FeatureConfig,
-              present: Observation, past_view: str) -> None:
-    """The features of ``log``'s frame ``frame + past_offset`` as the sample's past slot, valid once that frame
-    has its full 2 s of history; in its own ego frame or in ``present``'s (past_view "current")."""
-    past_frame = frame + past_offset
-    past_obs = log.observation(max(past_frame, log.start))
+def _past_builder(cfg: FeatureConfig, present: Observation, past_view: str) -> Callable[[Observation], dict]:
+    """Features of a past observation: in its own ego frame, or in ``present``'s (past_view "current")."""
     view = ego_frame(present) if past_view == "current" else None
-    sample["past"] = {past_offset: _tensors(build_features(past_obs, cfg, view))}
-    sample["past_valid"] = {past_offset: torch.tensor(bool(past_frame >= log.start))}
+    return lambda past: build_features(past, cfg, view)
 
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offset: int | None = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
+                past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
                 ) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies
-    (reproducible from the scenario's seed; see the module docstring)."""
+    (reproducible from the scenario's seed; see the module docstring), and the frames at
+    ``past_offsets`` (stplug.backbones.past_frames)."""
     check_past_view(past_view)
+    offsets = as_offsets(past_offsets)
     samples = []
     end = log.start + int(round(log.scenario.duration / DT))
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
@@ -134,28 +133,27 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         variants = [(obs, future)] + [perturb(obs, future, rng) for _ in range(perturbed)]
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
-            if past_offset is not None:
-                _add_past(sample, log, frame, past_offset, cfg, view, past_view)
+            add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view))
             samples.append(sample)
     return samples
 
 
 def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
-                    past_offset: int | None = PAST_OFFSET, past_view: str = "own") -> list[dict[str, object]]:
+                    past_offsets: PastOffsets = PAST_OFFSET, past_view: str = "own") -> list[dict[str, object]]:
     """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there.
 
     Each visit (stplug.recipes.self_rollout.Visit) holds a visited log, its sampled frames and the
-    expert's future (T,) from each; the past slot is the visited state ``-past_offset`` frames earlier
-    (the planner's own history), valid once that frame is inside the episode."""
+    expert's future (T,) from each; the past slots are the visited states ``past_offsets`` frames away
+    (the planner's own history), valid once such a frame is inside the episode."""
     check_past_view(past_view)
+    offsets = as_offsets(past_offsets)
     samples = []
     for visit in visits:
         log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
         for k, frame in enumerate(int(f) for f in frames):
             obs = log.observation(frame)
             sample = _sample(log, frame, obs, futures[k], cfg)
-            if past_offset is not None:
-                _add_past(sample, log, frame, past_offset, cfg, obs, past_view)
+            add_past(sample, log, frame, offsets, _past_builder(cfg, obs, past_view))
             samples.append(sample)
     return samples
 
@@ -177,9 +175,9 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offset: int | None = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
+                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
                  ) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offset, perturbed, past_view)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view)
     return out

@@ -185,7 +185,8 @@ class Finetuned:
     logs: int
 
 
-def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offset: int | None) -> list[Any]:
+def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offsets: tuple[int, ...]
+                         ) -> list[Any]:
     """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
     from .self_rollout import self_rollout_visits
 
@@ -193,7 +194,7 @@ def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any],
         raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
     sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
     visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE)
-    return backbone.visited_samples(visits, past_offset)
+    return backbone.visited_samples(visits, past_offsets, "own")
 
 
 def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
@@ -208,11 +209,11 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
-    has_past = len(config.slot_offsets) > 1  # interval >= window: no past slot
-    replayed = settings.history in ("replay", "self-rollout", "recentred") and has_past
-    samples = backbone.samples(logs, -settings.interval if replayed else None, 0, config.past_view)
+    replayed = settings.history in ("replay", "self-rollout", "recentred")
+    offsets = tuple(config.slot_offsets[1:]) if replayed else ()  # every past slot (none when interval >= window)
+    samples = backbone.samples(logs, offsets, 0, config.past_view)
     if settings.history == "self-rollout":
-        samples += self_rollout_samples(backbone, weights, logs, -settings.interval if replayed else None)
+        samples += self_rollout_samples(backbone, weights, logs, offsets)
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:

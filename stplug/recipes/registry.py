@@ -37,11 +37,12 @@ class Backbone:
     new           config -> an untrained planner
     load          weight file -> the frozen planner in eval mode (a clear ValueError for a wrong file)
     save          (planner, path, extra metadata) -> path, atomically
-    samples       (logs, past_offset or None, perturbed copies, past_view) -> training examples
-                  {"inputs", "target", "target_mask", "past"?: {offset: inputs}, ...}; past_view
+    samples       (logs, past offsets (negative frames; () for none), perturbed copies, past_view) ->
+                  training examples {"inputs", "target", "target_mask", "past"?: {offset: inputs},
+                  "past_valid"?: {offset: bool}, ...}; past_view
                   "own" (a past frame in its own ego frame) or "current" (re-centred in the present's)
     past_views    the past views its samples and its ``drive`` planner support ("current" needs both)
-    visited_samples  (visits, past_offset or None, past_view) -> examples at states the frozen backbone
+    visited_samples  (visits, past offsets, past_view) -> examples at states the frozen backbone
                   visited in closed loop, targets from the expert (``--history self-rollout``;
                   see recipes/self_rollout.py); None: the backbone does not support it
     train         phase 1: (planner, examples, epochs, batch_size, lr, seed) -> per-epoch logs
@@ -67,13 +68,13 @@ class Backbone:
     new: Callable[[Any], Any]
     load: Callable[[Path], Any]
     save: Callable[[Any, Path, Mapping[str, Any]], Path]
-    samples: Callable[[Sequence[Any], int | None, int, str], list[Example]]
+    samples: Callable[[Sequence[Any], tuple[int, ...], int, str], list[Example]]
     train: Callable[..., list[dict[str, float]]]
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
     heads: tuple[str, ...] = ()
     retrained: tuple[str, ...] = ()
-    visited_samples: Callable[[Sequence[Any], int | None, str], list[Example]] | None = None
+    visited_samples: Callable[[Sequence[Any], tuple[int, ...], str], list[Example]] | None = None
     past_views: tuple[str, ...] = ("own",)
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
     check_settings: Callable[[Any], None] = field(default=_any_settings)

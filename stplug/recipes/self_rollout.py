@@ -4,10 +4,10 @@ Replay from logs shows the adapter history that the expert made: in closed loop 
 planner's own, and its states drift off the log. Here the frozen backbone drives every fine-tuning
 scenario (reactive), each visited state every ``stride`` steps is labelled with the embedded expert's
 plan from that state (our world's expert can plan from any state, which nuPlan's logs cannot), and
-the past slot replays the visited state ``-past_offset`` steps earlier (the backbone's own past).
+the past slots replay the visited states at the slot offsets (the backbone's own past).
 
     visits = self_rollout_visits(backbone, planner, logs, stride=5)   # cached per weights and scenario
-    samples = backbone.visited_samples(visits, past_offset=-10)
+    samples = backbone.visited_samples(visits, (-10,), "own")
 
 A Visit is one scenario's visited log (the log's history before the start, then the rollout's ego and
 agent states) with the sampled frames and the expert's future from each, world frame (T,) per frame.

@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     started = time.perf_counter()
     logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs", backbone.log_duration)
-    samples = backbone.samples(logs, None, args.perturbed)
+    samples = backbone.samples(logs, (), args.perturbed, "own")
     torch.manual_seed(args.seed)
     planner = backbone.new(backbone.presets[args.preset])
     history = backbone.train(planner, samples, args.epochs, args.batch_size, args.lr, args.seed)
