@@ -371,3 +371,25 @@ def test_samples_replay_every_past_slot_of_a_short_interval() -> None:
     assert as_offsets(None) == () and as_offsets(-10) == (-10,)
     with pytest.raises(ValueError, match="negative numbers of frames"):
         as_offsets((-5, 5))
+
+
+def test_freezing_samples_in_chunks_gives_the_numbers_of_one_pass(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    from stplug.backbones.pluto.cache import with_encodings
+    from stplug.backbones.pluto.data import log_samples
+    from stplug.recipes.finetune import frozen_samples
+    from stplug.recipes.past_frames import with_past_frames
+    from stplug.recipes.registry import get_backbone
+    from stplug.sim import generate_log, make_scenario
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
+    torch.manual_seed(0)
+    model = stplug.attach(PlutoPlanner(TINY).eval(), config=stplug.STConfig(interval=5, window=20))
+    logs = [generate_log(make_scenario(t, 3, duration=8.0)) for t in ("following_lane_with_lead", "starting_left_turn")]
+    groups = [log_samples(log, stride=2, past_offsets=(-5, -10, -15)) for log in logs]  # 41 samples each
+    whole = with_past_frames(model, with_encodings(model.planner, [s for g in groups for s in g], use_disk=False))
+    chunked = frozen_samples(get_backbone("pluto"), model, iter(groups), chunk=64)
+    assert len(chunked) == len(whole) == 82
+    for a, b in zip(whole, chunked):
+        assert torch.equal(a["inputs"]["encoding"], b["inputs"]["encoding"])
+        assert all(torch.equal(a["past"][o][k], b["past"][o][k]) for o in a["past"] for k in a["past"][o])
+        assert "agents" not in b["past"][-5]  # only the frozen frame is kept of a past view

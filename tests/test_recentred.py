@@ -165,3 +165,13 @@ def test_finetuning_on_recentred_views_saves_an_adapter_that_drives_them(tmp_pat
 def test_a_backbone_without_present_frame_views_refuses_recentred_history() -> None:
     with pytest.raises(ValueError, match="cannot build past views in the present frame"):
         resolve(FinetuneSettings(backbone="pgp", history="recentred"))
+
+
+def test_the_encoder_cache_tells_past_views_in_other_frames_apart(log: object) -> None:
+    from stplug.backbones.pluto.cache import _fingerprint
+
+    planner = PlutoPlanner(TINY).eval()
+    own = log_samples(log, stride=5, past_offsets=-10)  # type: ignore[arg-type]
+    recentred = log_samples(log, stride=5, past_offsets=-10, past_view="current")  # type: ignore[arg-type]
+    assert _fingerprint(planner, own) != _fingerprint(planner, recentred)  # the same targets, other past inputs
+    assert _fingerprint(planner, own) == _fingerprint(planner, log_samples(log, stride=5, past_offsets=-10))  # type: ignore[arg-type]

@@ -35,6 +35,12 @@ def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) ->
     h.update(str(len(samples)).encode())
     for sample in samples[:: max(len(samples) // 16, 1)]:
         h.update(sample["target"].numpy().tobytes())  # type: ignore[union-attr]
+        views = [("inputs", sample["inputs"])] + [(f"past{o}", v) for o, v in sorted(sample.get("past", {}).items())]
+        for name, inputs in views:  # what is encoded, not only the targets: past views in another frame differ
+            h.update(name.encode())
+            for key in sorted(inputs):  # type: ignore[call-overload]
+                h.update(key.encode())
+                h.update(inputs[key].numpy().tobytes())  # type: ignore[index]
     return h.hexdigest()[:20]
 
 

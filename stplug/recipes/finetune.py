@@ -27,8 +27,9 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import itertools
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,7 @@ COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
 SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
+FROZEN_CHUNK = 512  # samples frozen at once: the Pluto-like encoder cache's shard, 8 past-frame batches
 
 
 @dataclass(frozen=True)
@@ -197,6 +199,31 @@ def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any],
     return backbone.visited_samples(visits, past_offsets, "own")
 
 
+def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[list[Any]],
+                   chunk: int = FROZEN_CHUNK) -> list[Any]:
+    """The samples of ``groups`` (in order) with what the frozen backbone computes of them done once: its
+    ``frozen_cache`` (the Pluto-like encoder's output), then the past frames' planning frames.
+
+    ``chunk`` samples at a time, so that the raw past features (about 40 kB per frame for the Pluto-like
+    planner: 4 GB for interval 1's 19 past slots over 5,208 samples) never pile up; a multiple of the
+    encoder's and the past frames' batch sizes, so every batch holds the rows one pass over all samples
+    would give it (the same numbers)."""
+    out: list[Any] = []
+    pending: list[Any] = []
+
+    def freeze(part: list[Any]) -> None:
+        out.extend(with_past_frames(model, backbone.frozen_cache(model.planner, part)))
+
+    for group in groups:
+        pending += group
+        while len(pending) >= chunk:
+            freeze(pending[:chunk])
+            pending = pending[chunk:]
+    if pending:
+        freeze(pending)
+    return out
+
+
 def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
                      epochs: int | None = None, duration: float | None = None, progress: bool = True) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone; writes out/adapter, checkpoints, training.json.
@@ -211,15 +238,14 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
                     duration if duration is not None else backbone.log_duration)
     replayed = settings.history in ("replay", "self-rollout", "recentred")
     offsets = tuple(config.slot_offsets[1:]) if replayed else ()  # every past slot (none when interval >= window)
-    samples = backbone.samples(logs, offsets, 0, config.past_view)
+    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, 0, config.past_view) for log in logs)
     if settings.history == "self-rollout":
-        samples += self_rollout_samples(backbone, weights, logs, offsets)
+        groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets)])
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:
         model.print_trainable_parameters()
-    samples = backbone.frozen_cache(model.planner, samples)  # the frozen part runs once per sample,
-    samples = with_past_frames(model, samples)  # and the past frames' planning decoder once per past frame
+    samples = frozen_samples(backbone, model, groups)
     loss = backbone.loss(model.planner, settings)
     result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, seed=settings.seed,
                              checkpoint_dir=out / "checkpoints", resume=False, progress=progress,
