@@ -15,7 +15,8 @@ from typing import Any
 import torch
 
 from stplug.backbones.pluto.cache import with_encodings
-from stplug.backbones.pluto.data import PAST_VIEWS, collate_logs, select_targets, visited_samples
+from stplug.backbones.past_frames import PAST_VIEWS
+from stplug.backbones.pluto.data import collate_logs, select_targets, visited_samples
 from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner, save_planner
 from stplug.backbones.pluto.model import PRESETS, PlutoPlanner
 from stplug.backbones.pluto.planner import PlutoSimPlanner

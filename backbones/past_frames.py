@@ -18,6 +18,13 @@ from stplug.sim.observation import Observation
 from stplug.sim.world import Log
 
 PastOffsets = int | Sequence[int] | None  # one offset, several, or none (no history by replay)
+PAST_VIEWS = ("own", "current")  # a past frame in its own ego frame, or the present's: stplug.STConfig.past_view
+# (the backbones do not import the core's config)
+
+
+def check_past_view(past_view: str) -> None:
+    if past_view not in PAST_VIEWS:
+        raise ValueError(f"past_view must be one of {PAST_VIEWS}, got {past_view!r}")
 
 
 def as_offsets(past: PastOffsets) -> tuple[int, ...]:

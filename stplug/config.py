@@ -17,6 +17,7 @@ MissingSlots = Literal["mask", "repeat"]
 SkippedCalls = Literal["error", "pass"]
 HistoryFallback = Literal["current", "duplicate"]
 PastView = Literal["own", "current"]
+PAST_VIEWS: tuple[PastView, ...] = ("own", "current")  # see STConfig.past_view (the backbones mirror it)
 
 
 class ConfigError(ValueError):
@@ -116,7 +117,7 @@ class STConfig:
             raise ConfigError(f"STConfig.missing must be 'mask' or 'repeat', got {self.missing!r}")
         if self.history not in ("current", "duplicate"):
             raise ConfigError(f"STConfig.history must be 'current' or 'duplicate', got {self.history!r}")
-        if self.past_view not in ("own", "current"):
+        if self.past_view not in PAST_VIEWS:
             raise ConfigError(f"STConfig.past_view must be 'own' or 'current', got {self.past_view!r}")
         if self.max_streams is not None and (
             not isinstance(self.max_streams, int) or isinstance(self.max_streams, bool) or self.max_streams < 1

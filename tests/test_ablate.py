@@ -134,8 +134,8 @@ def test_history_dropout_hides_the_past_slot_of_about_its_share_reproducibly() -
 def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(monkeypatch: pytest.MonkeyPatch,
                                                                                tmp_path: Path) -> None:
     from stplug.recipes import finetune as finetune_module
-    from stplug.recipes.ablate import EvalSet, Run, replayed_slots
-    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter, replayed_offsets
 
     asked: list[tuple[int, ...]] = []
     backbone = finetune_module.get_backbone("pluto")
@@ -151,8 +151,8 @@ def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(mon
         finetune_adapter(FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"), tmp_path / f"i{interval}",
                          ["following_lane_with_lead"], duration=1.0, progress=False)
     assert asked == [(-5, -10, -15), (-10,), ()]
-    assert [replayed_slots(FinetuneSettings(interval=i)) for i in (1, 5, 10, 20)] == [19, 3, 1, 0]
-    assert replayed_slots(FinetuneSettings(interval=5, history="duplicate")) == 0
+    assert [len(replayed_offsets(FinetuneSettings(interval=i))) for i in (1, 5, 10, 20)] == [19, 3, 1, 0]
+    assert replayed_offsets(FinetuneSettings(interval=5, history="duplicate")) == ()
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
     key = Run(FinetuneSettings(interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
     assert key == "b671ff7e097ddbc6"  # a one-slot run keeps the key it had before every slot was replayed

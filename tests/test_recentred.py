@@ -175,3 +175,10 @@ def test_the_encoder_cache_tells_past_views_in_other_frames_apart(log: object) -
     recentred = log_samples(log, stride=5, past_offsets=-10, past_view="current")  # type: ignore[arg-type]
     assert _fingerprint(planner, own) != _fingerprint(planner, recentred)  # the same targets, other past inputs
     assert _fingerprint(planner, own) == _fingerprint(planner, log_samples(log, stride=5, past_offsets=-10))  # type: ignore[arg-type]
+
+
+def test_the_backbones_know_the_past_views_of_the_core_config() -> None:
+    from stplug.backbones.past_frames import PAST_VIEWS
+    from stplug.config import PAST_VIEWS as CORE_PAST_VIEWS
+
+    assert PAST_VIEWS == CORE_PAST_VIEWS  # mirrored: backbones do not import the core's config

@@ -25,14 +25,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets
+from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets, check_past_view
 from stplug.conventions import DT
 from stplug.sim.geometry import to_frame, wrap_angle
 from stplug.sim.observation import Observation
 from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
-from .features import FeatureConfig, build_features, ego_frame, future_target
+from .features import FeatureConfig, build_features, features_in_present_frame, future_target
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
@@ -44,7 +44,6 @@ PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
-PAST_VIEWS = ("own", "current")  # the frame of a past frame's features: its own ego frame, or the present's
 
 
 def _tensors(features: dict[str, np.ndarray]) -> dict[str, Tensor]:
@@ -105,15 +104,11 @@ def _sample(log: Log, frame: int, obs: Observation, ego_future: np.ndarray, cfg:
     return sample
 
 
-def check_past_view(past_view: str) -> None:
-    if past_view not in PAST_VIEWS:
-        raise ValueError(f"past_view must be one of {PAST_VIEWS}, got {past_view!r}")
-
-
 def _past_builder(cfg: FeatureConfig, present: Observation, past_view: str) -> Callable[[Observation], dict]:
     """Features of a past observation: in its own ego frame, or in ``present``'s (past_view "current")."""
-    view = ego_frame(present) if past_view == "current" else None
-    return lambda past: build_features(past, cfg, view)
+    if past_view == "current":
+        return lambda past: features_in_present_frame(past, cfg, present)
+    return lambda past: build_features(past, cfg)
 
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,

@@ -68,7 +68,6 @@ def ego_frame(obs: Observation) -> Frame:
     return now.xy.copy(), float(now.heading)
 
 
-
 def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     now = obs.agents_now
     tracks = now.valid & (obs.kind != STATIC)  # vehicles (parked ones too) and pedestrians
@@ -224,6 +223,11 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame
     return features
 
 
+def features_in_present_frame(past: Observation, cfg: FeatureConfig, present: Observation) -> dict[str, np.ndarray]:
+    """A past observation's features in the present observation's ego frame (a re-centred past view)."""
+    return build_features(past, cfg, ego_frame(present))
+
+
 def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
                   cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
     """The ego's logged future (<= T states) as targets [x, y, cos, sin, vx, vy] in the ego frame: (T, 6), (T,) valid."""
@@ -241,4 +245,7 @@ def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
     return {"target": target, "target_mask": valid}
 
 
-__all__ = ["FeatureConfig", "Frame", "build_features", "ego_frame", "future_target", "reference_lanes"]
+__all__ = [
+    "FeatureConfig", "Frame", "build_features", "ego_frame", "features_in_present_frame", "future_target",
+    "reference_lanes",
+]

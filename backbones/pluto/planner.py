@@ -16,12 +16,7 @@ import torch
 from stplug.backbones.sim_planner import BatchedSimPlanner
 from stplug.sim.observation import Observation
 
-from .features import FeatureConfig, build_features, ego_frame
-
-
-def features_in_present_frame(past: Observation, cfg: FeatureConfig, present: Observation) -> dict[str, np.ndarray]:
-    """A past observation's features in the present observation's ego frame (a re-centred past view)."""
-    return build_features(past, cfg, ego_frame(present))
+from .features import FeatureConfig, build_features, features_in_present_frame
 
 
 class PlutoSimPlanner(BatchedSimPlanner):

@@ -41,12 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from stplug.config import STConfig
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
-from .finetune import WINDOW, FinetuneSettings, finetune_adapter, resolve
+from .finetune import FinetuneSettings, finetune_adapter, replayed_offsets, resolve
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
@@ -96,17 +95,10 @@ class Run:
                      "backbone": self.settings.backbone,
                      "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
                      "train_types": list(self.train_types), "weights": self.weights_sha}
-        slots = replayed_slots(self.settings) if self.fine_tune else 0
+        slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
         if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
             described["replayed_slots"] = slots
         return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def replayed_slots(settings: FinetuneSettings) -> int:
-    """How many past slots the fine-tuning samples of ``settings`` fill from logged frames."""
-    if settings.history == "duplicate":
-        return 0
-    return len(STConfig(interval=settings.interval, window=WINDOW).slot_offsets) - 1
 
 
 # ------------------------------------------------------------------------------------------ grid

@@ -54,6 +54,7 @@ from .train_backbone import add_backbone_argument
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
+REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
 SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
 FROZEN_CHUNK = 512  # samples frozen at once: the Pluto-like encoder cache's shard, 8 past-frame batches
@@ -149,15 +150,27 @@ def settings_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     return settings
 
 
+def past_view_of(history: str) -> str:
+    """The STConfig.past_view of a history source."""
+    return PAST_VIEW.get(history, "own")
+
+
+def replayed_offsets(settings: FinetuneSettings) -> tuple[int, ...]:
+    """The past slot offsets the fine-tuning samples of ``settings`` carry: every past slot of the window for
+    a replayed history source (none when interval >= window), none otherwise."""
+    if settings.history not in REPLAYED:
+        return ()
+    return tuple(stplug.STConfig(interval=settings.interval, window=WINDOW).slot_offsets[1:])
+
+
 def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
     """The backbone, its weight file and the fine-tuning seeds (defaults filled in from the backbone)."""
     backbone = get_backbone(settings.backbone)
     backbone.check_settings(settings)
-    view = PAST_VIEW.get(settings.history, "own")
-    if view not in backbone.past_views:
+    if past_view_of(settings.history) not in backbone.past_views:
         raise ValueError(f"backbone {backbone.name!r} cannot build past views in the present frame "
                          f"(--history {settings.history}); it supports --history "
-                         f"{', '.join(h for h in HISTORY_CHOICES if PAST_VIEW.get(h, 'own') in backbone.past_views)}")
+                         f"{', '.join(h for h in HISTORY_CHOICES if past_view_of(h) in backbone.past_views)}")
     weights = Path(settings.weights) if settings.weights else backbone.weights
     if not weights.is_file():
         raise SystemExit(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
@@ -232,12 +245,11 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
                              history="duplicate" if settings.history == "duplicate" else "current",
-                             past_view=PAST_VIEW.get(settings.history, "own"),
+                             past_view=past_view_of(settings.history),
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
-    replayed = settings.history in ("replay", "self-rollout", "recentred")
-    offsets = tuple(config.slot_offsets[1:]) if replayed else ()  # every past slot (none when interval >= window)
+    offsets = replayed_offsets(settings)
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, 0, config.past_view) for log in logs)
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets)])
