@@ -19,6 +19,8 @@ ROAD = maps.straight_road(300.0, 2, 13.4)  # lane 0 on y = 0, lane 1 on y = -3.5
 H = HISTORY_STEPS + 1
 
 
+FLOAT32_ROUNDING = 2e-6  # absolute and relative: a few float32 ulps at the outputs' scale (about 1)
+
 def known_scene(heading: float = 0.0, box_kind: int = STATIC) -> Observation:
     """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a car-sized box standing in
     lane 0 (a road object, or with ``box_kind=PARKED`` a parked car)."""
@@ -300,10 +302,14 @@ def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
         full = planner(batch)
     del planner._valid_only
     refs, agents = ~batch["refs_mask"], ~batch["agents_mask"]
-    assert torch.equal(compact["trajectory"][refs], full["trajectory"][refs])
-    assert torch.equal(compact["score"][refs], full["score"][refs])
-    assert torch.equal(compact["ref_free"], full["ref_free"])
-    assert torch.equal(compact["prediction"][agents], full["prediction"][agents])
+    # the same to float32 rounding: fewer tokens make smaller matrix products, which the BLAS of some
+    # CPUs blocks differently (bit-equal on an Intel Xeon, 2.4e-7 apart on an AMD EPYC); a token
+    # wrongly kept or dropped moves the outputs by far more than this
+    same = {"rtol": FLOAT32_ROUNDING, "atol": FLOAT32_ROUNDING}
+    torch.testing.assert_close(compact["trajectory"][refs], full["trajectory"][refs], **same)
+    torch.testing.assert_close(compact["score"][refs], full["score"][refs], **same)
+    torch.testing.assert_close(compact["ref_free"], full["ref_free"], **same)
+    torch.testing.assert_close(compact["prediction"][agents], full["prediction"][agents], **same)
     calls = []
     original = pluto_model.valid_only
 
