@@ -168,7 +168,7 @@ def test_loss_terms_on_hand_computed_cases() -> None:
 def test_the_registered_tap_is_exact_at_init_and_disabled_is_the_backbone() -> None:
     torch.manual_seed(0)
     # frozen as attach() freezes it: on some CPUs torch runs a GRU whose weights need no gradient by
-    # another kernel (oneDNN's), whose float rounding differs (3.6e-7 here on an AMD EPYC), so the
+    # another kernel, whose float rounding differs (3.6e-7 on an AMD EPYC), so the
     # reference is the frozen backbone's own output, which is what a user of the frozen planner gets
     planner = PGPPlanner(SMALL).eval().requires_grad_(False)
     batch = _batch()

@@ -18,8 +18,8 @@ from stplug.testing import max_abs_diff
 ROAD = maps.straight_road(300.0, 2, 13.4)  # lane 0 on y = 0, lane 1 on y = -3.5
 H = HISTORY_STEPS + 1
 
+FLOAT32_ROUNDING = 2e-6  # absolute: a few float32 ulps at the outputs' scale (about 1)
 
-FLOAT32_ROUNDING = 2e-6  # absolute and relative: a few float32 ulps at the outputs' scale (about 1)
 
 def known_scene(heading: float = 0.0, box_kind: int = STATIC) -> Observation:
     """Ego in lane 1 at x = 50 (10 m/s); a car 10 m ahead in the same lane; a car-sized box standing in
@@ -303,13 +303,12 @@ def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
     del planner._valid_only
     refs, agents = ~batch["refs_mask"], ~batch["agents_mask"]
     # the same to float32 rounding: fewer tokens make smaller matrix products, which the BLAS of some
-    # CPUs blocks differently (bit-equal on an Intel Xeon, 2.4e-7 apart on an AMD EPYC); a token
-    # wrongly kept or dropped moves the outputs by far more than this
-    same = {"rtol": FLOAT32_ROUNDING, "atol": FLOAT32_ROUNDING}
-    torch.testing.assert_close(compact["trajectory"][refs], full["trajectory"][refs], **same)
-    torch.testing.assert_close(compact["score"][refs], full["score"][refs], **same)
-    torch.testing.assert_close(compact["ref_free"], full["ref_free"], **same)
-    torch.testing.assert_close(compact["prediction"][agents], full["prediction"][agents], **same)
+    # CPUs blocks differently (bit-equal on the machine of earlier sessions, 2.4e-7 apart on an AMD
+    # EPYC); a token wrongly kept or dropped moves the outputs by far more than this
+    def valid(out: dict) -> list[torch.Tensor]:
+        return [out["trajectory"][refs], out["score"][refs], out["ref_free"], out["prediction"][agents]]
+
+    assert max_abs_diff(valid(compact), valid(full)) <= FLOAT32_ROUNDING
     calls = []
     original = pluto_model.valid_only
 
