@@ -48,6 +48,15 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     assert len({run.key(), *(o.key() for o in others)}) == 5
     backbone_only = Run(FinetuneSettings(epochs=1), evaluation, ("changing_lane",), "abc", fine_tune=False)
     assert backbone_only.key() == others[-1].key()  # fine-tuning settings do not change the backbone's run
+    speed = Run(FinetuneSettings(speed_weight=0.3), evaluation, ("changing_lane",), "abc")
+    assert speed.key() not in {run.key(), *(o.key() for o in others)}
+
+
+def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_neutral_value() -> None:
+    """Runs recorded before speed_weight existed were hashed without it; at 0 (off) it is left out of the key."""
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    run = Run(FinetuneSettings(speed_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
+    assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the setting existed
 
 
 def test_paired_difference_pairs_runs_by_seed() -> None:
@@ -113,6 +122,8 @@ def test_finetune_settings_refuse_bad_values() -> None:
         FinetuneSettings(history_dropout=1.5)
     with pytest.raises(ValueError, match="epochs=0"):
         FinetuneSettings(epochs=0)
+    with pytest.raises(ValueError, match="speed_weight=-0.1"):
+        FinetuneSettings(speed_weight=-0.1)
 
 
 def test_history_dropout_hides_the_past_slot_of_about_its_share_reproducibly() -> None:

@@ -240,6 +240,21 @@ def test_fine_tuning_the_adapter_with_pluto_targets_and_replay(samples: list) ->
     assert all(torch.equal(v, planner.state_dict()[k]) for k, v in frozen.items())
 
 
+def test_the_fine_tuning_settings_reach_the_pluto_loss(samples: list) -> None:
+    """--speed-weight (and the comfort options) of `stplug finetune` are what the loss applies."""
+    from stplug.adapters.pluto import BACKBONE
+    from stplug.recipes.finetune import FinetuneSettings
+
+    planner = PlutoPlanner(TINY).eval()
+    loss = BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.3, comfort_weight=0.01, comfort="hinge"))
+    assert (loss.speed_weight, loss.comfort_weight, loss.comfort, loss.prepend_origin) == (0.3, 0.01, "hinge", True)
+    model = stplug.attach(planner, config=stplug.STConfig(dropout=0.0))
+    result = stplug.finetune(model, samples, loss, epochs=1, batch_size=8, progress=False)
+    assert result.history[0]["speed"] > 0.0
+    assert result.history[0]["loss"] == pytest.approx(
+        result.history[0]["imitation"] + 0.01 * result.history[0]["comfort"] + 0.3 * result.history[0]["speed"], rel=1e-5)
+
+
 def test_closed_loop_planner_drives_in_the_simulator() -> None:
     from stplug.backbones.pluto.planner import PlutoSimPlanner
     from stplug.sim import generate_log, make_scenario, run_closed_loop

@@ -7,7 +7,7 @@ import pytest
 
 from stplug.sim import maps
 from stplug.sim.agents import PARKED, STATIC, VEHICLE
-from stplug.conventions import DT
+from stplug.conventions import COMFORT_TERMS, DT
 from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH
 from stplug.sim.geometry import Polyline
 from stplug.sim.metrics import RolloutRecord, closed_loop_score, commonroad, nuplan
@@ -119,6 +119,30 @@ def test_comfort_on_analytic_trajectories() -> None:
     assert np.allclose(signals["yaw_rate"], 0.5, atol=1e-6)
     assert np.allclose(signals["lat_acc"], 5.0, atol=1e-6)
     assert nuplan.comfort(turn) == 0.0
+    kept = {name: True for name in COMFORT_TERMS}
+    assert nuplan.comfort_bounds(gentle) == kept
+    assert nuplan.comfort_bounds(hard) == {**kept, "lon_acc_max": False}  # the one bound a hard start breaks
+    assert nuplan.comfort_bounds(turn) == {**kept, "lat_acc": False}  # yaw rate 0.5 < 0.95 is kept
+
+
+def test_comfort_bound_metrics_are_reported_beside_the_scored_one() -> None:
+    """comfortable_<bound> per scenario, not scored; ego_is_comfortable is 1 exactly where all seven are."""
+    from stplug.sim import ExpertPlanner, generate_log, make_scenario, run_closed_loop
+    from stplug.sim.metrics import METRICS, score_rollout
+    from stplug.sim.report import Row, comfort_table
+
+    names = [nuplan.COMFORT_BOUND_PREFIX + t for t in COMFORT_TERMS]
+    assert all(METRICS[n].role == "reported" for n in names)
+    log = generate_log(make_scenario("traversing_pickup_dropoff", 300, duration=2.0))
+    rollout = run_closed_loop([log], ExpertPlanner(), reactive=False)[0]
+    metrics = score_rollout(rollout).metrics
+    assert [metrics[n] for n in names] == [float(v) for v in nuplan.comfort_bounds(rollout.ego).values()]
+    assert metrics["ego_is_comfortable"] == min(metrics[n] for n in names)
+    broken = {**metrics, names[0]: 0.0, "ego_is_comfortable": 0.0}
+    rows = [Row("p", True, "a", "t", metrics, None), Row("p", True, "b", "t", broken, None)]
+    table = comfort_table(rows).splitlines()
+    assert table[0].split(" | ")[3:5] == ["comfortable", "lon_acc_max"]
+    assert table[2].split(" | ")[3:5] == [f"{50 * metrics['ego_is_comfortable']:.2f}", f"{50 * metrics[names[0]]:.2f}"]
 
 
 def test_savgol_reproduces_polynomials_exactly() -> None:

@@ -30,11 +30,13 @@ from .comfort import (
     wrap_angle,
 )
 from .imitation import TargetSelector, average_displacement, imitation_loss, winner_takes_all
+from .speed import speed_profile_loss, step_speeds
 
 __all__ = [
     "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
     "comfort_excess", "comfort_loss", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
-    "kinematics", "relative_comfort_loss", "unwrap", "winner_takes_all", "wrap_angle",
+    "kinematics", "relative_comfort_loss", "speed_profile_loss", "step_speeds", "unwrap", "winner_takes_all",
+    "wrap_angle",
 ]
 ComfortMode = Literal["hinge", "relative"]
 COMFORT_MODES = ("hinge", "relative")
@@ -57,6 +59,9 @@ class PlanningLoss:
     term of LHPF's code: smooth-L1 between the plan's and the ground truth's squared excess,
     so only discomfort the expert does not show costs (relative_comfort_loss).
     comfort_heading False derives headings from the positions instead of the heading channels.
+    speed_weight > 0 adds the speed-profile term on the same candidate: smooth-L1 between its step speeds
+    and the ground truth's, the step from the present pose included with prepend_origin
+    (stplug.losses.speed: what ties a plan's start to the ego's present speed).
     """
 
     def __init__(
@@ -71,6 +76,7 @@ class PlanningLoss:
         comfort_smoothing: Smoothing = "nuplan",
         comfort: ComfortMode = "hinge",
         comfort_heading: bool = True,
+        speed_weight: float = 0.0,
     ) -> None:
         self.channels = tuple(channels.split()) if isinstance(channels, str) else tuple(channels)
         if "x" not in self.channels or "y" not in self.channels:
@@ -88,6 +94,9 @@ class PlanningLoss:
             raise ValueError(f"comfort_smoothing must be 'nuplan' or 'none', got {comfort_smoothing!r}")
         self.comfort = comfort
         self.comfort_heading = comfort_heading
+        if not speed_weight >= 0:
+            raise ValueError(f"speed_weight must be a number >= 0, got {speed_weight!r}")
+        self.speed_weight = speed_weight
 
     @classmethod
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
@@ -121,22 +130,34 @@ class PlanningLoss:
         logs = {"imitation": float(imitation.detach()), "reg": float(terms["reg"].detach())}
         if "cls" in terms:
             logs["cls"] = float(terms["cls"].detach())
+        rows = torch.arange(trajectory.shape[0], device=trajectory.device)
+        chosen = trajectory[rows, terms["index"]]  # the supervised candidate (b, T, C)
         if self.comfort_weight:
-            rows = torch.arange(trajectory.shape[0], device=trajectory.device)
-            xy, heading = self._poses(trajectory[rows, terms["index"]])  # the supervised candidate (b, T, C)
+            xy, heading = self._poses(chosen)
             if self.comfort == "relative":
                 target_xy, target_heading = self._poses(target)
-                valid = mask.to(trajectory.device).bool() if mask is not None else None
-                if valid is not None and self.prepend_origin:
-                    valid = torch.cat([valid.new_ones(valid.shape[0], 1), valid], 1)
+                valid = self._pose_mask(mask, trajectory.device)
                 comfort = relative_comfort_loss(xy, target_xy, heading, target_heading, valid, self.dt, self.limits,
                                                 self.comfort_smoothing).mean()
             else:
                 comfort = comfort_loss(xy, heading, self.dt, self.limits, self.comfort_smoothing).mean()
             total = total + self.comfort_weight * comfort
             logs["comfort"] = float(comfort.detach())
+        if self.speed_weight:
+            xy, _ = self._poses(chosen)
+            target_xy, _ = self._poses(target)
+            speed = speed_profile_loss(xy, target_xy, self._pose_mask(mask, trajectory.device), self.dt).mean()
+            total = total + self.speed_weight * speed
+            logs["speed"] = float(speed.detach())
         logs["loss"] = float(total.detach())
         return total, logs
+
+    def _pose_mask(self, mask: Tensor | None, device: torch.device) -> Tensor | None:
+        """The target mask (b, T) on the poses' grid (b, T'): the prepended origin always valid."""
+        if mask is None:
+            return None
+        valid = mask.to(device).bool()
+        return torch.cat([valid.new_ones(valid.shape[0], 1), valid], 1) if self.prepend_origin else valid
 
     def _poses(self, trajectory: Tensor) -> tuple[Tensor, Tensor | None]:
         """Positions (b, T', 2) and headings (b, T') or None of trajectories (b, T, C) in the tap's channels;

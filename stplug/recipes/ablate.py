@@ -53,6 +53,9 @@ from .logs import parse_seeds
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
 FORMAT = 1  # of the run records; part of every run's key
+# settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
+# so every run recorded before the setting existed keeps its key (and is not recomputed)
+KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
@@ -91,7 +94,8 @@ class Run:
     fine_tune: bool = True
 
     def key(self) -> str:
-        described = {"format": FORMAT, "settings": self.settings.to_dict() if self.fine_tune else None,
+        settings = {k: v for k, v in self.settings.to_dict().items() if KEYED_FROM_CHANGE.get(k, object()) != v}
+        described = {"format": FORMAT, "settings": settings if self.fine_tune else None,
                      "backbone": self.settings.backbone,
                      "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
                      "train_types": list(self.train_types), "weights": self.weights_sha}

@@ -10,7 +10,7 @@ import os
 from typing import Any
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
-from stplug.sim.report import commonroad_table, markdown_table
+from stplug.sim.report import comfort_table, commonroad_table, markdown_table
 
 from stplug.files import AdapterFileError, read_adapter
 from stplug.utils.arguments import existing_file, existing_folder, positive_int, seeds_text
@@ -53,3 +53,7 @@ def main(argv: list[str] | None = None) -> None:
     print(table(rows))
     print()
     print(table(rows, by_type=True))
+    if backbone.protocol != "commonroad":
+        print()
+        print("Share of scenarios keeping each of nuPlan's comfort bounds (x100):")
+        print(comfort_table(rows))

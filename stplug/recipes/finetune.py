@@ -74,6 +74,7 @@ class FinetuneSettings:
     comfort_weight: float = 0.0  # off by default: measured worse at 1.0 (hinge and relative)
     comfort_smoothing: str = "nuplan"
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
+    speed_weight: float = 0.0  # the speed-profile term (stplug.losses.speed); 0: off
     history: str = "replay"
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
     train_heads: bool = False
@@ -82,6 +83,7 @@ class FinetuneSettings:
     def __post_init__(self) -> None:
         checks = [("epochs", self.epochs >= 1), ("interval", self.interval >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
+                  ("speed_weight", self.speed_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES), ("history_dropout", 0 <= self.history_dropout < 1)]
@@ -124,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter the plan like nuPlan's comfort metric first (default), or not (the paper)")
     parser.add_argument("--comfort-heading", choices=("channels", "xy"), default=d.comfort_heading,
                         help="headings for the comfort term from the heading channels (default) or from x, y")
+    parser.add_argument("--speed-weight", type=non_negative_float, default=d.speed_weight,
+                        help="weight of the speed-profile term: the supervised plan's step speeds against the "
+                             "ground truth's, from the present pose on (stplug.losses.speed; default %(default)s: off)")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
     parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")

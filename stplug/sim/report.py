@@ -16,7 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..conventions import COMFORT_TERMS
 from .metrics import score_rollout
+from .metrics.nuplan import COMFORT_BOUND_PREFIX
 from .observation import Planner
 from .world import Log, run_closed_loop
 
@@ -91,6 +93,24 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for e in entries:
         lines.append("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in e.values()) + " |")
+    return "\n".join(lines)
+
+
+def comfort_table(rows: Sequence[Row]) -> str:
+    """Per planner and mode, the share of scenarios (x100) that keep each of nuPlan's seven comfort bounds:
+    which bound a planner's uncomfortable drives break (ego_is_comfortable needs all seven)."""
+    groups: dict[tuple[str, str], list[Row]] = {}
+    for row in rows:
+        groups.setdefault((row.planner, "R" if row.reactive else "NR"), []).append(row)
+    if not groups:
+        return "(no results)"
+    head = ["planner", "mode", "n", "comfortable", *COMFORT_TERMS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (planner, mode), members in groups.items():
+        cells = [planner, mode, str(len(members)),
+                 f"{100 * np.mean([m.metrics['ego_is_comfortable'] for m in members]):.2f}",
+                 *(f"{100 * np.mean([m.metrics[COMFORT_BOUND_PREFIX + t] for m in members]):.2f}" for t in COMFORT_TERMS)]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...conventions import DT, NUPLAN_LIMITS, TTC_BOUND
+from ...conventions import COMFORT_TERMS, DT, NUPLAN_LIMITS, TTC_BOUND
 from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW,
                         savgol)
 from ..agents import PEDESTRIAN, STATIC
@@ -281,16 +281,24 @@ def comfort_signals(ego: EgoStates | Array) -> dict[str, Array]:
     }
 
 
+def comfort_bounds(ego: EgoStates | Array) -> dict[str, bool]:
+    """Per nuPlan comfort bound (stplug.conventions.COMFORT_TERMS), whether the filtered signal keeps it at every
+    sample: which of the seven a drive breaks (ego_is_comfortable needs them all)."""
+    s, lim = comfort_signals(ego), NUPLAN_LIMITS
+    return {
+        "lon_acc_max": bool((s["lon_acc"] <= lim.lon_acc_max).all()),
+        "lon_acc_min": bool((s["lon_acc"] >= lim.lon_acc_min).all()),
+        "lat_acc": bool((np.abs(s["lat_acc"]) <= lim.lat_acc).all()),
+        "yaw_acc": bool((np.abs(s["yaw_acc"]) <= lim.yaw_acc).all()),
+        "yaw_rate": bool((np.abs(s["yaw_rate"]) <= lim.yaw_rate).all()),
+        "lon_jerk": bool((np.abs(s["lon_jerk"]) <= lim.lon_jerk).all()),
+        "jerk": bool((np.abs(s["jerk"]) <= lim.jerk).all()),
+    }
+
+
 def comfort(ego: EgoStates | Array) -> float:
     """1 if every filtered signal stays within nuPlan's bound (stplug.conventions) at every sample, else 0."""
-    s, lim = comfort_signals(ego), NUPLAN_LIMITS
-    ok = (
-        (s["lon_acc"] >= lim.lon_acc_min).all() and (s["lon_acc"] <= lim.lon_acc_max).all()
-        and (np.abs(s["lat_acc"]) <= lim.lat_acc).all() and (np.abs(s["yaw_acc"]) <= lim.yaw_acc).all()
-        and (np.abs(s["yaw_rate"]) <= lim.yaw_rate).all()
-        and (np.abs(s["lon_jerk"]) <= lim.lon_jerk).all() and (np.abs(s["jerk"]) <= lim.jerk).all()
-    )
-    return float(ok)
+    return float(all(comfort_bounds(ego).values()))
 
 
 # ------------------------------------------------------------ the registered CLS terms
@@ -351,7 +359,21 @@ def speed_limit_compliance(record: RolloutRecord) -> float:
 
 @register_metric("ego_is_comfortable", "weighted", WEIGHTS["comfort"])
 def ego_is_comfortable(record: RolloutRecord) -> float:
-    return comfort(record.ego)
+    return float(all(record.memo(_bounds_of).values()))
+
+
+def _bounds_of(record: RolloutRecord) -> dict[str, bool]:
+    return comfort_bounds(record.ego)
+
+
+def _comfort_bound_metric(term: str) -> None:
+    """Register ``comfortable_<term>``: 1 where the drive keeps that one comfort bound (reported, not scored)."""
+    register_metric(f"{COMFORT_BOUND_PREFIX}{term}", "reported")(lambda record: float(record.memo(_bounds_of)[term]))
+
+
+COMFORT_BOUND_PREFIX = "comfortable_"
+for _term in COMFORT_TERMS:
+    _comfort_bound_metric(_term)
 
 
 @register_metric("ego_progress_m", "reported")
@@ -361,6 +383,6 @@ def ego_progress_m(record: RolloutRecord) -> float:
 
 __all__ = [
     "ACTIVE_FRONT", "ACTIVE_LATERAL", "ACTIVE_REAR", "Collision", "STOPPED_EGO", "STOPPED_TRACK",
-    "classify", "collision_score", "collisions", "comfort", "comfort_signals", "driving_direction", "drivable_area",
+    "COMFORT_BOUND_PREFIX", "classify", "collision_score", "collisions", "comfort", "comfort_bounds", "comfort_signals", "driving_direction", "drivable_area",
     "progress_ratio", "speed_limit", "time_to_collision",
 ]
