@@ -35,6 +35,7 @@ COMMANDS = {
     "finetune": ("stplug.recipes.finetune", "fine-tune an adapter on a frozen bundled backbone (5 epochs, sum, comfort)"),
     "ablate": ("stplug.recipes.ablate", "a grid of fine-tuning configurations x seeds in closed loop, cached, resumable"),
     "eval": ("stplug.recipes.evaluate", "a bundled backbone (and an adapter) in closed loop against the expert"),
+    "openloop": ("stplug.recipes.openloop", "open-loop loss, ADE and FDE on held-out logs, with and without past slots"),
     "sim-eval": ("stplug.sim.evaluate", "log replay, IDM and the expert in the embedded closed-loop world"),
     "quickstart": ("stplug.quickstart", "attach to a toy planner, fine-tune 5 epochs, plan in closed loop"),
     "info": ("stplug.recipes.cli", "version, registered fusions and backbones"),

@@ -1,0 +1,135 @@
+"""``stplug openloop``: how well plans match the expert's logged future, and what the past slots add to that.
+
+    stplug openloop --adapter runs/a/adapter --adapter runs/b/adapter --seeds 300-309
+
+Open loop: every sample of the held-out expert logs (every 0.5 s, as fine-tuning samples them) is
+planned once from the logged state, with the adapter's past slots replayed from the log, and the
+plan is compared with what the expert did next. Rows: the frozen backbone (an adapter attached at
+initialisation is exactly the backbone), then per adapter folder the adapter with its past slots,
+and, for an adapter that has past slots, the same adapter with every past slot hidden: the
+difference between those two rows is what the memory tells the adapter about the expert's future
+beyond the present. Columns: the backbone's fine-tuning loss without comfort or speed terms (for
+the Pluto-like backbone: imitation), ADE and FDE (m) of the best-scored candidate, samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch.utils.data import default_collate
+
+import stplug
+from stplug.files import AdapterFileError, read_adapter
+from stplug.sim import SCENARIO_TYPES
+from stplug.utils.arguments import existing_file, existing_folder, seeds_text
+
+from .finetune import FinetuneSettings, frozen_samples
+from .logs import logs_for, parse_seeds
+from .registry import Backbone, get_backbone
+from .train_backbone import add_backbone_argument
+
+OPEN_LOOP_SEEDS = "300-309"  # the validation seeds of stplug ablate
+BATCH = 64  # samples planned at once
+
+
+@dataclass(frozen=True)
+class OpenLoopRow:
+    """One planner's open-loop figures over ``samples`` held-out samples (means per sample)."""
+
+    planner: str
+    loss: float
+    ade: float  # m, best-scored candidate against the logged future, valid steps
+    fde: float  # m, at the last valid step
+    samples: int
+
+
+def _hidden(valid: dict[int, torch.Tensor] | None, past: dict[int, Any], rows: int) -> dict[int, torch.Tensor]:
+    """Every past slot of a batch marked missing."""
+    return {o: torch.zeros(rows, dtype=torch.bool) for o in (valid or past)}
+
+
+def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, Any]], loss: Any,
+                  hide_past: bool = False) -> OpenLoopRow:
+    """The open-loop figures of ``model`` on ``samples`` (targets (T, C) with target_mask (T,)), past slots replayed
+    from the samples' "past" frames, or all hidden with ``hide_past``."""
+    totals = {"loss": 0.0, "ade": 0.0, "fde": 0.0}
+    count = 0
+    model.eval()
+    for start in range(0, len(samples), BATCH):
+        batch = default_collate(list(samples[start : start + BATCH]))
+        rows = len(batch["target"])
+        if "past" in batch:
+            valid = _hidden(batch.get("past_valid"), batch["past"], rows) if hide_past else batch.get("past_valid")
+            history = model.replay(batch["past"], valid)
+        else:
+            history = nullcontext()
+        with torch.no_grad(), history:
+            output = model(batch["inputs"])
+            captured = model.captured
+            value, _ = loss(output, captured, batch)
+        best = captured.best()  # (b, T, C)
+        mask = batch["target_mask"].bool()
+        error = torch.linalg.vector_norm(best[..., :2] - batch["target"][..., :2], dim=-1)  # (b, T)
+        steps = mask.sum(-1).clamp(min=1)
+        totals["ade"] += float(((error * mask).sum(-1) / steps).sum())
+        totals["fde"] += float(error[torch.arange(rows), steps - 1].sum())
+        totals["loss"] += float(value) * rows
+        count += rows
+    return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count, count)
+
+
+def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any]) -> list[dict[str, Any]]:
+    offsets = tuple(model.config.slot_offsets[1:])
+    return frozen_samples(backbone, model, (backbone.samples([log], offsets, 0, model.config.past_view) for log in logs))
+
+
+def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path], types: Sequence[str],
+              seeds: Sequence[int], duration: float | None = None) -> list[OpenLoopRow]:
+    """The backbone's row, then each adapter's (and its past-hidden row where it has past slots)."""
+    backbone = get_backbone(backbone_name)
+    weights = weights or backbone.weights
+    logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
+    loss = backbone.loss(backbone.load(weights), FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
+    fresh = stplug.attach(backbone.load(weights))  # exactly the backbone at initialisation
+    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs), loss)]
+    for folder in adapters:
+        model = backbone.frozen_model(weights, folder)
+        samples = _samples(backbone, model, logs)
+        rows.append(open_loop_row(str(folder), model, samples, loss))
+        if len(model.config.slot_offsets) > 1:
+            rows.append(open_loop_row(f"{folder}, past slots hidden", model, samples, loss, hide_past=True))
+    return rows
+
+
+def markdown(rows: Sequence[OpenLoopRow]) -> str:
+    lines = ["| planner | loss | ADE (m) | FDE (m) | samples |", "|---|---|---|---|---|"]
+    lines += [f"| {r.planner} | {r.loss:.4f} | {r.ade:.4f} | {r.fde:.4f} | {r.samples} |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="stplug openloop", description=__doc__.splitlines()[0])
+    add_backbone_argument(parser)
+    parser.add_argument("--weights", type=existing_file, default=None, help="weight file (default: the shipped weights)")
+    parser.add_argument("--adapter", type=existing_folder, action="append", default=[],
+                        help="an adapter folder (repeat for several)")
+    parser.add_argument("--seeds", type=seeds_text, default=OPEN_LOOP_SEEDS,
+                        help=f"log seeds per type (default {OPEN_LOOP_SEEDS}, the validation seeds)")
+    parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="scenario types (default: the backbone's log types)")
+    args = parser.parse_args(argv)
+    for folder in args.adapter:  # checked now, before any log is written
+        try:
+            read_adapter(folder)
+        except AdapterFileError as err:
+            parser.error(str(err))
+    backbone = get_backbone(args.backbone)
+    rows = open_loop(args.backbone, args.weights, args.adapter, args.types or list(backbone.log_types),
+                     parse_seeds(args.seeds))
+    print(markdown(rows))
