@@ -34,6 +34,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
     (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
     (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+    (["openloop", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
+    (["openloop", "--seeds", "5-1"], "the range '5-1' is empty"),
     (["finetune", "--history", "later"], "invalid choice: 'later'"),
     (["finetune", "--epochs", "-1"], "--epochs: '-1' is not an integer >= 1"),
     (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
@@ -63,6 +65,8 @@ def test_an_output_folder_with_foreign_files_is_refused_before_training(tmp_path
 def test_a_corrupt_adapter_is_refused_before_driving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "adapter_config.json").write_text("{not json")
     line = fails(["eval", "--adapter", str(tmp_path)], capsys)
+    assert "adapter_config.json is not valid JSON" in line
+    line = fails(["openloop", "--adapter", str(tmp_path)], capsys)
     assert "adapter_config.json is not valid JSON" in line
 
 
