@@ -130,13 +130,13 @@ class PlanningLoss:
         logs = {"imitation": float(imitation.detach()), "reg": float(terms["reg"].detach())}
         if "cls" in terms:
             logs["cls"] = float(terms["cls"].detach())
-        rows = torch.arange(trajectory.shape[0], device=trajectory.device)
-        chosen = trajectory[rows, terms["index"]]  # the supervised candidate (b, T, C)
+        if self.comfort_weight or self.speed_weight:
+            rows = torch.arange(trajectory.shape[0], device=trajectory.device)
+            xy, heading = self._poses(trajectory[rows, terms["index"]])  # the supervised candidate (b, T', 2)
+            target_xy, target_heading = self._poses(target)
+            valid = self._pose_mask(mask, trajectory.device)
         if self.comfort_weight:
-            xy, heading = self._poses(chosen)
             if self.comfort == "relative":
-                target_xy, target_heading = self._poses(target)
-                valid = self._pose_mask(mask, trajectory.device)
                 comfort = relative_comfort_loss(xy, target_xy, heading, target_heading, valid, self.dt, self.limits,
                                                 self.comfort_smoothing).mean()
             else:
@@ -144,9 +144,7 @@ class PlanningLoss:
             total = total + self.comfort_weight * comfort
             logs["comfort"] = float(comfort.detach())
         if self.speed_weight:
-            xy, _ = self._poses(chosen)
-            target_xy, _ = self._poses(target)
-            speed = speed_profile_loss(xy, target_xy, self._pose_mask(mask, trajectory.device), self.dt).mean()
+            speed = speed_profile_loss(xy, target_xy, valid, self.dt).mean()
             total = total + self.speed_weight * speed
             logs["speed"] = float(speed.detach())
         logs["loss"] = float(total.detach())

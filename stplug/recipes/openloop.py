@@ -26,6 +26,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.files import AdapterFileError, read_adapter
+from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
@@ -75,10 +76,10 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
             value, _ = loss(output, captured, batch)
         best = captured.best()  # (b, T, C)
         mask = batch["target_mask"].bool()
+        totals["ade"] += float(average_displacement(best[:, None], batch["target"], mask).sum())
         error = torch.linalg.vector_norm(best[..., :2] - batch["target"][..., :2], dim=-1)  # (b, T)
-        steps = mask.sum(-1).clamp(min=1)
-        totals["ade"] += float(((error * mask).sum(-1) / steps).sum())
-        totals["fde"] += float(error[torch.arange(rows), steps - 1].sum())
+        last = mask.sum(-1).clamp(min=1) - 1
+        totals["fde"] += float(error[torch.arange(rows), last].sum())
         totals["loss"] += float(value) * rows
         count += rows
     return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count, count)
@@ -95,8 +96,9 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
-    loss = backbone.loss(backbone.load(weights), FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
-    fresh = stplug.attach(backbone.load(weights))  # exactly the backbone at initialisation
+    planner = backbone.load(weights)
+    loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
+    fresh = stplug.attach(planner)  # exactly the backbone at initialisation
     rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)

@@ -64,14 +64,19 @@ def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequ
     return rows
 
 
-def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, object]]:
-    """Mean metrics per (planner, mode[, scenario type]); nuPlan's columns x100."""
-    groups: dict[tuple, list[Row]] = {}
+def grouped(rows: Sequence[Row], by_type: bool = False) -> dict[tuple[str, ...], list[Row]]:
+    """Rows per (planner, mode "R"/"NR"[, scenario type]), in first-seen order."""
+    groups: dict[tuple[str, ...], list[Row]] = {}
     for row in rows:
         key = (row.planner, "R" if row.reactive else "NR") + ((row.scenario_type,) if by_type else ())
         groups.setdefault(key, []).append(row)
+    return groups
+
+
+def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, object]]:
+    """Mean metrics per (planner, mode[, scenario type]); nuPlan's columns x100."""
     out = []
-    for key, members in groups.items():
+    for key, members in grouped(rows, by_type).items():
         entry: dict[str, object] = {"planner": key[0], "mode": key[1]}
         if by_type:
             entry["type"] = key[2]
@@ -99,9 +104,7 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
 def comfort_table(rows: Sequence[Row]) -> str:
     """Per planner and mode, the share of scenarios (x100) that keep each of nuPlan's seven comfort bounds:
     which bound a planner's uncomfortable drives break (ego_is_comfortable needs all seven)."""
-    groups: dict[tuple[str, str], list[Row]] = {}
-    for row in rows:
-        groups.setdefault((row.planner, "R" if row.reactive else "NR"), []).append(row)
+    groups = grouped(rows)
     if not groups:
         return "(no results)"
     head = ["planner", "mode", "n", "comfortable", *COMFORT_TERMS]
@@ -123,10 +126,7 @@ def _goal_share(values: Sequence[float]) -> str:
 def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
     """The CommonRoad protocol's table, as LHPF reports it: mean DIST (m) and JERK, FCT and SCT counted over
     all scenarios, and the planning failures braked through."""
-    groups: dict[tuple, list[Row]] = {}
-    for row in rows:
-        key = (row.planner, "R" if row.reactive else "NR") + ((row.scenario_type,) if by_type else ())
-        groups.setdefault(key, []).append(row)
+    groups = grouped(rows, by_type)
     if not groups:
         return "(no results)"
     head = ["planner", "mode"] + (["type"] if by_type else []) + ["n", "DIST", "JERK", "FCT", "SCT", "failures",

@@ -383,6 +383,6 @@ def ego_progress_m(record: RolloutRecord) -> float:
 
 __all__ = [
     "ACTIVE_FRONT", "ACTIVE_LATERAL", "ACTIVE_REAR", "Collision", "STOPPED_EGO", "STOPPED_TRACK",
-    "COMFORT_BOUND_PREFIX", "classify", "collision_score", "collisions", "comfort", "comfort_bounds", "comfort_signals", "driving_direction", "drivable_area",
-    "progress_ratio", "speed_limit", "time_to_collision",
+    "COMFORT_BOUND_PREFIX", "classify", "collision_score", "collisions", "comfort", "comfort_bounds", "comfort_signals",
+    "driving_direction", "drivable_area", "progress_ratio", "speed_limit", "time_to_collision",
 ]
