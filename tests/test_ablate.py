@@ -50,13 +50,17 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     assert backbone_only.key() == others[-1].key()  # fine-tuning settings do not change the backbone's run
     speed = Run(FinetuneSettings(speed_weight=0.3), evaluation, ("changing_lane",), "abc")
     assert speed.key() not in {run.key(), *(o.key() for o in others)}
+    plan = Run(FinetuneSettings(history="self-rollout"), evaluation, ("changing_lane",), "abc")
+    driven = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven"), evaluation, ("changing_lane",), "abc")
+    assert len({plan.key(), driven.key(), speed.key(), run.key()}) == 4
 
 
 def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_neutral_value() -> None:
-    """Runs recorded before speed_weight existed were hashed without it; at 0 (off) it is left out of the key."""
+    """Runs recorded before speed_weight and rollout_labels existed were hashed without them; at their neutral
+    values (speed term off, plan labels) they are left out of the key."""
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
     run = Run(FinetuneSettings(speed_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
-    assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the setting existed
+    assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the settings existed
 
 
 def test_paired_difference_pairs_runs_by_seed() -> None:

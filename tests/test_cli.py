@@ -41,6 +41,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
     (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
     (["finetune", "--speed-weight", "-1"], "--speed-weight: '-1' is not a number >= 0"),
+    (["finetune", "--rollout-labels", "driven"], "rollout_labels='driven' labels self-rollout samples"),
+    (["finetune", "--history", "self-rollout", "--rollout-labels", "dreamt"], "invalid choice: 'dreamt'"),
     (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
     (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
     (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),

@@ -11,10 +11,12 @@ import torch
 from stplug.recipes.finetune import SELF_ROLLOUT_STRIDE, FinetuneSettings, finetune_adapter, self_rollout_samples
 from stplug.recipes.registry import get_backbone
 from stplug.recipes.self_rollout import _key as self_rollout_key  # where a log's entry lives
-from stplug.recipes.self_rollout import expert_futures, self_rollout_visits
-from stplug.sim import generate_log, make_scenario
+from stplug.recipes.self_rollout import driven_futures, expert_futures, self_rollout_visits
+from stplug.sim import Branch, ExpertPlanner, Replanning, drive_branches, generate_log, make_scenario, run_closed_loop
+from stplug.sim.world import EXPERT_REPLAN_STEPS
 
 SHORT = 2.0  # s of closed loop
+PLAN_KEY = "e05a7a321d32e89d2e9d"  # the cache name of the first log's plan-labelled entry for weights "sha", stride 5
 
 
 @pytest.fixture()
@@ -52,7 +54,7 @@ def test_visits_are_cached_per_weights_and_recomputed_when_damaged(cache: Path, 
     files = sorted((cache / "self_rollout").glob("*.npz"))
     assert len(files) == 2
     damaged = 1
-    entry = cache / "self_rollout" / f"{self_rollout_key('sha', logs[damaged], 5)}.npz"
+    entry = cache / "self_rollout" / f"{self_rollout_key('sha', logs[damaged], 5, 'plan')}.npz"
     assert entry in files
     entry.write_bytes(b"damaged")
     with pytest.warns(UserWarning, match="not usable"):
@@ -83,3 +85,53 @@ def test_finetuning_with_self_rollout_history(cache: Path, tmp_path: Path) -> No
                                 ["following_lane_with_lead"], duration=SHORT, progress=False)
     assert done.samples == 2 * log_only.samples  # the log's samples and as many visited ones
     assert (tmp_path / "out" / "adapter" / "adapter_config.json").is_file()
+
+
+def test_driven_labels_are_what_the_expert_drives_from_each_visited_state(cache: Path, logs: list) -> None:
+    backbone = get_backbone("pluto")
+    planner = backbone.load(backbone.weights)
+    plans = self_rollout_visits(backbone, planner, logs, "sha", stride=5)
+    driven = self_rollout_visits(backbone, planner, logs, "sha", stride=5, labels="driven")
+    assert len(list((cache / "self_rollout").glob("*.npz"))) == 4  # each label kind has its own entries
+    log, plan, visit = logs[1], plans[1], driven[1]
+    assert np.array_equal(plan.frames, visit.frames) and np.array_equal(plan.log.ego.array, visit.log.ego.array)
+    assert visit.futures.shape == plan.futures.shape == (len(visit.frames), 80)
+    # the label from the k-th visited frame: the expert drives on from the backbone's state, agents reacting
+    k = 2
+    frame = int(visit.frames[k])
+    rollout_ego = visit.log.ego[log.start :]
+    alone = drive_branches([Branch(log, rollout_ego[: frame - log.start + 1])],
+                           Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=True, steps=80)[0]
+    assert np.allclose(visit.futures[k].array, alone.array, atol=1e-9)
+    step = np.linalg.norm(visit.futures[k][0].xy - visit.log.ego[frame].xy)
+    assert step == pytest.approx(float(visit.log.ego[frame].v) * 0.1, abs=0.05)  # one 0.1 s step on from the state
+    assert not np.allclose(visit.futures.array, plan.futures.array, atol=1e-2)  # a plan is not a drive
+
+
+def test_driven_labels_of_the_expert_s_own_drive_are_its_drive(logs: list) -> None:
+    """A reactive rollout of the expert (replanning as in the logs) labels itself: each label is that drive on."""
+    log = logs[0]
+    rollout = run_closed_loop([log], Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=True)[0]
+    steps = len(rollout.ego) - 1
+    frames = np.arange(log.start, log.start + steps + 1, 5)
+    futures = driven_futures(log, rollout, frames)
+    for label, frame in zip(futures, frames):
+        k = int(frame) - log.start
+        assert np.allclose(label.array[: steps - k], rollout.ego.array[k + 1 :], atol=1e-9)
+
+
+def test_plan_labels_keep_their_cache_entries_and_unknown_labels_are_refused(cache: Path, logs: list) -> None:
+    assert self_rollout_key("sha", logs[0], 5, "plan") == PLAN_KEY  # entries written before the driven labels
+    assert self_rollout_key("sha", logs[0], 5, "driven") != PLAN_KEY
+    backbone = get_backbone("pluto")
+    with pytest.raises(ValueError, match="labels must be one of"):
+        self_rollout_visits(backbone, backbone.load(backbone.weights), logs, "sha", stride=5, labels="dreamt")
+    with pytest.raises(ValueError, match="rollout_labels='driven' labels self-rollout samples"):
+        FinetuneSettings(rollout_labels="driven")
+
+
+def test_finetuning_with_driven_self_rollout_labels(cache: Path, tmp_path: Path) -> None:
+    settings = FinetuneSettings(history="self-rollout", rollout_labels="driven", epochs=1, finetune_seeds="100")
+    done = finetune_adapter(settings, tmp_path / "out", ["following_lane_with_lead"], duration=SHORT, progress=False)
+    assert done.samples == 2 * len(range(0, int(SHORT / 0.1) + 1, SELF_ROLLOUT_STRIDE))
+    assert len(list((cache / "self_rollout").glob("*.npz"))) == 1

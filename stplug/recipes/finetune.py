@@ -14,8 +14,9 @@ validation at every weight tried). History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
-labelled by the embedded expert's plan from there, with the backbone's own past as
-history (recipes/self_rollout.py; DAgger-style), or ``recentred``: replay whose past frames are
+labelled by the embedded expert's plan from there (or, ``--rollout-labels driven``, by
+what the expert then drives from there), with the backbone's own past as history
+(recipes/self_rollout.py; DAgger-style), or ``recentred``: replay whose past frames are
 re-expressed in the present sample's ego frame (LHPF's code re-runs its past views so; the
 adapter then re-runs them in closed loop too, STConfig.past_view "current"); ``--history-dropout`` hides the past slot of a random
 share of the samples in every batch, so that a missing slot is not out of distribution.
@@ -50,6 +51,8 @@ from stplug.utils.arguments import (
 from .logs import logs_for, parse_seeds
 from .past_frames import with_past_frames
 from .registry import Backbone, get_backbone
+from .self_rollout import LABELS as ROLLOUT_LABELS
+from .self_rollout import self_rollout_visits
 from .train_backbone import add_backbone_argument
 
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
@@ -57,6 +60,7 @@ COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
+DEFAULT_ROLLOUT_LABELS = "plan"
 SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
 FROZEN_CHUNK = 512  # samples frozen at once: the Pluto-like encoder cache's shard, 8 past-frame batches
 
@@ -77,6 +81,7 @@ class FinetuneSettings:
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
     speed_weight: float = 0.0  # the speed-profile term (stplug.losses.speed); 0: off
     history: str = "replay"
+    rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
     train_heads: bool = False
     seed: int = 0
@@ -87,10 +92,14 @@ class FinetuneSettings:
                   ("speed_weight", self.speed_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
-                  ("history", self.history in HISTORY_CHOICES), ("history_dropout", 0 <= self.history_dropout < 1)]
+                  ("history", self.history in HISTORY_CHOICES),
+                  ("rollout_labels", self.rollout_labels in ROLLOUT_LABELS), ("history_dropout", 0 <= self.history_dropout < 1)]
         from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
 
         checks.append(("fusion", self.fusion in FUSIONS))
+        if self.rollout_labels != DEFAULT_ROLLOUT_LABELS and self.history != "self-rollout":
+            raise ValueError(f"FinetuneSettings: rollout_labels={self.rollout_labels!r} labels self-rollout samples; "
+                             f"history={self.history!r} has none (use history='self-rollout')")
         bad = [name for name, ok in checks if not ok]
         if bad:
             hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
@@ -131,6 +140,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the speed-profile term: the supervised plan's step speeds against the "
                              "ground truth's, from the present pose on (stplug.losses.speed; default %(default)s: off)")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
+    parser.add_argument("--rollout-labels", choices=ROLLOUT_LABELS, default=d.rollout_labels,
+                        help="--history self-rollout: label a visited state with the expert's 8 s plan from it "
+                             "(default) or with the 8 s it then drives from it in closed loop (the logs' kind)")
     parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")
     parser.add_argument("--train-heads", action="store_true",
@@ -206,15 +218,13 @@ class Finetuned:
     logs: int
 
 
-def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offsets: tuple[int, ...]
-                         ) -> list[Any]:
+def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offsets: tuple[int, ...],
+                         labels: str = "plan") -> list[Any]:
     """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
-    from .self_rollout import self_rollout_visits
-
     if backbone.visited_samples is None:
         raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
     sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
-    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE)
+    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels)
     return backbone.visited_samples(visits, past_offsets, "own")
 
 
@@ -258,7 +268,8 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     offsets = replayed_offsets(settings)
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, 0, config.past_view) for log in logs)
     if settings.history == "self-rollout":
-        groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets)])
+        groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
+                                                                  settings.rollout_labels)])
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:

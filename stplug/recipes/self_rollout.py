@@ -2,11 +2,17 @@
 
 Replay from logs shows the adapter history that the expert made: in closed loop the history is the
 planner's own, and its states drift off the log. Here the frozen backbone drives every fine-tuning
-scenario (reactive), each visited state every ``stride`` steps is labelled with the embedded expert's
-plan from that state (our world's expert can plan from any state, which nuPlan's logs cannot), and
+scenario (reactive), each visited state every ``stride`` steps is labelled by the embedded expert
+from that state (our world's expert can plan from any state, which nuPlan's logs cannot), and
 the past slots replay the visited states at the slot offsets (the backbone's own past).
 
-    visits = self_rollout_visits(backbone, planner, logs, stride=5)   # cached per weights and scenario
+Two labels (LABELS): ``plan``, the expert's 8 s plan from the state (what it intends, open loop),
+or ``driven``, the 8 s the expert then drives from the state in the same reactive closed loop,
+replanning every 0.5 s as it does when it writes the logs (``stplug.sim.drive_branches``), so
+the label is of the log's own kind. The two differ by about 1.2 m (ADE over 8 s) on the
+shipped backbone's training states (docs/ablation-validation-format3.md).
+
+    visits = self_rollout_visits(backbone, planner, logs, sha, stride=5, labels="driven")   # cached
     samples = backbone.visited_samples(visits, (-10,), "own")
 
 A Visit is one scenario's visited log (the log's history before the start, then the rollout's ego and
@@ -30,15 +36,17 @@ import numpy as np
 
 from stplug.conventions import DT
 from stplug.sim import ExpertPlanner, Log, run_closed_loop
-from stplug.sim.ego import plans_to_world
+from stplug.sim.ego import PLAN_STEPS, plans_to_world
+from stplug.sim.replanning import Replanning
 from stplug.sim.state import AgentStates, EgoStates
-from stplug.sim.world import LOG_FORMAT
+from stplug.sim.world import EXPERT_REPLAN_STEPS, LOG_FORMAT, Branch, Rollout, drive_branches
 from stplug.utils import Progress, cache_dir, write_file_atomic
 
 from .registry import Backbone
 
 FORMAT = 1  # bump when what is cached changes
 LABEL_BATCH = 64  # visited states the expert plans for in one batched call
+LABELS = ("plan", "driven")
 
 
 @dataclass(frozen=True)
@@ -80,11 +88,24 @@ def expert_futures(observations: Sequence[Any], names: Sequence[str]) -> EgoStat
     return futures.replace(x=world[..., 0], y=world[..., 1], heading=world[..., 2], v=speed)
 
 
-def _key(weights_sha: str, log: Log, stride: int) -> str:
+def driven_futures(log: Log, rollout: Rollout, frames: np.ndarray) -> EgoStates:
+    """What the expert drives from each visited frame (V,) of ``rollout``, 8 s each: (V, T) world frame.
+
+    Each branch follows the rollout's ego up to its frame (the reactive agents react to it as they
+    did), then the expert drives, replanning every EXPERT_REPLAN_STEPS as in the logs."""
+    branches = [Branch(log, rollout.ego[: int(f) - log.start + 1]) for f in frames]
+    driven = drive_branches(branches, Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=True,
+                            steps=PLAN_STEPS)
+    return EgoStates.stack(driven)
+
+
+def _key(weights_sha: str, log: Log, stride: int, labels: str) -> str:
     scenario = log.scenario
-    text = json.dumps({"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
-                       "duration": float(scenario.duration), "stride": stride, "format": FORMAT,
-                       "log_format": LOG_FORMAT}, sort_keys=True)
+    described = {"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
+                 "duration": float(scenario.duration), "stride": stride, "format": FORMAT, "log_format": LOG_FORMAT}
+    if labels != "plan":  # entries written before the driven labels keep their names
+        described["labels"] = labels
+    text = json.dumps(described, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -100,10 +121,13 @@ def _read(path: Path, log: Log) -> Visit | None:
 
 
 def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], weights_sha: str, stride: int,
-                        use_cache: bool = True) -> list[Visit]:
-    """Drive ``logs`` reactively with the frozen ``planner`` and label every ``stride``-th visited state."""
+                        use_cache: bool = True, labels: str = "plan") -> list[Visit]:
+    """Drive ``logs`` reactively with the frozen ``planner`` and label every ``stride``-th visited state
+    with the expert's plan from it or what the expert drives from it (``labels``, one of LABELS)."""
+    if labels not in LABELS:
+        raise ValueError(f"self-rollout labels must be one of {LABELS}, got {labels!r}")
     folder = cache_dir("self_rollout")
-    paths = [folder / f"{_key(weights_sha, log, stride)}.npz" for log in logs]
+    paths = [folder / f"{_key(weights_sha, log, stride, labels)}.npz" for log in logs]
     visits: list[Visit | None] = [_read(p, log) if use_cache and p.is_file() else None for p, log in zip(paths, logs)]
     todo = [i for i, v in enumerate(visits) if v is None]
     if todo:
@@ -117,9 +141,17 @@ def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], w
             per_log.append((i, log, frames))
             states += [log.observation(int(f)) for f in frames]
             names += [f"{log.scenario.name}@{int(f)}" for f in frames]
-        with Progress(1, "expert labels") as bar:
-            futures = expert_futures(states, names)
-            bar.update()
+        if labels == "plan":
+            with Progress(1, "expert labels") as bar:
+                futures = expert_futures(states, names)
+                bar.update()
+        else:
+            with Progress(len(per_log), "expert drives from the visited states") as bar:
+                driven = []
+                for (i, _, frames), rollout in zip(per_log, rollouts):
+                    driven.append(driven_futures(logs[i], rollout, frames))
+                    bar.update()
+            futures = EgoStates.concatenate(driven)
         at = 0
         for (i, log, frames), rollout in zip(per_log, rollouts):
             mine = futures[at : at + len(frames)]

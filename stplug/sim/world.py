@@ -301,8 +301,9 @@ class Rollout:
 class _Episode:
     """Closed-loop state of one scenario (histories kept as the records' rows)."""
 
-    def __init__(self, log: Log, reactive: bool, steps: int) -> None:
+    def __init__(self, log: Log, reactive: bool, steps: int, script: Array | None = None) -> None:
         self.log, self.reactive, self.steps = log, reactive, steps
+        self.script = script  # (K+1, fields) ego rows from the start the first K steps follow; None: none
         start = log.start
         self.ego = log.ego.array[start].copy()  # one rear-axle state row now
         self.ego_history = [row for row in log.ego.array[: start + 1]]
@@ -335,6 +336,11 @@ class _Episode:
     @property
     def done(self) -> bool:
         return self.error is not None or self.k >= self.steps
+
+    @property
+    def scripted(self) -> bool:
+        """Whether this step follows the script instead of the planner."""
+        return self.script is not None and self.k < len(self.script) - 1
 
     def observation(self) -> Observation:
         return Observation(self.log.scenario.name, self.k * DT, EgoStates(np.stack(self.ego_history[-HISTORY_STEPS - 1:])),
@@ -417,6 +423,51 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     return [e.rollout(e.seconds) for e in episodes]
 
 
+@dataclass(frozen=True)
+class Branch:
+    """A closed loop that follows ``script`` from the log's start, then lets a planner drive.
+
+    log     the scenario's expert log: its replayed agents and the paths its reactive agents follow
+    script  (K+1,) ego states from the start (frame HISTORY), e.g. a Rollout's ego up to step K:
+            the K steps before the branch point, which the other agents react to as in that rollout
+    """
+
+    log: Log
+    script: EgoStates
+
+    @property
+    def steps_before(self) -> int:
+        return len(self.script) - 1
+
+
+def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool, steps: int,
+                   label: str | None = None) -> list[EgoStates]:
+    """What ``planner`` drives from each branch point: the ego's states (steps,), one step apart after it.
+
+    All branches are stepped together as ``run_closed_loop`` steps scenarios; the agents are
+    deterministic given the ego, so at a branch point they are where they were in the closed
+    loop that drove the script, and from there they react to the planner (``reactive``) or
+    replay the log. A planner failure raises: a branch has no score to give it."""
+    episodes = []
+    for b in branches:
+        last = b.log.start + b.steps_before + steps
+        if len(b.script) < 1 or last >= len(b.log.ego):
+            raise ValueError(f"branch of {b.log.scenario.name}: {b.steps_before} scripted steps and {steps} driven "
+                             f"need log frames up to {last}, the log has {len(b.log.ego)}")
+        episodes.append(_Episode(b.log, reactive, b.steps_before + steps, script=b.script.array))
+    ids = [f"{b.log.scenario.name}/branch{b.steps_before}/{'R' if reactive else 'NR'}" for b in branches]
+    try:
+        _drive(episodes, ids, planner, reactive, label)
+    finally:
+        end = getattr(planner, "end", None)
+        if callable(end):
+            end(ids)
+    failed = [(i, e.error) for i, e in zip(ids, episodes) if e.error is not None]
+    if failed:
+        raise PlannerError(f"{len(failed)} branch(es) failed, first {failed[0][0]}: {failed[0][1]}")
+    return [EgoStates(np.stack(e.ego_history[e.log.start + len(e.script):])) for e in episodes]  # type: ignore[arg-type]
+
+
 def _braking_plan(ego: Array) -> Array:
     """An ego-frame plan (PLAN_STEPS, 3) that brakes at COMMONROAD_BRAKE along the current heading."""
     v = max(float(EgoStates(ego[None]).v[0]), 0.0)
@@ -445,30 +496,35 @@ def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive:
         if not active:
             break
         bar.update(scenarios=len(active))
-        observations = [episodes[i].observation() for i in active]
+        planning = [i for i in active if not episodes[i].scripted]
+        observations = [episodes[i].observation() for i in planning]
         start = time.perf_counter()
-        results = _plan_isolating_failures(planner, observations, [ids[i] for i in active])
-        elapsed = (time.perf_counter() - start) / len(active)
-        stepping: list[int] = []
-        for k, (i, result) in enumerate(zip(active, results)):
+        results = _plan_isolating_failures(planner, observations, [ids[i] for i in planning]) if planning else []
+        elapsed = (time.perf_counter() - start) / max(len(planning), 1)
+        planned: dict[int, Array] = {}
+        for i, result in zip(planning, results):
             episodes[i].seconds += elapsed
             if isinstance(result, PlannerError) and protocol == "commonroad":
                 episodes[i].failures += 1
-                results[k] = _braking_plan(episodes[i].ego)
-                stepping.append(i)
+                planned[i] = _braking_plan(episodes[i].ego)
             elif isinstance(result, PlannerError):
                 episodes[i].error = str(result)
             else:
-                stepping.append(i)
+                planned[i] = result
+        stepping = [i for i in active if episodes[i].scripted or i in planned]
         if not stepping:
             continue
         moving = [episodes[i] for i in stepping]
-        plans = np.stack([results[active.index(i)] for i in stepping])  # type: ignore[misc]
+        # A scripted step has no plan of its own: it records zeros and takes the script's next row.
+        plans = np.stack([planned.get(i, np.zeros((PLAN_STEPS, 3))) for i in stepping])
         egos = EgoStates(np.stack([e.ego for e in moving]))
         simulated = traffic.step(moving, egos, moving[0].k * DT) if traffic is not None else [None] * len(moving)
         world = plans_to_world(plans, egos)
         tracked = (place_on_plans(egos, world, DT) if protocol == "commonroad" else track_many(egos, world, DT)).array
         for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
+            if episode.scripted:
+                assert episode.script is not None
+                ego = episode.script[episode.k + 1]
             episode.record(plan, ego, states)
     bar.close()
 
