@@ -52,7 +52,9 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     assert speed.key() not in {run.key(), *(o.key() for o in others)}
     plan = Run(FinetuneSettings(history="self-rollout"), evaluation, ("changing_lane",), "abc")
     driven = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven"), evaluation, ("changing_lane",), "abc")
-    assert len({plan.key(), driven.key(), speed.key(), run.key()}) == 4
+    replayed = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven", rollout_reactive=False), evaluation,
+                   ("changing_lane",), "abc")
+    assert len({plan.key(), driven.key(), replayed.key(), speed.key(), run.key()}) == 5
 
 
 def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_neutral_value() -> None:

@@ -108,30 +108,41 @@ def test_driven_labels_are_what_the_expert_drives_from_each_visited_state(cache:
     assert not np.allclose(visit.futures.array, plan.futures.array, atol=1e-2)  # a plan is not a drive
 
 
-def test_driven_labels_of_the_expert_s_own_drive_are_its_drive(logs: list) -> None:
-    """A reactive rollout of the expert (replanning as in the logs) labels itself: each label is that drive on."""
+@pytest.mark.parametrize("reactive", [True, False])
+def test_driven_labels_of_the_expert_s_own_drive_are_its_drive(logs: list, reactive: bool) -> None:
+    """A rollout of the expert (replanning as in the logs) labels itself: each label is that drive on.
+    Non-reactive that drive is the log, so every label is the log's own future."""
     log = logs[0]
-    rollout = run_closed_loop([log], Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=True)[0]
+    rollout = run_closed_loop([log], Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=reactive)[0]
     steps = len(rollout.ego) - 1
     frames = np.arange(log.start, log.start + steps + 1, 5)
     futures = driven_futures(log, rollout, frames)
     for label, frame in zip(futures, frames):
         k = int(frame) - log.start
         assert np.allclose(label.array[: steps - k], rollout.ego.array[k + 1 :], atol=1e-9)
+        if not reactive:
+            assert np.allclose(label.array, log.ego.array[int(frame) + 1 : int(frame) + 81], atol=1e-9)
 
 
 def test_plan_labels_keep_their_cache_entries_and_unknown_labels_are_refused(cache: Path, logs: list) -> None:
     assert self_rollout_key("sha", logs[0], 5, "plan") == PLAN_KEY  # entries written before the driven labels
-    assert self_rollout_key("sha", logs[0], 5, "driven") != PLAN_KEY
+    assert self_rollout_key("sha", logs[0], 5, "plan", reactive=True) == PLAN_KEY
+    keys = {self_rollout_key("sha", logs[0], 5, labels, reactive) for labels in ("plan", "driven") for reactive in (True, False)}
+    assert len(keys) == 4
     backbone = get_backbone("pluto")
     with pytest.raises(ValueError, match="labels must be one of"):
         self_rollout_visits(backbone, backbone.load(backbone.weights), logs, "sha", stride=5, labels="dreamt")
-    with pytest.raises(ValueError, match="rollout_labels='driven' labels self-rollout samples"):
+    with pytest.raises(ValueError, match="rollout_labels='driven' sets up self-rollout samples"):
         FinetuneSettings(rollout_labels="driven")
+    with pytest.raises(ValueError, match="rollout_reactive=False sets up self-rollout samples"):
+        FinetuneSettings(rollout_reactive=False)
 
 
 def test_finetuning_with_driven_self_rollout_labels(cache: Path, tmp_path: Path) -> None:
-    settings = FinetuneSettings(history="self-rollout", rollout_labels="driven", epochs=1, finetune_seeds="100")
-    done = finetune_adapter(settings, tmp_path / "out", ["following_lane_with_lead"], duration=SHORT, progress=False)
-    assert done.samples == 2 * len(range(0, int(SHORT / 0.1) + 1, SELF_ROLLOUT_STRIDE))
-    assert len(list((cache / "self_rollout").glob("*.npz"))) == 1
+    for reactive in (True, False):
+        settings = FinetuneSettings(history="self-rollout", rollout_labels="driven", rollout_reactive=reactive,
+                                    epochs=1, finetune_seeds="100")
+        done = finetune_adapter(settings, tmp_path / f"out-{reactive}", ["following_lane_with_lead"], duration=SHORT,
+                                progress=False)
+        assert done.samples == 2 * len(range(0, int(SHORT / 0.1) + 1, SELF_ROLLOUT_STRIDE))
+    assert len(list((cache / "self_rollout").glob("*.npz"))) == 2  # one entry per mode

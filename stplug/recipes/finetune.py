@@ -15,7 +15,8 @@ replay of the logged frame ``interval`` steps earlier (default) or by duplicatio
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
 labelled by the embedded expert's plan from there (or, ``--rollout-labels driven``, by
-what the expert then drives from there), with the backbone's own past as history
+what the expert then drives from there; ``--rollout-non-reactive``: the other agents replay
+the log meanwhile), with the backbone's own past as history
 (recipes/self_rollout.py; DAgger-style), or ``recentred``: replay whose past frames are
 re-expressed in the present sample's ego frame (LHPF's code re-runs its past views so; the
 adapter then re-runs them in closed loop too, STConfig.past_view "current"); ``--history-dropout`` hides the past slot of a random
@@ -81,6 +82,7 @@ class FinetuneSettings:
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
     speed_weight: float = 0.0  # the speed-profile term (stplug.losses.speed); 0: off
     history: str = "replay"
+    rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
     train_heads: bool = False
@@ -97,9 +99,10 @@ class FinetuneSettings:
         from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
 
         checks.append(("fusion", self.fusion in FUSIONS))
-        if self.rollout_labels != DEFAULT_ROLLOUT_LABELS and self.history != "self-rollout":
-            raise ValueError(f"FinetuneSettings: rollout_labels={self.rollout_labels!r} labels self-rollout samples; "
-                             f"history={self.history!r} has none (use history='self-rollout')")
+        for name, neutral in (("rollout_labels", DEFAULT_ROLLOUT_LABELS), ("rollout_reactive", True)):
+            if getattr(self, name) != neutral and self.history != "self-rollout":
+                raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
+                                 f"history={self.history!r} has none (use history='self-rollout')")
         bad = [name for name, ok in checks if not ok]
         if bad:
             hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
@@ -143,6 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rollout-labels", choices=ROLLOUT_LABELS, default=d.rollout_labels,
                         help="--history self-rollout: label a visited state with the expert's 8 s plan from it "
                              "(default) or with the 8 s it then drives from it in closed loop (the logs' kind)")
+    parser.add_argument("--rollout-non-reactive", dest="rollout_reactive", action="store_false",
+                        help="--history self-rollout: the other agents replay the log while the backbone drives "
+                             "and the expert labels (default: they react, nuPlan's IDM)")
     parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")
     parser.add_argument("--train-heads", action="store_true",
@@ -219,12 +225,13 @@ class Finetuned:
 
 
 def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offsets: tuple[int, ...],
-                         labels: str = "plan") -> list[Any]:
+                         labels: str = "plan", reactive: bool = True) -> list[Any]:
     """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
     if backbone.visited_samples is None:
         raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
     sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
-    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels)
+    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels,
+                                 reactive=reactive)
     return backbone.visited_samples(visits, past_offsets, "own")
 
 
@@ -269,7 +276,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, 0, config.past_view) for log in logs)
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
-                                                                  settings.rollout_labels)])
+                                                                  settings.rollout_labels, settings.rollout_reactive)])
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:

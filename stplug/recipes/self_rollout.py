@@ -2,15 +2,19 @@
 
 Replay from logs shows the adapter history that the expert made: in closed loop the history is the
 planner's own, and its states drift off the log. Here the frozen backbone drives every fine-tuning
-scenario (reactive), each visited state every ``stride`` steps is labelled by the embedded expert
+scenario (reactive by default, or with the other agents replaying the log), each visited state every
+``stride`` steps is labelled by the embedded expert
 from that state (our world's expert can plan from any state, which nuPlan's logs cannot), and
 the past slots replay the visited states at the slot offsets (the backbone's own past).
 
 Two labels (LABELS): ``plan``, the expert's 8 s plan from the state (what it intends, open loop),
-or ``driven``, the 8 s the expert then drives from the state in the same reactive closed loop,
+or ``driven``, the 8 s the expert then drives from the state in the same closed loop,
 replanning every 0.5 s as it does when it writes the logs (``stplug.sim.drive_branches``), so
 the label is of the log's own kind. The two differ by about 1.2 m (ADE over 8 s) on the
-shipped backbone's training states (docs/ablation-validation-format3.md).
+shipped backbone's training states (docs/ablation-validation-format3.md). Non-reactive, a driven
+label from a state on the log is the log's own future (the logs' agents replay what they did);
+reactive, the agents drive with nuPlan's IDM and the expert's drive from the log's start state is
+1.75 m (ADE over 8 s; median 0.63) from its log.
 
     visits = self_rollout_visits(backbone, planner, logs, sha, stride=5, labels="driven")   # cached
     samples = backbone.visited_samples(visits, (-10,), "own")
@@ -91,20 +95,22 @@ def expert_futures(observations: Sequence[Any], names: Sequence[str]) -> EgoStat
 def driven_futures(log: Log, rollout: Rollout, frames: np.ndarray) -> EgoStates:
     """What the expert drives from each visited frame (V,) of ``rollout``, 8 s each: (V, T) world frame.
 
-    Each branch follows the rollout's ego up to its frame (the reactive agents react to it as they
-    did), then the expert drives, replanning every EXPERT_REPLAN_STEPS as in the logs."""
+    Each branch follows the rollout's ego up to its frame (reactive agents react to it as they did),
+    then the expert drives, replanning every EXPERT_REPLAN_STEPS as in the logs, in the rollout's mode."""
     branches = [Branch(log, rollout.ego[: int(f) - log.start + 1]) for f in frames]
-    driven = drive_branches(branches, Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=True,
+    driven = drive_branches(branches, Replanning(ExpertPlanner(), EXPERT_REPLAN_STEPS), reactive=rollout.reactive,
                             steps=PLAN_STEPS)
     return EgoStates.stack(driven)
 
 
-def _key(weights_sha: str, log: Log, stride: int, labels: str) -> str:
+def _key(weights_sha: str, log: Log, stride: int, labels: str, reactive: bool = True) -> str:
     scenario = log.scenario
     described = {"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
                  "duration": float(scenario.duration), "stride": stride, "format": FORMAT, "log_format": LOG_FORMAT}
     if labels != "plan":  # entries written before the driven labels keep their names
         described["labels"] = labels
+    if not reactive:  # and those of reactive rollouts, written before non-reactive ones
+        described["reactive"] = False
     text = json.dumps(described, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -121,17 +127,18 @@ def _read(path: Path, log: Log) -> Visit | None:
 
 
 def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], weights_sha: str, stride: int,
-                        use_cache: bool = True, labels: str = "plan") -> list[Visit]:
-    """Drive ``logs`` reactively with the frozen ``planner`` and label every ``stride``-th visited state
-    with the expert's plan from it or what the expert drives from it (``labels``, one of LABELS)."""
+                        use_cache: bool = True, labels: str = "plan", reactive: bool = True) -> list[Visit]:
+    """Drive ``logs`` with the frozen ``planner`` (the other agents ``reactive`` or replaying the log) and
+    label every ``stride``-th visited state with the expert's plan from it or what the expert drives from
+    it (``labels``, one of LABELS)."""
     if labels not in LABELS:
         raise ValueError(f"self-rollout labels must be one of {LABELS}, got {labels!r}")
     folder = cache_dir("self_rollout")
-    paths = [folder / f"{_key(weights_sha, log, stride, labels)}.npz" for log in logs]
+    paths = [folder / f"{_key(weights_sha, log, stride, labels, reactive)}.npz" for log in logs]
     visits: list[Visit | None] = [_read(p, log) if use_cache and p.is_file() else None for p, log in zip(paths, logs)]
     todo = [i for i, v in enumerate(visits) if v is None]
     if todo:
-        rollouts = run_closed_loop([logs[i] for i in todo], backbone.drive(planner), reactive=True,
+        rollouts = run_closed_loop([logs[i] for i in todo], backbone.drive(planner), reactive=reactive,
                                    label=f"self-rollout ({len(todo)} scenarios)")
         states, names = [], []
         per_log: list[tuple[int, Log, np.ndarray]] = []
