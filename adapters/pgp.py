@@ -83,6 +83,8 @@ def _check_settings(settings: Any) -> None:
     if settings.comfort_weight > 0:
         raise ValueError("the PGP-like backbone is fine-tuned without a comfort term, as the paper's L-PGP "
                          f"(got --comfort-weight {settings.comfort_weight})")
+    if settings.perturbed > 0:
+        raise ValueError(f"the PGP-like backbone has no perturbed samples (got --perturbed {settings.perturbed})")
     if settings.speed_weight > 0:
         raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
                          f"supervised plan to take a speed-profile term (got --speed-weight {settings.speed_weight})")

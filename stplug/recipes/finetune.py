@@ -4,7 +4,8 @@
 
 Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the paper
 fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
-weights), sum fusion, interval 10 over a 20-frame window, 5 epochs, AdamW 1e-3 / 1e-4
+weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
+augmentation of the backbone's own training), sum fusion, interval 10 over a 20-frame window, 5 epochs, AdamW 1e-3 / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
 term: with weight 1 both the hinge and LHPF's relative term ("relative": only
 discomfort the expert does not show) made the shipped backbone drive worse on the
@@ -73,6 +74,7 @@ class FinetuneSettings:
     backbone: str = "pluto"
     weights: str | None = None  # None: the backbone's shipped weights
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
+    perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
     epochs: int = 5
     fusion: str = "sum"
     interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
@@ -89,7 +91,7 @@ class FinetuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        checks = [("epochs", self.epochs >= 1), ("interval", self.interval >= 1),
+        checks = [("epochs", self.epochs >= 1), ("perturbed", self.perturbed >= 0), ("interval", self.interval >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
                   ("speed_weight", self.speed_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
@@ -127,6 +129,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the frozen backbone's weight file (default: the shipped weights)")
     parser.add_argument("--finetune-seeds", type=seeds_text, default=None,
                         help="log seeds per type (default: the backbone's phase-1 training seeds, 100-111 for pluto)")
+    parser.add_argument("--perturbed", type=non_negative_int, default=d.perturbed,
+                        help="perturbed copies of each log sample, the ego-state augmentation the backbone was "
+                             "trained with (2 for the shipped Pluto-like weights; default %(default)s: none)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--fusion", default=d.fusion)
     parser.add_argument("--interval", type=positive_int, default=d.interval, help="frames between pool slots")
@@ -273,7 +278,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     offsets = replayed_offsets(settings)
-    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, 0, config.past_view) for log in logs)
+    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view) for log in logs)
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
                                                                   settings.rollout_labels, settings.rollout_reactive)])
