@@ -413,3 +413,21 @@ def test_freezing_samples_in_chunks_gives_the_numbers_of_one_pass(tmp_path: obje
         assert torch.equal(a["inputs"]["encoding"], b["inputs"]["encoding"])
         assert all(torch.equal(a["past"][o][k], b["past"][o][k]) for o in a["past"] for k in a["past"][o])
         assert "agents" not in b["past"][-5]  # only the frozen frame is kept of a past view
+
+
+def test_fine_tuning_on_perturbed_copies_as_the_backbone_was_trained(tmp_path: object) -> None:
+    """--perturbed N: each log sample and N perturbed copies of it (the backbone's own augmentation)."""
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+    from stplug.recipes.registry import get_backbone
+    from stplug.sim import generate_log, make_scenario
+
+    short, types = 2.0, ["following_lane_with_lead"]
+    runs = {n: finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perturbed=n), tmp_path / f"p{n}",  # type: ignore[operator]
+                                types, duration=short, progress=False) for n in (0, 2)}
+    assert runs[2].samples == 3 * runs[0].samples
+    log = generate_log(make_scenario(types[0], 100, duration=short))
+    made = get_backbone("pluto").samples([log], (-10,), 2, "own")
+    assert len(made) == runs[2].samples
+    plain, first_copy = made[0]["inputs"], made[1]["inputs"]
+    assert not all(torch.equal(plain[k], first_copy[k]) for k in plain)  # a copy's scene is seen from a moved pose
+    assert not torch.equal(made[0]["target"], made[1]["target"])  # and its target leads back to the log
