@@ -10,8 +10,8 @@ the past slots replay the visited states at the slot offsets (the backbone's own
 Two labels (LABELS): ``plan``, the expert's 8 s plan from the state (what it intends, open loop),
 or ``driven``, the 8 s the expert then drives from the state in the same closed loop,
 replanning every 0.5 s as it does when it writes the logs (``stplug.sim.drive_branches``), so
-the label is of the log's own kind. The two differ by about 1.2 m (ADE over 8 s) on the
-shipped backbone's training states (docs/ablation-validation-format3.md). Non-reactive, a driven
+the label is of the log's own kind. The two differ by 1.77 m (ADE over 8 s) on the shipped
+backbone's 5,208 visited training states (docs/ablation-validation-format3.md). Non-reactive, a driven
 label from a state on the log is the log's own future (the logs' agents replay what they did);
 reactive, the agents drive with nuPlan's IDM and the expert's drive from the log's start state is
 1.75 m (ADE over 8 s; median 0.63) from its log.
@@ -140,15 +140,14 @@ def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], w
     if todo:
         rollouts = run_closed_loop([logs[i] for i in todo], backbone.drive(planner), reactive=reactive,
                                    label=f"self-rollout ({len(todo)} scenarios)")
-        states, names = [], []
         per_log: list[tuple[int, Log, np.ndarray]] = []
         for i, rollout in zip(todo, rollouts):
             log = visited_log(logs[i], rollout.ego, rollout.agents)
             frames = np.arange(log.start, log.start + len(rollout.ego), stride)  # as the log samples: the end too
             per_log.append((i, log, frames))
-            states += [log.observation(int(f)) for f in frames]
-            names += [f"{log.scenario.name}@{int(f)}" for f in frames]
         if labels == "plan":
+            states = [log.observation(int(f)) for _, log, frames in per_log for f in frames]
+            names = [f"{log.scenario.name}@{int(f)}" for _, log, frames in per_log for f in frames]
             with Progress(1, "expert labels") as bar:
                 futures = expert_futures(states, names)
                 bar.update()

@@ -69,6 +69,13 @@ class Planner(Protocol):
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray: ...
 
 
+def end_streams(planner: object, stream_ids: Sequence[str]) -> None:
+    """Tell ``planner`` that these streams are over, if it keeps per-stream state (an ``end`` method)."""
+    end = getattr(planner, "end", None)
+    if callable(end):
+        end(stream_ids)
+
+
 class PlannerError(RuntimeError):
     """A planner's output that the simulator cannot use (wrong shape, NaN), naming the scenario."""
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from .ego import PLAN_STEPS, plans_to_world
 from .geometry import Array, to_frame
-from .observation import Observation, Planner
+from .observation import Observation, Planner, end_streams
 from .state import EgoStates
 
 
@@ -52,6 +52,4 @@ class Replanning:
     def end(self, stream_ids: Sequence[str]) -> None:
         for sid in stream_ids:
             self.held.pop(sid, None)
-        end = getattr(self.planner, "end", None)
-        if callable(end):
-            end(stream_ids)
+        end_streams(self.planner, stream_ids)

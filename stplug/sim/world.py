@@ -36,7 +36,7 @@ from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, plan_to_world, plans_to_worl
 from .expert import ExpertPlanner
 from .geometry import Array, extrapolated_back, to_frame
 from .idm import NUPLAN_IDM, IDMParams
-from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans
+from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans, end_streams
 from .scenarios import DURATION, Scenario, make_scenario
 from .state import AgentStates, EgoStates
 FUTURE_STEPS = 80  # 8 s of future kept after the scenario's end (training targets)
@@ -417,9 +417,7 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     try:
         _drive(episodes, ids, planner, reactive, label, protocol)
     finally:  # an interrupted run must not leave its streams' history in the planner (e.g. an adapter's pool)
-        end = getattr(planner, "end", None)
-        if callable(end):
-            end(ids)
+        end_streams(planner, ids)
     return [e.rollout(e.seconds) for e in episodes]
 
 
@@ -459,9 +457,7 @@ def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool,
     try:
         _drive(episodes, ids, planner, reactive, label)
     finally:
-        end = getattr(planner, "end", None)
-        if callable(end):
-            end(ids)
+        end_streams(planner, ids)
     failed = [(i, e.error) for i, e in zip(ids, episodes) if e.error is not None]
     if failed:
         raise PlannerError(f"{len(failed)} branch(es) failed, first {failed[0][0]}: {failed[0][1]}")
