@@ -88,6 +88,9 @@ def _check_settings(settings: Any) -> None:
     if settings.speed_weight > 0:
         raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
                          f"supervised plan to take a speed-profile term (got --speed-weight {settings.speed_weight})")
+    if settings.consistency_weight > 0:
+        raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
+                         f"supervised plan to take a consistency term (got --consistency-weight {settings.consistency_weight})")
 
 
 def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:

@@ -75,7 +75,8 @@ def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
     """The fine-tuning loss for stplug.recipes.finetune's FinetuneSettings."""
     return PlutoLoss(planner.cfg.modes, comfort_weight=settings.comfort_weight,
                      comfort_smoothing=settings.comfort_smoothing, comfort=settings.comfort,
-                     comfort_heading=settings.comfort_heading == "channels", speed_weight=settings.speed_weight)
+                     comfort_heading=settings.comfort_heading == "channels", speed_weight=settings.speed_weight,
+                     consistency_weight=settings.consistency_weight)
 
 
 BACKBONE = Backbone(

@@ -4,7 +4,9 @@ A sample at log frame f holds, for every past slot offset o (negative frames, e.
 adapter's default interval 10, or (-5, -10, -15) for interval 5), the features of the logged
 observation at f + o under ``sample["past"][o]``, and ``sample["past_valid"][o]``: False where f + o
 lies before the log's start (an observation there would lack its full history; the log's first
-observation stands in and is masked).
+observation stands in and is masked), and ``sample["past_pose"][o]``: the past ego's (x, y, heading)
+in the present ego frame (what puts a plan made there into the present's frame,
+stplug.losses.consistency).
 """
 
 from __future__ import annotations
@@ -14,7 +16,9 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 import torch
 
+from stplug.sim.geometry import to_frame
 from stplug.sim.observation import Observation
+from stplug.sim.state import EgoStates
 from stplug.sim.world import Log
 
 PastOffsets = int | Sequence[int] | None  # one offset, several, or none (no history by replay)
@@ -35,11 +39,21 @@ def as_offsets(past: PastOffsets) -> tuple[int, ...]:
     return offsets
 
 
+def past_pose(past: EgoStates, present: EgoStates) -> np.ndarray:
+    """The pose (x, y, heading) (3,) of one ego state ``past`` in the ego frame of ``present`` (float32)."""
+    xy, heading = to_frame(past.xy, past.heading, present.xy, float(present.heading))
+    return np.array([xy[0], xy[1], heading], np.float32)
+
+
 def add_past(sample: dict[str, object], log: Log, frame: int, offsets: Sequence[int],
-             build: Callable[[Observation], Mapping[str, np.ndarray]]) -> None:
-    """Give ``sample`` (at ``frame`` of ``log``) the features ``build(observation)`` of each past offset."""
+             build: Callable[[Observation], Mapping[str, np.ndarray]], present: EgoStates | None = None) -> None:
+    """Give ``sample`` (at ``frame`` of ``log``) the features ``build(observation)`` of each past offset and
+    the past ego's pose in the present ego frame; ``present``: the sample's ego state (default the log's at
+    ``frame``; a perturbed sample's moved pose)."""
     if not offsets:
         return
-    sample["past"] = {o: {k: torch.as_tensor(v) for k, v in build(log.observation(max(frame + o, log.start))).items()}
-                      for o in offsets}
+    now = log.ego[frame] if present is None else present
+    frames = {o: max(frame + o, log.start) for o in offsets}
+    sample["past"] = {o: {k: torch.as_tensor(v) for k, v in build(log.observation(f)).items()} for o, f in frames.items()}
     sample["past_valid"] = {o: torch.tensor(frame + o >= log.start) for o in offsets}
+    sample["past_pose"] = {o: torch.as_tensor(past_pose(log.ego[f], now)) for o, f in frames.items()}

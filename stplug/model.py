@@ -505,6 +505,19 @@ class STModel(nn.Module):
             out[PAST_KEYS] = keys
         return out
 
+    @torch.no_grad()
+    def backbone_plan(self, batch: Any) -> Tensor:
+        """The frozen backbone's best-scored candidate for a batch: (b, T, C) in the tap's trajectory channels.
+
+        The planner alone (no adapter, no history), as ``disabled()`` calls it; e.g. the plan made at a
+        past frame, for a consistency term (stplug.losses.consistency)."""
+        roles = ("planning", "query_mask", "trajectory", "score")
+        session = CaptureSession(self.planner, self.tap, roles, self.config.check_finite)
+        session.run(batch)
+        session.require(("trajectory", "score"))
+        found = candidates(self.tap, session.values, session.axis_sizes())
+        return Captured(session.value("planning"), None, found.trajectory, found.score, found.mode_padding).best()
+
     def _replay_frames(self, context: _Replay) -> dict[int, list[Frame | None]]:
         """Each past batch's frames (run through the frozen backbone unless precomputed): {offset: per-row frames}."""
         frames: dict[int, list[Frame | None]] = {}

@@ -128,7 +128,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         variants = [(obs, future)] + [perturb(obs, future, rng) for _ in range(perturbed)]
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
-            add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view))
+            add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
             samples.append(sample)
     return samples
 
@@ -148,7 +148,7 @@ def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig
         for k, frame in enumerate(int(f) for f in frames):
             obs = log.observation(frame)
             sample = _sample(log, frame, obs, futures[k], cfg)
-            add_past(sample, log, frame, offsets, _past_builder(cfg, obs, past_view))
+            add_past(sample, log, frame, offsets, _past_builder(cfg, obs, past_view), obs.ego_now)
             samples.append(sample)
     return samples
 

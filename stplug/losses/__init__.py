@@ -29,13 +29,14 @@ from .comfort import (
     unwrap,
     wrap_angle,
 )
+from .consistency import consistency_loss, rows_with_overlap, shift_past_plan
 from .imitation import TargetSelector, average_displacement, imitation_loss, winner_takes_all
 from .speed import speed_profile_loss, step_speeds
 
 __all__ = [
     "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
-    "comfort_excess", "comfort_loss", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
-    "kinematics", "relative_comfort_loss", "speed_profile_loss", "step_speeds", "unwrap", "winner_takes_all",
+    "comfort_excess", "comfort_loss", "consistency_loss", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
+    "kinematics", "relative_comfort_loss", "shift_past_plan", "speed_profile_loss", "step_speeds", "unwrap", "winner_takes_all",
     "wrap_angle",
 ]
 ComfortMode = Literal["hinge", "relative"]
@@ -62,6 +63,10 @@ class PlanningLoss:
     speed_weight > 0 adds the speed-profile term on the same candidate: smooth-L1 between its step speeds
     and the ground truth's, the step from the present pose included with prepend_origin
     (stplug.losses.speed: what ties a plan's start to the ego's present speed).
+    consistency_weight > 0 adds the consistency term on the same candidate: smooth-L1 between its positions
+    and the plan made at the past slot, batch["past_plan"] (b, T, 2) on the present's time grid with
+    batch["past_plan_mask"] (b, T) over their overlap (stplug.losses.consistency), averaged over the rows
+    that have one.
     """
 
     def __init__(
@@ -77,6 +82,7 @@ class PlanningLoss:
         comfort: ComfortMode = "hinge",
         comfort_heading: bool = True,
         speed_weight: float = 0.0,
+        consistency_weight: float = 0.0,
     ) -> None:
         self.channels = tuple(channels.split()) if isinstance(channels, str) else tuple(channels)
         if "x" not in self.channels or "y" not in self.channels:
@@ -97,6 +103,9 @@ class PlanningLoss:
         if not speed_weight >= 0:
             raise ValueError(f"speed_weight must be a number >= 0, got {speed_weight!r}")
         self.speed_weight = speed_weight
+        if not consistency_weight >= 0:
+            raise ValueError(f"consistency_weight must be a number >= 0, got {consistency_weight!r}")
+        self.consistency_weight = consistency_weight
 
     @classmethod
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
@@ -147,8 +156,29 @@ class PlanningLoss:
             speed = speed_profile_loss(xy, target_xy, valid, self.dt).mean()
             total = total + self.speed_weight * speed
             logs["speed"] = float(speed.detach())
+        if self.consistency_weight:
+            consistency = self._consistency(trajectory, terms["index"], batch)
+            total = total + self.consistency_weight * consistency
+            logs["consistency"] = float(consistency.detach())
         logs["loss"] = float(total.detach())
         return total, logs
+
+    def _consistency(self, trajectory: Tensor, index: Tensor, batch: Mapping[str, Any]) -> Tensor:
+        """The consistency term of the supervised candidates (b,) -> a scalar over the rows with a past plan."""
+        missing = [k for k in ("past_plan", "past_plan_mask") if k not in batch]
+        if missing:
+            raise KeyError(f"PlanningLoss(consistency_weight > 0) needs batch[{missing[0]!r}] (the plan made at the past "
+                           f"slot, stplug.recipes.past_frames.with_past_plans); the batch has keys {sorted(batch)}")
+        rows = torch.arange(trajectory.shape[0], device=trajectory.device)
+        chosen = trajectory[rows, index]  # (b, T, C)
+        xy = chosen[..., [self.channels.index("x"), self.channels.index("y")]]
+        past = batch["past_plan"].to(xy.device, xy.dtype)
+        valid = torch.as_tensor(batch["past_plan_mask"], device=xy.device).bool()
+        if past.shape != xy.shape:
+            raise ValueError(f"batch['past_plan'] must be (b, T, 2) = {tuple(xy.shape)}, got {tuple(past.shape)}")
+        per_row = consistency_loss(xy, past, valid)
+        have = rows_with_overlap(valid).to(per_row.dtype)
+        return (per_row * have).sum() / have.sum().clamp(min=1.0)
 
     def _pose_mask(self, mask: Tensor | None, device: torch.device) -> Tensor | None:
         """The target mask (b, T) on the poses' grid (b, T'): the prepended origin always valid."""

@@ -51,7 +51,7 @@ from stplug.utils.arguments import (
 )
 
 from .logs import logs_for, parse_seeds
-from .past_frames import with_past_frames
+from .past_frames import with_past_frames, with_past_plans
 from .registry import Backbone, get_backbone
 from .self_rollout import LABELS as ROLLOUT_LABELS
 from .self_rollout import self_rollout_visits
@@ -61,6 +61,7 @@ WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
+CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
 DEFAULT_ROLLOUT_LABELS = "plan"
 SELF_ROLLOUT_STRIDE = 5  # closed-loop steps between labelled visited states (0.5 s, as the log samples)
@@ -83,6 +84,7 @@ class FinetuneSettings:
     comfort_smoothing: str = "nuplan"
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
     speed_weight: float = 0.0  # the speed-profile term (stplug.losses.speed); 0: off
+    consistency_weight: float = 0.0  # the consistency term against the nearest past slot's plan; 0: off
     history: str = "replay"
     rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
@@ -93,7 +95,7 @@ class FinetuneSettings:
     def __post_init__(self) -> None:
         checks = [("epochs", self.epochs >= 1), ("perturbed", self.perturbed >= 0), ("interval", self.interval >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
-                  ("speed_weight", self.speed_weight >= 0),
+                  ("speed_weight", self.speed_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES),
@@ -105,6 +107,11 @@ class FinetuneSettings:
             if getattr(self, name) != neutral and self.history != "self-rollout":
                 raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
                                  f"history={self.history!r} has none (use history='self-rollout')")
+        if self.consistency_weight > 0 and (self.history not in CONSISTENT or self.interval >= WINDOW):
+            raise ValueError(f"FinetuneSettings: consistency_weight={self.consistency_weight!r} compares the plan with "
+                             "the one made at the nearest past slot, which needs a logged past slot in the window "
+                             f"(history {' or '.join(CONSISTENT)}, interval < {WINDOW}); got history={self.history!r}, "
+                             f"interval={self.interval!r}")
         bad = [name for name, ok in checks if not ok]
         if bad:
             hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
@@ -147,6 +154,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-weight", type=non_negative_float, default=d.speed_weight,
                         help="weight of the speed-profile term: the supervised plan's step speeds against the "
                              "ground truth's, from the present pose on (stplug.losses.speed; default %(default)s: off)")
+    parser.add_argument("--consistency-weight", type=non_negative_float, default=d.consistency_weight,
+                        help="weight of the consistency term: the supervised plan against the frozen backbone's plan "
+                             "made at the nearest past slot, over their common future (stplug.losses.consistency; "
+                             "default %(default)s: off)")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
     parser.add_argument("--rollout-labels", choices=ROLLOUT_LABELS, default=d.rollout_labels,
                         help="--history self-rollout: label a visited state with the expert's 8 s plan from it "
@@ -221,6 +232,11 @@ def hiding_history(share: float, seed: int, collate: Callable[[list[Any]], Any] 
     return hide
 
 
+def consistency_offset(settings: FinetuneSettings) -> int | None:
+    """The past slot whose plan the consistency term compares with (the nearest one), or None when it is off."""
+    return -settings.interval if settings.consistency_weight > 0 else None
+
+
 @dataclass
 class Finetuned:
     model: stplug.STModel
@@ -241,9 +257,10 @@ def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any],
 
 
 def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[list[Any]],
-                   chunk: int = FROZEN_CHUNK) -> list[Any]:
+                   chunk: int = FROZEN_CHUNK, plan_offset: int | None = None) -> list[Any]:
     """The samples of ``groups`` (in order) with what the frozen backbone computes of them done once: its
-    ``frozen_cache`` (the Pluto-like encoder's output), then the past frames' planning frames.
+    ``frozen_cache`` (the Pluto-like encoder's output), with ``plan_offset`` the plan it makes at that past
+    slot (with_past_plans, for the consistency term), then the past frames' planning frames.
 
     ``chunk`` samples at a time, so that the raw past features (about 40 kB per frame for the Pluto-like
     planner: 4 GB for interval 1's 19 past slots over 5,208 samples) never pile up; a multiple of the
@@ -253,7 +270,10 @@ def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[l
     pending: list[Any] = []
 
     def freeze(part: list[Any]) -> None:
-        out.extend(with_past_frames(model, backbone.frozen_cache(model.planner, part)))
+        cached = backbone.frozen_cache(model.planner, part)
+        if plan_offset is not None:
+            cached = with_past_plans(model, cached, plan_offset)
+        out.extend(with_past_frames(model, cached))
 
     for group in groups:
         pending += group
@@ -286,7 +306,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     model = stplug.attach(backbone.load(weights), config=config)
     if progress:
         model.print_trainable_parameters()
-    samples = frozen_samples(backbone, model, groups)
+    samples = frozen_samples(backbone, model, groups, plan_offset=consistency_offset(settings))
     loss = backbone.loss(model.planner, settings)
     result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, seed=settings.seed,
                              checkpoint_dir=out / "checkpoints", resume=False, progress=progress,
