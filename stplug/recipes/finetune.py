@@ -11,7 +11,9 @@ term: with weight 1 both the hinge and LHPF's relative term ("relative": only
 discomfort the expert does not show) made the shipped backbone drive worse on the
 validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight``
 switches it on; ``--speed-weight`` adds the speed-profile term (stplug.losses.speed; off: worse on
-validation at every weight tried). History by
+validation at every weight tried); ``--consistency-weight`` the consistency term (stplug.losses.consistency:
+the supervised plan against the frozen backbone's plan made at the nearest past slot, over their common
+future; off by default). History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
