@@ -56,7 +56,8 @@ FORMAT = 1  # of the run records; part of every run's key
 # settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
 # so every run recorded before the setting existed keeps its key (and is not recomputed)
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
-                                           "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0}
+                                           "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
+                                           "lr": 1e-3}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"

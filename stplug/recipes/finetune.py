@@ -49,7 +49,8 @@ from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
 from stplug.utils.arguments import (
-    existing_file, non_negative_float, non_negative_int, output_folder, positive_int, seeds_text, share,
+    existing_file, non_negative_float, non_negative_int, output_folder, positive_float, positive_int, seeds_text,
+    share,
 )
 
 from .logs import logs_for, parse_seeds
@@ -79,6 +80,7 @@ class FinetuneSettings:
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
     perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
     epochs: int = 5
+    lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
     interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
     comfort: str = "relative"  # the comfort term when comfort_weight > 0
@@ -95,7 +97,8 @@ class FinetuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        checks = [("epochs", self.epochs >= 1), ("perturbed", self.perturbed >= 0), ("interval", self.interval >= 1),
+        checks = [("epochs", self.epochs >= 1), ("lr", self.lr > 0), ("perturbed", self.perturbed >= 0),
+                  ("interval", self.interval >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
                   ("speed_weight", self.speed_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
@@ -142,6 +145,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="perturbed copies of each log sample, the ego-state augmentation the backbone was "
                              "trained with (2 for the shipped Pluto-like weights; default %(default)s: none)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
+    parser.add_argument("--lr", type=positive_float, default=d.lr,
+                        help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
     parser.add_argument("--fusion", default=d.fusion)
     parser.add_argument("--interval", type=positive_int, default=d.interval, help="frames between pool slots")
     parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
@@ -310,7 +315,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
         model.print_trainable_parameters()
     samples = frozen_samples(backbone, model, groups, plan_offset=consistency_offset(settings))
     loss = backbone.loss(model.planner, settings)
-    result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, seed=settings.seed,
+    result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, lr=settings.lr, seed=settings.seed,
                              checkpoint_dir=out / "checkpoints", resume=False, progress=progress,
                              collate=hiding_history(settings.history_dropout, settings.seed))
     model.save_adapter(out / "adapter")
