@@ -173,3 +173,24 @@ def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(mon
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
     key = Run(FinetuneSettings(interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
     assert key == "b671ff7e097ddbc6"  # a one-slot run keeps the key it had before every slot was replayed
+
+
+def test_the_learning_rate_setting_scales_the_whole_schedule_and_keys_runs_of_its_own(
+        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """--lr is the peak of the same warm-up + cosine schedule; at the default a run keeps its old key."""
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    lrs = {}
+    for lr in (1e-3, 1e-2):
+        done = finetune_adapter(FinetuneSettings(lr=lr, epochs=3, finetune_seeds="100"), tmp_path / f"lr{lr}",
+                                ["following_lane_with_lead"], duration=1.0, progress=False)
+        lrs[lr] = [epoch["lr"] for epoch in done.result.history]
+    assert lrs[1e-2][0] == pytest.approx(10 * lrs[1e-3][0], rel=1e-6)  # the same warm-up, ten times higher
+    assert max(lrs[1e-2]) <= 1e-2 and max(lrs[1e-3]) <= 1e-3  # the setting is the schedule's peak
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    assert Run(FinetuneSettings(lr=1e-3), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    with pytest.raises(ValueError, match="lr=0"):
+        FinetuneSettings(lr=0)

@@ -41,6 +41,7 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
     (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
     (["finetune", "--speed-weight", "-1"], "--speed-weight: '-1' is not a number >= 0"),
+    (["finetune", "--lr", "0"], "--lr: '0' is not a number > 0"),
     (["finetune", "--consistency-weight", "-1"], "--consistency-weight: '-1' is not a number >= 0"),
     (["finetune", "--consistency-weight", "0.1", "--interval", "20"], "needs a logged past slot in the window"),
     (["finetune", "--rollout-labels", "driven"], "rollout_labels='driven' sets up self-rollout samples"),
