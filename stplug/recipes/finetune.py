@@ -82,6 +82,7 @@ class FinetuneSettings:
     epochs: int = 5
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
+    decoder_layers: int = 1  # the adapter's spatio-temporal decoder depth (STConfig.decoder_layers; the paper: 4)
     interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
     comfort: str = "relative"  # the comfort term when comfort_weight > 0
     comfort_weight: float = 0.0  # off by default: measured worse at 1.0 (hinge and relative)
@@ -98,7 +99,7 @@ class FinetuneSettings:
 
     def __post_init__(self) -> None:
         checks = [("epochs", self.epochs >= 1), ("lr", self.lr > 0), ("perturbed", self.perturbed >= 0),
-                  ("interval", self.interval >= 1),
+                  ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
                   ("speed_weight", self.speed_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
@@ -148,6 +149,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
     parser.add_argument("--fusion", default=d.fusion)
+    parser.add_argument("--decoder-layers", type=positive_int, default=d.decoder_layers,
+                        help="depth of the adapter's spatio-temporal decoder (default %(default)s; the paper mirrors "
+                             "Pluto's 4)")
     parser.add_argument("--interval", type=positive_int, default=d.interval, help="frames between pool slots")
     parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
                         help="relative (default, LHPF's code): smooth-L1 between the plan's and the ground truth's "
@@ -299,6 +303,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     ``seeds`` and ``epochs`` override the settings' (the demo's --quick)."""
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
+                             decoder_layers=settings.decoder_layers,
                              history="duplicate" if settings.history == "duplicate" else "current",
                              past_view=past_view_of(settings.history),
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
