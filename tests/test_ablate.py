@@ -194,3 +194,22 @@ def test_the_learning_rate_setting_scales_the_whole_schedule_and_keys_runs_of_it
     assert Run(FinetuneSettings(lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
     with pytest.raises(ValueError, match="lr=0"):
         FinetuneSettings(lr=0)
+
+
+def test_the_decoder_depth_setting_builds_that_adapter_and_keys_runs_of_its_own(monkeypatch: pytest.MonkeyPatch,
+                                                                                 tmp_path: Path) -> None:
+    import stplug.files
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    done = finetune_adapter(FinetuneSettings(decoder_layers=2, epochs=1, finetune_seeds="100"), tmp_path / "d2",
+                            ["following_lane_with_lead"], duration=1.0, progress=False)
+    assert done.model.config.decoder_layers == 2
+    saved = stplug.files.read_adapter(tmp_path / "d2" / "adapter")  # what the drivers that load it will build
+    assert saved.config.decoder_layers == 2
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    assert Run(FinetuneSettings(decoder_layers=1), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    with pytest.raises(ValueError, match="decoder_layers=0"):
+        FinetuneSettings(decoder_layers=0)

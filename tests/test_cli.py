@@ -42,6 +42,7 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
     (["finetune", "--speed-weight", "-1"], "--speed-weight: '-1' is not a number >= 0"),
     (["finetune", "--lr", "0"], "--lr: '0' is not a number > 0"),
+    (["finetune", "--decoder-layers", "0"], "--decoder-layers: '0' is not an integer >= 1"),
     (["finetune", "--consistency-weight", "-1"], "--consistency-weight: '-1' is not a number >= 0"),
     (["finetune", "--consistency-weight", "0.1", "--interval", "20"], "needs a logged past slot in the window"),
     (["finetune", "--rollout-labels", "driven"], "rollout_labels='driven' sets up self-rollout samples"),
