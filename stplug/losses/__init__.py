@@ -29,7 +29,7 @@ from .comfort import (
     unwrap,
     wrap_angle,
 )
-from .consistency import consistency_loss, rows_with_overlap, shift_past_plan
+from .consistency import consistency_loss, shift_past_plan
 from .imitation import TargetSelector, average_displacement, imitation_loss, winner_takes_all
 from .speed import speed_profile_loss, step_speeds
 
@@ -139,9 +139,11 @@ class PlanningLoss:
         logs = {"imitation": float(imitation.detach()), "reg": float(terms["reg"].detach())}
         if "cls" in terms:
             logs["cls"] = float(terms["cls"].detach())
-        if self.comfort_weight or self.speed_weight:
+        if self.comfort_weight or self.speed_weight or self.consistency_weight:
             rows = torch.arange(trajectory.shape[0], device=trajectory.device)
-            xy, heading = self._poses(trajectory[rows, terms["index"]])  # the supervised candidate (b, T', 2)
+            chosen = trajectory[rows, terms["index"]]  # the supervised candidate (b, T, C)
+        if self.comfort_weight or self.speed_weight:
+            xy, heading = self._poses(chosen)  # (b, T', 2)
             target_xy, target_heading = self._poses(target)
             valid = self._pose_mask(mask, trajectory.device)
         if self.comfort_weight:
@@ -157,27 +159,25 @@ class PlanningLoss:
             total = total + self.speed_weight * speed
             logs["speed"] = float(speed.detach())
         if self.consistency_weight:
-            consistency = self._consistency(trajectory, terms["index"], batch)
+            consistency = self._consistency(chosen, batch)
             total = total + self.consistency_weight * consistency
             logs["consistency"] = float(consistency.detach())
         logs["loss"] = float(total.detach())
         return total, logs
 
-    def _consistency(self, trajectory: Tensor, index: Tensor, batch: Mapping[str, Any]) -> Tensor:
-        """The consistency term of the supervised candidates (b,) -> a scalar over the rows with a past plan."""
+    def _consistency(self, chosen: Tensor, batch: Mapping[str, Any]) -> Tensor:
+        """The consistency term of the supervised candidates (b, T, C): a scalar over the rows with a past plan."""
         missing = [k for k in ("past_plan", "past_plan_mask") if k not in batch]
         if missing:
             raise KeyError(f"PlanningLoss(consistency_weight > 0) needs batch[{missing[0]!r}] (the plan made at the past "
                            f"slot, stplug.recipes.past_frames.with_past_plans); the batch has keys {sorted(batch)}")
-        rows = torch.arange(trajectory.shape[0], device=trajectory.device)
-        chosen = trajectory[rows, index]  # (b, T, C)
-        xy = chosen[..., [self.channels.index("x"), self.channels.index("y")]]
+        xy = self._xy(chosen)
         past = batch["past_plan"].to(xy.device, xy.dtype)
         valid = torch.as_tensor(batch["past_plan_mask"], device=xy.device).bool()
         if past.shape != xy.shape:
             raise ValueError(f"batch['past_plan'] must be (b, T, 2) = {tuple(xy.shape)}, got {tuple(past.shape)}")
         per_row = consistency_loss(xy, past, valid)
-        have = rows_with_overlap(valid).to(per_row.dtype)
+        have = valid.any(-1).to(per_row.dtype)  # rows whose past plan overlaps the present one
         return (per_row * have).sum() / have.sum().clamp(min=1.0)
 
     def _pose_mask(self, mask: Tensor | None, device: torch.device) -> Tensor | None:
@@ -187,11 +187,15 @@ class PlanningLoss:
         valid = mask.to(device).bool()
         return torch.cat([valid.new_ones(valid.shape[0], 1), valid], 1) if self.prepend_origin else valid
 
+    def _xy(self, trajectory: Tensor) -> Tensor:
+        """The (x, y) channels (..., T, 2) of trajectories (..., T, C) in the tap's channels."""
+        return trajectory[..., [self.channels.index("x"), self.channels.index("y")]]
+
     def _poses(self, trajectory: Tensor) -> tuple[Tensor, Tensor | None]:
         """Positions (b, T', 2) and headings (b, T') or None of trajectories (b, T, C) in the tap's channels;
         T' = T + 1 with the origin in front (prepend_origin). Headings are read from the heading channels
         when ``comfort_heading`` and the channels have them, else derived from the positions."""
-        xy = trajectory[..., [self.channels.index("x"), self.channels.index("y")]]
+        xy = self._xy(trajectory)
         heading = heading_from_channels(trajectory, self.channels) if self.comfort_heading else None
         if self.prepend_origin:
             xy = torch.cat([xy.new_zeros(xy.shape[0], 1, 2), xy], dim=1)

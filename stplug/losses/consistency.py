@@ -66,9 +66,4 @@ def consistency_loss(xy: Tensor, past_xy: Tensor, valid: Tensor) -> Tensor:
     return (per_step * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
 
 
-def rows_with_overlap(valid: Tensor) -> Tensor:
-    """(b,) True for rows whose past plan overlaps the present one at any step."""
-    return valid.bool().any(-1)
-
-
-__all__ = ["consistency_loss", "rows_with_overlap", "shift_past_plan"]
+__all__ = ["consistency_loss", "shift_past_plan"]

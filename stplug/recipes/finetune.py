@@ -5,7 +5,9 @@
 Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the paper
 fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
 weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
-augmentation of the backbone's own training: off, worse on validation at N = 2), sum fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
+augmentation of the backbone's own training: off, worse on validation at N = 2), sum
+fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
+window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
 term: with weight 1 both the hinge and LHPF's relative term ("relative": only
 discomfort the expert does not show) made the shipped backbone drive worse on the
@@ -113,7 +115,7 @@ class FinetuneSettings:
             if getattr(self, name) != neutral and self.history != "self-rollout":
                 raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
                                  f"history={self.history!r} has none (use history='self-rollout')")
-        if self.consistency_weight > 0 and (self.history not in CONSISTENT or self.interval >= WINDOW):
+        if self.consistency_weight > 0 and (self.history not in CONSISTENT or not replayed_offsets(self)):
             raise ValueError(f"FinetuneSettings: consistency_weight={self.consistency_weight!r} compares the plan with "
                              "the one made at the nearest past slot, which needs a logged past slot in the window "
                              f"(history {' or '.join(CONSISTENT)}, interval < {WINDOW}); got history={self.history!r}, "
