@@ -54,10 +54,11 @@ def _own_view_only(past_view: str) -> None:
         raise ValueError(f"the PGP-like backbone builds past frames in their own frame only (asked for {past_view!r})")
 
 
-def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
-             ) -> list[dict[str, Any]]:
-    if perturbed:
-        raise ValueError(f"the PGP-like backbone has no perturbed samples (asked for {perturbed} per sample)")
+def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
+             speed_warped: int = 0) -> list[dict[str, Any]]:
+    if perturbed or speed_warped:
+        raise ValueError("the PGP-like backbone has no perturbed or speed-warped samples "
+                         f"(asked for {perturbed} and {speed_warped} per sample)")
     _own_view_only(past_view)
     return collate_logs(logs, past_offsets=past_offsets)  # type: ignore[return-value]
 
@@ -85,6 +86,8 @@ def _check_settings(settings: Any) -> None:
                          f"(got --comfort-weight {settings.comfort_weight})")
     if settings.perturbed > 0:
         raise ValueError(f"the PGP-like backbone has no perturbed samples (got --perturbed {settings.perturbed})")
+    if settings.speed_warped > 0:
+        raise ValueError(f"the PGP-like backbone has no speed-warped samples (got --speed-warped {settings.speed_warped})")
     if settings.speed_weight > 0:
         raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
                          f"supervised plan to take a speed-profile term (got --speed-weight {settings.speed_weight})")

@@ -57,9 +57,10 @@ class PlutoLoss(PlanningLoss):
         return r * self.modes + m
 
 
-def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
-             ) -> list[dict[str, Any]]:
-    return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view)  # type: ignore[return-value]
+def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
+             speed_warped: int = 0) -> list[dict[str, Any]]:
+    return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view,  # type: ignore[return-value]
+                        speed_warped=speed_warped)
 
 
 def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:

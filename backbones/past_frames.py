@@ -46,14 +46,20 @@ def past_pose(past: EgoStates, present: EgoStates) -> np.ndarray:
 
 
 def add_past(sample: dict[str, object], log: Log, frame: int, offsets: Sequence[int],
-             build: Callable[[Observation], Mapping[str, np.ndarray]], present: EgoStates | None = None) -> None:
+             build: Callable[[Observation], Mapping[str, np.ndarray]], present: EgoStates | None = None,
+             observe: Callable[[int], Observation | None] | None = None) -> None:
     """Give ``sample`` (at ``frame`` of ``log``) the features ``build(observation)`` of each past offset and
     the past ego's pose in the present ego frame; ``present``: the sample's ego state (default the log's at
-    ``frame``; a perturbed sample's moved pose)."""
+    ``frame``; a perturbed sample's moved pose); ``observe(offset)``: the observation a past offset shows, None
+    where it lies before the log's start (default the log's own; a speed-warped sample's has the warped ego)."""
     if not offsets:
         return
     now = log.ego[frame] if present is None else present
-    frames = {o: max(frame + o, log.start) for o in offsets}
-    sample["past"] = {o: {k: torch.as_tensor(v) for k, v in build(log.observation(f)).items()} for o, f in frames.items()}
-    sample["past_valid"] = {o: torch.tensor(frame + o >= log.start) for o in offsets}
-    sample["past_pose"] = {o: torch.as_tensor(past_pose(log.ego[f], now)) for o, f in frames.items()}
+    if observe is None:
+        observe = lambda o: log.observation(frame + o) if frame + o >= log.start else None  # noqa: E731
+    seen = {o: observe(o) for o in offsets}
+    first = log.observation(log.start)  # stands in for a slot before the log's start (masked)
+    views = {o: first if view is None else view for o, view in seen.items()}
+    sample["past"] = {o: {k: torch.as_tensor(v) for k, v in build(view).items()} for o, view in views.items()}
+    sample["past_valid"] = {o: torch.tensor(view is not None) for o, view in seen.items()}
+    sample["past_pose"] = {o: torch.as_tensor(past_pose(view.ego_now, now)) for o, view in views.items()}

@@ -158,9 +158,9 @@ def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(mon
     backbone = finetune_module.get_backbone("pluto")
     original = backbone.samples
 
-    def spying(logs: object, offsets: tuple[int, ...], perturbed: int, view: str) -> list:
+    def spying(logs: object, offsets: tuple[int, ...], perturbed: int, view: str, speed_warped: int = 0) -> list:
         asked.append(offsets)
-        return original(logs, offsets, perturbed, view)  # type: ignore[arg-type]
+        return original(logs, offsets, perturbed, view, speed_warped=speed_warped)  # type: ignore[arg-type]
 
     monkeypatch.setattr(finetune_module, "get_backbone", lambda name: dataclasses.replace(backbone, samples=spying))
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))

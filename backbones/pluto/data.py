@@ -14,6 +14,10 @@ closed loop): the ego's present pose is moved by a random offset in its own fram
 and the target leaves the moved pose and blends smoothly back into the logged
 future within RECOVERY_STEPS, so the planner sees off-centre states with their
 way back.
+
+Speed-warped samples (``speed_warped`` copies; .speed_warp): the same frame at another ego speed, with
+a past and a future that agree with it, against the backbone's habit of planning the logged speed
+whatever its own.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, features_in_present_frame, future_target
+from .speed_warp import SpeedWarp, draw_scale
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
@@ -43,6 +48,7 @@ PERTURB_LATERAL = 1.0  # m, uniform +- across it
 PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
+SPEED_WARP_STREAM = 4242  # random stream of the speed warps' scales
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
@@ -112,16 +118,19 @@ def _past_builder(cfg: FeatureConfig, present: Observation, past_view: str) -> C
 
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
-                ) -> list[dict[str, object]]:
-    """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies
-    (reproducible from the scenario's seed; see the module docstring), and the frames at
-    ``past_offsets`` (stplug.backbones.past_frames)."""
+                past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
+                speed_warped: int = 0) -> list[dict[str, object]]:
+    """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies and
+    ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
+    docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames)."""
     check_past_view(past_view)
+    if perturbed < 0 or speed_warped < 0:
+        raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
     offsets = as_offsets(past_offsets)
     samples = []
     end = log.start + int(round(log.scenario.duration / DT))
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
+    warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
     for frame in range(log.start, end + 1, stride):
         obs = log.observation(frame)
         future = log.ego[frame + 1 : frame + 1 + cfg.future_steps]
@@ -129,6 +138,13 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
+            samples.append(sample)
+        for _ in range(speed_warped):
+            warp = SpeedWarp(log, frame, draw_scale(warp_rng))
+            view = warp.observation()
+            sample = _sample(log, frame, view, warp.future(cfg.future_steps), cfg)
+            add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
+                     lambda o, w=warp: w.observation(o) if w.reaches_back(o) else None)
             samples.append(sample)
     return samples
 
@@ -170,9 +186,9 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own"
-                 ) -> list[dict[str, object]]:
+                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
+                 speed_warped: int = 0) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped)
     return out

@@ -57,7 +57,7 @@ FORMAT = 1  # of the run records; part of every run's key
 # so every run recorded before the setting existed keeps its key (and is not recomputed)
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
                                            "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
-                                           "lr": 1e-3, "decoder_layers": 1}
+                                           "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"

@@ -81,6 +81,7 @@ class FinetuneSettings:
     weights: str | None = None  # None: the backbone's shipped weights
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
     perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
+    speed_warped: int = 0  # speed-warped copies per log sample (the logged drive at another speed); 0: none
     epochs: int = 5
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
@@ -101,6 +102,7 @@ class FinetuneSettings:
 
     def __post_init__(self) -> None:
         checks = [("epochs", self.epochs >= 1), ("lr", self.lr > 0), ("perturbed", self.perturbed >= 0),
+                  ("speed_warped", self.speed_warped >= 0),
                   ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
                   ("speed_weight", self.speed_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
@@ -147,6 +149,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturbed", type=non_negative_int, default=d.perturbed,
                         help="perturbed copies of each log sample, the ego-state augmentation the backbone was "
                              "trained with (2 for the shipped Pluto-like weights; default %(default)s: none)")
+    parser.add_argument("--speed-warped", type=non_negative_int, default=d.speed_warped,
+                        help="speed-warped copies of each log sample: the same place at 0.6-1.2 times the logged "
+                             "speed, with a past and a way back to the logged speed that agree with it "
+                             "(stplug.backbones.pluto.speed_warp; default %(default)s: none)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
@@ -312,7 +318,8 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     offsets = replayed_offsets(settings)
-    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view) for log in logs)
+    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
+                                                    speed_warped=settings.speed_warped) for log in logs)
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
                                                                   settings.rollout_labels, settings.rollout_reactive)])

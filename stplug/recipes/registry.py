@@ -37,7 +37,8 @@ class Backbone:
     new           config -> an untrained planner
     load          weight file -> the frozen planner in eval mode (a clear ValueError for a wrong file)
     save          (planner, path, extra metadata) -> path, atomically
-    samples       (logs, past offsets (negative frames; () for none), perturbed copies, past_view) ->
+    samples       (logs, past offsets (negative frames; () for none), perturbed copies, past_view,
+                  speed_warped=0 copies (the logged drive at another speed around the sample's frame)) ->
                   training examples {"inputs", "target", "target_mask", "past"?: {offset: inputs},
                   "past_valid"?: {offset: bool}, ...}; past_view
                   "own" (a past frame in its own ego frame) or "current" (re-centred in the present's)
@@ -68,7 +69,7 @@ class Backbone:
     new: Callable[[Any], Any]
     load: Callable[[Path], Any]
     save: Callable[[Any, Path, Mapping[str, Any]], Path]
-    samples: Callable[[Sequence[Any], tuple[int, ...], int, str], list[Example]]
+    samples: Callable[..., list[Example]]  # (logs, offsets, perturbed, past_view, speed_warped=0)
     train: Callable[..., list[dict[str, float]]]
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
