@@ -5,7 +5,8 @@
 Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the paper
 fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
 weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
-augmentation of the backbone's own training: off, worse on validation at N = 2), sum
+augmentation of the backbone's own training: off, worse on validation at N = 2; ``--speed-warped N``
+N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
