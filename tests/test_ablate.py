@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from stplug.recipes.ablate import EvalSet, Run, configurations, parse_axis
 from stplug.recipes.stats import seed_scenario_interval
@@ -90,10 +91,10 @@ def test_interval_resamples_scenarios_and_seeds() -> None:
     assert lo < mean < hi
 
 
-def _ablate(out: Path, cache: Path) -> subprocess.CompletedProcess[str]:
+def _ablate(out: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
     return subprocess.run([sys.executable, "-m", "stplug", "ablate", "--quick", "--versus", "interval=20",
-                           "--out", str(out)], env=env,
+                           "--out", str(out), *extra], env=env,
                           capture_output=True, text=True, timeout=600)
 
 
@@ -119,6 +120,26 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     resumed = _ablate(out, cache)
     assert resumed.returncode == 0 and "4 of 5 runs cached" in resumed.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]  # same seeds, same run
+
+
+def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> None:
+    """--weights: every run, the backbone's own included, is of that file, and recorded with its SHA-256."""
+    import hashlib
+
+    from stplug.recipes.registry import get_backbone
+
+    backbone = get_backbone("pluto")
+    planner = backbone.load(backbone.weights)
+    with torch.no_grad():
+        planner.score_head[-1].bias += 1.0  # other weights, same shapes (every score moved alike)
+    other = backbone.save(planner, tmp_path / "other.safetensors", {"command": "test"})
+    done = _ablate(tmp_path / "grid", tmp_path / "cache", "--weights", str(other))
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    records = [json.loads(p.read_text()) for p in sorted((tmp_path / "grid" / "runs").glob("*.json"))]
+    sha = hashlib.sha256(other.read_bytes()).hexdigest()
+    assert len(records) == 5 and all(r["weights_sha256"] == sha for r in records)
+    assert all(r["settings"]["weights"] == str(other) for r in records if r["kind"] == "adapter")
+    assert all("--weights" in r["command"] for r in records)
 
 
 def test_finetune_settings_refuse_bad_values() -> None:

@@ -50,6 +50,7 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["finetune", "--history", "self-rollout", "--rollout-labels", "dreamt"], "invalid choice: 'dreamt'"),
     (["finetune", "--perturbed", "-1"], "--perturbed: '-1' is not an integer >= 0"),
     (["finetune", "--speed-warped", "-1"], "--speed-warped: '-1' is not an integer >= 0"),
+    (["ablate", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
     (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
     (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
     (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),

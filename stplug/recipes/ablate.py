@@ -45,7 +45,7 @@ from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
-from .finetune import FinetuneSettings, finetune_adapter, replayed_offsets, resolve
+from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
@@ -363,6 +363,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-seeds", type=seeds_text, default=None, help=f"per type (default {VALIDATION_SEEDS}, --test {TEST_SEEDS})")
     parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
     add_backbone_argument(parser)
+    parser.add_argument("--weights", type=existing_file_text, default=None,
+                        help="the frozen backbone's weight file (default: the shipped weights); a run's key holds "
+                             "the file's SHA-256, so runs on other weights are never taken for these")
     parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--versus", default=None, metavar="LABEL",
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
@@ -376,7 +379,7 @@ def main(argv: list[str] | None = None) -> None:
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")
 
-    base = FinetuneSettings(backbone=args.backbone)
+    base = FinetuneSettings(backbone=args.backbone, weights=args.weights)
     types = tuple(args.types)
     if args.quick:
         base = replace(base, finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
