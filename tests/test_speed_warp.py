@@ -76,6 +76,7 @@ def test_the_warped_drive_is_one_consistent_drive_along_the_logged_path(log, sca
 def test_a_warped_past_before_the_log_is_masked(log) -> None:  # type: ignore[no-untyped-def]
     fast = SpeedWarp(log, log.start + 11, 1.2)  # 1 s back it would be 1.2 s back in the log: before its start
     assert not fast.reaches_back(-10) and SpeedWarp(log, log.start + 12, 1.2).reaches_back(-10)
+    assert fast.past_observation(-10) is None and SpeedWarp(log, log.start + 12, 1.2).past_observation(-10) is not None
     with pytest.raises(ValueError, match="scale"):
         SpeedWarp(log, log.start, 0.0)
 

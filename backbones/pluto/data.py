@@ -144,7 +144,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
             view = warp.observation()
             sample = _sample(log, frame, view, warp.future(cfg.future_steps), cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
-                     lambda o, w=warp: w.observation(o) if w.reaches_back(o) else None)
+                     warp.past_observation)
             samples.append(sample)
     return samples
 

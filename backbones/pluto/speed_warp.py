@@ -82,6 +82,10 @@ class SpeedWarp:
         ego = self.past_ego(offset + np.arange(-HISTORY_STEPS, 1))
         return replace(obs, ego=ego)
 
+    def past_observation(self, offset: int) -> Observation | None:
+        """observation(offset), or None where it lies before the logged scenario (add_past's ``observe``)."""
+        return self.observation(offset) if self.reaches_back(offset) else None
+
     # ---------------------------------------------------------------- future
     def recovery_steps(self) -> int:
         """Frames over which the rate blends back to 1: MIN_RECOVERY_STEPS, or more where the speed gap (at the
