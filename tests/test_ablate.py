@@ -66,6 +66,15 @@ def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_
     assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the settings existed
 
 
+def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
+    """--align-start-speed changes how every run (the backbone's too) is driven: other keys; without it, the old ones."""
+    plain = EvalSet(("following_lane_with_lead",), (300,))
+    assert Run(FinetuneSettings(), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    keys = {Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=s), ("following_lane_with_lead",), "sha",
+                fine_tune=tuned).key() for s in (None, 1.0, 2.0) for tuned in (True, False)}
+    assert len(keys) == 6
+
+
 def test_paired_difference_pairs_runs_by_seed() -> None:
     from stplug.recipes.ablate import paired_difference
 

@@ -34,6 +34,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
     (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
     (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+    (["eval", "--align-start-speed", "0"], "--align-start-speed: '0' is not a number > 0"),
+    (["ablate", "--align-start-speed", "-2"], "--align-start-speed: '-2' is not a number > 0"),
     (["openloop", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
     (["openloop", "--seeds", "5-1"], "the range '5-1' is empty"),
     (["finetune", "--history", "later"], "invalid choice: 'later'"),

@@ -42,9 +42,11 @@ from typing import Any
 import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
+from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
+from .evaluate import add_start_speed_argument
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
@@ -74,11 +76,12 @@ QUICK = {"types": ("following_lane_with_lead", "starting_left_turn", "waiting_fo
 
 @dataclass(frozen=True)
 class EvalSet:
-    """The scenarios every run of a grid is evaluated on."""
+    """The scenarios every run of a grid is evaluated on, and how its planners are driven there."""
 
     types: tuple[str, ...]
     seeds: tuple[int, ...]
     duration: float | None = None  # None: each scenario's own 15 s
+    align_start_s: float | None = None  # plans re-timed to start at the ego's speed (stplug.sim.start_speed); None: off
 
     def jobs(self) -> list[tuple[str, int]]:
         return [(t, s) for t in self.types for s in self.seeds]
@@ -101,6 +104,8 @@ class Run:
                      "backbone": self.settings.backbone,
                      "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
                      "train_types": list(self.train_types), "weights": self.weights_sha}
+        if self.evaluation.align_start_s is not None:  # runs driven before the option existed keep their keys
+            described["align_start_s"] = self.evaluation.align_start_s
         slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
         if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
             described["replayed_slots"] = slots
@@ -178,7 +183,8 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
             done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
         model, training = done.model, done.result.history
-    rows = evaluate({"planner": lambda: backbone.drive(model)}, logs,
+    driven = lambda: start_speed_aligned(backbone.drive(model), run.evaluation.align_start_s)  # noqa: E731
+    rows = evaluate({"planner": driven}, logs,
                     duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
     record = {
@@ -186,7 +192,7 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         "command": command, "settings": settings.to_dict() if run.fine_tune else None,
         "seed": settings.seed if run.fine_tune else None,
         "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
-                       "duration": run.evaluation.duration},
+                       "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
         "seconds": time.perf_counter() - started, "training": training, "scores": scores,
         "types": {r.scenario: r.scenario_type for r in rows},
@@ -370,6 +376,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--versus", default=None, metavar="LABEL",
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
+    add_start_speed_argument(parser)
     args = parser.parse_args(argv)
     protocol = get_backbone(args.backbone).protocol
     if protocol != "nuplan":
@@ -395,7 +402,8 @@ def main(argv: list[str] | None = None) -> None:
     seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
     eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
                                                    else TEST_SEEDS if args.test else VALIDATION_SEEDS))
-    evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None)  # type: ignore[arg-type]
+    evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None,  # type: ignore[arg-type]
+                         args.align_start_speed)
     sha = _weights_sha(base)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
@@ -423,10 +431,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.versus:
         table += "\n\n" + comparison(labelled, args.versus)
     which = "test" if args.test else "validation"
+    driving = ("" if args.align_start_speed is None else f" Every planner's plans re-timed to start at the ego's "
+               f"speed over {args.align_start_speed:g} s (--align-start-speed).")
     text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
             f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
-            f"this call.\n\n{table}\n")
+            f"this call.{driving}\n\n{table}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(args.out / "ablation.md", text.encode())
     write_csv(summaries, args.out / "ablation.csv")

@@ -13,7 +13,7 @@ from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.report import comfort_table, commonroad_table, markdown_table
 
 from stplug.files import AdapterFileError, read_adapter
-from stplug.utils.arguments import existing_file, existing_folder, positive_int, seeds_text
+from stplug.utils.arguments import existing_file, existing_folder, positive_float, positive_int, seeds_text
 
 from .logs import logs_for, parse_seeds
 from .registry import DrivenPlanner, get_backbone
@@ -22,6 +22,14 @@ from .workers import evaluate_in_workers
 
 EVAL_SEEDS = "0-1"
 EVAL_WORKERS = min(2, os.cpu_count() or 1)  # processes of one torch thread (benchmarks/closed_loop_speed.py)
+
+
+def add_start_speed_argument(parser: argparse.ArgumentParser) -> None:
+    """``--align-start-speed SECONDS``: the learned planners' plans re-timed to start at the ego's speed."""
+    parser.add_argument("--align-start-speed", type=positive_float, default=None, metavar="SECONDS",
+                        help="drive the backbone's (and the adapter's) plans re-timed to start at the ego's present "
+                             "speed, the offset fading over SECONDS (stplug.sim.start_speed; e.g. 2); default: off, "
+                             "the plans as the network makes them (LHPF's pure-learning protocol)")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -35,6 +43,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=positive_int, default=EVAL_WORKERS,
                         help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS}; "
                              "1: this process, all its threads)")
+    add_start_speed_argument(parser)
     args = parser.parse_args(argv)
     if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
         try:
@@ -45,9 +54,10 @@ def main(argv: list[str] | None = None) -> None:
     weights = args.weights or backbone.weights
     logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
                     backbone.log_duration)
-    planners: dict[str, Any] = {"expert": ExpertPlanner, "backbone": DrivenPlanner(backbone.name, weights)}
+    align = args.align_start_speed
+    planners: dict[str, Any] = {"expert": ExpertPlanner, "backbone": DrivenPlanner(backbone.name, weights, None, align)}
     if args.adapter is not None:
-        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter)
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align)
     rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
     print(table(rows))

@@ -15,6 +15,7 @@ from typing import Any
 
 from stplug.registry import ensure_entry_points
 from stplug.sim import SCENARIO_TYPES
+from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
 
@@ -110,15 +111,17 @@ class Backbone:
 class DrivenPlanner:
     """A picklable planner factory: the registered backbone ``backbone``'s frozen planner of ``weights``
     (wrapped by the adapter folder ``adapter`` when given) as a stplug.sim planner (worker processes
-    build their own)."""
+    build their own), its plans re-timed to start at the ego's speed over ``align_start_s`` seconds
+    when given (stplug.sim.start_speed)."""
 
     backbone: str
     weights: Path
     adapter: Path | None = None
+    align_start_s: float | None = None
 
     def __call__(self) -> Any:
         record = get_backbone(self.backbone)
-        return record.drive(record.frozen_model(self.weights, self.adapter))
+        return start_speed_aligned(record.drive(record.frozen_model(self.weights, self.adapter)), self.align_start_s)
 
 
 _BACKBONES: dict[str, Backbone] = {}
