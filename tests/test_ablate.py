@@ -75,6 +75,29 @@ def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
     assert len(keys) == 6
 
 
+def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import stplug.recipes.ablate as ablate
+    import stplug.sim.report as report
+    from stplug.sim.start_speed import StartSpeedAligned
+
+    driven: list[object] = []
+
+    def capture(planners: dict[str, object], *_: object, **__: object) -> list:
+        driven.extend(factory() for factory in planners.values())  # type: ignore[operator]
+        return []
+
+    monkeypatch.setattr(report, "evaluate", capture)
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    for align in (None, 2.0):
+        evaluation = EvalSet(("following_lane_with_lead",), (300,), align_start_s=align)
+        run = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha", fine_tune=False)
+        record = json.loads(ablate.execute(run, tmp_path, "test").read_text())
+        assert record["evaluation"]["align_start_s"] == align
+    assert [isinstance(p, StartSpeedAligned) for p in driven] == [False, True]
+    assert driven[1].blend_s == 2.0  # type: ignore[attr-defined]
+
+
 def test_paired_difference_pairs_runs_by_seed() -> None:
     from stplug.recipes.ablate import paired_difference
 

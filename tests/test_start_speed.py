@@ -154,3 +154,25 @@ def test_a_driven_planner_with_an_alignment_drives_the_backbones_plans_retimed()
     obs = log.observation(log.start)
     expected = retimed_plan(plain.plan([obs], ["a"])[0], float(obs.ego_now.v), 2.0)
     assert np.allclose(aligned.plan([obs], ["b"])[0], expected, atol=1e-9)
+
+
+def test_stplug_eval_drives_both_learned_planners_aligned_and_the_expert_as_it_is(monkeypatch: pytest.MonkeyPatch) -> None:
+    import stplug.recipes.evaluate as evaluate
+    from stplug.recipes.cli import main
+    from stplug.sim import ExpertPlanner
+
+    seen: dict[str, object] = {}
+
+    def capture(planners: dict[str, object], *_: object, **__: object) -> list:
+        seen.update(planners)
+        raise KeyboardInterrupt  # stop before any driving
+
+    monkeypatch.setattr(evaluate, "logs_for", lambda *_, **__: [])
+    monkeypatch.setattr(evaluate, "evaluate_in_workers", capture)
+    with pytest.raises(KeyboardInterrupt):
+        main(["eval", "--seeds", "0", "--align-start-speed", "1.5"])
+    assert seen["expert"] is ExpertPlanner
+    assert seen["backbone"].align_start_s == 1.5  # type: ignore[attr-defined]
+    with pytest.raises(KeyboardInterrupt):
+        main(["eval", "--seeds", "0"])
+    assert seen["backbone"].align_start_s is None  # type: ignore[attr-defined]
