@@ -176,3 +176,21 @@ def test_stplug_eval_drives_both_learned_planners_aligned_and_the_expert_as_it_i
     with pytest.raises(KeyboardInterrupt):
         main(["eval", "--seeds", "0"])
     assert seen["backbone"].align_start_s is None  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("module", ["stplug.recipes.demo", "stplug.recipes.demo_commonroad"])
+def test_the_demos_drive_their_learned_rows_with_the_alignment_asked_for(module: str,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib
+
+    from stplug.recipes.registry import get_backbone
+
+    demo = importlib.import_module(module)
+    seen: list[object] = []
+    monkeypatch.setattr(demo, "evaluate", lambda planners, *_, **__: seen.extend(planners.values()) or [])
+    monkeypatch.setattr(demo, "cached_logs" if module.endswith(".demo") else "scene_logs", lambda *_, **__: [])
+    weights = str(get_backbone("pluto").weights)
+    extra = (1.0, True) if module.endswith(".demo") else ([], 1.0)
+    for align in (None, 2.0):
+        demo.learned_rows("backbone", "pluto", weights, None, [], *extra, align)
+    assert [p.align_start_s for p in seen] == [None, 2.0]  # type: ignore[attr-defined]

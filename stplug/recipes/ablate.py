@@ -46,7 +46,7 @@ from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
-from .evaluate import add_start_speed_argument
+from .evaluate import add_start_speed_argument, aligned_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
@@ -431,12 +431,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.versus:
         table += "\n\n" + comparison(labelled, args.versus)
     which = "test" if args.test else "validation"
-    driving = ("" if args.align_start_speed is None else f" Every planner's plans re-timed to start at the ego's "
-               f"speed over {args.align_start_speed:g} s (--align-start-speed).")
     text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
             f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
-            f"this call.{driving}\n\n{table}\n")
+            f"this call.{aligned_note(args.align_start_speed)}\n\n{table}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(args.out / "ablation.md", text.encode())
     write_csv(summaries, args.out / "ablation.csv")

@@ -34,13 +34,15 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
+from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import output_folder, seeds_text
 
 from . import demo_commonroad
 from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
-from .registry import Backbone, get_backbone
+from .evaluate import add_start_speed_argument, aligned_note
+from .registry import Backbone, DrivenPlanner
 from .stats import CONFIDENCE, paired_bootstrap
 from .workers import worker_pool
 
@@ -66,14 +68,13 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list
 
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
-                 duration: float | None, reactive: bool) -> list[Row]:
-    """One learned planner (the frozen backbone, with the adapter folder if given) in one mode on the (cached)
-    logs of ``jobs``: run in a worker process of one torch thread. Python builds each step's features while
-    torch waits, so two such processes keep both cores busy where one process with two threads would not."""
-    record = get_backbone(backbone)
-    model = record.frozen_model(Path(weights), adapter)
-    return evaluate({name: lambda: record.drive(model)}, cached_logs(jobs, duration), modes=(reactive,),
-                    progress=False)
+                 duration: float | None, reactive: bool, align_start_s: float | None = None) -> list[Row]:
+    """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed to start at
+    the ego's speed over ``align_start_s`` s when given) in one mode on the (cached) logs of ``jobs``: run in a
+    worker process of one torch thread. Python builds each step's features while torch waits, so two such
+    processes keep both cores busy where one process with two threads would not."""
+    planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s)
+    return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
 
 def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
@@ -88,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"per type (default {EVAL_SEEDS}; {demo_commonroad.EVAL_SEEDS} for a CommonRoad backbone)")
     demo_commonroad.add_arguments(parser)
     parser.add_argument("--out", type=output_folder(DEMO_OUTPUT_NAMES), default=Path("stplug-demo"))
+    add_start_speed_argument(parser)
     args = parser.parse_args(argv)
     settings = settings_or_exit(parser, args)
     backbone, weights, train_seeds = resolve(settings)
@@ -114,7 +116,8 @@ def main(argv: list[str] | None = None) -> None:
         frozen = backbone.load(weights)
         adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),
                     "adapter_no_history": str(args.out / "no_history" / "adapter")}
-        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive)
+        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive,
+                               args.align_start_speed)
                    for name, folder in adapters.items() for reactive in (False, True)]
         rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
@@ -129,15 +132,17 @@ def main(argv: list[str] | None = None) -> None:
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
             f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
-            f"{time.perf_counter() - started:.0f} s.\n\n{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
+            f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}\n\n"
+            f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _plots(args.out, result.history, held_out[0], backbone, frozen, model)
+    _plots(args.out, result.history, held_out[0], backbone, frozen, model, args.align_start_speed)
 
 
-def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backbone, frozen: Any, model: Any) -> None:
+def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backbone, frozen: Any, model: Any,
+           align_start_s: float | None = None) -> None:
     """Training curves (PNG) and a side-by-side GIF, when matplotlib is installed."""
     try:
         import matplotlib
@@ -156,5 +161,6 @@ def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backb
     ax.legend()
     fig.savefig(out / "training.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    pair = [run_closed_loop([log], backbone.drive(m), reactive=True)[0] for m in (frozen, model)]
+    pair = [run_closed_loop([log], start_speed_aligned(backbone.drive(m), align_start_s), reactive=True)[0]
+            for m in (frozen, model)]
     render_gif(pair, ["backbone", "backbone + adapter"], out / "backbone_vs_adapter.gif", stride=5)

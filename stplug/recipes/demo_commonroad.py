@@ -27,12 +27,14 @@ import numpy as np
 
 from stplug.sim import Log, cached_logs, generate_log, run_closed_loop
 from stplug.sim.report import Row, commonroad_table, evaluate, write_csv
+from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import existing_file
 
 from .finetune import FinetuneSettings, finetune_adapter
 from .logs import logs_for, parse_seeds
-from .registry import Backbone, get_backbone
+from .evaluate import aligned_note
+from .registry import Backbone, DrivenPlanner
 from .stats import CONFIDENCE, exact_count_test, paired_bootstrap
 from .workers import worker_pool
 
@@ -72,12 +74,12 @@ def search_rows(jobs: list[tuple[str, int]], files: list[str], duration: float |
 
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
-                 files: list[str], duration: float | None) -> list[Row]:
-    """The frozen backbone (with the adapter folder if given), reactive, CommonRoad protocol: in a worker."""
-    record = get_backbone(backbone)
-    model = record.frozen_model(Path(weights), adapter)
-    return evaluate({name: lambda: record.drive(model)}, scene_logs(jobs, files, duration), modes=(True,),
-                    progress=False, protocol="commonroad")
+                 files: list[str], duration: float | None, align_start_s: float | None = None) -> list[Row]:
+    """The frozen backbone (with the adapter folder if given; its plans re-timed over ``align_start_s`` s when
+    given), reactive, CommonRoad protocol: in a worker."""
+    planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s)
+    return evaluate({name: planner}, scene_logs(jobs, files, duration), modes=(True,), progress=False,
+                    protocol="commonroad")
 
 
 def _per_scene(rows: list[Row], planner: str, metric: str, names: set[str]) -> dict[str, float]:
@@ -125,7 +127,8 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
     with worker_pool(EVAL_WORKERS) as pool:
         searches = pool.submit(search_rows, jobs, files, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
-        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, files, duration)
+        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, files, duration,
+                               args.align_start_speed)
                    for name, folder in ((BACKBONE_ROW, None), (ADAPTER_ROW, str(args.out / "adapter")))]
         rows = searches.result() + [row for job in learned for row in job.result()]
     generated_names = {log.scenario.name for log in generated}
@@ -135,7 +138,8 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
             f"{duration:g} s; {len(generated)} generated intersection scenes held out from training (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} of {', '.join(types)}); L-PGP fine-tuned on {tuned.samples} "
             f"samples from {tuned.logs} logs, {epochs} epochs (the latent decoder retrained, no comfort term); "
-            f"{time.perf_counter() - started:.0f} s.\n\n## Generated intersection scenes\n\n"
+            f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}\n\n"
+            f"## Generated intersection scenes\n\n"
             f"{commonroad_table([r for r in rows if r.scenario in generated_names])}\n\n"
             + "\n".join(f"- {line}" for line in comparison(rows, generated_names)))
     if file_rows:
@@ -147,10 +151,10 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _gif(args.out, generated[0], backbone, weights, tuned.model)
+    _gif(args.out, generated[0], backbone, weights, tuned.model, args.align_start_speed)
 
 
-def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any) -> None:
+def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any, align_start_s: float | None = None) -> None:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -158,6 +162,7 @@ def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any) -> 
         return
     from stplug.sim.render import render_gif
 
-    pair = [run_closed_loop([log], backbone.drive(m), reactive=True, protocol="commonroad")[0]
+    pair = [run_closed_loop([log], start_speed_aligned(backbone.drive(m), align_start_s), reactive=True,
+                            protocol="commonroad")[0]
             for m in (backbone.load(weights), model)]
     render_gif(pair, [BACKBONE_ROW, ADAPTER_ROW], out / "backbone_vs_adapter.gif", stride=5)

@@ -32,6 +32,12 @@ def add_start_speed_argument(parser: argparse.ArgumentParser) -> None:
                              "the plans as the network makes them (LHPF's pure-learning protocol)")
 
 
+def aligned_note(align_start_s: float | None) -> str:
+    """What a report says of its learned planners' driving (a sentence, or nothing when plans were not re-timed)."""
+    return ("" if align_start_s is None else f" The learned planners' plans re-timed to start at the ego's speed "
+            f"over {align_start_s:g} s (--align-start-speed).")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug eval", description="the backbone (and an adapter) in closed loop")
     add_backbone_argument(parser)
