@@ -141,6 +141,29 @@ def test_unusable_plans_reach_the_closed_loops_own_check() -> None:
     rollout = run_closed_loop([log], StartSpeedAligned(Broken(10.0)), reactive=False)[0]
     assert rollout.error is not None and "NaN" in rollout.error
 
+    class Words(TooFast):
+        def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+            return [["go"]] * len(observations)  # type: ignore[return-value]
+
+    rollout = run_closed_loop([log], StartSpeedAligned(Words(10.0)), reactive=False)[0]
+    assert rollout.error is not None and "not numeric" in rollout.error
+
+
+def test_one_scenarios_broken_plan_leaves_the_others_retimed() -> None:
+    class HalfBroken(TooFast):
+        def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+            plans = super().plan(observations, stream_ids)
+            plans[0, 5] = np.nan
+            return plans
+
+    log = generate_log(make_scenario("following_lane_with_lead", 0, duration=1.0))
+    obs = log.observation(log.start)
+    inner = HalfBroken(float(obs.ego_now.v) + 4.0)
+    out = StartSpeedAligned(inner, 2.0).plan([obs, obs], ["a", "b"])
+    raw = inner.plan([obs, obs], ["a", "b"])
+    assert np.isnan(out[0, 5]).all() and np.array_equal(out[0], raw[0], equal_nan=True)  # handed on as it was
+    assert np.allclose(out[1], retimed_plan(raw[1], float(obs.ego_now.v), 2.0))
+
 
 def test_a_driven_planner_with_an_alignment_drives_the_backbones_plans_retimed() -> None:
     """stplug eval / ablate --align-start-speed: DrivenPlanner wraps the backbone's driver, and what it drives is

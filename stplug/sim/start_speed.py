@@ -29,14 +29,18 @@ from .observation import Observation, Planner, end_streams
 START_SPEED_BLEND_S = 2.0  # s: how long the start-speed offset takes to fade out
 
 
+def _check_blend(blend_s: float) -> None:
+    if blend_s <= 0 or not np.isfinite(blend_s):
+        raise ValueError(f"blend_s must be a positive number of seconds, got {blend_s}")
+
+
 def retimed_plan(plan: Array, speed: float, blend_s: float, dt: float = DT) -> Array:
     """One plan (T, 3) [x, y, heading] in the ego frame, its first step driven at ``speed`` (m/s).
 
     Step k (1-based) is driven at max(0, v_k + (speed - v_1) * max(0, 1 - (k - 1) * dt / blend_s)),
     v_k the plan's own step speeds; positions and headings are the path's at the distances so
     driven, capped at its last point. Returns a new (T, 3) array."""
-    if blend_s <= 0 or not np.isfinite(blend_s):
-        raise ValueError(f"blend_s must be a positive number of seconds, got {blend_s}")
+    _check_blend(blend_s)
     plan = np.asarray(plan, dtype=np.float64)
     if plan.ndim != 2 or plan.shape[1] != 3:
         raise ValueError(f"a plan is (T, 3) [x, y, heading], got shape {plan.shape}")
@@ -57,16 +61,24 @@ class StartSpeedAligned:
     """``planner``'s plans re-timed to start at each ego's present speed (``retimed_plan``)."""
 
     def __init__(self, planner: Planner, blend_s: float = START_SPEED_BLEND_S) -> None:
-        if blend_s <= 0 or not np.isfinite(blend_s):
-            raise ValueError(f"blend_s must be a positive number of seconds, got {blend_s}")
+        _check_blend(blend_s)
         self.planner, self.blend_s = planner, float(blend_s)
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
-        plans = np.asarray(self.planner.plan(observations, stream_ids), dtype=np.float64)
-        usable = plans.ndim == 3 and plans.shape[0] == len(observations) and plans.shape[2] == 3
-        if not usable or not np.isfinite(plans).all():
-            return plans  # the closed loop's own check names the scenario and the fault
-        return np.stack([retimed_plan(p, float(o.ego_now.v), self.blend_s) for p, o in zip(plans, observations)])
+        """Every usable plan re-timed; output the closed loop's own check refuses (not numeric, another shape,
+        a plan with NaN) is handed on as it is, so that the check names the scenario and the fault."""
+        raw = self.planner.plan(observations, stream_ids)
+        try:
+            plans = np.asarray(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            return raw
+        if plans.ndim != 3 or plans.shape[0] != len(observations) or plans.shape[2] != 3:
+            return plans
+        out = plans.copy()
+        for i, (plan, obs) in enumerate(zip(plans, observations)):
+            if np.isfinite(plan).all():  # one scenario's broken plan leaves the others' re-timed
+                out[i] = retimed_plan(plan, float(obs.ego_now.v), self.blend_s)
+        return out
 
     def end(self, stream_ids: Sequence[str]) -> None:
         end_streams(self.planner, stream_ids)
