@@ -73,6 +73,8 @@ def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
     keys = {Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=s), ("following_lane_with_lead",), "sha",
                 fine_tune=tuned).key() for s in (None, 1.0, 2.0) for tuned in (True, False)}
     assert len(keys) == 6
+    aligned = Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=2.0), ("following_lane_with_lead",), "sha")
+    assert aligned.key() != "8d610901e077b303"  # re-timed both ways (the first rule): that run is not this one
 
 
 def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_path: Path,
@@ -94,6 +96,7 @@ def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_p
         run = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha", fine_tune=False)
         record = json.loads(ablate.execute(run, tmp_path, "test").read_text())
         assert record["evaluation"]["align_start_s"] == align
+        assert record["evaluation"]["align_start_rule"] == (None if align is None else "slower-only")
     assert [isinstance(p, StartSpeedAligned) for p in driven] == [False, True]
     assert driven[1].blend_s == 2.0  # type: ignore[attr-defined]
 

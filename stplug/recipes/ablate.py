@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
-from stplug.sim.start_speed import start_speed_aligned
+from stplug.sim.start_speed import START_SPEED_RULE, start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
@@ -106,6 +106,7 @@ class Run:
                      "train_types": list(self.train_types), "weights": self.weights_sha}
         if self.evaluation.align_start_s is not None:  # runs driven before the option existed keep their keys
             described["align_start_s"] = self.evaluation.align_start_s
+            described["align_start_rule"] = START_SPEED_RULE  # runs re-timed both ways (before 2026-12-18) differ
         slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
         if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
             described["replayed_slots"] = slots
@@ -192,7 +193,8 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         "command": command, "settings": settings.to_dict() if run.fine_tune else None,
         "seed": settings.seed if run.fine_tune else None,
         "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
-                       "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s},
+                       "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s,
+                       "align_start_rule": None if run.evaluation.align_start_s is None else START_SPEED_RULE},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
         "seconds": time.perf_counter() - started, "training": training, "scores": scores,
         "types": {r.scenario: r.scenario_type for r in rows},

@@ -1,15 +1,20 @@
-"""A planner whose plans start at the ego's present speed: the plan's path, re-timed.
+"""A planner whose plans never start faster than the ego drives: the plan's path, re-timed.
 
 A learned planner's plan does not always start at the speed the ego drives: the Pluto-like
 backbone, trained with Pluto's state dropout, plans the speed it expects at a place more than the
 speed it has (docs/ablation-validation-format3.md), and the tracker then accelerates hard to catch
 up with the first points, which breaks nuPlan's comfort bounds. ``StartSpeedAligned`` keeps every
-plan's path and re-times it: the plan's own step speeds plus the offset (present speed - the plan's
-first step speed), the offset fading linearly to 0 over ``blend_s``; after that the plan's speed
-profile is its own. Points are placed by arc length along the plan's path (from the present pose),
-so the path is never left; a plan that ends earlier than the re-timed drive reaches its last
-point and stays there. A post-processing step of the driver, like Pluto's rule-based one (which
-LHPF's "pure learning" rows leave out): it changes the planner, not the world or its scoring.
+plan's path and re-times a plan that starts faster than the ego: the plan's own step speeds plus
+the offset (present speed - the plan's first step speed, < 0), the offset fading linearly to 0
+over ``blend_s``; after that the plan's speed profile is its own. A plan that starts at or below
+the present speed is driven as it is: it brakes, and braking is never delayed. (Re-timing those
+too, the offset > 0, was tried first: it turns a plan's wish to slow down into a plan to keep the
+present speed, at every replanning anew, so the ego accelerated into queues the plans braked for;
+docs/ablation-validation-format3.md, its last section.) So the re-timed drive is never further
+along the path than the plan's own at any step. Points are placed by arc length along the plan's
+path (from the present pose), so the path is never left. A post-processing step of the driver,
+like Pluto's rule-based one (which LHPF's "pure learning" rows leave out): it changes the
+planner, not the world or its scoring.
 
     planner = StartSpeedAligned(backbone.drive(model), blend_s=START_SPEED_BLEND_S)
     rollouts = run_closed_loop(logs, planner, reactive=True)
@@ -27,6 +32,7 @@ from .geometry import Array
 from .observation import Observation, Planner, end_streams
 
 START_SPEED_BLEND_S = 2.0  # s: how long the start-speed offset takes to fade out
+START_SPEED_RULE = "slower-only"  # what a run record names the re-timing by (plans are only ever slowed)
 
 
 def _check_blend(blend_s: float) -> None:
@@ -35,11 +41,11 @@ def _check_blend(blend_s: float) -> None:
 
 
 def retimed_plan(plan: Array, speed: float, blend_s: float, dt: float = DT) -> Array:
-    """One plan (T, 3) [x, y, heading] in the ego frame, its first step driven at ``speed`` (m/s).
+    """One plan (T, 3) [x, y, heading] in the ego frame, its first step driven at no more than ``speed`` (m/s).
 
-    Step k (1-based) is driven at max(0, v_k + (speed - v_1) * max(0, 1 - (k - 1) * dt / blend_s)),
-    v_k the plan's own step speeds; positions and headings are the path's at the distances so
-    driven, capped at its last point. Returns a new (T, 3) array."""
+    Step k (1-based) is driven at max(0, v_k + min(0, speed - v_1) * max(0, 1 - (k - 1) * dt / blend_s)),
+    v_k the plan's own step speeds (so never faster than the plan's own); positions and headings are
+    the path's at the distances so driven. Returns a new (T, 3) array."""
     _check_blend(blend_s)
     plan = np.asarray(plan, dtype=np.float64)
     if plan.ndim != 2 or plan.shape[1] != 3:
@@ -49,8 +55,8 @@ def retimed_plan(plan: Array, speed: float, blend_s: float, dt: float = DT) -> A
     along = np.concatenate([[0.0], np.cumsum(steps)])  # (T+1,) arc length at each point
     own = steps / dt  # (T,) the plan's step speeds
     fade = np.clip(1.0 - dt * np.arange(len(own)) / blend_s, 0.0, None)
-    speeds = np.maximum(own + (float(speed) - own[0]) * fade, 0.0) if len(own) else own
-    driven = np.minimum(np.cumsum(speeds * dt), along[-1])  # (T,) arc length reached at each step
+    speeds = np.maximum(own + min(float(speed) - own[0], 0.0) * fade, 0.0) if len(own) else own
+    driven = np.minimum(np.cumsum(speeds * dt), along[-1])  # (T,) arc length reached, <= the plan's own
     keep = np.concatenate([[True], np.diff(along) > 0])  # interpolation needs increasing distances
     heading = np.unwrap(path[:, 2])
     return np.stack([np.interp(driven, along[keep], path[keep, 0]), np.interp(driven, along[keep], path[keep, 1]),
@@ -58,7 +64,7 @@ def retimed_plan(plan: Array, speed: float, blend_s: float, dt: float = DT) -> A
 
 
 class StartSpeedAligned:
-    """``planner``'s plans re-timed to start at each ego's present speed (``retimed_plan``)."""
+    """``planner``'s plans re-timed never to start faster than each ego's present speed (``retimed_plan``)."""
 
     def __init__(self, planner: Planner, blend_s: float = START_SPEED_BLEND_S) -> None:
         _check_blend(blend_s)
