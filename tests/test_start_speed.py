@@ -1,4 +1,4 @@
-"""Plans re-timed to start at the ego's present speed (stplug.sim.start_speed)."""
+"""Plans re-timed never to start faster than the ego drives (stplug.sim.start_speed)."""
 
 from __future__ import annotations
 
@@ -42,19 +42,37 @@ def test_a_plan_that_starts_at_the_present_speed_is_unchanged(speeds: np.ndarray
 
 
 @settings(max_examples=60, deadline=None)
+@given(speed_profiles, st.floats(-0.05, 0.05), st.floats(0.0, 10.0))
+def test_a_plan_that_starts_slower_than_the_ego_is_driven_as_it_is(speeds: np.ndarray, curvature: float,
+                                                                  faster: float) -> None:
+    """It brakes: the re-timing never delays that."""
+    plan = drive(speeds, curvature)
+    assert np.allclose(retimed_plan(plan, step_speeds(plan)[0] + faster, 2.0), plan, atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
 @given(speed_profiles, st.floats(0.0, 30.0), st.floats(0.3, 5.0))
-def test_the_first_step_is_driven_at_the_present_speed_and_the_plans_own_speeds_after_the_fade(
+def test_a_fast_start_is_driven_at_the_present_speed_and_the_plans_own_speeds_after_the_fade(
         speeds: np.ndarray, present: float, blend_s: float) -> None:
     out = retimed_plan(drive(speeds), present, blend_s)  # a straight path: step lengths are arc lengths
     driven = step_speeds(out)
-    reached_end = np.isclose(out[:, 0], drive(speeds)[-1, 0])
-    assert driven[0] == pytest.approx(present, abs=1e-6) or reached_end[0]
+    start = min(present, speeds[0])
+    assert driven[0] == pytest.approx(start, abs=1e-6)
     fade = np.clip(1 - DT * np.arange(STEPS) / blend_s, 0, None)
-    expected = np.maximum(speeds + (present - speeds[0]) * fade, 0)
-    free = ~reached_end  # steps before the re-timed drive reaches the path's end
-    assert np.allclose(driven[free], expected[free], atol=1e-6)
+    assert np.allclose(driven, np.maximum(speeds + (start - speeds[0]) * fade, 0), atol=1e-6)
     after = DT * np.arange(STEPS) >= blend_s
-    assert np.allclose(driven[free & after], speeds[free & after], atol=1e-6)
+    assert np.allclose(driven[after], speeds[after], atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(speed_profiles, st.floats(-0.05, 0.05), st.floats(0.0, 30.0), st.floats(0.3, 5.0))
+def test_the_retimed_drive_is_never_ahead_of_the_plans_own(speeds: np.ndarray, curvature: float, present: float,
+                                                          blend_s: float) -> None:
+    plan = drive(speeds, curvature)
+    along = np.cumsum(step_speeds(plan) * DT)  # the plan's own arc length at each step
+    out = retimed_plan(plan, present, blend_s)
+    out_along = np.cumsum(step_speeds(out) * DT)  # chords: at most the arc, so this is an upper bound's check
+    assert np.all(out_along <= along + 1e-6)
 
 
 def on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,6 +148,26 @@ def test_aligned_plans_keep_the_acceleration_bound_that_a_too_fast_start_breaks(
         assert rollout.error is None
         peaks[name] = float(comfort_signals(rollout.ego)["lon_acc"].max())
     assert peaks["raw"] > NUPLAN_LIMITS.lon_acc_max > peaks["aligned"]
+
+
+class SlowStart(TooFast):
+    """Plans straight ahead from ``speed`` m/s, accelerating at 1 m/s^2, whatever the ego drives."""
+
+    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+        return np.stack([drive(self.speed + DT * np.arange(1, STEPS + 1)) for _ in observations])
+
+
+def test_a_planner_that_keeps_starting_slow_is_not_driven_faster_in_closed_loop() -> None:
+    """Re-timed both ways (the first rule), each replanning kept the present speed and added the plan's
+    acceleration: the ego ran away from a planner that asks to drive slowly. Slowing only, it follows as raw."""
+    log = generate_log(make_scenario("following_lane_with_lead", 0, duration=4.0))
+    slow = 0.5 * float(log.ego[log.start].v)  # m/s: every plan starts at half the logged start speed
+    final = {}
+    for name, planner in {"raw": SlowStart(slow), "aligned": StartSpeedAligned(SlowStart(slow), 2.0)}.items():
+        rollout = run_closed_loop([log], planner, reactive=False)[0]
+        assert rollout.error is None
+        final[name] = float(rollout.ego.v[-10:].max())
+    assert final["aligned"] <= final["raw"] + 0.1
 
 
 def test_unusable_plans_reach_the_closed_loops_own_check() -> None:
