@@ -81,7 +81,7 @@ class EvalSet:
     types: tuple[str, ...]
     seeds: tuple[int, ...]
     duration: float | None = None  # None: each scenario's own 15 s
-    align_start_s: float | None = None  # plans re-timed to start at the ego's speed (stplug.sim.start_speed); None: off
+    align_start_s: float | None = None  # plans re-timed never to start faster than the ego (sim.start_speed); None: off
 
     def jobs(self) -> list[tuple[str, int]]:
         return [(t, s) for t in self.types for s in self.seeds]

@@ -39,7 +39,7 @@ from stplug.utils import write_file_atomic
 from stplug.utils.arguments import output_folder, seeds_text
 
 from . import demo_commonroad
-from .finetune import OUTPUT_NAMES, FinetuneSettings, add_arguments, finetune_adapter, resolve, settings_or_exit
+from .finetune import OUTPUT_NAMES, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
 from .evaluate import add_start_speed_argument, aligned_note
 from .registry import Backbone, DrivenPlanner
@@ -69,8 +69,8 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
                  duration: float | None, reactive: bool, align_start_s: float | None = None) -> list[Row]:
-    """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed to start at
-    the ego's speed over ``align_start_s`` s when given) in one mode on the (cached) logs of ``jobs``: run in a
+    """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed never to
+    start faster than the ego over ``align_start_s`` s when given) in one mode on the (cached) logs of ``jobs``: run in a
     worker process of one torch thread. Python builds each step's features while torch waits, so two such
     processes keep both cores busy where one process with two threads would not."""
     planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s)
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
     with worker_pool(EVAL_WORKERS) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
-        without_history = finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)
+        finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control, saved there
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
         adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),

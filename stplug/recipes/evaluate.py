@@ -25,17 +25,18 @@ EVAL_WORKERS = min(2, os.cpu_count() or 1)  # processes of one torch thread (ben
 
 
 def add_start_speed_argument(parser: argparse.ArgumentParser) -> None:
-    """``--align-start-speed SECONDS``: the learned planners' plans re-timed to start at the ego's speed."""
+    """``--align-start-speed SECONDS``: the learned planners' plans re-timed never to start faster than the ego."""
     parser.add_argument("--align-start-speed", type=positive_float, default=None, metavar="SECONDS",
-                        help="drive the backbone's (and the adapter's) plans re-timed to start at the ego's present "
-                             "speed, the offset fading over SECONDS (stplug.sim.start_speed; e.g. 2); default: off, "
-                             "the plans as the network makes them (LHPF's pure-learning protocol)")
+                        help="drive the backbone's (and the adapter's) plans re-timed never to start faster than the "
+                             "ego drives, the offset fading over SECONDS; a plan that starts slower (it brakes) is "
+                             "driven as it is (stplug.sim.start_speed; e.g. 2); default: off, the plans as the "
+                             "network makes them (LHPF's pure-learning protocol)")
 
 
 def aligned_note(align_start_s: float | None) -> str:
     """What a report says of its learned planners' driving (a sentence, or nothing when plans were not re-timed)."""
-    return ("" if align_start_s is None else f" The learned planners' plans re-timed to start at the ego's speed "
-            f"over {align_start_s:g} s (--align-start-speed).")
+    return ("" if align_start_s is None else f" The learned planners' plans re-timed never to start faster than the ego "
+            f"drives, over {align_start_s:g} s (--align-start-speed).")
 
 
 def main(argv: list[str] | None = None) -> None:

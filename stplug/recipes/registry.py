@@ -111,7 +111,7 @@ class Backbone:
 class DrivenPlanner:
     """A picklable planner factory: the registered backbone ``backbone``'s frozen planner of ``weights``
     (wrapped by the adapter folder ``adapter`` when given) as a stplug.sim planner (worker processes
-    build their own), its plans re-timed to start at the ego's speed over ``align_start_s`` seconds
+    build their own), its plans re-timed never to start faster than the ego over ``align_start_s`` seconds
     when given (stplug.sim.start_speed)."""
 
     backbone: str

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..conventions import DT
 from .geometry import Array, wrap_angle
-from .state import REAR_AXLE_TO_CENTER, EgoStates, rear_axle_to_centre
+from .state import EgoStates, rear_axle_to_centre
 
 WHEELBASE = 3.089  # m (nuPlan's Pacifica)
 EGO_LENGTH = 5.176  # m
