@@ -73,8 +73,9 @@ def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
     keys = {Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=s), ("following_lane_with_lead",), "sha",
                 fine_tune=tuned).key() for s in (None, 1.0, 2.0) for tuned in (True, False)}
     assert len(keys) == 6
-    aligned = Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=2.0), ("following_lane_with_lead",), "sha")
-    assert aligned.key() != "8d610901e077b303"  # re-timed both ways (the first rule): that run is not this one
+    aligned = dataclasses.replace(plain, align_start_s=2.0)
+    # the key the same run had when plans were re-timed both ways (the first rule): not this run's
+    assert Run(FinetuneSettings(), aligned, ("following_lane_with_lead",), "sha").key() != "8d610901e077b303"
 
 
 def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_path: Path,

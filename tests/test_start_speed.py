@@ -69,10 +69,10 @@ def test_a_fast_start_is_driven_at_the_present_speed_and_the_plans_own_speeds_af
 def test_the_retimed_drive_is_never_ahead_of_the_plans_own(speeds: np.ndarray, curvature: float, present: float,
                                                           blend_s: float) -> None:
     plan = drive(speeds, curvature)
-    along = np.cumsum(step_speeds(plan) * DT)  # the plan's own arc length at each step
-    out = retimed_plan(plan, present, blend_s)
-    out_along = np.cumsum(step_speeds(out) * DT)  # chords: at most the arc, so this is an upper bound's check
-    assert np.all(out_along <= along + 1e-6)
+    path = np.concatenate([np.zeros((1, 2)), plan[:, :2]])
+    own = np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))  # (T,) the plan's arc length at each step
+    _, reached = on_polyline(retimed_plan(plan, present, blend_s)[:, :2], path)  # (T,) the re-timed drive's
+    assert np.all(reached <= own + 1e-6)
 
 
 def on_polyline(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -70,9 +70,9 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None) -> list
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
                  duration: float | None, reactive: bool, align_start_s: float | None = None) -> list[Row]:
     """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed never to
-    start faster than the ego over ``align_start_s`` s when given) in one mode on the (cached) logs of ``jobs``: run in a
-    worker process of one torch thread. Python builds each step's features while torch waits, so two such
-    processes keep both cores busy where one process with two threads would not."""
+    start faster than the ego over ``align_start_s`` s when given) in one mode on the (cached) logs of
+    ``jobs``: run in a worker process of one torch thread. Python builds each step's features while torch
+    waits, so two such processes keep both cores busy where one process with two threads would not."""
     planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s)
     return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> None:
     with worker_pool(EVAL_WORKERS) as pool:
         baselines = pool.submit(rule_based_rows, jobs, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
-        finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control, saved there
+        finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
         adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),

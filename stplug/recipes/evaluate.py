@@ -35,8 +35,8 @@ def add_start_speed_argument(parser: argparse.ArgumentParser) -> None:
 
 def aligned_note(align_start_s: float | None) -> str:
     """What a report says of its learned planners' driving (a sentence, or nothing when plans were not re-timed)."""
-    return ("" if align_start_s is None else f" The learned planners' plans re-timed never to start faster than the ego "
-            f"drives, over {align_start_s:g} s (--align-start-speed).")
+    return ("" if align_start_s is None else " The learned planners' plans re-timed never to start faster than "
+            f"the ego drives, over {align_start_s:g} s (--align-start-speed).")
 
 
 def main(argv: list[str] | None = None) -> None:
