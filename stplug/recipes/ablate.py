@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
-from stplug.sim.start_speed import START_SPEED_RULE, start_speed_aligned
+from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
@@ -184,7 +184,7 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
             done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
         model, training = done.model, done.result.history
-    driven = lambda: start_speed_aligned(backbone.drive(model), run.evaluation.align_start_s)  # noqa: E731
+    driven = lambda: backbone.driven(model, run.evaluation.align_start_s)  # noqa: E731
     rows = evaluate({"planner": driven}, logs,
                     duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}

@@ -34,7 +34,6 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
-from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import output_folder, seeds_text
 
@@ -161,6 +160,6 @@ def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backb
     ax.legend()
     fig.savefig(out / "training.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    pair = [run_closed_loop([log], start_speed_aligned(backbone.drive(m), align_start_s), reactive=True)[0]
+    pair = [run_closed_loop([log], backbone.driven(m, align_start_s), reactive=True)[0]
             for m in (frozen, model)]
     render_gif(pair, ["backbone", "backbone + adapter"], out / "backbone_vs_adapter.gif", stride=5)

@@ -27,7 +27,6 @@ import numpy as np
 
 from stplug.sim import Log, cached_logs, generate_log, run_closed_loop
 from stplug.sim.report import Row, commonroad_table, evaluate, write_csv
-from stplug.sim.start_speed import start_speed_aligned
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import existing_file
 
@@ -162,7 +161,6 @@ def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any, ali
         return
     from stplug.sim.render import render_gif
 
-    pair = [run_closed_loop([log], start_speed_aligned(backbone.drive(m), align_start_s), reactive=True,
-                            protocol="commonroad")[0]
+    pair = [run_closed_loop([log], backbone.driven(m, align_start_s), reactive=True, protocol="commonroad")[0]
             for m in (backbone.load(weights), model)]
     render_gif(pair, [BACKBONE_ROW, ADAPTER_ROW], out / "backbone_vs_adapter.gif", stride=5)

@@ -101,6 +101,11 @@ class Backbone:
 
         return stplug.load_adapter(planner, adapter)
 
+    def driven(self, model: Any, align_start_s: float | None = None) -> Any:
+        """``model`` as a stplug.sim planner (``drive``), its plans re-timed never to start faster than the ego
+        over ``align_start_s`` seconds when given (stplug.sim.start_speed): how every driver drives a learned row."""
+        return start_speed_aligned(self.drive(model), align_start_s)
+
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:
             raise ValueError(f"backbone {self.name!r}: default preset {self.default_preset!r} "
@@ -121,7 +126,7 @@ class DrivenPlanner:
 
     def __call__(self) -> Any:
         record = get_backbone(self.backbone)
-        return start_speed_aligned(record.drive(record.frozen_model(self.weights, self.adapter)), self.align_start_s)
+        return record.driven(record.frozen_model(self.weights, self.adapter), self.align_start_s)
 
 
 _BACKBONES: dict[str, Backbone] = {}

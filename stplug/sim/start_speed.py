@@ -56,7 +56,7 @@ def retimed_plan(plan: Array, speed: float, blend_s: float, dt: float = DT) -> A
     own = steps / dt  # (T,) the plan's step speeds
     fade = np.clip(1.0 - dt * np.arange(len(own)) / blend_s, 0.0, None)
     speeds = np.maximum(own + min(float(speed) - own[0], 0.0) * fade, 0.0) if len(own) else own
-    driven = np.minimum(np.cumsum(speeds * dt), along[-1])  # (T,) arc length reached, <= the plan's own
+    driven = np.cumsum(speeds * dt)  # (T,) arc length reached, <= the plan's own (np.interp holds the path's end)
     keep = np.concatenate([[True], np.diff(along) > 0])  # interpolation needs increasing distances
     heading = np.unwrap(path[:, 2])
     return np.stack([np.interp(driven, along[keep], path[keep, 0]), np.interp(driven, along[keep], path[keep, 1]),
