@@ -10,10 +10,11 @@ import os
 from typing import Any
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
+from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
 from stplug.sim.report import comfort_table, commonroad_table, markdown_table
 
 from stplug.files import AdapterFileError, read_adapter
-from stplug.utils.arguments import existing_file, existing_folder, positive_float, positive_int, seeds_text
+from stplug.utils.arguments import existing_file, existing_folder, positive_float, positive_int, seeds_text, share
 
 from .logs import logs_for, parse_seeds
 from .registry import DrivenPlanner, get_backbone
@@ -39,6 +40,21 @@ def aligned_note(align_start_s: float | None) -> str:
             f"the ego drives, over {align_start_s:g} s (--align-start-speed).")
 
 
+def add_perception_dropout_argument(parser: argparse.ArgumentParser, fine_tunes: bool = False) -> None:
+    """``--perception-dropout RATE``: every perceiving planner loses each object for whole windows at RATE."""
+    also = " (and the adapters are fine-tuned on logs seen so)" if fine_tunes else ""
+    parser.add_argument("--perception-dropout", type=share, default=None, metavar="RATE",
+                        help=f"the planners' perception loses each object, with probability RATE, for each whole "
+                             f"{DROPOUT_WINDOW_S:g} s window of the scenario (stplug.sim.perception; e.g. 0.3){also}; "
+                             "the world and its scoring see every object; default: off")
+
+
+def perception_note(rate: float | None) -> str:
+    """What a report says of its planners' perception (a sentence, or nothing without dropout)."""
+    return ("" if rate is None else f" The planners' perception lost each object with probability {rate:g} for "
+            f"each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout).")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug eval", description="the backbone (and an adapter) in closed loop")
     add_backbone_argument(parser)
@@ -51,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS}; "
                              "1: this process, all its threads)")
     add_start_speed_argument(parser)
+    add_perception_dropout_argument(parser)
     args = parser.parse_args(argv)
     if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
         try:
@@ -61,12 +78,15 @@ def main(argv: list[str] | None = None) -> None:
     weights = args.weights or backbone.weights
     logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
                     backbone.log_duration)
-    align = args.align_start_speed
-    planners: dict[str, Any] = {"expert": ExpertPlanner, "backbone": DrivenPlanner(backbone.name, weights, None, align)}
+    align, dropout = args.align_start_speed, args.perception_dropout
+    planners: dict[str, Any] = {"expert": Perceiving(ExpertPlanner, dropout),
+                                "backbone": DrivenPlanner(backbone.name, weights, None, align, dropout)}
     if args.adapter is not None:
-        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align)
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout)
     rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
+    if dropout is not None:
+        print(perception_note(dropout).strip())
     print(table(rows))
     print()
     print(table(rows, by_type=True))

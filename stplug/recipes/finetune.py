@@ -27,6 +27,9 @@ the log meanwhile), with the backbone's own past as history
 re-expressed in the present sample's ego frame (LHPF's code re-runs its past views so; the
 adapter then re-runs them in closed loop too, STConfig.past_view "current"); ``--history-dropout`` hides the past slot of a random
 share of the samples in every batch, so that a missing slot is not out of distribution.
+``--perception-dropout RATE`` fine-tunes on logs as a planner whose perception loses objects sees them
+(stplug.sim.perception: each object hidden with probability RATE for each whole 1 s window, in the
+present frame and in every past frame alike; the targets stay the expert's, who saw everything).
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
 per-epoch checkpoints and training.json under --out.
@@ -48,6 +51,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
+from stplug.sim.perception import DROPOUT_WINDOW_S, PerceptionDropout, occluded_logs
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
@@ -98,6 +102,7 @@ class FinetuneSettings:
     rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
+    perception_dropout: float = 0.0  # objects hidden from the planner's view of the logs (sim.perception); 0: none
     train_heads: bool = False
     seed: int = 0
 
@@ -110,7 +115,8 @@ class FinetuneSettings:
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES),
-                  ("rollout_labels", self.rollout_labels in ROLLOUT_LABELS), ("history_dropout", 0 <= self.history_dropout < 1)]
+                  ("rollout_labels", self.rollout_labels in ROLLOUT_LABELS), ("history_dropout", 0 <= self.history_dropout < 1),
+                  ("perception_dropout", 0 <= self.perception_dropout < 1)]
         from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
 
         checks.append(("fusion", self.fusion in FUSIONS))
@@ -118,6 +124,10 @@ class FinetuneSettings:
             if getattr(self, name) != neutral and self.history != "self-rollout":
                 raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
                                  f"history={self.history!r} has none (use history='self-rollout')")
+        if self.perception_dropout > 0 and self.history == "self-rollout":
+            raise ValueError("FinetuneSettings: perception_dropout > 0 with history='self-rollout' is not built: the "
+                             "backbone's own closed loop that self-rollout records would have to be driven with the "
+                             "same perception (use history='replay')")
         if self.consistency_weight > 0 and (self.history not in CONSISTENT or not replayed_offsets(self)):
             raise ValueError(f"FinetuneSettings: consistency_weight={self.consistency_weight!r} compares the plan with "
                              "the one made at the nearest past slot, which needs a logged past slot in the window "
@@ -187,6 +197,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "and the expert labels (default: they react, nuPlan's IDM)")
     parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")
+    parser.add_argument("--perception-dropout", type=share, default=d.perception_dropout, metavar="RATE",
+                        help="fine-tune on the logs as a planner whose perception loses each object, with probability "
+                             f"RATE, for each whole {DROPOUT_WINDOW_S:g} s window sees them (stplug.sim.perception; "
+                             "present and past frames alike; default 0: every object)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=non_negative_int, default=d.seed)
@@ -319,8 +333,9 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     offsets = replayed_offsets(settings)
+    seen = occluded_logs(logs, PerceptionDropout(settings.perception_dropout))
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
-                                                    speed_warped=settings.speed_warped) for log in logs)
+                                                    speed_warped=settings.speed_warped) for log in seen)
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
                                                                   settings.rollout_labels, settings.rollout_reactive)])

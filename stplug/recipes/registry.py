@@ -15,6 +15,7 @@ from typing import Any
 
 from stplug.registry import ensure_entry_points
 from stplug.sim import SCENARIO_TYPES
+from stplug.sim.perception import PerceptionDropout, occluded
 from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
@@ -101,10 +102,12 @@ class Backbone:
 
         return stplug.load_adapter(planner, adapter)
 
-    def driven(self, model: Any, align_start_s: float | None = None) -> Any:
+    def driven(self, model: Any, align_start_s: float | None = None, perception_dropout: float | None = None) -> Any:
         """``model`` as a stplug.sim planner (``drive``), its plans re-timed never to start faster than the ego
-        over ``align_start_s`` seconds when given (stplug.sim.start_speed): how every driver drives a learned row."""
-        return start_speed_aligned(self.drive(model), align_start_s)
+        over ``align_start_s`` seconds when given (stplug.sim.start_speed), and shown every observation through
+        perception dropout of that rate when given (stplug.sim.perception): how every driver drives a learned row."""
+        dropout = None if perception_dropout is None else PerceptionDropout(perception_dropout)
+        return occluded(start_speed_aligned(self.drive(model), align_start_s), dropout)
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:
@@ -117,16 +120,19 @@ class DrivenPlanner:
     """A picklable planner factory: the registered backbone ``backbone``'s frozen planner of ``weights``
     (wrapped by the adapter folder ``adapter`` when given) as a stplug.sim planner (worker processes
     build their own), its plans re-timed never to start faster than the ego over ``align_start_s`` seconds
-    when given (stplug.sim.start_speed)."""
+    when given (stplug.sim.start_speed), its perception losing objects at ``perception_dropout`` when given
+    (stplug.sim.perception)."""
 
     backbone: str
     weights: Path
     adapter: Path | None = None
     align_start_s: float | None = None
+    perception_dropout: float | None = None
 
     def __call__(self) -> Any:
         record = get_backbone(self.backbone)
-        return record.driven(record.frozen_model(self.weights, self.adapter), self.align_start_s)
+        return record.driven(record.frozen_model(self.weights, self.adapter), self.align_start_s,
+                             self.perception_dropout)
 
 
 _BACKBONES: dict[str, Backbone] = {}

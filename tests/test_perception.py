@@ -1,0 +1,211 @@
+"""Perception dropout: objects hidden from the planner for whole windows (stplug.sim.perception)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stplug.conventions import DT
+from stplug.sim import Observation, generate_log, make_scenario, run_closed_loop
+from stplug.sim.perception import Occluded, PerceptionDropout, occluded
+
+STEPS = 80
+
+
+@pytest.fixture(scope="module")
+def log():
+    return generate_log(make_scenario("stationary_in_traffic", 0, duration=3.0))
+
+
+class Recorder:
+    """Stands still and keeps every observation it is shown."""
+
+    def __init__(self) -> None:
+        self.seen: list[Observation] = []
+        self.ended: list[str] = []
+
+    def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
+        self.seen += list(observations)
+        return np.zeros((len(observations), STEPS, 3))
+
+    def end(self, stream_ids: Sequence[str]) -> None:
+        self.ended += list(stream_ids)
+
+
+def test_rate_zero_shows_the_observation_itself(log) -> None:
+    obs = log.observation(log.start)
+    assert PerceptionDropout(0.0).observe(obs) is obs
+    planner = Recorder()
+    assert occluded(planner, None) is planner and occluded(planner, PerceptionDropout(0.0)) is planner
+
+
+def test_a_lost_object_is_missing_from_every_frame_and_nothing_else_changes(log) -> None:
+    dropout = PerceptionDropout(0.5)
+    hid_a_seen_object = False
+    for frame in range(log.start, log.start + 30, 5):
+        obs = log.observation(frame)
+        before = obs.agents.array.copy()
+        seen = dropout.observe(obs)
+        np.testing.assert_array_equal(obs.agents.array, before)  # the observation handed in is not changed
+        lost = dropout.hidden(obs.scenario, obs.t, obs.agents.array.shape[1])
+        assert not seen.agents.valid[:, lost].any()
+        np.testing.assert_array_equal(seen.agents.array[:, ~lost], obs.agents.array[:, ~lost])
+        np.testing.assert_array_equal(seen.agents.array[..., :4], obs.agents.array[..., :4])  # poses kept, only hidden
+        np.testing.assert_array_equal(seen.ego.array, obs.ego.array)
+        assert (seen.scenario, seen.t, seen.route) == (obs.scenario, obs.t, obs.route)
+        hid_a_seen_object |= bool((lost & obs.agents.valid[-1]).any())
+    assert hid_a_seen_object
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(0.05, 0.95), st.floats(0.1, 3.0), st.integers(0, 200), st.text(min_size=1, max_size=12))
+def test_the_lost_objects_are_the_same_through_a_window_and_a_function_of_the_scenario_and_time(
+        rate: float, window_s: float, window: int, name: str) -> None:
+    dropout = PerceptionDropout(rate, window_s)
+    steps = max(int(np.floor(window_s / DT + 1e-9)), 1)
+    start = window * window_s
+    first = dropout.hidden(name, start, 12)
+    for k in range(steps):  # every 0.1 s step inside the window (the world's times are multiples of DT)
+        t = start + k * DT
+        if dropout.window(t) == window:
+            np.testing.assert_array_equal(dropout.hidden(name, t, 12), first)
+    np.testing.assert_array_equal(PerceptionDropout(rate, window_s).hidden(name, start, 12), first)  # no state
+
+
+def test_objects_are_lost_at_the_rate_asked_and_anew_in_each_window() -> None:
+    dropout = PerceptionDropout(0.3)
+    lost = np.stack([dropout.hidden("following_lane_with_lead-4", float(w), 10) for w in range(2000)])  # (W, A)
+    assert lost.mean() == pytest.approx(0.3, abs=0.02)
+    both = (lost[1:] & lost[:-1]).mean()  # lost in two windows running: independent draws
+    assert both == pytest.approx(0.09, abs=0.02)
+    other = np.stack([dropout.hidden("following_lane_with_lead-5", float(w), 10) for w in range(2000)])
+    assert (lost != other).mean() > 0.3  # another scenario loses other objects
+
+
+def test_the_planner_sees_the_dropped_observations_in_closed_loop(log) -> None:
+    dropout = PerceptionDropout(0.5)
+    inner = Recorder()
+    rollout = run_closed_loop([log], Occluded(inner, dropout), reactive=False)[0]
+    assert rollout.error is None
+    lost_any = False
+    for obs in inner.seen:
+        lost = dropout.hidden(obs.scenario, obs.t, obs.agents.array.shape[1])
+        assert not obs.agents.valid[:, lost].any()
+        lost_any |= bool(lost.any())
+    assert lost_any
+    frame = log.start + 12  # the world's observation at a step and the log's at the same frame hide the same objects
+    np.testing.assert_array_equal(dropout.hidden(log.scenario.name, (frame - log.start) * DT, 4),
+                                  dropout.hidden(inner.seen[12].scenario, inner.seen[12].t, 4))
+    assert inner.ended == [f"{log.scenario.name}/NR"]
+
+
+@pytest.mark.parametrize("rate, window_s", [(-0.1, 1.0), (1.0, 1.0), (float("nan"), 1.0), (0.3, 0.05), (0.3, float("inf"))])
+def test_bad_settings_are_refused(rate: float, window_s: float) -> None:
+    with pytest.raises(ValueError, match="PerceptionDropout"):
+        PerceptionDropout(rate, window_s)
+
+
+def test_fine_tuning_data_is_seen_through_the_dropout_present_and_past(monkeypatch: pytest.MonkeyPatch,
+                                                                       tmp_path) -> None:
+    """Every log the backbone's samples are built from is seen through the dropout, so its present frame and its
+    past frames (one window back: other objects lost) hide what the planner in closed loop would not see."""
+    from stplug.recipes import finetune as finetune_module
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+    from stplug.sim.perception import OccludedLog
+
+    built: list[list] = []
+    backbone = finetune_module.get_backbone("pluto")
+    original = backbone.samples
+
+    def spying(logs, offsets, perturbed, view, speed_warped=0):
+        made = original(logs, offsets, perturbed, view, speed_warped=speed_warped)
+        built.append([(logs[0], made)])
+        return made
+
+    monkeypatch.setattr(finetune_module, "get_backbone", lambda name: dataclasses.replace(backbone, samples=spying))
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    agents = {}
+    for rate in (0.0, 0.6):
+        built.clear()
+        finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perception_dropout=rate), tmp_path / f"r{rate}",
+                         ["stationary_in_traffic"], duration=2.0, progress=False)
+        (log, samples), = built[0]
+        assert isinstance(log, OccludedLog) == (rate > 0)
+        agents[rate] = [(int((~s["inputs"]["agents_mask"]).sum()), int((~s["past"][-10]["agents_mask"]).sum()))
+                        for s in samples]  # tracked agents the planner sees now and 1 s back
+        targets = torch.stack([s["target"] for s in samples])
+        if rate == 0.0:
+            plain_targets = targets
+    torch.testing.assert_close(targets, plain_targets)  # the expert's future is the target either way
+    present = np.array([a[0] for a in agents[0.6]]) < np.array([a[0] for a in agents[0.0]])
+    past = np.array([a[1] for a in agents[0.6]]) < np.array([a[1] for a in agents[0.0]])
+    assert present.any() and past.any()
+
+
+def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import json
+
+    import stplug.recipes.ablate as ablate
+    import stplug.sim.report as report
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings
+
+    plain = EvalSet(("following_lane_with_lead",), (300,))
+    assert Run(FinetuneSettings(), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    keys = {Run(FinetuneSettings(perception_dropout=fine), dataclasses.replace(plain, perception_dropout=seen),
+                ("following_lane_with_lead",), "sha", fine_tune=tuned).key()
+            for fine in (0.0, 0.3) for seen in (None, 0.3) for tuned in (True, False)}
+    assert len(keys) == 6  # a backbone run ignores its settings: 2 of the 8 coincide
+
+    driven: list[object] = []
+    monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    for rate in (None, 0.3):
+        run = Run(FinetuneSettings(), dataclasses.replace(plain, perception_dropout=rate), ("following_lane_with_lead",),
+                  "sha", fine_tune=False)
+        assert json.loads(ablate.execute(run, tmp_path, "test").read_text())["evaluation"]["perception_dropout"] == rate
+    assert [isinstance(p, Occluded) for p in driven] == [False, True]
+    assert driven[1].dropout == PerceptionDropout(0.3)  # type: ignore[attr-defined]
+
+
+def test_eval_shows_every_perceiving_planner_the_dropout(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    import stplug.recipes.evaluate as evaluate
+    from stplug.sim import ExpertPlanner
+
+    given: dict[str, object] = {}
+    monkeypatch.setattr(evaluate, "evaluate_in_workers", lambda planners, *_, **__: given.update(planners) or [])
+    monkeypatch.setattr(evaluate, "logs_for", lambda *_, **__: [])
+    monkeypatch.setattr(evaluate, "markdown_table", lambda rows, by_type=False: "")
+    monkeypatch.setattr(evaluate, "comfort_table", lambda rows: "")
+    evaluate.main(["--seeds", "0", "--perception-dropout", "0.3"])
+    expert, backbone = given["expert"](), given["backbone"]()  # type: ignore[operator]
+    assert isinstance(expert, Occluded) and isinstance(expert.planner, ExpertPlanner)
+    assert isinstance(backbone, Occluded) and backbone.dropout == PerceptionDropout(0.3)
+    assert "lost each object with probability 0.3" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        evaluate.main(["--seeds", "0", "--perception-dropout", "1.5"])
+
+
+def test_the_demos_rows_are_driven_through_the_dropout_it_was_fine_tuned_with(monkeypatch: pytest.MonkeyPatch) -> None:
+    import stplug.recipes.demo as demo
+    from stplug.sim import ExpertPlanner, IDMPlanner
+
+    given: dict[str, object] = {}
+    monkeypatch.setattr(demo, "evaluate", lambda planners, *_, **__: given.update(planners) or [])
+    monkeypatch.setattr(demo, "cached_logs", lambda *_, **__: [])
+    for rate, seen in ((None, False), (0.3, True)):
+        demo.rule_based_rows([("following_lane_with_lead", 0)], 1.0, rate)
+        expert, idm = given["expert"](), given["idm"]()  # type: ignore[operator]
+        assert isinstance(expert, Occluded) == seen and isinstance(idm, Occluded) == seen
+        assert isinstance(expert.planner if seen else expert, ExpertPlanner)
+        assert isinstance(idm.planner if seen else idm, IDMPlanner)
+        demo.learned_rows("backbone", "pluto", "weights.safetensors", None, [], 1.0, True, None, rate)
+        assert given["backbone"].perception_dropout == rate  # type: ignore[attr-defined]
+    with pytest.raises(SystemExit):  # the CommonRoad demo does not drive through it: refused, not ignored
+        demo.main(["--backbone", "pgp", "--perception-dropout", "0.3", "--quick"])
