@@ -209,3 +209,13 @@ def test_the_demos_rows_are_driven_through_the_dropout_it_was_fine_tuned_with(mo
         assert given["backbone"].perception_dropout == rate  # type: ignore[attr-defined]
     with pytest.raises(SystemExit):  # the CommonRoad demo does not drive through it: refused, not ignored
         demo.main(["--backbone", "pgp", "--perception-dropout", "0.3", "--quick"])
+
+
+def test_open_loop_plans_the_samples_as_the_dropout_shows_them(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from stplug.recipes.openloop import open_loop
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    rows = {rate: open_loop("pluto", None, [], ["stationary_in_traffic"], [300], duration=2.0, perception_dropout=rate)[0]
+            for rate in (None, 0.0, 0.6)}
+    assert rows[None] == rows[0.0]  # rate 0: every object, the same samples
+    assert rows[0.6].samples == rows[None].samples and rows[0.6].loss != rows[None].loss  # the same targets, other views
