@@ -200,7 +200,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perception-dropout", type=share, default=d.perception_dropout, metavar="RATE",
                         help="fine-tune on the logs as a planner whose perception loses each object, with probability "
                              f"RATE, for each whole {DROPOUT_WINDOW_S:g} s window sees them (stplug.sim.perception; "
-                             "present and past frames alike; default 0: every object)")
+                             "present and past frames alike; stplug demo also drives every perceiving row so; "
+                             "default 0: every object)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=non_negative_int, default=d.seed)
