@@ -232,7 +232,7 @@ def test_stplug_eval_drives_both_learned_planners_aligned_and_the_expert_as_it_i
     monkeypatch.setattr(evaluate, "evaluate_in_workers", capture)
     with pytest.raises(KeyboardInterrupt):
         main(["eval", "--seeds", "0", "--align-start-speed", "1.5"])
-    assert seen["expert"] is ExpertPlanner
+    assert type(seen["expert"]()) is ExpertPlanner  # type: ignore[operator]  # neither re-timed nor occluded
     assert seen["backbone"].align_start_s == 1.5  # type: ignore[attr-defined]
     with pytest.raises(KeyboardInterrupt):
         main(["eval", "--seeds", "0"])
