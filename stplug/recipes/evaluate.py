@@ -46,7 +46,7 @@ def add_perception_dropout_argument(parser: argparse.ArgumentParser, fine_tunes:
     parser.add_argument("--perception-dropout", type=share, default=None, metavar="RATE",
                         help=f"the planners' perception loses each object, with probability RATE, for each whole "
                              f"{DROPOUT_WINDOW_S:g} s window of the scenario (stplug.sim.perception; e.g. 0.3){also}; "
-                             "the world and its scoring see every object; default: off")
+                             "the world, its scoring and the fine-tuning targets see every object; default: off")
 
 
 def perception_note(rate: float | None) -> str:

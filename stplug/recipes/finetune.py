@@ -51,7 +51,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import DROPOUT_WINDOW_S, PerceptionDropout, occluded_logs
+from stplug.sim.perception import DROPOUT_WINDOW_S, dropout_at, occluded_logs
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
@@ -334,7 +334,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     offsets = replayed_offsets(settings)
-    seen = occluded_logs(logs, PerceptionDropout(settings.perception_dropout))
+    seen = occluded_logs(logs, dropout_at(settings.perception_dropout))
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
                                                     speed_warped=settings.speed_warped) for log in seen)
     if settings.history == "self-rollout":

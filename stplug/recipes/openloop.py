@@ -30,9 +30,10 @@ import stplug
 from stplug.files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import DROPOUT_WINDOW_S, PerceptionDropout, occluded_logs
-from stplug.utils.arguments import existing_file, existing_folder, seeds_text, share
+from stplug.sim.perception import dropout_at, occluded_logs
+from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
+from .evaluate import add_perception_dropout_argument
 from .finetune import FinetuneSettings, frozen_samples
 from .logs import logs_for, parse_seeds
 from .registry import Backbone, get_backbone
@@ -101,7 +102,7 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
-    logs = occluded_logs(logs, None if perception_dropout is None else PerceptionDropout(perception_dropout))
+    logs = occluded_logs(logs, dropout_at(perception_dropout))
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
@@ -131,9 +132,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"log seeds per type (default {OPEN_LOOP_SEEDS}, the validation seeds)")
     parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
                         help="scenario types (default: the backbone's log types)")
-    parser.add_argument("--perception-dropout", type=share, default=None, metavar="RATE",
-                        help="plan every sample as a perception that loses each object, with probability RATE, for "
-                             f"each whole {DROPOUT_WINDOW_S:g} s window shows it (stplug.sim.perception; default: every object)")
+    add_perception_dropout_argument(parser)
     args = parser.parse_args(argv)
     for folder in args.adapter:  # checked now, before any log is written
         try:

@@ -15,7 +15,7 @@ from typing import Any
 
 from stplug.registry import ensure_entry_points
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import PerceptionDropout, occluded
+from stplug.sim.perception import dropout_at, occluded
 from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
@@ -106,8 +106,7 @@ class Backbone:
         """``model`` as a stplug.sim planner (``drive``), its plans re-timed never to start faster than the ego
         over ``align_start_s`` seconds when given (stplug.sim.start_speed), and shown every observation through
         perception dropout of that rate when given (stplug.sim.perception): how every driver drives a learned row."""
-        dropout = None if perception_dropout is None else PerceptionDropout(perception_dropout)
-        return occluded(start_speed_aligned(self.drive(model), align_start_s), dropout)
+        return occluded(start_speed_aligned(self.drive(model), align_start_s), dropout_at(perception_dropout))
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:

@@ -85,6 +85,11 @@ class Occluded:
         end_streams(self.planner, stream_ids)
 
 
+def dropout_at(rate: float | None) -> PerceptionDropout | None:
+    """The dropout of ``rate``; None for None or 0 (every object shown), as the drivers' options give it."""
+    return None if rate is None or rate == 0.0 else PerceptionDropout(rate)
+
+
 def occluded(planner: Planner, dropout: PerceptionDropout | None) -> Planner:
     """``planner`` behind ``dropout``; None (or rate 0): ``planner`` itself."""
     return planner if dropout is None or dropout.rate == 0.0 else Occluded(planner, dropout)
@@ -116,4 +121,4 @@ class Perceiving:
     rate: float | None = None
 
     def __call__(self) -> Planner:
-        return occluded(self.factory(), None if self.rate is None else PerceptionDropout(self.rate))
+        return occluded(self.factory(), dropout_at(self.rate))
