@@ -32,7 +32,7 @@ def info(_: list[str]) -> None:
 COMMANDS = {
     "demo": ("stplug.recipes.demo", "the paper's experiment: frozen bundled backbone, 5-epoch adapter, closed-loop table"),
     "train-backbone": ("stplug.recipes.train_backbone", "phase-1 training of a bundled backbone on expert logs"),
-    "finetune": ("stplug.recipes.finetune", "fine-tune an adapter on a frozen bundled backbone (5 epochs, sum, comfort)"),
+    "finetune": ("stplug.recipes.finetune", "fine-tune an adapter on a frozen bundled backbone (5 epochs, sum fusion, interval 10, no comfort term)"),
     "ablate": ("stplug.recipes.ablate", "a grid of fine-tuning configurations x seeds in closed loop, cached, resumable"),
     "eval": ("stplug.recipes.evaluate", "a bundled backbone (and an adapter) in closed loop against the expert"),
     "openloop": ("stplug.recipes.openloop", "open-loop loss, ADE and FDE on held-out logs, with and without past slots"),
