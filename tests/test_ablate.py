@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from stplug.recipes.ablate import EvalSet, Run, configurations, parse_axis
+from stplug.recipes.ablate import EvalSet, Run, configurations, main, parse_axis, parse_grid
 from stplug.recipes.stats import seed_scenario_interval
 from stplug.recipes.finetune import FinetuneSettings
 
@@ -36,6 +36,25 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
     assert settings["fusion=sum comfort=relative"].comfort_weight == 1.0
     weighted = configurations(base, [{"comfort_weight": ("0.1",), "comfort": ("hinge",)}])
     assert [(s.comfort, s.comfort_weight) for _, s in weighted] == [("hinge", 0.1)]
+
+
+def test_repeated_grids_are_their_union_and_an_axis_named_twice_in_one_grid_is_refused(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert parse_grid(["interval=10,20", "epochs=1"]) == {"interval": ("10", "20"), "epochs": ("1",)}
+    with pytest.raises(ValueError, match="'interval' is given twice"):
+        parse_grid(["interval=10", "interval=20"])
+    # the union: a re-centred run beside the replay control, compared in one table; the labels are
+    # checked before any work starts, so a --versus that is not one of them stops here
+    with pytest.raises(SystemExit):
+        main(["--grid", "history=recentred", "--grid", "interval=20", "--versus", "interval=5"])
+    err = capsys.readouterr().err
+    assert "'history=recentred', 'interval=20'" in err
+    with pytest.raises(SystemExit):
+        main(["--grid", "interval=10", "interval=20"])
+    assert "given twice in one --grid" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--grid", "interval=20", "--quick"])
+    assert "--grid and --quick each choose the grid" in capsys.readouterr().err
 
 
 def test_run_keys_change_with_what_determines_a_run() -> None:

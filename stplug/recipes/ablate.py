@@ -133,6 +133,18 @@ def parse_axis(text: str) -> tuple[str, tuple[str, ...]]:
     return name, parsed
 
 
+def parse_grid(axes: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    """One ``--grid``'s axes -> {name: values} (their product is the grid); an axis named twice is refused."""
+    grid: dict[str, tuple[str, ...]] = {}
+    for text in axes:
+        name, values = parse_axis(text)
+        if name in grid:
+            raise ValueError(f"grid axis {name!r} is given twice in one --grid ({grid[name]} and {values}); "
+                             f"list its values once (name=v1,v2) or give another --grid for a union")
+        grid[name] = values
+    return grid
+
+
 def _typed(name: str, value: str) -> dict[str, Any]:
     """A grid value as FinetuneSettings fields (comfort=off is the comfort term switched off)."""
     if name == "comfort":
@@ -368,7 +380,9 @@ def _weights_sha(settings: FinetuneSettings) -> str:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="stplug ablate", description=__doc__.splitlines()[0])
-    parser.add_argument("--grid", nargs="*", default=[], metavar="NAME=V1,V2", help="axes of one grid (their product)")
+    parser.add_argument("--grid", nargs="*", action="append", default=None, metavar="NAME=V1,V2",
+                        help="axes of one grid (their product); repeated, the union of the grids (e.g. "
+                             "--grid history=recentred --grid interval=20 --versus interval=20)")
     parser.add_argument("--paper", action="store_true", help="the paper's interval, epochs and fusion x comfort studies")
     parser.add_argument("--quick", action="store_true", help="interval 10 vs 20 x 2 seeds on 3 short scenarios")
     parser.add_argument("--seeds", type=seeds_text, default=None, help=f"fine-tuning seeds (default {PAPER_SEEDS}; --quick 0-1)")
@@ -405,7 +419,7 @@ def main(argv: list[str] | None = None) -> None:
         grids = list(PAPER_GRIDS)
     else:
         try:
-            grids = [dict(parse_axis(a) for a in args.grid)]
+            grids = [parse_grid(axes) for axes in (args.grid or [[]])]
         except ValueError as err:
             parser.error(str(err))
     seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
