@@ -34,6 +34,7 @@ TAP = Tap(
     query_mask=("planning_decoder@ref_padding", "b r"),
     trajectory=("[trajectory]", "b r m t c"),
     score=("[score]", "b r m"),
+    ego_pose=("@0[ego_pose]", "b pose"),  # the batch's world pose: read only by adapters with STConfig.slot_motion
     trajectory_channels="x y cos sin vx vy",
 )
 HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)

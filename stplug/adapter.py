@@ -1,5 +1,6 @@
 """STAdapter: the trainable part, from (Q, Q0, slots, scene) to the new embedding.
 
+    slots = MotionModulation(slots, motion)       with STConfig.slot_motion only (stplug.motion)
     Q_st  = fuse(Q0, slots)                       per query position
     h     = SpatioTemporalDecoder(Q_st, scene)
     Q_dec = Q + Out(h)        Out is zero-initialised: an identity at init
@@ -18,6 +19,7 @@ from torch import Tensor, nn
 from .config import STConfig
 from .decoder import SpatioTemporalDecoder
 from .fusion import build_fusion
+from .motion import MotionModulation
 from .tap import Tap
 
 
@@ -28,6 +30,7 @@ class STAdapter(nn.Module):
         self.aligned = tap.aligned_axes
         self.unaligned = tuple(a for a in self.query_axes if a in tap.unaligned)
         self.d_model = d_model
+        self.motion = MotionModulation(d_model) if config.slot_motion else None
         self.fusion = build_fusion(d_model, config)
         self.decoder = SpatioTemporalDecoder(d_model, scene_dim, self.query_axes, config)
         self.out = nn.Linear(d_model, d_model)
@@ -60,9 +63,16 @@ class STAdapter(nn.Module):
         missing: Tensor,
         scene: Tensor | None,
         scene_padding: Tensor | None,
+        motion: Tensor | None = None,
     ) -> Tensor:
-        """q, q0 (b, *Q, d); padding (b, *Q); slots (b, S, *A, d); missing (b, S, *A) -> (b, *Q, d)."""
+        """q, q0 (b, *Q, d); padding (b, *Q); slots (b, S, *A, d); missing (b, S, *A); motion (b, S, 4) (with
+        slot_motion: stplug.motion.relative_motion) -> (b, *Q, d)."""
         b, d = q.shape[0], q.shape[-1]
+        if self.motion is not None:
+            if motion is None:
+                raise ValueError("this adapter conditions its past slots on the ego's motion (STConfig.slot_motion) "
+                                 "and needs the slots' motion")
+            slots = self.motion(slots, motion)
         q0c = rearrange(q0, self._to_canonical)  # (b, *A, *U, d)
         n_u = q0c.dim() - 2 - len(self.aligned)
         u_sizes = q0c.shape[q0c.dim() - 1 - n_u : -1]

@@ -53,6 +53,11 @@ class STConfig:
                     adapter with past_view "current" refuses ``streams()``: its
                     driver re-runs the past views with ``replay()`` each step
                     (stplug.backbones.sim_planner does).
+    slot_motion     condition every past slot on the ego's motion since its frame
+                    (stplug.motion: scaled and shifted by an MLP of the slot's ego
+                    pose in the present frame; the identity at init). Needs the
+                    tap's ego_pose site; for past frames in their own ego frame
+                    (past_view "own") only. Off by default.
     decoder_layers  depth of the spatio-temporal decoder. The paper mirrors the
                     planner's 4 layers; 1 by default here, which keeps the
                     adapter's cost within 1.25x of a Pluto-sized backbone on a
@@ -88,6 +93,7 @@ class STConfig:
     missing: MissingSlots = "mask"
     history: HistoryFallback = "current"
     past_view: PastView = "own"
+    slot_motion: bool = False
     decoder_layers: int = 1
     heads: int = 4
     ffn_ratio: int = 4
@@ -119,6 +125,11 @@ class STConfig:
             raise ConfigError(f"STConfig.history must be 'current' or 'duplicate', got {self.history!r}")
         if self.past_view not in PAST_VIEWS:
             raise ConfigError(f"STConfig.past_view must be 'own' or 'current', got {self.past_view!r}")
+        if not isinstance(self.slot_motion, bool):
+            raise ConfigError(f"STConfig.slot_motion must be True or False, got {self.slot_motion!r}")
+        if self.slot_motion and self.past_view != "own":
+            raise ConfigError("STConfig.slot_motion conditions past frames seen in their own ego frame on the ego's "
+                              f"motion since; past_view {self.past_view!r} already shows them in the present frame")
         if self.max_streams is not None and (
             not isinstance(self.max_streams, int) or isinstance(self.max_streams, bool) or self.max_streams < 1
         ):

@@ -97,3 +97,28 @@ def duplicate_slots(current: Tensor, n_slots: int) -> tuple[Tensor, Tensor]:
     slots = current.unsqueeze(1).expand(current.shape[0], n_slots, *current.shape[1:])
     missing = torch.zeros(slots.shape[:-1], dtype=torch.bool, device=current.device)
     return slots, missing
+
+
+def slot_poses(current: Tensor, past: Sequence[Sequence[Frame | None]]) -> Tensor:
+    """The ego pose of every slot: current (b, 3) and past[s][i] (row i's frame for slot s + 1) -> (b, S, 3).
+
+    A slot with no frame takes the pose of the slot before it (newer): the one a "repeat" slot is filled
+    from, and for a masked slot it is never read. A frame kept without a pose (by an adapter without
+    STConfig.slot_motion, or a precomputed past frame without one) is an error."""
+    b = current.shape[0]
+    poses = [current]
+    for s, frames in enumerate(past, start=1):
+        if len(frames) != b:
+            raise ValueError(f"history for {len(frames)} rows but the batch has {b}")
+        row_poses = []
+        for i, frame in enumerate(frames):
+            if frame is None:
+                row_poses.append(poses[-1][i])
+            elif frame.pose is None:
+                raise ValueError(f"the frame of row {i} at slot {s} has no ego pose, which STConfig.slot_motion needs "
+                                 "(a frame stored by an adapter without slot_motion, or a past frame precomputed "
+                                 "without its pose)")
+            else:
+                row_poses.append(frame.pose.to(current.dtype))
+        poses.append(torch.stack(row_poses))
+    return torch.stack(poses, dim=1)

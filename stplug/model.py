@@ -36,7 +36,8 @@ from .adapter import STAdapter
 from .candidates import candidates, query_padding
 from .capture import CaptureSession
 from .config import STConfig
-from .history import assemble_slots, duplicate_slots
+from .history import assemble_slots, duplicate_slots, slot_poses
+from .motion import POSE_CHANNELS, relative_motion
 from .pool import Frame, IntentionPool, StreamId, detach_frame, normalise_ids
 from .registry import tap_for
 from .tap import Binding, Tap, TapError
@@ -90,6 +91,7 @@ class _Streams:
 PAST_EMBEDDING = "stplug.past_embedding"  # keys of a precomputed past frame (STModel.past_frame)
 PAST_PADDING = "stplug.past_padding"
 PAST_KEYS = "stplug.past_keys"
+PAST_POSE = "stplug.past_pose"  # the past frame's ego pose (3,), with STConfig.slot_motion
 
 
 @dataclass
@@ -120,6 +122,10 @@ class STModel(nn.Module):
 
     def __init__(self, planner: nn.Module, tap: Tap, config: STConfig, d_model: int, scene_dim: int | None) -> None:
         super().__init__()
+        if config.slot_motion and tap.ego_pose is None:
+            raise TapError("STConfig.slot_motion conditions past slots on the ego's motion and needs the tap's ego_pose "
+                           "site: each row's pose (x, y, heading) in a frame fixed for the stream, e.g. "
+                           "Tap(..., ego_pose=('@0[ego_pose]', 'b pose')) for an entry of the input batch")
         self.planner = planner
         self.tap = tap
         self.config = config
@@ -140,6 +146,9 @@ class STModel(nn.Module):
             for p in twin.parameters():
                 p.requires_grad_(True)
             self.trained[path.replace(".", "__")] = twin
+        motion_roles = ("ego_pose",) if config.slot_motion else ()  # read only where it is used
+        self._adapt_roles = ADAPT_ROLES + motion_roles
+        self._frame_roles = FRAME_ROLES + motion_roles
         self.pool = IntentionPool(config.span, config.max_streams)
         self._sharing_checked = False
         self.captured: Captured | None = None
@@ -315,7 +324,7 @@ class STModel(nn.Module):
             replayed = self._replay_frames(context) if isinstance(context, _Replay) else None
             self._staged = None
             session = CaptureSession(
-                self.planner, self.tap, ADAPT_ROLES, self.config.check_finite,
+                self.planner, self.tap, self._adapt_roles, self.config.check_finite,
                 on_planning=lambda s, q: self._adapt(s, q, context, replayed),
                 tolerate_skip=self.config.skipped_calls == "pass",
             )
@@ -422,11 +431,24 @@ class STModel(nn.Module):
         keys = session.value("keys")
         return emb, pad, (keys.long() if keys is not None else None), padding
 
+    def _pose(self, session: CaptureSession, rows: int) -> Tensor | None:
+        """The ego pose site (b, 3) with STConfig.slot_motion; None without."""
+        if not self.config.slot_motion:
+            return None
+        pose = session.value("ego_pose")
+        if pose is None:
+            raise TapError(f"site ego_pose={self.tap.ego_pose.site.text!r} was not reached before the planning "  # type: ignore[union-attr]
+                           "site; STConfig.slot_motion needs it")
+        if tuple(pose.shape) != (rows, POSE_CHANNELS) or not pose.is_floating_point():
+            raise TapError(f"site ego_pose={self.tap.ego_pose.site.text!r} must hold ({rows}, {POSE_CHANNELS}) "  # type: ignore[union-attr]
+                           f"floats (x, y, heading per row), found {pose.dtype} {tuple(pose.shape)}")
+        return pose.detach()
+
     def _query_padding(self, session: CaptureSession, q: Tensor) -> Tensor:
         return query_padding(self.tap, session.value("query_mask"), session.axis_sizes(), q.device)
 
     def _require_before_planning(self, session: CaptureSession) -> None:
-        late = [r for r in ("queries", "scene", "scene_mask", "query_mask", "keys")
+        late = [r for r in ("queries", "scene", "scene_mask", "query_mask", "keys", "ego_pose")
                 if r in session.bindings and session.value(r) is None]
         if late:
             plan = self.tap.planning.site.text
@@ -445,6 +467,7 @@ class STModel(nn.Module):
             )
         b = q.shape[0]
         emb, pad, keys, padding = self._frame(session, q)
+        pose = self._pose(session, b)
         key_dim = self._key_dim()
         n_past = self.config.n_slots - 1
         if isinstance(context, _Streams):
@@ -457,7 +480,8 @@ class STModel(nn.Module):
                 past = self.pool.lookup(context.ids, self.config.slot_offsets[1:]) if n_past else []
             slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
             self._staged = [
-                detach_frame(Frame(emb[i], pad[i], keys[i] if keys is not None else None)) for i in range(b)
+                detach_frame(Frame(emb[i], pad[i], keys[i] if keys is not None else None,
+                                   pose[i] if pose is not None else None)) for i in range(b)
             ]
         elif isinstance(context, _Replay):
             past = [replayed.get(offset, [None] * b) for offset in self.config.slot_offsets[1:]]
@@ -466,9 +490,11 @@ class STModel(nn.Module):
             slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
         elif self.config.history == "duplicate":
             slots, missing = duplicate_slots(emb, self.config.n_slots)
+            past = [[None] * b for _ in range(n_past)]  # every slot is now: no motion
         else:
             past = [[None] * b for _ in range(n_past)]
             slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
+        motion = relative_motion(pose, slot_poses(pose, past)) if pose is not None else None
         q0 = session.value("queries") if self.tap.queries is not None else q
         scene = session.value("scene")
         scene_padding = session.value("scene_mask")
@@ -478,7 +504,8 @@ class STModel(nn.Module):
                 f"for scene_dim={self.scene_dim}; pass STConfig(scene_dim={scene.shape[-1]})"
             )
         adapted = self.adapter(
-            q, q0, padding, slots, missing, scene, scene_padding.bool() if scene_padding is not None else None
+            q, q0, padding, slots, missing, scene, scene_padding.bool() if scene_padding is not None else None,
+            motion,
         )
         session.values["adapted"] = adapted
         return adapted
@@ -492,17 +519,21 @@ class STModel(nn.Module):
     def past_frame(self, batch: Any) -> dict[str, Tensor]:
         """The frozen backbone's frame of a past batch, to compute history by replay once and reuse it.
 
-        Returns {PAST_EMBEDDING: (b, *A, d), PAST_PADDING: (b, *A)} (+ PAST_KEYS (b, K) with keys);
+        Returns {PAST_EMBEDDING: (b, *A, d), PAST_PADDING: (b, *A)} (+ PAST_KEYS (b, K) with keys, + PAST_POSE
+        (b, 3) with STConfig.slot_motion);
         ``replay`` takes it (or a collated stack of its rows) in place of the batch. Valid while the
         planner's modules up to the planning site stay frozen, as they do in fine-tuning.
         """
-        session = CaptureSession(self.planner, self.tap, FRAME_ROLES, self.config.check_finite, stop_early=True)
+        session = CaptureSession(self.planner, self.tap, self._frame_roles, self.config.check_finite, stop_early=True)
         session.run(batch)
-        session.require(FRAME_ROLES)
+        session.require(self._frame_roles)
         emb, pad, keys, _ = self._frame(session, session.value("planning"))
         out = {PAST_EMBEDDING: emb, PAST_PADDING: pad}
         if keys is not None:
             out[PAST_KEYS] = keys
+        pose = self._pose(session, emb.shape[0])
+        if pose is not None:
+            out[PAST_POSE] = pose
         return out
 
     @torch.no_grad()
@@ -526,17 +557,20 @@ class STModel(nn.Module):
                 continue
             if isinstance(batch, Mapping) and PAST_EMBEDDING in batch:
                 emb, pad, keys = batch[PAST_EMBEDDING], batch[PAST_PADDING].bool(), batch.get(PAST_KEYS)
+                pose = batch.get(PAST_POSE)
                 if emb.shape[-1] != self.d_model:
                     raise ValueError(f"precomputed past frame at offset {offset} has d={emb.shape[-1]}, "
                                      f"the adapter's d_model is {self.d_model}")
             else:
                 computed = self.past_frame(batch)
                 emb, pad, keys = computed[PAST_EMBEDDING], computed[PAST_PADDING], computed.get(PAST_KEYS)
+                pose = computed.get(PAST_POSE)
             valid = context.valid.get(offset)
             if valid is not None and valid.shape != (emb.shape[0],):
                 raise ValueError(f"replay valid[{offset}] has shape {tuple(valid.shape)}, expected ({emb.shape[0]},)")
             frames[offset] = [
-                Frame(emb[i], pad[i], keys[i].long() if keys is not None else None)
+                Frame(emb[i], pad[i], keys[i].long() if keys is not None else None,
+                      pose[i] if pose is not None else None)
                 if valid is None or bool(valid[i]) else None
                 for i in range(emb.shape[0])
             ]

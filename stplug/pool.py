@@ -27,15 +27,18 @@ class Frame:
     embedding  (*A, d)  the planning embedding over the aligned query axes A
     padding    (*A)     True where the position was padding at that step
     keys       (K,)     ids along the key axis (e.g. reference-line ids), or None
+    pose       (3,)     the ego's pose (x, y, heading) at that step, in the stream's fixed frame, or
+                        None (kept for adapters with STConfig.slot_motion only)
     """
 
     embedding: Tensor
     padding: Tensor
     keys: Tensor | None = None
+    pose: Tensor | None = None
 
     @property
     def nbytes(self) -> int:
-        tensors = [self.embedding, self.padding] + ([self.keys] if self.keys is not None else [])
+        tensors = [self.embedding, self.padding] + [t for t in (self.keys, self.pose) if t is not None]
         return sum(t.numel() * t.element_size() for t in tensors)
 
 
@@ -239,7 +242,8 @@ class IntentionPool:
 def detach_frame(frame: Frame) -> Frame:
     """A frame that holds no autograd graph and owns its memory."""
     keys = frame.keys.detach().clone() if frame.keys is not None else None
-    return Frame(frame.embedding.detach().clone(), frame.padding.detach().clone(), keys)
+    pose = frame.pose.detach().clone() if frame.pose is not None else None
+    return Frame(frame.embedding.detach().clone(), frame.padding.detach().clone(), keys, pose)
 
 
 def empty_padding(shape: Sequence[int], device: torch.device) -> Tensor:

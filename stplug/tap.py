@@ -26,6 +26,7 @@ BATCH_AXIS = "b"
 FEATURE_AXIS = "d"
 TIME_AXIS = "t"
 CHANNEL_AXIS = "c"
+POSE_AXIS = "pose"  # the ego_pose site's x, y, heading (its own name: other sites' channel axes have other sizes)
 
 _AXIS_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _ACCESSOR = re.compile(r"\[([^\[\]]+)\]")
@@ -129,7 +130,7 @@ class Binding:
         return [self.site.text, self.layout.text]
 
 
-ROLES = ("planning", "queries", "scene", "scene_mask", "query_mask", "keys", "trajectory", "score")
+ROLES = ("planning", "queries", "scene", "scene_mask", "query_mask", "keys", "trajectory", "score", "ego_pose")
 
 
 def _binding(role: str, value: Any) -> Binding | None:
@@ -159,6 +160,10 @@ class Tap:
                 past slots are re-ordered along that axis so that ids match.
     trajectory  the planned trajectories, e.g. "b r m t c"; for losses and selection.
     score       their scores, e.g. "b r m".
+    ego_pose    each row's ego pose (x, y, heading) in a frame fixed for the stream
+                (the world's), "b pose" with 3 values, e.g. ("@0[ego_pose]", "b pose"): an
+                entry of the planner's input batch. Read only by adapters with
+                STConfig.slot_motion (stplug.motion).
     unaligned   query axes that do not correspond from one frame to the next
                 (e.g. random samples); pooled by the mean per frame before fusion.
     trajectory_channels  names of the trajectory channels, e.g. "x y cos sin vx vy";
@@ -174,6 +179,7 @@ class Tap:
     keys: Binding | None = None
     trajectory: Binding | None = None
     score: Binding | None = None
+    ego_pose: Binding | None = None
     unaligned: tuple[str, ...] = field(default=())
     trajectory_channels: str = "x y"
 
@@ -187,12 +193,13 @@ class Tap:
         keys: Any = None,
         trajectory: Any = None,
         score: Any = None,
+        ego_pose: Any = None,
         unaligned: Sequence[str] = (),
         trajectory_channels: str = "x y",
     ) -> None:
         values = dict(
             planning=planning, queries=queries, scene=scene, scene_mask=scene_mask,
-            query_mask=query_mask, keys=keys, trajectory=trajectory, score=score,
+            query_mask=query_mask, keys=keys, trajectory=trajectory, score=score, ego_pose=ego_pose,
         )
         for role, value in values.items():
             object.__setattr__(self, role, _binding(role, value))
@@ -276,6 +283,9 @@ class Tap:
                 )
             if "x" not in self.channels or "y" not in self.channels:
                 raise TapError(f"trajectory_channels {self.trajectory_channels!r} must name 'x' and 'y'")
+        if self.ego_pose is not None and self.ego_pose.layout.axes != (BATCH_AXIS, POSE_AXIS):
+            raise TapError(f"ego_pose layout '{self.ego_pose.layout.text}' must be '{BATCH_AXIS} {POSE_AXIS}' "
+                           "(one pose x, y, heading per row)")
         if self.score is not None and self.trajectory is not None:
             if self.score.layout.axes[1:] != self.trajectory.layout.axes[1:-2]:
                 raise TapError(

@@ -8,6 +8,8 @@ ego frame of now); what it selects (nearest agents, lane pieces, reference lines
 is still what the observation's own ego sees. Per sample (numpy float32 unless noted):
 
     ego_state      (7,)           x, y, heading (0 in the ego's own frame), v, a, steer, yaw rate
+    ego_pose       (3,)   float64 x, y, heading of the ego in the world (read only by adapters with
+                                  STConfig.slot_motion, through the tap's ego_pose site; the planner ignores it)
     agents         (A, H+1, 9)    x, y, cos, sin, vx, vy, length, width, valid per history step
     agents_mask    (A,)   bool    True = padding (nearest first)
     agents_kind    (A,)   int64   0 vehicle, 1 pedestrian
@@ -211,11 +213,17 @@ def ego_state(obs: Observation, frame: Frame | None = None) -> np.ndarray:
     return np.array([*pose, v, a, steer, v * np.tan(steer) / WHEELBASE], np.float32)
 
 
+def world_pose(obs: Observation) -> np.ndarray:
+    """(3,) float64: the ego's x, y (m) and heading (rad) in the world frame, whatever frame the features are in."""
+    now = obs.ego_now
+    return np.array([float(now.xy[0]), float(now.xy[1]), float(now.heading)], np.float64)
+
+
 def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame: Frame | None = None
                    ) -> dict[str, np.ndarray]:
     """One sample's inputs (see the module docstring), in the observation's ego frame or in ``frame``."""
     origin, heading = ego_frame(obs) if frame is None else (np.asarray(frame[0], float), float(frame[1]))
-    features = {"ego_state": ego_state(obs, frame)}
+    features = {"ego_state": ego_state(obs, frame), "ego_pose": world_pose(obs)}
     features.update(_agents(obs, cfg, origin, heading))
     features.update(_static(obs, cfg, origin, heading))
     features.update(_polylines(obs.roadmap, obs.route, cfg, obs.ego_now.xy, origin, heading))

@@ -60,7 +60,8 @@ FORMAT = 1  # of the run records; part of every run's key
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
                                            "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
                                            "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
-                                           "perception_dropout": 0.0}
+                                           "perception_dropout": 0.0, "slot_motion": False}
+TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no axis's values
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
@@ -151,7 +152,10 @@ def _typed(name: str, value: str) -> dict[str, Any]:
         return {"comfort_weight": 0.0} if value == "off" else {"comfort": value, "comfort_weight": DEFAULT_COMFORT_WEIGHT}
     default = getattr(FinetuneSettings(), name)  # the field's type, from its default (None: a string)
     if isinstance(default, bool):
-        return {name: value.lower() in ("1", "true", "yes", "on")}
+        flag = value.lower()
+        if flag not in TRUE_WORDS + FALSE_WORDS:
+            raise ValueError(f"grid axis {name!r}: {value!r} is not a yes/no value ({', '.join(TRUE_WORDS + FALSE_WORDS)})")
+        return {name: flag in TRUE_WORDS}
     if isinstance(default, (int, float)):
         return {name: type(default)(value)}
     return {name: value}

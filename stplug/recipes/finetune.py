@@ -102,6 +102,7 @@ class FinetuneSettings:
     rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
+    slot_motion: bool = False  # past slots conditioned on the ego's motion since (STConfig.slot_motion, stplug.motion)
     perception_dropout: float = 0.0  # objects hidden from the planner's view of the logs (sim.perception); 0: none
     train_heads: bool = False
     seed: int = 0
@@ -124,6 +125,9 @@ class FinetuneSettings:
             if getattr(self, name) != neutral and self.history != "self-rollout":
                 raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
                                  f"history={self.history!r} has none (use history='self-rollout')")
+        if self.slot_motion and past_view_of(self.history) != "own":
+            raise ValueError(f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
+                             f"ego's motion since; history={self.history!r} already shows them in the present frame")
         if self.perception_dropout > 0 and self.history == "self-rollout":
             raise ValueError("FinetuneSettings: perception_dropout > 0 with history='self-rollout' is not built: the "
                              "backbone's own closed loop that self-rollout records would have to be driven with the "
@@ -197,6 +201,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "and the expert labels (default: they react, nuPlan's IDM)")
     parser.add_argument("--history-dropout", type=share, default=d.history_dropout,
                         help="share of samples per batch whose past slot is hidden (default 0)")
+    parser.add_argument("--slot-motion", action="store_true",
+                        help="condition every past slot on the ego's motion since its frame (stplug.motion: scaled and "
+                             "shifted by an MLP of that frame's ego pose in the present one; default: off)")
     parser.add_argument("--perception-dropout", type=share, default=d.perception_dropout, metavar="RATE",
                         help="fine-tune on the logs as a planner whose perception loses each object, with probability "
                              f"RATE, for each whole {DROPOUT_WINDOW_S:g} s window sees them (stplug.sim.perception; "
@@ -329,7 +336,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
                              decoder_layers=settings.decoder_layers,
                              history="duplicate" if settings.history == "duplicate" else "current",
-                             past_view=past_view_of(settings.history),
+                             past_view=past_view_of(settings.history), slot_motion=settings.slot_motion,
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
