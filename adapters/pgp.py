@@ -94,6 +94,9 @@ def _check_settings(settings: Any) -> None:
     if settings.consistency_weight > 0:
         raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
                          f"supervised plan to take a consistency term (got --consistency-weight {settings.consistency_weight})")
+    if settings.slot_motion and TAP.ego_pose is None:
+        raise ValueError("the PGP-like backbone's features carry no ego pose for motion-aware past slots "
+                         "(got --slot-motion)")
 
 
 def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:

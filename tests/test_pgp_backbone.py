@@ -311,3 +311,7 @@ def test_finetune_refuses_a_comfort_term_for_pgp_before_any_work(tmp_path: Path,
         finetune.main(["--backbone", "pgp", "--speed-warped", "1", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and "has no speed-warped samples (got --speed-warped 1)" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+    with pytest.raises(SystemExit) as stop:
+        finetune.main(["--backbone", "pgp", "--slot-motion", "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2 and "no ego pose for motion-aware past slots" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
