@@ -36,6 +36,10 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
     assert settings["fusion=sum comfort=relative"].comfort_weight == 1.0
     weighted = configurations(base, [{"comfort_weight": ("0.1",), "comfort": ("hinge",)}])
     assert [(s.comfort, s.comfort_weight) for _, s in weighted] == [("hinge", 0.1)]
+    flags = configurations(base, [{"slot_motion": ("yes", "off")}])
+    assert [s.slot_motion for _, s in flags] == [True, False]
+    with pytest.raises(ValueError, match="'maybe' is not a yes/no value"):
+        configurations(base, [{"slot_motion": ("maybe",)}])  # not silently False
 
 
 def test_repeated_grids_are_their_union_and_an_axis_named_twice_in_one_grid_is_refused(
