@@ -78,7 +78,8 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     driven = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven"), evaluation, ("changing_lane",), "abc")
     replayed = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven", rollout_reactive=False), evaluation,
                    ("changing_lane",), "abc")
-    assert len({plan.key(), driven.key(), replayed.key(), speed.key(), run.key()}) == 5
+    motion = Run(FinetuneSettings(slot_motion=True), evaluation, ("changing_lane",), "abc")
+    assert len({plan.key(), driven.key(), replayed.key(), speed.key(), run.key(), motion.key()}) == 6
 
 
 def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_neutral_value() -> None:
