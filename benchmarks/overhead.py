@@ -8,6 +8,8 @@ batch 1 and 32 it prints the median time per step of
   wrapped @10        closed loop through model.streams(ids), interval 10 (2 slots), pool full
   wrapped @1         the same at interval 1 (20 slots)
   replay @10         history recomputed from the past frame (what LHPF's code does)
+  motion @10         wrapped @10 with motion-aware past slots (STConfig.slot_motion: an MLP of each
+                     past slot's ego motion; the batch carries an ego_pose entry the tap reads)
 
 and the pool's bytes per stream. Run: python benchmarks/overhead.py [--repeats N]
 Targets (issue 2): wrapped@10 / backbone <= 1.25; wrapped@1 / wrapped@10 <= 1.10.
@@ -16,6 +18,7 @@ Targets (issue 2): wrapped@10 / backbone <= 1.25; wrapped@1 / wrapped@10 <= 1.10
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import time
 from collections.abc import Callable
@@ -23,9 +26,11 @@ from collections.abc import Callable
 import torch
 
 import stplug
+from stplug.motion import POSE_CHANNELS
 from stplug.toys import PLUTO_SIZED, TOYS
 
 WARMUP_CALLS = 3
+POSE_SITE = ("@0[ego_pose]", "b pose")  # the toy's input batch carries the pose the motion-aware variant reads
 
 
 def round_robin(variants: dict[str, Callable[[], object]], repeats: int) -> dict[str, float]:
@@ -56,17 +61,22 @@ def measure(batch_size: int, repeats: int, decoder_layers: int) -> dict[str, flo
     planner = toy.build(PLUTO_SIZED).eval()
     batch = toy.inputs(PLUTO_SIZED, batch_size, seed=1)
     ids = list(range(batch_size))
+    posed = dict(batch, ego_pose=torch.randn(batch_size, POSE_CHANNELS, generator=torch.Generator().manual_seed(2)))
     variants: dict[str, Callable[[], object]] = {"backbone": lambda: planner(batch)}
     pool_bytes: dict[str, float] = {}
+    tap = toy.tap(PLUTO_SIZED)
     with torch.no_grad():
-        for interval in (10, 1):
-            config = stplug.STConfig(interval=interval, window=20, decoder_layers=decoder_layers)
-            model = stplug.attach(planner, toy.tap(PLUTO_SIZED), config).eval()
+        for name, interval, motion in (("10", 10, False), ("1", 1, False), ("motion10", 10, True)):
+            config = stplug.STConfig(interval=interval, window=20, decoder_layers=decoder_layers, slot_motion=motion)
+            # one adapter per planner: each variant wraps its own copy of the same weights
+            model = stplug.attach(copy.deepcopy(planner), tap.replace(ego_pose=POSE_SITE) if motion else tap,
+                                  config).eval()
+            inputs = posed if motion else batch
             for _ in range(config.span):  # fill the pool: every slot has a frame
-                closed_loop_step(model, ids, batch)()
-            variants[f"wrapped@{interval}"] = closed_loop_step(model, ids, batch)
-            pool_bytes[f"pool_bytes@{interval}"] = float(model.pool.nbytes(ids[0]))
-            if interval == 10:
+                closed_loop_step(model, ids, inputs)()
+            variants[f"wrapped@{name}"] = closed_loop_step(model, ids, inputs)
+            pool_bytes[f"pool_bytes@{name}"] = float(model.pool.nbytes(ids[0]))
+            if name == "10":
                 def replay(model: stplug.STModel = model) -> None:
                     with model.replay({-10: batch}):
                         model(batch)
@@ -84,7 +94,7 @@ def main() -> None:
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, decoder_layers={args.decoder_layers}")
     header = ("batch", "backbone ms", "wrapped@10 ms", "x backbone", "wrapped@1 ms", "@1 / @10",
-              "replay@10 ms", "replay / pool", "pool B/stream @10", "@1")
+              "replay@10 ms", "replay / pool", "motion@10 ms", "motion / @10", "pool B/stream @10", "@1")
     print(" | ".join(header))
     for b in args.batches:
         r = measure(b, args.repeats, args.decoder_layers)
@@ -92,7 +102,8 @@ def main() -> None:
             str(b), f"{1e3 * r['backbone']:.1f}", f"{1e3 * r['wrapped@10']:.1f}",
             f"{r['wrapped@10'] / r['backbone']:.3f}", f"{1e3 * r['wrapped@1']:.1f}",
             f"{r['wrapped@1'] / r['wrapped@10']:.3f}", f"{1e3 * r['replay@10']:.1f}",
-            f"{r['replay@10'] / r['wrapped@10']:.3f}", f"{r['pool_bytes@10']:.0f}", f"{r['pool_bytes@1']:.0f}",
+            f"{r['replay@10'] / r['wrapped@10']:.3f}", f"{1e3 * r['wrapped@motion10']:.1f}",
+            f"{r['wrapped@motion10'] / r['wrapped@10']:.3f}", f"{r['pool_bytes@10']:.0f}", f"{r['pool_bytes@1']:.0f}",
         ]))
 
 
