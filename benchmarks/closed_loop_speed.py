@@ -6,8 +6,9 @@ times in this run:
 
 1. encoding every agent slot, map piece and reference line as the planner did before (padding
    included), in this process with all its torch threads: the baseline;
-2. encoding only the valid ones (what it does in eval mode now; the same rollouts to the bit,
-   checked here), in this process;
+2. encoding only the valid ones (what it does in eval mode now), in this process: the same
+   rollouts up to float32 rounding (smaller matrix products, which some CPUs' BLAS blocks
+   differently; bit-equal on others), printed as the largest score difference to it;
 3. as 2, with the scenarios dealt to two processes of one torch thread each (``stplug eval
    --workers 2``, recipes/workers.py; the start of the processes is timed too). The learned
    planner's outputs move with the other rows of its batch at the float-rounding level, so its
@@ -16,7 +17,7 @@ times in this run:
 Prints seconds of each and the ratios (issue 12's target: one planner over the 140 scenarios in
 <= 45 s on this machine, from about 120 s).
 
-Run: python benchmarks/closed_loop_speed.py [--seeds 0-9] [--duration 15] [--workers 2]
+Run: python benchmarks/closed_loop_speed.py [--seeds 0-9] [--duration 15] [--workers 2] [--types TYPE ...]
 """
 
 from __future__ import annotations
@@ -48,6 +49,12 @@ class EveryToken(PlutoSimPlanner):
         super().__init__(planner)
 
 
+def differ(rows: list[Row], others: list[Row]) -> str:
+    """How many of the paired rows' scenario scores differ, and by how much at most (score points of 100)."""
+    gaps = [abs(a.metrics["score"] - b.metrics["score"]) for a, b in zip(rows, others, strict=True)]
+    return f"{sum(g > 0 for g in gaps)} scenario scores differ, by at most {100 * max(gaps):.4f}"
+
+
 def timed(job: object) -> tuple[float, list[Row]]:
     start = time.perf_counter()
     rows = job()  # type: ignore[operator]
@@ -59,8 +66,10 @@ def main() -> None:
     parser.add_argument("--seeds", default="0-9")
     parser.add_argument("--duration", type=float, default=None, help="s of closed loop (default: 15)")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="scenario types (default: every type)")
     args = parser.parse_args()
-    logs = cached_logs([(t, s) for t in SCENARIO_TYPES for s in parse_seeds(args.seeds)], None, workers=2)
+    logs = cached_logs([(t, s) for t in args.types for s in parse_seeds(args.seeds)], None, workers=2)
     run_closed_loop(logs, PlutoSimPlanner(load_planner(SHIPPED_SMALL)), reactive=True, duration=WARM_UP)  # map caches
     options = {"modes": (True,), "duration": args.duration}
     before, slow = timed(lambda: evaluate({"planner": EveryToken}, logs, progress=False, **options))
@@ -68,13 +77,10 @@ def main() -> None:
                                          **options))
     shared, dealt = timed(lambda: evaluate_in_workers({"planner": DrivenPlanner("pluto", SHIPPED_SMALL)}, logs,
                                                       args.workers, **options))
-    same = all(a.metrics == b.metrics for a, b in zip(slow, fast))
-    gap = max(abs(a.metrics["score"] - b.metrics["score"]) for a, b in zip(fast, dealt))
-    moved = sum(a.metrics["score"] != b.metrics["score"] for a, b in zip(fast, dealt))
     print(f"{len(logs)} scenarios, reactive, driven and scored: every token encoded {before:.1f} s; valid tokens "
-          f"only {after:.1f} s = {after / before:.2f}x (same scores: {same}); {args.workers} one-thread processes "
-          f"{shared:.1f} s = {shared / before:.2f}x ({moved} scenario scores differ from one process, by at most "
-          f"{gap:.3f}; mean score {100 * np.mean([r.metrics['score'] for r in fast]):.2f} vs "
+          f"only {after:.1f} s = {after / before:.2f}x ({differ(slow, fast)} from every token); {args.workers} "
+          f"one-thread processes {shared:.1f} s = {shared / before:.2f}x ({differ(fast, dealt)} from one process; "
+          f"mean score {100 * np.mean([r.metrics['score'] for r in fast]):.2f} vs "
           f"{100 * np.mean([r.metrics['score'] for r in dealt]):.2f})")
 
 

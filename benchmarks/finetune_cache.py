@@ -3,11 +3,12 @@
 The small Pluto-like backbone on CPU; samples from one expert log per scenario type,
 history by replay (frame -10). Prints seconds per epoch and the ratios
 (target, issue 4: cached fine-tuning epoch <= 0.2 x backbone epoch).
-Run: python benchmarks/finetune_cache.py
+Run: python benchmarks/finetune_cache.py [--types TYPE ...]
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import torch
@@ -29,7 +30,11 @@ def seconds(fn) -> float:  # type: ignore[no-untyped-def]
 
 
 def main() -> None:
-    logs = [cached_log(t, 300) for t in SCENARIO_TYPES]
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="the scenario types whose seed-300 log gives the samples (default: every type)")
+    args = parser.parse_args()
+    logs = [cached_log(t, 300) for t in args.types]
     samples = collate_logs(logs)
     torch.manual_seed(0)
     backbone = PlutoPlanner(SMALL)

@@ -9,7 +9,7 @@ IDLE; stplug.sim's ego tracks a constant-speed plan along its lane). Prints
   seconds to generate expert logs of 15 s (measured on one per scenario type,
   extrapolated to 1,000) and closed-loop seconds per scenario for the expert.
 
-Run: python benchmarks/sim_speed.py [--steps N]   (highway-env: pip install "stplug[bench]")
+Run: python benchmarks/sim_speed.py [--steps N] [--batch B] [--types TYPE ...]   (highway-env: pip install "stplug[bench]")
 """
 
 from __future__ import annotations
@@ -94,6 +94,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE",
+                        help="the scenario types whose expert log is generated and driven (default: every type)")
     args = parser.parse_args()
     reference = highway_env_rate(args.steps)
     print(f"highway-env highway-v0, {VEHICLES} vehicles: "
@@ -105,9 +107,9 @@ def main() -> None:
         print(f"stplug.sim, {label}: one scenario {one:.0f} steps/s{ratio(one)}; "
               f"{args.batch} together {many:.0f} scenario-steps/s{ratio(many)}")
     start = time.perf_counter()
-    logs = [generate_log(make_scenario(t, 0)) for t in SCENARIO_TYPES]
+    logs = [generate_log(make_scenario(t, 0)) for t in args.types]
     per_log = (time.perf_counter() - start) / len(logs)
-    print(f"expert logs of 15 s: {per_log:.2f} s each (one per scenario type), so about {1000 * per_log / 60:.0f} min "
+    print(f"expert logs of 15 s: {per_log:.2f} s each (one per scenario type, {len(logs)} types), so about {1000 * per_log / 60:.0f} min "
           "for 1,000 on one core")
     start = time.perf_counter()
     run_closed_loop(logs, ExpertPlanner(), reactive=True)

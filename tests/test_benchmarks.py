@@ -1,20 +1,85 @@
-"""The benchmark scripts still run (one short repeat each; their timings are not checked here)."""
+"""The benchmark scripts still run (one short run each, on small settings; their timings are not checked
+here, only that each prints the figures and the equalities it exists to measure)."""
 
 from __future__ import annotations
 
+import os
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+COMMONROAD_FILES = sorted((Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad").glob("*.xml"))
+NUMBER = r"([0-9]+(?:\.[0-9]+)?)"
 
 
-def test_the_adapter_overhead_benchmark_prints_its_ratios() -> None:
-    done = subprocess.run([sys.executable, str(BENCHMARKS / "overhead.py"), "--repeats", "1", "--batches", "1"],
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    header, row = done.stdout.strip().splitlines()[-2:]
+def run_benchmark(tmp_path: Path, script: str, *args: str) -> str:
+    """``benchmarks/script args`` in a fresh cache under ``tmp_path``; its stdout (it must exit 0)."""
+    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    done = subprocess.run([sys.executable, str(BENCHMARKS / script), *args], env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    return done.stdout
+
+
+def figure(pattern: str, text: str) -> float:
+    """The number ``pattern`` (with one NUMBER group) finds in ``text``; the test fails when it is absent."""
+    found = re.search(pattern, text)
+    assert found, f"{pattern!r} not in:\n{text}"
+    return float(found.group(1))
+
+
+def test_the_adapter_overhead_benchmark_prints_its_ratios(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "overhead.py", "--repeats", "1", "--batches", "1")
+    header, row = out.strip().splitlines()[-2:]
     columns = header.split(" | ")
     assert "motion / @10" in columns and "x backbone" in columns
     values = dict(zip(columns, row.split(" | ")))
     assert values["batch"] == "1" and float(values["x backbone"]) > 0 and float(values["motion / @10"]) > 0
+
+
+def test_the_closed_loop_speed_benchmark_finds_the_same_rollouts_every_way(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "closed_loop_speed.py", "--seeds", "0", "--duration", "1",
+                        "--types", "following_lane_with_lead", "changing_lane")
+    assert out.startswith("2 scenarios, reactive")
+    # valid tokens only against every token, and two one-thread processes against one: float rounding
+    # only (a token wrongly dropped, or a scenario driven twice, moves a score by whole points)
+    gaps = [float(g) for g in re.findall(r"scenario scores differ, by at most " + NUMBER, out)]
+    assert len(gaps) == 2 and max(gaps) < 0.01
+    assert figure(r"valid tokens only [0-9.]+ s = " + NUMBER + "x", out) > 0
+
+
+def test_the_simulator_speed_benchmark_prints_its_rates(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "sim_speed.py", "--steps", "10", "--batch", "2", "--types", "changing_lane")
+    assert figure(r"every 1 s \(as in the logs\): one scenario " + NUMBER + " steps/s", out) > 0
+    assert figure(r"2 together " + NUMBER + " scenario-steps/s", out) > 0
+    assert "(one per scenario type, 1 types)" in out
+    assert figure(r"reactive closed loop: " + NUMBER + " s per 15 s scenario", out) > 0
+
+
+def test_the_pgp_speed_benchmark_prints_the_wrapped_ratio(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "pgp_speed.py", "--repeats", "1", "--samples", "20")
+    assert "20 traversal samples" in out
+    assert figure(r"wrapped / backbone = " + NUMBER, out) > 0
+
+
+def test_the_finetune_cache_benchmark_prints_each_epoch_against_the_backbone(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "finetune_cache.py", "--types", "following_lane_with_lead")
+    assert figure(r"^" + NUMBER + " samples", out) > 0
+    for line in ("adapter epoch, no cache", "adapter epoch, cached encodings", "adapter epoch, + cached past frames"):
+        assert figure(re.escape(line) + r" +[0-9.]+ s += " + NUMBER + " x backbone epoch", out) > 0
+
+
+@pytest.mark.skipif(not COMMONROAD_FILES, reason="the shared CommonRoad files are absent")
+def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) -> None:
+    folder = tmp_path / "files"
+    folder.mkdir()
+    shutil.copy(COMMONROAD_FILES[0], folder)
+    out = run_benchmark(tmp_path, "commonroad_speed.py", "--folder", str(folder))
+    assert figure(r"load " + re.escape(COMMONROAD_FILES[0].name) + ": " + NUMBER + " s", out) > 0
+    assert figure(r"CA / replay = " + NUMBER + "x", out) > 0
+    assert figure(r"scenes written: " + NUMBER + " per second", out) > 0

@@ -98,7 +98,8 @@ def valid_only(encode: Callable[[Tensor], Tensor], x: Tensor, padding: Tensor, d
     """encode(x[~padding]) scattered back into zeros: x (b, n, ...), padding (b, n) -> (b, n, d).
 
     Padded tokens are masked wherever they are read (attention keys, scores), so what stands in
-    their place does not matter: the valid outputs are the same to the bit. Encoding only the valid
+    their place does not matter: the valid outputs are the same up to float32 rounding (smaller
+    matrix products, which some CPUs' BLAS blocks differently; bit-equal on others). Encoding only the valid
     ones saves most of the per-point work (about half of the map pieces and most agent slots are
     padding). The planner does it in eval mode only, so that phase-1 training computes exactly what
     made the shipped weights (enabled=False encodes every token).
