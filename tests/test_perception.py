@@ -111,10 +111,11 @@ def test_bad_settings_are_refused(rate: float, window_s: float) -> None:
         PerceptionDropout(rate, window_s)
 
 
-def test_fine_tuning_data_is_seen_through_the_dropout_present_and_past(monkeypatch: pytest.MonkeyPatch,
-                                                                       tmp_path) -> None:
-    """Every log the backbone's samples are built from is seen through the dropout, so its present frame and its
-    past frames (one window back: other objects lost) hide what the planner in closed loop would not see."""
+def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkeypatch: pytest.MonkeyPatch,
+                                                                          tmp_path) -> None:
+    """Every log the backbone's samples are built from is seen through the perception (dropout, line of
+    sight), so its present frame and its past frames (one window back: other objects lost to dropout)
+    hide what the planner in closed loop would not see."""
     from stplug.recipes import finetune as finetune_module
     from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
     from stplug.sim.perception import OccludedLog
@@ -130,22 +131,22 @@ def test_fine_tuning_data_is_seen_through_the_dropout_present_and_past(monkeypat
 
     monkeypatch.setattr(finetune_module, "get_backbone", lambda name: dataclasses.replace(backbone, samples=spying))
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
-    agents = {}
-    for rate in (0.0, 0.6):
+    agents, targets = {}, {}
+    for rate, occlusion in ((0.0, False), (0.6, False), (0.0, True)):
         built.clear()
-        finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perception_dropout=rate), tmp_path / f"r{rate}",
+        finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perception_dropout=rate,
+                                          perception_occlusion=occlusion), tmp_path / f"r{rate}-{occlusion}",
                          ["stationary_in_traffic"], duration=2.0, progress=False)
         (log, samples), = built[0]
-        assert isinstance(log, OccludedLog) == (rate > 0)
-        agents[rate] = [(int((~s["inputs"]["agents_mask"]).sum()), int((~s["past"][-10]["agents_mask"]).sum()))
-                        for s in samples]  # tracked agents the planner sees now and 1 s back
-        targets = torch.stack([s["target"] for s in samples])
-        if rate == 0.0:
-            plain_targets = targets
-    torch.testing.assert_close(targets, plain_targets)  # the expert's future is the target either way
-    present = np.array([a[0] for a in agents[0.6]]) < np.array([a[0] for a in agents[0.0]])
-    past = np.array([a[1] for a in agents[0.6]]) < np.array([a[1] for a in agents[0.0]])
-    assert present.any() and past.any()
+        assert isinstance(log, OccludedLog) == (rate > 0 or occlusion)
+        agents[rate, occlusion] = [(int((~s["inputs"]["agents_mask"]).sum()), int((~s["past"][-10]["agents_mask"]).sum()))
+                                   for s in samples]  # tracked agents the planner sees now and 1 s back
+        targets[rate, occlusion] = torch.stack([s["target"] for s in samples])
+    for seen in ((0.6, False), (0.0, True)):
+        torch.testing.assert_close(targets[seen], targets[0.0, False])  # the expert's future is the target either way
+        present = np.array([a[0] for a in agents[seen]]) < np.array([a[0] for a in agents[0.0, False]])
+        past = np.array([a[1] for a in agents[seen]]) < np.array([a[1] for a in agents[0.0, False]])
+        assert present.any() and past.any()
 
 
 def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -171,7 +172,7 @@ def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path
                   "sha", fine_tune=False)
         assert json.loads(ablate.execute(run, tmp_path, "test").read_text())["evaluation"]["perception_dropout"] == rate
     assert [isinstance(p, Occluded) for p in driven] == [False, True]
-    assert driven[1].dropout == PerceptionDropout(0.3)  # type: ignore[attr-defined]
+    assert driven[1].perception == PerceptionDropout(0.3)  # type: ignore[attr-defined]
 
 
 def test_eval_shows_every_perceiving_planner_the_dropout(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
@@ -186,7 +187,7 @@ def test_eval_shows_every_perceiving_planner_the_dropout(monkeypatch: pytest.Mon
     evaluate.main(["--seeds", "0", "--perception-dropout", "0.3"])
     expert, backbone = given["expert"](), given["backbone"]()  # type: ignore[operator]
     assert isinstance(expert, Occluded) and isinstance(expert.planner, ExpertPlanner)
-    assert isinstance(backbone, Occluded) and backbone.dropout == PerceptionDropout(0.3)
+    assert isinstance(backbone, Occluded) and backbone.perception == PerceptionDropout(0.3)
     assert "lost each object with probability 0.3" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         evaluate.main(["--seeds", "0", "--perception-dropout", "1.5"])
@@ -219,3 +220,124 @@ def test_open_loop_plans_the_samples_as_the_dropout_shows_them(tmp_path, monkeyp
             for rate in (None, 0.0, 0.6)}
     assert rows[None] == rows[0.0]  # rate 0: every object, the same samples
     assert rows[0.6].samples == rows[None].samples and rows[0.6].loss != rows[None].loss  # the same targets, other views
+
+
+# ------------------------------------------------------------------ line of sight (LineOfSight)
+
+CAR = (4.5, 1.9)  # m: length, width
+
+
+def scene(log, boxes: list[tuple[float, float, float]], valid: list[bool] | None = None, sizes=None,
+          ego_heading: float = 0.0, shift=(0.0, 0.0), turn: float = 0.0) -> Observation:
+    """A log's observation with its objects replaced by ``boxes`` (x, y, heading) seen from an ego whose
+    centre is at the origin; the whole scene turned by ``turn`` rad about the origin and moved by ``shift`` m."""
+    from stplug.sim.state import REAR_AXLE_TO_CENTER
+
+    obs = log.observation(log.start)
+    c, s = np.cos(turn), np.sin(turn)
+    place = lambda x, y: (c * x - s * y + shift[0], s * x + c * y + shift[1])  # noqa: E731
+    n = len(boxes)
+    agents = np.zeros((len(obs.agents.array), n, 5))
+    for i, (x, y, h) in enumerate(boxes):
+        agents[:, i, :3] = (*place(x, y), h + turn)
+        agents[:, i, 4] = 1.0 if valid is None or valid[i] else 0.0
+    ego = obs.ego.array.copy()
+    ego[:, :3] = (*place(-REAR_AXLE_TO_CENTER * np.cos(ego_heading), -REAR_AXLE_TO_CENTER * np.sin(ego_heading)),
+                  ego_heading + turn)
+    return dataclasses.replace(obs, ego=ego, agents=agents, kind=np.zeros(n, dtype=int),
+                               size=np.array(sizes if sizes is not None else [CAR] * n, dtype=float))
+
+
+def test_an_object_behind_another_is_out_of_sight_and_one_beside_it_is_not(log) -> None:
+    from stplug.sim.perception import LineOfSight
+
+    los = LineOfSight()
+    #            the blocker,   right behind it, beside it (7 m left), corner showing past its edge, far behind an invalid one
+    boxes = [(10.0, 0.0, 0.0), (20.0, 0.0, 0.0), (20.0, 7.0, 0.0), (20.0, 2.2, 0.0), (30.0, 30.0, 0.0), (15.0, 15.0, 0.0)]
+    valid = [True, True, True, True, True, False]
+    hidden = los.hidden(scene(log, boxes, valid))
+    assert hidden.tolist() == [False, True, False, False, False, False]
+    # a truck (12 m x 2.5 m) across the view hides a car beyond it, even with the car turned
+    hidden = los.hidden(scene(log, [(8.0, 0.0, np.pi / 2), (25.0, 0.0, 0.3)], sizes=[(12.0, 2.5), CAR]))
+    assert hidden.tolist() == [False, True]
+    # an object that holds the ego's centre (a collision) blocks nothing; a lone object is always in sight
+    assert los.hidden(scene(log, [(0.5, 0.0, 0.0), (20.0, 0.0, 0.0)])).tolist() == [False, False]
+    assert los.hidden(scene(log, [(20.0, 0.0, 0.0)])).tolist() == [False]
+
+
+def test_out_of_sight_objects_are_missing_from_every_frame_and_the_rest_is_unchanged(log) -> None:
+    from stplug.sim.perception import LineOfSight
+
+    obs = scene(log, [(10.0, 0.0, 0.0), (20.0, 0.0, 0.0), (20.0, 7.0, 0.0)])
+    seen = LineOfSight().observe(obs)
+    assert not seen.agents.valid[:, 1].any() and seen.agents.valid[:, [0, 2]].all()
+    np.testing.assert_array_equal(seen.agents.array[..., :4], obs.agents.array[..., :4])
+    np.testing.assert_array_equal(seen.ego.array, obs.ego.array)
+    clear = scene(log, [(10.0, 0.0, 0.0), (20.0, 7.0, 0.0)])
+    assert LineOfSight().observe(clear) is clear  # nothing out of sight: the observation itself
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-np.pi, np.pi)), min_size=2, max_size=10),
+       st.floats(-np.pi, np.pi), st.floats(-500, 500), st.floats(-500, 500), st.floats(-np.pi, np.pi))
+def test_what_is_out_of_sight_does_not_depend_on_the_world_frame(log, boxes, ego_heading: float, dx: float, dy: float,
+                                                                 turn: float) -> None:
+    from stplug.sim.perception import LineOfSight
+
+    here = LineOfSight().hidden(scene(log, boxes, ego_heading=ego_heading))
+    there = LineOfSight().hidden(scene(log, boxes, ego_heading=ego_heading, shift=(dx, dy), turn=turn))
+    np.testing.assert_array_equal(here, there)
+
+
+def test_line_of_sight_comes_first_and_a_dropped_object_still_blocks(log) -> None:
+    from stplug.sim.perception import LineOfSight, Perceptions, perception_at
+
+    assert perception_at(None) is None and perception_at(0.0) is None
+    assert perception_at(None, True) == LineOfSight() and perception_at(0.3) == PerceptionDropout(0.3)
+    both = perception_at(0.5, True)
+    assert both == Perceptions((LineOfSight(), PerceptionDropout(0.5)))
+    for frame in range(log.start, log.start + 30, 3):
+        obs = log.observation(frame)
+        lost = LineOfSight().hidden(obs) | PerceptionDropout(0.5).hidden(obs.scenario, obs.t, obs.agents.array.shape[1])
+        assert both.observe(obs).agents.valid[-1].tolist() == (obs.agents.valid[-1] & ~lost).tolist()
+
+
+def test_the_planner_sees_the_world_through_line_of_sight_in_closed_loop(log) -> None:
+    from stplug.sim.perception import LineOfSight
+
+    inner = Recorder()
+    rollout = run_closed_loop([log], occluded(inner, LineOfSight()), reactive=True)[0]
+    assert rollout.error is None and inner.ended == [f"{log.scenario.name}/R"]
+    hid = 0
+    for obs in inner.seen:
+        assert not LineOfSight().hidden(obs).any()  # what it was shown has nothing left behind anything
+        hid += int(len(obs.agents.array) > 0 and (~obs.agents.valid[-1]).sum())
+    assert hid > 0  # stationary_in_traffic: the queue hides the cars ahead of its first car
+
+
+def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    import stplug.recipes.demo as demo
+    import stplug.recipes.evaluate as evaluate
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings
+    from stplug.sim.perception import LineOfSight
+
+    plain = EvalSet(("following_lane_with_lead",), (300,))
+    assert Run(FinetuneSettings(), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    keys = {Run(FinetuneSettings(perception_occlusion=fine), dataclasses.replace(plain, perception_occlusion=seen),
+                ("following_lane_with_lead",), "sha").key() for fine in (False, True) for seen in (False, True)}
+    assert len(keys) == 4
+    with pytest.raises(ValueError, match="perception_occlusion"):
+        FinetuneSettings(perception_occlusion=True, history="self-rollout")
+
+    given: dict[str, object] = {}
+    monkeypatch.setattr(evaluate, "evaluate_in_workers", lambda planners, *_, **__: given.update(planners) or [])
+    monkeypatch.setattr(evaluate, "logs_for", lambda *_, **__: [])
+    monkeypatch.setattr(evaluate, "markdown_table", lambda rows, by_type=False: "")
+    monkeypatch.setattr(evaluate, "comfort_table", lambda rows: "")
+    evaluate.main(["--seeds", "0", "--perception-occlusion"])
+    expert, backbone = given["expert"](), given["backbone"]()  # type: ignore[operator]
+    assert expert.perception == LineOfSight() and backbone.perception == LineOfSight()  # type: ignore[attr-defined]
+    assert "hidden behind another object's box" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # the CommonRoad demo does not drive through it: refused, not ignored
+        demo.main(["--backbone", "pgp", "--perception-occlusion", "--quick"])

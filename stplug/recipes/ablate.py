@@ -46,7 +46,7 @@ from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
-from .evaluate import add_perception_dropout_argument, add_start_speed_argument, aligned_note, perception_note
+from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
 from .registry import get_backbone
 from .train_backbone import add_backbone_argument
@@ -60,7 +60,8 @@ FORMAT = 1  # of the run records; part of every run's key
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
                                            "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
                                            "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
-                                           "perception_dropout": 0.0, "slot_motion": False}
+                                           "perception_dropout": 0.0, "slot_motion": False,
+                                           "perception_occlusion": False}
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no axis's values
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
@@ -85,6 +86,7 @@ class EvalSet:
     duration: float | None = None  # None: each scenario's own 15 s
     align_start_s: float | None = None  # plans re-timed never to start faster than the ego (sim.start_speed); None: off
     perception_dropout: float | None = None  # the planners' perception loses objects at this rate (sim.perception); None: off
+    perception_occlusion: bool = False  # the planners' perception loses what is out of the ego's line of sight
 
     def jobs(self) -> list[tuple[str, int]]:
         return [(t, s) for t in self.types for s in self.seeds]
@@ -112,6 +114,8 @@ class Run:
             described["align_start_rule"] = START_SPEED_RULE  # runs re-timed both ways (before 2026-12-18) differ
         if self.evaluation.perception_dropout is not None:
             described["perception_dropout"] = self.evaluation.perception_dropout
+        if self.evaluation.perception_occlusion:
+            described["perception_occlusion"] = True
         slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
         if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
             described["replayed_slots"] = slots
@@ -204,7 +208,8 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
             done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
         model, training = done.model, done.result.history
-    driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout)  # noqa: E731
+    driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
+                                     run.evaluation.perception_occlusion)
     rows = evaluate({"planner": driven}, logs,
                     duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
@@ -215,7 +220,8 @@ def execute(run: Run, folder: Path, command: str) -> Path:
         "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
                        "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s,
                        "align_start_rule": None if run.evaluation.align_start_s is None else START_SPEED_RULE,
-                       "perception_dropout": run.evaluation.perception_dropout},
+                       "perception_dropout": run.evaluation.perception_dropout,
+                       "perception_occlusion": run.evaluation.perception_occlusion},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
         "seconds": time.perf_counter() - started, "training": training, "scores": scores,
         "types": {r.scenario: r.scenario_type for r in rows},
@@ -402,7 +408,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
     add_start_speed_argument(parser)
-    add_perception_dropout_argument(parser, fine_tunes=True)
+    add_perception_arguments(parser, fine_tunes=True)
     args = parser.parse_args(argv)
     dropout = args.perception_dropout or None  # 0: off, the same runs as without the option
     protocol = get_backbone(args.backbone).protocol
@@ -413,7 +419,9 @@ def main(argv: list[str] | None = None) -> None:
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")
 
-    base = FinetuneSettings(backbone=args.backbone, weights=args.weights, perception_dropout=dropout or 0.0)
+    occlusion = args.perception_occlusion
+    base = FinetuneSettings(backbone=args.backbone, weights=args.weights, perception_dropout=dropout or 0.0,
+                            perception_occlusion=occlusion)
     types = tuple(args.types)
     if args.quick:
         base = replace(base, finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
@@ -430,7 +438,7 @@ def main(argv: list[str] | None = None) -> None:
     eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
                                                    else TEST_SEEDS if args.test else VALIDATION_SEEDS))
     evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None,  # type: ignore[arg-type]
-                         args.align_start_speed, dropout)
+                         args.align_start_speed, dropout, occlusion)
     sha = _weights_sha(base)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
@@ -461,7 +469,7 @@ def main(argv: list[str] | None = None) -> None:
     text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
             f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
-            f"this call.{aligned_note(args.align_start_speed)}{perception_note(dropout)}\n\n{table}\n")
+            f"this call.{aligned_note(args.align_start_speed)}{perception_note(dropout, occlusion)}\n\n{table}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(args.out / "ablation.md", text.encode())
     write_csv(summaries, args.out / "ablation.csv")

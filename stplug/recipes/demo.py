@@ -57,12 +57,13 @@ QUICK_DURATION = 6.0  # s of closed loop in --quick
 
 
 def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None,
-                    perception_dropout: float | None = None) -> list[Row]:
+                    perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[Row]:
     """Log replay, IDM and the expert on the (cached) logs of ``jobs``: run in a worker process."""
     started = time.perf_counter()
     logs = cached_logs(jobs, duration)
-    rows = evaluate({"log_replay": lambda: LogReplayPlanner(logs), "idm": Perceiving(IDMPlanner, perception_dropout),
-                     "expert": Perceiving(ExpertPlanner, perception_dropout)},
+    seeing = (perception_dropout, perception_occlusion)
+    rows = evaluate({"log_replay": lambda: LogReplayPlanner(logs), "idm": Perceiving(IDMPlanner, *seeing),
+                     "expert": Perceiving(ExpertPlanner, *seeing)},
                     logs, progress=False)
     print(f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
           f"{time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr)
@@ -71,14 +72,15 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None,
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
                  duration: float | None, reactive: bool, align_start_s: float | None = None,
-                 perception_dropout: float | None = None) -> list[Row]:
+                 perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[Row]:
     """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed never to
     start faster than the ego over ``align_start_s`` s when given; its perception losing objects at
-    ``perception_dropout`` when given) in one mode on the (cached) logs of
+    ``perception_dropout`` when given, and those out of sight with ``perception_occlusion``) in one mode on the
+    (cached) logs of
     ``jobs``: run in a worker process of one torch thread. Python builds each step's features while torch
     waits, so two such processes keep both cores busy where one process with two threads would not."""
     planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s,
-                            perception_dropout)
+                            perception_dropout, perception_occlusion)
     return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
 
@@ -99,10 +101,12 @@ def main(argv: list[str] | None = None) -> None:
     settings = settings_or_exit(parser, args)
     backbone, weights, train_seeds = resolve(settings)
     dropout = settings.perception_dropout or None  # fine-tuned on logs seen so, and driven so (every perceiving row)
+    occlusion = settings.perception_occlusion
     if backbone.protocol == "commonroad":  # the PGP-like backbone: LHPF's CommonRoad experiment
-        if dropout is not None:
-            parser.error("--perception-dropout is not built for the CommonRoad demo (--backbone "
-                         f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself")
+        for flag, on in (("--perception-dropout", dropout is not None), ("--perception-occlusion", occlusion)):
+            if on:
+                parser.error(f"{flag} is not built for the CommonRoad demo (--backbone "
+                             f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself")
         demo_commonroad.main(args, settings, backbone, weights, train_seeds, sys.argv[2:] if argv is None else argv)
         return
     control = replace(settings, interval=NO_HISTORY_INTERVAL)
@@ -118,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     # The rule-based rows need no torch: a worker scores them while this process fine-tunes; then the two
     # workers drive the learned planners, one planner and mode per job.
     with worker_pool(EVAL_WORKERS) as pool:
-        baselines = pool.submit(rule_based_rows, jobs, duration, dropout)
+        baselines = pool.submit(rule_based_rows, jobs, duration, dropout, occlusion)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
         finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control
         model, result = tuned.model, tuned.result
@@ -126,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
         adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),
                     "adapter_no_history": str(args.out / "no_history" / "adapter")}
         learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive,
-                               args.align_start_speed, dropout)
+                               args.align_start_speed, dropout, occlusion)
                    for name, folder in adapters.items() for reactive in (False, True)]
         rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
@@ -142,17 +146,18 @@ def main(argv: list[str] | None = None) -> None:
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
             f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
             f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}"
-            f"{perception_note(dropout)}\n\n"
+            f"{perception_note(dropout, occlusion)}\n\n"
             f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _plots(args.out, result.history, held_out[0], backbone, frozen, model, args.align_start_speed, dropout)
+    _plots(args.out, result.history, held_out[0], backbone, frozen, model, args.align_start_speed, dropout, occlusion)
 
 
 def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backbone, frozen: Any, model: Any,
-           align_start_s: float | None = None, perception_dropout: float | None = None) -> None:
+           align_start_s: float | None = None, perception_dropout: float | None = None,
+           perception_occlusion: bool = False) -> None:
     """Training curves (PNG) and a side-by-side GIF, when matplotlib is installed."""
     try:
         import matplotlib
@@ -171,6 +176,7 @@ def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backb
     ax.legend()
     fig.savefig(out / "training.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    pair = [run_closed_loop([log], backbone.driven(m, align_start_s, perception_dropout), reactive=True)[0]
+    pair = [run_closed_loop([log], backbone.driven(m, align_start_s, perception_dropout, perception_occlusion),
+                            reactive=True)[0]
             for m in (frozen, model)]
     render_gif(pair, ["backbone", "backbone + adapter"], out / "backbone_vs_adapter.gif", stride=5)

@@ -40,19 +40,25 @@ def aligned_note(align_start_s: float | None) -> str:
             f"the ego drives, over {align_start_s:g} s (--align-start-speed).")
 
 
-def add_perception_dropout_argument(parser: argparse.ArgumentParser, fine_tunes: bool = False) -> None:
-    """``--perception-dropout RATE``: every perceiving planner loses each object for whole windows at RATE."""
+def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool = False) -> None:
+    """``--perception-dropout RATE`` and ``--perception-occlusion``: what every perceiving planner is shown."""
     also = " (and the adapters are fine-tuned on logs seen so)" if fine_tunes else ""
     parser.add_argument("--perception-dropout", type=share, default=None, metavar="RATE",
                         help=f"the planners' perception loses each object, with probability RATE, for each whole "
                              f"{DROPOUT_WINDOW_S:g} s window of the scenario (stplug.sim.perception; e.g. 0.3){also}; "
                              "the world, its scoring and the fine-tuning targets see every object; default: off")
+    parser.add_argument("--perception-occlusion", action="store_true",
+                        help="the planners' perception loses every object hidden behind another object's box, seen "
+                             f"from the ego's centre (stplug.sim.perception.LineOfSight){also}; with "
+                             "--perception-dropout too, dropout applies to what is in sight; default: off")
 
 
-def perception_note(rate: float | None) -> str:
-    """What a report says of its planners' perception (a sentence, or nothing without dropout)."""
-    return ("" if rate is None else f" The planners' perception lost each object with probability {rate:g} for "
-            f"each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout).")
+def perception_note(rate: float | None, occlusion: bool = False) -> str:
+    """What a report says of its planners' perception (a sentence, or nothing when it showed every object)."""
+    sight = (" The planners' perception lost every object hidden behind another object's box, seen from the "
+             "ego's centre (--perception-occlusion).") if occlusion else ""
+    return sight + ("" if rate is None else f" The planners' perception lost each object with probability {rate:g} "
+                    f"for each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout).")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -67,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS}; "
                              "1: this process, all its threads)")
     add_start_speed_argument(parser)
-    add_perception_dropout_argument(parser)
+    add_perception_arguments(parser)
     args = parser.parse_args(argv)
     if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
         try:
@@ -78,15 +84,15 @@ def main(argv: list[str] | None = None) -> None:
     weights = args.weights or backbone.weights
     logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
                     backbone.log_duration)
-    align, dropout = args.align_start_speed, args.perception_dropout
-    planners: dict[str, Any] = {"expert": Perceiving(ExpertPlanner, dropout),
-                                "backbone": DrivenPlanner(backbone.name, weights, None, align, dropout)}
+    align, dropout, occlusion = args.align_start_speed, args.perception_dropout, args.perception_occlusion
+    planners: dict[str, Any] = {"expert": Perceiving(ExpertPlanner, dropout, occlusion),
+                                "backbone": DrivenPlanner(backbone.name, weights, None, align, dropout, occlusion)}
     if args.adapter is not None:
-        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout)
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout, occlusion)
     rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
-    if dropout is not None:
-        print(perception_note(dropout).strip())
+    if dropout is not None or occlusion:
+        print(perception_note(dropout, occlusion).strip())
     print(table(rows))
     print()
     print(table(rows, by_type=True))

@@ -29,7 +29,8 @@ adapter then re-runs them in closed loop too, STConfig.past_view "current"); ``-
 share of the samples in every batch, so that a missing slot is not out of distribution.
 ``--perception-dropout RATE`` fine-tunes on logs as a planner whose perception loses objects sees them
 (stplug.sim.perception: each object hidden with probability RATE for each whole 1 s window, in the
-present frame and in every past frame alike; the targets stay the expert's, who saw everything).
+present frame and in every past frame alike; the targets stay the expert's, who saw everything);
+``--perception-occlusion`` hides the objects out of the ego's line of sight the same way.
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
 per-epoch checkpoints and training.json under --out.
@@ -51,7 +52,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import DROPOUT_WINDOW_S, dropout_at, occluded_logs
+from stplug.sim.perception import DROPOUT_WINDOW_S, occluded_logs, perception_at
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
 
@@ -104,6 +105,7 @@ class FinetuneSettings:
     history_dropout: float = 0.0  # share of samples whose past slot is hidden, per batch
     slot_motion: bool = False  # past slots conditioned on the ego's motion since (STConfig.slot_motion, stplug.motion)
     perception_dropout: float = 0.0  # objects hidden from the planner's view of the logs (sim.perception); 0: none
+    perception_occlusion: bool = False  # objects out of the ego's line of sight hidden too (sim.perception.LineOfSight)
     train_heads: bool = False
     seed: int = 0
 
@@ -128,8 +130,9 @@ class FinetuneSettings:
         if self.slot_motion and past_view_of(self.history) != "own":
             raise ValueError(f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
                              f"ego's motion since; history={self.history!r} already shows them in the present frame")
-        if self.perception_dropout > 0 and self.history == "self-rollout":
-            raise ValueError("FinetuneSettings: perception_dropout > 0 with history='self-rollout' is not built: the "
+        if (self.perception_dropout > 0 or self.perception_occlusion) and self.history == "self-rollout":
+            raise ValueError("FinetuneSettings: perception_dropout > 0 or perception_occlusion with "
+                             "history='self-rollout' is not built: the "
                              "backbone's own closed loop that self-rollout records would have to be driven with the "
                              "same perception (use history='replay')")
         if self.consistency_weight > 0 and (self.history not in CONSISTENT or not replayed_offsets(self)):
@@ -209,6 +212,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"RATE, for each whole {DROPOUT_WINDOW_S:g} s window sees them (stplug.sim.perception; "
                              "present and past frames alike; stplug demo also drives every perceiving row so; "
                              "default 0: every object)")
+    parser.add_argument("--perception-occlusion", action="store_true",
+                        help="fine-tune on the logs as a planner whose perception loses every object hidden behind "
+                             "another object's box sees them (stplug.sim.perception.LineOfSight; with "
+                             "--perception-dropout too, dropout applies to what is in sight; stplug demo also drives "
+                             "every perceiving row so; default: off)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=non_negative_int, default=d.seed)
@@ -341,7 +349,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                     duration if duration is not None else backbone.log_duration)
     offsets = replayed_offsets(settings)
-    seen = occluded_logs(logs, dropout_at(settings.perception_dropout))
+    seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
                                                     speed_warped=settings.speed_warped) for log in seen)
     if settings.history == "self-rollout":

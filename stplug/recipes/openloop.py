@@ -10,8 +10,8 @@ and, for an adapter that has past slots, the same adapter with every past slot h
 difference between those two rows is what the memory tells the adapter about the expert's future
 beyond the present. Columns: the backbone's fine-tuning loss without comfort or speed terms (for
 the Pluto-like backbone: imitation), ADE and FDE (m) of the best-scored candidate, samples.
-``--perception-dropout RATE`` plans every sample from the logs as a perception that loses objects
-shows them (stplug.sim.perception; the targets stay what the expert did).
+``--perception-dropout RATE`` and ``--perception-occlusion`` plan every sample from the logs as a
+perception that loses objects shows them (stplug.sim.perception; the targets stay what the expert did).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ import stplug
 from stplug.files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import dropout_at, occluded_logs
+from stplug.sim.perception import occluded_logs, perception_at
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
-from .evaluate import add_perception_dropout_argument
+from .evaluate import add_perception_arguments
 from .finetune import FinetuneSettings, frozen_samples
 from .logs import logs_for, parse_seeds
 from .registry import Backbone, get_backbone
@@ -96,13 +96,13 @@ def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any]) -> 
 
 def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path], types: Sequence[str],
               seeds: Sequence[int], duration: float | None = None,
-              perception_dropout: float | None = None) -> list[OpenLoopRow]:
+              perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[OpenLoopRow]:
     """The backbone's row, then each adapter's (and its past-hidden row where it has past slots); every sample
-    seen through perception dropout of that rate when given."""
+    seen through perception dropout of that rate when given, and line of sight with ``perception_occlusion``."""
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
-    logs = occluded_logs(logs, dropout_at(perception_dropout))
+    logs = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion))
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
                         help=f"log seeds per type (default {OPEN_LOOP_SEEDS}, the validation seeds)")
     parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
                         help="scenario types (default: the backbone's log types)")
-    add_perception_dropout_argument(parser)
+    add_perception_arguments(parser)
     args = parser.parse_args(argv)
     for folder in args.adapter:  # checked now, before any log is written
         try:
@@ -141,5 +141,6 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
     rows = open_loop(args.backbone, args.weights, args.adapter, args.types or list(backbone.log_types),
-                     parse_seeds(args.seeds), perception_dropout=args.perception_dropout)
+                     parse_seeds(args.seeds), perception_dropout=args.perception_dropout,
+                     perception_occlusion=args.perception_occlusion)
     print(markdown(rows))

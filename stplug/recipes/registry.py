@@ -15,7 +15,7 @@ from typing import Any
 
 from stplug.registry import ensure_entry_points
 from stplug.sim import SCENARIO_TYPES
-from stplug.sim.perception import dropout_at, occluded
+from stplug.sim.perception import occluded, perception_at
 from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
@@ -102,11 +102,14 @@ class Backbone:
 
         return stplug.load_adapter(planner, adapter)
 
-    def driven(self, model: Any, align_start_s: float | None = None, perception_dropout: float | None = None) -> Any:
+    def driven(self, model: Any, align_start_s: float | None = None, perception_dropout: float | None = None,
+               perception_occlusion: bool = False) -> Any:
         """``model`` as a stplug.sim planner (``drive``), its plans re-timed never to start faster than the ego
         over ``align_start_s`` seconds when given (stplug.sim.start_speed), and shown every observation through
-        perception dropout of that rate when given (stplug.sim.perception): how every driver drives a learned row."""
-        return occluded(start_speed_aligned(self.drive(model), align_start_s), dropout_at(perception_dropout))
+        perception dropout of that rate when given and line of sight with ``perception_occlusion``
+        (stplug.sim.perception): how every driver drives a learned row."""
+        return occluded(start_speed_aligned(self.drive(model), align_start_s),
+                        perception_at(perception_dropout, perception_occlusion))
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:
@@ -120,6 +123,7 @@ class DrivenPlanner:
     (wrapped by the adapter folder ``adapter`` when given) as a stplug.sim planner (worker processes
     build their own), its plans re-timed never to start faster than the ego over ``align_start_s`` seconds
     when given (stplug.sim.start_speed), its perception losing objects at ``perception_dropout`` when given
+    and those out of sight with ``perception_occlusion``
     (stplug.sim.perception)."""
 
     backbone: str
@@ -127,11 +131,12 @@ class DrivenPlanner:
     adapter: Path | None = None
     align_start_s: float | None = None
     perception_dropout: float | None = None
+    perception_occlusion: bool = False
 
     def __call__(self) -> Any:
         record = get_backbone(self.backbone)
         return record.driven(record.frozen_model(self.weights, self.adapter), self.align_start_s,
-                             self.perception_dropout)
+                             self.perception_dropout, self.perception_occlusion)
 
 
 _BACKBONES: dict[str, Backbone] = {}

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 Array = np.ndarray
+_PARALLEL = 1e-12  # m: a segment's step along a box axis below this runs parallel to it
+_SEGMENT_TOLERANCE = 1e-9  # share of a segment: an end point on a box's surface is not inside it
 
 
 def wrap_angle(angle: Array | float) -> Array:
@@ -131,6 +133,37 @@ def boxes_overlap(a: Array, b: Array) -> Array:
             touching &= ~((pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1)))
     overlap[near] = touching
     return overlap
+
+
+def segments_cross_boxes(start: Array, ends: Array, centre: Array, heading: Array, length: Array,
+                         width: Array) -> Array:
+    """Which segments from one point cross which oriented boxes: (P,) ends -> (P, K) bool.
+
+    start (2,) the segments' common first point; ends (P, 2) their last points; the K boxes by their
+    centres (K, 2), headings (K,) and lengths and widths (K,) in metres. A segment crosses a box when
+    some part of it lies inside (the slab clip of Liang and Barsky in the box's own frame); touching an
+    edge only at one of the segment's two end points does not count, so a segment ending on a box's
+    surface is not blocked by that box.
+    """
+    start, ends = np.asarray(start, dtype=np.float64), np.asarray(ends, dtype=np.float64)
+    centre, heading = np.asarray(centre, dtype=np.float64), np.asarray(heading, dtype=np.float64)
+    c, s = np.cos(heading), np.sin(heading)  # (K,)
+    rel = start[None, :] - centre  # (K, 2): the start seen from each box's centre
+    origin = (rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c)  # (K,) each, box frame
+    step = ends - start  # (P, 2)
+    direction = (step[:, 0, None] * c + step[:, 1, None] * s, -step[:, 0, None] * s + step[:, 1, None] * c)  # (P, K)
+    enter = np.zeros(direction[0].shape)
+    leave = np.ones(direction[0].shape)
+    for o, d, half in zip(origin, direction, (np.asarray(length) / 2, np.asarray(width) / 2)):
+        parallel = np.abs(d) < _PARALLEL
+        safe = np.where(parallel, 1.0, d)
+        near, far = (-half - o) / safe, (half - o) / safe
+        lo, hi = np.minimum(near, far), np.maximum(near, far)
+        outside = np.abs(o) > half  # a parallel segment stays inside the slab or outside it
+        lo = np.where(parallel, np.where(outside, np.inf, -np.inf), lo)
+        hi = np.where(parallel, np.where(outside, -np.inf, np.inf), hi)
+        enter, leave = np.maximum(enter, lo), np.minimum(leave, hi)
+    return (leave - enter > _SEGMENT_TOLERANCE) & (leave > _SEGMENT_TOLERANCE) & (enter < 1 - _SEGMENT_TOLERANCE)
 
 
 def point_in_polygon(points: Array, polygon: Array) -> Array:
