@@ -30,14 +30,14 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable, Sequence
-from typing import Protocol
 from dataclasses import dataclass, fields, replace
+from typing import Protocol
 
 import numpy as np
 
 from stplug.conventions import DT
 
-from .geometry import box_corners, segments_cross_boxes
+from .geometry import box_corners, point_in_polygon, segments_cross_boxes
 from .observation import Observation, Planner, end_streams
 from .state import AgentStates, rear_axle_to_centre
 from .world import Log
@@ -45,7 +45,6 @@ from .world import Log
 DROPOUT_WINDOW_S = 1.0  # s: an object is hidden (or shown) for a whole window of this length
 DROPOUT_STREAM = 0x0CC1  # keeps these draws apart from every other random stream of a scenario
 _TIME_TOLERANCE = 1e-6  # s: a step's time sits on the 0.1 s grid up to float error
-_SENSOR_PROBE = 1e-3  # m: a segment this short from the ego's centre is inside a box only if the centre is
 
 
 @dataclass(frozen=True)
@@ -102,14 +101,14 @@ class LineOfSight:
             return np.zeros(len(present), dtype=bool)
         ego = obs.ego_now
         sensor = rear_axle_to_centre(np.array([ego.x, ego.y]), ego.heading)  # (2,)
-        x, y, heading = now[:, 0], now[:, 1], now[:, 2]
+        centres, heading = now[:, :2], now[:, 2]
         length, width = obs.size[:, 0], obs.size[:, 1]
-        points = np.concatenate([np.stack([x, y], -1)[:, None], box_corners(x, y, heading, length, width)], 1)  # (A, 5, 2)
+        corners = box_corners(centres[:, 0], centres[:, 1], heading, length, width)  # (A, 4, 2)
+        points = np.concatenate([centres[:, None], corners], 1)  # (A, 5, 2)
         agents = len(present)
-        crossed = segments_cross_boxes(sensor, points.reshape(-1, 2), np.stack([x, y], -1), heading, length,
+        crossed = segments_cross_boxes(sensor, points.reshape(-1, 2), centres, heading, length,
                                        width).reshape(agents, 5, agents)  # (A, 5, K): object, point, blocker
-        holds_sensor = segments_cross_boxes(sensor, sensor[None] + _SENSOR_PROBE, np.stack([x, y], -1), heading,
-                                            length, width)[0]  # (K,)
+        holds_sensor = np.array([point_in_polygon(sensor, box) for box in corners], dtype=bool)  # (K,)
         blocks = present & ~holds_sensor
         crossed &= blocks[None, None, :] & ~np.eye(agents, dtype=bool)[:, None, :]
         return present & crossed.any(-1).all(-1)
