@@ -341,3 +341,47 @@ def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypa
     assert "hidden behind another object's box" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # the CommonRoad demo does not drive through it: refused, not ignored
         demo.main(["--backbone", "pgp", "--perception-occlusion", "--quick"])
+
+
+def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_commands(
+        tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--perception-occlusion --grid perception_occlusion=false``: fine-tuned with full perception, driven through
+    line of sight (train on clean views, deploy on occluded ones); a run of its own, recorded as such."""
+    import json
+    from types import SimpleNamespace
+
+    import stplug.recipes.ablate as ablate
+    import stplug.sim.report as report
+    from stplug.recipes.ablate import EvalSet, Run
+    from stplug.recipes.finetune import FinetuneSettings
+    from stplug.sim.perception import LineOfSight
+
+    base = FinetuneSettings(perception_occlusion=True, perception_dropout=0.3)
+    configs = dict(ablate.configurations(base, [ablate.parse_grid(["perception_occlusion=false,true",
+                                                                   "perception_dropout=0"])]))
+    clean, occluded_only = configs["perception_occlusion=false perception_dropout=0"], configs[
+        "perception_occlusion=true perception_dropout=0"]
+    assert clean == FinetuneSettings()  # the default fine-tuning, full perception
+    assert occluded_only == FinetuneSettings(perception_occlusion=True)
+
+    plain = EvalSet(("following_lane_with_lead",), (300,))
+    seen = dataclasses.replace(plain, perception_occlusion=True)
+    types = ("following_lane_with_lead",)
+    keys = {Run(clean, plain, types, "sha").key(), Run(clean, seen, types, "sha").key(),
+            Run(occluded_only, seen, types, "sha").key()}
+    assert len(keys) == 3  # neither the default run nor the one fine-tuned through line of sight is taken for it
+
+    tuned: list[FinetuneSettings] = []
+    driven: list[object] = []
+
+    def finetune_adapter(settings, *_, **__):
+        tuned.append(settings)
+        return SimpleNamespace(model=torch.nn.Identity(), result=SimpleNamespace(history=[]))
+
+    monkeypatch.setattr(ablate, "finetune_adapter", finetune_adapter)
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
+    record = json.loads(ablate.execute(Run(clean, seen, types, "sha"), tmp_path, "test").read_text())
+    assert tuned == [clean] and record["settings"]["perception_occlusion"] is False
+    assert record["evaluation"]["perception_occlusion"] is True
+    assert isinstance(driven[0], Occluded) and driven[0].perception == LineOfSight()  # type: ignore[attr-defined]

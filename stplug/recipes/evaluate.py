@@ -42,7 +42,9 @@ def aligned_note(align_start_s: float | None) -> str:
 
 def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool = False) -> None:
     """``--perception-dropout RATE`` and ``--perception-occlusion``: what every perceiving planner is shown."""
-    also = " (and the adapters are fine-tuned on logs seen so)" if fine_tunes else ""
+    also = (" (and the adapters are fine-tuned on logs seen so, unless a --grid axis perception_dropout= or "
+            "perception_occlusion= sets the fine-tuning's own: fine-tuned on one, driven through the other)"
+            if fine_tunes else "")
     parser.add_argument("--perception-dropout", type=share, default=None, metavar="RATE",
                         help=f"the planners' perception loses each object, with probability RATE, for each whole "
                              f"{DROPOUT_WINDOW_S:g} s window of the scenario (stplug.sim.perception; e.g. 0.3){also}; "
