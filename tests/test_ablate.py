@@ -176,10 +176,13 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     assert again.returncode == 0 and "5 of 5 runs cached" in again.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]
     victim = next(p for p in (out / "runs").glob("*.json") if json.loads(p.read_text())["kind"] == "adapter")
+    assert len(list((out / "adapters").iterdir())) == 4  # each fine-tuned adapter kept, by its fine-tuning key
+    assert not json.loads(victim.read_text())["adapter_reused"]
     victim.unlink()  # as if the grid had been killed before this run finished
     resumed = _ablate(out, cache)
     assert resumed.returncode == 0 and "4 of 5 runs cached" in resumed.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]  # same seeds, same run
+    assert json.loads(victim.read_text())["adapter_reused"]  # driven again from the adapter kept: the same scores
 
 
 def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> None:
@@ -294,3 +297,63 @@ def test_the_decoder_depth_setting_builds_that_adapter_and_keys_runs_of_its_own(
     assert Run(FinetuneSettings(decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
     with pytest.raises(ValueError, match="decoder_layers=0"):
         FinetuneSettings(decoder_layers=0)
+
+
+def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_way(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Runs that differ only in how they are driven share one fine-tuning key: the second drives the adapter
+    the first kept (read back from its folder, the same weights), and fine-tunes nothing."""
+    from types import SimpleNamespace
+
+    import stplug
+    import stplug.recipes.ablate as ablate
+    import stplug.sim.report as report
+    from stplug.utils import write_file_atomic
+    from stplug.recipes.finetune import resolve
+
+    tuned: list[FinetuneSettings] = []
+
+    def finetune_adapter(settings: FinetuneSettings, out: Path, *_: object, **__: object) -> SimpleNamespace:
+        tuned.append(settings)
+        backbone, weights, _ = resolve(settings)
+        model = stplug.attach(backbone.load(weights))
+        with torch.no_grad():  # weights of this seed's own, not the freshly attached ones
+            for i, p in enumerate(model.adapter_state_dict().values()):
+                p.add_(0.01 * (i + 1 + settings.seed))
+        model.save_adapter(out / "adapter")
+        (out / "checkpoints").mkdir()
+        history = [{"epoch": 1, "loss": 0.5 + settings.seed}]
+        write_file_atomic(out / "training.json", json.dumps(history).encode())
+        return SimpleNamespace(model=model, result=SimpleNamespace(history=history))
+
+    driven: list[dict[str, torch.Tensor]] = []
+
+    def evaluate(planners: dict, *_: object, **__: object) -> list:
+        for factory in planners.values():
+            planner = factory()
+            inner = getattr(planner, "planner", planner)  # under line of sight: the planner it wraps
+            driven.append({k: v.clone() for k, v in inner.model.adapter_state_dict().items()})
+        return []
+
+    monkeypatch.setattr(ablate, "finetune_adapter", finetune_adapter)
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    monkeypatch.setattr(report, "evaluate", evaluate)
+    types = ("following_lane_with_lead",)
+    plain = EvalSet(types, (300,))
+    runs = [Run(FinetuneSettings(seed=seed), evaluation, types, "sha") for seed, evaluation in
+            ((0, plain), (0, dataclasses.replace(plain, perception_occlusion=True)), (1, plain))]
+    assert runs[0].finetune_key() == runs[1].finetune_key() != runs[2].finetune_key()
+    assert runs[0].key() != runs[1].key()
+    adapters = tmp_path / "adapters"
+    records = [json.loads(ablate.execute(run, tmp_path / "runs", "test", adapters).read_text()) for run in runs]
+    assert [s.seed for s in tuned] == [0, 1]  # the second run fine-tuned nothing
+    assert [r["adapter_reused"] for r in records] == [False, True, False]
+    assert records[0]["adapter"] == records[1]["adapter"] == str(adapters / runs[0].finetune_key())
+    assert records[1]["training"] == records[0]["training"] == [{"epoch": 1, "loss": 0.5}]
+    assert sorted(p.name for p in adapters.iterdir()) == sorted({r.finetune_key() for r in runs})  # no scratch left
+    assert not (adapters / runs[0].finetune_key() / "checkpoints").exists()
+    assert driven[0].keys() == driven[1].keys()
+    assert all(torch.equal(driven[0][k], driven[1][k]) for k in driven[0])  # read back: the very weights driven
+    assert not all(torch.equal(driven[0][k], driven[2][k]) for k in driven[0])
+    with pytest.raises(ValueError, match="fine-tunes nothing"):
+        Run(FinetuneSettings(), plain, types, "sha", fine_tune=False).finetune_key()

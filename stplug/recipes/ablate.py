@@ -10,7 +10,11 @@ one adapter and drives it, non-reactive and reactive, on the evaluation scenario
 backbone is driven once per evaluation set as the reference. Runs are cached under --out/runs by
 the hash of what determines them (settings, seed, evaluation set, the backbone's weight file), one
 JSON record each (command, configuration, seed, commit, seconds, per-scenario scores), written
-atomically: a killed grid continues where it stopped and a finished run is never recomputed.
+atomically: a killed grid continues where it stopped and a finished run is never recomputed. Each
+fine-tuned adapter is kept under --out/adapters/<fine-tuning key> (adapter/ and training.json; the run
+record names it): a run that fine-tunes the same but drives another way (``--perception-occlusion
+--grid perception_occlusion=false``: fine-tuned with full perception, driven through line of sight)
+reuses it, and ``stplug eval --adapter`` drives it.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores). Evaluation is on the validation seeds (300-309 per type) unless --test (0-9):
 choose configurations on validation seeds and report the chosen one on the test seeds once.
@@ -29,6 +33,7 @@ import hashlib
 import io
 import itertools
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -43,7 +48,7 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.sim.start_speed import START_SPEED_RULE
-from stplug.utils import write_file_atomic
+from stplug.utils import atomic_folder, write_file_atomic
 from stplug.utils.arguments import positive_int, seeds_text
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
@@ -55,6 +60,8 @@ from .logs import parse_seeds
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
 FORMAT = 1  # of the run records; part of every run's key
+ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named by its fine-tuning key
+TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch; the last thing written
 # settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
 # so every run recorded before the setting existed keeps its key (and is not recomputed)
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
@@ -103,12 +110,25 @@ class Run:
     weights_sha: str
     fine_tune: bool = True
 
-    def key(self) -> str:
+    def _described(self) -> dict[str, Any]:
+        """What determines the fine-tuning (or, for the backbone run, which backbone): every key's part."""
         settings = {k: v for k, v in self.settings.to_dict().items() if KEYED_FROM_CHANGE.get(k, object()) != v}
-        described = {"format": FORMAT, "settings": settings if self.fine_tune else None,
-                     "backbone": self.settings.backbone,
-                     "evaluation": [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration],
-                     "train_types": list(self.train_types), "weights": self.weights_sha}
+        return {"format": FORMAT, "settings": settings if self.fine_tune else None, "backbone": self.settings.backbone,
+                "train_types": list(self.train_types), "weights": self.weights_sha}
+
+    def finetune_key(self) -> str:
+        """The fine-tuning's own key: runs that differ only in how they are driven share it (and its adapter)."""
+        if not self.fine_tune:
+            raise ValueError("the backbone run fine-tunes nothing: it has no fine-tuning key")
+        described = self._described()
+        slots = len(replayed_offsets(self.settings))
+        if slots > 1:
+            described["replayed_slots"] = slots
+        return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
+
+    def key(self) -> str:
+        described = self._described()
+        described["evaluation"] = [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration]
         if self.evaluation.align_start_s is not None:  # runs driven before the option existed keep their keys
             described["align_start_s"] = self.evaluation.align_start_s
             described["align_start_rule"] = START_SPEED_RULE  # runs re-timed both ways (before 2026-12-18) differ
@@ -190,8 +210,25 @@ def _commit() -> str:
         return "unknown"
 
 
-def execute(run: Run, folder: Path, command: str) -> Path:
-    """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record."""
+def kept_fine_tuning(run: Run, kept: Path) -> tuple[Any, list[dict[str, float]]]:
+    """``run``'s fine-tuned model and its training history: read from the folder ``kept`` (its adapter/ and
+    training.json) when an earlier run fine-tuned the same, else fine-tuned now and kept there (the folder
+    appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints are not kept)."""
+    backbone, weights, _ = resolve(run.settings)
+    if (kept / TRAINING_RECORD).is_file():
+        return backbone.frozen_model(weights, kept / "adapter"), json.loads((kept / TRAINING_RECORD).read_text())
+    with atomic_folder(kept, allowed={"adapter", TRAINING_RECORD}) as scratch:
+        done = finetune_adapter(run.settings, scratch, run.train_types, progress=False)
+        if (scratch / "checkpoints").is_dir():
+            shutil.rmtree(scratch / "checkpoints")
+    return done.model, done.result.history
+
+
+def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) -> Path:
+    """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record.
+
+    With ``adapters``, each fine-tuned adapter is kept in adapters/<its fine-tuning key> and reused by every
+    run that fine-tunes the same (one driven another way: another perception, another start-speed rule)."""
     from stplug.sim.report import evaluate
 
     path = folder / f"{run.key()}.json"
@@ -202,12 +239,18 @@ def execute(run: Run, folder: Path, command: str) -> Path:
     settings = run.settings
     backbone, weights, _ = resolve(settings)
     training: list[dict[str, float]] = []
+    kept: Path | None = None
+    reused = False
     if not run.fine_tune:
         model = backbone.load(weights)
-    else:
+    elif adapters is None:
         with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
             done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
         model, training = done.model, done.result.history
+    else:
+        kept = adapters / run.finetune_key()
+        reused = (kept / TRAINING_RECORD).is_file()
+        model, training = kept_fine_tuning(run, kept)
     driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
                                      run.evaluation.perception_occlusion)
     rows = evaluate({"planner": driven}, logs,
@@ -224,21 +267,24 @@ def execute(run: Run, folder: Path, command: str) -> Path:
                        "perception_occlusion": run.evaluation.perception_occlusion},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
         "seconds": time.perf_counter() - started, "training": training, "scores": scores,
+        "adapter": None if kept is None else str(kept), "adapter_reused": reused,
         "types": {r.scenario: r.scenario_type for r in rows},
     }
     write_file_atomic(path, json.dumps(record, indent=1).encode())
     return path
 
 
-def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int) -> list[dict[str, Any]]:
-    """Every run's record; missing ones computed by ``workers`` processes of one torch thread each."""
+def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int,
+            adapters: Path | None = None) -> list[dict[str, Any]]:
+    """Every run's record; missing ones computed by ``workers`` processes of one torch thread each (fine-tuned
+    adapters kept in and reused from ``adapters``, when given: see execute)."""
     folder.mkdir(parents=True, exist_ok=True)
     todo = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
     print(f"{len(runs) - len(todo)} of {len(runs)} runs cached in {folder}; running {len(todo)} "
           f"with {workers} worker process(es)", file=sys.stderr)
     if todo:
         with worker_pool(workers) as pool:
-            futures = {pool.submit(execute, r, folder, command): r for r in todo}
+            futures = {pool.submit(execute, r, folder, command, adapters): r for r in todo}
             for n, future in enumerate(as_completed(futures), 1):
                 future.result()  # a failed run raises here, naming itself in its traceback
                 print(f"run {n}/{len(todo)} done", file=sys.stderr)
@@ -456,8 +502,8 @@ def main(argv: list[str] | None = None) -> None:
     cached_logs(evaluation.jobs(), evaluation.duration, workers=2)
     cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
     command = "stplug ablate " + " ".join(argv)
-    folder = args.out / "runs"
-    records = run_all([reference] + [r for rs in runs.values() for r in rs], folder, command, args.workers)
+    records = run_all([reference] + [r for rs in runs.values() for r in rs], args.out / "runs", command,
+                      args.workers, args.out / ADAPTERS)
     by_key = {r["key"]: r for r in records}
     backbone = by_key[reference.key()]
     labelled = [(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()]
