@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import shlex
+
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from stplug.recipes.cli import main
-from stplug.utils.arguments import parse_seeds
+from stplug.utils.arguments import command_line, parse_seeds
 
 
 def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
@@ -107,6 +111,18 @@ def test_seed_lists(text: str, seeds: list[int]) -> None:
 def test_bad_seed_lists(text: str) -> None:
     with pytest.raises(ValueError, match="seeds"):
         parse_seeds(text)
+
+
+@given(st.lists(st.text(min_size=1, max_size=12)))
+def test_a_recorded_command_reads_back_as_the_same_arguments(argv: list[str]) -> None:
+    """``--versus "interval=10 fusion=attention"`` is one argument: recorded quoted, pasted back the same."""
+    assert shlex.split(command_line("stplug ablate", argv)) == ["stplug", "ablate", *argv]
+
+
+def test_a_label_with_a_space_is_recorded_quoted() -> None:
+    assert command_line("stplug ablate", ["--versus", "perception_occlusion=false interval=20"]) == (
+        "stplug ablate --versus 'perception_occlusion=false interval=20'")
+    assert command_line("stplug demo", []) == "stplug demo"
 
 
 def test_eval_in_worker_processes_matches_one_process(tmp_path: Path) -> None:

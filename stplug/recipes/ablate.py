@@ -49,7 +49,7 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import positive_int, seeds_text
+from stplug.utils.arguments import command_line, positive_int, seeds_text
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
@@ -501,7 +501,7 @@ def main(argv: list[str] | None = None) -> None:
     _, _, train_seeds = resolve(base)
     cached_logs(evaluation.jobs(), evaluation.duration, workers=2)
     cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
-    command = "stplug ablate " + " ".join(argv)
+    command = command_line("stplug ablate", argv)
     records = run_all([reference] + [r for rs in runs.values() for r in rs], args.out / "runs", command,
                       args.workers, args.out / ADAPTERS)
     by_key = {r["key"]: r for r in records}

@@ -36,7 +36,7 @@ from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplay
 from stplug.sim.perception import Perceiving
 from stplug.sim.report import Row, evaluate, markdown_table, write_csv
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import output_folder, seeds_text
+from stplug.utils.arguments import command_line, output_folder, seeds_text
 
 from . import demo_commonroad
 from .finetune import OUTPUT_NAMES, add_arguments, finetune_adapter, resolve, settings_or_exit
@@ -141,7 +141,7 @@ def main(argv: list[str] | None = None) -> None:
             mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
             lines.append(f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
                          f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
-    command = "stplug demo " + " ".join(sys.argv[2:] if argv is None else argv)
+    command = command_line("stplug demo", sys.argv[2:] if argv is None else argv)
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
             f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "

@@ -28,7 +28,7 @@ import numpy as np
 from stplug.sim import Log, cached_logs, generate_log, run_closed_loop
 from stplug.sim.report import Row, commonroad_table, evaluate, write_csv
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import existing_file
+from stplug.utils.arguments import command_line, existing_file
 
 from .finetune import FinetuneSettings, finetune_adapter
 from .logs import logs_for, parse_seeds
@@ -132,7 +132,7 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
         rows = searches.result() + [row for job in learned for row in job.result()]
     generated_names = {log.scenario.name for log in generated}
     file_rows = [r for r in rows if r.scenario not in generated_names]
-    command = "stplug demo " + " ".join(argv)
+    command = command_line("stplug demo", argv)
     text = (f"# stplug demo --backbone {backbone.name}\n\n`{command}`: the CommonRoad protocol, reactive, "
             f"{duration:g} s; {len(generated)} generated intersection scenes held out from training (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} of {', '.join(types)}); L-PGP fine-tuned on {tuned.samples} "

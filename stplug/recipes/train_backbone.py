@@ -16,7 +16,7 @@ import torch
 
 from stplug.sim import SCENARIO_TYPES
 
-from stplug.utils.arguments import non_negative_int, positive_float, positive_int, seeds_text
+from stplug.utils.arguments import command_line, non_negative_int, positive_float, positive_int, seeds_text
 
 from .logs import logs_for, parse_seeds
 from .registry import backbone_names, get_backbone
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(args.seed)
     planner = backbone.new(backbone.presets[args.preset])
     history = backbone.train(planner, samples, args.epochs, args.batch_size, args.lr, args.seed)
-    command = "stplug train-backbone " + " ".join(argv)
+    command = command_line("stplug train-backbone", argv)
     backbone.save(planner, args.out, {"command": command, "samples": len(samples), "history": history,
                                       "seconds": time.perf_counter() - started})
     print(f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f}; "

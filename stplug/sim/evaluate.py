@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..utils import Progress, write_file_atomic
-from ..utils.arguments import existing_file, non_negative_int, positive_float
+from ..utils.arguments import command_line, existing_file, non_negative_int, positive_float
 from .expert import ExpertPlanner, IDMPlanner
 from .stv_search import CAPlanner, NCAPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         overall, per_type = commonroad_table(rows), commonroad_table(rows, by_type=True)
     else:
         overall, per_type = markdown_table(rows), markdown_table(rows, by_type=True)
-    command = "stplug sim-eval " + " ".join(sys.argv[2:] if argv is None else argv)
+    command = command_line("stplug sim-eval", sys.argv[2:] if argv is None else argv)
     text = (f"# Closed loop in stplug.sim\n\n`{command}` ({len(logs)} scenarios, "
             f"{time.perf_counter() - started:.0f} s)\n\n{overall}\n\n## Per scenario type\n\n{per_type}\n")
     print(text)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import shlex
 from collections.abc import Callable
 from pathlib import Path
 
@@ -101,3 +102,9 @@ def output_folder(allowed: set[str]) -> Callable[[str], Path]:
 
     convert.__name__ = "output_folder"
     return convert
+
+
+def command_line(program: str, argv: list[str]) -> str:
+    """The command as a shell reads it back: ``program`` and ``argv`` quoted where needed (a --versus label
+    with a space stays one argument), as run records and tables write it."""
+    return " ".join([program, shlex.join(argv)]) if argv else program
