@@ -61,7 +61,7 @@ from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
 FORMAT = 1  # of the run records; part of every run's key
 ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named by its fine-tuning key
-TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch; the last thing written
+TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch
 # settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
 # so every run recorded before the setting existed keeps its key (and is not recomputed)
 KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
@@ -210,18 +210,20 @@ def _commit() -> str:
         return "unknown"
 
 
-def kept_fine_tuning(run: Run, kept: Path) -> tuple[Any, list[dict[str, float]]]:
-    """``run``'s fine-tuned model and its training history: read from the folder ``kept`` (its adapter/ and
-    training.json) when an earlier run fine-tuned the same, else fine-tuned now and kept there (the folder
-    appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints are not kept)."""
+def kept_fine_tuning(run: Run, kept: Path) -> tuple[Any, list[dict[str, float]], bool]:
+    """``run``'s fine-tuned model, its training history and whether it was reused: read from the folder
+    ``kept`` (its adapter/ and training.json) when an earlier run fine-tuned the same, else fine-tuned now and
+    kept there (the folder appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints
+    are not kept)."""
     backbone, weights, _ = resolve(run.settings)
     if (kept / TRAINING_RECORD).is_file():
-        return backbone.frozen_model(weights, kept / "adapter"), json.loads((kept / TRAINING_RECORD).read_text())
+        history = json.loads((kept / TRAINING_RECORD).read_text())
+        return backbone.frozen_model(weights, kept / "adapter"), history, True
     with atomic_folder(kept, allowed={"adapter", TRAINING_RECORD}) as scratch:
         done = finetune_adapter(run.settings, scratch, run.train_types, progress=False)
         if (scratch / "checkpoints").is_dir():
             shutil.rmtree(scratch / "checkpoints")
-    return done.model, done.result.history
+    return done.model, done.result.history, False
 
 
 def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) -> Path:
@@ -240,7 +242,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) 
     backbone, weights, _ = resolve(settings)
     training: list[dict[str, float]] = []
     kept: Path | None = None
-    reused = False
+    reused: bool | None = None  # for a kept adapter: whether an earlier run had fine-tuned it
     if not run.fine_tune:
         model = backbone.load(weights)
     elif adapters is None:
@@ -249,8 +251,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) 
         model, training = done.model, done.result.history
     else:
         kept = adapters / run.finetune_key()
-        reused = (kept / TRAINING_RECORD).is_file()
-        model, training = kept_fine_tuning(run, kept)
+        model, training, reused = kept_fine_tuning(run, kept)
     driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
                                      run.evaluation.perception_occlusion)
     rows = evaluate({"planner": driven}, logs,
