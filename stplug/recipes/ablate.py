@@ -453,7 +453,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=positive_int, default=2)
     parser.add_argument("--versus", default=None, metavar="LABEL",
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
-    parser.add_argument("--out", type=Path, default=Path("stplug-ablation"))
+    parser.add_argument("--out", type=Path, default=Path("stplug-ablation"),
+                        help="folder for runs/ (one record per run), adapters/ (each fine-tuned adapter, reused by "
+                             "runs that drive it another way), ablation.md, ablation.csv and the plots "
+                             "(default stplug-ablation)")
     add_start_speed_argument(parser)
     add_perception_arguments(parser, fine_tunes=True)
     args = parser.parse_args(argv)
