@@ -53,7 +53,7 @@ from stplug.utils.arguments import command_line, positive_int, seeds_text
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
-from .registry import get_backbone
+from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
 from .logs import parse_seeds
@@ -113,18 +113,19 @@ class Run:
     def _described(self) -> dict[str, Any]:
         """What determines the fine-tuning (or, for the backbone run, which backbone): every key's part."""
         settings = {k: v for k, v in self.settings.to_dict().items() if KEYED_FROM_CHANGE.get(k, object()) != v}
-        return {"format": FORMAT, "settings": settings if self.fine_tune else None, "backbone": self.settings.backbone,
-                "train_types": list(self.train_types), "weights": self.weights_sha}
+        described = {"format": FORMAT, "settings": settings if self.fine_tune else None,
+                     "backbone": self.settings.backbone, "train_types": list(self.train_types),
+                     "weights": self.weights_sha}
+        slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
+        if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
+            described["replayed_slots"] = slots
+        return described
 
     def finetune_key(self) -> str:
         """The fine-tuning's own key: runs that differ only in how they are driven share it (and its adapter)."""
         if not self.fine_tune:
             raise ValueError("the backbone run fine-tunes nothing: it has no fine-tuning key")
-        described = self._described()
-        slots = len(replayed_offsets(self.settings))
-        if slots > 1:
-            described["replayed_slots"] = slots
-        return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
+        return _digest(self._described())
 
     def key(self) -> str:
         described = self._described()
@@ -136,10 +137,12 @@ class Run:
             described["perception_dropout"] = self.evaluation.perception_dropout
         if self.evaluation.perception_occlusion:
             described["perception_occlusion"] = True
-        slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
-        if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
-            described["replayed_slots"] = slots
-        return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
+        return _digest(described)
+
+
+def _digest(described: Mapping[str, Any]) -> str:
+    """A key: the first 16 hex digits of the SHA-256 of ``described`` as sorted JSON."""
+    return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:16]
 
 
 # ------------------------------------------------------------------------------------------ grid
@@ -210,12 +213,11 @@ def _commit() -> str:
         return "unknown"
 
 
-def kept_fine_tuning(run: Run, kept: Path) -> tuple[Any, list[dict[str, float]], bool]:
+def kept_fine_tuning(run: Run, kept: Path, backbone: Backbone, weights: Path) -> tuple[Any, list[dict[str, float]], bool]:
     """``run``'s fine-tuned model, its training history and whether it was reused: read from the folder
     ``kept`` (its adapter/ and training.json) when an earlier run fine-tuned the same, else fine-tuned now and
     kept there (the folder appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints
-    are not kept)."""
-    backbone, weights, _ = resolve(run.settings)
+    are not kept). ``backbone`` and ``weights``: the run's, as ``resolve(run.settings)`` gives them."""
     if (kept / TRAINING_RECORD).is_file():
         history = json.loads((kept / TRAINING_RECORD).read_text())
         return backbone.frozen_model(weights, kept / "adapter"), history, True
@@ -251,7 +253,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) 
         model, training = done.model, done.result.history
     else:
         kept = adapters / run.finetune_key()
-        model, training, reused = kept_fine_tuning(run, kept)
+        model, training, reused = kept_fine_tuning(run, kept, backbone, weights)
     driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
                                      run.evaluation.perception_occlusion)
     rows = evaluate({"planner": driven}, logs,
