@@ -38,6 +38,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
     (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
     (["eval", "--align-start-speed", "0"], "--align-start-speed: '0' is not a number > 0"),
+    (["eval", "--csv", "/nonexistent-folder/rows.csv"], "--csv: /nonexistent-folder/rows.csv: its folder "
+     "/nonexistent-folder does not exist"),
     (["ablate", "--align-start-speed", "-2"], "--align-start-speed: '-2' is not a number > 0"),
     (["openloop", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
     (["openloop", "--seeds", "5-1"], "the range '5-1' is empty"),
@@ -75,6 +77,25 @@ def test_an_output_folder_with_foreign_files_is_refused_before_training(tmp_path
     line = fails(["finetune", "--out", str(tmp_path)], capsys)
     assert "holds files this command does not write (notes.txt)" in line
     assert (tmp_path / "notes.txt").read_text() == "precious"
+
+
+def test_eval_writes_every_scenario_to_a_new_csv(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import csv
+
+    path = tmp_path / "rows.csv"
+    main(["eval", "--types", "following_lane_with_lead", "--seeds", "0", "--workers", "1", "--csv", str(path)])
+    printed = capsys.readouterr().out
+    rows = list(csv.DictReader(path.open()))
+    assert [(r["planner"], r["mode"]) for r in rows] == [("expert", "NR"), ("expert", "R"), ("backbone", "NR"),
+                                                          ("backbone", "R")]
+    assert {r["scenario"] for r in rows} == {"following_lane_with_lead-0"}
+    for row in rows:  # the printed table's score is the one scenario's score
+        assert f"| {row['planner']} | {row['mode']} | 1 | {100 * float(row['score']):.2f} |" in printed
+    assert f"Every scenario's metrics: {path}" in printed
+    before = path.read_bytes()
+    line = fails(["eval", "--seeds", "0", "--csv", str(path)], capsys)  # an existing file is never replaced
+    assert line.endswith(f"--csv: {path} exists; choose another path so that nothing there is replaced")
+    assert path.read_bytes() == before
 
 
 def test_a_corrupt_adapter_is_refused_before_driving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,6 +1,7 @@
 """``stplug eval``: a backbone (and an adapter) in closed loop next to the expert.
 
     stplug eval --weights pluto_small.safetensors --adapter my-adapter/adapter --seeds 0-1
+    stplug eval --types changing_lane --seeds 300-309 --csv rows.csv   # and every scenario's metrics
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ from typing import Any
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
-from stplug.sim.report import comfort_table, commonroad_table, markdown_table
+from stplug.sim.report import comfort_table, commonroad_table, markdown_table, write_csv
 
 from stplug.files import AdapterFileError, read_adapter
-from stplug.utils.arguments import existing_file, existing_folder, positive_float, positive_int, seeds_text, share
+from stplug.utils.arguments import (existing_file, existing_folder, new_file, positive_float, positive_int, seeds_text,
+                                    share)
 
 from .logs import logs_for, parse_seeds
 from .registry import DrivenPlanner, get_backbone
@@ -74,6 +76,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=positive_int, default=EVAL_WORKERS,
                         help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS}; "
                              "1: this process, all its threads)")
+    parser.add_argument("--csv", type=new_file, default=None, metavar="PATH",
+                        help="also write every scenario's metrics, per planner and mode, to this new CSV file "
+                             "(stplug.sim.report.write_csv; refused if PATH exists)")
     add_start_speed_argument(parser)
     add_perception_arguments(parser)
     args = parser.parse_args(argv)
@@ -92,6 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.adapter is not None:
         planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout, occlusion)
     rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
+    if args.csv is not None:
+        write_csv(rows, args.csv)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
     if dropout is not None or occlusion:
         print(perception_note(dropout, occlusion).strip())
@@ -102,3 +109,5 @@ def main(argv: list[str] | None = None) -> None:
         print()
         print("Share of scenarios keeping each of nuPlan's comfort bounds (x100):")
         print(comfort_table(rows))
+    if args.csv is not None:
+        print(f"\nEvery scenario's metrics: {args.csv}")

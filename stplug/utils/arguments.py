@@ -84,6 +84,16 @@ def existing_folder(text: str) -> Path:
     return path
 
 
+def new_file(text: str) -> Path:
+    """A file to create: its folder exists and nothing is there yet (nothing already saved is replaced)."""
+    path = Path(text)
+    if path.exists():
+        raise argparse.ArgumentTypeError(f"{text} exists; choose another path so that nothing there is replaced")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text}: its folder {path.parent} does not exist")
+    return path
+
+
 def output_folder(allowed: set[str]) -> Callable[[str], Path]:
     """A folder to write into: absent, empty, or holding only ``allowed`` names (an earlier run's output)."""
 
