@@ -119,7 +119,7 @@ def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_p
     for align in (None, 2.0):
         evaluation = EvalSet(("following_lane_with_lead",), (300,), align_start_s=align)
         run = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha", fine_tune=False)
-        record = json.loads(ablate.execute(run, tmp_path, "test").read_text())
+        record = json.loads(ablate.execute(run, tmp_path, "test", tmp_path / "adapters").read_text())
         assert record["evaluation"]["align_start_s"] == align
         assert record["evaluation"]["align_start_rule"] == (None if align is None else "slower-only")
     assert [isinstance(p, StartSpeedAligned) for p in driven] == [False, True]

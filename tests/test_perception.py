@@ -170,7 +170,8 @@ def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path
     for rate in (None, 0.3):
         run = Run(FinetuneSettings(), dataclasses.replace(plain, perception_dropout=rate), ("following_lane_with_lead",),
                   "sha", fine_tune=False)
-        assert json.loads(ablate.execute(run, tmp_path, "test").read_text())["evaluation"]["perception_dropout"] == rate
+        assert json.loads(ablate.execute(run, tmp_path, "test", tmp_path / "adapters").read_text())[
+            "evaluation"]["perception_dropout"] == rate
     assert [isinstance(p, Occluded) for p in driven] == [False, True]
     assert driven[1].perception == PerceptionDropout(0.3)  # type: ignore[attr-defined]
 
@@ -381,7 +382,8 @@ def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_comma
     monkeypatch.setattr(ablate, "finetune_adapter", finetune_adapter)
     monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
     monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
-    record = json.loads(ablate.execute(Run(clean, seen, types, "sha"), tmp_path, "test").read_text())
+    record = json.loads(ablate.execute(Run(clean, seen, types, "sha"), tmp_path, "test", tmp_path / "adapters")
+                        .read_text())
     assert tuned == [clean] and record["settings"]["perception_occlusion"] is False
     assert record["evaluation"]["perception_occlusion"] is True
     assert isinstance(driven[0], Occluded) and driven[0].perception == LineOfSight()  # type: ignore[attr-defined]

@@ -36,7 +36,6 @@ import json
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import as_completed
@@ -228,11 +227,11 @@ def kept_fine_tuning(run: Run, kept: Path, backbone: Backbone, weights: Path) ->
     return done.model, done.result.history, False
 
 
-def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) -> Path:
+def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record.
 
-    With ``adapters``, each fine-tuned adapter is kept in adapters/<its fine-tuning key> and reused by every
-    run that fine-tunes the same (one driven another way: another perception, another start-speed rule)."""
+    Each fine-tuned adapter is kept in adapters/<its fine-tuning key> and reused by every run that fine-tunes
+    the same (one driven another way: another perception, another start-speed rule)."""
     from stplug.sim.report import evaluate
 
     path = folder / f"{run.key()}.json"
@@ -247,10 +246,6 @@ def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) 
     reused: bool | None = None  # for a kept adapter: whether an earlier run had fine-tuned it
     if not run.fine_tune:
         model = backbone.load(weights)
-    elif adapters is None:
-        with tempfile.TemporaryDirectory(prefix="stplug-ablate-") as tmp:
-            done = finetune_adapter(settings, Path(tmp), run.train_types, progress=False)
-        model, training = done.model, done.result.history
     else:
         kept = adapters / run.finetune_key()
         model, training, reused = kept_fine_tuning(run, kept, backbone, weights)
@@ -277,10 +272,9 @@ def execute(run: Run, folder: Path, command: str, adapters: Path | None = None) 
     return path
 
 
-def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int,
-            adapters: Path | None = None) -> list[dict[str, Any]]:
+def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapters: Path) -> list[dict[str, Any]]:
     """Every run's record; missing ones computed by ``workers`` processes of one torch thread each (fine-tuned
-    adapters kept in and reused from ``adapters``, when given: see execute)."""
+    adapters kept in and reused from ``adapters``: see execute)."""
     folder.mkdir(parents=True, exist_ok=True)
     todo = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
     print(f"{len(runs) - len(todo)} of {len(runs)} runs cached in {folder}; running {len(todo)} "
