@@ -83,3 +83,13 @@ def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) 
     assert figure(r"load " + re.escape(COMMONROAD_FILES[0].name) + ": " + NUMBER + " s", out) > 0
     assert figure(r"CA / replay = " + NUMBER + "x", out) > 0
     assert figure(r"scenes written: " + NUMBER + " per second", out) > 0
+
+
+def test_the_torchrun_benchmark_prints_its_ratios_and_the_same_adapter(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "finetune_torchrun.py", "--types", "following_lane_with_lead",
+                        "--finetune-seeds", "100-101", "--epochs", "1")
+    assert figure(r"one-thread processes +[0-9.]+ s wall = " + NUMBER + " x", out) > 0
+    assert figure(r"epochs +[0-9.]+ s = " + NUMBER + " x", out) > 0
+    gap = re.search(r"adapters differ by at most (\S+)", out)
+    assert gap, out
+    assert float(gap.group(1)) < 1e-4  # the processes' halves of each batch give the one process's step

@@ -21,7 +21,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {"stplug": ROOT / "stplug", "stplug.backbones": ROOT / "backbones", "stplug.adapters": ROOT / "adapters"}
 BASE = ("stplug.version", "stplug.conventions", "stplug.savgol", "stplug.utils")
-BACKBONE_MAY_USE_FROM_CORE = ("stplug.training.loop", "stplug.training.schedule", "stplug.training.phase1")
+BACKBONE_MAY_USE_FROM_CORE = ("stplug.training.loop", "stplug.training.schedule", "stplug.training.phase1",
+                             "stplug.training.devices")
 ADAPTER_LAYERS = ("stplug.decoder", "stplug.fusion", "stplug.adapter")
 
 

@@ -19,6 +19,7 @@ from safetensors.torch import load as load_bytes
 from safetensors.torch import save as save_bytes
 from torch.utils.data import default_collate
 
+from stplug.training.devices import module_device, move_to
 from stplug.utils import cache_dir, write_file_atomic
 
 from .model import PlutoPlanner
@@ -46,10 +47,12 @@ def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) ->
 
 @torch.no_grad()
 def _encode(planner: PlutoPlanner, inputs: list[Mapping[str, torch.Tensor]]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Each input's encoding and mask, computed where the planner is and kept on the CPU with the samples."""
+    device = module_device(planner)
     out = []
     for start in range(0, len(inputs), ENCODE_BATCH):
-        enc, mask = planner.encode(default_collate(inputs[start : start + ENCODE_BATCH]))
-        out += list(zip(enc, mask))
+        enc, mask = planner.encode(move_to(default_collate(inputs[start : start + ENCODE_BATCH]), device))
+        out += list(zip(enc.cpu(), mask.cpu()))
     return out
 
 

@@ -68,7 +68,7 @@ KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "
                                            "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
                                            "perception_dropout": 0.0, "slot_motion": False,
                                            "perception_occlusion": False, "drivable_weight": 0.0,
-                                           "cross_track_weight": 0.0}
+                                           "cross_track_weight": 0.0, "adapter_dropout": 0.1}
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no axis's values
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"

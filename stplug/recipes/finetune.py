@@ -37,6 +37,11 @@ present frame and in every past frame alike; the targets stay the expert's, who 
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
 per-epoch checkpoints and training.json under --out.
+
+``--device`` runs the backbone's passes and the training on a GPU; under torchrun
+(``torchrun --nproc-per-node N -m stplug finetune ...``) the N processes share each batch
+(torch.distributed: gloo on CPUs, nccl on GPUs, one GPU a process), the main rank writing
+the logs first (the others read them) and --out.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.sim import SCENARIO_TYPES
+from stplug.training import distributed
 from stplug.sim.perception import DROPOUT_WINDOW_S, occluded_logs, perception_at
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
@@ -96,6 +102,7 @@ class FinetuneSettings:
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
     decoder_layers: int = 1  # the adapter's spatio-temporal decoder depth (STConfig.decoder_layers; the paper: 4)
+    adapter_dropout: float = 0.1  # dropout inside the adapter while training (STConfig.dropout)
     interval: int = 10  # frames between pool slots; 20 leaves no past slot in the window
     comfort: str = "relative"  # the comfort term when comfort_weight > 0
     comfort_weight: float = 0.0  # off by default: measured worse at 1.0 (hinge and relative)
@@ -126,7 +133,8 @@ class FinetuneSettings:
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES),
                   ("rollout_labels", self.rollout_labels in ROLLOUT_LABELS), ("history_dropout", 0 <= self.history_dropout < 1),
-                  ("perception_dropout", 0 <= self.perception_dropout < 1)]
+                  ("perception_dropout", 0 <= self.perception_dropout < 1),
+                  ("adapter_dropout", 0 <= self.adapter_dropout < 1)]
         from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
 
         checks.append(("fusion", self.fusion in FUSIONS))
@@ -188,6 +196,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decoder-layers", type=positive_int, default=d.decoder_layers,
                         help="depth of the adapter's spatio-temporal decoder (default %(default)s; the paper mirrors "
                              "Pluto's 4)")
+    parser.add_argument("--adapter-dropout", type=share, default=d.adapter_dropout,
+                        help="dropout inside the adapter while training (STConfig.dropout; default %(default)s)")
     parser.add_argument("--interval", type=positive_int, default=d.interval, help="frames between pool slots")
     parser.add_argument("--comfort", choices=COMFORT_CHOICES, default=d.comfort,
                         help="relative (default, LHPF's code): smooth-L1 between the plan's and the ground truth's "
@@ -353,18 +363,27 @@ def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[l
 
 
 def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
-                     epochs: int | None = None, duration: float | None = None, progress: bool = True) -> Finetuned:
+                     epochs: int | None = None, duration: float | None = None, progress: bool = True,
+                     device: torch.device | None = None, group: distributed.DistInfo | None = None) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone; writes out/adapter, checkpoints, training.json.
 
-    ``seeds`` and ``epochs`` override the settings' (the demo's --quick)."""
+    ``seeds`` and ``epochs`` override the settings' (the demo's --quick). ``device``: where the frozen
+    backbone's passes and the training run (default the CPU); the returned model is on the CPU.
+    ``group``: the torchrun process group this process has joined (distributed.process_group): its main
+    rank writes the logs first (the others then read them) and the files under ``out``; every rank builds
+    the samples and trains on its share of each batch."""
+    device = device or torch.device("cpu")
+    group = group or distributed.DistInfo(0, 1, False, device)
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
-                             decoder_layers=settings.decoder_layers,
+                             decoder_layers=settings.decoder_layers, dropout=settings.adapter_dropout,
                              history="duplicate" if settings.history == "duplicate" else "current",
                              past_view=past_view_of(settings.history), slot_motion=settings.slot_motion,
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
-    logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
-                    duration if duration is not None else backbone.log_duration)
+    progress = progress and group.is_main
+    with distributed.main_first(group):
+        logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
+                        duration if duration is not None else backbone.log_duration, progress=progress)
     offsets = replayed_offsets(settings)
     seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
@@ -375,16 +394,20 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
                                                                   settings.rollout_labels, settings.rollout_reactive)])
     torch.manual_seed(settings.seed)
-    model = stplug.attach(backbone.load(weights), config=config)
+    model = stplug.attach(backbone.load(weights), config=config).to(device)
     if progress:
         model.print_trainable_parameters()
+    # every rank builds its samples at once (the same ones: a rank trains on its share of each batch); a cache
+    # file two ranks write is written whole by each (stplug.utils.write_file_atomic), with the same content
     samples = frozen_samples(backbone, model, groups, plan_offset=consistency_offset(settings))
     loss = backbone.loss(model.planner, settings)
     result = stplug.finetune(model, samples, loss, epochs=epochs or settings.epochs, lr=settings.lr, seed=settings.seed,
                              checkpoint_dir=out / "checkpoints", resume=False, progress=progress,
                              collate=hiding_history(settings.history_dropout, settings.seed))
-    model.save_adapter(out / "adapter")
-    write_file_atomic(out / "training.json", json.dumps(result.history, indent=2).encode())
+    model.cpu()
+    if group.is_main:
+        model.save_adapter(out / "adapter")
+        write_file_atomic(out / "training.json", json.dumps(result.history, indent=2).encode())
     return Finetuned(model, result, len(samples), len(logs))
 
 
@@ -395,10 +418,21 @@ def main(argv: list[str] | None = None) -> None:
                         help="scenario types of the fine-tuning logs (default: the backbone's training types)")
     parser.add_argument("--out", type=output_folder(OUTPUT_NAMES), default=Path("stplug-adapter"),
                         help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter)")
+    parser.add_argument("--device", default="cpu", metavar="DEVICE",
+                        help="where the frozen backbone's passes and the training run: cpu (default), cuda (under "
+                             "torchrun each process's LOCAL_RANK GPU), cuda:N, or auto (a GPU where torch sees one, "
+                             "else the CPU); the adapter is written from the CPU either way")
     args = parser.parse_args(argv)
     settings = settings_or_exit(parser, args)
+    try:
+        device = distributed.process_device(args.device)
+    except ValueError as err:
+        parser.error(f"--device: {err}")
     types = args.types or list(get_backbone(settings.backbone).log_types)
-    done = finetune_adapter(settings, args.out, types)
+    with distributed.process_group(device) as group:
+        done = finetune_adapter(settings, args.out, types, device=device, group=group)
+    if not group.is_main:
+        return
     last = done.result.history[-1]
     print(f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs: loss {last['loss']:.3f}; "
           f"adapter in {args.out / 'adapter'} (evaluate it: stplug eval --backbone {settings.backbone} "

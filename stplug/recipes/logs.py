@@ -14,8 +14,8 @@ LOG_WORKERS = 2  # processes that write missing expert logs (this machine has 2 
 
 
 def logs_for(types: Sequence[str], seeds: Sequence[int], label: str, duration: float | None = None,
-             workers: int = LOG_WORKERS) -> list[Log]:
+             workers: int = LOG_WORKERS, progress: bool = True) -> list[Log]:
     """Expert logs of every (type, seed), from the cache or written by ``workers`` processes."""
     jobs = [(t, s) for t in types for s in seeds]
-    with Progress(len(jobs), label) as bar:
+    with Progress(len(jobs), label, enabled=progress) as bar:
         return cached_logs(jobs, duration, workers, on_done=bar.update)

@@ -18,6 +18,7 @@ from torch.utils.data import default_collate
 
 from stplug.losses.consistency import shift_past_plan
 from stplug.model import STModel
+from stplug.training.devices import module_device, move_to
 
 PAST_FRAME_BATCH = 64  # past frames run through the frozen backbone at once
 
@@ -25,13 +26,15 @@ PAST_FRAME_BATCH = 64  # past frames run through the frozen backbone at once
 def with_past_frames(model: STModel, samples: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Samples whose past inputs are replaced by the frozen backbone's planning frames (in memory);
     the caller's samples are not changed (shallow copies)."""
+    device = module_device(model)
     result = [dict(s) for s in samples]
     offsets = sorted({o for s in samples for o in s.get("past", {})})
     for offset in offsets:
         have = [i for i, s in enumerate(samples) if offset in s.get("past", {})]
         for start in range(0, len(have), PAST_FRAME_BATCH):
             rows = have[start : start + PAST_FRAME_BATCH]
-            frame = model.past_frame(default_collate([samples[i]["past"][offset] for i in rows]))
+            batch = move_to(default_collate([samples[i]["past"][offset] for i in rows]), device)
+            frame = {k: v.cpu() for k, v in model.past_frame(batch).items()}  # kept with the samples
             for j, i in enumerate(rows):
                 result[i]["past"] = {**result[i]["past"], offset: {k: v[j] for k, v in frame.items()}}
     return result
@@ -55,7 +58,8 @@ def with_past_plans(model: STModel, samples: Sequence[Mapping[str, Any]], offset
     plans: dict[int, np.ndarray] = {}
     for start in range(0, len(have), PAST_FRAME_BATCH):
         rows = have[start : start + PAST_FRAME_BATCH]
-        best = model.backbone_plan(default_collate([samples[i]["past"][offset] for i in rows]))  # (b, T, C)
+        best = model.backbone_plan(move_to(default_collate([samples[i]["past"][offset] for i in rows]),
+                                           module_device(model)))  # (b, T, C)
         for j, i in enumerate(rows):
             plans[i] = best[j][:, xy_index].cpu().numpy()
     for i, sample in enumerate(result):

@@ -1,4 +1,5 @@
-"""Training: the one loop (loop.py), adapter fine-tuning on it (finetuning.py), schedules, torch.distributed glue.
+"""Training: the one loop (loop.py), adapter fine-tuning on it (finetuning.py), schedules, torch.distributed glue,
+batches moved to a device (devices.py).
 
 Names load their modules on first use, so a backbone's phase-1 training can use the
 loop (``stplug.training.loop``) without loading the adapter.
@@ -12,14 +13,15 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "FinetuneResult": "stplug.training.finetuning",
     "finetune": "stplug.training.finetuning",
-    "move_to": "stplug.training.finetuning",
+    "move_to": "stplug.training.devices",
     "epoch_batches": "stplug.training.loop",
     "run_epochs": "stplug.training.loop",
 }
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from .finetuning import FinetuneResult, finetune, move_to
+    from .devices import move_to
+    from .finetuning import FinetuneResult, finetune
     from .loop import epoch_batches, run_epochs
 
 

@@ -42,6 +42,7 @@ from ..losses import PlanningLoss
 from ..model import STModel
 from . import distributed
 from ..utils import atomic_folder
+from .devices import move_to
 from .loop import epoch_batches, run_epochs
 from .schedule import warmup_cosine
 
@@ -62,19 +63,6 @@ LossFn = Callable[[Any, Any, Mapping[str, Any]], "Tensor | tuple[Tensor, dict[st
 class FinetuneResult:
     history: list[dict[str, float]] = field(default_factory=list)
     checkpoint: Path | None = None
-
-
-def move_to(value: Any, device: torch.device) -> Any:
-    """Tensors inside nested dicts, lists and tuples moved to ``device``."""
-    if isinstance(value, Tensor):
-        return value.to(device)
-    if isinstance(value, Mapping):
-        return {k: move_to(v, device) for k, v in value.items()}
-    if isinstance(value, tuple) and hasattr(value, "_fields"):
-        return type(value)(*(move_to(v, device) for v in value))
-    if isinstance(value, (list, tuple)):
-        return type(value)(move_to(v, device) for v in value)
-    return value
 
 
 def _checkpoints(folder: Path) -> list[Path]:
