@@ -89,3 +89,16 @@ def test_adapter_dropout_setting() -> None:
     assert finetune.FinetuneSettings().adapter_dropout == 0.1  # STConfig's default, as before the setting
     with pytest.raises(ValueError, match="adapter_dropout=1.0"):
         finetune.FinetuneSettings(adapter_dropout=1.0)
+
+
+def test_other_commands_refuse_to_run_under_torchrun(monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from stplug.recipes import cli
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    for command in ("demo", "eval", "ablate"):
+        with pytest.raises(SystemExit) as stopped:
+            cli.main([command, "--quick"])
+        assert stopped.value.code == 2
+        err = capsys.readouterr().err
+        assert f"stplug {command}: error: runs in one process, not under torchrun (WORLD_SIZE=2)" in err, err

@@ -74,7 +74,7 @@ class SequenceEncoder(nn.Module):
         if padding is None:
             return last[0]
         length = (~padding).sum(-1).clamp(min=1)
-        return out[torch.arange(len(out)), length - 1]
+        return out[torch.arange(len(out), device=out.device), length - 1]
 
 
 def masked_attention(query: Tensor, keys: Tensor, values: Tensor, mask: Tensor) -> Tensor:

@@ -174,12 +174,12 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
     progress bin of the ground truth along it. refs (b, R, Q, 3), target (b, T, C) -> r* (b,), m* (b,)."""
     valid_steps = target_mask.sum(-1)
     k = (torch.clamp(valid_steps // 10, 1, TARGET_HORIZON_STEPS // 10) * 10 - 1).long()  # index of the last full second
-    point = target[torch.arange(len(k)), k, :2]  # (b, 2)
+    point = target[torch.arange(len(k), device=k.device), k, :2]  # (b, 2)
     d = torch.linalg.vector_norm(refs[..., :2] - point[:, None, None], dim=-1)  # (b, R, Q)
     nearest, q = d.min(dim=-1)  # (b, R)
     nearest = nearest.masked_fill(refs_mask, float("inf"))
     r = nearest.argmin(dim=-1)
-    s = q[torch.arange(len(r)), r].to(target.dtype)  # metres along the line (1 m spacing)
+    s = q[torch.arange(len(r), device=r.device), r].to(target.dtype)  # metres along the line (1 m spacing)
     bin_size = MAX_PROGRESS / modes
     m = torch.clamp((s / bin_size).floor().long(), 0, modes - 1)
     return r, m

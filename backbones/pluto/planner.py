@@ -28,7 +28,7 @@ class PlutoSimPlanner(BatchedSimPlanner):
               observations: Sequence[Observation]) -> np.ndarray:
         score = out["score"].masked_fill(batch["refs_mask"][:, :, None], float("-inf")).flatten(1)
         best = score.argmax(dim=1)
-        trajectory = out["trajectory"].flatten(1, 2)[torch.arange(len(best)), best]  # (b, T, 6)
+        trajectory = out["trajectory"].flatten(1, 2)[torch.arange(len(best), device=best.device), best]  # (b, T, 6)
         no_line = batch["refs_mask"].all(dim=1)
         free = out["ref_free"]  # (b, T, 4)
         xy = torch.where(no_line[:, None, None], free[..., :2], trajectory[..., :2])

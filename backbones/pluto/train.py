@@ -35,7 +35,7 @@ def pluto_loss(out: Mapping[str, Tensor], batch: Mapping[str, Any], modes: int) 
     inputs = batch["inputs"]
     target, mask = batch["target"], batch["target_mask"]
     r, m = select_targets(inputs["refs"], inputs["refs_mask"], target, mask, modes)
-    rows = torch.arange(len(r))
+    rows = torch.arange(len(r), device=r.device)
     reg = _masked_smooth_l1(out["trajectory"][rows, r, m], target, mask)
     logits = out["score"].masked_fill(inputs["refs_mask"][:, :, None], float("-inf")).flatten(1)
     cls = F.cross_entropy(logits, r * modes + m)

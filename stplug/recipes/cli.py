@@ -41,6 +41,7 @@ COMMANDS = {
     "info": ("stplug.recipes.cli", "version, registered fusions and backbones"),
 }
 ENTRY = {"stplug.recipes.cli": "info"}  # modules whose command function is not called main
+UNDER_TORCHRUN = ("finetune",)  # the commands that share their work among torchrun's processes
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -48,6 +49,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="stplug", description="historical-intention adapters for planners")
     parser.add_argument("command", choices=sorted(COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in COMMANDS.items()))
     args, rest = parser.parse_known_args(argv[:1])
+    world = os.environ.get("WORLD_SIZE", "1")
+    if args.command not in UNDER_TORCHRUN and world.isdigit() and int(world) > 1:
+        print(f"stplug {args.command}: error: runs in one process, not under torchrun (WORLD_SIZE={world}): each "
+              f"process would run the whole command and write the same files; of the commands, "
+              f"{', '.join(UNDER_TORCHRUN)} runs under torchrun", file=sys.stderr)
+        raise SystemExit(USAGE_ERROR)
     module = COMMANDS[args.command][0]
     command = getattr(importlib.import_module(module), ENTRY.get(module, "main"))
     try:
