@@ -357,3 +357,41 @@ def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_w
     assert not all(torch.equal(driven[0][k], driven[2][k]) for k in driven[0])
     with pytest.raises(ValueError, match="fine-tunes nothing"):
         Run(FinetuneSettings(), plain, types, "sha", fine_tune=False).finetune_key()
+
+
+def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path: Path) -> None:
+    import argparse
+
+    from stplug.recipes.ablate import EvalSet, Run, in_shard, shard_text
+
+    assert shard_text("1/4") == (1, 4) and shard_text("0/1") == (0, 1)
+    for bad in ("4/4", "1", "a/2", "0/0", "-1/2"):
+        with pytest.raises(argparse.ArgumentTypeError, match="K/N"):
+            shard_text(bad)
+    types = ("following_lane_with_lead",)
+    plain = EvalSet(types, (300,))
+    runs = [Run(FinetuneSettings(seed=seed, interval=interval), evaluation, types, "sha")
+            for seed in range(6) for interval in (5, 10, 20)
+            for evaluation in (plain, dataclasses.replace(plain, perception_occlusion=True))]
+    runs.append(Run(FinetuneSettings(), plain, types, "sha", fine_tune=False))
+    for n in (1, 2, 3):
+        homes = [[k for k in range(n) if in_shard(run, (k, n))] for run in runs]
+        assert all(len(home) == 1 for home in homes)  # every run in exactly one share
+        for a, b in zip(runs[:-1:2], runs[1:-1:2]):  # driven two ways, fine-tuned once: one share
+            assert a.finetune_key() == b.finetune_key() and in_shard(a, (0, n)) == in_shard(b, (0, n))
+    assert 0 < sum(in_shard(run, (0, 2)) for run in runs) < len(runs)
+
+    out, cache = tmp_path / "grid", tmp_path / "cache"
+    first = _ablate(out, cache, "--shard", "0/2")
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-3000:]
+    done_first = len(list((out / "runs").glob("*.json")))
+    assert (out / "ablation.md").exists() == (done_first == 5)
+    second = _ablate(out, cache, "--shard", "1/2")
+    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-3000:]
+    assert f"running {5 - done_first} with" in second.stderr
+    assert len(list((out / "runs").glob("*.json"))) == 5 and (out / "ablation.md").is_file()
+    table = (out / "ablation.md").read_text()
+    assert "| interval=10 | 2 |" in table and "| interval=20 | 2 |" in table
+    again = _ablate(out, cache)  # without --shard: everything cached, the same table
+    assert again.returncode == 0 and "5 of 5 runs cached" in again.stderr
+    assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]

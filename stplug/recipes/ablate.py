@@ -16,7 +16,8 @@ record names it): a run that fine-tunes the same but drives another way (``--per
 --grid perception_occlusion=false``: fine-tuned with full perception, driven through line of sight)
 reuses it, and ``stplug eval --adapter`` drives it.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
-over two cores). Evaluation is on the validation seeds (300-309 per type) unless --test (0-9):
+over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
+--out on a shared file system), and the call that finds every record writes the tables. Evaluation is on the validation seeds (300-309 per type) unless --test (0-9):
 choose configurations on validation seeds and report the chosen one on the test seeds once.
 
 Output in --out: ablation.md and ablation.csv (per configuration: fine-tuning seeds, mean NR / R
@@ -138,6 +139,25 @@ class Run:
         if self.evaluation.perception_occlusion:
             described["perception_occlusion"] = True
         return _digest(described)
+
+
+def shard_text(text: str) -> tuple[int, int]:
+    """--shard 'K/N' -> (K, N): this process runs the K-th of N shares of the grid (0 <= K < N)."""
+    k_text, slash, n_text = text.partition("/")
+    if not slash or not k_text.strip().isdigit() or not n_text.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"{text!r} is not K/N (e.g. 0/4: the first of 4 shares)")
+    k, n = int(k_text), int(n_text)
+    if n < 1 or k >= n:
+        raise argparse.ArgumentTypeError(f"{text!r}: K/N needs N >= 1 and 0 <= K < N")
+    return k, n
+
+
+def in_shard(run: Run, shard: tuple[int, int]) -> bool:
+    """Whether ``run`` belongs to ``shard`` (K, N): by its fine-tuning key (the backbone run: by its key), so that
+    runs sharing a fine-tuning share a shard, and a run's shard does not depend on the rest of the grid."""
+    k, n = shard
+    key = run.finetune_key() if run.fine_tune else run.key()
+    return int(key, 16) % n == k
 
 
 def _digest(described: Mapping[str, Any]) -> str:
@@ -273,12 +293,16 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     return path
 
 
-def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapters: Path) -> list[dict[str, Any]]:
+def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapters: Path,
+            shard: tuple[int, int] = (0, 1)) -> list[dict[str, Any]] | None:
     """Every run's record; missing ones computed by ``workers`` processes of one torch thread each (fine-tuned
-    adapters kept in and reused from ``adapters``: see execute)."""
+    adapters kept in and reused from ``adapters``: see execute). With ``shard`` (K, N), N > 1, only the missing
+    runs of share K (in_shard) are computed; None when records of other shares are still missing."""
     folder.mkdir(parents=True, exist_ok=True)
-    todo = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
-    print(f"{len(runs) - len(todo)} of {len(runs)} runs cached in {folder}; running {len(todo)} "
+    missing = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
+    todo = [r for r in missing if in_shard(r, shard)]
+    share = f" (shard {shard[0]}/{shard[1]}: {len(todo)} of the {len(missing)} missing)" if shard[1] > 1 else ""
+    print(f"{len(runs) - len(missing)} of {len(runs)} runs cached in {folder}{share}; running {len(todo)} "
           f"with {workers} worker process(es)", file=sys.stderr)
     if todo:
         with worker_pool(workers) as pool:
@@ -286,6 +310,8 @@ def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapt
             for n, future in enumerate(as_completed(futures), 1):
                 future.result()  # a failed run raises here, naming itself in its traceback
                 print(f"run {n}/{len(todo)} done", file=sys.stderr)
+    if any(not (folder / f"{r.key()}.json").is_file() for r in runs):
+        return None  # other shards' runs: tabulated by the call that finds every record
     return [json.loads((folder / f"{r.key()}.json").read_text()) for r in runs]
 
 
@@ -448,6 +474,11 @@ def main(argv: list[str] | None = None) -> None:
                         help="the frozen backbone's weight file (default: the shipped weights); a run's key holds "
                              "the file's SHA-256, so runs on other weights are never taken for these")
     parser.add_argument("--workers", type=positive_int, default=2)
+    parser.add_argument("--shard", type=shard_text, default=(0, 1), metavar="K/N",
+                        help="run only the K-th of N shares of the grid's runs (0 <= K < N; runs that share a "
+                             "fine-tuning share a shard), e.g. one share per cluster node with one --out on a "
+                             "shared file system; the tables are written by the call that finds every record "
+                             "(any shard's last, or a call without --shard)")
     parser.add_argument("--versus", default=None, metavar="LABEL",
                         help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
     parser.add_argument("--out", type=Path, default=Path("stplug-ablation"),
@@ -504,7 +535,11 @@ def main(argv: list[str] | None = None) -> None:
     cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
     command = command_line("stplug ablate", argv)
     records = run_all([reference] + [r for rs in runs.values() for r in rs], args.out / "runs", command,
-                      args.workers, args.out / ADAPTERS)
+                      args.workers, args.out / ADAPTERS, args.shard)
+    if records is None:
+        print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' runs are still missing from "
+              f"{args.out / 'runs'}: the tables are written when every record is there", file=sys.stderr)
+        return
     by_key = {r["key"]: r for r in records}
     backbone = by_key[reference.key()]
     labelled = [(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()]
