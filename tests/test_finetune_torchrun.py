@@ -43,10 +43,12 @@ def test_two_processes_fine_tune_as_one(tmp_path: Path) -> None:
     a = load_file(str(tmp_path / "two" / "adapter" / "adapter.safetensors"))
     b = load_file(str(tmp_path / "one" / "adapter" / "adapter.safetensors"))
     assert set(a) == set(b)
-    update = max(float(t.abs().max()) for t in b.values())
+    # the attention layers' output biases start at 0 (torch's init): what they hold is what training moved
+    update = max(float(t.abs().max()) for k, t in b.items() if k.endswith("out_proj.bias"))
     worst = max(float((a[k] - b[k]).abs().max()) for k in b)
     # gradients summed in another order across the processes: float rounding, far below the update
-    assert update > 1e-2 and worst <= 1e-4, f"largest difference {worst} (largest weight {update})"
+    assert update > 1e-3, "the fine-tuning did not train"
+    assert worst <= 1e-4 and worst <= 0.05 * update, f"largest difference {worst} (update {update})"
     history_two = json.loads((tmp_path / "two" / "training.json").read_text())
     history_one = json.loads((tmp_path / "one" / "training.json").read_text())
     for epoch_two, epoch_one in zip(history_two, history_one, strict=True):  # losses averaged over the ranks
@@ -61,8 +63,9 @@ def test_device_words(monkeypatch: pytest.MonkeyPatch) -> None:
         distributed.process_device("cuda")
     with pytest.raises(ValueError, match=r"expected one of auto, cpu, cuda or cuda:N"):
         distributed.process_device("tpu")
-    with pytest.raises(ValueError, match=r"expected one of"):
-        distributed.process_device("cuda:x")
+    for bad in ("cuda:x", "cuda:"):
+        with pytest.raises(ValueError, match=r"expected one of"):
+            distributed.process_device(bad)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     assert distributed.process_device("auto") == torch.device("cuda", 0)

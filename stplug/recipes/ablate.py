@@ -17,8 +17,9 @@ record names it): a run that fine-tunes the same but drives another way (``--per
 reuses it, and ``stplug eval --adapter`` drives it.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
---out on a shared file system), and the call that finds every record writes the tables. Evaluation is on the validation seeds (300-309 per type) unless --test (0-9):
-choose configurations on validation seeds and report the chosen one on the test seeds once.
+--out on a shared file system), and the call that finds every record writes the tables. Evaluation is on
+the validation seeds (300-309 per type) unless --test (0-9): choose configurations on validation seeds
+and report the chosen one on the test seeds once.
 
 Output in --out: ablation.md and ablation.csv (per configuration: fine-tuning seeds, mean NR / R
 score, and the difference to the backbone with a 95 % interval that resamples both the scenarios

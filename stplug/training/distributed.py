@@ -2,8 +2,8 @@
 
 ``stplug.finetune`` joins the process group torchrun describes by itself (``setup``); a driver that
 has work of its own before and after the training (``stplug finetune``: logs, caches, the adapter
-folder) joins it first with ``process_group`` and lets the main rank do what writes files
-(``main_first``), so that every other rank reads what it wrote.
+folder) joins it first with ``process_group`` and lets the main rank write what the others then read
+first (``main_first``: the expert logs).
 """
 
 from __future__ import annotations
@@ -57,8 +57,8 @@ def process_device(requested: str) -> torch.device:
         text = "cuda" if torch.cuda.is_available() else "cpu"
     if text == "cpu":
         return torch.device("cpu")
-    kind, _, index_text = text.partition(":")
-    if kind != "cuda" or (index_text and not index_text.isdigit()):
+    kind, colon, index_text = text.partition(":")
+    if kind != "cuda" or (colon and not index_text.isdigit()):
         raise ValueError(f"device {requested!r}: expected one of {', '.join(DEVICE_WORDS)} or cuda:N")
     seen = torch.cuda.device_count() if torch.cuda.is_available() else 0
     index = int(index_text) if index_text else int(os.environ.get("LOCAL_RANK", "0"))
