@@ -364,16 +364,16 @@ def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[l
 
 def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str], seeds: Sequence[int] | None = None,
                      epochs: int | None = None, duration: float | None = None, progress: bool = True,
-                     device: torch.device | None = None, group: distributed.DistInfo | None = None) -> Finetuned:
+                     group: distributed.DistInfo | None = None) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone; writes out/adapter, checkpoints, training.json.
 
-    ``seeds`` and ``epochs`` override the settings' (the demo's --quick). ``device``: where the frozen
-    backbone's passes and the training run (default the CPU); the returned model is on the CPU.
-    ``group``: the torchrun process group this process has joined (distributed.process_group): its main
+    ``seeds`` and ``epochs`` override the settings' (the demo's --quick). ``group``: the torchrun process
+    group this process has joined (distributed.process_group; default: this process alone on the CPU); the
+    frozen backbone's passes and the training run on its device (the returned model is on the CPU); its main
     rank writes the logs first (the others then read them) and the files under ``out``; every rank builds
     the samples and trains on its share of each batch."""
-    device = device or torch.device("cpu")
-    group = group or distributed.DistInfo(0, 1, False, device)
+    group = group or distributed.DistInfo(0, 1, False)
+    device = group.device
     backbone, weights, default_seeds = resolve(settings)
     config = stplug.STConfig(fusion=settings.fusion, interval=settings.interval, window=WINDOW,
                              decoder_layers=settings.decoder_layers, dropout=settings.adapter_dropout,
@@ -430,7 +430,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--device: {err}")
     types = args.types or list(get_backbone(settings.backbone).log_types)
     with distributed.process_group(device) as group:
-        done = finetune_adapter(settings, args.out, types, device=device, group=group)
+        done = finetune_adapter(settings, args.out, types, group=group)
     if not group.is_main:
         return
     last = done.result.history[-1]

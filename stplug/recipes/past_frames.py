@@ -55,11 +55,12 @@ def with_past_plans(model: STModel, samples: Sequence[Mapping[str, Any]], offset
     if lacking:
         raise KeyError(f"sample {lacking[0]} has a past frame at offset {offset} but no past_pose[{offset}] "
                        "(the past ego's pose in the present frame, stplug.backbones.past_frames.add_past)")
+    device = module_device(model)
     plans: dict[int, np.ndarray] = {}
     for start in range(0, len(have), PAST_FRAME_BATCH):
         rows = have[start : start + PAST_FRAME_BATCH]
-        best = model.backbone_plan(move_to(default_collate([samples[i]["past"][offset] for i in rows]),
-                                           module_device(model)))  # (b, T, C)
+        batch = move_to(default_collate([samples[i]["past"][offset] for i in rows]), device)
+        best = model.backbone_plan(batch)  # (b, T, C)
         for j, i in enumerate(rows):
             plans[i] = best[j][:, xy_index].cpu().numpy()
     for i, sample in enumerate(result):
