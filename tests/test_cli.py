@@ -60,6 +60,10 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["ablate", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
     (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
     (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
+    (["train-backbone", "--set", "ref_features"], "--set: expected FIELD=VALUE"),
+    (["train-backbone", "--set", "width=64"], "--set: PlutoConfig has no field 'width'; its fields: d, heads"),
+    (["train-backbone", "--set", "d=wide"], "--set: d=wide: invalid literal for int"),
+    (["train-backbone", "--set", "ref_features=curved"], "--set: ref_features must be one of \\['pose', 'relative'\\], got 'curved'"),
     (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
     (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
     (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
@@ -166,3 +170,38 @@ def test_eval_in_worker_processes_matches_one_process(tmp_path: Path) -> None:
             assert all(b.metrics[k] == pytest.approx(v, abs=1e-3) for k, v in a.metrics.items())
     with pytest.raises(ValueError, match="distinct scenarios"):
         evaluate_in_workers(planners, logs[:1] * 2, 2)
+
+
+def test_config_fields_are_set_from_text_as_their_own_type() -> None:
+    import dataclasses
+
+    from stplug.utils.arguments import with_fields
+
+    @dataclasses.dataclass(frozen=True)
+    class Config:
+        layers: int = 2
+        rate: float = 0.1
+        kind: str = "pose"
+        flag: bool = False
+
+    assert with_fields(Config(), [("layers", "4"), ("rate", "0.25"), ("kind", "relative"), ("flag", "yes")]) == \
+        Config(4, 0.25, "relative", True)
+    assert with_fields(Config(), []) == Config()
+    for pair, message in [(("layers", "2.5"), "layers=2.5: invalid literal for int"),
+                          (("rate", "nan"), "rate=nan: expected a finite number"),
+                          (("flag", "maybe"), "flag=maybe: expected one of 1, true"),
+                          (("depth", "3"), "Config has no field 'depth'; its fields: layers, rate, kind, flag")]:
+        with pytest.raises(ValueError, match=message):
+            with_fields(Config(), [pair])
+
+
+def test_train_backbone_sets_a_config_field_of_the_preset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from stplug.backbones.pluto.files import load_planner
+
+    out = tmp_path / "relative.safetensors"
+    main(["train-backbone", "--preset", "tiny", "--types", "following_lane_with_lead", "--seeds", "100",
+          "--epochs", "1", "--perturbed", "0", "--set", "ref_features=relative", "--set", "modes=3", "--out", str(out)])
+    assert f"wrote {out}" in capsys.readouterr().out
+    planner = load_planner(out)
+    assert (planner.cfg.ref_features, planner.cfg.modes, planner.cfg.d) == ("relative", 3, 32)  # the rest: tiny's
+    assert planner.ref_encoder.point[0].in_features == 6

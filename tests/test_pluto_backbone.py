@@ -431,3 +431,70 @@ def test_fine_tuning_on_perturbed_copies_as_the_backbone_was_trained(tmp_path: o
     plain, first_copy = made[0]["inputs"], made[1]["inputs"]
     assert not all(torch.equal(plain[k], first_copy[k]) for k in plain)  # a copy's scene is seen from a moved pose
     assert not torch.equal(made[0]["target"], made[1]["target"])  # and its target leads back to the log
+
+
+def test_relative_reference_features_are_the_lines_shape_wherever_it_starts() -> None:
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from stplug.backbones.pluto.model import REF_FEATURES, ref_point_features
+
+    @settings(max_examples=25, deadline=None)
+    @given(st.floats(-80, 80), st.floats(-80, 80), st.floats(-3.0, 3.0), st.integers(0, 2**31 - 1))
+    def check(dx: float, dy: float, turn: float, seed: int) -> None:
+        gen = torch.Generator().manual_seed(seed)
+        xy = torch.randn(2, 5, 2, generator=gen, dtype=torch.float64).cumsum(1)
+        heading = torch.rand(2, 5, generator=gen, dtype=torch.float64) * 6 - 3
+        refs = torch.cat([xy, heading[..., None]], -1)
+        assert torch.equal(ref_point_features(refs, "pose"), refs)
+        feats = ref_point_features(refs, "relative")
+        assert feats.shape == (2, 5, REF_FEATURES["relative"])
+        moved = refs.clone()
+        moved[..., :2] += torch.tensor([dx, dy], dtype=torch.float64)
+        assert torch.allclose(ref_point_features(moved, "relative"), feats, atol=1e-9)  # the start does not matter
+        assert torch.equal(feats[:, 0, :4], torch.zeros(2, 4, dtype=torch.float64))  # first point: no offset, no step
+        assert torch.allclose(feats[:, 1:, 2:4], xy.diff(dim=1))
+        assert torch.allclose(feats[..., 4:].square().sum(-1), torch.ones(2, 5, dtype=torch.float64))
+        rotated = refs.clone()
+        rotated[..., 2] += turn  # only the heading channels see the heading
+        assert torch.equal(ref_point_features(rotated, "relative")[..., :4], feats[..., :4])
+
+    check()
+
+
+def test_the_reference_line_encoding_is_a_config_field_kept_in_the_weight_file(tmp_path: object) -> None:
+    import dataclasses
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    from stplug.backbones.pluto.files import load_planner, save_planner
+
+    with pytest.raises(ValueError, match="ref_features must be one of \\['pose', 'relative'\\], got 'xy'"):
+        dataclasses.replace(TINY, ref_features="xy")
+    torch.manual_seed(0)
+    relative = PlutoPlanner(dataclasses.replace(TINY, ref_features="relative")).eval()
+    assert relative.ref_encoder.point[0].in_features == 6 and PlutoPlanner(TINY).ref_encoder.point[0].in_features == 3
+    batch = _batch(2)
+    again = load_planner(save_planner(relative, tmp_path / "relative.safetensors"))  # type: ignore[operator]
+    assert again.cfg.ref_features == "relative"
+    with torch.no_grad():
+        assert max_abs_diff(again(batch), relative(batch)) == 0.0
+    # a file written before the field existed has no "ref_features" in its config: it reads its points as poses
+    torch.manual_seed(0)
+    old = PlutoPlanner(TINY).eval()
+    path = save_planner(old, tmp_path / "old.safetensors")  # type: ignore[operator]
+    from stplug.utils.weight_files import read_metadata
+
+    metadata = read_metadata(path)
+    config = json.loads(metadata["config"])
+    del config["ref_features"]
+    save_file(load_file(path), path, metadata=dict(metadata, config=json.dumps(config)))
+    loaded = load_planner(path)
+    assert loaded.cfg.ref_features == "pose"
+    with torch.no_grad():
+        assert max_abs_diff(loaded(batch), old(batch)) == 0.0
+    # a weight file of one encoding does not load into the other's shapes
+    state = load_file(tmp_path / "relative.safetensors")  # type: ignore[operator]
+    with pytest.raises(RuntimeError, match="ref_encoder.point.0.weight"):
+        PlutoPlanner(TINY).load_state_dict(state)

@@ -9,7 +9,9 @@
     + Fourier embedding of every token's (x, y, heading), type embeddings
     encoder            pre-norm transformer over ego, agents, static, map -> (b, n, d)
     planning decoder   lateral queries from the reference lines (PointNet + Fourier of
-                       their start) x learned longitudinal queries -> Q0 (b, r, m, d);
+                       their start; REF_FEATURES: the points' ego-frame (x, y, heading), as
+                       the shipped weights, or Pluto's (p_i - p_0, p_i - p_(i-1), cos, sin))
+                       x learned longitudinal queries -> Q0 (b, r, m, d);
                        factorised layers (across r, across m, cross-attention to the
                        scene) -> the planning embedding (b, r, m, d)
     heads              trajectory (b, r, m, T, 6) [x, y, cos, sin, vx, vy], score (b, r, m),
@@ -38,6 +40,8 @@ EGO_CHANNELS = 7
 STATIC_CHANNELS = 6
 POINT_CHANNELS = 8
 LANE_ATTRIBUTES = 3
+# what the reference-line PointNet reads per point -> its channels
+REF_FEATURES = {"pose": 3, "relative": 6}
 TOKEN_TYPES = 4  # ego, agent, static, map
 
 
@@ -51,6 +55,11 @@ class PlutoConfig:
     future_steps: int = 80
     dropout: float = 0.1
     state_dropout: float = 0.75
+    ref_features: str = "pose"  # a key of REF_FEATURES; weight files without it were trained on "pose"
+
+    def __post_init__(self) -> None:
+        if self.ref_features not in REF_FEATURES:
+            raise ValueError(f"ref_features must be one of {sorted(REF_FEATURES)}, got {self.ref_features!r}")
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -113,6 +122,21 @@ def valid_only(encode: Callable[[Tensor], Tensor], x: Tensor, padding: Tensor, d
     return out
 
 
+def ref_point_features(refs: Tensor, kind: str) -> Tensor:
+    """(..., Q, 3) reference-line points (x, y, heading) -> what the reference-line PointNet reads.
+
+    "pose": the points as they are; "relative" (Pluto's): each point from the line's first point,
+    the step from the previous point (zero for the first) and its heading's cos and sin (..., Q, 6),
+    so the encoding of a line's shape does not depend on where the line starts.
+    """
+    if kind == "pose":
+        return refs
+    xy, heading = refs[..., :2], refs[..., 2]
+    first = xy - xy[..., :1, :]
+    step = torch.cat([torch.zeros_like(xy[..., :1, :]), xy.diff(dim=-2)], dim=-2)
+    return torch.cat([first, step, heading.cos()[..., None], heading.sin()[..., None]], -1)
+
+
 def point_features(polylines: Tensor) -> Tensor:
     """(..., 3, L, 2) centre/left/right -> per-point features of the centre line (..., L, 8)."""
     centre, left, right = polylines.unbind(-3)
@@ -155,7 +179,7 @@ class PlutoPlanner(nn.Module):
         self.lane_attributes = nn.Linear(LANE_ATTRIBUTES, d)
         layer = nn.TransformerEncoderLayer(d, cfg.heads, 4 * d, cfg.dropout, batch_first=True, norm_first=True)
         self.encoder = SceneEncoder(layer, cfg.encoder_layers, d)
-        self.ref_encoder = PointNet(3, d)
+        self.ref_encoder = PointNet(REF_FEATURES[cfg.ref_features], d)
         self.mode_queries = nn.Parameter(torch.randn(cfg.modes, d) * 0.02)
         self.query_proj = nn.Linear(2 * d, d)
         self.planning_decoder = PlanningDecoder(cfg)
@@ -220,7 +244,8 @@ class PlutoPlanner(nn.Module):
             enc, mask = batch["encoding"], batch["encoding_mask"]
         else:
             enc, mask = self.encode(batch)
-        lateral = self._valid_only(self.ref_encoder, refs, batch["refs_mask"]) + self.pose_embedding(refs[:, :, 0])
+        ref_points = ref_point_features(refs, self.cfg.ref_features)
+        lateral = self._valid_only(self.ref_encoder, ref_points, batch["refs_mask"]) + self.pose_embedding(refs[:, :, 0])
         lateral = repeat(lateral, "b r d -> b r m d", m=self.cfg.modes)
         longitudinal = repeat(self.mode_queries, "m d -> b r m d", b=b, r=refs.shape[1])
         query = self.query_proj(torch.cat([lateral, longitudinal], -1))

@@ -50,7 +50,7 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import command_line, positive_int, seeds_text
+from stplug.utils.arguments import FALSE_WORDS, TRUE_WORDS, command_line, positive_int, seeds_text
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
@@ -71,7 +71,6 @@ KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "
                                            "perception_dropout": 0.0, "slot_motion": False,
                                            "perception_occlusion": False, "drivable_weight": 0.0,
                                            "cross_track_weight": 0.0, "adapter_dropout": 0.1}
-TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no axis's values
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"

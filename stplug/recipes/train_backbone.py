@@ -1,6 +1,7 @@
 """``stplug train-backbone``: phase-1 training of a bundled backbone on expert logs.
 
     stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --out pluto_small.safetensors   # the shipped weights
+    stplug train-backbone --set ref_features=relative --out pluto_relative.safetensors   # a preset's field changed
 
 Training seeds and evaluation seeds are disjoint by default (100+ vs 0+). The
 defaults of --seeds, --epochs and --perturbed are the backbone's own (its Backbone record).
@@ -16,7 +17,8 @@ import torch
 
 from stplug.sim import SCENARIO_TYPES
 
-from stplug.utils.arguments import command_line, non_negative_int, positive_float, positive_int, seeds_text
+from stplug.utils.arguments import (command_line, field_assignment, non_negative_int, positive_float, positive_int,
+                                    seeds_text, with_fields)
 
 from .logs import logs_for, parse_seeds
 from .registry import backbone_names, get_backbone
@@ -46,14 +48,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--lr", type=positive_float, default=1e-3)
     parser.add_argument("--perturbed", type=non_negative_int, default=backbone.perturbed,
                         help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})")
+    parser.add_argument("--set", type=field_assignment, action="append", default=[], metavar="FIELD=VALUE",
+                        help="a field of the preset's config to change (repeatable), e.g. ref_features=relative")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
     args = parser.parse_args(argv)
+    try:
+        config = with_fields(backbone.presets[args.preset], args.set)
+    except ValueError as error:
+        parser.error(f"argument --set: {error}")
     started = time.perf_counter()
     logs = logs_for(args.types, parse_seeds(args.seeds), "expert logs", backbone.log_duration)
     samples = backbone.samples(logs, (), args.perturbed, "own")
     torch.manual_seed(args.seed)
-    planner = backbone.new(backbone.presets[args.preset])
+    planner = backbone.new(config)
     history = backbone.train(planner, samples, args.epochs, args.batch_size, args.lr, args.seed)
     command = command_line("stplug train-backbone", argv)
     backbone.save(planner, args.out, {"command": command, "samples": len(samples), "history": history,

@@ -8,11 +8,13 @@ Each function is an ``argparse`` ``type=``: it returns the converted value or ra
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import re
 import shlex
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
@@ -118,3 +120,47 @@ def command_line(program: str, argv: list[str]) -> str:
     """The command as a shell reads it back: ``program`` and ``argv`` quoted where needed (a --versus label
     with a space stays one argument), as run records and tables write it."""
     return " ".join([program, shlex.join(argv)]) if argv else program
+
+
+def field_assignment(text: str) -> tuple[str, str]:
+    """``FIELD=VALUE`` (a configuration field to set) -> (field, value text); checked against a config by with_fields."""
+    field, sep, value = text.partition("=")
+    if not sep or not field.isidentifier() or not value:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE (e.g. ref_features=relative), got {text!r}")
+    return field, value
+
+
+TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no value's words
+
+
+def _field_value(current: object, text: str) -> object:
+    """``text`` as the type of the field's ``current`` value (bool, int, float or str)."""
+    if isinstance(current, bool):
+        word = text.lower()
+        if word not in TRUE_WORDS + FALSE_WORDS:
+            raise ValueError(f"expected one of {', '.join(TRUE_WORDS + FALSE_WORDS)}, got {text!r}")
+        return word in TRUE_WORDS
+    if isinstance(current, (int, float)):
+        value = type(current)(text)  # ValueError for "abc"; int("0.5") too
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ValueError(f"expected a finite number, got {text!r}")
+        return value
+    if isinstance(current, str):
+        return text
+    raise ValueError(f"fields of type {type(current).__name__} cannot be set from the command line")
+
+
+def with_fields(config: Any, assignments: Sequence[tuple[str, str]]) -> Any:
+    """A frozen dataclass ``config`` with the fields of ``assignments`` (field_assignment's pairs) replaced,
+    each value converted to its field's type; an unknown field or a value of another type is a ValueError
+    that names the fields and what was found (the dataclass's own checks run on the result)."""
+    names = [f.name for f in dataclasses.fields(config)]
+    changes: dict[str, object] = {}
+    for field, text in assignments:
+        if field not in names:
+            raise ValueError(f"{type(config).__name__} has no field {field!r}; its fields: {', '.join(names)}")
+        try:
+            changes[field] = _field_value(getattr(config, field), text)
+        except ValueError as error:
+            raise ValueError(f"{field}={text}: {error}") from None
+    return dataclasses.replace(config, **changes)
