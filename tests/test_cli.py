@@ -183,14 +183,15 @@ def test_config_fields_are_set_from_text_as_their_own_type() -> None:
         rate: float = 0.1
         kind: str = "pose"
         flag: bool = False
+        scale: float = 1  # declared a float, an int by default: set as a float
 
-    assert with_fields(Config(), [("layers", "4"), ("rate", "0.25"), ("kind", "relative"), ("flag", "yes")]) == \
-        Config(4, 0.25, "relative", True)
+    assert with_fields(Config(), [("layers", "4"), ("rate", "0.25"), ("kind", "relative"), ("flag", "yes"),
+                                  ("scale", "0.5")]) == Config(4, 0.25, "relative", True, 0.5)
     assert with_fields(Config(), []) == Config()
     for pair, message in [(("layers", "2.5"), "layers=2.5: invalid literal for int"),
                           (("rate", "nan"), "rate=nan: expected a finite number"),
                           (("flag", "maybe"), "flag=maybe: expected one of 1, true"),
-                          (("depth", "3"), "Config has no field 'depth'; its fields: layers, rate, kind, flag")]:
+                          (("depth", "3"), "Config has no field 'depth'; its fields: layers, rate, kind, flag, scale")]:
         with pytest.raises(ValueError, match=message):
             with_fields(Config(), [pair])
 

@@ -133,34 +133,40 @@ def field_assignment(text: str) -> tuple[str, str]:
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no value's words
 
 
-def _field_value(current: object, text: str) -> object:
-    """``text`` as the type of the field's ``current`` value (bool, int, float or str)."""
-    if isinstance(current, bool):
+_FIELD_TYPES: dict[str, type] = {"bool": bool, "int": int, "float": float, "str": str}
+
+
+def _field_value(field: dataclasses.Field, current: object, text: str) -> object:
+    """``text`` as the field's declared type (bool, int, float or str; its current value's type where the
+    declaration is none of these)."""
+    declared = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
+    kind = _FIELD_TYPES.get(declared, type(current))
+    if kind is bool:
         word = text.lower()
         if word not in TRUE_WORDS + FALSE_WORDS:
             raise ValueError(f"expected one of {', '.join(TRUE_WORDS + FALSE_WORDS)}, got {text!r}")
         return word in TRUE_WORDS
-    if isinstance(current, (int, float)):
-        value = type(current)(text)  # ValueError for "abc"; int("0.5") too
-        if isinstance(value, float) and not math.isfinite(value):
+    if kind in (int, float):
+        value = kind(text)  # ValueError for "abc"; int("0.5") too
+        if not math.isfinite(value):
             raise ValueError(f"expected a finite number, got {text!r}")
         return value
-    if isinstance(current, str):
+    if kind is str:
         return text
-    raise ValueError(f"fields of type {type(current).__name__} cannot be set from the command line")
+    raise ValueError(f"fields of type {kind.__name__} cannot be set from the command line")
 
 
 def with_fields(config: Any, assignments: Sequence[tuple[str, str]]) -> Any:
     """A frozen dataclass ``config`` with the fields of ``assignments`` (field_assignment's pairs) replaced,
     each value converted to its field's type; an unknown field or a value of another type is a ValueError
     that names the fields and what was found (the dataclass's own checks run on the result)."""
-    names = [f.name for f in dataclasses.fields(config)]
+    declared = {f.name: f for f in dataclasses.fields(config)}
     changes: dict[str, object] = {}
     for field, text in assignments:
-        if field not in names:
-            raise ValueError(f"{type(config).__name__} has no field {field!r}; its fields: {', '.join(names)}")
+        if field not in declared:
+            raise ValueError(f"{type(config).__name__} has no field {field!r}; its fields: {', '.join(declared)}")
         try:
-            changes[field] = _field_value(getattr(config, field), text)
+            changes[field] = _field_value(declared[field], getattr(config, field), text)
         except ValueError as error:
             raise ValueError(f"{field}={text}: {error}") from None
     return dataclasses.replace(config, **changes)
