@@ -50,7 +50,7 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import FALSE_WORDS, TRUE_WORDS, command_line, positive_int, seeds_text
+from stplug.utils.arguments import YES_NO_WORDS, command_line, positive_int, seeds_text, yes_no
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
 from .finetune import FinetuneSettings, existing_file_text, finetune_adapter, replayed_offsets, resolve
@@ -199,10 +199,10 @@ def _typed(name: str, value: str) -> dict[str, Any]:
         return {"comfort_weight": 0.0} if value == "off" else {"comfort": value, "comfort_weight": DEFAULT_COMFORT_WEIGHT}
     default = getattr(FinetuneSettings(), name)  # the field's type, from its default (None: a string)
     if isinstance(default, bool):
-        flag = value.lower()
-        if flag not in TRUE_WORDS + FALSE_WORDS:
-            raise ValueError(f"grid axis {name!r}: {value!r} is not a yes/no value ({', '.join(TRUE_WORDS + FALSE_WORDS)})")
-        return {name: flag in TRUE_WORDS}
+        flag = yes_no(value)
+        if flag is None:
+            raise ValueError(f"grid axis {name!r}: {value!r} is not a yes/no value ({YES_NO_WORDS})")
+        return {name: flag}
     if isinstance(default, (int, float)):
         return {name: type(default)(value)}
     return {name: value}

@@ -131,6 +131,15 @@ def field_assignment(text: str) -> tuple[str, str]:
 
 
 TRUE_WORDS, FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")  # a yes/no value's words
+YES_NO_WORDS = ", ".join(TRUE_WORDS + FALSE_WORDS)  # as error messages list them
+
+
+def yes_no(text: str) -> bool | None:
+    """A yes/no word (TRUE_WORDS, FALSE_WORDS, any case) as a bool; None for any other text (the caller says why)."""
+    word = text.lower()
+    if word in TRUE_WORDS:
+        return True
+    return False if word in FALSE_WORDS else None
 
 
 _FIELD_TYPES: dict[str, type] = {"bool": bool, "int": int, "float": float, "str": str}
@@ -142,10 +151,10 @@ def _field_value(field: dataclasses.Field, current: object, text: str) -> object
     declared = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", "")
     kind = _FIELD_TYPES.get(declared, type(current))
     if kind is bool:
-        word = text.lower()
-        if word not in TRUE_WORDS + FALSE_WORDS:
-            raise ValueError(f"expected one of {', '.join(TRUE_WORDS + FALSE_WORDS)}, got {text!r}")
-        return word in TRUE_WORDS
+        flag = yes_no(text)
+        if flag is None:
+            raise ValueError(f"expected one of {YES_NO_WORDS}, got {text!r}")
+        return flag
     if kind in (int, float):
         value = kind(text)  # ValueError for "abc"; int("0.5") too
         if not math.isfinite(value):
