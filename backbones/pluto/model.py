@@ -15,6 +15,9 @@
                        factorised layers (across r, across m, cross-attention to the
                        scene) -> the planning embedding (b, r, m, d)
     heads              trajectory (b, r, m, T, 6) [x, y, cos, sin, vx, vy], score (b, r, m),
+                       (TRAJECTORY_FRAMES: the trajectory head's channels are these ego-frame
+                       ones, as the shipped weights, or each reference line's own s, d, relative
+                       heading and velocity, mapped to the ego frame by line_frame.to_ego_frame)
                        a reference-free trajectory (b, T, 4) from the ego token and an
                        agent prediction (b, a, T, 2)
 
@@ -33,6 +36,7 @@ from einops import repeat
 from torch import Tensor, nn
 
 from .layers import PlanningDecoderLayer
+from .line_frame import to_ego_frame
 
 FOURIER_BANDS = 16
 AGENT_CHANNELS = 9
@@ -43,6 +47,8 @@ LANE_ATTRIBUTES = 3
 # what the reference-line PointNet reads per point -> its channels
 REF_FEATURES = {"pose": 3, "relative": 6}
 TOKEN_TYPES = 4  # ego, agent, static, map
+# the frame the trajectory head's channels are in: the ego's, or each candidate's reference line's
+TRAJECTORY_FRAMES = ("ego", "reference")
 
 
 @dataclass(frozen=True)
@@ -56,10 +62,13 @@ class PlutoConfig:
     dropout: float = 0.1
     state_dropout: float = 0.75
     ref_features: str = "pose"  # a key of REF_FEATURES; weight files without it were trained on "pose"
+    trajectory_frame: str = "ego"  # one of TRAJECTORY_FRAMES; weight files without it were trained on "ego"
 
     def __post_init__(self) -> None:
         if self.ref_features not in REF_FEATURES:
             raise ValueError(f"ref_features must be one of {sorted(REF_FEATURES)}, got {self.ref_features!r}")
+        if self.trajectory_frame not in TRAJECTORY_FRAMES:
+            raise ValueError(f"trajectory_frame must be one of {list(TRAJECTORY_FRAMES)}, got {self.trajectory_frame!r}")
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -252,6 +261,8 @@ class PlutoPlanner(nn.Module):
         plan = self.planning_decoder(query=query, enc=enc, enc_mask=mask, ref_padding=batch["refs_mask"])
         steps = self.cfg.future_steps
         trajectory = self.trajectory_head(plan).unflatten(-1, (steps, 6))
+        if self.cfg.trajectory_frame == "reference":
+            trajectory = to_ego_frame(refs, trajectory)
         score = self.score_head(plan).squeeze(-1)
         ref_free = self.ref_free_head(enc[:, 0]).unflatten(-1, (steps, 4))
         prediction = self.prediction_head(enc[:, 1 : 1 + agents.shape[1]]).unflatten(-1, (steps, 2))
