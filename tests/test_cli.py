@@ -64,6 +64,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     (["train-backbone", "--set", "width=64"], "--set: PlutoConfig has no field 'width'; its fields: d, heads"),
     (["train-backbone", "--set", "d=wide"], "--set: d=wide: invalid literal for int"),
     (["train-backbone", "--set", "ref_features=curved"], "--set: ref_features must be one of \\['pose', 'relative'\\], got 'curved'"),
+    (["train-backbone", "--set", "trajectory_frame=frenet"],
+     "--set: trajectory_frame must be one of \\['ego', 'reference'\\], got 'frenet'"),
     (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
     (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
     (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
@@ -201,8 +203,10 @@ def test_train_backbone_sets_a_config_field_of_the_preset(tmp_path: Path, capsys
 
     out = tmp_path / "relative.safetensors"
     main(["train-backbone", "--preset", "tiny", "--types", "following_lane_with_lead", "--seeds", "100",
-          "--epochs", "1", "--perturbed", "0", "--set", "ref_features=relative", "--set", "modes=3", "--out", str(out)])
+          "--epochs", "1", "--perturbed", "0", "--set", "ref_features=relative", "--set", "modes=3",
+          "--set", "trajectory_frame=reference", "--out", str(out)])
     assert f"wrote {out}" in capsys.readouterr().out
     planner = load_planner(out)
-    assert (planner.cfg.ref_features, planner.cfg.modes, planner.cfg.d) == ("relative", 3, 32)  # the rest: tiny's
+    assert (planner.cfg.ref_features, planner.cfg.modes, planner.cfg.trajectory_frame, planner.cfg.d) == (
+        "relative", 3, "reference", 32)  # the rest: tiny's
     assert planner.ref_encoder.point[0].in_features == 6
