@@ -7,12 +7,11 @@ import dataclasses
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-import numpy as np
 from torch.utils.data import default_collate
 
 from stplug.backbones.pluto import TINY, PlutoPlanner, build_features
@@ -130,7 +129,7 @@ def test_shapes_that_do_not_fit_are_refused() -> None:
         to_ego_frame(arc_line(), torch.zeros(1, 2, 1, 4, 6, dtype=torch.float64))
 
 
-def test_a_reference_frame_planner_plans_along_its_lines(tmp_path: object) -> None:
+def test_a_reference_frame_planner_plans_along_its_lines() -> None:
     with pytest.raises(ValueError, match=r"trajectory_frame must be one of \['ego', 'reference'\], got 'frenet'"):
         dataclasses.replace(TINY, trajectory_frame="frenet")
     torch.manual_seed(0)

@@ -30,6 +30,15 @@ def _rotate(cos: Tensor, sin: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Ten
     return cos * a - sin * b, sin * a + cos * b
 
 
+def _between(values: Tensor, lower: Tensor, upper: Tensor, w: Tensor) -> Tensor:
+    """values (b, r, Q, 2) per line point, indices and weights (b, r, n) -> (b, r, n, 2) linear between them."""
+    def at(index: Tensor) -> Tensor:
+        return values.gather(-2, index[..., None].expand(*index.shape, values.shape[-1]))
+
+    v0 = at(lower)
+    return v0 + w[..., None] * (at(upper) - v0)
+
+
 def to_ego_frame(refs: Tensor, local: Tensor) -> Tensor:
     """refs (b, r, Q, 3) ego-frame line points (x, y, heading), local (b, r, m, T, 6) in each
     line's frame (module docstring) -> (b, r, m, T, 6) [x, y, cos, sin, vx, vy] in the ego frame."""
@@ -46,14 +55,10 @@ def to_ego_frame(refs: Tensor, local: Tensor) -> Tensor:
     lower = upper - 1
     start, end = arc.gather(-1, lower), arc.gather(-1, upper)
     w = (s - start) / (end - start).clamp(min=MIN_SEGMENT)  # outside [0, 1] on the first / last segment
-    along = w[..., None]
-    p0 = points.gather(-2, lower[..., None].expand(-1, -1, -1, 2))
-    p1 = points.gather(-2, upper[..., None].expand(-1, -1, -1, 2))
-    centre = p0 + along * (p1 - p0)  # (b, r, mt, 2)
-    h0, h1 = heading.gather(-1, lower), heading.gather(-1, upper)
+    centre = _between(points, lower, upper, w)  # (b, r, mt, 2)
+    tangents = torch.stack([heading.cos(), heading.sin()], -1)  # (b, r, Q, 2): once per point, not per step
     turn = w.clamp(0.0, 1.0)  # the tangent is not extrapolated: past the ends it is the end's
-    cos = h0.cos() + turn * (h1.cos() - h0.cos())
-    sin = h0.sin() + turn * (h1.sin() - h0.sin())
+    cos, sin = _between(tangents, lower, upper, turn).unbind(-1)
     norm = torch.sqrt(cos * cos + sin * sin).clamp(min=MIN_TANGENT)
     cos, sin = (rearrange(v / norm, "b r (m t) -> b r m t", m=modes) for v in (cos, sin))
     centre = rearrange(centre, "b r (m t) c -> b r m t c", m=modes)
