@@ -75,7 +75,9 @@ class PlutoConfig:
 
 
 FULL = PlutoConfig()
-SMALL = PlutoConfig(d=64, heads=4, encoder_layers=2, decoder_layers=2, modes=6, dropout=0.1)
+# the shipped recipe: its trajectories read along each reference line (docs/trajectory-frame.md)
+SMALL = PlutoConfig(d=64, heads=4, encoder_layers=2, decoder_layers=2, modes=6, dropout=0.1,
+                    trajectory_frame="reference")
 TINY = PlutoConfig(d=32, heads=2, encoder_layers=1, decoder_layers=1, modes=4, dropout=0.0)
 PRESETS = {"full": FULL, "small": SMALL, "tiny": TINY}
 
