@@ -27,6 +27,7 @@ _EXPORTS = {
     "FinetuneResult": "stplug.training.finetuning",
     "Fusion": "stplug.fusion",
     "IntentionPool": "stplug.pool",
+    "PlannerWeightsWarning": "stplug.files",
     "STConfig": "stplug.config",
     "STModel": "stplug.model",
     "Site": "stplug.tap",
@@ -46,7 +47,7 @@ __all__ = sorted([*_EXPORTS, *_SUBMODULES, "__version__"])
 if TYPE_CHECKING:
     from . import losses
     from .config import ConfigError, STConfig
-    from .files import AdapterFileError
+    from .files import AdapterFileError, PlannerWeightsWarning
     from .fusion import Fusion, register_fusion
     from .model import Captured, STModel, attach, load_adapter, save_adapter
     from .pool import IntentionPool

@@ -2,7 +2,7 @@
 
 The config holds the STConfig, the Tap, the stplug version, a fingerprint of
 the backbone's relevant shapes (every parameter's shape in the tapped
-modules), the SHA-256 of the weights file and the SHA-256 of the config's own
+modules) and a digest of the frozen backbone's own weights, the SHA-256 of the weights file and the SHA-256 of the config's own
 content (format 2), so an edited config is caught like corrupt weights; the
 weights file holds adapter parameters only (plus train_modules copies).
 A folder is written into a temporary sibling and renamed into place, so an
@@ -23,6 +23,7 @@ from typing import Any, Protocol
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
+import torch
 from torch import Tensor, nn
 
 from .config import STConfig
@@ -39,6 +40,12 @@ _COVERED = ("format", "config", "tap", "fingerprint", "weights_sha256")  # what 
 
 class AdapterFileWarning(UserWarning):
     """An adapter folder was recovered from an interrupted save, or is of an older, less checked format."""
+
+
+class PlannerWeightsWarning(UserWarning):
+    """An adapter is loaded onto a planner of the right shapes whose frozen weights are not the ones it was
+    fine-tuned on (another phase-1 run, or a new release of shipped weights): it loads, but what it learned
+    was learned against other embeddings."""
 
 
 class AdapterFileError(ValueError):
@@ -74,8 +81,26 @@ def _module_summary(module: nn.Module) -> dict[str, Any]:
     return {"parameters": sum(p.numel() for p in module.parameters()), "shapes": shapes}
 
 
+def _in_modules(name: str, paths: tuple[str, ...]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in paths)
+
+
+def frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> str:
+    """SHA-256 of the planner's parameters and buffers (names, dtypes, shapes and values), leaving out those
+    under the module paths ``trained`` (train_modules: the adapter file carries their fine-tuned copies)."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(planner.state_dict().items()):
+        if _in_modules(name, trained):
+            continue
+        value = tensor.detach().contiguous().cpu()
+        h.update(f"{name}:{value.dtype}:{list(value.shape)}".encode())
+        h.update(value.view(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    return h.hexdigest()
+
+
 def fingerprint(model: Adapted) -> dict[str, Any]:
-    """What the adapter assumes of its backbone: class, feature sizes, tapped modules' parameter shapes."""
+    """What the adapter assumes of its backbone: class, feature sizes, tapped modules' parameter shapes, and
+    the digest of its frozen weights (``planner_sha256``; a difference is a PlannerWeightsWarning, not an error)."""
     paths = {b.site.module for b in model.tap.bindings().values() if b.site.module}
     paths |= set(model.config.train_modules)
     modules = dict(model.planner.named_modules())
@@ -84,7 +109,18 @@ def fingerprint(model: Adapted) -> dict[str, Any]:
         "d_model": model.d_model,
         "scene_dim": model.scene_dim,
         "modules": {p: _module_summary(modules[p]) for p in sorted(paths)},
+        "planner_sha256": frozen_weights_digest(model.planner, tuple(model.config.train_modules)),
     }
+
+
+def planner_weights_difference(saved: dict[str, Any], found: dict[str, Any]) -> str | None:
+    """A sentence when both fingerprints name frozen-weight digests and they differ (files written before
+    the digest existed name none: nothing to compare)."""
+    a, b = saved.get("planner_sha256"), found.get("planner_sha256")
+    if a is None or b is None or a == b:
+        return None
+    return (f"the planner's frozen weights (sha256 {str(b)[:12]}...) are not the ones the adapter was fine-tuned on "
+            f"(sha256 {str(a)[:12]}...); it loads, but fine-tune it again for these weights")
 
 
 def _first_shape_difference(saved: dict[str, Any], found: dict[str, Any]) -> str:

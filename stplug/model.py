@@ -684,7 +684,9 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
     """Attach the adapter saved at ``path`` to ``planner``; outputs equal the saved model's.
 
     Raises AdapterFileError for a missing or corrupt folder, or one made for a
-    planner with other shapes (the message lists what differs). The loaded
+    planner with other shapes (the message lists what differs); warns
+    (PlannerWeightsWarning) when the shapes fit but the planner's frozen weights
+    are not those the adapter was fine-tuned on. The loaded
     adapter is trainable, like a freshly attached one.
     """
     saved = files.read_adapter(path)
@@ -694,6 +696,9 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
         if diffs:
             model.unload()
             raise files.AdapterFileError(f"{saved.folder} was saved for another planner: " + "; ".join(diffs))
+        other_weights = files.planner_weights_difference(saved.fingerprint, files.fingerprint(model))
+        if other_weights:
+            warnings.warn(f"{saved.folder}: {other_weights}", files.PlannerWeightsWarning, stacklevel=2)
     try:
         model.load_adapter_state_dict(saved.state)
     except KeyError as err:

@@ -21,8 +21,12 @@ def test_shipped_weights_load_and_plan_a_valid_trajectory() -> None:
     from stplug.backbones.pluto.planner import PlutoSimPlanner
     from stplug.sim import generate_log, make_scenario
 
+    from stplug.backbones.pluto import SMALL
+
     planner = load_planner(SHIPPED_SMALL)
     assert planner.cfg.d == 64 and not planner.training
+    # the shipped file is the small preset as `stplug train-backbone` trains it: plans along each reference line
+    assert planner.cfg == SMALL and planner.cfg.trajectory_frame == "reference"
     log = generate_log(make_scenario("following_lane_with_lead", 0, duration=1.0))
     plan = PlutoSimPlanner(planner).plan([log.observation(log.start)], ["x"])[0]
     assert plan.shape == (80, 3) and np.isfinite(plan).all()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import pytest
@@ -186,7 +187,9 @@ def _killed_mid_swap(tmp_path: Path, finished_tmp: bool) -> tuple[stplug.STModel
 def test_loading_after_a_killed_save_recovers_the_folder(tmp_path: Path, finished_tmp: bool) -> None:
     model, path, old_weights, new_weights = _killed_mid_swap(tmp_path, finished_tmp)
     with pytest.warns(stplug.files.AdapterFileWarning, match="finished" if finished_tmp else "restored"):
-        stplug.load_adapter(TOYS["pluto"].build(TINY), path)
+        planner = TOYS["pluto"].build(TINY)
+        planner.load_state_dict(model.planner.state_dict())  # the weights it was saved from: no weights warning
+        stplug.load_adapter(planner, path)
     assert (path / WEIGHTS_NAME).read_bytes() == (new_weights if finished_tmp else old_weights)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a"]  # every stale temporary and old copy is gone
 
@@ -241,3 +244,63 @@ def test_fingerprint_error_names_the_first_parameter_whose_shape_differs(tmp_pat
     with pytest.raises(stplug.AdapterFileError, match=r"module 'decoder': parameter 'blocks.0.cross_attention.in_proj_bias' "
                                                       r"has shape \(48,\) in the adapter's planner, \(96,\) here"):
         stplug.load_adapter(wider, tmp_path / "a")
+
+
+def test_an_adapter_on_other_frozen_weights_of_the_same_shapes_warns(tmp_path: Path) -> None:
+    toy = TOYS["pluto"]
+    model = trained_model(toy)
+    model.save_adapter(tmp_path / "a")
+    data = json.loads((tmp_path / "a" / CONFIG_NAME).read_text())
+    same = toy.build(TINY).eval()
+    same.load_state_dict(model.planner.state_dict())
+    assert data["fingerprint"]["planner_sha256"] == stplug.files.frozen_weights_digest(same)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the weights it was fine-tuned on: no warning
+        stplug.load_adapter(same, tmp_path / "a")
+    other = toy.build(TINY).eval()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.01)
+    digest = stplug.files.frozen_weights_digest(other)
+    with pytest.warns(stplug.PlannerWeightsWarning, match=rf"frozen weights \(sha256 {digest[:12]}\.\.\.\) are not the ones "
+                                                          rf"the adapter was fine-tuned on \(sha256 {data['fingerprint']['planner_sha256'][:12]}"):
+        loaded = stplug.load_adapter(other, tmp_path / "a")
+    assert loaded.adapter_state_dict().keys() == model.adapter_state_dict().keys()  # it still loads
+
+
+def test_the_weights_digest_leaves_out_train_modules_and_sees_one_changed_value(tmp_path: Path) -> None:
+    toy = TOYS["pluto"]
+    model = trained_model(toy, stplug.STConfig(train_modules=("trajectory_head",)))
+    planner = model.planner
+    digest = stplug.files.frozen_weights_digest(planner, ("trajectory_head",))
+    with torch.no_grad():
+        next(planner.trajectory_head.parameters()).add_(1.0)  # fine-tuned with the adapter: not the frozen part
+    assert stplug.files.frozen_weights_digest(planner, ("trajectory_head",)) == digest
+    model.save_adapter(tmp_path / "a")
+    fresh = toy.build(TINY).eval()
+    fresh.load_state_dict(planner.state_dict())
+    with torch.no_grad():
+        next(fresh.trajectory_head.parameters()).sub_(1.0)  # the head as it was before fine-tuning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stplug.load_adapter(fresh, tmp_path / "a")
+    name, value = next((n, v) for n, v in planner.state_dict().items() if not n.startswith("trajectory_head"))
+    changed = {**planner.state_dict(), name: value.clone().view(-1).index_fill_(0, torch.tensor([0]), 7.0).view_as(value)}
+    fresh.load_state_dict(changed)
+    assert stplug.files.frozen_weights_digest(fresh, ("trajectory_head",)) != digest
+
+
+def test_a_file_written_before_the_weights_digest_loads_without_a_warning(tmp_path: Path) -> None:
+    model = trained_model(TOYS["pluto"])
+    path = model.save_adapter(tmp_path / "a")
+    data = json.loads((path / CONFIG_NAME).read_text())
+    del data["fingerprint"]["planner_sha256"]
+    data["config_sha256"] = stplug.files._config_digest(data)
+    (path / CONFIG_NAME).write_text(json.dumps(data))
+    other = TOYS["pluto"].build(TINY).eval()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.01)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stplug.load_adapter(other, path)

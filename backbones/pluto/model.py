@@ -17,9 +17,10 @@
     heads              trajectory (b, r, m, T, 6) [x, y, cos, sin, vx, vy], score (b, r, m),
                        a reference-free trajectory (b, T, 4) from the ego token and an
                        agent prediction (b, a, T, 2); TRAJECTORY_FRAMES: the trajectory head's
-                       channels are these ego-frame ones (the shipped weights) or each reference
-                       line's own s, d, relative heading and velocity, mapped to the ego frame
-                       by line_frame.to_ego_frame
+                       channels are these ego-frame ones (PlutoConfig's default, as upstream
+                       Pluto) or each reference line's own s, d, relative heading and velocity,
+                       mapped to the ego frame by line_frame.to_ego_frame (the small preset and
+                       the shipped weights)
 
 Modes are progress bins along a reference line: with M modes, mode k covers
 k * B .. (k + 1) * B m, B = data.MAX_PROGRESS / M (see data.select_targets).

@@ -1,7 +1,7 @@
 """Speed-warped samples: the logged drive replayed at another speed around one frame (an augmentation).
 
-The shipped backbone plans nearly the same start speed whatever ego speed it is given (its state
-dropout, Pluto's 0.75, taught it to read the speed off the scene, and in the logs the scene fixes the
+The earlier shipped ("ego") backbone planned nearly the same start speed whatever ego speed it was given (its
+state dropout, Pluto's 0.75, taught it to read the speed off the scene, and in the logs the scene fixes the
 expert's speed), so in closed loop, where the ego is slower or faster than the log at that place, its
 plan asks for a jump in speed. A speed-warped copy of a sample shows the same place at another speed,
 with a past and a future that agree with it: the ego moves along its logged path, but its progress

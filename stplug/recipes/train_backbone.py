@@ -1,8 +1,8 @@
 """``stplug train-backbone``: phase-1 training of a bundled backbone on expert logs.
 
-    stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --out pluto_small.safetensors   # the shipped weights
+    stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --seed 1 --out pluto_small.safetensors   # the shipped weights
     stplug train-backbone --set ref_features=relative --out pluto_relative.safetensors   # a preset's field changed
-    stplug train-backbone --set trajectory_frame=reference --out pluto_reference.safetensors   # docs/trajectory-frame.md
+    stplug train-backbone --set trajectory_frame=ego --out pluto_ego.safetensors   # the earlier shipped form (docs/trajectory-frame.md)
 
 Training seeds and evaluation seeds are disjoint by default (100+ vs 0+). The
 defaults of --seeds, --epochs and --perturbed are the backbone's own (its Backbone record).
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--perturbed", type=non_negative_int, default=backbone.perturbed,
                         help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})")
     parser.add_argument("--set", type=field_assignment, action="append", default=[], metavar="FIELD=VALUE",
-                        help="a field of the preset's config to change (repeatable), e.g. trajectory_frame=reference")
+                        help="a field of the preset's config to change (repeatable), e.g. trajectory_frame=ego")
     parser.add_argument("--seed", type=non_negative_int, default=0)
     parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
     args = parser.parse_args(argv)
