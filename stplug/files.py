@@ -1,8 +1,9 @@
 """Adapter folders: ``adapter_config.json`` + ``adapter.safetensors``.
 
 The config holds the STConfig, the Tap, the stplug version, a fingerprint of
-the backbone's relevant shapes (every parameter's shape in the tapped
-modules) and a digest of the frozen backbone's own weights, the SHA-256 of the weights file and the SHA-256 of the config's own
+the backbone (every parameter's shape in the tapped modules, and a digest of
+its frozen weights: other shapes are an error, other weights a warning), the
+SHA-256 of the weights file and the SHA-256 of the config's own
 content (format 2), so an edited config is caught like corrupt weights; the
 weights file holds adapter parameters only (plus train_modules copies).
 A folder is written into a temporary sibling and renamed into place, so an
@@ -20,10 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
-import torch
 from torch import Tensor, nn
 
 from .config import STConfig

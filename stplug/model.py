@@ -692,11 +692,12 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
     saved = files.read_adapter(path)
     model = attach(planner, saved.tap, saved.config)
     if check_fingerprint:
-        diffs = files.fingerprint_differences(saved.fingerprint, files.fingerprint(model))
+        found = files.fingerprint(model)
+        diffs = files.fingerprint_differences(saved.fingerprint, found)
         if diffs:
             model.unload()
             raise files.AdapterFileError(f"{saved.folder} was saved for another planner: " + "; ".join(diffs))
-        other_weights = files.planner_weights_difference(saved.fingerprint, files.fingerprint(model))
+        other_weights = files.planner_weights_difference(saved.fingerprint, found)
         if other_weights:
             warnings.warn(f"{saved.folder}: {other_weights}", files.PlannerWeightsWarning, stacklevel=2)
     try:

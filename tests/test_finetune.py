@@ -71,7 +71,9 @@ def test_checkpoint_per_epoch_and_resume_matches_an_uninterrupted_run(tmp_path: 
     ws, wr = adapter_weights(straight), adapter_weights(resumed)
     assert all(torch.allclose(ws[k], wr[k], atol=1e-6) for k in ws)
     # Each checkpoint is an adapter folder in its own right.
-    loaded = stplug.load_adapter(TOY.build(TINY), tmp_path / "straight" / "epoch-0004")
+    planner = TOY.build(TINY)
+    planner.load_state_dict(straight.planner.state_dict())  # the frozen weights it was fine-tuned on
+    loaded = stplug.load_adapter(planner, tmp_path / "straight" / "epoch-0004")
     wl = adapter_weights(loaded)
     assert all(torch.equal(ws[k], wl[k]) for k in ws)
 
