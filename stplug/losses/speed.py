@@ -10,7 +10,7 @@ and the loss per trajectory is the mean over valid steps of smooth-L1(v_pred, v_
 Why a term of its own: the imitation loss compares positions, so a plan whose
 first step asks for 5.4 m/s from an ego driving 3.2 m/s costs 0.2 m at 0.1 s,
 a rounding error beside the metres of error at 8 s. A tracker, though, follows
-exactly that first step: on the shipped Pluto-like backbone the ego then
+exactly that first step: on the Pluto-like backbones the ego then
 accelerates at up to about 3 m/s^2 (nuPlan's comfort bound is 2.4) in more than
 half of the validation scenarios, the commonest reason it fails nuPlan's comfort
 metric. A logged future starts at the ego's present speed, so matching speeds
@@ -18,10 +18,14 @@ step by step ties the plan's start to the present motion and penalises the
 step-to-step speed noise of the points.
 The speed is a scalar along the path: the term does not pull a path's shape directly.
 
-Measured on the shipped backbone (docs/ablation-validation-format3.md): closed-loop driving is
+Measured on the earlier "ego" weights (docs/ablation-validation-format3.md): closed-loop driving was
 worse at every weight tried (0.1, 0.3, 1: reactive -1.07, -3.59, -16.44 on the validation
-scenarios, 3 fine-tuning seeds): the acceleration bound is kept more often, but turns leave the
-drivable area. So ``stplug finetune`` leaves it off (``--speed-weight 0``).
+scenarios, 3 fine-tuning seeds): the acceleration bound was kept more often, but turns left the
+drivable area. On the shipped "reference" weights, whose head follows its line by construction, weight 1
+is the best variant on validation (R +1.76 over the default adapter) and on test (once, 5 seeds) the
+adapter gains R +1.32 (+0.57 .. +2.22) with it against +0.42 without (docs/ablation-test-reference.md).
+``stplug finetune`` still leaves it off (``--speed-weight 0``): the defaults are shared with the PGP-like
+backbone, whose loss has no supervised plan for it.
 """
 
 from __future__ import annotations
