@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
@@ -30,6 +29,7 @@ from torch import Tensor, nn
 from .config import STConfig
 from .tap import Tap
 from .utils.atomic import atomic_folder, fsync_write, recover_folder
+from .utils.digests import update_digest
 from .version import __version__
 
 CONFIG_NAME = "adapter_config.json"
@@ -88,14 +88,10 @@ def _in_modules(name: str, paths: tuple[str, ...]) -> bool:
 
 def frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> str:
     """SHA-256 of the planner's parameters and buffers (names, dtypes, shapes and values), leaving out those
-    under the module paths ``trained`` (train_modules: the adapter file carries their fine-tuned copies)."""
+    under the module paths ``trained``: for train_modules the adapter runs its own copies (saved in its file),
+    so the planner's originals there do not change what the adapted model computes."""
     h = hashlib.sha256()
-    for name, tensor in sorted(planner.state_dict().items()):
-        if _in_modules(name, trained):
-            continue
-        value = tensor.detach().contiguous().cpu()
-        h.update(f"{name}:{value.dtype}:{list(value.shape)}".encode())
-        h.update(value.view(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    update_digest(h, {name: t for name, t in planner.state_dict().items() if not _in_modules(name, trained)})
     return h.hexdigest()
 
 

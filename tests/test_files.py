@@ -274,7 +274,7 @@ def test_the_weights_digest_leaves_out_train_modules_and_sees_one_changed_value(
     planner = model.planner
     digest = stplug.files.frozen_weights_digest(planner, ("trajectory_head",))
     with torch.no_grad():
-        next(planner.trajectory_head.parameters()).add_(1.0)  # fine-tuned with the adapter: not the frozen part
+        next(planner.trajectory_head.parameters()).add_(1.0)  # the adapter runs its own copy of this module
     assert stplug.files.frozen_weights_digest(planner, ("trajectory_head",)) == digest
     model.save_adapter(tmp_path / "a")
     fresh = toy.build(TINY).eval()
@@ -304,3 +304,10 @@ def test_a_file_written_before_the_weights_digest_loads_without_a_warning(tmp_pa
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         stplug.load_adapter(other, path)
+
+
+def test_the_weights_digest_reads_zero_dim_buffers() -> None:
+    norm = torch.nn.BatchNorm1d(3)  # num_batches_tracked: a 0-dim int64 buffer
+    digest = stplug.files.frozen_weights_digest(norm)
+    norm.num_batches_tracked += 1
+    assert stplug.files.frozen_weights_digest(norm) != digest

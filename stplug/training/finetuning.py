@@ -42,6 +42,7 @@ from ..losses import PlanningLoss
 from ..model import STModel
 from . import distributed
 from ..utils import atomic_folder
+from ..utils.digests import update_digest
 from .devices import move_to
 from .loop import epoch_batches, run_epochs
 from .schedule import warmup_cosine
@@ -117,23 +118,6 @@ def _latest_good_checkpoint(folder: Path) -> tuple[Path, dict[str, Tensor], dict
     return None
 
 
-def _hash_value(digest: Any, value: Any) -> None:
-    if isinstance(value, Tensor):
-        t = value.detach().cpu().contiguous()
-        digest.update(f"T{t.dtype}{tuple(t.shape)}".encode())
-        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    elif isinstance(value, Mapping):
-        for k in sorted(value, key=str):
-            digest.update(f"K{k!r}".encode())
-            _hash_value(digest, value[k])
-    elif isinstance(value, (list, tuple)):
-        digest.update(f"L{len(value)}".encode())
-        for v in value:
-            _hash_value(digest, v)
-    else:
-        digest.update(repr(value).encode())
-
-
 def data_fingerprint(data: Sequence[Any]) -> dict[str, Any]:
     """How many examples, and the SHA-256 of up to DATA_PROBES of them (evenly spaced): what a resume must match."""
     n = len(data)
@@ -141,7 +125,7 @@ def data_fingerprint(data: Sequence[Any]) -> dict[str, Any]:
     digest = hashlib.sha256()
     for i in picks:
         digest.update(f"#{i}".encode())
-        _hash_value(digest, data[i])
+        update_digest(digest, data[i])
     return {"examples": n, "sha256": digest.hexdigest()}
 
 
