@@ -41,6 +41,9 @@ HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the ada
 TRAIN_SEEDS = "100-111"  # the shipped weights' log seeds per type
 TRAIN_EPOCHS = 15
 PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbation.md)
+# the fine-tuning's defaults of its own: the speed-profile term at weight 1, chosen on the validation seeds for the
+# shipped weights (R 90.99 against 89.23 without it, 3 fine-tuning seeds; docs/ablation-test-reference.md)
+FINETUNE_DEFAULTS = {"speed_weight": 1.0}
 
 register_tap(PlutoPlanner, TAP)
 
@@ -86,6 +89,7 @@ BACKBONE = Backbone(
     name="pluto", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PlutoPlanner,
     load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train, loss=_loss,
     drive=PlutoSimPlanner, past_views=PAST_VIEWS,
-    heads=HEADS, frozen_cache=with_encodings, train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS, perturbed=PERTURBED,
+    heads=HEADS, frozen_cache=with_encodings, finetune_defaults=FINETUNE_DEFAULTS, train_seeds=TRAIN_SEEDS,
+    train_epochs=TRAIN_EPOCHS, perturbed=PERTURBED,
 )
 register_backbone(BACKBONE)

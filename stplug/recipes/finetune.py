@@ -73,7 +73,7 @@ from stplug.utils.arguments import (
 from .drivable_maps import with_drivable_maps
 from .logs import logs_for, parse_seeds
 from .past_frames import with_past_frames, with_past_plans
-from .registry import Backbone, get_backbone
+from .registry import FINETUNE_DEFAULTED, Backbone, get_backbone
 from .self_rollout import LABELS as ROLLOUT_LABELS
 from .self_rollout import self_rollout_visits
 from .train_backbone import add_backbone_argument
@@ -108,7 +108,7 @@ class FinetuneSettings:
     comfort_weight: float = 0.0  # off by default: measured worse at 1.0 (hinge and relative)
     comfort_smoothing: str = "nuplan"
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
-    speed_weight: float = 0.0  # the speed-profile term (stplug.losses.speed); 0: off
+    speed_weight: float | None = None  # the speed-profile term (stplug.losses.speed); 0: off; None: the backbone's default
     consistency_weight: float = 0.0  # the consistency term against the nearest past slot's plan; 0: off
     drivable_weight: float = 0.0  # the drivable-area term (stplug.losses.drivable); 0: off
     cross_track_weight: float = 0.0  # the cross-track term (stplug.losses.cross_track); 0: off
@@ -123,6 +123,9 @@ class FinetuneSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        for name in FINETUNE_DEFAULTED:  # None: the backbone's own default (Backbone.finetune_defaults)
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, get_backbone(self.backbone).finetune_default(name))
         checks = [("epochs", self.epochs >= 1), ("lr", self.lr > 0), ("perturbed", self.perturbed >= 0),
                   ("speed_warped", self.speed_warped >= 0),
                   ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
@@ -171,13 +174,10 @@ class FinetuneSettings:
         return cls(**{f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)})
 
 
-DEFAULTS = FinetuneSettings()
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The fine-tuning options, shared by ``stplug finetune`` and ``stplug demo``."""
     add_backbone_argument(parser)
-    d = DEFAULTS
+    d = FinetuneSettings()  # the fields' defaults (the backbone-defaulted ones are left to settings_or_exit)
     parser.add_argument("--weights", type=existing_file_text, default=None,
                         help="the frozen backbone's weight file (default: the shipped weights)")
     parser.add_argument("--finetune-seeds", type=seeds_text, default=None,
@@ -208,9 +208,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter the plan like nuPlan's comfort metric first (default), or not (the paper)")
     parser.add_argument("--comfort-heading", choices=("channels", "xy"), default=d.comfort_heading,
                         help="headings for the comfort term from the heading channels (default) or from x, y")
-    parser.add_argument("--speed-weight", type=non_negative_float, default=d.speed_weight,
+    parser.add_argument("--speed-weight", type=non_negative_float, default=None,
                         help="weight of the speed-profile term: the supervised plan's step speeds against the "
-                             "ground truth's, from the present pose on (stplug.losses.speed; default %(default)s: off)")
+                             "ground truth's, from the present pose on (stplug.losses.speed; 0: off; default: the "
+                             "backbone's, 1 for pluto (chosen on validation for its shipped weights), 0 for pgp, "
+                             "whose loss has no single plan to take it)")
     parser.add_argument("--consistency-weight", type=non_negative_float, default=d.consistency_weight,
                         help="weight of the consistency term: the supervised plan against the frozen backbone's plan "
                              "made at the nearest past slot, over their common future (stplug.losses.consistency; "

@@ -104,7 +104,7 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
     logs = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion))
     planner = backbone.load(weights)
-    loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name))  # no comfort, no speed term
+    loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
     rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs), loss)]
     for folder in adapters:

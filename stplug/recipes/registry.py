@@ -19,6 +19,9 @@ from stplug.sim.perception import occluded, perception_at
 from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
+# fine-tuning settings (stplug.recipes.finetune.FinetuneSettings fields) whose default is the backbone's own
+# (Backbone.finetune_defaults), with the value that switches the thing off: a backbone that names none gets that
+FINETUNE_DEFAULTED: Mapping[str, Any] = {"speed_weight": 0.0}
 
 
 def _unchanged(planner: Any, samples: list[Example]) -> list[Example]:
@@ -58,6 +61,9 @@ class Backbone:
                   (the PGP-like decoder, as the paper's L-PGP)
     frozen_cache  (frozen planner, examples) -> examples carrying outputs of the frozen part that
                   never change during fine-tuning (e.g. its scene encoding); default: none
+    finetune_defaults  its own defaults of the fine-tuning settings named in FINETUNE_DEFAULTED (what
+                  ``stplug finetune`` / ``ablate`` / ``demo`` use where the user sets none; the rest: their
+                  FINETUNE_DEFAULTED values), e.g. the Pluto-like backbone's speed-profile term
     train_seeds, train_epochs, perturbed   the defaults of ``stplug train-backbone``
     train_types   scenario types of its training logs (None: every type); also finetune's default --types
     log_duration  s of each training log (None: the world's default, 15 s)
@@ -81,12 +87,19 @@ class Backbone:
     past_views: tuple[str, ...] = ("own",)
     frozen_cache: Callable[[Any, list[Example]], list[Example]] = field(default=_unchanged)
     check_settings: Callable[[Any], None] = field(default=_any_settings)
+    finetune_defaults: Mapping[str, Any] = field(default_factory=dict)
     train_seeds: str = "100-111"
     train_epochs: int = 15
     perturbed: int = 0
     train_types: tuple[str, ...] | None = None
     log_duration: float | None = None
     protocol: str = "nuplan"
+
+    def finetune_default(self, name: str) -> Any:
+        """Its default of the fine-tuning setting ``name`` (one of FINETUNE_DEFAULTED)."""
+        if name not in FINETUNE_DEFAULTED:
+            raise KeyError(f"{name!r} is not a backbone-defaulted fine-tuning setting ({', '.join(FINETUNE_DEFAULTED)})")
+        return self.finetune_defaults.get(name, FINETUNE_DEFAULTED[name])
 
     @property
     def log_types(self) -> tuple[str, ...]:
@@ -115,6 +128,10 @@ class Backbone:
         if self.default_preset not in self.presets:
             raise ValueError(f"backbone {self.name!r}: default preset {self.default_preset!r} "
                              f"is not among its presets {sorted(self.presets)}")
+        unknown = sorted(set(self.finetune_defaults) - set(FINETUNE_DEFAULTED))
+        if unknown:
+            raise ValueError(f"backbone {self.name!r}: finetune_defaults names {unknown}, which are not "
+                             f"backbone-defaulted fine-tuning settings (those are: {', '.join(FINETUNE_DEFAULTED)})")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,73 @@
+"""A backbone's own fine-tuning defaults (Backbone.finetune_defaults): the Pluto-like backbone fine-tunes with the
+speed-profile term unless told otherwise, the PGP-like backbone (whose loss refuses it) without."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+
+import stplug.adapters.pgp  # noqa: F401  (registers the PGP-like backbone)
+from stplug.adapters.pluto import BACKBONE, FINETUNE_DEFAULTS
+from stplug.backbones.pluto.model import TINY, PlutoPlanner
+from stplug.recipes.ablate import EvalSet, Run
+from stplug.recipes.finetune import FinetuneSettings, add_arguments, resolve, settings_or_exit
+from stplug.recipes.registry import FINETUNE_DEFAULTED, get_backbone
+
+
+def _settings(argv: list[str]) -> FinetuneSettings:
+    parser = argparse.ArgumentParser(prog="stplug finetune")
+    add_arguments(parser)
+    return settings_or_exit(parser, parser.parse_args(argv))
+
+
+def test_each_backbone_fills_in_its_own_default_and_an_explicit_value_wins() -> None:
+    assert FINETUNE_DEFAULTS == {"speed_weight": 1.0}
+    assert FinetuneSettings().speed_weight == 1.0  # pluto, the default backbone
+    assert FinetuneSettings(backbone="pgp").speed_weight == 0.0  # pgp names no default: the term's "off"
+    assert FinetuneSettings(speed_weight=0.0).speed_weight == 0.0
+    assert FinetuneSettings(speed_weight=0.3).to_dict()["speed_weight"] == 0.3
+    resolve(FinetuneSettings(backbone="pgp"))  # accepted: its check refuses any speed term above 0
+    with pytest.raises(ValueError, match="speed-profile"):
+        resolve(FinetuneSettings(backbone="pgp", speed_weight=1.0))
+    with pytest.raises(ValueError, match="no backbone 'nonesuch' is registered"):
+        FinetuneSettings(backbone="nonesuch")
+    with pytest.raises(ValueError, match="speed_weight=-1"):
+        FinetuneSettings(speed_weight=-1.0)
+
+
+def test_the_command_line_leaves_the_default_to_the_backbone() -> None:
+    assert _settings([]).speed_weight == 1.0
+    assert _settings(["--speed-weight", "0"]).speed_weight == 0.0
+    assert _settings(["--speed-weight", "0.3"]).speed_weight == 0.3
+    assert _settings(["--backbone", "pgp"]).speed_weight == 0.0
+    with pytest.raises(SystemExit):  # the PGP-like backbone's loss has no supervised plan for the term
+        _settings(["--backbone", "pgp", "--speed-weight", "1"])
+
+
+def test_the_default_fine_tuning_loss_carries_the_speed_term() -> None:
+    planner = PlutoPlanner(TINY)
+    assert BACKBONE.loss(planner, FinetuneSettings()).speed_weight == 1.0
+    assert BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.0)).speed_weight == 0.0
+
+
+def test_the_default_run_is_keyed_as_the_runs_measured_with_the_term_set_by_hand() -> None:
+    """Runs recorded with ``--grid speed_weight=1`` before it was the default are the default's runs (reused, not
+    recomputed); runs without the term keep their own key."""
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    default = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha")
+    assert default.key() == Run(FinetuneSettings(speed_weight=1.0), evaluation, ("following_lane_with_lead",),
+                                "sha").key()
+    assert default.key() == "6cba949710679a35"  # pinned: the key such a run had when the grid set the term
+    assert Run(FinetuneSettings(speed_weight=0.0), evaluation, ("following_lane_with_lead",),
+               "sha").key() == "b671ff7e097ddbc6"  # the runs without it, as before
+
+
+def test_a_backbone_may_only_default_the_settings_meant_for_it() -> None:
+    assert set(FINETUNE_DEFAULTED) == {"speed_weight"}
+    with pytest.raises(ValueError, match=r"finetune_defaults names \['epochs'\]"):
+        dataclasses.replace(BACKBONE, finetune_defaults={"epochs": 3})
+    assert get_backbone("pgp").finetune_default("speed_weight") == 0.0
+    with pytest.raises(KeyError, match="'epochs' is not a backbone-defaulted"):
+        BACKBONE.finetune_default("epochs")
