@@ -177,7 +177,7 @@ def test_the_setting_reaches_the_loss_and_fine_tuning_reports_the_term(logs: lis
     from stplug.recipes.finetune import FinetuneSettings, consistency_offset
     from stplug.recipes.past_frames import with_past_frames, with_past_plans
 
-    settings_ = FinetuneSettings(consistency_weight=0.3)
+    settings_ = FinetuneSettings(consistency_weight=0.3, speed_weight=0.0)  # the term alone
     assert consistency_offset(settings_) == -10 and consistency_offset(FinetuneSettings()) is None
     assert consistency_offset(FinetuneSettings(interval=5, consistency_weight=0.3)) == -5  # the nearest slot
     torch.manual_seed(0)

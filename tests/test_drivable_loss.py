@@ -287,7 +287,8 @@ def test_fine_tuning_with_the_term_reports_it(log, tmp_path: Path, monkeypatch: 
                             ["following_lane_with_lead"], seeds=[0], progress=False)
     first = done.result.history[0]
     assert "drivable" in first and first["drivable"] >= 0.0
-    assert first["loss"] == pytest.approx(first["imitation"] + first["drivable"], rel=1e-5)
+    # the Pluto-like backbone's default speed-profile term (weight 1) beside it
+    assert first["loss"] == pytest.approx(first["imitation"] + first["speed"] + first["drivable"], rel=1e-5)
     assert (tmp_path / "out" / "adapter").is_dir()
 
 

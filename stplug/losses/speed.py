@@ -24,8 +24,9 @@ scenarios, 3 fine-tuning seeds): the acceleration bound was kept more often, but
 drivable area. On the shipped "reference" weights, whose head follows its line by construction, weight 1
 is the best variant on validation (R +1.76 over the default adapter) and on test (once, 5 seeds) the
 adapter gains R +1.32 (+0.57 .. +2.22) with it against +0.42 without (docs/ablation-test-reference.md).
-``stplug finetune`` still leaves it off (``--speed-weight 0``): the defaults are shared with the PGP-like
-backbone, whose loss has no supervised plan for it.
+So it is the Pluto-like backbone's fine-tuning default (``stplug finetune``, ``demo``, ``ablate``; its Backbone
+record's finetune_defaults; ``--speed-weight 0`` switches it off); the PGP-like backbone's loss has no supervised
+plan for it.
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ second experiment instead (recipes/demo_commonroad.py); with the Pluto-like back
 2. meanwhile load the shipped backbone (frozen) and write fine-tuning logs
    (seeds disjoint from the evaluation's);
 3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: the backbone's training
-   logs, sum fusion, interval 10 over 20 frames, no comfort term, history by replay of the
+   logs, sum fusion, interval 10 over 20 frames, no comfort term, the backbone's own defaults
+   (the Pluto-like backbone's speed-profile term at weight 1), history by replay of the
    frame 1 s earlier), and the control: the same fine-tuning with interval 20, which
    leaves no past slot in the window (the paper's "degenerates to the baseline", still
    fine-tuned); the backbone stays frozen, and with --train-heads copies of its output heads

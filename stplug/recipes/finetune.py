@@ -13,8 +13,10 @@ with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comf
 term: with weight 1 both the hinge and LHPF's relative term ("relative": only
 discomfort the expert does not show) made the shipped backbone drive worse on the
 validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight``
-switches it on; ``--speed-weight`` adds the speed-profile term (stplug.losses.speed; off: worse on
-validation at every weight tried); ``--consistency-weight`` the consistency term (stplug.losses.consistency:
+switches it on; ``--speed-weight`` weights the speed-profile term (stplug.losses.speed), whose default is the
+backbone's own (Backbone.finetune_defaults): 1 for the Pluto-like backbone (chosen on validation for its shipped
+weights, R 90.99 against 89.23 without it; on test, once, the adapter's gain R +1.32 against +0.42), 0 for the
+PGP-like one, whose loss has no single plan to take it; ``--consistency-weight`` the consistency term (stplug.losses.consistency:
 the supervised plan against the frozen backbone's plan made at the nearest past slot, over their common
 future; off by default); ``--drivable-weight`` the drivable-area term (stplug.losses.drivable: the plan's
 ego-box corners further off the drivable area than the ground truth's; off: it repairs the on-ramps and
