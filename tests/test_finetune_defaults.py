@@ -44,6 +44,9 @@ def test_the_command_line_leaves_the_default_to_the_backbone() -> None:
     assert _settings(["--backbone", "pgp"]).speed_weight == 0.0
     with pytest.raises(SystemExit):  # the PGP-like backbone's loss has no supervised plan for the term
         _settings(["--backbone", "pgp", "--speed-weight", "1"])
+    parser = argparse.ArgumentParser(prog="stplug finetune")
+    add_arguments(parser)
+    assert "backbone's own: pgp 0, pluto 1" in " ".join(parser.format_help().split())  # read from the records
 
 
 def test_the_default_fine_tuning_loss_carries_the_speed_term() -> None:

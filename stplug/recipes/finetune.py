@@ -75,7 +75,7 @@ from stplug.utils.arguments import (
 from .drivable_maps import with_drivable_maps
 from .logs import logs_for, parse_seeds
 from .past_frames import with_past_frames, with_past_plans
-from .registry import FINETUNE_DEFAULTED, Backbone, get_backbone
+from .registry import FINETUNE_DEFAULTED, Backbone, backbone_names, get_backbone
 from .self_rollout import LABELS as ROLLOUT_LABELS
 from .self_rollout import self_rollout_visits
 from .train_backbone import add_backbone_argument
@@ -179,7 +179,9 @@ class FinetuneSettings:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The fine-tuning options, shared by ``stplug finetune`` and ``stplug demo``."""
     add_backbone_argument(parser)
-    d = FinetuneSettings()  # the fields' defaults (the backbone-defaulted ones are left to settings_or_exit)
+    d = FinetuneSettings()  # the fields' defaults; a backbone-defaulted one's option stays None: FinetuneSettings fills it
+    speed_defaults = ", ".join(f"{name} {get_backbone(name).finetune_default('speed_weight'):g}"
+                               for name in backbone_names())
     parser.add_argument("--weights", type=existing_file_text, default=None,
                         help="the frozen backbone's weight file (default: the shipped weights)")
     parser.add_argument("--finetune-seeds", type=seeds_text, default=None,
@@ -213,8 +215,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-weight", type=non_negative_float, default=None,
                         help="weight of the speed-profile term: the supervised plan's step speeds against the "
                              "ground truth's, from the present pose on (stplug.losses.speed; 0: off; default: the "
-                             "backbone's, 1 for pluto (chosen on validation for its shipped weights), 0 for pgp, "
-                             "whose loss has no single plan to take it)")
+                             f"backbone's own: {speed_defaults})")
     parser.add_argument("--consistency-weight", type=non_negative_float, default=d.consistency_weight,
                         help="weight of the consistency term: the supervised plan against the frozen backbone's plan "
                              "made at the nearest past slot, over their common future (stplug.losses.consistency; "
