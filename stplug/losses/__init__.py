@@ -33,12 +33,12 @@ from .consistency import consistency_loss, shift_past_plan
 from .cross_track import cross_track_loss, path_distances
 from .drivable import drivable_loss, ego_corners, outside_at_corners, sample_map
 from .imitation import TargetSelector, average_displacement, imitation_loss, winner_takes_all
-from .speed import speed_profile_loss, step_speeds
+from .speed import speed_profile_loss, start_speed_loss, step_speeds
 
 __all__ = [
     "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
     "comfort_excess", "comfort_loss", "consistency_loss", "cross_track_loss", "path_distances", "drivable_loss", "ego_corners", "outside_at_corners", "sample_map", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
-    "kinematics", "relative_comfort_loss", "shift_past_plan", "speed_profile_loss", "step_speeds", "unwrap", "winner_takes_all",
+    "kinematics", "relative_comfort_loss", "shift_past_plan", "speed_profile_loss", "start_speed_loss", "step_speeds", "unwrap", "winner_takes_all",
     "wrap_angle",
 ]
 ComfortMode = Literal["hinge", "relative"]
@@ -65,6 +65,8 @@ class PlanningLoss:
     speed_weight > 0 adds the speed-profile term on the same candidate: smooth-L1 between its step speeds
     and the ground truth's, the step from the present pose included with prepend_origin
     (stplug.losses.speed: what ties a plan's start to the ego's present speed).
+    speed_start_weight > 0 adds the same comparison over the plan's first second only (start_speed_loss),
+    on top: the part of the plan a tracker drives before the next plan replaces it.
     consistency_weight > 0 adds the consistency term on the same candidate: smooth-L1 between its positions
     and the plan made at the past slot, batch["past_plan"] (b, T, 2) on the present's time grid with
     batch["past_plan_mask"] (b, T) over their overlap (stplug.losses.consistency), averaged over the rows
@@ -93,6 +95,7 @@ class PlanningLoss:
         comfort: ComfortMode = "hinge",
         comfort_heading: bool = True,
         speed_weight: float = 0.0,
+        speed_start_weight: float = 0.0,
         consistency_weight: float = 0.0,
         drivable_weight: float = 0.0,
         cross_track_weight: float = 0.0,
@@ -113,12 +116,13 @@ class PlanningLoss:
             raise ValueError(f"comfort_smoothing must be 'nuplan' or 'none', got {comfort_smoothing!r}")
         self.comfort = comfort
         self.comfort_heading = comfort_heading
-        extra = {"speed_weight": speed_weight, "consistency_weight": consistency_weight,
+        extra = {"speed_weight": speed_weight, "speed_start_weight": speed_start_weight, "consistency_weight": consistency_weight,
                  "drivable_weight": drivable_weight, "cross_track_weight": cross_track_weight}
         for name, weight in extra.items():  # the terms on the supervised candidate beside imitation and comfort
             if not weight >= 0:
                 raise ValueError(f"{name} must be a number >= 0, got {weight!r}")
         self.speed_weight = speed_weight
+        self.speed_start_weight = speed_start_weight
         self.consistency_weight = consistency_weight
         self.drivable_weight = drivable_weight
         self.cross_track_weight = cross_track_weight
@@ -156,11 +160,11 @@ class PlanningLoss:
         logs = {"imitation": float(imitation.detach()), "reg": float(terms["reg"].detach())}
         if "cls" in terms:
             logs["cls"] = float(terms["cls"].detach())
-        if self.comfort_weight or self.speed_weight or self.consistency_weight or self.drivable_weight \
-                or self.cross_track_weight:
+        if self.comfort_weight or self.speed_weight or self.speed_start_weight or self.consistency_weight \
+                or self.drivable_weight or self.cross_track_weight:
             rows = torch.arange(trajectory.shape[0], device=trajectory.device)
             chosen = trajectory[rows, terms["index"]]  # the supervised candidate (b, T, C)
-        if self.comfort_weight or self.speed_weight:
+        if self.comfort_weight or self.speed_weight or self.speed_start_weight:
             xy, heading = self._poses(chosen)  # (b, T', 2)
             target_xy, target_heading = self._poses(target)
             valid = self._pose_mask(mask, trajectory.device)
@@ -176,6 +180,10 @@ class PlanningLoss:
             speed = speed_profile_loss(xy, target_xy, valid, self.dt).mean()
             total = total + self.speed_weight * speed
             logs["speed"] = float(speed.detach())
+        if self.speed_start_weight:
+            start = start_speed_loss(xy, target_xy, valid, self.dt).mean()
+            total = total + self.speed_start_weight * start
+            logs["speed_start"] = float(start.detach())
         if self.consistency_weight:
             consistency = self._consistency(chosen, batch)
             total = total + self.consistency_weight * consistency

@@ -18,6 +18,12 @@ step by step ties the plan's start to the present motion and penalises the
 step-to-step speed noise of the points.
 The speed is a scalar along the path: the term does not pull a path's shape directly.
 
+The start-speed term (``start_speed_loss``, ``--speed-start-weight``) is the same comparison over the plan's
+first START_HORIZON only, added beside the whole-plan term: the embedded world's tracker takes its speed
+command from the plan's first 0.5 s, which the whole-plan term weighs as 5 of its 79 steps. Measured on the
+validation scenarios beside the default (3 fine-tuning seeds, docs/ablation-test-reference.md): weight 1 R +0.43,
+weight 3 R -0.05, below the +0.5 a variant needs to be tested; off by default.
+
 Measured on the earlier "ego" weights (docs/ablation-validation-format3.md): closed-loop driving was
 worse at every weight tried (0.1, 0.3, 1: reactive -1.07, -3.59, -16.44 on the validation
 scenarios, 3 fine-tuning seeds): the acceleration bound was kept more often, but turns left the
@@ -38,6 +44,9 @@ from torch import Tensor
 from .comfort import DEFAULT_DT
 
 _EPS = 1e-9  # m^2: keeps the square root differentiable at standstill
+# s of the plan the start-speed term compares: the embedded world's tracker sets its speed command from the plan's
+# first 0.5 s (stplug.sim.ego.PREVIEW_STEPS), and nuPlan's acceleration filter spans 0.8 s
+START_HORIZON = 1.0
 
 
 def step_speeds(xy: Tensor, dt: float = DEFAULT_DT) -> Tensor:
@@ -62,3 +71,18 @@ def speed_profile_loss(xy: Tensor, target_xy: Tensor, valid: Tensor | None = Non
         raise ValueError(f"speed_profile_loss: valid must be {tuple(xy.shape[:-1])}, got {tuple(valid.shape)}")
     both = (valid[..., 1:].bool() & valid[..., :-1].bool()).to(per_step.dtype)
     return (per_step * both).sum(-1) / both.sum(-1).clamp(min=1.0)
+
+
+def start_speed_loss(xy: Tensor, target_xy: Tensor, valid: Tensor | None = None, dt: float = DEFAULT_DT,
+                     horizon: float = START_HORIZON) -> Tensor:
+    """The speed-profile loss over the first ``horizon`` seconds of both plans (..., T, 2) only: (...,).
+
+    With the present pose in front (p_0 = origin), that is the first round(horizon / dt) steps, the one from
+    the present included: the part of a plan a tracker drives before the next plan replaces it.
+    """
+    steps = round(horizon / dt)
+    if steps < 1:
+        raise ValueError(f"start_speed_loss needs a horizon of at least one step ({dt} s), got {horizon} s")
+    points = steps + 1
+    return speed_profile_loss(xy[..., :points, :], target_xy[..., :points, :],
+                              None if valid is None else valid[..., :points], dt)

@@ -65,7 +65,7 @@ ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named
 TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch
 # settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
 # so every run recorded before the setting existed keeps its key (and is not recomputed)
-KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "rollout_labels": "plan",
+KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "speed_start_weight": 0.0, "rollout_labels": "plan",
                                            "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
                                            "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
                                            "perception_dropout": 0.0, "slot_motion": False,

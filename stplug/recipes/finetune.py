@@ -16,7 +16,9 @@ validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight
 switches it on; ``--speed-weight`` weights the speed-profile term (stplug.losses.speed), whose default is the
 backbone's own (Backbone.finetune_defaults): 1 for the Pluto-like backbone (chosen on validation for its shipped
 weights, R 90.99 against 89.23 without it; on test, once, the adapter's gain R +1.32 against +0.42), 0 for the
-PGP-like one, whose loss has no single plan to take it; ``--consistency-weight`` the consistency term (stplug.losses.consistency:
+PGP-like one, whose loss has no single plan to take it; ``--speed-start-weight`` the same term over the plan's
+first second only, on top (start_speed_loss: the part a tracker drives; off, R +0.43 on validation at weight 1,
+below the +0.5 a variant needs to be tested); ``--consistency-weight`` the consistency term (stplug.losses.consistency:
 the supervised plan against the frozen backbone's plan made at the nearest past slot, over their common
 future; off by default); ``--drivable-weight`` the drivable-area term (stplug.losses.drivable: the plan's
 ego-box corners further off the drivable area than the ground truth's; off: it repairs the on-ramps and
@@ -61,6 +63,7 @@ import torch
 from torch.utils.data import default_collate
 
 import stplug
+from stplug.losses.speed import START_HORIZON
 from stplug.sim import SCENARIO_TYPES
 from stplug.training import distributed
 from stplug.sim.perception import DROPOUT_WINDOW_S, occluded_logs, perception_at
@@ -111,6 +114,7 @@ class FinetuneSettings:
     comfort_smoothing: str = "nuplan"
     comfort_heading: str = "channels"  # "xy": headings derived from the positions
     speed_weight: float | None = None  # the speed-profile term (stplug.losses.speed); 0: off; None: the backbone's default
+    speed_start_weight: float = 0.0  # the same term over the plan's first second only (start_speed_loss); 0: off
     consistency_weight: float = 0.0  # the consistency term against the nearest past slot's plan; 0: off
     drivable_weight: float = 0.0  # the drivable-area term (stplug.losses.drivable); 0: off
     cross_track_weight: float = 0.0  # the cross-track term (stplug.losses.cross_track); 0: off
@@ -132,7 +136,8 @@ class FinetuneSettings:
                   ("speed_warped", self.speed_warped >= 0),
                   ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
-                  ("speed_weight", self.speed_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
+                  ("speed_weight", self.speed_weight >= 0),
+                  ("speed_start_weight", self.speed_start_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
                   ("drivable_weight", self.drivable_weight >= 0), ("cross_track_weight", self.cross_track_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
@@ -216,6 +221,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="weight of the speed-profile term: the supervised plan's step speeds against the "
                              "ground truth's, from the present pose on (stplug.losses.speed; 0: off; default: the "
                              f"backbone's own: {speed_defaults})")
+    parser.add_argument("--speed-start-weight", type=non_negative_float, default=d.speed_start_weight,
+                        help="weight of the start-speed term: the speed-profile term over the plan's first "
+                             f"{START_HORIZON:g} s only, the part the tracker drives before the next plan, added "
+                             "beside the whole-plan term (stplug.losses.speed.start_speed_loss; default %(default)s: off)")
     parser.add_argument("--consistency-weight", type=non_negative_float, default=d.consistency_weight,
                         help="weight of the consistency term: the supervised plan against the frozen backbone's plan "
                              "made at the nearest past slot, over their common future (stplug.losses.consistency; "
