@@ -80,8 +80,9 @@ class PGPLoss:
         return pgp_loss(output, batch)
 
 
-PLAN_TERMS = (("speed_weight", "speed-profile"), ("speed_start_weight", "start-speed"), ("consistency_weight", "consistency"),
-              ("drivable_weight", "drivable-area"), ("cross_track_weight", "cross-track"))  # terms on one supervised plan
+PLAN_TERMS = (("speed_weight", "speed-profile"), ("speed_start_weight", "start-speed"),
+              ("consistency_weight", "consistency"), ("drivable_weight", "drivable-area"),
+              ("cross_track_weight", "cross-track"))  # terms on one supervised plan
 
 
 def _check_settings(settings: Any) -> None:

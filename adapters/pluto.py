@@ -81,8 +81,8 @@ def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
     return PlutoLoss(planner.cfg.modes, comfort_weight=settings.comfort_weight,
                      comfort_smoothing=settings.comfort_smoothing, comfort=settings.comfort,
                      comfort_heading=settings.comfort_heading == "channels", speed_weight=settings.speed_weight,
-                     speed_start_weight=settings.speed_start_weight, consistency_weight=settings.consistency_weight, drivable_weight=settings.drivable_weight,
-                     cross_track_weight=settings.cross_track_weight)
+                     speed_start_weight=settings.speed_start_weight, consistency_weight=settings.consistency_weight,
+                     drivable_weight=settings.drivable_weight, cross_track_weight=settings.cross_track_weight)
 
 
 BACKBONE = Backbone(

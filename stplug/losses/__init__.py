@@ -116,8 +116,9 @@ class PlanningLoss:
             raise ValueError(f"comfort_smoothing must be 'nuplan' or 'none', got {comfort_smoothing!r}")
         self.comfort = comfort
         self.comfort_heading = comfort_heading
-        extra = {"speed_weight": speed_weight, "speed_start_weight": speed_start_weight, "consistency_weight": consistency_weight,
-                 "drivable_weight": drivable_weight, "cross_track_weight": cross_track_weight}
+        extra = {"speed_weight": speed_weight, "speed_start_weight": speed_start_weight,
+                 "consistency_weight": consistency_weight, "drivable_weight": drivable_weight,
+                 "cross_track_weight": cross_track_weight}
         for name, weight in extra.items():  # the terms on the supervised candidate beside imitation and comfort
             if not weight >= 0:
                 raise ValueError(f"{name} must be a number >= 0, got {weight!r}")
