@@ -77,7 +77,8 @@ def test_planning_loss_adds_it_beside_the_whole_plan_term() -> None:
     total, logs = loss(None, cand, batch)
     step = float(F.smooth_l1_loss(torch.tensor(5.4), torch.tensor(3.2)))
     assert logs["speed_start"] == pytest.approx(step / START_STEPS, abs=1e-4)
-    assert float(total.detach()) == pytest.approx(logs["imitation"] + logs["speed"] + 2.0 * logs["speed_start"], abs=1e-6)
+    expected = logs["imitation"] + logs["speed"] + 2.0 * logs["speed_start"]
+    assert float(total.detach()) == pytest.approx(expected, abs=1e-6)
     total.backward()
     assert trajectory.grad is not None and trajectory.grad.abs().sum() > 0
     assert "speed_start" not in PlanningLoss(("x", "y"), prepend_origin=True, comfort_weight=0.0)(None, cand, batch)[1]
@@ -86,7 +87,8 @@ def test_planning_loss_adds_it_beside_the_whole_plan_term() -> None:
 
 
 def test_settings_cli_and_keys() -> None:
-    """Off by default and left out of run keys there (old runs keep theirs); refused below 0 and on the PGP-like backbone."""
+    """Off by default and left out of run keys there (old runs keep theirs); refused below 0 and by the PGP-like
+    backbone."""
     assert FinetuneSettings().speed_start_weight == 0.0
     assert KEYED_FROM_CHANGE["speed_start_weight"] == 0.0
     with pytest.raises(ValueError, match="speed_start_weight"):

@@ -136,8 +136,8 @@ class FinetuneSettings:
                   ("speed_warped", self.speed_warped >= 0),
                   ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
-                  ("speed_weight", self.speed_weight >= 0),
-                  ("speed_start_weight", self.speed_start_weight >= 0), ("consistency_weight", self.consistency_weight >= 0),
+                  ("speed_weight", self.speed_weight >= 0), ("speed_start_weight", self.speed_start_weight >= 0),
+                  ("consistency_weight", self.consistency_weight >= 0),
                   ("drivable_weight", self.drivable_weight >= 0), ("cross_track_weight", self.cross_track_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
@@ -224,7 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-start-weight", type=non_negative_float, default=d.speed_start_weight,
                         help="weight of the start-speed term: the speed-profile term over the plan's first "
                              f"{START_HORIZON:g} s only, the part the tracker drives before the next plan, added "
-                             "beside the whole-plan term (stplug.losses.speed.start_speed_loss; default %(default)s: off)")
+                             "beside the whole-plan term (stplug.losses.speed.start_speed_loss; "
+                             "default %(default)s: off)")
     parser.add_argument("--consistency-weight", type=non_negative_float, default=d.consistency_weight,
                         help="weight of the consistency term: the supervised plan against the frozen backbone's plan "
                              "made at the nearest past slot, over their common future (stplug.losses.consistency; "
