@@ -17,7 +17,11 @@ way back.
 
 Speed-warped samples (``speed_warped`` copies; .speed_warp): the same frame at another ego speed, with
 a past and a future that agree with it, against the backbone's habit of planning the logged speed
-whatever its own.
+whatever its own. With ``warped_steps`` set, every sample carries a "loss_mask" (T,): all steps for the
+logged samples and their perturbed copies, only the first ``warped_steps`` for the speed-warped copies, so
+the copies teach only how a plan starts from the ego's own speed (their later seconds, a few metres off the
+log, no longer answer the traffic); the target mask still names the whole target, from which Pluto's
+supervised candidate is chosen (stplug.losses.PlanningLoss).
 """
 
 from __future__ import annotations
@@ -117,15 +121,29 @@ def _past_builder(cfg: FeatureConfig, present: Observation, past_view: str) -> C
     return lambda past: build_features(past, cfg)
 
 
+def _with_loss_mask(sample: dict[str, object], steps: int | None) -> dict[str, object]:
+    """``sample`` with "loss_mask" (T,): its first ``steps`` target steps (None: all of them)."""
+    horizon = len(sample["target_mask"])  # type: ignore[arg-type]
+    mask = torch.zeros(horizon, dtype=torch.bool)
+    mask[: horizon if steps is None else steps] = True
+    sample["loss_mask"] = mask
+    return sample
+
+
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                speed_warped: int = 0) -> list[dict[str, object]]:
+                speed_warped: int = 0, warped_steps: int | None = None) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies and
     ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
-    docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames)."""
+    docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames). ``warped_steps``: the
+    speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
+    sample); None: no loss mask, every copy supervised over its whole target."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
+    if warped_steps is not None and not 1 <= warped_steps <= cfg.future_steps:
+        raise ValueError(f"warped_steps must be 1 .. {cfg.future_steps} target steps (or None: all), got {warped_steps}")
+    masked = warped_steps is not None
     offsets = as_offsets(past_offsets)
     samples = []
     end = log.start + int(round(log.scenario.duration / DT))
@@ -138,14 +156,14 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
-            samples.append(sample)
+            samples.append(_with_loss_mask(sample, None) if masked else sample)
         for _ in range(speed_warped):
             warp = SpeedWarp(log, frame, draw_scale(warp_rng))
             view = warp.observation()
             sample = _sample(log, frame, view, warp.future(cfg.future_steps), cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
                      warp.past_observation)
-            samples.append(sample)
+            samples.append(_with_loss_mask(sample, warped_steps) if masked else sample)
     return samples
 
 
@@ -187,8 +205,8 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                  past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                 speed_warped: int = 0) -> list[dict[str, object]]:
+                 speed_warped: int = 0, warped_steps: int | None = None) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps)
     return out

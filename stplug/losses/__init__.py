@@ -76,6 +76,9 @@ class PlanningLoss:
     batch["drivable_map"] (b, H, W), each sample's outside-distance map on stplug.conventions.DRIVABLE_GRID
     (stplug.losses.drivable; after Pluto's collision term on the drivable area). Headings come from the
     heading channels, or from the positions where there are none.
+    batch["loss_mask"] (b, T) bool, optional: the steps every term may supervise (within the target mask),
+    e.g. only the first second of speed-warped copies; the supervised candidate is still chosen by
+    ``target_index`` from the whole target (for the selector, from the supervised steps).
     cross_track_weight > 0 adds the cross-track term on the same candidate: the mean distance (m) of its positions
     to the ground truth's path (the present pose and the target's valid points), over the target's valid steps
     (stplug.losses.cross_track): a restoring force towards the expert's path, whatever the plan's timing, that
@@ -150,8 +153,10 @@ class PlanningLoss:
             if mask.shape == target.shape[:-1]:
                 target = target.masked_fill(~mask[..., None], 0.0)
                 batch = {**batch, "target": target}
+        fixed = self.target_index(captured, batch)  # chosen from the whole target, before any loss mask
+        if "loss_mask" in batch:  # the steps every term may supervise, within the target's valid ones
+            mask = self._supervised_steps(mask, batch["loss_mask"], target)
         steps = mask if mask is not None and mask.shape == target.shape[:-1] else None  # the target's valid steps (b, T)
-        fixed = self.target_index(captured, batch)
         selector = self.selector if fixed is None else (lambda *_: fixed.to(trajectory.device))
         imitation, terms = imitation_loss(
             trajectory, captured.score, target, mask.to(trajectory.device) if mask is not None else None,
@@ -199,6 +204,20 @@ class PlanningLoss:
             logs["cross_track"] = float(cross_track.detach())
         logs["loss"] = float(total.detach())
         return total, logs
+
+    @staticmethod
+    def _supervised_steps(mask: Tensor | None, loss_mask: Any, target: Tensor) -> Tensor:
+        """The target mask (b, T) (None: every step) narrowed to batch["loss_mask"] (b, T)."""
+        narrowed = torch.as_tensor(loss_mask, device=target.device)
+        if narrowed.shape != target.shape[:-1] or narrowed.dtype != torch.bool:
+            raise ValueError(f"batch['loss_mask'] must be a bool tensor (b, T) = {tuple(target.shape[:-1])}, got "
+                             f"{narrowed.dtype} {tuple(narrowed.shape)}")
+        if mask is None:
+            return narrowed
+        if mask.shape != narrowed.shape:
+            raise ValueError(f"batch['loss_mask'] {tuple(narrowed.shape)} needs a target_mask of the same shape, got "
+                             f"{tuple(mask.shape)}")
+        return mask & narrowed
 
     def _consistency(self, chosen: Tensor, batch: Mapping[str, Any]) -> Tensor:
         """The consistency term of the supervised candidates (b, T, C): a scalar over the rows with a past plan."""

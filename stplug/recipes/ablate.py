@@ -70,7 +70,8 @@ KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "speed_start_weight
                                            "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
                                            "perception_dropout": 0.0, "slot_motion": False,
                                            "perception_occlusion": False, "drivable_weight": 0.0,
-                                           "cross_track_weight": 0.0, "adapter_dropout": 0.1}
+                                           "cross_track_weight": 0.0, "adapter_dropout": 0.1,
+                                           "speed_warped_targets": "whole"}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"

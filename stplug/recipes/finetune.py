@@ -6,7 +6,8 @@ Defaults (FinetuneSettings): the backbone's own phase-1 training logs (as the pa
 fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
 weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
 augmentation of the backbone's own training: off, worse on validation at N = 2; ``--speed-warped N``
-N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1), sum
+N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1;
+``--speed-warped-targets start`` supervises those copies over their first second only), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
@@ -63,6 +64,7 @@ import torch
 from torch.utils.data import default_collate
 
 import stplug
+from stplug.conventions import DT
 from stplug.losses.speed import START_HORIZON
 from stplug.sim import SCENARIO_TYPES
 from stplug.training import distributed
@@ -86,6 +88,8 @@ from .train_backbone import add_backbone_argument
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
+# how the speed-warped copies are supervised: over their whole target, or over its first START_HORIZON only
+WARPED_TARGETS = ("whole", "start")
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
@@ -103,6 +107,7 @@ class FinetuneSettings:
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
     perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
     speed_warped: int = 0  # speed-warped copies per log sample (the logged drive at another speed); 0: none
+    speed_warped_targets: str = "whole"  # the copies supervised over their whole target, or "start": its first second
     epochs: int = 5
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
@@ -134,6 +139,7 @@ class FinetuneSettings:
                 object.__setattr__(self, name, get_backbone(self.backbone).finetune_default(name))
         checks = [("epochs", self.epochs >= 1), ("lr", self.lr > 0), ("perturbed", self.perturbed >= 0),
                   ("speed_warped", self.speed_warped >= 0),
+                  ("speed_warped_targets", self.speed_warped_targets in WARPED_TARGETS),
                   ("interval", self.interval >= 1), ("decoder_layers", self.decoder_layers >= 1),
                   ("comfort", self.comfort in COMFORT_CHOICES), ("comfort_weight", self.comfort_weight >= 0),
                   ("speed_weight", self.speed_weight >= 0), ("speed_start_weight", self.speed_start_weight >= 0),
@@ -152,6 +158,13 @@ class FinetuneSettings:
             if getattr(self, name) != neutral and self.history != "self-rollout":
                 raise ValueError(f"FinetuneSettings: {name}={getattr(self, name)!r} sets up self-rollout samples; "
                                  f"history={self.history!r} has none (use history='self-rollout')")
+        if self.speed_warped_targets != "whole" and self.speed_warped == 0:
+            raise ValueError(f"FinetuneSettings: speed_warped_targets={self.speed_warped_targets!r} sets how the "
+                             "speed-warped copies are supervised; speed_warped=0 makes none (use speed_warped >= 1)")
+        if self.speed_warped_targets != "whole" and self.history == "self-rollout":
+            raise ValueError("FinetuneSettings: speed_warped_targets='start' with history='self-rollout' is not built: "
+                             "the self-rollout samples carry no loss mask to batch with the copies' (use "
+                             "history='replay')")
         if self.slot_motion and past_view_of(self.history) != "own":
             raise ValueError(f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
                              f"ego's motion since; history={self.history!r} already shows them in the present frame")
@@ -198,6 +211,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="speed-warped copies of each log sample: the same place at 0.6-1.2 times the logged "
                              "speed, with a past and a way back to the logged speed that agree with it "
                              "(stplug.backbones.pluto.speed_warp; default %(default)s: none)")
+    parser.add_argument("--speed-warped-targets", choices=WARPED_TARGETS, default=d.speed_warped_targets,
+                        help="how the speed-warped copies are supervised: over their whole target (default), or "
+                             f"start: over its first {START_HORIZON:g} s only, every term (how a plan starts from the "
+                             "ego's own speed; their later seconds, off the log, no longer answer the traffic)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
@@ -401,8 +418,11 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
                         duration if duration is not None else backbone.log_duration, progress=progress)
     offsets = replayed_offsets(settings)
     seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
-    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view,
-                                                    speed_warped=settings.speed_warped) for log in seen)
+    warped = {"speed_warped": settings.speed_warped}
+    if settings.speed_warped_targets == "start":  # only then a loss mask: every other sample set as before
+        warped["warped_steps"] = round(START_HORIZON / DT)
+    groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view, **warped)
+                                   for log in seen)
     if settings.drivable_weight > 0:  # each log's samples with the outside-distance map around their pose
         groups = (with_drivable_maps(group, log.scenario.roadmap) for group, log in zip(groups, seen))
     if settings.history == "self-rollout":

@@ -43,7 +43,9 @@ class Backbone:
     load          weight file -> the frozen planner in eval mode (a clear ValueError for a wrong file)
     save          (planner, path, extra metadata) -> path, atomically
     samples       (logs, past offsets (negative frames; () for none), perturbed copies, past_view,
-                  speed_warped=0 copies (the logged drive at another speed around the sample's frame)) ->
+                  speed_warped=0 copies (the logged drive at another speed around the sample's frame),
+                  warped_steps=None (given: the copies supervised over their first that many steps only,
+                  a "loss_mask" (T,) on every example)) ->
                   training examples {"inputs", "target", "target_mask", "past"?: {offset: inputs},
                   "past_valid"?: {offset: bool}, ...}; past_view
                   "own" (a past frame in its own ego frame) or "current" (re-centred in the present's)
@@ -77,7 +79,7 @@ class Backbone:
     new: Callable[[Any], Any]
     load: Callable[[Path], Any]
     save: Callable[[Any, Path, Mapping[str, Any]], Path]
-    samples: Callable[..., list[Example]]  # (logs, offsets, perturbed, past_view, speed_warped=0)
+    samples: Callable[..., list[Example]]  # (logs, offsets, perturbed, past_view, speed_warped=0, warped_steps=None)
     train: Callable[..., list[dict[str, float]]]
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]
