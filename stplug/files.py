@@ -17,10 +17,12 @@ import hashlib
 import json
 import os
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors_bytes
 from safetensors.torch import save as save_safetensors_bytes
@@ -95,6 +97,21 @@ def frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> 
     return h.hexdigest()
 
 
+def legacy_frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> str:
+    """The frozen-weights digest adapter files recorded from 0.x commit 8057842 until 473c017 (2026-12-21): per
+    tensor in sorted name order, "name:dtype:[shape]" then its raw bytes. Those files' ``planner_sha256`` is of
+    this form; load_adapter compares it too, so that an adapter on the very weights it was fine-tuned on does
+    not warn because the digest's scheme changed."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(planner.state_dict().items()):
+        if _in_modules(name, trained):
+            continue
+        value = tensor.detach().contiguous().cpu()
+        h.update(f"{name}:{value.dtype}:{list(value.shape)}".encode())
+        h.update(value.reshape(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
+    return h.hexdigest()
+
+
 def fingerprint(model: Adapted) -> dict[str, Any]:
     """What the adapter assumes of its backbone: class, feature sizes, tapped modules' parameter shapes, and
     the digest of its frozen weights (``planner_sha256``; a difference is a PlannerWeightsWarning, not an error)."""
@@ -110,11 +127,16 @@ def fingerprint(model: Adapted) -> dict[str, Any]:
     }
 
 
-def planner_weights_difference(saved: dict[str, Any], found: dict[str, Any]) -> str | None:
+def planner_weights_difference(saved: dict[str, Any], found: dict[str, Any],
+                               legacy: Callable[[], str] | None = None) -> str | None:
     """A sentence when both fingerprints name frozen-weight digests and they differ (files written before
-    the digest existed name none: nothing to compare)."""
+    the digest existed name none: nothing to compare). ``legacy``: the planner's digest in the earlier scheme
+    (legacy_frozen_weights_digest), computed only when the digests differ; a file that recorded that one
+    is on the same weights."""
     a, b = saved.get("planner_sha256"), found.get("planner_sha256")
     if a is None or b is None or a == b:
+        return None
+    if legacy is not None and legacy() == a:
         return None
     return (f"the planner's frozen weights (sha256 {str(b)[:12]}...) are not the ones the adapter was fine-tuned on "
             f"(sha256 {str(a)[:12]}...); it loads, but fine-tune it again for these weights")

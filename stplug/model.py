@@ -697,7 +697,9 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
         if diffs:
             model.unload()
             raise files.AdapterFileError(f"{saved.folder} was saved for another planner: " + "; ".join(diffs))
-        other_weights = files.planner_weights_difference(saved.fingerprint, found)
+        trained = tuple(model.config.train_modules)
+        other_weights = files.planner_weights_difference(
+            saved.fingerprint, found, lambda: files.legacy_frozen_weights_digest(model.planner, trained))
         if other_weights:
             warnings.warn(f"{saved.folder}: {other_weights}", files.PlannerWeightsWarning, stacklevel=2)
     try:

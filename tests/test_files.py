@@ -311,3 +311,28 @@ def test_the_weights_digest_reads_zero_dim_buffers() -> None:
     digest = stplug.files.frozen_weights_digest(norm)
     norm.num_batches_tracked += 1
     assert stplug.files.frozen_weights_digest(norm) != digest
+
+
+def test_a_file_with_the_earlier_digest_scheme_on_the_same_weights_loads_without_a_warning(tmp_path: Path) -> None:
+    """Files written between the digest's introduction and its move to update_digest recorded the earlier
+    scheme: the same weights load silently, other weights still warn."""
+    toy = TOYS["pluto"]
+    model = trained_model(toy, stplug.STConfig(train_modules=("trajectory_head",)))
+    path = model.save_adapter(tmp_path / "a")
+    data = json.loads((path / CONFIG_NAME).read_text())
+    legacy = stplug.files.legacy_frozen_weights_digest(model.planner, ("trajectory_head",))
+    assert legacy != data["fingerprint"]["planner_sha256"]  # two schemes: the check must know both
+    data["fingerprint"]["planner_sha256"] = legacy
+    data["config_sha256"] = stplug.files._config_digest(data)
+    (path / CONFIG_NAME).write_text(json.dumps(data))
+    same = toy.build(TINY).eval()
+    same.load_state_dict(model.planner.state_dict())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        stplug.load_adapter(same, path)
+    other = toy.build(TINY).eval()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.01)
+    with pytest.warns(stplug.PlannerWeightsWarning, match=rf"fine-tuned on \(sha256 {legacy[:12]}"):
+        stplug.load_adapter(other, path)
