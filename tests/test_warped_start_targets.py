@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import argparse
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stplug.backbones.pluto.data import log_samples
+from stplug.backbones.pluto.speed_warp import SpeedWarp, logged_ego_at
 from stplug.candidates import Candidates
 from stplug.conventions import DT
 from stplug.losses import PlanningLoss
@@ -160,6 +162,38 @@ def test_fine_tuning_with_start_only_copies(tmp_path) -> None:  # type: ignore[n
     types, short = ["following_lane_with_lead"], 2.0
     runs = {t: finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", speed_warped=1,
                                                  speed_warped_targets=t), tmp_path / t, types, duration=short,
-                                progress=False) for t in ("whole", "start")}
-    assert runs["start"].samples == runs["whole"].samples
-    assert runs["start"].result.history[-1]["loss"] != runs["whole"].result.history[-1]["loss"]
+                                progress=False) for t in ("whole", "start", "start-held")}
+    assert runs["start"].samples == runs["whole"].samples == runs["start-held"].samples
+    losses = {t: run.result.history[-1]["loss"] for t, run in runs.items()}
+    assert len(set(losses.values())) == 3, losses
+
+
+@settings(max_examples=20, deadline=None)
+@given(scale=st.floats(0.6, 1.2), at=st.integers(12, 40))
+def test_a_held_warp_is_the_logged_drive_at_its_scale(log, scale: float, at: int) -> None:  # type: ignore[no-untyped-def]
+    """held: the future keeps the copy's rate, so its speed is scale times the log's at the log frame reached
+    and its acceleration scale^2 times the log's; without it the rate starts returning to 1 at once."""
+    frame = log.start + at
+    held = SpeedWarp(log, frame, scale, held=True)
+    steps = min(START_STEPS, len(log.ego) - 1 - frame - 2)
+    future = held.future(steps)
+    reached = frame + scale * np.arange(1, len(future) + 1)
+    logged = logged_ego_at(log.ego, reached)
+    np.testing.assert_allclose(future.v, scale * logged.v, atol=1e-9)
+    np.testing.assert_allclose(future.acc, scale**2 * logged.acc, atol=1e-9)
+    assert np.all(held.rates(steps) == scale)
+    returning = SpeedWarp(log, frame, scale).rates(steps)
+    if scale != 1.0:
+        assert abs(returning[-1] - 1.0) < abs(scale - 1.0)  # on its way back to the logged speed
+
+
+def test_start_held_copies_differ_from_start_copies_only_in_their_targets(log) -> None:  # type: ignore[no-untyped-def]
+    start = log_samples(log, past_offsets=(-10,), speed_warped=1, warped_steps=START_STEPS)
+    held = log_samples(log, past_offsets=(-10,), speed_warped=1, warped_steps=START_STEPS, warp_held=True)
+    for k, (a, b) in enumerate(zip(start, held)):
+        assert torch.equal(a["loss_mask"], b["loss_mask"])
+        assert all(torch.equal(a["inputs"][key], b["inputs"][key]) for key in a["inputs"])  # same scales, same views
+        if k % 2 == 0:
+            assert torch.equal(a["target"], b["target"])
+    assert any(not torch.equal(a["target"], b["target"]) for a, b in zip(start[1::2], held[1::2]))
+    assert FinetuneSettings(speed_warped=1, speed_warped_targets="start-held").speed_warped_targets == "start-held"

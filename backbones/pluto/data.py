@@ -132,12 +132,13 @@ def _with_loss_mask(sample: dict[str, object], steps: int | None) -> dict[str, o
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                speed_warped: int = 0, warped_steps: int | None = None) -> list[dict[str, object]]:
+                speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies and
     ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
     docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames). ``warped_steps``: the
     speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
-    sample); None: no loss mask, every copy supervised over its whole target."""
+    sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate held
+at their scale over the future (SpeedWarp.held), no return to the logged speed."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
@@ -158,7 +159,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
             samples.append(_with_loss_mask(sample, None) if masked else sample)
         for _ in range(speed_warped):
-            warp = SpeedWarp(log, frame, draw_scale(warp_rng))
+            warp = SpeedWarp(log, frame, draw_scale(warp_rng), held=warp_held)
             view = warp.observation()
             sample = _sample(log, frame, view, warp.future(cfg.future_steps), cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
@@ -205,8 +206,9 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                  past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                 speed_warped: int = 0, warped_steps: int | None = None) -> list[dict[str, object]]:
+                 speed_warped: int = 0, warped_steps: int | None = None,
+                 warp_held: bool = False) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps, warp_held)
     return out

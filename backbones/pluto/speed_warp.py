@@ -10,7 +10,9 @@ frame f + o it was where the log had it at f + scale * o, at ``scale`` times the
 the rate blends back to 1 (a smoothstep over at least MIN_RECOVERY_STEPS, longer where the way back to
 the logged speed would otherwise need more than MAX_RECOVERY_ACC of extra acceleration), so the target
 accelerates or brakes back to the logged speed profile along the logged path, a few metres behind or
-ahead of the log. The other agents are as logged. Positions are the log's own (interpolated between
+ahead of the log (``held``: the rate stays at ``scale``, no return, for copies supervised over their first
+second only, whose catch-up would otherwise ask for up to MAX_RECOVERY_ACC on top of the log's acceleration
+there). The other agents are as logged. Positions are the log's own (interpolated between
 its frames), so the warped drive stays on the lanes and stops where the expert stopped.
 """
 
@@ -55,6 +57,7 @@ class SpeedWarp:
     log: Log
     frame: int
     scale: float
+    held: bool = False  # the rate stays at ``scale`` over the future too: no return to the logged speed
 
     def __post_init__(self) -> None:
         if not self.scale > 0:
@@ -96,7 +99,10 @@ class SpeedWarp:
         return max(MIN_RECOVERY_STEPS, int(np.ceil(needed)))
 
     def rates(self, steps: int) -> np.ndarray:
-        """(steps + 1,) the warped rate at the future frames 0 .. steps: scale, blending to 1 by a smoothstep."""
+        """(steps + 1,) the warped rate at the future frames 0 .. steps: scale, blending to 1 by a smoothstep (held:
+        scale throughout, the logged drive at ``scale`` times its speed and ``scale``^2 times its acceleration)."""
+        if self.held:
+            return np.full(steps + 1, self.scale)
         u = np.clip(np.arange(steps + 1) / self.recovery_steps(), 0.0, 1.0)
         return self.scale + (1.0 - self.scale) * u * u * (3 - 2 * u)
 

@@ -7,7 +7,8 @@ fine-tunes on nuPlan's training split; seeds 100-111 for the shipped Pluto-like
 weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
 augmentation of the backbone's own training: off, worse on validation at N = 2; ``--speed-warped N``
 N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1;
-``--speed-warped-targets start`` supervises those copies over their first second only), sum
+``--speed-warped-targets start`` supervises those copies over their first second only, ``start-held`` so
+with their speed held, no return to the logged one), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
@@ -88,8 +89,9 @@ from .train_backbone import add_backbone_argument
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
-# how the speed-warped copies are supervised: over their whole target, or over its first START_HORIZON only
-WARPED_TARGETS = ("whole", "start")
+# how the speed-warped copies are supervised: over their whole target, over its first START_HORIZON only, or so
+# with the copy's speed held (no return to the logged speed inside that second)
+WARPED_TARGETS = ("whole", "start", "start-held")
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
@@ -107,7 +109,7 @@ class FinetuneSettings:
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
     perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
     speed_warped: int = 0  # speed-warped copies per log sample (the logged drive at another speed); 0: none
-    speed_warped_targets: str = "whole"  # the copies supervised over their whole target, or "start": its first second
+    speed_warped_targets: str = "whole"  # the copies supervised over their whole target, or (start, start-held) its first second
     epochs: int = 5
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
@@ -162,7 +164,8 @@ class FinetuneSettings:
             raise ValueError(f"FinetuneSettings: speed_warped_targets={self.speed_warped_targets!r} sets how the "
                              "speed-warped copies are supervised; speed_warped=0 makes none (use speed_warped >= 1)")
         if self.speed_warped_targets != "whole" and self.history == "self-rollout":
-            raise ValueError("FinetuneSettings: speed_warped_targets='start' with history='self-rollout' is not built: "
+            raise ValueError(f"FinetuneSettings: speed_warped_targets={self.speed_warped_targets!r} with "
+                             "history='self-rollout' is not built: "
                              "the self-rollout samples carry no loss mask to batch with the copies' (use "
                              "history='replay')")
         if self.slot_motion and past_view_of(self.history) != "own":
@@ -214,7 +217,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-warped-targets", choices=WARPED_TARGETS, default=d.speed_warped_targets,
                         help="how the speed-warped copies are supervised: over their whole target (default), or "
                              f"start: over its first {START_HORIZON:g} s only, every term (how a plan starts from the "
-                             "ego's own speed; their later seconds, off the log, no longer answer the traffic)")
+                             "ego's own speed; their later seconds, off the log, no longer answer the traffic); "
+                             "start-held: so, with the copy's speed held instead of returning to the logged speed")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
@@ -419,8 +423,9 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     offsets = replayed_offsets(settings)
     seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
     warped = {"speed_warped": settings.speed_warped}
-    if settings.speed_warped_targets == "start":  # only then a loss mask: every other sample set as before
+    if settings.speed_warped_targets != "whole":  # only then a loss mask: every other sample set as before
         warped["warped_steps"] = round(START_HORIZON / DT)
+        warped["warp_held"] = settings.speed_warped_targets == "start-held"
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view, **warped)
                                    for log in seen)
     if settings.drivable_weight > 0:  # each log's samples with the outside-distance map around their pose
