@@ -8,7 +8,7 @@ weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
 augmentation of the backbone's own training: off, worse on validation at N = 2; ``--speed-warped N``
 N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1;
 ``--speed-warped-targets start`` supervises those copies over their first second only, ``start-held`` so
-with their speed held, no return to the logged one), sum
+with their speed held, no return to the logged one: both worse on validation, R -3.7 and -4.6), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
