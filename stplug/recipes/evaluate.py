@@ -12,7 +12,7 @@ from typing import Any
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
-from stplug.sim.report import comfort_table, commonroad_table, markdown_table, write_csv
+from stplug.sim.report import comfort_table, commonroad_table, markdown_table, points_lost_table, write_csv
 
 from stplug.files import AdapterFileError, read_adapter
 from stplug.utils.arguments import (existing_file, existing_folder, new_file, positive_float, positive_int, seeds_text,
@@ -109,5 +109,9 @@ def main(argv: list[str] | None = None) -> None:
         print()
         print("Share of scenarios keeping each of nuPlan's comfort bounds (x100):")
         print(comfort_table(rows))
+        print()
+        print("CLS points lost to each scored metric (x100, mean over the drives; with Score they add to 100; "
+              "a multiplier takes what the product before it loses, so a drive scored 0 loses all to it):")
+        print(points_lost_table(rows))
     if args.csv is not None:
         print(f"\nEvery scenario's metrics: {args.csv}")

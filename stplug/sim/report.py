@@ -4,6 +4,7 @@
     print(markdown_table(results))            # one row per planner and mode
     print(markdown_table(results, by_type=True))
     write_csv(results, "report/closed_loop.csv")
+    print(points_lost_table(results))         # where each planner's missing CLS points are
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ COLUMNS = {  # table column -> metric (x100)
     "TTC": "time_to_collision_within_bound",
 }
 COMMONROAD_COLUMNS = ("DIST", "JERK", "FCT", "SCT")
+LOSS_LABELS = {**{metric: column for column, metric in COLUMNS.items()}, "ego_is_making_progress": "Making progress"}
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,60 @@ def comfort_table(rows: Sequence[Row]) -> str:
         cells = [planner, mode, str(len(members)),
                  f"{100 * np.mean([m.metrics['ego_is_comfortable'] for m in members]):.2f}",
                  *(f"{100 * np.mean([m.metrics[COMFORT_BOUND_PREFIX + t] for m in members]):.2f}" for t in COMFORT_TERMS)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+FAILED = "planner failure"  # a drive whose planner failed scores 0 whatever its metrics: all its points
+SCORE_TOLERANCE = 1e-5  # how far a row's score may be from the CLS of its metrics (write_csv keeps 6 digits)
+
+
+def points_lost(metrics: Mapping[str, float], failed: bool = False) -> dict[str, float]:
+    """Where one drive's CLS went: {metric or FAILED: the share of a perfect 1 lost to it}; with the score they
+    add to 1 exactly.
+
+    CLS = (product of the multipliers m_1 .. m_k, registration order) x (weighted mean of the weighted metrics),
+    so 1 - CLS = sum_i m_1 ... m_(i-1) (1 - m_i) + M sum_j w_j (1 - x_j) / W, M the product, W the weights' sum:
+    each multiplier takes what the product so far loses by it (a drive scored 0 by a collision loses everything
+    to the collision, whatever its comfort), each weighted metric its weighted shortfall times M."""
+    from .metrics import METRICS
+
+    if failed:
+        return {FAILED: 1.0}
+    multipliers = [n for n, spec in METRICS.items() if spec.role == "multiplier"]
+    weighted = {n: spec.weight for n, spec in METRICS.items() if spec.role == "weighted"}
+    missing = [n for n in [*multipliers, *weighted, "score"] if n not in metrics]
+    if missing:
+        raise ValueError(f"points_lost needs every scored metric of the drive; missing {missing}")
+    lost: dict[str, float] = {}
+    product = 1.0
+    for name in multipliers:
+        lost[name] = product * (1.0 - metrics[name])
+        product *= metrics[name]
+    total = sum(weighted.values())
+    for name, weight in weighted.items():
+        lost[name] = product * weight * (1.0 - metrics[name]) / total if total else 0.0
+    if abs(1.0 - sum(lost.values()) - metrics["score"]) > SCORE_TOLERANCE:
+        raise ValueError(f"the drive's score {metrics['score']!r} is not the CLS of its metrics "
+                         f"({1.0 - sum(lost.values())!r}): a score changed after scoring?")
+    return lost
+
+
+def points_lost_table(rows: Sequence[Row]) -> str:
+    """Per planner and mode, the CLS points (x100, mean over the drives) lost to each scored metric: with the
+    score they add to 100 (points_lost), so the columns say where a planner's missing points are."""
+    groups = grouped(rows)
+    if not groups:
+        return "(no results)"
+    losses = {key: [points_lost(m.metrics, m.error is not None) for m in members] for key, members in groups.items()}
+    names = list(dict.fromkeys(n for per_drive in losses.values() for lost in per_drive for n in lost))
+    head = ["planner", "mode", "n", "Score", *(LOSS_LABELS.get(n, n) for n in names)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (planner, mode), members in groups.items():
+        per_drive = losses[(planner, mode)]
+        score = 100 * np.mean([0.0 if m.error is not None else m.metrics["score"] for m in members])
+        cells = [planner, mode, str(len(members)), f"{score:.2f}",
+                 *(f"{100 * np.mean([lost.get(n, 0.0) for lost in per_drive]):.2f}" for n in names)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
