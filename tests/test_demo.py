@@ -46,6 +46,8 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
         assert f"| {planner} | NR |" in table and f"| {planner} | R |" in table
     assert "adapter - backbone" in table and "adapter - adapter without history" in table
     assert "paired bootstrap interval" in table
+    points = table.split("## Where the points go")[1].split("## Per scenario type")[0]
+    assert "| Score | Collisions |" in points and all(f"| {planner} | R |" in points for planner in planners)
     assert (out / "closed_loop.csv").read_text().count("\n") == 1 + len(planners) * 2 * 3
     control = json.loads((out / "no_history" / "adapter" / "adapter_config.json").read_text())
     assert control["config"]["interval"] == 20

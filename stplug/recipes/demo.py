@@ -35,7 +35,7 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.perception import Perceiving
-from stplug.sim.report import Row, evaluate, markdown_table, write_csv
+from stplug.sim.report import Row, evaluate, markdown_table, points_lost_table, write_csv
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import command_line, output_folder, seeds_text
 
@@ -149,7 +149,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}"
             f"{perception_note(dropout, occlusion)}\n\n"
             f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
-            + f"\n\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
+            + f"\n\n## Where the points go\n\nCLS points lost to each scored metric (x100, mean over the drives; "
+            f"with Score they add to 100; stplug.sim.report.points_lost):\n\n{points_lost_table(rows)}\n"
+            + f"\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
     print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
