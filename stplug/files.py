@@ -98,7 +98,7 @@ def frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> 
 
 
 def legacy_frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> str:
-    """The frozen-weights digest adapter files recorded from 0.x commit 8057842 until 473c017 (2026-12-21): per
+    """The frozen-weights digest adapter files recorded from commit 8057842 until 473c017 (2026-12-21): per
     tensor in sorted name order, "name:dtype:[shape]" then its raw bytes. Those files' ``planner_sha256`` is of
     this form; load_adapter compares it too, so that an adapter on the very weights it was fine-tuned on does
     not warn because the digest's scheme changed."""

@@ -137,8 +137,8 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
     docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames). ``warped_steps``: the
     speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
-    sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate held
-at their scale over the future (SpeedWarp.held), no return to the logged speed."""
+    sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate
+    held at their scale over the future (SpeedWarp.held), no return to the logged speed."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
