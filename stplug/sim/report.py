@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..conventions import COMFORT_TERMS
-from .metrics import score_rollout
+from .metrics import METRICS, score_rollout
 from .metrics.nuplan import COMFORT_BOUND_PREFIX
 from .observation import Planner
 from .world import Log, run_closed_loop
@@ -131,8 +131,6 @@ def points_lost(metrics: Mapping[str, float], failed: bool = False) -> dict[str,
     so 1 - CLS = sum_i m_1 ... m_(i-1) (1 - m_i) + M sum_j w_j (1 - x_j) / W, M the product, W the weights' sum:
     each multiplier takes what the product so far loses by it (a drive scored 0 by a collision loses everything
     to the collision, whatever its comfort), each weighted metric its weighted shortfall times M."""
-    from .metrics import METRICS
-
     if failed:
         return {FAILED: 1.0}
     multipliers = [n for n, spec in METRICS.items() if spec.role == "multiplier"]
