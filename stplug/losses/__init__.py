@@ -78,7 +78,8 @@ class PlanningLoss:
     heading channels, or from the positions where there are none.
     batch["loss_mask"] (b, T) bool, optional: the steps every term may supervise (within the target mask),
     e.g. only the first second of speed-warped copies; the supervised candidate is still chosen by
-    ``target_index`` from the whole target (for the selector, from the supervised steps).
+    ``target_index`` from the whole target (for the selector, from the supervised steps). The terms that read no
+    target (the comfort hinge, consistency) still see the whole plan.
     cross_track_weight > 0 adds the cross-track term on the same candidate: the mean distance (m) of its positions
     to the ground truth's path (the present pose and the target's valid points), over the target's valid steps
     (stplug.losses.cross_track): a restoring force towards the expert's path, whatever the plan's timing, that
