@@ -88,12 +88,17 @@ def _in_modules(name: str, paths: tuple[str, ...]) -> bool:
     return any(name == p or name.startswith(p + ".") for p in paths)
 
 
+def _frozen_state(planner: nn.Module, trained: tuple[str, ...]) -> dict[str, Tensor]:
+    """The planner's parameters and buffers outside the module paths ``trained``: what its weights digest covers."""
+    return {name: t for name, t in planner.state_dict().items() if not _in_modules(name, trained)}
+
+
 def frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = ()) -> str:
     """SHA-256 of the planner's parameters and buffers (names, dtypes, shapes and values), leaving out those
     under the module paths ``trained``: for train_modules the adapter runs its own copies (saved in its file),
     so the planner's originals there do not change what the adapted model computes."""
     h = hashlib.sha256()
-    update_digest(h, {name: t for name, t in planner.state_dict().items() if not _in_modules(name, trained)})
+    update_digest(h, _frozen_state(planner, trained))
     return h.hexdigest()
 
 
@@ -103,9 +108,7 @@ def legacy_frozen_weights_digest(planner: nn.Module, trained: tuple[str, ...] = 
     this form; load_adapter compares it too, so that an adapter on the very weights it was fine-tuned on does
     not warn because the digest's scheme changed."""
     h = hashlib.sha256()
-    for name, tensor in sorted(planner.state_dict().items()):
-        if _in_modules(name, trained):
-            continue
+    for name, tensor in sorted(_frozen_state(planner, trained).items()):
         value = tensor.detach().contiguous().cpu()
         h.update(f"{name}:{value.dtype}:{list(value.shape)}".encode())
         h.update(value.reshape(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..conventions import COMFORT_TERMS
-from .metrics import METRICS, score_rollout
+from .metrics import score_rollout, scored_metrics
 from .metrics.nuplan import COMFORT_BOUND_PREFIX
 from .observation import Planner
 from .world import Log, run_closed_loop
@@ -133,8 +133,7 @@ def points_lost(metrics: Mapping[str, float], failed: bool = False) -> dict[str,
     to the collision, whatever its comfort), each weighted metric its weighted shortfall times M."""
     if failed:
         return {FAILED: 1.0}
-    multipliers = [n for n, spec in METRICS.items() if spec.role == "multiplier"]
-    weighted = {n: spec.weight for n, spec in METRICS.items() if spec.role == "weighted"}
+    multipliers, weighted = scored_metrics("multiplier"), scored_metrics("weighted")
     missing = [n for n in [*multipliers, *weighted, "score"] if n not in metrics]
     if missing:
         raise ValueError(f"points_lost needs every scored metric of the drive; missing {missing}")

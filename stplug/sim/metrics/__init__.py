@@ -6,11 +6,11 @@ commonroad.py register their metrics, score.py combines them per scenario.
 
 from __future__ import annotations
 
-from .base import METRICS, MetricSpec, RolloutRecord, register_metric, unregister_metric
+from .base import METRICS, MetricSpec, RolloutRecord, register_metric, scored_metrics, unregister_metric
 from .commonroad import commonroad_metrics
 from .score import ScenarioScore, closed_loop_score, rollout_record, score_rollout
 
 __all__ = [
     "METRICS", "MetricSpec", "RolloutRecord", "ScenarioScore", "closed_loop_score", "commonroad_metrics",
-    "register_metric", "rollout_record", "score_rollout", "unregister_metric",
+    "register_metric", "rollout_record", "score_rollout", "scored_metrics", "unregister_metric",
 ]

@@ -78,6 +78,12 @@ class MetricSpec:
 METRICS: dict[str, MetricSpec] = {}
 
 
+def scored_metrics(role: Role) -> dict[str, float]:
+    """{name: weight} of the registered metrics of ``role`` ("multiplier" or "weighted"), in registration order:
+    what the CLS combines (stplug.sim.metrics.score) and what its points split names (stplug.sim.report)."""
+    return {name: spec.weight for name, spec in METRICS.items() if spec.role == role}
+
+
 def register_metric(name: str, role: Role, weight: float = 0.0) -> Callable[[Metric], Metric]:
     """Decorator: register ``compute(record) -> float`` under ``name`` (a ``weighted`` role needs a weight > 0)."""
     if role not in ROLES:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from ..scenarios import route_baseline
 from ..world import Rollout
 from . import commonroad, nuplan  # noqa: F401  (register their metrics)
-from .base import METRICS, RolloutRecord
+from .base import METRICS, RolloutRecord, scored_metrics
 from .nuplan import Collision, found_collisions, progress_along
 
 
@@ -35,13 +35,13 @@ def closed_loop_score(record: RolloutRecord) -> ScenarioScore:
             raise ValueError(f"metric {name!r} ({spec.role}) returned None; only reported metrics may not apply")
         if value is not None:
             metrics[name] = value
-    multiplier, weighted, total_weight = 1.0, 0.0, 0.0
-    for name, spec in METRICS.items():
-        if spec.role == "multiplier":
-            multiplier *= metrics[name]
-        elif spec.role == "weighted":
-            weighted += spec.weight * metrics[name]
-            total_weight += spec.weight
+    multiplier, weighted = 1.0, 0.0
+    for name in scored_metrics("multiplier"):
+        multiplier *= metrics[name]
+    weights = scored_metrics("weighted")
+    for name, weight in weights.items():
+        weighted += weight * metrics[name]
+    total_weight = sum(weights.values())
     metrics["score"] = multiplier * (weighted / total_weight if total_weight else 1.0)
     return ScenarioScore(metrics, record.memo(found_collisions))
 
