@@ -74,3 +74,22 @@ def test_a_backbone_may_only_default_the_settings_meant_for_it() -> None:
     assert get_backbone("pgp").finetune_default("speed_weight") == 0.0
     with pytest.raises(KeyError, match="'epochs' is not a backbone-defaulted"):
         BACKBONE.finetune_default("epochs")
+
+
+def test_replace_lets_a_changed_backbone_bring_its_own_defaults() -> None:
+    """dataclasses.replace keeps a resolved default across a backbone change; FinetuneSettings.replace does not,
+    and keeps a value that was set by hand."""
+    pluto = FinetuneSettings()
+    assert dataclasses.replace(pluto, backbone="pgp").speed_weight == 1.0  # the trap the method is for
+    moved = pluto.replace(backbone="pgp")
+    assert moved.backbone == "pgp" and moved.speed_weight == 0.0
+    resolve(moved)  # the PGP-like loss accepts it
+    assert moved.replace(backbone="pluto").speed_weight == 1.0  # and back
+    assert FinetuneSettings(speed_weight=0.3).replace(backbone="pgp").speed_weight == 0.3  # set by hand: kept
+    assert pluto.replace(backbone="pgp", speed_weight=0.5).speed_weight == 0.5  # named in the change: wins
+    same = pluto.replace(interval=20)
+    assert same == dataclasses.replace(pluto, interval=20) and same.speed_weight == 1.0
+    for name in FINETUNE_DEFAULTED:  # every backbone-defaulted setting follows, not just the speed weight
+        assert getattr(moved, name) == get_backbone("pgp").finetune_default(name)
+    with pytest.raises(TypeError):
+        pluto.replace(no_such_setting=1)

@@ -41,7 +41,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import as_completed
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -218,7 +218,7 @@ def configurations(base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence
             changes: dict[str, Any] = {}
             for name, value in sorted(zip(names, values), key=lambda nv: nv[0] == "comfort_weight"):
                 changes.update(_typed(name, value))  # an explicit comfort_weight wins over comfort=...
-            settings = replace(base, **changes)
+            settings = base.replace(**changes)
             label = " ".join(f"{n}={v}" for n, v in zip(names, values)) or "default"
             out.setdefault(settings, label)
     return [(label, settings) for settings, label in out.items()]
@@ -503,7 +503,7 @@ def main(argv: list[str] | None = None) -> None:
                             perception_occlusion=occlusion)
     types = tuple(args.types)
     if args.quick:
-        base = replace(base, finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
+        base = base.replace(finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
         types = tuple(QUICK["types"])  # type: ignore[arg-type]
         grids: list[dict[str, tuple[str, ...]]] = [{"interval": ("10", "20")}]
     elif args.paper:
@@ -526,7 +526,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.versus and args.versus not in dict(configs):
         parser.error(f"--versus {args.versus!r} is not a configuration of this grid; its labels: "
                      f"{', '.join(repr(label) for label, _ in configs)}")
-    runs = {label: [Run(replace(s, seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
+    runs = {label: [Run(s.replace(seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
     reference = Run(FinetuneSettings(backbone=base.backbone, weights=base.weights), evaluation, types, sha,
                     fine_tune=False)
     started = time.perf_counter()

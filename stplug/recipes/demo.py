@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +109,7 @@ def main(argv: list[str] | None = None) -> None:
                              f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself")
         demo_commonroad.main(args, settings, backbone, weights, train_seeds, sys.argv[2:] if argv is None else argv)
         return
-    control = replace(settings, interval=NO_HISTORY_INTERVAL)
+    control = settings.replace(interval=NO_HISTORY_INTERVAL)
 
     started = time.perf_counter()
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)

@@ -58,6 +58,7 @@ import itertools
 import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
+from dataclasses import replace as replace_fields
 from pathlib import Path
 from typing import Any
 
@@ -191,6 +192,21 @@ class FinetuneSettings:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def replace(self, **changes: Any) -> "FinetuneSettings":
+        """These settings with ``changes`` (as ``dataclasses.replace``), a changed backbone's defaults followed.
+
+        A backbone-defaulted setting (FINETUNE_DEFAULTED) is resolved when the settings are made, so
+        ``dataclasses.replace(settings, backbone="pgp")`` would keep the Pluto-like backbone's speed-profile weight,
+        which the PGP-like backbone's loss refuses. Here each such setting that holds the old backbone's default and
+        is not among ``changes`` takes the new backbone's default instead; one set to another value is kept.
+        """
+        if changes.get("backbone", self.backbone) != self.backbone:
+            old = get_backbone(self.backbone)
+            for name in FINETUNE_DEFAULTED:
+                if name not in changes and getattr(self, name) == old.finetune_default(name):
+                    changes[name] = None  # None: the new backbone's own default (__post_init__)
+        return replace_fields(self, **changes)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "FinetuneSettings":
