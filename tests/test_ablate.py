@@ -395,3 +395,25 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
     again = _ablate(out, cache)  # without --shard: everything cached, the same table
     assert again.returncode == 0 and "5 of 5 runs cached" in again.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]
+
+
+def test_self_rollout_data_is_prepared_only_for_the_runs_that_will_fine_tune(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_all fills the self-rollout cache before dealing runs to workers, for runs without a kept adapter only."""
+    import stplug.recipes.ablate as ablate
+
+    asked: list[tuple[list[FinetuneSettings], tuple[str, ...], int]] = []
+    monkeypatch.setattr(ablate, "cache_self_rollouts",
+                        lambda settings, types, workers: asked.append((list(settings), types, workers)) or 1)
+    evaluation = EvalSet(("changing_lane",), (300,))
+    rollout = [Run(FinetuneSettings(history="self-rollout", seed=k), evaluation, ("changing_lane",), "abc")
+               for k in (0, 1)]
+    backbone_run = Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc", fine_tune=False)
+    kept = tmp_path / rollout[1].finetune_key()
+    kept.mkdir()
+    (kept / ablate.TRAINING_RECORD).write_text("[]")  # seed 1's adapter is kept: it will not fine-tune
+    assert ablate.self_rollouts_first(rollout + [backbone_run], tmp_path, workers=2) == 1
+    assert asked == [([rollout[0].settings], ("changing_lane",), 2)]
+    asked.clear()
+    assert ablate.self_rollouts_first([rollout[1], backbone_run], tmp_path, workers=2) == 0
+    assert asked == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -146,3 +147,33 @@ def test_finetuning_with_driven_self_rollout_labels(cache: Path, tmp_path: Path)
                                 progress=False)
         assert done.samples == 2 * len(range(0, int(SHORT / 0.1) + 1, SELF_ROLLOUT_STRIDE))
     assert len(list((cache / "self_rollout").glob("*.npz"))) == 2  # one entry per mode
+
+
+def test_a_self_rollout_set_is_driven_once_in_shares_and_then_only_read(cache: Path, logs: list,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """cache_self_rollouts (what `stplug ablate` runs before its workers) writes one entry per scenario for each
+    distinct data set, its scenarios split between two processes; a fine-tuning then drives nothing."""
+    import stplug.recipes.self_rollout as module
+    from stplug.recipes.finetune import cache_self_rollouts
+
+    types = ["following_lane_with_lead", "starting_left_turn"]
+    sets = [FinetuneSettings(history="self-rollout", finetune_seeds="100", seed=k) for k in (0, 1)]  # one data set
+    plain = FinetuneSettings(finetune_seeds="100")  # no self-rollout: nothing to drive
+    assert cache_self_rollouts(sets + [plain], types, workers=2, duration=SHORT) == 1
+    assert len(list((cache / "self_rollout").glob("*.npz"))) == len(types)
+    assert cache_self_rollouts([plain], types, workers=2, duration=SHORT) == 0
+
+    def must_not_drive(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the self-rollout cache was filled beforehand: nothing should be driven again")
+
+    backbone = get_backbone("pluto")
+    sha = hashlib.sha256(backbone.weights.read_bytes()).hexdigest()
+    with monkeypatch.context() as patched:
+        patched.setattr(module, "run_closed_loop", must_not_drive)
+        read = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE)
+    monkeypatch.setenv("STPLUG_CACHE", str(cache.parent / "fresh"))  # the same set driven in one pass
+    fresh = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE)
+    for a, b in zip(read, fresh):  # each share batched alone: equal up to the planner's float rounding
+        assert np.array_equal(a.frames, b.frames)
+        assert np.allclose(a.log.ego.array, b.log.ego.array, atol=1e-4)
+        assert np.allclose(a.futures.array, b.futures.array, atol=1e-3)

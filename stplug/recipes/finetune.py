@@ -385,6 +385,48 @@ def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any],
     return backbone.visited_samples(visits, past_offsets, "own")
 
 
+def self_rollout_key(settings: FinetuneSettings) -> tuple[Any, ...]:
+    """What a self-rollout data set depends on: settings with one key share the driven and labelled scenarios."""
+    return (settings.backbone, settings.weights, settings.finetune_seeds, settings.rollout_labels,
+            settings.rollout_reactive)
+
+
+def _self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
+                        duration: float | None = None) -> None:
+    """Drive and label (into the self-rollout cache) every ``shares``-th fine-tuning scenario of ``settings``
+    from the ``share``-th on; a worker's job of cache_self_rollouts."""
+    backbone, weights, seeds = resolve(settings)
+    logs = logs_for(types, seeds, "fine-tuning logs", duration if duration is not None else backbone.log_duration,
+                    workers=1, progress=False)[share::shares]
+    sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
+    self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE,
+                        labels=settings.rollout_labels, reactive=settings.rollout_reactive)
+
+
+def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[str], workers: int,
+                        duration: float | None = None) -> int:
+    """Fill the self-rollout cache of each distinct self-rollout data set among ``settings`` (self_rollout_key; the
+    logs of ``types`` x each one's fine-tuning seeds, ``duration`` s or the backbone's) before their fine-tunings run
+    side by side, each set's scenarios dealt to ``workers`` processes of one torch
+    thread: otherwise every fine-tuning that finds the cache empty drives and labels the whole set itself (two
+    ``stplug ablate`` workers each spent about 10 minutes on the same 168 scenarios). Returns how many sets.
+
+    A share's closed loop batches fewer scenarios side by side than one pass over all would, so its network
+    outputs differ at the float rounding level (stplug.recipes.workers.evaluate_in_workers says the same of
+    evaluation); the cache is keyed by the weights and the scenarios, not by the batching."""
+    from .workers import worker_pool
+
+    distinct = {self_rollout_key(s): s for s in settings if s.history == "self-rollout"}
+    if not distinct:
+        return 0
+    with worker_pool(workers) as pool:
+        jobs = [pool.submit(_self_rollout_share, s, tuple(types), k, workers, duration)
+                for s in distinct.values() for k in range(workers)]
+        for job in jobs:
+            job.result()
+    return len(distinct)
+
+
 def frozen_samples(backbone: Backbone, model: stplug.STModel, groups: Iterable[list[Any]],
                    chunk: int = FROZEN_CHUNK, plan_offset: int | None = None) -> list[Any]:
     """The samples of ``groups`` (in order) with what the frozen backbone computes of them done once: its
