@@ -379,13 +379,17 @@ def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any],
     """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
     if backbone.visited_samples is None:
         raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
+    return backbone.visited_samples(_visits(backbone, weights, logs, labels, reactive), past_offsets, "own")
+
+
+def _visits(backbone: Backbone, weights: Path, logs: Sequence[Any], labels: str, reactive: bool) -> list[Any]:
+    """The self-rollout visits of ``logs`` for the weight file ``weights`` (from the cache, or driven now)."""
     sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
-    visits = self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels,
-                                 reactive=reactive)
-    return backbone.visited_samples(visits, past_offsets, "own")
+    return self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels,
+                               reactive=reactive)
 
 
-def self_rollout_key(settings: FinetuneSettings) -> tuple[Any, ...]:
+def self_rollout_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
     """What a self-rollout data set depends on: settings with one key share the driven and labelled scenarios."""
     return (settings.backbone, settings.weights, settings.finetune_seeds, settings.rollout_labels,
             settings.rollout_reactive)
@@ -398,14 +402,12 @@ def _self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share:
     backbone, weights, seeds = resolve(settings)
     logs = logs_for(types, seeds, "fine-tuning logs", duration if duration is not None else backbone.log_duration,
                     workers=1, progress=False)[share::shares]
-    sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
-    self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE,
-                        labels=settings.rollout_labels, reactive=settings.rollout_reactive)
+    _visits(backbone, weights, logs, settings.rollout_labels, settings.rollout_reactive)
 
 
 def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[str], workers: int,
                         duration: float | None = None) -> int:
-    """Fill the self-rollout cache of each distinct self-rollout data set among ``settings`` (self_rollout_key; the
+    """Fill the self-rollout cache of each distinct self-rollout data set among ``settings`` (self_rollout_data_set; the
     logs of ``types`` x each one's fine-tuning seeds, ``duration`` s or the backbone's) before their fine-tunings run
     side by side, each set's scenarios dealt to ``workers`` processes of one torch
     thread: otherwise every fine-tuning that finds the cache empty drives and labels the whole set itself (two
@@ -416,7 +418,7 @@ def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[st
     evaluation); the cache is keyed by the weights and the scenarios, not by the batching."""
     from .workers import worker_pool
 
-    distinct = {self_rollout_key(s): s for s in settings if s.history == "self-rollout"}
+    distinct = {self_rollout_data_set(s): s for s in settings if s.history == "self-rollout"}
     if not distinct:
         return 0
     with worker_pool(workers) as pool:
