@@ -74,6 +74,15 @@ def test_the_finetune_cache_benchmark_prints_each_epoch_against_the_backbone(tmp
         assert figure(re.escape(line) + r" +[0-9.]+ s += " + NUMBER + " x backbone epoch", out) > 0
 
 
+def test_the_self_rollout_preparation_benchmark_prints_its_ratio_and_one_entry_per_scenario(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "self_rollout_prep.py", "--types", "following_lane_with_lead", "starting_left_turn",
+                        "--duration", "2", "--labels", "plan")
+    assert figure(r"^" + NUMBER + " scenarios", out) == 2
+    assert figure(r"whole set \(before\) +[0-9.]+ s +cache entries " + NUMBER, out) == 2
+    assert figure(r"dealt to the workers +[0-9.]+ s +cache entries " + NUMBER, out) == 2
+    assert figure(r"= " + NUMBER + " x before", out) > 0
+
+
 @pytest.mark.skipif(not COMMONROAD_FILES, reason="the shared CommonRoad files are absent")
 def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) -> None:
     folder = tmp_path / "files"

@@ -395,7 +395,7 @@ def self_rollout_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
             settings.rollout_reactive)
 
 
-def _self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
+def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
                         duration: float | None = None) -> None:
     """Drive and label (into the self-rollout cache) every ``shares``-th fine-tuning scenario of ``settings``
     from the ``share``-th on; a worker's job of cache_self_rollouts."""
@@ -422,7 +422,7 @@ def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[st
     if not distinct:
         return 0
     with worker_pool(workers) as pool:
-        jobs = [pool.submit(_self_rollout_share, s, tuple(types), k, workers, duration)
+        jobs = [pool.submit(self_rollout_share, s, tuple(types), k, workers, duration)
                 for s in distinct.values() for k in range(workers)]
         for job in jobs:
             job.result()
