@@ -177,3 +177,16 @@ def test_a_self_rollout_set_is_driven_once_in_shares_and_then_only_read(cache: P
         assert np.array_equal(a.frames, b.frames)
         assert np.allclose(a.log.ego.array, b.log.ego.array, atol=1e-4)
         assert np.allclose(a.futures.array, b.futures.array, atol=1e-3)
+
+
+def test_the_shipped_weights_named_or_left_to_their_default_are_one_self_rollout_set() -> None:
+    from stplug.recipes.finetune import self_rollout_data_set
+
+    backbone = get_backbone("pluto")
+    default = FinetuneSettings(history="self-rollout")
+    named = FinetuneSettings(history="self-rollout", weights=str(backbone.weights), finetune_seeds=backbone.train_seeds)
+    assert self_rollout_data_set(default) == self_rollout_data_set(named)
+    assert self_rollout_data_set(default) != self_rollout_data_set(FinetuneSettings(history="self-rollout",
+                                                                                    rollout_labels="driven"))
+    assert self_rollout_data_set(default) != self_rollout_data_set(FinetuneSettings(history="self-rollout",
+                                                                                    finetune_seeds="100"))

@@ -86,6 +86,7 @@ from .registry import FINETUNE_DEFAULTED, Backbone, backbone_names, get_backbone
 from .self_rollout import LABELS as ROLLOUT_LABELS
 from .self_rollout import self_rollout_visits
 from .train_backbone import add_backbone_argument
+from .workers import worker_pool
 
 WINDOW = 20  # frames of history the pool spans (2 s at 10 Hz)
 COMFORT_CHOICES = ("hinge", "relative")
@@ -390,9 +391,10 @@ def _visits(backbone: Backbone, weights: Path, logs: Sequence[Any], labels: str,
 
 
 def self_rollout_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
-    """What a self-rollout data set depends on: settings with one key share the driven and labelled scenarios."""
-    return (settings.backbone, settings.weights, settings.finetune_seeds, settings.rollout_labels,
-            settings.rollout_reactive)
+    """What a self-rollout data set depends on: settings with one key share the driven and labelled scenarios
+    (weights and seeds as resolved, so the shipped file named or left to its default is one set)."""
+    backbone, weights, seeds = resolve(settings)
+    return (backbone.name, weights.resolve(), tuple(seeds), settings.rollout_labels, settings.rollout_reactive)
 
 
 def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
@@ -416,8 +418,6 @@ def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[st
     A share's closed loop batches fewer scenarios side by side than one pass over all would, so its network
     outputs differ at the float rounding level (stplug.recipes.workers.evaluate_in_workers says the same of
     evaluation); the cache is keyed by the weights and the scenarios, not by the batching."""
-    from .workers import worker_pool
-
     distinct = {self_rollout_data_set(s): s for s in settings if s.history == "self-rollout"}
     if not distinct:
         return 0
