@@ -62,9 +62,11 @@ class PlutoLoss(PlanningLoss):
 
 
 def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
-             speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False) -> list[dict[str, Any]]:
+             speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
+             warp_targets: str = "log") -> list[dict[str, Any]]:
     return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view,  # type: ignore[return-value]
-                        speed_warped=speed_warped, warped_steps=warped_steps, warp_held=warp_held)
+                        speed_warped=speed_warped, warped_steps=warped_steps, warp_held=warp_held,
+                        warp_targets=warp_targets)
 
 
 def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:

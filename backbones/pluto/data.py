@@ -21,7 +21,9 @@ whatever its own. With ``warped_steps`` set, every sample carries a "loss_mask" 
 logged samples and their perturbed copies, only the first ``warped_steps`` for the speed-warped copies, so
 the copies teach only how a plan starts from the ego's own speed (their later seconds, a few metres off the
 log, no longer answer the traffic); the target mask still names the whole target, from which Pluto's
-supervised candidate is chosen (stplug.losses.PlanningLoss).
+supervised candidate is chosen (stplug.losses.PlanningLoss). With ``warp_targets="expert"`` a copy's target
+is instead what the embedded expert drives from the warped state, the log's agents replaying (.warp_labels):
+it starts from the copy's speed and answers the traffic, so it is supervised whole.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, features_in_present_frame, future_target
 from .speed_warp import SpeedWarp, draw_scale
+from .warp_labels import expert_warp_futures
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
@@ -53,6 +56,7 @@ PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
 SPEED_WARP_STREAM = 4242  # random stream of the speed warps' scales
+WARP_TARGETS = ("log", "expert")  # the speed-warped copies' targets: the re-timed log, or the expert's drive
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
@@ -132,25 +136,39 @@ def _with_loss_mask(sample: dict[str, object], steps: int | None) -> dict[str, o
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False) -> list[dict[str, object]]:
+                speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
+                warp_targets: str = "log") -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies and
     ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
     docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames). ``warped_steps``: the
     speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
     sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate
-    held at their scale over the future (SpeedWarp.held), no return to the logged speed."""
+    held at their scale over the future (SpeedWarp.held), no return to the logged speed. ``warp_targets``: the
+    copies' targets, "log" (the logged path re-timed, SpeedWarp.future) or "expert" (what the expert drives from
+    the warped state, .warp_labels)."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
     if warped_steps is not None and not 1 <= warped_steps <= cfg.future_steps:
         raise ValueError(f"warped_steps must be 1 .. {cfg.future_steps} target steps (or None: all), got {warped_steps}")
+    if warp_targets not in WARP_TARGETS:
+        raise ValueError(f"warp_targets must be one of {WARP_TARGETS}, got {warp_targets!r}")
+    if warp_targets == "expert" and (warped_steps is not None or warp_held):
+        raise ValueError("speed-warped copies with the expert's targets are supervised whole and never held "
+                         f"(got warped_steps={warped_steps}, warp_held={warp_held})")
     masked = warped_steps is not None
     offsets = as_offsets(past_offsets)
     samples = []
     end = log.start + int(round(log.scenario.duration / DT))
+    frames = range(log.start, end + 1, stride)
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
     warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
-    for frame in range(log.start, end + 1, stride):
+    warps = [[SpeedWarp(log, frame, draw_scale(warp_rng), held=warp_held) for _ in range(speed_warped)]
+             for frame in frames]  # drawn in the order the copies are made
+    if warp_targets == "expert":  # one batch of branches for the whole log (cached)
+        driven = expert_warp_futures(log, [w for per_frame in warps for w in per_frame])
+        expert_futures = iter(driven[k] for k in range(len(driven)))
+    for frame, frame_warps in zip(frames, warps):
         obs = log.observation(frame)
         future = log.ego[frame + 1 : frame + 1 + cfg.future_steps]
         variants = [(obs, future)] + [perturb(obs, future, rng) for _ in range(perturbed)]
@@ -158,10 +176,10 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
             sample = _sample(log, frame, view, view_future, cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
             samples.append(_with_loss_mask(sample, None) if masked else sample)
-        for _ in range(speed_warped):
-            warp = SpeedWarp(log, frame, draw_scale(warp_rng), held=warp_held)
+        for warp in frame_warps:
             view = warp.observation()
-            sample = _sample(log, frame, view, warp.future(cfg.future_steps), cfg)
+            warped_future = next(expert_futures) if warp_targets == "expert" else warp.future(cfg.future_steps)
+            sample = _sample(log, frame, view, warped_future[: cfg.future_steps], cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
                      warp.past_observation)
             samples.append(_with_loss_mask(sample, warped_steps) if masked else sample)
@@ -207,8 +225,9 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
 def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                  past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
                  speed_warped: int = 0, warped_steps: int | None = None,
-                 warp_held: bool = False) -> list[dict[str, object]]:
+                 warp_held: bool = False, warp_targets: str = "log") -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps, warp_held)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps, warp_held,
+                           warp_targets)
     return out

@@ -93,7 +93,8 @@ COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 # how the speed-warped copies are supervised: over their whole target, over its first START_HORIZON only, or so
 # with the copy's speed held (no return to the logged speed inside that second)
-WARPED_TARGETS = ("whole", "start", "start-held")
+WARPED_TARGETS = ("whole", "start", "start-held", "expert")
+MASKED_WARPED_TARGETS = ("start", "start-held")  # the copies supervised over their first second only
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
 PAST_VIEW = {"recentred": "current"}  # the past view of a history source; the others: "own"
@@ -165,7 +166,7 @@ class FinetuneSettings:
         if self.speed_warped_targets != "whole" and self.speed_warped == 0:
             raise ValueError(f"FinetuneSettings: speed_warped_targets={self.speed_warped_targets!r} sets how the "
                              "speed-warped copies are supervised; speed_warped=0 makes none (use speed_warped >= 1)")
-        if self.speed_warped_targets != "whole" and self.history == "self-rollout":
+        if self.speed_warped_targets in MASKED_WARPED_TARGETS and self.history == "self-rollout":
             raise ValueError(f"FinetuneSettings: speed_warped_targets={self.speed_warped_targets!r} with "
                              "history='self-rollout' is not built: "
                              "the self-rollout samples carry no loss mask to batch with the copies' (use "
@@ -235,7 +236,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how the speed-warped copies are supervised: over their whole target (default), or "
                              f"start: over its first {START_HORIZON:g} s only, every term (how a plan starts from the "
                              "ego's own speed; their later seconds, off the log, no longer answer the traffic); "
-                             "start-held: so, with the copy's speed held instead of returning to the logged speed")
+                             "start-held: so, with the copy's speed held instead of returning to the logged speed; "
+                             "expert: over the whole of what the embedded expert drives from the warped state instead "
+                             "(the log's agents replaying; stplug.backbones.pluto.warp_labels, cached)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
@@ -483,9 +486,11 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     offsets = replayed_offsets(settings)
     seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
     warped = {"speed_warped": settings.speed_warped}
-    if settings.speed_warped_targets != "whole":  # only then a loss mask: every other sample set as before
+    if settings.speed_warped_targets in MASKED_WARPED_TARGETS:  # only then a loss mask: every other set as before
         warped["warped_steps"] = round(START_HORIZON / DT)
         warped["warp_held"] = settings.speed_warped_targets == "start-held"
+    elif settings.speed_warped_targets == "expert":  # the expert's drive from the warped state, supervised whole
+        warped["warp_targets"] = "expert"
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view, **warped)
                                    for log in seen)
     if settings.drivable_weight > 0:  # each log's samples with the outside-distance map around their pose

@@ -46,7 +46,8 @@ class Backbone:
                   speed_warped=0 copies (the logged drive at another speed around the sample's frame),
                   warped_steps=None (given: the copies supervised over their first that many steps only,
                   a "loss_mask" (T,) on every example), warp_held=False (the copies' speed held, no return to
-                  the logged one)) ->
+                  the logged one), warp_targets="log" ("expert": the copies' targets what the expert drives
+                  from the warped state)) ->
                   training examples {"inputs", "target", "target_mask", "past"?: {offset: inputs},
                   "past_valid"?: {offset: bool}, ...}; past_view
                   "own" (a past frame in its own ego frame) or "current" (re-centred in the present's)
@@ -80,7 +81,7 @@ class Backbone:
     new: Callable[[Any], Any]
     load: Callable[[Path], Any]
     save: Callable[[Any, Path, Mapping[str, Any]], Path]
-    samples: Callable[..., list[Example]]  # (logs, offsets, perturbed, past_view, speed_warped=0, warped_steps=None, warp_held=False)
+    samples: Callable[..., list[Example]]  # (logs, offsets, perturbed, past_view, speed_warped=0, warped_steps=None, warp_held=False, warp_targets="log")
     train: Callable[..., list[dict[str, float]]]
     loss: Callable[[Any, Any], Callable[..., Any]]
     drive: Callable[[Any], Any]

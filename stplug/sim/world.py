@@ -303,10 +303,10 @@ class _Episode:
 
     def __init__(self, log: Log, reactive: bool, steps: int, script: Array | None = None) -> None:
         self.log, self.reactive, self.steps = log, reactive, steps
-        self.script = script  # (K+1, fields) ego rows from the start the first K steps follow; None: none
+        self.script = script  # (K+1, fields) ego rows from the start (row 0: the start state); None: none
         start = log.start
-        self.ego = log.ego.array[start].copy()  # one rear-axle state row now
-        self.ego_history = [row for row in log.ego.array[: start + 1]]
+        self.ego = (log.ego.array[start] if script is None else script[0]).copy()  # one rear-axle state row now
+        self.ego_history = [row for row in log.ego.array[:start]] + [self.ego.copy()]
         self.agent_history = [row for row in log.agents.array[: start + 1]]
         self.k = 0
         self.error: str | None = None
@@ -427,7 +427,8 @@ class Branch:
 
     log     the scenario's expert log: its replayed agents and the paths its reactive agents follow
     script  (K+1,) ego states from the start (frame HISTORY), e.g. a Rollout's ego up to step K:
-            the K steps before the branch point, which the other agents react to as in that rollout
+            the start state (which need not be the log's: a speed-warped sample's) and the K steps before
+            the branch point, which the other agents react to as in that rollout
     """
 
     log: Log
@@ -453,7 +454,8 @@ def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool,
             raise ValueError(f"branch of {b.log.scenario.name}: {b.steps_before} scripted steps and {steps} driven "
                              f"need log frames up to {last}, the log has {len(b.log.ego)}")
         episodes.append(_Episode(b.log, reactive, b.steps_before + steps, script=b.script.array))
-    ids = [f"{b.log.scenario.name}/branch{b.steps_before}/{'R' if reactive else 'NR'}" for b in branches]
+    # one stream per branch, also for branches of one scenario at one frame (another script each)
+    ids = [f"{b.log.scenario.name}/branch{b.steps_before}/{'R' if reactive else 'NR'}/{i}" for i, b in enumerate(branches)]
     try:
         _drive(episodes, ids, planner, reactive, label)
     finally:
