@@ -134,6 +134,20 @@ def _with_loss_mask(sample: dict[str, object], steps: int | None) -> dict[str, o
     return sample
 
 
+def sample_frames(log: Log, stride: int = SAMPLE_STRIDE) -> range:
+    """The log frames that are samples: every ``stride``-th from the start to the end of the scenario."""
+    end = log.start + int(round(log.scenario.duration / DT))
+    return range(log.start, end + 1, stride)
+
+
+def speed_warps(log: Log, stride: int = SAMPLE_STRIDE, copies: int = 1, held: bool = False) -> list[list[SpeedWarp]]:
+    """The speed warps of log_samples' copies, per sample frame: ``copies`` each, their scales drawn from the
+    scenario's own stream in the order the copies are made (so one scenario always gets the same)."""
+    warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
+    return [[SpeedWarp(log, frame, draw_scale(warp_rng), held=held) for _ in range(copies)]
+            for frame in sample_frames(log, stride)]
+
+
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
                 speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
@@ -159,12 +173,9 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     masked = warped_steps is not None
     offsets = as_offsets(past_offsets)
     samples = []
-    end = log.start + int(round(log.scenario.duration / DT))
-    frames = range(log.start, end + 1, stride)
+    frames = sample_frames(log, stride)
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
-    warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
-    warps = [[SpeedWarp(log, frame, draw_scale(warp_rng), held=warp_held) for _ in range(speed_warped)]
-             for frame in frames]  # drawn in the order the copies are made
+    warps = speed_warps(log, stride, speed_warped, warp_held)
     if warp_targets == "expert":  # one batch of branches for the whole log (cached)
         driven = expert_warp_futures(log, [w for per_frame in warps for w in per_frame])
         expert_futures = iter(driven[k] for k in range(len(driven)))
