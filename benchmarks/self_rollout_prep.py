@@ -13,7 +13,7 @@ import argparse
 import shutil
 import time
 
-from stplug.recipes.finetune import FinetuneSettings, cache_self_rollouts, resolve, self_rollout_share
+from stplug.recipes.finetune import FinetuneSettings, cache_driven_data, resolve, self_rollout_share
 from stplug.recipes.logs import logs_for
 from stplug.recipes.self_rollout import LABELS
 from stplug.recipes.workers import worker_pool
@@ -55,7 +55,7 @@ def main() -> None:
 
     _emptied()
     started = time.perf_counter()
-    cache_self_rollouts([settings], args.types, args.workers, duration)
+    cache_driven_data([settings], args.types, args.workers, duration)
     once = time.perf_counter() - started
     entries_now = _entries()
 

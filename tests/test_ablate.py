@@ -403,7 +403,7 @@ def test_self_rollout_data_is_prepared_only_for_the_runs_that_will_fine_tune(tmp
     import stplug.recipes.ablate as ablate
 
     asked: list[tuple[list[FinetuneSettings], tuple[str, ...], int]] = []
-    monkeypatch.setattr(ablate, "cache_self_rollouts",
+    monkeypatch.setattr(ablate, "cache_driven_data",
                         lambda settings, types, workers: asked.append((list(settings), types, workers)) or 1)
     evaluation = EvalSet(("changing_lane",), (300,))
     rollout = [Run(FinetuneSettings(history="self-rollout", seed=k), evaluation, ("changing_lane",), "abc")
@@ -412,8 +412,8 @@ def test_self_rollout_data_is_prepared_only_for_the_runs_that_will_fine_tune(tmp
     kept = tmp_path / rollout[1].finetune_key()
     kept.mkdir()
     (kept / ablate.TRAINING_RECORD).write_text("[]")  # seed 1's adapter is kept: it will not fine-tune
-    assert ablate.self_rollouts_first(rollout + [backbone_run], tmp_path, workers=2) == 1
+    assert ablate.driven_data_first(rollout + [backbone_run], tmp_path, workers=2) == 1
     assert asked == [([rollout[0].settings], ("changing_lane",), 2)]
     asked.clear()
-    assert ablate.self_rollouts_first([rollout[1], backbone_run], tmp_path, workers=2) == 0
+    assert ablate.driven_data_first([rollout[1], backbone_run], tmp_path, workers=2) == 0
     assert asked == []

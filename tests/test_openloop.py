@@ -12,7 +12,7 @@ import torch
 from stplug.candidates import Candidates
 from stplug.recipes.openloop import OpenLoopRow, markdown, open_loop, open_loop_row
 
-T = 4  # steps of the toy targets
+T = 6  # steps of the toy targets (the start error reads step START_STEP)
 
 
 class _Captured(Candidates):
@@ -21,9 +21,11 @@ class _Captured(Candidates):
 
 
 class _StubModel:
-    """Two candidates per row: the target shifted by 1 m in y (scored higher) and by 3 m (lower)."""
+    """Two candidates per row: the target shifted by 1 m in y and ``ahead`` m in x (scored higher) and by 3 m in y
+    (lower)."""
 
-    def __init__(self) -> None:
+    def __init__(self, ahead: float = 0.0) -> None:
+        self.ahead = ahead
         self.seen_valid: list[dict[int, torch.Tensor] | None] = []
         self.captured: _Captured | None = None
 
@@ -39,6 +41,7 @@ class _StubModel:
         target = inputs["target_copy"]
         near, far = target.clone(), target.clone()
         near[..., 1] += 1.0
+        near[..., 0] += self.ahead
         far[..., 1] += 3.0
         self.captured = _Captured(torch.stack([near, far], 1), torch.tensor([[2.0, 1.0]]).repeat(len(target), 1), None)
         return {}
@@ -56,11 +59,23 @@ def test_ade_and_fde_are_of_the_best_scored_candidate_on_valid_steps() -> None:
     model = _StubModel()
     samples = [_sample(3.0, T), _sample(6.0, 2)]
     row = open_loop_row("stub", model, samples, lambda output, captured, batch: (torch.tensor(0.5), {}))
-    assert row == OpenLoopRow("stub", 0.5, 1.0, 1.0, 2)  # the higher-scored candidate is 1 m off everywhere
+    assert row == OpenLoopRow("stub", 0.5, 1.0, 1.0, 0.0, 2)  # the higher-scored candidate is 1 m off everywhere
     assert model.seen_valid[0][-10].tolist() == [True, True]  # past slots replayed as logged
     open_loop_row("stub", model, samples, lambda *_: (torch.tensor(0.0), {}), hide_past=True)
     assert model.seen_valid[-1][-10].tolist() == [False, False]  # ... or hidden
-    assert markdown([row]).splitlines()[2] == "| stub | 0.5000 | 1.0000 | 1.0000 | 2 |"
+    assert markdown([row]).splitlines()[2] == "| stub | 0.5000 | 1.0000 | 1.0000 | 0.0000 | 2 |"
+
+
+def test_the_start_error_is_along_the_heading_at_the_tracker_s_preview_point() -> None:
+    """A plan 0.6 m ahead of its target everywhere (and 1 m aside): start error 0.6 m, whatever the valid steps."""
+    from stplug.recipes.openloop import START_STEP
+    from stplug.sim.ego import PREVIEW_STEPS
+
+    assert START_STEP == PREVIEW_STEPS - 1 and START_STEP < T  # the point 0.5 s ahead
+    row = open_loop_row("stub", _StubModel(ahead=0.6), [_sample(3.0, T), _sample(6.0, T)],
+                        lambda *_: (torch.tensor(0.0), {}))
+    assert row.start == pytest.approx(0.6, abs=1e-6)
+    assert row.ade == pytest.approx((1.0 + 0.36) ** 0.5, abs=1e-6)
 
 
 def test_open_loop_rows_of_the_shipped_backbone_and_adapters(tmp_path: Path) -> None:
@@ -90,3 +105,14 @@ def test_open_loop_rows_of_the_shipped_backbone_and_adapters(tmp_path: Path) -> 
     mask = batch["target_mask"].bool()
     ade = float(((error * mask).sum(-1) / mask.sum(-1)).mean())
     assert rows[0].ade == pytest.approx(ade, abs=1e-5)
+
+
+def test_open_loop_on_speed_warped_copies(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--speed-warped plans one expert-labelled copy per logged sample, and the frozen backbone, which plans the
+    logged speed whatever its own, starts further from those labels than from the logged futures."""
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    logged = open_loop("pluto", None, [], ["following_lane_with_lead"], [300], duration=3.0)
+    warped = open_loop("pluto", None, [], ["following_lane_with_lead"], [300], duration=3.0, speed_warped=True)
+    assert logged[0].samples == warped[0].samples == 7  # every 0.5 s of 3 s, both ends
+    assert warped[0].start > logged[0].start
+    assert list((tmp_path / "cache" / "warp_labels").glob("*.npz"))  # labelled by the expert (cached)

@@ -151,17 +151,17 @@ def test_finetuning_with_driven_self_rollout_labels(cache: Path, tmp_path: Path)
 
 def test_a_self_rollout_set_is_driven_once_in_shares_and_then_only_read(cache: Path, logs: list,
                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    """cache_self_rollouts (what `stplug ablate` runs before its workers) writes one entry per scenario for each
+    """cache_driven_data (what `stplug ablate` runs before its workers) writes one entry per scenario for each
     distinct data set, its scenarios split between two processes; a fine-tuning then drives nothing."""
     import stplug.recipes.self_rollout as module
-    from stplug.recipes.finetune import cache_self_rollouts
+    from stplug.recipes.finetune import cache_driven_data
 
     types = ["following_lane_with_lead", "starting_left_turn"]
     sets = [FinetuneSettings(history="self-rollout", finetune_seeds="100", seed=k) for k in (0, 1)]  # one data set
     plain = FinetuneSettings(finetune_seeds="100")  # no self-rollout: nothing to drive
-    assert cache_self_rollouts(sets + [plain], types, workers=2, duration=SHORT) == 1
+    assert cache_driven_data(sets + [plain], types, workers=2, duration=SHORT) == 1
     assert len(list((cache / "self_rollout").glob("*.npz"))) == len(types)
-    assert cache_self_rollouts([plain], types, workers=2, duration=SHORT) == 0
+    assert cache_driven_data([plain], types, workers=2, duration=SHORT) == 0
 
     def must_not_drive(*args: object, **kwargs: object) -> None:
         raise AssertionError("the self-rollout cache was filled beforehand: nothing should be driven again")

@@ -53,7 +53,7 @@ from stplug.utils import atomic_folder, write_file_atomic
 from stplug.utils.arguments import YES_NO_WORDS, command_line, positive_int, seeds_text, yes_no
 
 from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
-from .finetune import (FinetuneSettings, cache_self_rollouts, existing_file_text, finetune_adapter, replayed_offsets,
+from .finetune import (FinetuneSettings, cache_driven_data, existing_file_text, finetune_adapter, replayed_offsets,
                        resolve)
 from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
@@ -295,12 +295,13 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     return path
 
 
-def self_rollouts_first(todo: Sequence[Run], adapters: Path, workers: int) -> int:
-    """Drive and label, once and in ``workers`` processes, the self-rollout data of the runs of ``todo`` that will
-    fine-tune (no adapter kept for them yet), before the runs are dealt to the workers: else each worker whose
-    fine-tuning finds the cache empty builds the whole set itself. Returns how many data sets were prepared."""
+def driven_data_first(todo: Sequence[Run], adapters: Path, workers: int) -> int:
+    """Drive and label, once and in ``workers`` processes, the driven data (self-rollout history, the expert's
+    labels of speed-warped copies: finetune.driven_data_sets) of the runs of ``todo`` that will fine-tune (no
+    adapter kept for them yet), before the runs are dealt to the workers: else each worker whose fine-tuning
+    finds the cache empty builds the whole set itself. Returns how many data sets were prepared."""
     fine_tuned = [r for r in todo if r.fine_tune and not (adapters / r.finetune_key() / TRAINING_RECORD).is_file()]
-    return sum(cache_self_rollouts([r.settings for r in fine_tuned if r.train_types == types], types, workers)
+    return sum(cache_driven_data([r.settings for r in fine_tuned if r.train_types == types], types, workers)
                for types in dict.fromkeys(r.train_types for r in fine_tuned))
 
 
@@ -315,7 +316,7 @@ def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapt
     share = f" (shard {shard[0]}/{shard[1]}: {len(todo)} of the {len(missing)} missing)" if shard[1] > 1 else ""
     print(f"{len(runs) - len(missing)} of {len(runs)} runs cached in {folder}{share}; running {len(todo)} "
           f"with {workers} worker process(es)", file=sys.stderr)
-    self_rollouts_first(todo, adapters, workers)
+    driven_data_first(todo, adapters, workers)
     if todo:
         with worker_pool(workers) as pool:
             futures = {pool.submit(execute, r, folder, command, adapters): r for r in todo}

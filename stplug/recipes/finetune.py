@@ -8,7 +8,9 @@ weights; ``--perturbed N`` adds N perturbed copies of each sample, the ego-state
 augmentation of the backbone's own training: off, worse on validation at N = 2; ``--speed-warped N``
 N speed-warped copies, the logged drive at another speed around the sample: off, worse at N = 1;
 ``--speed-warped-targets start`` supervises those copies over their first second only, ``start-held`` so
-with their speed held, no return to the logged one: both worse on validation, R -3.7 and -4.6), sum
+with their speed held, no return to the logged one: both worse on validation, R -3.7 and -4.6; ``expert``
+supervises them whole on what the embedded expert drives from the warped state, the log's agents replaying,
+labelled once and cached (stplug.backbones.pluto.warp_labels): level with the default on validation, R -0.33), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
@@ -112,7 +114,7 @@ class FinetuneSettings:
     finetune_seeds: str | None = None  # log seeds per type; None: the backbone's phase-1 training seeds
     perturbed: int = 0  # perturbed copies per log sample (the backbone's ego-state augmentation); 0: none
     speed_warped: int = 0  # speed-warped copies per log sample (the logged drive at another speed); 0: none
-    speed_warped_targets: str = "whole"  # the copies supervised over their whole target, or (start, start-held) its first second
+    speed_warped_targets: str = "whole"  # the copies' whole target, its first second (start, start-held), or the expert's drive
     epochs: int = 5
     lr: float = 1e-3  # AdamW's peak learning rate (the paper's; stplug.finetune's default)
     fusion: str = "sum"
@@ -400,33 +402,67 @@ def self_rollout_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
     return (backbone.name, weights.resolve(), tuple(seeds), settings.rollout_labels, settings.rollout_reactive)
 
 
-def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
-                        duration: float | None = None) -> None:
-    """Drive and label (into the self-rollout cache) every ``shares``-th fine-tuning scenario of ``settings``
-    from the ``share``-th on; a worker's job of cache_self_rollouts."""
+def _share_logs(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
+                duration: float | None) -> tuple[Backbone, Path, list[Any]]:
+    """The backbone, weight file and every ``shares``-th fine-tuning log of ``settings`` from the ``share``-th on."""
     backbone, weights, seeds = resolve(settings)
     logs = logs_for(types, seeds, "fine-tuning logs", duration if duration is not None else backbone.log_duration,
                     workers=1, progress=False)[share::shares]
+    return backbone, weights, logs
+
+
+def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
+                        duration: float | None = None) -> None:
+    """Drive and label (into the self-rollout cache) every ``shares``-th fine-tuning scenario of ``settings``
+    from the ``share``-th on; a worker's job of cache_driven_data."""
+    backbone, weights, logs = _share_logs(settings, types, share, shares, duration)
     _visits(backbone, weights, logs, settings.rollout_labels, settings.rollout_reactive)
 
 
-def cache_self_rollouts(settings: Sequence[FinetuneSettings], types: Sequence[str], workers: int,
-                        duration: float | None = None) -> int:
-    """Fill the self-rollout cache of each distinct self-rollout data set among ``settings`` (self_rollout_data_set; the
-    logs of ``types`` x each one's fine-tuning seeds, ``duration`` s or the backbone's) before their fine-tunings run
-    side by side, each set's scenarios dealt to ``workers`` processes of one torch
-    thread: otherwise every fine-tuning that finds the cache empty drives and labels the whole set itself (two
-    ``stplug ablate`` workers each spent about 10 minutes on the same 168 scenarios). Returns how many sets.
+def warp_label_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
+    """What the expert's labels of the speed-warped copies depend on (the scenarios and the copies, not the weights)."""
+    backbone, _, seeds = resolve(settings)
+    return (backbone.name, tuple(seeds), settings.speed_warped)
+
+
+def warp_label_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
+                     duration: float | None = None) -> None:
+    """Label (into the warp-label cache, stplug.backbones.pluto.warp_labels) the speed-warped copies of every
+    ``shares``-th fine-tuning scenario of ``settings`` from the ``share``-th on; a worker's job of cache_driven_data."""
+    backbone, _, logs = _share_logs(settings, types, share, shares, duration)
+    for log in logs:  # no past frames: only the copies' labels are wanted here
+        backbone.samples([log], (), 0, "own", speed_warped=settings.speed_warped, warp_targets="expert")
+
+
+def driven_data_sets(settings: FinetuneSettings) -> dict[tuple[Any, ...], Callable[..., None]]:
+    """The data of ``settings`` that the world drives before a fine-tuning can start (cached), each set's key
+    -> the job that fills a share of it: self-rollout history, the expert's labels of speed-warped copies."""
+    sets: dict[tuple[Any, ...], Callable[..., None]] = {}
+    if settings.history == "self-rollout":
+        sets[("self-rollout",) + self_rollout_data_set(settings)] = self_rollout_share
+    if settings.speed_warped and settings.speed_warped_targets == "expert":
+        sets[("warp-labels",) + warp_label_data_set(settings)] = warp_label_share
+    return sets
+
+
+def cache_driven_data(settings: Sequence[FinetuneSettings], types: Sequence[str], workers: int,
+                      duration: float | None = None) -> int:
+    """Fill the cache of each distinct driven data set among ``settings`` (driven_data_sets: self-rollout history,
+    the expert's labels of speed-warped copies; the logs of ``types`` x each one's fine-tuning seeds, ``duration`` s
+    or the backbone's) before their fine-tunings run side by side, each set's scenarios dealt to ``workers``
+    processes of one torch thread: otherwise every fine-tuning that finds the cache empty drives and labels the
+    whole set itself (two ``stplug ablate`` workers each spent about 10 minutes on the same 168 self-rollout
+    scenarios). Returns how many sets.
 
     A share's closed loop batches fewer scenarios side by side than one pass over all would, so its network
     outputs differ at the float rounding level (stplug.recipes.workers.evaluate_in_workers says the same of
     evaluation); the cache is keyed by the weights and the scenarios, not by the batching."""
-    distinct = {self_rollout_data_set(s): s for s in settings if s.history == "self-rollout"}
+    distinct = {key: (job, s) for s in settings for key, job in driven_data_sets(s).items()}
     if not distinct:
         return 0
     with worker_pool(workers) as pool:
-        jobs = [pool.submit(self_rollout_share, s, tuple(types), k, workers, duration)
-                for s in distinct.values() for k in range(workers)]
+        jobs = [pool.submit(job, s, tuple(types), k, workers, duration)
+                for job, s in distinct.values() for k in range(workers)]
         for job in jobs:
             job.result()
     return len(distinct)

@@ -9,7 +9,12 @@ initialisation is exactly the backbone), then per adapter folder the adapter wit
 and, for an adapter that has past slots, the same adapter with every past slot hidden: the
 difference between those two rows is what the memory tells the adapter about the expert's future
 beyond the present. Columns: the backbone's fine-tuning loss without comfort or speed terms (for
-the Pluto-like backbone: imitation), ADE and FDE (m) of the best-scored candidate, samples.
+the Pluto-like backbone: imitation), ADE and FDE (m) of the best-scored candidate, its start error (m: the
+distance along the ego's heading between the plan's point and the target's at 0.5 s, the point whose progress
+sets the tracker's speed command, stplug.sim.ego.PREVIEW_STEPS), samples. ``--speed-warped`` plans the logs'
+speed-warped copies instead (the same places at 0.6-1.2 times the logged speed, each labelled with what the
+embedded expert drives from there: stplug.backbones.pluto.warp_labels), where the start has to follow the
+ego's own speed.
 ``--perception-dropout RATE`` and ``--perception-occlusion`` plan every sample from the logs as a
 perception that loses objects shows them (stplug.sim.perception; the targets stay what the expert did).
 """
@@ -30,6 +35,7 @@ import stplug
 from stplug.files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
+from stplug.sim.ego import PREVIEW_STEPS
 from stplug.sim.perception import occluded_logs, perception_at
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
@@ -41,6 +47,7 @@ from .train_backbone import add_backbone_argument
 
 OPEN_LOOP_SEEDS = "300-309"  # the validation seeds of stplug ablate
 BATCH = 64  # samples planned at once
+START_STEP = PREVIEW_STEPS - 1  # target index of the plan point 0.5 s ahead, which sets the tracker's speed command
 
 
 @dataclass(frozen=True)
@@ -51,6 +58,7 @@ class OpenLoopRow:
     loss: float
     ade: float  # m, best-scored candidate against the logged future, valid steps
     fde: float  # m, at the last valid step
+    start: float  # m, |along-heading error| at the tracker's preview point (START_STEP)
     samples: int
 
 
@@ -63,7 +71,7 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
                   hide_past: bool = False) -> OpenLoopRow:
     """The open-loop figures of ``model`` on ``samples`` (targets (T, C) with target_mask (T,)), past slots replayed
     from the samples' "past" frames, or all hidden with ``hide_past``."""
-    totals = {"loss": 0.0, "ade": 0.0, "fde": 0.0}
+    totals = {"loss": 0.0, "ade": 0.0, "fde": 0.0, "start": 0.0}
     count = 0
     model.eval()
     for start in range(0, len(samples), BATCH):
@@ -84,21 +92,33 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
         error = torch.linalg.vector_norm(best[..., :2] - batch["target"][..., :2], dim=-1)  # (b, T)
         last = mask.sum(-1).clamp(min=1) - 1
         totals["fde"] += float(error[torch.arange(rows), last].sum())
+        totals["start"] += float((best[:, START_STEP, 0] - batch["target"][:, START_STEP, 0]).abs().sum())  # ego x: ahead
         totals["loss"] += float(value) * rows
         count += rows
-    return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count, count)
+    return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count,
+                       totals["start"] / count, count)
 
 
-def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any]) -> list[dict[str, Any]]:
+def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any], speed_warped: bool = False
+             ) -> list[dict[str, Any]]:
+    """The samples of ``logs`` for ``model`` (its past slots' frames included), or with ``speed_warped`` their
+    expert-labelled speed-warped copies only (one per logged sample, which log_samples puts right after it)."""
     offsets = tuple(model.config.slot_offsets[1:])
-    return frozen_samples(backbone, model, (backbone.samples([log], offsets, 0, model.config.past_view) for log in logs))
+    if not speed_warped:
+        groups = (backbone.samples([log], offsets, 0, model.config.past_view) for log in logs)
+    else:
+        groups = (backbone.samples([log], offsets, 0, model.config.past_view, speed_warped=1,
+                                   warp_targets="expert")[1::2] for log in logs)
+    return frozen_samples(backbone, model, groups)
 
 
 def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path], types: Sequence[str],
               seeds: Sequence[int], duration: float | None = None,
-              perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[OpenLoopRow]:
+              perception_dropout: float | None = None, perception_occlusion: bool = False,
+              speed_warped: bool = False) -> list[OpenLoopRow]:
     """The backbone's row, then each adapter's (and its past-hidden row where it has past slots); every sample
-    seen through perception dropout of that rate when given, and line of sight with ``perception_occlusion``."""
+    seen through perception dropout of that rate when given, and line of sight with ``perception_occlusion``;
+    with ``speed_warped`` the logs' expert-labelled speed-warped copies instead of their samples."""
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
@@ -106,10 +126,10 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
-    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs), loss)]
+    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs, speed_warped), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)
-        samples = _samples(backbone, model, logs)
+        samples = _samples(backbone, model, logs, speed_warped)
         rows.append(open_loop_row(str(folder), model, samples, loss))
         if len(model.config.slot_offsets) > 1:
             rows.append(open_loop_row(f"{folder}, past slots hidden", model, samples, loss, hide_past=True))
@@ -117,8 +137,8 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
 
 
 def markdown(rows: Sequence[OpenLoopRow]) -> str:
-    lines = ["| planner | loss | ADE (m) | FDE (m) | samples |", "|---|---|---|---|---|"]
-    lines += [f"| {r.planner} | {r.loss:.4f} | {r.ade:.4f} | {r.fde:.4f} | {r.samples} |" for r in rows]
+    lines = ["| planner | loss | ADE (m) | FDE (m) | start error at 0.5 s (m) | samples |", "|---|---|---|---|---|---|"]
+    lines += [f"| {r.planner} | {r.loss:.4f} | {r.ade:.4f} | {r.fde:.4f} | {r.start:.4f} | {r.samples} |" for r in rows]
     return "\n".join(lines)
 
 
@@ -133,6 +153,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
                         help="scenario types (default: the backbone's log types)")
     add_perception_arguments(parser)
+    parser.add_argument("--speed-warped", action="store_true",
+                        help="plan the logs' speed-warped copies (0.6-1.2 times the logged speed, labelled with what "
+                             "the expert drives from there) instead of their samples: does the start follow the "
+                             "ego's own speed?")
     args = parser.parse_args(argv)
     for folder in args.adapter:  # checked now, before any log is written
         try:
@@ -142,5 +166,5 @@ def main(argv: list[str] | None = None) -> None:
     backbone = get_backbone(args.backbone)
     rows = open_loop(args.backbone, args.weights, args.adapter, args.types or list(backbone.log_types),
                      parse_seeds(args.seeds), perception_dropout=args.perception_dropout,
-                     perception_occlusion=args.perception_occlusion)
+                     perception_occlusion=args.perception_occlusion, speed_warped=args.speed_warped)
     print(markdown(rows))
