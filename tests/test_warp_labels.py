@@ -156,3 +156,29 @@ def test_the_labels_are_prepared_once_in_shares_before_fine_tuning(tmp_path, mon
     monkeypatch.setattr(warp_labels, "drive_branches", lambda *a, **k: pytest.fail("drove a prepared set"))
     for log in logs_for(types, [100], "fine-tuning logs", short, workers=1, progress=False):
         log_samples(log, speed_warped=1, warp_targets="expert")
+
+
+def test_expert_acc_copies_redraw_only_the_present_acceleration(log) -> None:  # type: ignore[no-untyped-def]
+    """expert-acc: the same scales and views as expert, but the present acceleration drawn over ACC_RANGE, shown in
+    the features and driven from by the expert (another cache entry)."""
+    from stplug.backbones.pluto.speed_warp import ACC_RANGE
+
+    plain = [w for per_frame in speed_warps(log) for w in per_frame]
+    redrawn = [w for per_frame in speed_warps(log, redraw_acc=True) for w in per_frame]
+    assert [w.scale for w in plain] == [w.scale for w in redrawn]
+    assert all(ACC_RANGE[0] <= w.acc <= ACC_RANGE[1] for w in redrawn) and len({w.acc for w in redrawn}) == len(redrawn)
+    warp = redrawn[3]
+    history = warp.past_ego(np.arange(-5, 1))
+    np.testing.assert_allclose(history.acc[:-1], plain[3].past_ego(np.arange(-5, 0)).acc)  # the past as before
+    assert history.acc[-1] == warp.acc
+    expert = log_samples(log, past_offsets=(-10,), speed_warped=1, warp_targets="expert")
+    acc = log_samples(log, past_offsets=(-10,), speed_warped=1, warp_targets="expert-acc")
+    for k, (a, b) in enumerate(zip(expert, acc)):
+        if k % 2 == 0:
+            assert torch.equal(a["target"], b["target"]) and torch.equal(a["inputs"]["ego_state"], b["inputs"]["ego_state"])
+        else:
+            assert float(b["inputs"]["ego_state"][4]) == pytest.approx(redrawn[k // 2].acc, abs=1e-6)
+            assert all(torch.equal(a["past"][-10][key], b["past"][-10][key]) for key in a["past"][-10])
+    assert any(not torch.equal(a["target"], b["target"]) for a, b in zip(expert[1::2], acc[1::2]))
+    assert len(list(warp_labels.cache_dir(warp_labels.CACHE_FOLDER).glob("*.npz"))) == 2
+    assert FinetuneSettings(speed_warped=1, speed_warped_targets="expert-acc").speed_warped_targets == "expert-acc"

@@ -43,7 +43,7 @@ from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, features_in_present_frame, future_target
-from .speed_warp import SpeedWarp, draw_scale
+from .speed_warp import SpeedWarp, draw_acc, draw_scale
 from .warp_labels import expert_warp_futures
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
@@ -56,7 +56,10 @@ PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
 SPEED_WARP_STREAM = 4242  # random stream of the speed warps' scales
-WARP_TARGETS = ("log", "expert")  # the speed-warped copies' targets: the re-timed log, or the expert's drive
+ACC_STREAM = 4243  # random stream of the redrawn accelerations of "expert-acc" copies
+# the speed-warped copies' targets: the re-timed log, the expert's drive, or that from a redrawn present acceleration
+WARP_TARGETS = ("log", "expert", "expert-acc")
+EXPERT_TARGETS = ("expert", "expert-acc")
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
@@ -140,12 +143,15 @@ def sample_frames(log: Log, stride: int = SAMPLE_STRIDE) -> range:
     return range(log.start, end + 1, stride)
 
 
-def speed_warps(log: Log, stride: int = SAMPLE_STRIDE, copies: int = 1, held: bool = False) -> list[list[SpeedWarp]]:
+def speed_warps(log: Log, stride: int = SAMPLE_STRIDE, copies: int = 1, held: bool = False,
+                redraw_acc: bool = False) -> list[list[SpeedWarp]]:
     """The speed warps of log_samples' copies, per sample frame: ``copies`` each, their scales drawn from the
-    scenario's own stream in the order the copies are made (so one scenario always gets the same)."""
+    scenario's own stream in the order the copies are made (so one scenario always gets the same); with
+    ``redraw_acc`` each also gets a present acceleration drawn from another stream (the same scales either way)."""
     warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
-    return [[SpeedWarp(log, frame, draw_scale(warp_rng), held=held) for _ in range(copies)]
-            for frame in sample_frames(log, stride)]
+    acc_rng = np.random.default_rng([log.scenario.seed, ACC_STREAM])
+    return [[SpeedWarp(log, frame, draw_scale(warp_rng), held=held, acc=draw_acc(acc_rng) if redraw_acc else None)
+             for _ in range(copies)] for frame in sample_frames(log, stride)]
 
 
 def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
@@ -158,8 +164,9 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
     sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate
     held at their scale over the future (SpeedWarp.held), no return to the logged speed. ``warp_targets``: the
-    copies' targets, "log" (the logged path re-timed, SpeedWarp.future) or "expert" (what the expert drives from
-    the warped state, .warp_labels)."""
+    copies' targets, "log" (the logged path re-timed, SpeedWarp.future), "expert" (what the expert drives from
+    the warped state, .warp_labels) or "expert-acc" (so, from the warped state with its present acceleration
+    redrawn over ACC_RANGE: the copy shows an acceleration the plan should not simply continue)."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
@@ -167,7 +174,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
         raise ValueError(f"warped_steps must be 1 .. {cfg.future_steps} target steps (or None: all), got {warped_steps}")
     if warp_targets not in WARP_TARGETS:
         raise ValueError(f"warp_targets must be one of {WARP_TARGETS}, got {warp_targets!r}")
-    if warp_targets == "expert" and (warped_steps is not None or warp_held):
+    if warp_targets in EXPERT_TARGETS and (warped_steps is not None or warp_held):
         raise ValueError("speed-warped copies with the expert's targets are supervised whole and never held "
                          f"(got warped_steps={warped_steps}, warp_held={warp_held})")
     masked = warped_steps is not None
@@ -175,8 +182,8 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     samples = []
     frames = sample_frames(log, stride)
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
-    warps = speed_warps(log, stride, speed_warped, warp_held)
-    if warp_targets == "expert":  # one batch of branches for the whole log (cached)
+    warps = speed_warps(log, stride, speed_warped, warp_held, redraw_acc=warp_targets == "expert-acc")
+    if warp_targets in EXPERT_TARGETS:  # one batch of branches for the whole log (cached)
         driven = expert_warp_futures(log, [w for per_frame in warps for w in per_frame])
         expert_futures = iter(driven[k] for k in range(len(driven)))
     for frame, frame_warps in zip(frames, warps):
@@ -189,7 +196,7 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
             samples.append(_with_loss_mask(sample, None) if masked else sample)
         for warp in frame_warps:
             view = warp.observation()
-            warped_future = next(expert_futures) if warp_targets == "expert" else warp.future(cfg.future_steps)
+            warped_future = next(expert_futures) if warp_targets in EXPERT_TARGETS else warp.future(cfg.future_steps)
             sample = _sample(log, frame, view, warped_future[: cfg.future_steps], cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
                      warp.past_observation)

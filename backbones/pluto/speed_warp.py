@@ -29,6 +29,7 @@ from stplug.sim.state import EgoStates
 from stplug.sim.world import Log
 
 SPEED_SCALE_RANGE = (0.6, 1.2)  # warped speed / logged speed, drawn uniformly per copy
+ACC_RANGE = (-3.0, 3.0)  # m/s^2: a copy's redrawn present acceleration (the tracker's comfortable braking to MAX_ACCEL)
 MIN_RECOVERY_STEPS = 30  # frames (3 s) over which the warped rate blends back to the log's
 MAX_RECOVERY_ACC = 1.5  # m/s^2: the blend's largest extra acceleration (it lasts longer at high speed)
 SMOOTHSTEP_PEAK_SLOPE = 1.5  # max of d/du of 3u^2 - 2u^3
@@ -58,6 +59,7 @@ class SpeedWarp:
     frame: int
     scale: float
     held: bool = False  # the rate stays at ``scale`` over the future too: no return to the logged speed
+    acc: float | None = None  # m/s^2: the present acceleration instead of scale^2 times the logged one (None: that)
 
     def __post_init__(self) -> None:
         if not self.scale > 0:
@@ -70,10 +72,15 @@ class SpeedWarp:
 
     def past_ego(self, offsets: np.ndarray) -> EgoStates:
         """The warped ego (...,) at real frame offsets <= 0: the logged state at past_frame(offset), at ``scale``
-        times its speed and ``scale``^2 times its acceleration (frames before the log's first are clamped to it)."""
-        at = np.clip(self.past_frame(np.asarray(offsets, float)), 0, len(self.log.ego) - 1)
+        times its speed and ``scale``^2 times its acceleration (frames before the log's first are clamped to it); at
+        offset 0 the acceleration is ``acc`` where that is given."""
+        offsets = np.asarray(offsets, float)
+        at = np.clip(self.past_frame(offsets), 0, len(self.log.ego) - 1)
         ego = logged_ego_at(self.log.ego, at)
-        return ego.replace(v=self.scale * ego.v, acc=self.scale**2 * ego.acc)
+        acc = self.scale**2 * ego.acc
+        if self.acc is not None:
+            acc = np.where(offsets == 0, self.acc, acc)
+        return ego.replace(v=self.scale * ego.v, acc=acc)
 
     def reaches_back(self, offset: int) -> bool:
         """Whether the warped ego at ``offset`` and the agents then are inside the logged scenario."""
@@ -123,4 +130,10 @@ def draw_scale(rng: np.random.Generator) -> float:
     return float(rng.uniform(*SPEED_SCALE_RANGE))
 
 
-__all__ = ["MAX_RECOVERY_ACC", "MIN_RECOVERY_STEPS", "SPEED_SCALE_RANGE", "SpeedWarp", "draw_scale", "logged_ego_at"]
+def draw_acc(rng: np.random.Generator) -> float:
+    """One warp's present acceleration (m/s^2), uniform over ACC_RANGE."""
+    return float(rng.uniform(*ACC_RANGE))
+
+
+__all__ = ["ACC_RANGE", "MAX_RECOVERY_ACC", "MIN_RECOVERY_STEPS", "SPEED_SCALE_RANGE", "SpeedWarp", "draw_acc", "draw_scale",
+           "logged_ego_at"]

@@ -52,6 +52,8 @@ def _key(log: Log, warps: Sequence[SpeedWarp]) -> str:
     described = {"type": scenario.type, "seed": int(scenario.seed), "duration": float(scenario.duration),
                  "frames": [int(w.frame) for w in warps], "scales": [repr(float(w.scale)) for w in warps],
                  "steps": PLAN_STEPS, "format": FORMAT, "log_format": LOG_FORMAT}
+    if any(w.acc is not None for w in warps):  # entries without redrawn accelerations keep their names
+        described["accs"] = [None if w.acc is None else repr(float(w.acc)) for w in warps]
     return hashlib.sha256(json.dumps(described, sort_keys=True).encode()).hexdigest()[:20]
 
 

@@ -95,7 +95,8 @@ COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 # how the speed-warped copies are supervised: over their whole target, over its first START_HORIZON only, or so
 # with the copy's speed held (no return to the logged speed inside that second)
-WARPED_TARGETS = ("whole", "start", "start-held", "expert")
+WARPED_TARGETS = ("whole", "start", "start-held", "expert", "expert-acc")
+EXPERT_WARPED_TARGETS = ("expert", "expert-acc")  # the copies' targets driven by the expert (cached labels)
 MASKED_WARPED_TARGETS = ("start", "start-held")  # the copies supervised over their first second only
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
@@ -240,7 +241,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "ego's own speed; their later seconds, off the log, no longer answer the traffic); "
                              "start-held: so, with the copy's speed held instead of returning to the logged speed; "
                              "expert: over the whole of what the embedded expert drives from the warped state instead "
-                             "(the log's agents replaying; stplug.backbones.pluto.warp_labels, cached)")
+                             "(the log's agents replaying; stplug.backbones.pluto.warp_labels, cached); expert-acc: "
+                             "so, from the warped state with its present acceleration redrawn over +-3 m/s^2 (an "
+                             "acceleration the plan should not simply continue)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
@@ -422,7 +425,7 @@ def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: 
 def warp_label_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
     """What the expert's labels of the speed-warped copies depend on (the scenarios and the copies, not the weights)."""
     backbone, _, seeds = resolve(settings)
-    return (backbone.name, tuple(seeds), settings.speed_warped)
+    return (backbone.name, tuple(seeds), settings.speed_warped, settings.speed_warped_targets)
 
 
 def warp_label_share(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
@@ -431,7 +434,8 @@ def warp_label_share(settings: FinetuneSettings, types: Sequence[str], share: in
     ``shares``-th fine-tuning scenario of ``settings`` from the ``share``-th on; a worker's job of cache_driven_data."""
     backbone, _, logs = _share_logs(settings, types, share, shares, duration)
     for log in logs:  # no past frames: only the copies' labels are wanted here
-        backbone.samples([log], (), 0, "own", speed_warped=settings.speed_warped, warp_targets="expert")
+        backbone.samples([log], (), 0, "own", speed_warped=settings.speed_warped,
+                         warp_targets=settings.speed_warped_targets)
 
 
 def driven_data_sets(settings: FinetuneSettings) -> dict[tuple[Any, ...], Callable[..., None]]:
@@ -440,7 +444,7 @@ def driven_data_sets(settings: FinetuneSettings) -> dict[tuple[Any, ...], Callab
     sets: dict[tuple[Any, ...], Callable[..., None]] = {}
     if settings.history == "self-rollout":
         sets[("self-rollout",) + self_rollout_data_set(settings)] = self_rollout_share
-    if settings.speed_warped and settings.speed_warped_targets == "expert":
+    if settings.speed_warped and settings.speed_warped_targets in EXPERT_WARPED_TARGETS:
         sets[("warp-labels",) + warp_label_data_set(settings)] = warp_label_share
     return sets
 
@@ -525,8 +529,8 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
     if settings.speed_warped_targets in MASKED_WARPED_TARGETS:  # only then a loss mask: every other set as before
         warped["warped_steps"] = round(START_HORIZON / DT)
         warped["warp_held"] = settings.speed_warped_targets == "start-held"
-    elif settings.speed_warped_targets == "expert":  # the expert's drive from the warped state, supervised whole
-        warped["warp_targets"] = "expert"
+    elif settings.speed_warped_targets in EXPERT_WARPED_TARGETS:  # the expert's drive from the warped state, whole
+        warped["warp_targets"] = settings.speed_warped_targets
     groups: Iterable[list[Any]] = (backbone.samples([log], offsets, settings.perturbed, config.past_view, **warped)
                                    for log in seen)
     if settings.drivable_weight > 0:  # each log's samples with the outside-distance map around their pose
