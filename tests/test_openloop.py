@@ -75,6 +75,11 @@ def test_the_start_error_is_along_the_heading_at_the_tracker_s_preview_point() -
     row = open_loop_row("stub", _StubModel(ahead=0.6), [_sample(3.0, T), _sample(6.0, T)],
                         lambda *_: (torch.tensor(0.0), {}))
     assert row.start == pytest.approx(0.6, abs=1e-6)
+    short = _sample(6.0, START_STEP)  # its target ends before the preview point: not counted there
+    short["inputs"]["target_copy"] = short["target"].clone()  # the plan is made from the true target ...
+    short["target"][START_STEP:] = 99.0  # ... and the invalid steps hold anything (98.4 m off, were they read)
+    assert open_loop_row("stub", _StubModel(ahead=0.6), [_sample(3.0, T), short],
+                         lambda *_: (torch.tensor(0.0), {})).start == pytest.approx(0.6, abs=1e-6)
     assert row.ade == pytest.approx((1.0 + 0.36) ** 0.5, abs=1e-6)
 
 

@@ -58,7 +58,7 @@ class OpenLoopRow:
     loss: float
     ade: float  # m, best-scored candidate against the logged future, valid steps
     fde: float  # m, at the last valid step
-    start: float  # m, |along-heading error| at the tracker's preview point (START_STEP)
+    start: float  # m, |along-heading error| at the tracker's preview point (START_STEP), samples whose target has it
     samples: int
 
 
@@ -72,7 +72,7 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
     """The open-loop figures of ``model`` on ``samples`` (targets (T, C) with target_mask (T,)), past slots replayed
     from the samples' "past" frames, or all hidden with ``hide_past``."""
     totals = {"loss": 0.0, "ade": 0.0, "fde": 0.0, "start": 0.0}
-    count = 0
+    count = starts = 0  # samples; samples whose target reaches the preview point
     model.eval()
     for start in range(0, len(samples), BATCH):
         batch = default_collate(list(samples[start : start + BATCH]))
@@ -92,11 +92,13 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
         error = torch.linalg.vector_norm(best[..., :2] - batch["target"][..., :2], dim=-1)  # (b, T)
         last = mask.sum(-1).clamp(min=1) - 1
         totals["fde"] += float(error[torch.arange(rows), last].sum())
-        totals["start"] += float((best[:, START_STEP, 0] - batch["target"][:, START_STEP, 0]).abs().sum())  # ego x: ahead
+        ahead = (best[:, START_STEP, 0] - batch["target"][:, START_STEP, 0]).abs()  # ego x: along the heading
+        totals["start"] += float(ahead[mask[:, START_STEP]].sum())
+        starts += int(mask[:, START_STEP].sum())
         totals["loss"] += float(value) * rows
         count += rows
     return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count,
-                       totals["start"] / count, count)
+                       totals["start"] / max(starts, 1), count)
 
 
 def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any], speed_warped: bool = False
