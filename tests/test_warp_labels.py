@@ -182,3 +182,14 @@ def test_expert_acc_copies_redraw_only_the_present_acceleration(log) -> None:  #
     assert any(not torch.equal(a["target"], b["target"]) for a, b in zip(expert[1::2], acc[1::2]))
     assert len(list(warp_labels.cache_dir(warp_labels.CACHE_FOLDER).glob("*.npz"))) == 2
     assert FinetuneSettings(speed_warped=1, speed_warped_targets="expert-acc").speed_warped_targets == "expert-acc"
+
+
+def test_expert_acc_view_copies_show_the_redrawn_acceleration_with_the_expert_s_label(log) -> None:  # type: ignore[no-untyped-def]
+    """expert-acc-view: the views of expert-acc (the redrawn acceleration shown), the targets of expert."""
+    expert = log_samples(log, past_offsets=(-10,), speed_warped=1, warp_targets="expert")
+    acc = log_samples(log, past_offsets=(-10,), speed_warped=1, warp_targets="expert-acc")
+    view = log_samples(log, past_offsets=(-10,), speed_warped=1, warp_targets="expert-acc-view")
+    for a, b, c in zip(expert, acc, view):
+        assert all(torch.equal(b["inputs"][key], c["inputs"][key]) for key in b["inputs"])
+        assert torch.equal(a["target"], c["target"])
+    assert any(not torch.equal(a["inputs"]["ego_state"], c["inputs"]["ego_state"]) for a, c in zip(expert, view))

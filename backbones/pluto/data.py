@@ -58,8 +58,9 @@ PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scen
 SPEED_WARP_STREAM = 4242  # random stream of the speed warps' scales
 ACC_STREAM = 4243  # random stream of the redrawn accelerations of "expert-acc" copies
 # the speed-warped copies' targets: the re-timed log, the expert's drive, or that from a redrawn present acceleration
-WARP_TARGETS = ("log", "expert", "expert-acc")
-EXPERT_TARGETS = ("expert", "expert-acc")
+WARP_TARGETS = ("log", "expert", "expert-acc", "expert-acc-view")
+EXPERT_TARGETS = ("expert", "expert-acc", "expert-acc-view")
+REDRAWN_VIEW = ("expert-acc", "expert-acc-view")  # copies shown a redrawn present acceleration
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
@@ -165,8 +166,9 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate
     held at their scale over the future (SpeedWarp.held), no return to the logged speed. ``warp_targets``: the
     copies' targets, "log" (the logged path re-timed, SpeedWarp.future), "expert" (what the expert drives from
-    the warped state, .warp_labels) or "expert-acc" (so, from the warped state with its present acceleration
-    redrawn over ACC_RANGE: the copy shows an acceleration the plan should not simply continue)."""
+    the warped state, .warp_labels), "expert-acc" (so, from the warped state with its present acceleration
+    redrawn over ACC_RANGE: the copy shows an acceleration the plan should not simply continue) or
+    "expert-acc-view" (the redrawn acceleration only shown, the label "expert"'s: the plan should not depend on it)."""
     check_past_view(past_view)
     if perturbed < 0 or speed_warped < 0:
         raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
@@ -182,9 +184,10 @@ def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SA
     samples = []
     frames = sample_frames(log, stride)
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
-    warps = speed_warps(log, stride, speed_warped, warp_held, redraw_acc=warp_targets == "expert-acc")
+    warps = speed_warps(log, stride, speed_warped, warp_held, redraw_acc=warp_targets in REDRAWN_VIEW)
+    labelled = speed_warps(log, stride, speed_warped) if warp_targets == "expert-acc-view" else warps
     if warp_targets in EXPERT_TARGETS:  # one batch of branches for the whole log (cached)
-        driven = expert_warp_futures(log, [w for per_frame in warps for w in per_frame])
+        driven = expert_warp_futures(log, [w for per_frame in labelled for w in per_frame])
         expert_futures = iter(driven[k] for k in range(len(driven)))
     for frame, frame_warps in zip(frames, warps):
         obs = log.observation(frame)

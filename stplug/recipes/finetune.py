@@ -96,8 +96,8 @@ COMFORT_CHOICES = ("hinge", "relative")
 HISTORY_CHOICES = ("replay", "duplicate", "self-rollout", "recentred")
 # how the speed-warped copies are supervised: over their whole target, over its first START_HORIZON only, or so
 # with the copy's speed held (no return to the logged speed inside that second)
-WARPED_TARGETS = ("whole", "start", "start-held", "expert", "expert-acc")
-EXPERT_WARPED_TARGETS = ("expert", "expert-acc")  # the copies' targets driven by the expert (cached labels)
+WARPED_TARGETS = ("whole", "start", "start-held", "expert", "expert-acc", "expert-acc-view")
+EXPERT_WARPED_TARGETS = ("expert", "expert-acc", "expert-acc-view")  # the copies' targets driven by the expert (cached labels)
 MASKED_WARPED_TARGETS = ("start", "start-held")  # the copies supervised over their first second only
 REPLAYED = ("replay", "self-rollout", "recentred")  # history sources whose samples carry logged past frames
 CONSISTENT = ("replay", "self-rollout")  # history sources whose past slot holds a plan in its own ego frame
@@ -244,7 +244,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "expert: over the whole of what the embedded expert drives from the warped state instead "
                              "(the log's agents replaying; stplug.backbones.pluto.warp_labels, cached); expert-acc: "
                              "so, from the warped state with its present acceleration redrawn over +-3 m/s^2 (an "
-                             "acceleration the plan should not simply continue)")
+                             "acceleration the plan should not simply continue); expert-acc-view: that acceleration "
+                             "only shown, the label expert's (the plan should not depend on it)")
     parser.add_argument("--epochs", type=positive_int, default=d.epochs)
     parser.add_argument("--lr", type=positive_float, default=d.lr,
                         help="AdamW's peak learning rate, after warm-up (default %(default)s, the paper's)")
