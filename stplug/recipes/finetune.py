@@ -11,7 +11,8 @@ N speed-warped copies, the logged drive at another speed around the sample: off,
 with their speed held, no return to the logged one: both worse on validation, R -3.7 and -4.6; ``expert``
 supervises them whole on what the embedded expert drives from the warped state, the log's agents replaying,
 labelled once and cached (stplug.backbones.pluto.warp_labels): level with the default on validation, R -0.33;
-``expert-acc`` so, from the warped state with its present acceleration redrawn over +-3 m/s^2: R -0.53), sum
+``expert-acc`` so, from the warped state with its present acceleration redrawn over +-3 m/s^2: R -0.53;
+``expert-acc-view`` that acceleration only shown, the labels ``expert``'s: R -0.27), sum
 fusion, a 1-layer decoder (``--decoder-layers``; the paper: 4), interval 10 over a 20-frame
 window, 5 epochs, AdamW 1e-3 (``--lr``) / 1e-4
 with warm-up + cosine and clipping 5.0 (stplug.finetune's defaults), and no comfort
