@@ -47,7 +47,8 @@ class Backbone:
                   warped_steps=None (given: the copies supervised over their first that many steps only,
                   a "loss_mask" (T,) on every example), warp_held=False (the copies' speed held, no return to
                   the logged one), warp_targets="log" ("expert": the copies' targets what the expert drives
-                  from the warped state)) ->
+                  from the warped state; "expert-acc" / "expert-acc-view": so, with the copies' present
+                  acceleration redrawn, in the state the expert drives from or only in what the planner sees)) ->
                   training examples {"inputs", "target", "target_mask", "past"?: {offset: inputs},
                   "past_valid"?: {offset: bool}, ...}; past_view
                   "own" (a past frame in its own ego frame) or "current" (re-centred in the present's)
