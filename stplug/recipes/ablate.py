@@ -14,7 +14,9 @@ atomically: a killed grid continues where it stopped and a finished run is never
 fine-tuned adapter is kept under --out/adapters/<fine-tuning key> (adapter/ and training.json; the run
 record names it): a run that fine-tunes the same but drives another way (``--perception-occlusion
 --grid perception_occlusion=false``: fine-tuned with full perception, driven through line of sight)
-reuses it, and ``stplug eval --adapter`` drives it.
+reuses it, and ``stplug eval --adapter`` drives it. An adapter fine-tuned with the ego's acceleration hidden
+(``--grid hide_ego_acceleration=true``, stplug.sim.ego_view) is always driven so; the backbone's row is driven so
+only with ``--hide-ego-acceleration``, so that one grid sets such adapters against the backbone as shipped.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
 --out on a shared file system), and the call that finds every record writes the tables. Evaluation is on
@@ -72,7 +74,7 @@ KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "speed_start_weight
                                            "perception_dropout": 0.0, "slot_motion": False,
                                            "perception_occlusion": False, "drivable_weight": 0.0,
                                            "cross_track_weight": 0.0, "adapter_dropout": 0.1,
-                                           "speed_warped_targets": "whole"}
+                                           "speed_warped_targets": "whole", "hide_ego_acceleration": False}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
@@ -97,6 +99,7 @@ class EvalSet:
     align_start_s: float | None = None  # plans re-timed never to start faster than the ego (sim.start_speed); None: off
     perception_dropout: float | None = None  # the planners' perception loses objects at this rate (sim.perception); None: off
     perception_occlusion: bool = False  # the planners' perception loses what is out of the ego's line of sight
+    hide_ego_acceleration: bool = False  # the learned planners are shown the ego's acceleration as 0 (sim.ego_view)
 
     def jobs(self) -> list[tuple[str, int]]:
         return [(t, s) for t in self.types for s in self.seeds]
@@ -124,6 +127,14 @@ class Run:
             described["replayed_slots"] = slots
         return described
 
+    @property
+    def hides_ego_acceleration(self) -> bool:
+        """Whether the run's planner is shown the ego's acceleration as 0: the evaluation set says so, or the adapter
+        was fine-tuned so (an adapter fine-tuned without it is never driven with it shown: ``--grid
+        hide_ego_acceleration=true`` beside the default drives each as it was fine-tuned, against the backbone as
+        shipped)."""
+        return self.evaluation.hide_ego_acceleration or (self.fine_tune and self.settings.hide_ego_acceleration)
+
     def finetune_key(self) -> str:
         """The fine-tuning's own key: runs that differ only in how they are driven share it (and its adapter)."""
         if not self.fine_tune:
@@ -140,6 +151,8 @@ class Run:
             described["perception_dropout"] = self.evaluation.perception_dropout
         if self.evaluation.perception_occlusion:
             described["perception_occlusion"] = True
+        if self.hides_ego_acceleration:
+            described["hide_ego_acceleration"] = True
         return _digest(described)
 
 
@@ -273,7 +286,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
         kept = adapters / run.finetune_key()
         model, training, reused = kept_fine_tuning(run, kept, backbone, weights)
     driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
-                                     run.evaluation.perception_occlusion)
+                                     run.evaluation.perception_occlusion, run.hides_ego_acceleration)
     rows = evaluate({"planner": driven}, logs,
                     duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
@@ -285,7 +298,8 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
                        "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s,
                        "align_start_rule": None if run.evaluation.align_start_s is None else START_SPEED_RULE,
                        "perception_dropout": run.evaluation.perception_dropout,
-                       "perception_occlusion": run.evaluation.perception_occlusion},
+                       "perception_occlusion": run.evaluation.perception_occlusion,
+                       "hide_ego_acceleration": run.hides_ego_acceleration},
         "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
         "seconds": time.perf_counter() - started, "training": training, "scores": scores,
         "adapter": None if kept is None else str(kept), "adapter_reused": reused,
@@ -510,9 +524,9 @@ def main(argv: list[str] | None = None) -> None:
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")
 
-    occlusion = args.perception_occlusion
+    occlusion, hide = args.perception_occlusion, args.hide_ego_acceleration
     base = FinetuneSettings(backbone=args.backbone, weights=args.weights, perception_dropout=dropout or 0.0,
-                            perception_occlusion=occlusion)
+                            perception_occlusion=occlusion, hide_ego_acceleration=hide)
     types = tuple(args.types)
     if args.quick:
         base = base.replace(finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
@@ -529,7 +543,7 @@ def main(argv: list[str] | None = None) -> None:
     eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
                                                    else TEST_SEEDS if args.test else VALIDATION_SEEDS))
     evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None,  # type: ignore[arg-type]
-                         args.align_start_speed, dropout, occlusion)
+                         args.align_start_speed, dropout, occlusion, hide)
     sha = _weights_sha(base)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
@@ -565,7 +579,7 @@ def main(argv: list[str] | None = None) -> None:
     text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
             f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
             f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
-            f"this call.{aligned_note(args.align_start_speed)}{perception_note(dropout, occlusion)}\n\n{table}\n")
+            f"this call.{aligned_note(args.align_start_speed)}{perception_note(dropout, occlusion, hide)}\n\n{table}\n")
     args.out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(args.out / "ablation.md", text.encode())
     write_csv(summaries, args.out / "ablation.csv")

@@ -72,15 +72,16 @@ def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None,
 
 def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
                  duration: float | None, reactive: bool, align_start_s: float | None = None,
-                 perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[Row]:
+                 perception_dropout: float | None = None, perception_occlusion: bool = False,
+                 hide_ego_acceleration: bool = False) -> list[Row]:
     """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed never to
     start faster than the ego over ``align_start_s`` s when given; its perception losing objects at
-    ``perception_dropout`` when given, and those out of sight with ``perception_occlusion``) in one mode on the
-    (cached) logs of
+    ``perception_dropout`` when given, and those out of sight with ``perception_occlusion``; shown the ego's
+    acceleration as 0 with ``hide_ego_acceleration``) in one mode on the (cached) logs of
     ``jobs``: run in a worker process of one torch thread. Python builds each step's features while torch
     waits, so two such processes keep both cores busy where one process with two threads would not."""
     planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s,
-                            perception_dropout, perception_occlusion)
+                            perception_dropout, perception_occlusion, hide_ego_acceleration)
     return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
 
@@ -102,8 +103,10 @@ def main(argv: list[str] | None = None) -> None:
     backbone, weights, train_seeds = resolve(settings)
     dropout = settings.perception_dropout or None  # fine-tuned on logs seen so, and driven so (every perceiving row)
     occlusion = settings.perception_occlusion
+    hide = settings.hide_ego_acceleration  # the learned rows: fine-tuned so and driven so, the backbone's too
     if backbone.protocol == "commonroad":  # the PGP-like backbone: LHPF's CommonRoad experiment
-        for flag, on in (("--perception-dropout", dropout is not None), ("--perception-occlusion", occlusion)):
+        for flag, on in (("--perception-dropout", dropout is not None), ("--perception-occlusion", occlusion),
+                         ("--hide-ego-acceleration", hide)):
             if on:
                 parser.error(f"{flag} is not built for the CommonRoad demo (--backbone "
                              f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself")
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
         adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),
                     "adapter_no_history": str(args.out / "no_history" / "adapter")}
         learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive,
-                               args.align_start_speed, dropout, occlusion)
+                               args.align_start_speed, dropout, occlusion, hide)
                    for name, folder in adapters.items() for reactive in (False, True)]
         rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
@@ -146,7 +149,7 @@ def main(argv: list[str] | None = None) -> None:
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
             f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
             f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}"
-            f"{perception_note(dropout, occlusion)}\n\n"
+            f"{perception_note(dropout, occlusion, hide)}\n\n"
             f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Where the points go\n\nCLS points lost to each scored metric (x100, mean over the drives; "
             f"with Score they add to 100; stplug.sim.report.points_lost):\n\n{points_lost_table(rows)}\n"

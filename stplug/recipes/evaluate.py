@@ -55,14 +55,23 @@ def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool =
                         help="the planners' perception loses every object hidden behind another object's box, seen "
                              f"from the ego's centre (stplug.sim.perception.LineOfSight){also}; with "
                              "--perception-dropout too, dropout applies to what is in sight; default: off")
+    also = (" (and the adapters are fine-tuned so; a --grid axis hide_ego_acceleration=true fine-tunes and drives "
+            "that configuration's adapters so whatever this option says, the backbone's row as this option says)"
+            if fine_tunes else "; drive an adapter fine-tuned with it so")
+    parser.add_argument("--hide-ego-acceleration", action="store_true",
+                        help="the learned planners are shown the ego's acceleration as 0 in every frame "
+                             f"(stplug.sim.ego_view: in closed loop it is the tracker's catch-up){also}; the world, "
+                             "its tracker and its scoring are not changed; default: off")
 
 
-def perception_note(rate: float | None, occlusion: bool = False) -> str:
-    """What a report says of its planners' perception (a sentence, or nothing when it showed every object)."""
+def perception_note(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False) -> str:
+    """What a report says of its planners' perception (a sentence, or nothing when it showed everything)."""
     sight = (" The planners' perception lost every object hidden behind another object's box, seen from the "
              "ego's centre (--perception-occlusion).") if occlusion else ""
-    return sight + ("" if rate is None else f" The planners' perception lost each object with probability {rate:g} "
-                    f"for each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout).")
+    lost = ("" if rate is None else f" The planners' perception lost each object with probability {rate:g} "
+            f"for each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout).")
+    return sight + lost + (" The learned planners were shown the ego's acceleration as 0 (--hide-ego-acceleration)."
+                           if hide_ego_acceleration else "")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -92,16 +101,18 @@ def main(argv: list[str] | None = None) -> None:
     logs = logs_for(args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs",
                     backbone.log_duration)
     align, dropout, occlusion = args.align_start_speed, args.perception_dropout, args.perception_occlusion
+    hide = args.hide_ego_acceleration  # the learned rows only: the expert plans from the world's own state
     planners: dict[str, Any] = {"expert": Perceiving(ExpertPlanner, dropout, occlusion),
-                                "backbone": DrivenPlanner(backbone.name, weights, None, align, dropout, occlusion)}
+                                "backbone": DrivenPlanner(backbone.name, weights, None, align, dropout, occlusion, hide)}
     if args.adapter is not None:
-        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout, occlusion)
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, align, dropout, occlusion,
+                                                     hide)
     rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
     if args.csv is not None:
         write_csv(rows, args.csv)
     table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
-    if dropout is not None or occlusion:
-        print(perception_note(dropout, occlusion).strip())
+    if dropout is not None or occlusion or hide:
+        print(perception_note(dropout, occlusion, hide).strip())
     print(table(rows))
     print()
     print(table(rows, by_type=True))

@@ -43,7 +43,10 @@ share of the samples in every batch, so that a missing slot is not out of distri
 ``--perception-dropout RATE`` fine-tunes on logs as a planner whose perception loses objects sees them
 (stplug.sim.perception: each object hidden with probability RATE for each whole 1 s window, in the
 present frame and in every past frame alike; the targets stay the expert's, who saw everything);
-``--perception-occlusion`` hides the objects out of the ego's line of sight the same way.
+``--perception-occlusion`` hides the objects out of the ego's line of sight the same way;
+``--hide-ego-acceleration`` shows the frozen backbone the ego's acceleration as 0 in every frame
+(stplug.sim.ego_view: in closed loop it is the tracker's catch-up, which the planner would read back;
+drive such an adapter with ``stplug eval --hide-ego-acceleration``).
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
 per-epoch checkpoints and training.json under --out.
@@ -140,6 +143,7 @@ class FinetuneSettings:
     slot_motion: bool = False  # past slots conditioned on the ego's motion since (STConfig.slot_motion, stplug.motion)
     perception_dropout: float = 0.0  # objects hidden from the planner's view of the logs (sim.perception); 0: none
     perception_occlusion: bool = False  # objects out of the ego's line of sight hidden too (sim.perception.LineOfSight)
+    hide_ego_acceleration: bool = False  # the ego's acceleration shown as 0 in every frame (sim.ego_view)
     train_heads: bool = False
     seed: int = 0
 
@@ -179,8 +183,9 @@ class FinetuneSettings:
         if self.slot_motion and past_view_of(self.history) != "own":
             raise ValueError(f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
                              f"ego's motion since; history={self.history!r} already shows them in the present frame")
-        if (self.perception_dropout > 0 or self.perception_occlusion) and self.history == "self-rollout":
-            raise ValueError("FinetuneSettings: perception_dropout > 0 or perception_occlusion with "
+        if ((self.perception_dropout > 0 or self.perception_occlusion or self.hide_ego_acceleration)
+                and self.history == "self-rollout"):
+            raise ValueError("FinetuneSettings: perception_dropout > 0, perception_occlusion or hide_ego_acceleration with "
                              "history='self-rollout' is not built: the "
                              "backbone's own closed loop that self-rollout records would have to be driven with the "
                              "same perception (use history='replay')")
@@ -308,6 +313,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "another object's box sees them (stplug.sim.perception.LineOfSight; with "
                              "--perception-dropout too, dropout applies to what is in sight; stplug demo also drives "
                              "every perceiving row so; default: off)")
+    parser.add_argument("--hide-ego-acceleration", action="store_true",
+                        help="fine-tune with the ego's acceleration shown to the frozen backbone as 0 in every frame "
+                             "(stplug.sim.ego_view: in closed loop it is the tracker's catch-up, which the planner "
+                             "would read back and continue; drive the adapter with stplug eval "
+                             "--hide-ego-acceleration; stplug demo drives its learned rows so; default: off)")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=non_negative_int, default=d.seed)
@@ -527,7 +537,8 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
         logs = logs_for(types, list(seeds) if seeds is not None else default_seeds, "fine-tuning logs",
                         duration if duration is not None else backbone.log_duration, progress=progress)
     offsets = replayed_offsets(settings)
-    seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion))
+    seen = occluded_logs(logs, perception_at(settings.perception_dropout, settings.perception_occlusion,
+                                             settings.hide_ego_acceleration))
     warped = {"speed_warped": settings.speed_warped}
     if settings.speed_warped_targets in MASKED_WARPED_TARGETS:  # only then a loss mask: every other set as before
         warped["warped_steps"] = round(START_HORIZON / DT)

@@ -117,14 +117,15 @@ def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any], spe
 def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path], types: Sequence[str],
               seeds: Sequence[int], duration: float | None = None,
               perception_dropout: float | None = None, perception_occlusion: bool = False,
-              speed_warped: bool = False) -> list[OpenLoopRow]:
+              speed_warped: bool = False, hide_ego_acceleration: bool = False) -> list[OpenLoopRow]:
     """The backbone's row, then each adapter's (and its past-hidden row where it has past slots); every sample
-    seen through perception dropout of that rate when given, and line of sight with ``perception_occlusion``;
+    seen through perception dropout of that rate when given, line of sight with ``perception_occlusion`` and the
+    ego's acceleration as 0 with ``hide_ego_acceleration``;
     with ``speed_warped`` the logs' expert-labelled speed-warped copies instead of their samples."""
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
-    logs = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion))
+    logs = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
@@ -168,5 +169,6 @@ def main(argv: list[str] | None = None) -> None:
     backbone = get_backbone(args.backbone)
     rows = open_loop(args.backbone, args.weights, args.adapter, args.types or list(backbone.log_types),
                      parse_seeds(args.seeds), perception_dropout=args.perception_dropout,
-                     perception_occlusion=args.perception_occlusion, speed_warped=args.speed_warped)
+                     perception_occlusion=args.perception_occlusion, speed_warped=args.speed_warped,
+                     hide_ego_acceleration=args.hide_ego_acceleration)
     print(markdown(rows))

@@ -121,13 +121,14 @@ class Backbone:
         return stplug.load_adapter(planner, adapter)
 
     def driven(self, model: Any, align_start_s: float | None = None, perception_dropout: float | None = None,
-               perception_occlusion: bool = False) -> Any:
+               perception_occlusion: bool = False, hide_ego_acceleration: bool = False) -> Any:
         """``model`` as a stplug.sim planner (``drive``), its plans re-timed never to start faster than the ego
         over ``align_start_s`` seconds when given (stplug.sim.start_speed), and shown every observation through
-        perception dropout of that rate when given and line of sight with ``perception_occlusion``
-        (stplug.sim.perception): how every driver drives a learned row."""
+        perception dropout of that rate when given, line of sight with ``perception_occlusion`` and the ego's
+        acceleration as 0 with ``hide_ego_acceleration`` (stplug.sim.perception, stplug.sim.ego_view): how every
+        driver drives a learned row."""
         return occluded(start_speed_aligned(self.drive(model), align_start_s),
-                        perception_at(perception_dropout, perception_occlusion))
+                        perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:
@@ -146,7 +147,7 @@ class DrivenPlanner:
     build their own), its plans re-timed never to start faster than the ego over ``align_start_s`` seconds
     when given (stplug.sim.start_speed), its perception losing objects at ``perception_dropout`` when given
     and those out of sight with ``perception_occlusion``
-    (stplug.sim.perception)."""
+    (stplug.sim.perception), shown the ego's acceleration as 0 with ``hide_ego_acceleration`` (stplug.sim.ego_view)."""
 
     backbone: str
     weights: Path
@@ -154,11 +155,12 @@ class DrivenPlanner:
     align_start_s: float | None = None
     perception_dropout: float | None = None
     perception_occlusion: bool = False
+    hide_ego_acceleration: bool = False
 
     def __call__(self) -> Any:
         record = get_backbone(self.backbone)
         return record.driven(record.frozen_model(self.weights, self.adapter), self.align_start_s,
-                             self.perception_dropout, self.perception_occlusion)
+                             self.perception_dropout, self.perception_occlusion, self.hide_ego_acceleration)
 
 
 _BACKBONES: dict[str, Backbone] = {}

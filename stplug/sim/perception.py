@@ -22,8 +22,9 @@ changed: only what the planner is shown.
 centre to it (its centre and its four corners) crosses another object's box, the occlusion a
 roof sensor meets behind a truck or a queue. It has no parameter and no randomness; it hides what
 lies behind the nearest objects, which bound the ego's behaviour already, so it costs a planner
-less than random dropout does. ``perception_at(rate, occlusion)`` gives the model the drivers'
-options ask for (line of sight first, on every real object, then dropout of what is left).
+less than random dropout does. ``perception_at(rate, occlusion, hide_ego_acceleration)`` gives the model the
+drivers' options ask for (line of sight first, on every real object, then dropout of what is left, then the
+ego's acceleration hidden: stplug.sim.ego_view).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ import numpy as np
 
 from stplug.conventions import DT
 
+from .ego_view import EgoAccelerationHidden
 from .geometry import box_corners, point_in_polygon, segments_cross_boxes
 from .observation import Observation, Planner, end_streams
 from .state import AgentStates, rear_axle_to_centre
@@ -136,12 +138,15 @@ class Perceptions:
         return obs
 
 
-def perception_at(rate: float | None, occlusion: bool = False) -> Perception | None:
+def perception_at(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False
+                  ) -> Perception | None:
     """The perception the drivers' options ask for: line of sight when ``occlusion``, then dropout of
-    ``rate``; None when neither (every object shown). Line of sight comes first, on every real object:
-    an object the detector loses still blocks the view."""
-    models: list[Perception] = ([LineOfSight()] if occlusion else []) + ([] if rate is None or rate == 0.0
-                                                                          else [PerceptionDropout(rate)])
+    ``rate``, then the ego's acceleration shown as 0 when ``hide_ego_acceleration`` (ego_view); None when
+    none of them (everything shown). Line of sight comes first, on every real object: an object the detector
+    loses still blocks the view."""
+    models: list[Perception] = (([LineOfSight()] if occlusion else [])
+                                + ([] if rate is None or rate == 0.0 else [PerceptionDropout(rate)])
+                                + ([EgoAccelerationHidden()] if hide_ego_acceleration else []))
     if not models:
         return None
     return models[0] if len(models) == 1 else Perceptions(tuple(models))
@@ -191,12 +196,14 @@ def occluded_logs(logs: Sequence[Log], perception: Perception | None) -> list[Lo
 
 @dataclass(frozen=True)
 class Perceiving:
-    """A picklable planner factory: ``factory()`` seen through perception dropout of ``rate`` (None or 0: none)
-    and, with ``occlusion``, line of sight (``perception_at``)."""
+    """A picklable planner factory: ``factory()`` seen through perception dropout of ``rate`` (None or 0: none),
+    with ``occlusion`` line of sight, and with ``hide_ego_acceleration`` the ego's acceleration shown as 0
+    (``perception_at``)."""
 
     factory: Callable[[], Planner]
     rate: float | None = None
     occlusion: bool = False
+    hide_ego_acceleration: bool = False
 
     def __call__(self) -> Planner:
-        return occluded(self.factory(), perception_at(self.rate, self.occlusion))
+        return occluded(self.factory(), perception_at(self.rate, self.occlusion, self.hide_ego_acceleration))

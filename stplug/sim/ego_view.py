@@ -1,0 +1,41 @@
+"""What a planner is shown of its own motion: the ego's acceleration hidden.
+
+In closed loop the ego's acceleration is what the tracker commanded a step ago: when the plan starts faster
+than the ego drives, the tracker accelerates to catch up (stplug.sim.ego), a planner that reads its
+acceleration sees that catch-up and plans to continue it, and the next plan starts faster still. The logs a
+learned planner is trained on never show that loop (their acceleration is the expert's own, smooth). On the
+shipped Pluto-like backbone this feedback costs comfort: the default adapter's ten drives of
+starting_right_turn and waiting_for_pedestrian_to_cross 300-304 exceed nuPlan's 2.4 m/s^2 bound on 102 steps
+as shown and on 35 with the acceleration shown as 0, and the backbone alone drives the validation scenarios at
+R 90.49 instead of 88.24 (docs/ablation-test-reference.md, twenty-second and twenty-third sessions).
+
+``EgoAccelerationHidden`` shows the planner the ego's acceleration as 0 in every frame of the observation;
+the speed, steering and pose are the ego's, and the world, its tracker and its scoring are not changed. It is
+a perception model (stplug.sim.perception.Perception): ``perception_at(..., hide_ego_acceleration=True)``
+adds it, so the drivers (``--hide-ego-acceleration``) and the fine-tuning logs see the same thing:
+
+    planner = Occluded(backbone.drive(model), EgoAccelerationHidden())
+    samples = backbone.samples(occluded_logs(logs, EgoAccelerationHidden()), ...)
+
+A backbone whose features do not read the acceleration (the PGP-like one) is shown the same features.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from .observation import Observation
+
+HIDDEN_ACCELERATION = 0.0  # m/s^2: what the planner is shown instead of the ego's acceleration (steady speed)
+
+
+@dataclass(frozen=True)
+class EgoAccelerationHidden:
+    """The ego's acceleration shown as HIDDEN_ACCELERATION in every frame of the planner's observation."""
+
+    def observe(self, obs: Observation) -> Observation:
+        """``obs`` with every ego frame's acceleration HIDDEN_ACCELERATION; the rest of it unchanged."""
+        return replace(obs, ego=obs.ego.replace(acc=HIDDEN_ACCELERATION))
+
+
+__all__ = ["EgoAccelerationHidden", "HIDDEN_ACCELERATION"]
