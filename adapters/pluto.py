@@ -41,9 +41,11 @@ HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the ada
 TRAIN_SEEDS = "100-111"  # the shipped weights' log seeds per type
 TRAIN_EPOCHS = 15
 PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbation.md)
-# the fine-tuning's defaults of its own: the speed-profile term at weight 1, chosen on the validation seeds for the
-# shipped weights (R 90.99 against 89.23 without it, 3 fine-tuning seeds; docs/ablation-test-reference.md)
-FINETUNE_DEFAULTS = {"speed_weight": 1.0}
+# the fine-tuning's defaults of its own, each chosen on the validation seeds for the shipped weights (3 fine-tuning
+# seeds; docs/ablation-test-reference.md): the speed-profile term at weight 1 (R 90.99 against 89.23 without it), and
+# the ego's acceleration hidden from the frozen backbone (stplug.sim.ego_view; R 91.97 against 90.99; on test R +2.34
+# against the backbone, +1.49 as shown, 2026-12-24)
+FINETUNE_DEFAULTS = {"speed_weight": 1.0, "hide_ego_acceleration": True}
 
 register_tap(PlutoPlanner, TAP)
 

@@ -58,6 +58,11 @@ class STConfig:
                     pose in the present frame; the identity at init). Needs the
                     tap's ego_pose site; for past frames in their own ego frame
                     (past_view "own") only. Off by default.
+    observation_views  how the fine-tuning showed the planner its observations
+                    where that differs from what the world hands it, by name
+                    (e.g. stplug.sim.ego_view's "ego-acceleration-hidden"):
+                    the drivers show it the same in closed loop. The core
+                    itself does not read it. Empty by default.
     decoder_layers  depth of the spatio-temporal decoder. The paper mirrors the
                     planner's 4 layers; 1 by default here, which keeps the
                     adapter's cost within 1.25x of a Pluto-sized backbone on a
@@ -94,6 +99,7 @@ class STConfig:
     history: HistoryFallback = "current"
     past_view: PastView = "own"
     slot_motion: bool = False
+    observation_views: tuple[str, ...] = field(default=())
     decoder_layers: int = 1
     heads: int = 4
     ffn_ratio: int = 4
@@ -108,6 +114,10 @@ class STConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "train_modules", tuple(self.train_modules))
+        object.__setattr__(self, "observation_views", tuple(self.observation_views))
+        if not all(isinstance(view, str) and view for view in self.observation_views):
+            raise ConfigError(f"STConfig.observation_views must be names (non-empty strings), got "
+                              f"{self.observation_views!r}")
         for name in ("interval", "window", "heads", "ffn_ratio"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -169,6 +179,7 @@ class STConfig:
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
         data["train_modules"] = list(self.train_modules)
+        data["observation_views"] = list(self.observation_views)
         return data
 
     @classmethod

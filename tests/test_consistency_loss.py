@@ -217,7 +217,7 @@ def test_ablate_keys_runs_recorded_before_the_setting_as_before() -> None:
     from stplug.recipes.finetune import FinetuneSettings
 
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    off = Run(FinetuneSettings(speed_weight=0.0, consistency_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
+    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, consistency_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
     assert off.key() == "b671ff7e097ddbc6"  # the pinned key of the run without the speed term (tests/test_ablate.py)
     on = Run(FinetuneSettings(consistency_weight=0.3), evaluation, ("following_lane_with_lead",), "sha")
     assert on.key() != off.key()

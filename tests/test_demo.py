@@ -41,16 +41,19 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
                           env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
-    planners = ("log_replay", "idm", "expert", "backbone", "backbone+adapter", "adapter_no_history")
+    planners = ("log_replay", "idm", "expert", "backbone", "backbone+adapter", "adapter_no_history",
+                "backbone_no_acceleration")  # the default adapters do not see the acceleration: the backbone so, too
     for planner in planners:
         assert f"| {planner} | NR |" in table and f"| {planner} | R |" in table
     assert "adapter - backbone" in table and "adapter - adapter without history" in table
+    assert "adapter - backbone shown no acceleration" in table
     assert "paired bootstrap interval" in table
     points = table.split("## Where the points go")[1].split("## Per scenario type")[0]
     assert "| Score | Collisions |" in points and all(f"| {planner} | R |" in points for planner in planners)
     assert (out / "closed_loop.csv").read_text().count("\n") == 1 + len(planners) * 2 * 3
     control = json.loads((out / "no_history" / "adapter" / "adapter_config.json").read_text())
     assert control["config"]["interval"] == 20
+    assert control["config"]["observation_views"] == ["ego-acceleration-hidden"]  # driven so wherever it goes
     assert (out / "adapter" / "adapter_config.json").is_file()
     assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
     assert "trainable params:" in done.stdout

@@ -114,12 +114,33 @@ def test_fine_tuning_samples_show_it_present_and_past(monkeypatch: pytest.Monkey
                         np.stack([s["past"][-10]["ego_state"] for s in samples]))
         targets[hide] = torch.stack([s["target"] for s in samples])
     torch.testing.assert_close(targets[True], targets[False])  # the expert's future is the target either way
+    for hide in (False, True):  # the adapter's folder says how it was shown its observations
+        config = json.loads((tmp_path / f"h{hide}" / "adapter" / "adapter_config.json").read_text())["config"]
+        assert config["observation_views"] == (["ego-acceleration-hidden"] if hide else [])
     for now_or_past in (0, 1):
         shown, hidden = states[False][now_or_past], states[True][now_or_past]
         assert np.abs(shown[:, 4]).max() > 0.1 and np.all(hidden[:, 4] == 0)
         np.testing.assert_array_equal(np.delete(hidden, 4, axis=1), np.delete(shown, 4, axis=1))
-    with pytest.raises(ValueError, match="hide_ego_acceleration"):
-        FinetuneSettings(hide_ego_acceleration=True, history="self-rollout")
+
+
+def test_self_rollout_history_is_driven_and_sampled_without_the_acceleration(monkeypatch: pytest.MonkeyPatch,
+                                                                               tmp_path, log) -> None:
+    from stplug.recipes.finetune import FinetuneSettings, self_rollout_data_set, self_rollout_samples
+    from stplug.recipes.registry import get_backbone
+    from stplug.utils import cache_dir
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    backbone = get_backbone("pluto")
+    made = {hide: self_rollout_samples(backbone, backbone.weights, [log], (-10,), hide_ego_acceleration=hide)
+            for hide in (False, True)}
+    assert len(list(cache_dir("self_rollout").glob("*.npz"))) == 2  # two closed loops, cached apart
+    for hide, samples in made.items():
+        accelerations = np.array([[s["inputs"]["ego_state"][4], s["past"][-10]["ego_state"][4]] for s in samples])
+        assert np.all(accelerations == 0) if hide else np.abs(accelerations).max() > 0.1
+    drives = [torch.stack([s["target"] for s in made[hide]]) for hide in (False, True)]
+    assert drives[0].shape != drives[1].shape or not torch.equal(*drives)  # the backbone drove another way
+    assert self_rollout_data_set(FinetuneSettings(history="self-rollout")) != self_rollout_data_set(
+        FinetuneSettings(history="self-rollout", hide_ego_acceleration=False))
 
 
 def test_eval_and_the_demo_show_the_learned_rows_no_acceleration_and_the_expert_its_own(
@@ -153,7 +174,7 @@ def test_ablate_keys_records_and_drives_it(tmp_path, monkeypatch: pytest.MonkeyP
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(TYPES, (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0), plain, TYPES, "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, TYPES, "sha").key() == "b671ff7e097ddbc6"  # as before
     hidden = dataclasses.replace(plain, hide_ego_acceleration=True)
     keys = {Run(FinetuneSettings(hide_ego_acceleration=fine), seen, TYPES, "sha", fine_tune=tuned).key()
             for fine in (False, True) for seen in (plain, hidden) for tuned in (True, False)}
@@ -189,3 +210,43 @@ def test_an_adapter_fine_tuned_without_the_acceleration_is_driven_without_it_and
     assert not Run(tuned, plain, TYPES, "sha", fine_tune=False).hides_ego_acceleration  # the backbone as shipped
     assert Run(FinetuneSettings(), hidden, TYPES, "sha", fine_tune=False).hides_ego_acceleration
     assert Run(FinetuneSettings(), hidden, TYPES, "sha").hides_ego_acceleration  # driven as the command says
+
+
+def test_an_adapter_folder_says_it_was_fine_tuned_so_and_every_driver_shows_it_so(tmp_path) -> None:
+    import stplug
+    from stplug.config import ConfigError, STConfig
+    from stplug.recipes.registry import get_backbone
+    from stplug.sim.ego_view import VIEW, hides_ego_acceleration
+
+    backbone = get_backbone("pluto")
+    tuned = stplug.attach(backbone.load(backbone.weights), config=STConfig(observation_views=(VIEW,)))
+    tuned.save_adapter(tmp_path / "hidden")
+    plain = stplug.attach(backbone.load(backbone.weights))
+    plain.save_adapter(tmp_path / "shown")
+    loaded = backbone.frozen_model(backbone.weights, tmp_path / "hidden")
+    assert loaded.config.observation_views == (VIEW,) and hides_ego_acceleration(loaded)
+    assert not hides_ego_acceleration(backbone.frozen_model(backbone.weights, tmp_path / "shown"))
+    driven = backbone.driven(loaded)  # no option asked: the folder says so
+    assert isinstance(driven, Occluded) and driven.perception == EgoAccelerationHidden()
+    assert not isinstance(backbone.driven(backbone.load(backbone.weights)), Occluded)  # the backbone as shipped
+    assert STConfig.from_dict({k: v for k, v in STConfig().to_dict().items() if k != "observation_views"}) == STConfig()
+    with pytest.raises(ConfigError, match="observation_views"):
+        STConfig(observation_views=("",))
+
+
+def test_demo_quick_with_the_acceleration_shown_drives_every_row_as_before(tmp_path) -> None:
+    """The default hides it (tests/test_demo.py); ``--no-hide-ego-acceleration`` is the demo before 2026-12-24."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    out = tmp_path / "report"
+    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--quick", "--no-hide-ego-acceleration",
+                           "--out", str(out)], env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    table = (out / "closed_loop.md").read_text()
+    assert "| backbone+adapter | R |" in table and "backbone_no_acceleration" not in table
+    assert "shown as 0" not in table  # the report's opening says nothing of it
+    for folder in (out / "adapter", out / "no_history" / "adapter"):
+        assert json.loads((folder / "adapter_config.json").read_text())["config"]["observation_views"] == []

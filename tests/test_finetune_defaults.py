@@ -23,7 +23,10 @@ def _settings(argv: list[str]) -> FinetuneSettings:
 
 
 def test_each_backbone_fills_in_its_own_default_and_an_explicit_value_wins() -> None:
-    assert FINETUNE_DEFAULTS == {"speed_weight": 1.0}
+    assert FINETUNE_DEFAULTS == {"speed_weight": 1.0, "hide_ego_acceleration": True}
+    assert FinetuneSettings().hide_ego_acceleration is True  # pluto: the acceleration hidden (stplug.sim.ego_view)
+    assert FinetuneSettings(backbone="pgp").hide_ego_acceleration is False  # its features never read it
+    assert FinetuneSettings(hide_ego_acceleration=False).hide_ego_acceleration is False
     assert FinetuneSettings().speed_weight == 1.0  # pluto, the default backbone
     assert FinetuneSettings(backbone="pgp").speed_weight == 0.0  # pgp names no default: the term's "off"
     assert FinetuneSettings(speed_weight=0.0).speed_weight == 0.0
@@ -42,11 +45,16 @@ def test_the_command_line_leaves_the_default_to_the_backbone() -> None:
     assert _settings(["--speed-weight", "0"]).speed_weight == 0.0
     assert _settings(["--speed-weight", "0.3"]).speed_weight == 0.3
     assert _settings(["--backbone", "pgp"]).speed_weight == 0.0
+    assert _settings([]).hide_ego_acceleration is True
+    assert _settings(["--no-hide-ego-acceleration"]).hide_ego_acceleration is False
+    assert _settings(["--backbone", "pgp"]).hide_ego_acceleration is False
+    assert _settings(["--backbone", "pgp", "--hide-ego-acceleration"]).hide_ego_acceleration is True
     with pytest.raises(SystemExit):  # the PGP-like backbone's loss has no supervised plan for the term
         _settings(["--backbone", "pgp", "--speed-weight", "1"])
     parser = argparse.ArgumentParser(prog="stplug finetune")
     add_arguments(parser)
     assert "backbone's own: pgp 0, pluto 1" in " ".join(parser.format_help().split())  # read from the records
+    assert "backbone's own: pgp off, pluto on" in " ".join(parser.format_help().split())
 
 
 def test_the_default_fine_tuning_loss_carries_the_speed_term() -> None:
@@ -56,19 +64,20 @@ def test_the_default_fine_tuning_loss_carries_the_speed_term() -> None:
 
 
 def test_the_default_run_is_keyed_as_the_runs_measured_with_the_term_set_by_hand() -> None:
-    """Runs recorded with ``--grid speed_weight=1`` before it was the default are the default's runs (reused, not
-    recomputed); runs without the term keep their own key."""
+    """Runs recorded with ``--grid speed_weight=1`` (and, since 2026-12-24, ``hide_ego_acceleration=true``) before
+    each was the default are the default's runs (reused, not recomputed); runs without them keep their own keys."""
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
     default = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha")
-    assert default.key() == Run(FinetuneSettings(speed_weight=1.0), evaluation, ("following_lane_with_lead",),
-                                "sha").key()
-    assert default.key() == "6cba949710679a35"  # pinned: the key such a run had when the grid set the term
-    assert Run(FinetuneSettings(speed_weight=0.0), evaluation, ("following_lane_with_lead",),
+    assert default.key() == Run(FinetuneSettings(speed_weight=1.0, hide_ego_acceleration=True), evaluation,
+                                ("following_lane_with_lead",), "sha").key()
+    assert Run(FinetuneSettings(hide_ego_acceleration=False), evaluation, ("following_lane_with_lead",),
+               "sha").key() == "6cba949710679a35"  # pinned: the default before the acceleration was hidden
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), evaluation, ("following_lane_with_lead",),
                "sha").key() == "b671ff7e097ddbc6"  # the runs without it, as before
 
 
 def test_a_backbone_may_only_default_the_settings_meant_for_it() -> None:
-    assert set(FINETUNE_DEFAULTED) == {"speed_weight"}
+    assert set(FINETUNE_DEFAULTED) == {"speed_weight", "hide_ego_acceleration"}
     with pytest.raises(ValueError, match=r"finetune_defaults names \['epochs'\]"):
         dataclasses.replace(BACKBONE, finetune_defaults={"epochs": 3})
     assert get_backbone("pgp").finetune_default("speed_weight") == 0.0

@@ -135,7 +135,8 @@ def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkey
     for rate, occlusion in ((0.0, False), (0.6, False), (0.0, True)):
         built.clear()
         finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perception_dropout=rate,
-                                          perception_occlusion=occlusion), tmp_path / f"r{rate}-{occlusion}",
+                                          perception_occlusion=occlusion, hide_ego_acceleration=False),
+                         tmp_path / f"r{rate}-{occlusion}",
                          ["stationary_in_traffic"], duration=2.0, progress=False)
         (log, samples), = built[0]
         assert isinstance(log, OccludedLog) == (rate > 0 or occlusion)
@@ -158,7 +159,7 @@ def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
     keys = {Run(FinetuneSettings(perception_dropout=fine), dataclasses.replace(plain, perception_dropout=seen),
                 ("following_lane_with_lead",), "sha", fine_tune=tuned).key()
             for fine in (0.0, 0.3) for seen in (None, 0.3) for tuned in (True, False)}
@@ -324,7 +325,7 @@ def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypa
     from stplug.sim.perception import LineOfSight
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
     keys = {Run(FinetuneSettings(perception_occlusion=fine), dataclasses.replace(plain, perception_occlusion=seen),
                 ("following_lane_with_lead",), "sha").key() for fine in (False, True) for seen in (False, True)}
     assert len(keys) == 4
@@ -386,4 +387,8 @@ def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_comma
                         .read_text())
     assert tuned == [clean] and record["settings"]["perception_occlusion"] is False
     assert record["evaluation"]["perception_occlusion"] is True
-    assert isinstance(driven[0], Occluded) and driven[0].perception == LineOfSight()  # type: ignore[attr-defined]
+    from stplug.sim.ego_view import EgoAccelerationHidden
+    from stplug.sim.perception import Perceptions
+
+    seen_as = Perceptions((LineOfSight(), EgoAccelerationHidden()))  # the default adapter is driven without the acceleration
+    assert isinstance(driven[0], Occluded) and driven[0].perception == seen_as  # type: ignore[attr-defined]

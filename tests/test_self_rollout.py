@@ -170,9 +170,11 @@ def test_a_self_rollout_set_is_driven_once_in_shares_and_then_only_read(cache: P
     sha = hashlib.sha256(backbone.weights.read_bytes()).hexdigest()
     with monkeypatch.context() as patched:
         patched.setattr(module, "run_closed_loop", must_not_drive)
-        read = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE)
+        read = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE,
+                                   hide_ego_acceleration=True)  # the Pluto-like default's set
     monkeypatch.setenv("STPLUG_CACHE", str(cache.parent / "fresh"))  # the same set driven in one pass
-    fresh = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE)
+    fresh = self_rollout_visits(backbone, backbone.load(backbone.weights), logs, sha, SELF_ROLLOUT_STRIDE,
+                                hide_ego_acceleration=True)
     for a, b in zip(read, fresh):  # each share batched alone: equal up to the planner's float rounding
         assert np.array_equal(a.frames, b.frames)
         assert np.allclose(a.log.ego.array, b.log.ego.array, atol=1e-4)

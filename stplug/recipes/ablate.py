@@ -15,8 +15,9 @@ fine-tuned adapter is kept under --out/adapters/<fine-tuning key> (adapter/ and 
 record names it): a run that fine-tunes the same but drives another way (``--perception-occlusion
 --grid perception_occlusion=false``: fine-tuned with full perception, driven through line of sight)
 reuses it, and ``stplug eval --adapter`` drives it. An adapter fine-tuned with the ego's acceleration hidden
-(``--grid hide_ego_acceleration=true``, stplug.sim.ego_view) is always driven so; the backbone's row is driven so
-only with ``--hide-ego-acceleration``, so that one grid sets such adapters against the backbone as shipped.
+(stplug.sim.ego_view; the Pluto-like backbone's default, ``--grid hide_ego_acceleration=false`` shows it) is always
+driven so; the backbone's row is driven so only with ``--hide-ego-acceleration``, so that one grid sets such adapters
+against the backbone as shipped, and that option's grid against the backbone driven so.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
 --out on a shared file system), and the call that finds every record writes the tables. Evaluation is on
@@ -130,8 +131,8 @@ class Run:
     @property
     def hides_ego_acceleration(self) -> bool:
         """Whether the run's planner is shown the ego's acceleration as 0: the evaluation set says so, or the adapter
-        was fine-tuned so (an adapter fine-tuned without it is never driven with it shown: ``--grid
-        hide_ego_acceleration=true`` beside the default drives each as it was fine-tuned, against the backbone as
+        was fine-tuned so (an adapter fine-tuned so is never driven with it shown: ``--grid
+        hide_ego_acceleration=false`` beside the default drives each as it was fine-tuned, against the backbone as
         shipped)."""
         return self.evaluation.hide_ego_acceleration or (self.fine_tune and self.settings.hide_ego_acceleration)
 
@@ -526,7 +527,7 @@ def main(argv: list[str] | None = None) -> None:
 
     occlusion, hide = args.perception_occlusion, args.hide_ego_acceleration
     base = FinetuneSettings(backbone=args.backbone, weights=args.weights, perception_dropout=dropout or 0.0,
-                            perception_occlusion=occlusion, hide_ego_acceleration=hide)
+                            perception_occlusion=occlusion, hide_ego_acceleration=True if hide else None)
     types = tuple(args.types)
     if args.quick:
         base = base.replace(finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]

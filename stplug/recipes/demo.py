@@ -16,7 +16,8 @@ second experiment instead (recipes/demo_commonroad.py); with the Pluto-like back
    train too (the paper's choice);
 4. evaluate the backbone, backbone + adapter and the no-history control in closed loop,
    non-reactive and reactive, on the held-out scenarios of every type, next to the worker's
-   rule-based rows;
+   rule-based rows (with --hide-ego-acceleration, whose adapters are fine-tuned and driven with the
+   ego's acceleration shown as 0, also the backbone driven so: what hiding alone does);
 5. print and write the table, the paired bootstrap 95 % intervals of the adapter's score
    difference from the backbone and from the control (what history itself adds), the
    training curves, and a GIF of one scenario driven by the backbone and the adapter.
@@ -54,6 +55,7 @@ EVAL_SEEDS = "0-9"
 NO_HISTORY_INTERVAL = 20  # a slot interval as long as the window: no past slot, only the present
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
+HIDDEN_BACKBONE = "backbone_no_acceleration"  # with --hide-ego-acceleration: the backbone shown the acceleration as 0
 
 
 def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None,
@@ -103,7 +105,8 @@ def main(argv: list[str] | None = None) -> None:
     backbone, weights, train_seeds = resolve(settings)
     dropout = settings.perception_dropout or None  # fine-tuned on logs seen so, and driven so (every perceiving row)
     occlusion = settings.perception_occlusion
-    hide = settings.hide_ego_acceleration  # the learned rows: fine-tuned so and driven so, the backbone's too
+    hide = settings.hide_ego_acceleration  # the adapters are driven so (their folders say so); the backbone as shipped,
+    # and beside it the control of what hiding alone does: the backbone shown the ego's acceleration as 0
     if backbone.protocol == "commonroad":  # the PGP-like backbone: LHPF's CommonRoad experiment
         for flag, on in (("--perception-dropout", dropout is not None), ("--perception-occlusion", occlusion),
                          ("--hide-ego-acceleration", hide)):
@@ -130,26 +133,34 @@ def main(argv: list[str] | None = None) -> None:
         finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
-        adapters = {"backbone": None, "backbone+adapter": str(args.out / "adapter"),
-                    "adapter_no_history": str(args.out / "no_history" / "adapter")}
+        adapters = {"backbone": (None, False), "backbone+adapter": (str(args.out / "adapter"), False),
+                    "adapter_no_history": (str(args.out / "no_history" / "adapter"), False)}
+        if hide:
+            adapters[HIDDEN_BACKBONE] = (None, True)
         learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive,
-                               args.align_start_speed, dropout, occlusion, hide)
-                   for name, folder in adapters.items() for reactive in (False, True)]
+                               args.align_start_speed, dropout, occlusion, hidden)
+                   for name, (folder, hidden) in adapters.items() for reactive in (False, True)]
         rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
     for reactive in (False, True):
-        for name, other in (("adapter - backbone", "backbone"), ("adapter - adapter without history", "adapter_no_history")):
+        controls = [("adapter - backbone", "backbone"), ("adapter - adapter without history", "adapter_no_history")]
+        if hide:
+            controls.append(("adapter - backbone shown no acceleration", HIDDEN_BACKBONE))
+        for name, other in controls:
             a, b = _scores(rows, "backbone+adapter", reactive), _scores(rows, other, reactive)
             keys = sorted(a)
             mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
             lines.append(f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
                          f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
     command = command_line("stplug demo", sys.argv[2:] if argv is None else argv)
+    hidden_note = (f" The adapters were fine-tuned and driven with the ego's acceleration shown as 0 "
+                   f"(--hide-ego-acceleration); {HIDDEN_BACKBONE}: the backbone driven so, the control of what "
+                   "hiding alone does.")
     text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
             f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
             f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
             f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}"
-            f"{perception_note(dropout, occlusion, hide)}\n\n"
+            f"{perception_note(dropout, occlusion)}{hidden_note if hide else ''}\n\n"
             f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
             + f"\n\n## Where the points go\n\nCLS points lost to each scored metric (x100, mean over the drives; "
             f"with Score they add to 100; stplug.sim.report.points_lost):\n\n{points_lost_table(rows)}\n"

@@ -55,13 +55,14 @@ def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool =
                         help="the planners' perception loses every object hidden behind another object's box, seen "
                              f"from the ego's centre (stplug.sim.perception.LineOfSight){also}; with "
                              "--perception-dropout too, dropout applies to what is in sight; default: off")
-    also = (" (and the adapters are fine-tuned so; a --grid axis hide_ego_acceleration=true fine-tunes and drives "
-            "that configuration's adapters so whatever this option says, the backbone's row as this option says)"
-            if fine_tunes else "; drive an adapter fine-tuned with it so")
+    also = ("; the adapters are fine-tuned so (and a --grid axis hide_ego_acceleration= sets the fine-tuning's "
+            "own); an adapter fine-tuned so is driven so without this option" if fine_tunes
+            else "; an adapter fine-tuned so is driven so without this option (its folder says so)")
     parser.add_argument("--hide-ego-acceleration", action="store_true",
-                        help="the learned planners are shown the ego's acceleration as 0 in every frame "
-                             f"(stplug.sim.ego_view: in closed loop it is the tracker's catch-up){also}; the world, "
-                             "its tracker and its scoring are not changed; default: off")
+                        help="the learned planners, the backbone's row included, are shown the ego's acceleration as "
+                             "0 in every frame (stplug.sim.ego_view: in closed loop it is the tracker's catch-up; "
+                             f"the Pluto-like backbone's adapters are fine-tuned so by default){also}; the world, its "
+                             "tracker and its scoring are not changed; default: off")
 
 
 def perception_note(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False) -> str:

@@ -22,7 +22,10 @@ validation scenarios (README, "Does the adapter help here?"); ``--comfort-weight
 switches it on; ``--speed-weight`` weights the speed-profile term (stplug.losses.speed), whose default is the
 backbone's own (Backbone.finetune_defaults): 1 for the Pluto-like backbone (chosen on validation for its shipped
 weights, R 90.99 against 89.23 without it; on test, once, the adapter's gain R +1.32 against +0.42), 0 for the
-PGP-like one, whose loss has no single plan to take it; ``--speed-start-weight`` the same term over the plan's
+PGP-like one, whose loss has no single plan to take it; ``--hide-ego-acceleration`` (also the Pluto-like
+backbone's own default, since 2026-12-24: validation R 91.97 against 90.99, on test once R +2.25 against the backbone
+over 5 seeds, +1.76 of it the backbone's own gain when driven so; ``--no-hide-ego-acceleration`` shows it; the
+PGP-like backbone's features never read it) shows the frozen backbone the ego's acceleration as 0; ``--speed-start-weight`` the same term over the plan's
 first second only, on top (start_speed_loss: the part a tracker drives; off, R +0.43 on validation at weight 1,
 below the +0.5 a variant needs to be tested); ``--consistency-weight`` the consistency term (stplug.losses.consistency:
 the supervised plan against the frozen backbone's plan made at the nearest past slot, over their common
@@ -45,8 +48,8 @@ share of the samples in every batch, so that a missing slot is not out of distri
 present frame and in every past frame alike; the targets stay the expert's, who saw everything);
 ``--perception-occlusion`` hides the objects out of the ego's line of sight the same way;
 ``--hide-ego-acceleration`` shows the frozen backbone the ego's acceleration as 0 in every frame
-(stplug.sim.ego_view: in closed loop it is the tracker's catch-up, which the planner would read back;
-drive such an adapter with ``stplug eval --hide-ego-acceleration``).
+(stplug.sim.ego_view: in closed loop it is the tracker's catch-up, which the planner would read back);
+the adapter's STConfig.observation_views says so, and every driver shows it its observations so.
 What the frozen backbone computes per sample is computed once (its Backbone record's
 frozen_cache, then the past frames' planning frames). Writes the adapter folder,
 per-epoch checkpoints and training.json under --out.
@@ -77,6 +80,8 @@ from stplug.conventions import DT
 from stplug.losses.speed import START_HORIZON
 from stplug.sim import SCENARIO_TYPES
 from stplug.training import distributed
+from stplug.sim.ego_view import VIEW as EGO_VIEW
+from stplug.sim.ego_view import EgoAccelerationHidden
 from stplug.sim.perception import DROPOUT_WINDOW_S, occluded_logs, perception_at
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
@@ -143,7 +148,7 @@ class FinetuneSettings:
     slot_motion: bool = False  # past slots conditioned on the ego's motion since (STConfig.slot_motion, stplug.motion)
     perception_dropout: float = 0.0  # objects hidden from the planner's view of the logs (sim.perception); 0: none
     perception_occlusion: bool = False  # objects out of the ego's line of sight hidden too (sim.perception.LineOfSight)
-    hide_ego_acceleration: bool = False  # the ego's acceleration shown as 0 in every frame (sim.ego_view)
+    hide_ego_acceleration: bool | None = None  # the ego's acceleration shown as 0 (sim.ego_view); None: the backbone's default
     train_heads: bool = False
     seed: int = 0
 
@@ -183,9 +188,8 @@ class FinetuneSettings:
         if self.slot_motion and past_view_of(self.history) != "own":
             raise ValueError(f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
                              f"ego's motion since; history={self.history!r} already shows them in the present frame")
-        if ((self.perception_dropout > 0 or self.perception_occlusion or self.hide_ego_acceleration)
-                and self.history == "self-rollout"):
-            raise ValueError("FinetuneSettings: perception_dropout > 0, perception_occlusion or hide_ego_acceleration with "
+        if (self.perception_dropout > 0 or self.perception_occlusion) and self.history == "self-rollout":
+            raise ValueError("FinetuneSettings: perception_dropout > 0 or perception_occlusion with "
                              "history='self-rollout' is not built: the "
                              "backbone's own closed loop that self-rollout records would have to be driven with the "
                              "same perception (use history='replay')")
@@ -313,11 +317,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "another object's box sees them (stplug.sim.perception.LineOfSight; with "
                              "--perception-dropout too, dropout applies to what is in sight; stplug demo also drives "
                              "every perceiving row so; default: off)")
-    parser.add_argument("--hide-ego-acceleration", action="store_true",
+    hide_defaults = ", ".join(f"{name} {'on' if get_backbone(name).finetune_default('hide_ego_acceleration') else 'off'}"
+                              for name in backbone_names())
+    parser.add_argument("--hide-ego-acceleration", action=argparse.BooleanOptionalAction, default=None,
                         help="fine-tune with the ego's acceleration shown to the frozen backbone as 0 in every frame "
                              "(stplug.sim.ego_view: in closed loop it is the tracker's catch-up, which the planner "
-                             "would read back and continue; drive the adapter with stplug eval "
-                             "--hide-ego-acceleration; stplug demo drives its learned rows so; default: off)")
+                             "would read back and continue; the adapter's folder says so, and stplug eval drives it "
+                             "so; stplug demo adds the backbone driven so as a control); default: the backbone's "
+                             f"own: {hide_defaults}")
     parser.add_argument("--train-heads", action="store_true",
                         help="also train (copies of) the backbone's output heads, as the paper does")
     parser.add_argument("--seed", type=non_negative_int, default=d.seed)
@@ -397,25 +404,31 @@ class Finetuned:
 
 
 def self_rollout_samples(backbone: Backbone, weights: Path, logs: Sequence[Any], past_offsets: tuple[int, ...],
-                         labels: str = "plan", reactive: bool = True) -> list[Any]:
-    """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py)."""
+                         labels: str = "plan", reactive: bool = True, hide_ego_acceleration: bool = False) -> list[Any]:
+    """The frozen backbone's own closed loop on ``logs``, labelled by the expert (recipes/self_rollout.py); with
+    ``hide_ego_acceleration`` driven and sampled with the ego's acceleration shown as 0 (stplug.sim.ego_view)."""
     if backbone.visited_samples is None:
         raise ValueError(f"backbone {backbone.name!r} has no visited_samples: --history self-rollout needs it")
-    return backbone.visited_samples(_visits(backbone, weights, logs, labels, reactive), past_offsets, "own")
+    visits = _visits(backbone, weights, logs, labels, reactive, hide_ego_acceleration)
+    if hide_ego_acceleration:
+        visits = [replace_fields(v, log=occluded_logs([v.log], EgoAccelerationHidden())[0]) for v in visits]
+    return backbone.visited_samples(visits, past_offsets, "own")
 
 
-def _visits(backbone: Backbone, weights: Path, logs: Sequence[Any], labels: str, reactive: bool) -> list[Any]:
+def _visits(backbone: Backbone, weights: Path, logs: Sequence[Any], labels: str, reactive: bool,
+            hide_ego_acceleration: bool = False) -> list[Any]:
     """The self-rollout visits of ``logs`` for the weight file ``weights`` (from the cache, or driven now)."""
     sha = hashlib.sha256(Path(weights).read_bytes()).hexdigest()
     return self_rollout_visits(backbone, backbone.load(weights), logs, sha, SELF_ROLLOUT_STRIDE, labels=labels,
-                               reactive=reactive)
+                               reactive=reactive, hide_ego_acceleration=hide_ego_acceleration)
 
 
 def self_rollout_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
     """What a self-rollout data set depends on: settings with one key share the driven and labelled scenarios
     (weights and seeds as resolved, so the shipped file named or left to its default is one set)."""
     backbone, weights, seeds = resolve(settings)
-    return (backbone.name, weights.resolve(), tuple(seeds), settings.rollout_labels, settings.rollout_reactive)
+    return (backbone.name, weights.resolve(), tuple(seeds), settings.rollout_labels, settings.rollout_reactive,
+            bool(settings.hide_ego_acceleration))
 
 
 def _share_logs(settings: FinetuneSettings, types: Sequence[str], share: int, shares: int,
@@ -432,7 +445,8 @@ def self_rollout_share(settings: FinetuneSettings, types: Sequence[str], share: 
     """Drive and label (into the self-rollout cache) every ``shares``-th fine-tuning scenario of ``settings``
     from the ``share``-th on; a worker's job of cache_driven_data."""
     backbone, weights, logs = _share_logs(settings, types, share, shares, duration)
-    _visits(backbone, weights, logs, settings.rollout_labels, settings.rollout_reactive)
+    _visits(backbone, weights, logs, settings.rollout_labels, settings.rollout_reactive,
+            bool(settings.hide_ego_acceleration))
 
 
 def warp_label_data_set(settings: FinetuneSettings) -> tuple[Any, ...]:
@@ -531,6 +545,7 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
                              decoder_layers=settings.decoder_layers, dropout=settings.adapter_dropout,
                              history="duplicate" if settings.history == "duplicate" else "current",
                              past_view=past_view_of(settings.history), slot_motion=settings.slot_motion,
+                             observation_views=(EGO_VIEW,) if settings.hide_ego_acceleration else (),
                              train_modules=backbone.retrained + (backbone.heads if settings.train_heads else ()))
     progress = progress and group.is_main
     with distributed.main_first(group):
@@ -551,7 +566,8 @@ def finetune_adapter(settings: FinetuneSettings, out: Path, types: Sequence[str]
         groups = (with_drivable_maps(group, log.scenario.roadmap) for group, log in zip(groups, seen))
     if settings.history == "self-rollout":
         groups = itertools.chain(groups, [self_rollout_samples(backbone, weights, logs, offsets,
-                                                                  settings.rollout_labels, settings.rollout_reactive)])
+                                                                  settings.rollout_labels, settings.rollout_reactive,
+                                                                  bool(settings.hide_ego_acceleration))])
     torch.manual_seed(settings.seed)
     model = stplug.attach(backbone.load(weights), config=config).to(device)
     if progress:

@@ -36,6 +36,7 @@ from stplug.files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
 from stplug.sim.ego import PREVIEW_STEPS
+from stplug.sim.ego_view import hides_ego_acceleration
 from stplug.sim.perception import occluded_logs, perception_at
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
@@ -125,14 +126,17 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
-    logs = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
+    seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
+    hidden = (seen if hide_ego_acceleration  # for an adapter fine-tuned with the acceleration hidden: shown so
+              else occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, True)))
+    logs = seen
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
     rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs, speed_warped), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)
-        samples = _samples(backbone, model, logs, speed_warped)
+        samples = _samples(backbone, model, hidden if hides_ego_acceleration(model) else logs, speed_warped)
         rows.append(open_loop_row(str(folder), model, samples, loss))
         if len(model.config.slot_offsets) > 1:
             rows.append(open_loop_row(f"{folder}, past slots hidden", model, samples, loss, hide_past=True))

@@ -15,13 +15,14 @@ from typing import Any
 
 from stplug.registry import ensure_entry_points
 from stplug.sim import SCENARIO_TYPES
+from stplug.sim.ego_view import hides_ego_acceleration
 from stplug.sim.perception import occluded, perception_at
 from stplug.sim.start_speed import start_speed_aligned
 
 Example = dict[str, Any]
 # fine-tuning settings (stplug.recipes.finetune.FinetuneSettings fields) whose default is the backbone's own
 # (Backbone.finetune_defaults), with the value that switches the thing off: a backbone that names none gets that
-FINETUNE_DEFAULTED: Mapping[str, Any] = {"speed_weight": 0.0}
+FINETUNE_DEFAULTED: Mapping[str, Any] = {"speed_weight": 0.0, "hide_ego_acceleration": False}
 
 
 def _unchanged(planner: Any, samples: list[Example]) -> list[Example]:
@@ -126,9 +127,11 @@ class Backbone:
         over ``align_start_s`` seconds when given (stplug.sim.start_speed), and shown every observation through
         perception dropout of that rate when given, line of sight with ``perception_occlusion`` and the ego's
         acceleration as 0 with ``hide_ego_acceleration`` (stplug.sim.perception, stplug.sim.ego_view): how every
-        driver drives a learned row."""
+        driver drives a learned row. An adapter fine-tuned with the acceleration hidden (its STConfig names
+        stplug.sim.ego_view.VIEW) is shown it so whatever ``hide_ego_acceleration`` says."""
+        hide = hide_ego_acceleration or hides_ego_acceleration(model)
         return occluded(start_speed_aligned(self.drive(model), align_start_s),
-                        perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
+                        perception_at(perception_dropout, perception_occlusion, hide))
 
     def __post_init__(self) -> None:
         if self.default_preset not in self.presets:

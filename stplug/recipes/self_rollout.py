@@ -103,7 +103,8 @@ def driven_futures(log: Log, rollout: Rollout, frames: np.ndarray) -> EgoStates:
     return EgoStates.stack(driven)
 
 
-def _key(weights_sha: str, log: Log, stride: int, labels: str, reactive: bool = True) -> str:
+def _key(weights_sha: str, log: Log, stride: int, labels: str, reactive: bool = True,
+         hide_ego_acceleration: bool = False) -> str:
     scenario = log.scenario
     described = {"weights": weights_sha, "type": scenario.type, "seed": int(scenario.seed),
                  "duration": float(scenario.duration), "stride": stride, "format": FORMAT, "log_format": LOG_FORMAT}
@@ -111,6 +112,8 @@ def _key(weights_sha: str, log: Log, stride: int, labels: str, reactive: bool = 
         described["labels"] = labels
     if not reactive:  # and those of reactive rollouts, written before non-reactive ones
         described["reactive"] = False
+    if hide_ego_acceleration:  # and those driven with the acceleration shown, written before it could be hidden
+        described["hide_ego_acceleration"] = True
     text = json.dumps(described, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
@@ -127,18 +130,21 @@ def _read(path: Path, log: Log) -> Visit | None:
 
 
 def self_rollout_visits(backbone: Backbone, planner: Any, logs: Sequence[Log], weights_sha: str, stride: int,
-                        use_cache: bool = True, labels: str = "plan", reactive: bool = True) -> list[Visit]:
-    """Drive ``logs`` with the frozen ``planner`` (the other agents ``reactive`` or replaying the log) and
-    label every ``stride``-th visited state with the expert's plan from it or what the expert drives from
-    it (``labels``, one of LABELS)."""
+                        use_cache: bool = True, labels: str = "plan", reactive: bool = True,
+                        hide_ego_acceleration: bool = False) -> list[Visit]:
+    """Drive ``logs`` with the frozen ``planner`` (the other agents ``reactive`` or replaying the log; shown the
+    ego's acceleration as 0 with ``hide_ego_acceleration``, stplug.sim.ego_view) and label every ``stride``-th
+    visited state with the expert's plan from it or what the expert drives from it (``labels``, one of LABELS;
+    the expert sees the world's own state)."""
     if labels not in LABELS:
         raise ValueError(f"self-rollout labels must be one of {LABELS}, got {labels!r}")
     folder = cache_dir("self_rollout")
-    paths = [folder / f"{_key(weights_sha, log, stride, labels, reactive)}.npz" for log in logs]
+    paths = [folder / f"{_key(weights_sha, log, stride, labels, reactive, hide_ego_acceleration)}.npz" for log in logs]
     visits: list[Visit | None] = [_read(p, log) if use_cache and p.is_file() else None for p, log in zip(paths, logs)]
     todo = [i for i, v in enumerate(visits) if v is None]
     if todo:
-        rollouts = run_closed_loop([logs[i] for i in todo], backbone.drive(planner), reactive=reactive,
+        driver = backbone.driven(planner, hide_ego_acceleration=hide_ego_acceleration)
+        rollouts = run_closed_loop([logs[i] for i in todo], driver, reactive=reactive,
                                    label=f"self-rollout ({len(todo)} scenarios)")
         per_log: list[tuple[int, Log, np.ndarray]] = []
         for i, rollout in zip(todo, rollouts):

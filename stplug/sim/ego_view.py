@@ -17,6 +17,9 @@ adds it, so the drivers (``--hide-ego-acceleration``) and the fine-tuning logs s
     planner = Occluded(backbone.drive(model), EgoAccelerationHidden())
     samples = backbone.samples(occluded_logs(logs, EgoAccelerationHidden()), ...)
 
+An adapter fine-tuned so names VIEW in its STConfig.observation_views (saved in its folder), and every driver
+(stplug.recipes.registry.Backbone.driven, stplug openloop) shows it its observations so whatever its options say.
+
 A backbone whose features do not read the acceleration (the PGP-like one) is shown the same features.
 """
 
@@ -27,6 +30,13 @@ from dataclasses import dataclass, replace
 from .observation import Observation
 
 HIDDEN_ACCELERATION = 0.0  # m/s^2: what the planner is shown instead of the ego's acceleration (steady speed)
+VIEW = "ego-acceleration-hidden"  # its name in an adapter's STConfig.observation_views: the drivers then show it so
+
+
+def hides_ego_acceleration(model: object) -> bool:
+    """Whether ``model`` (an adapted planner, or any module) was fine-tuned with the ego's acceleration hidden: its
+    ``config.observation_views`` names VIEW."""
+    return VIEW in getattr(getattr(model, "config", None), "observation_views", ())
 
 
 @dataclass(frozen=True)
@@ -38,4 +48,4 @@ class EgoAccelerationHidden:
         return replace(obs, ego=obs.ego.replace(acc=HIDDEN_ACCELERATION))
 
 
-__all__ = ["EgoAccelerationHidden", "HIDDEN_ACCELERATION"]
+__all__ = ["EgoAccelerationHidden", "HIDDEN_ACCELERATION", "VIEW", "hides_ego_acceleration"]
