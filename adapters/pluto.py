@@ -43,8 +43,8 @@ TRAIN_EPOCHS = 15
 PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbation.md)
 # the fine-tuning's defaults of its own, each chosen on the validation seeds for the shipped weights (3 fine-tuning
 # seeds; docs/ablation-test-reference.md): the speed-profile term at weight 1 (R 90.99 against 89.23 without it), and
-# the ego's acceleration hidden from the frozen backbone (stplug.sim.ego_view; R 91.97 against 90.99; on test R +2.34
-# against the backbone, +1.49 as shown, 2026-12-24)
+# the ego's acceleration hidden from the frozen backbone (stplug.sim.ego_view; R 91.97 against 90.99; on test once,
+# 2026-12-24, R +2.25 against the backbone over 5 seeds, +1.32 with it shown, +1.76 the backbone's own when driven so)
 FINETUNE_DEFAULTS = {"speed_weight": 1.0, "hide_ego_acceleration": True}
 
 register_tap(PlutoPlanner, TAP)

@@ -250,3 +250,22 @@ def test_demo_quick_with_the_acceleration_shown_drives_every_row_as_before(tmp_p
     assert "shown as 0" not in table  # the report's opening says nothing of it
     for folder in (out / "adapter", out / "no_history" / "adapter"):
         assert json.loads((folder / "adapter_config.json").read_text())["config"]["observation_views"] == []
+
+
+def test_speed_warped_copies_are_shown_without_the_acceleration_too(log) -> None:
+    """A warped copy's ego is its own (another speed and acceleration), seen through the log's perception as the
+    logged samples are: with the acceleration hidden, its acceleration is hidden too, its speed is still the copy's."""
+    from stplug.recipes.registry import get_backbone
+    from stplug.sim.perception import occluded_logs
+
+    backbone = get_backbone("pluto")
+    shown = backbone.samples([log], (-10,), 0, "own", speed_warped=1)
+    hidden = backbone.samples(occluded_logs([log], EgoAccelerationHidden()), (-10,), 0, "own", speed_warped=1)
+    assert len(shown) == len(hidden) and len(shown) % 2 == 0  # a logged sample, then its warped copy
+    for a, b in zip(shown, hidden):
+        for state_a, state_b in ((a["inputs"]["ego_state"], b["inputs"]["ego_state"]),
+                                 (a["past"][-10]["ego_state"], b["past"][-10]["ego_state"])):
+            assert state_b[4] == 0
+            np.testing.assert_array_equal(np.delete(state_b, 4), np.delete(state_a, 4))
+        torch.testing.assert_close(a["target"], b["target"])
+    assert np.abs(np.array([s["inputs"]["ego_state"][4] for s in shown[1::2]])).max() > 0.1

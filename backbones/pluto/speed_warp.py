@@ -87,10 +87,13 @@ class SpeedWarp:
         return self.frame + offset >= self.log.start and self.past_frame(offset) >= self.log.start
 
     def observation(self, offset: int = 0) -> Observation:
-        """What the planner sees at real frame ``frame + offset`` (<= 0): the logged agents, the warped ego."""
-        obs = self.log.observation(self.frame + offset)
-        ego = self.past_ego(offset + np.arange(-HISTORY_STEPS, 1))
-        return replace(obs, ego=ego)
+        """What the planner sees at real frame ``frame + offset`` (<= 0): the logged agents, the warped ego, seen
+        once through the log's perception where it has one (stplug.sim.perception.OccludedLog: the objects it loses,
+        and the ego's acceleration hidden, stplug.sim.ego_view, on the warped ego too)."""
+        obs = Log.observation(self.log, self.frame + offset)  # the log's own view: its perception comes after
+        view = replace(obs, ego=self.past_ego(offset + np.arange(-HISTORY_STEPS, 1)))
+        perception = getattr(self.log, "perception", None)
+        return view if perception is None else perception.observe(view)
 
     def past_observation(self, offset: int) -> Observation | None:
         """observation(offset), or None where it lies before the logged scenario (add_past's ``observe``)."""

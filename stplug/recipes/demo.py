@@ -16,8 +16,8 @@ second experiment instead (recipes/demo_commonroad.py); with the Pluto-like back
    train too (the paper's choice);
 4. evaluate the backbone, backbone + adapter and the no-history control in closed loop,
    non-reactive and reactive, on the held-out scenarios of every type, next to the worker's
-   rule-based rows (with --hide-ego-acceleration, whose adapters are fine-tuned and driven with the
-   ego's acceleration shown as 0, also the backbone driven so: what hiding alone does);
+   rule-based rows (where the adapters are fine-tuned and driven with the ego's acceleration shown as 0,
+   the Pluto-like backbone's default, also the backbone driven so: what the hiding alone does);
 5. print and write the table, the paired bootstrap 95 % intervals of the adapter's score
    difference from the backbone and from the control (what history itself adds), the
    training curves, and a GIF of one scenario driven by the backbone and the adapter.
