@@ -129,14 +129,13 @@ def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path]
     seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
     hidden = (seen if hide_ego_acceleration  # for an adapter fine-tuned with the acceleration hidden: shown so
               else occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, True)))
-    logs = seen
     planner = backbone.load(weights)
     loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
-    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, logs, speed_warped), loss)]
+    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, seen, speed_warped), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)
-        samples = _samples(backbone, model, hidden if hides_ego_acceleration(model) else logs, speed_warped)
+        samples = _samples(backbone, model, hidden if hides_ego_acceleration(model) else seen, speed_warped)
         rows.append(open_loop_row(str(folder), model, samples, loss))
         if len(model.config.slot_offsets) > 1:
             rows.append(open_loop_row(f"{folder}, past slots hidden", model, samples, loss, hide_past=True))
