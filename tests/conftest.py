@@ -1,9 +1,12 @@
 """Shared fixtures: the matrix of toy planners and fusions every core test runs over, and registries
-restored after every test (a test that registers a fusion, tap, metric or backbone leaves no trace)."""
+restored after every test (a test that registers a fusion, tap, metric or backbone leaves no trace), and
+the retry of a torchrun launch whose rank died of a native abort."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import re
+import subprocess
+from collections.abc import Callable, Iterator
 
 import pytest
 
@@ -14,6 +17,13 @@ from stplug.sim.metrics import base as metric_registry
 from stplug.toys import TOYS, Toy
 
 FUSIONS = ("sum", "attention")
+# torchrun's report of a rank killed by SIGABRT: a native abort inside torch (seen once in about forty CI
+# runs: "terminate called without an active exception" from gloo, no Python traceback). stplug's own
+# failures are Python errors (exit code 1), never this, so such a launch is tried once more; any other
+# failure, or a second abort, is the test's failure.
+NATIVE_ABORT = re.compile(r"exitcode\s*:\s*-6\b")
+TORCHRUN_ATTEMPTS = 2
+Launch = Callable[[int], "subprocess.CompletedProcess[str]"]  # attempt number (from 1) -> the finished launch
 # The bundled adapter modules register their taps and backbones once, when imported: import them
 # before any test snapshots the registries, so that every restore keeps them.
 tap_registry.load_entry_points()
@@ -44,3 +54,18 @@ def restore_registries() -> Iterator[None]:
     metric_registry.METRICS.update(metrics)
     backbone_registry._BACKBONES.clear()
     backbone_registry._BACKBONES.update(backbones)
+
+
+@pytest.fixture
+def torchrun_attempts() -> Callable[[Launch], "subprocess.CompletedProcess[str]"]:
+    """``attempts(launch)``: ``launch(1)``, and ``launch(2)`` only if a rank of the first died of a native
+    abort; the last launch's result. Each attempt should write into its own folders."""
+
+    def attempts(launch: Launch) -> subprocess.CompletedProcess[str]:
+        for attempt in range(1, TORCHRUN_ATTEMPTS + 1):
+            done = launch(attempt)
+            if done.returncode == 0 or not NATIVE_ABORT.search(done.stdout + done.stderr):
+                break
+        return done
+
+    return attempts

@@ -17,13 +17,22 @@ COMMONROAD_FILES = sorted((Path(__file__).resolve().parents[2] / "shared" / "dat
 NUMBER = r"([0-9]+(?:\.[0-9]+)?)"
 
 
-def run_benchmark(tmp_path: Path, script: str, *args: str) -> str:
-    """``benchmarks/script args`` in a fresh cache under ``tmp_path``; its stdout (it must exit 0)."""
-    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
-    done = subprocess.run([sys.executable, str(BENCHMARKS / script), *args], env=env, capture_output=True,
+def launch_benchmark(cache: Path, script: str, *args: str) -> subprocess.CompletedProcess[str]:
+    """``benchmarks/script args`` with ``cache`` as the stplug cache, finished."""
+    env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, str(BENCHMARKS / script), *args], env=env, capture_output=True,
                           text=True, timeout=600)
+
+
+def succeeded(done: subprocess.CompletedProcess[str]) -> str:
+    """The stdout of a benchmark that must have exited 0."""
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     return done.stdout
+
+
+def run_benchmark(tmp_path: Path, script: str, *args: str) -> str:
+    """``benchmarks/script args`` in a fresh cache under ``tmp_path``; its stdout (it must exit 0)."""
+    return succeeded(launch_benchmark(tmp_path / "cache", script, *args))
 
 
 def figure(pattern: str, text: str) -> float:
@@ -94,9 +103,11 @@ def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) 
     assert figure(r"scenes written: " + NUMBER + " per second", out) > 0
 
 
-def test_the_torchrun_benchmark_prints_its_ratios_and_the_same_adapter(tmp_path: Path) -> None:
-    out = run_benchmark(tmp_path, "finetune_torchrun.py", "--types", "following_lane_with_lead",
-                        "--finetune-seeds", "100-101", "--epochs", "1")
+def test_the_torchrun_benchmark_prints_its_ratios_and_the_same_adapter(tmp_path: Path,
+                                                                      torchrun_attempts) -> None:  # type: ignore[no-untyped-def]
+    out = succeeded(torchrun_attempts(lambda attempt: launch_benchmark(
+        tmp_path / f"cache-{attempt}", "finetune_torchrun.py", "--types", "following_lane_with_lead",
+        "--finetune-seeds", "100-101", "--epochs", "1")))
     assert figure(r"one-thread processes +[0-9.]+ s wall = " + NUMBER + " x", out) > 0
     assert figure(r"epochs +[0-9.]+ s = " + NUMBER + " x", out) > 0
     gap = re.search(r"adapters differ by at most (\S+)", out)

@@ -21,26 +21,35 @@ ARGS = ["finetune", "--types", "following_lane_with_lead", "--finetune-seeds", "
         "--adapter-dropout", "0"]
 
 
-def _run(command: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
+def _launch(command: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, STPLUG_CACHE=str(cache), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     env.pop("WORLD_SIZE", None)
-    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    return subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+
+
+def _succeeded(done: subprocess.CompletedProcess[str]) -> subprocess.CompletedProcess[str]:
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     return done
 
 
-def test_two_processes_fine_tune_as_one(tmp_path: Path) -> None:
-    cache = tmp_path / "cache"  # empty: the main rank writes the logs while the other waits, then reads them
-    two = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                "-m", "stplug", *ARGS, "--out", str(tmp_path / "two")], cache)
-    _run([sys.executable, "-m", "stplug", *ARGS, "--out", str(tmp_path / "one")], cache)
+def test_two_processes_fine_tune_as_one(tmp_path: Path, torchrun_attempts) -> None:  # type: ignore[no-untyped-def]
+    def two_processes(attempt: int) -> subprocess.CompletedProcess[str]:
+        # an empty cache: the main rank writes the logs while the other waits, then reads them
+        return _launch([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
+                        "-m", "stplug", *ARGS, "--out", str(tmp_path / f"two-{attempt}")],
+                       tmp_path / f"cache-{attempt}")
+
+    two = _succeeded(torchrun_attempts(two_processes))
+    two_out = Path(two.args[-1])
+    cache = tmp_path / f"cache-{two_out.name.removeprefix('two-')}"
+    _succeeded(_launch([sys.executable, "-m", "stplug", *ARGS, "--out", str(tmp_path / "one")], cache))
 
     assert two.stdout.count("62 samples from 2 logs") == 1, two.stdout  # only the main rank reports
     assert two.stderr.count("fine-tuning logs") == 1, two.stderr[-2000:]  # ... and shows the logs' progress
-    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["adapter", "checkpoints", "training.json"]
-    config = json.loads((tmp_path / "two" / "adapter" / "adapter_config.json").read_text())["config"]
+    assert sorted(p.name for p in two_out.iterdir()) == ["adapter", "checkpoints", "training.json"]
+    config = json.loads((two_out / "adapter" / "adapter_config.json").read_text())["config"]
     assert config["dropout"] == 0.0  # --adapter-dropout is the adapter's STConfig.dropout
-    a = load_file(str(tmp_path / "two" / "adapter" / "adapter.safetensors"))
+    a = load_file(str(two_out / "adapter" / "adapter.safetensors"))
     b = load_file(str(tmp_path / "one" / "adapter" / "adapter.safetensors"))
     assert set(a) == set(b)
     # the attention layers' output biases start at 0 (torch's init): what they hold is what training moved
@@ -49,7 +58,7 @@ def test_two_processes_fine_tune_as_one(tmp_path: Path) -> None:
     # gradients summed in another order across the processes: float rounding, far below the update
     assert update > 1e-3, "the fine-tuning did not train"
     assert worst <= 1e-4 and worst <= 0.05 * update, f"largest difference {worst} (update {update})"
-    history_two = json.loads((tmp_path / "two" / "training.json").read_text())
+    history_two = json.loads((two_out / "training.json").read_text())
     history_one = json.loads((tmp_path / "one" / "training.json").read_text())
     for epoch_two, epoch_one in zip(history_two, history_one, strict=True):  # losses averaged over the ranks
         assert epoch_two["loss"] == pytest.approx(epoch_one["loss"], rel=1e-5)

@@ -36,3 +36,4 @@ if __name__ == "__main__":
     model = train(out / f"rank{rank}")
     if rank == 0:
         save_file({k: v.contiguous() for k, v in model.adapter_state_dict().items()}, str(out / "weights.safetensors"))
+    print(f"rank {rank}: finished", flush=True)  # the test reads it: a failure after this is in the exit
