@@ -43,7 +43,8 @@ def aligned_note(align_start_s: float | None) -> str:
 
 
 def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool = False) -> None:
-    """``--perception-dropout RATE`` and ``--perception-occlusion``: what every perceiving planner is shown."""
+    """``--perception-dropout RATE``, ``--perception-occlusion`` and ``--hide-ego-acceleration``: what every
+    perceiving planner is shown."""
     also = (" (and the adapters are fine-tuned on logs seen so, unless a --grid axis perception_dropout= or "
             "perception_occlusion= sets the fine-tuning's own: fine-tuned on one, driven through the other)"
             if fine_tunes else "")
@@ -55,14 +56,14 @@ def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool =
                         help="the planners' perception loses every object hidden behind another object's box, seen "
                              f"from the ego's centre (stplug.sim.perception.LineOfSight){also}; with "
                              "--perception-dropout too, dropout applies to what is in sight; default: off")
-    also = ("; the adapters are fine-tuned so (and a --grid axis hide_ego_acceleration= sets the fine-tuning's "
-            "own); an adapter fine-tuned so is driven so without this option" if fine_tunes
-            else "; an adapter fine-tuned so is driven so without this option (its folder says so)")
+    hidden_also = ("; the adapters are fine-tuned so (and a --grid axis hide_ego_acceleration= sets the "
+                   "fine-tuning's own); an adapter fine-tuned so is driven so without this option" if fine_tunes
+                   else "; an adapter fine-tuned so is driven so without this option (its folder says so)")
     parser.add_argument("--hide-ego-acceleration", action="store_true",
                         help="the learned planners, the backbone's row included, are shown the ego's acceleration as "
                              "0 in every frame (stplug.sim.ego_view: in closed loop it is the tracker's catch-up; "
-                             f"the Pluto-like backbone's adapters are fine-tuned so by default){also}; the world, its "
-                             "tracker and its scoring are not changed; default: off")
+                             "the Pluto-like backbone's adapters are fine-tuned so by default)"
+                             f"{hidden_also}; the world, its tracker and its scoring are not changed; default: off")
 
 
 def perception_note(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False) -> str:
