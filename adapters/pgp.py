@@ -82,7 +82,7 @@ class PGPLoss:
 
 PLAN_TERMS = (("speed_weight", "speed-profile"), ("speed_start_weight", "start-speed"),
               ("consistency_weight", "consistency"), ("drivable_weight", "drivable-area"),
-              ("cross_track_weight", "cross-track"))  # terms on one supervised plan
+              ("cross_track_weight", "cross-track"), ("clearance_weight", "clearance"))  # terms on one supervised plan
 
 
 def _check_settings(settings: Any) -> None:

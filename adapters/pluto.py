@@ -19,9 +19,10 @@ from stplug.backbones.past_frames import PAST_VIEWS
 from stplug.backbones.pluto.data import collate_logs, select_targets, visited_samples
 from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner, save_planner
 from stplug.backbones.pluto.model import PRESETS, PlutoPlanner
+from stplug.backbones.pluto.obstacles import batch_obstacles
 from stplug.backbones.pluto.planner import PlutoSimPlanner
 from stplug.backbones.pluto.train import train_backbone
-from stplug.losses import PlanningLoss
+from stplug.losses import Obstacles, PlanningLoss
 from stplug.recipes.registry import Backbone, register_backbone
 from stplug.registry import register_tap
 from stplug.tap import Tap
@@ -62,6 +63,10 @@ class PlutoLoss(PlanningLoss):
         r, m = select_targets(inputs["refs"], inputs["refs_mask"], batch["target"], batch["target_mask"], self.modes)
         return r * self.modes + m
 
+    def obstacles(self, batch: Mapping[str, Any]) -> Obstacles:
+        """The chosen agents along their logged futures and the static objects (stplug.backbones.pluto.obstacles)."""
+        return batch_obstacles(batch)
+
 
 def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
              speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
@@ -86,7 +91,8 @@ def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
                      comfort_smoothing=settings.comfort_smoothing, comfort=settings.comfort,
                      comfort_heading=settings.comfort_heading == "channels", speed_weight=settings.speed_weight,
                      speed_start_weight=settings.speed_start_weight, consistency_weight=settings.consistency_weight,
-                     drivable_weight=settings.drivable_weight, cross_track_weight=settings.cross_track_weight)
+                     drivable_weight=settings.drivable_weight, cross_track_weight=settings.cross_track_weight,
+                     clearance_weight=settings.clearance_weight)
 
 
 BACKBONE = Backbone(

@@ -29,6 +29,7 @@ from .comfort import (
     unwrap,
     wrap_angle,
 )
+from .clearance import CLEARANCE_MARGIN, Obstacles, clearance_loss, ego_gaps
 from .consistency import consistency_loss, shift_past_plan
 from .cross_track import cross_track_loss, path_distances
 from .drivable import drivable_loss, ego_corners, outside_at_corners, sample_map
@@ -36,7 +37,7 @@ from .imitation import TargetSelector, average_displacement, imitation_loss, win
 from .speed import speed_profile_loss, start_speed_loss, step_speeds
 
 __all__ = [
-    "ComfortLimits", "NUPLAN_LIMITS", "PlanningLoss", "TargetSelector", "average_displacement",
+    "CLEARANCE_MARGIN", "ComfortLimits", "NUPLAN_LIMITS", "Obstacles", "PlanningLoss", "clearance_loss", "ego_gaps", "TargetSelector", "average_displacement",
     "comfort_excess", "comfort_loss", "consistency_loss", "cross_track_loss", "path_distances", "drivable_loss", "ego_corners", "outside_at_corners", "sample_map", "excess_series", "filtered_kinematics", "heading_from_channels", "imitation_loss",
     "kinematics", "relative_comfort_loss", "shift_past_plan", "speed_profile_loss", "start_speed_loss", "step_speeds", "unwrap", "winner_takes_all",
     "wrap_angle",
@@ -84,6 +85,10 @@ class PlanningLoss:
     to the ground truth's path (the present pose and the target's valid points), over the target's valid steps
     (stplug.losses.cross_track): a restoring force towards the expert's path, whatever the plan's timing, that
     the quadratic part of smooth-L1 lacks.
+    clearance_weight > 0 adds the clearance term on the same candidate: how much closer (m) than the ground truth
+    its ego box comes to the other road users within CLEARANCE_MARGIN, over the target's valid steps
+    (stplug.losses.clearance), the road users read by ``obstacles(batch)`` (by default batch["obstacles"], an
+    Obstacles; backbones whose samples carry them in their own layout override it).
     """
 
     def __init__(
@@ -103,6 +108,7 @@ class PlanningLoss:
         consistency_weight: float = 0.0,
         drivable_weight: float = 0.0,
         cross_track_weight: float = 0.0,
+        clearance_weight: float = 0.0,
     ) -> None:
         self.channels = tuple(channels.split()) if isinstance(channels, str) else tuple(channels)
         if "x" not in self.channels or "y" not in self.channels:
@@ -122,7 +128,7 @@ class PlanningLoss:
         self.comfort_heading = comfort_heading
         extra = {"speed_weight": speed_weight, "speed_start_weight": speed_start_weight,
                  "consistency_weight": consistency_weight, "drivable_weight": drivable_weight,
-                 "cross_track_weight": cross_track_weight}
+                 "cross_track_weight": cross_track_weight, "clearance_weight": clearance_weight}
         for name, weight in extra.items():  # the terms on the supervised candidate beside imitation and comfort
             if not weight >= 0:
                 raise ValueError(f"{name} must be a number >= 0, got {weight!r}")
@@ -131,6 +137,7 @@ class PlanningLoss:
         self.consistency_weight = consistency_weight
         self.drivable_weight = drivable_weight
         self.cross_track_weight = cross_track_weight
+        self.clearance_weight = clearance_weight
 
     @classmethod
     def for_tap(cls, tap: Tap, **kwargs: Any) -> "PlanningLoss":
@@ -168,7 +175,7 @@ class PlanningLoss:
         if "cls" in terms:
             logs["cls"] = float(terms["cls"].detach())
         if self.comfort_weight or self.speed_weight or self.speed_start_weight or self.consistency_weight \
-                or self.drivable_weight or self.cross_track_weight:
+                or self.drivable_weight or self.cross_track_weight or self.clearance_weight:
             rows = torch.arange(trajectory.shape[0], device=trajectory.device)
             chosen = trajectory[rows, terms["index"]]  # the supervised candidate (b, T, C)
         if self.comfort_weight or self.speed_weight or self.speed_start_weight:
@@ -203,6 +210,11 @@ class PlanningLoss:
             cross_track = cross_track_loss(self._xy(chosen), self._xy(target), steps).mean()
             total = total + self.cross_track_weight * cross_track
             logs["cross_track"] = float(cross_track.detach())
+        if self.clearance_weight:
+            clearance = clearance_loss(*self._heading_poses(chosen), *self._heading_poses(target),
+                                       self.obstacles(batch), steps).mean()
+            total = total + self.clearance_weight * clearance
+            logs["clearance"] = float(clearance.detach())
         logs["loss"] = float(total.detach())
         return total, logs
 
@@ -244,6 +256,16 @@ class PlanningLoss:
                            f"keys {sorted(batch)}")
         maps = torch.as_tensor(batch["drivable_map"], device=chosen.device)
         return drivable_loss(*self._heading_poses(chosen), *self._heading_poses(target), maps, steps).mean()
+
+    def obstacles(self, batch: Mapping[str, Any]) -> Obstacles:
+        """The other road users along the plan's steps for the clearance term: batch["obstacles"] (an Obstacles,
+        b, N, T). Backbones whose samples carry them in their own layout override this."""
+        found = batch.get("obstacles")
+        if not isinstance(found, Obstacles):
+            raise KeyError("PlanningLoss(clearance_weight > 0) needs batch['obstacles'], a stplug.losses.Obstacles of "
+                           "the other road users along the plan's steps (or a loss whose obstacles() reads them); got "
+                           + (f"{type(found).__name__}" if found is not None else f"a batch with keys {sorted(batch)}"))
+        return found
 
     def _heading_poses(self, trajectory: Tensor) -> tuple[Tensor, Tensor]:
         """Positions (b, T, 2) and headings (b, T) of trajectories (b, T, C): the heading channels, or where there

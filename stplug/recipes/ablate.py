@@ -75,7 +75,8 @@ KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "speed_start_weight
                                            "perception_dropout": 0.0, "slot_motion": False,
                                            "perception_occlusion": False, "drivable_weight": 0.0,
                                            "cross_track_weight": 0.0, "adapter_dropout": 0.1,
-                                           "speed_warped_targets": "whole", "hide_ego_acceleration": False}
+                                           "speed_warped_targets": "whole", "hide_ego_acceleration": False,
+                                           "clearance_weight": 0.0}
 DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"

@@ -32,7 +32,9 @@ the supervised plan against the frozen backbone's plan made at the nearest past 
 future; off by default); ``--drivable-weight`` the drivable-area term (stplug.losses.drivable: the plan's
 ego-box corners further off the drivable area than the ground truth's; off: it repairs the on-ramps and
 costs lane following, docs/drivable-area.md) and ``--cross-track-weight`` the cross-track term
-(stplug.losses.cross_track: the plan's distance to the ground truth's path; off: worse). History by
+(stplug.losses.cross_track: the plan's distance to the ground truth's path; off: worse); ``--clearance-weight``
+the clearance term (stplug.losses.clearance: the plan's ego box closer than the ground truth's to the other road
+users' logged futures; off by default). History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
@@ -77,6 +79,7 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.conventions import DT
+from stplug.losses.clearance import CLEARANCE_MARGIN
 from stplug.losses.speed import START_HORIZON
 from stplug.sim import SCENARIO_TYPES
 from stplug.training import distributed
@@ -141,6 +144,7 @@ class FinetuneSettings:
     consistency_weight: float = 0.0  # the consistency term against the nearest past slot's plan; 0: off
     drivable_weight: float = 0.0  # the drivable-area term (stplug.losses.drivable); 0: off
     cross_track_weight: float = 0.0  # the cross-track term (stplug.losses.cross_track); 0: off
+    clearance_weight: float = 0.0  # the clearance term (stplug.losses.clearance); 0: off
     history: str = "replay"
     rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
@@ -164,6 +168,7 @@ class FinetuneSettings:
                   ("speed_weight", self.speed_weight >= 0), ("speed_start_weight", self.speed_start_weight >= 0),
                   ("consistency_weight", self.consistency_weight >= 0),
                   ("drivable_weight", self.drivable_weight >= 0), ("cross_track_weight", self.cross_track_weight >= 0),
+                  ("clearance_weight", self.clearance_weight >= 0),
                   ("comfort_smoothing", self.comfort_smoothing in ("nuplan", "none")),
                   ("comfort_heading", self.comfort_heading in ("channels", "xy")),
                   ("history", self.history in HISTORY_CHOICES),
@@ -295,6 +300,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cross-track-weight", type=non_negative_float, default=d.cross_track_weight,
                         help="weight of the cross-track term: the mean distance (m) of the supervised plan's points to "
                              "the ground truth's path (stplug.losses.cross_track; default %(default)s: off)")
+    parser.add_argument("--clearance-weight", type=non_negative_float, default=d.clearance_weight,
+                        help="weight of the clearance term: how much closer (m) than the ground truth the supervised "
+                             f"plan's ego box comes to the other road users' logged futures, within "
+                             f"{CLEARANCE_MARGIN:g} m (stplug.losses.clearance; default %(default)s: off)")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
     parser.add_argument("--rollout-labels", choices=ROLLOUT_LABELS, default=d.rollout_labels,
                         help="--history self-rollout: label a visited state with the expert's 8 s plan from it "
