@@ -45,8 +45,10 @@ PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbat
 # the fine-tuning's defaults of its own, each chosen on the validation seeds for the shipped weights (3 fine-tuning
 # seeds; docs/ablation-test-reference.md): the speed-profile term at weight 1 (R 90.99 against 89.23 without it), and
 # the ego's acceleration hidden from the frozen backbone (stplug.sim.ego_view; R 91.97 against 90.99; on test once,
-# 2026-12-24, R +2.25 against the backbone over 5 seeds, +1.32 with it shown, +1.76 the backbone's own when driven so)
-FINETUNE_DEFAULTS = {"speed_weight": 1.0, "hide_ego_acceleration": True}
+# 2026-12-24, R +2.25 against the backbone over 5 seeds, +1.32 with it shown, +1.76 the backbone's own when driven so),
+# and the clearance term at weight 3 (stplug.losses.clearance; validation R 93.46 against 91.97, weight 1: 91.97; on
+# test once, 2026-12-24, R +2.69 against the backbone over 5 seeds, +0.44 over the default before it)
+FINETUNE_DEFAULTS = {"speed_weight": 1.0, "hide_ego_acceleration": True, "clearance_weight": 3.0}
 
 register_tap(PlutoPlanner, TAP)
 
@@ -65,7 +67,7 @@ class PlutoLoss(PlanningLoss):
 
     def obstacles(self, batch: Mapping[str, Any]) -> Obstacles:
         """The chosen agents along their logged futures and the static objects (stplug.backbones.pluto.obstacles)."""
-        return batch_obstacles(batch)
+        return Obstacles(*batch_obstacles(batch))
 
 
 def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",

@@ -86,20 +86,20 @@ def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_
     """Runs recorded before speed_weight and rollout_labels existed were hashed without them; at their neutral
     values (speed term off, plan labels) they are left out of the key."""
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    run = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), evaluation, ("following_lane_with_lead",), "sha")
+    run = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
     assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the settings existed
 
 
 def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
     """--align-start-speed changes how every run (the backbone's too) is driven: other keys; without it, the old ones."""
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
     keys = {Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=s), ("following_lane_with_lead",), "sha",
                 fine_tune=tuned).key() for s in (None, 1.0, 2.0) for tuned in (True, False)}
     assert len(keys) == 6
     aligned = dataclasses.replace(plain, align_start_s=2.0)
     # the key the same run had when plans were re-timed both ways (the first rule): not this run's
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), aligned, ("following_lane_with_lead",), "sha").key() != "8d610901e077b303"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), aligned, ("following_lane_with_lead",), "sha").key() != "8d610901e077b303"
 
 
 def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_path: Path,
@@ -255,7 +255,7 @@ def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(mon
     assert [len(replayed_offsets(FinetuneSettings(interval=i))) for i in (1, 5, 10, 20)] == [19, 3, 1, 0]
     assert replayed_offsets(FinetuneSettings(interval=5, history="duplicate")) == ()
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    key = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
+    key = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
     assert key == "b671ff7e097ddbc6"  # a one-slot run keeps the key it had before every slot was replayed
 
 
@@ -274,8 +274,8 @@ def test_the_learning_rate_setting_scales_the_whole_schedule_and_keys_runs_of_it
     assert lrs[1e-2][0] == pytest.approx(10 * lrs[1e-3][0], rel=1e-6)  # the same warm-up, ten times higher
     assert max(lrs[1e-2]) <= 1e-2 and max(lrs[1e-3]) <= 1e-3  # the setting is the schedule's peak
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, lr=1e-3), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, lr=1e-3), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
     with pytest.raises(ValueError, match="lr=0"):
         FinetuneSettings(lr=0)
 
@@ -293,8 +293,8 @@ def test_the_decoder_depth_setting_builds_that_adapter_and_keys_runs_of_its_own(
     saved = stplug.files.read_adapter(tmp_path / "d2" / "adapter")  # what the drivers that load it will build
     assert saved.config.decoder_layers == 2
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, decoder_layers=1), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, decoder_layers=1), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
     with pytest.raises(ValueError, match="decoder_layers=0"):
         FinetuneSettings(decoder_layers=0)
 

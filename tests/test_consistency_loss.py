@@ -177,7 +177,7 @@ def test_the_setting_reaches_the_loss_and_fine_tuning_reports_the_term(logs: lis
     from stplug.recipes.finetune import FinetuneSettings, consistency_offset
     from stplug.recipes.past_frames import with_past_frames, with_past_plans
 
-    settings_ = FinetuneSettings(consistency_weight=0.3, speed_weight=0.0)  # the term alone
+    settings_ = FinetuneSettings(consistency_weight=0.3, speed_weight=0.0, clearance_weight=0.0)  # the term alone
     assert consistency_offset(settings_) == -10 and consistency_offset(FinetuneSettings()) is None
     assert consistency_offset(FinetuneSettings(interval=5, consistency_weight=0.3)) == -5  # the nearest slot
     torch.manual_seed(0)
@@ -217,7 +217,7 @@ def test_ablate_keys_runs_recorded_before_the_setting_as_before() -> None:
     from stplug.recipes.finetune import FinetuneSettings
 
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, consistency_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
+    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, consistency_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
     assert off.key() == "b671ff7e097ddbc6"  # the pinned key of the run without the speed term (tests/test_ablate.py)
     on = Run(FinetuneSettings(consistency_weight=0.3), evaluation, ("following_lane_with_lead",), "sha")
     assert on.key() != off.key()

@@ -272,7 +272,7 @@ def test_the_setting_reaches_the_loss_and_is_checked() -> None:
     with pytest.raises(ValueError, match="drivable_weight > 0 with history='self-rollout' is not built"):
         FinetuneSettings(drivable_weight=1.0, history="self-rollout")
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, drivable_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
+    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, drivable_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
     assert off.key() == "b671ff7e097ddbc6"  # the pinned key of the run without the speed term (tests/test_ablate.py)
     assert Run(FinetuneSettings(drivable_weight=1.0), evaluation, ("following_lane_with_lead",), "sha").key() != off.key()
 
@@ -283,7 +283,7 @@ def test_fine_tuning_with_the_term_reports_it(log, tmp_path: Path, monkeypatch: 
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(finetune, "logs_for", lambda *_args, **_kw: [log])
-    done = finetune_adapter(FinetuneSettings(drivable_weight=1.0, epochs=1), tmp_path / "out",
+    done = finetune_adapter(FinetuneSettings(drivable_weight=1.0, clearance_weight=0.0, epochs=1), tmp_path / "out",
                             ["following_lane_with_lead"], seeds=[0], progress=False)
     first = done.result.history[0]
     assert "drivable" in first and first["drivable"] >= 0.0
@@ -344,7 +344,7 @@ def test_planning_loss_adds_the_weighted_cross_track_term_and_the_setting_reache
     with pytest.raises(ValueError, match="cross_track_weight"):
         FinetuneSettings(cross_track_weight=-1.0)
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    off_run = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, cross_track_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
+    off_run = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, cross_track_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
     assert off_run.key() == "b671ff7e097ddbc6"  # the pinned key of the run without the speed term
     on_run = Run(FinetuneSettings(cross_track_weight=1.0), evaluation, ("following_lane_with_lead",), "sha")
     assert on_run.key() != off_run.key()

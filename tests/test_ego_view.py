@@ -174,7 +174,7 @@ def test_ablate_keys_records_and_drives_it(tmp_path, monkeypatch: pytest.MonkeyP
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(TYPES, (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, TYPES, "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, TYPES, "sha").key() == "b671ff7e097ddbc6"  # as before
     hidden = dataclasses.replace(plain, hide_ego_acceleration=True)
     keys = {Run(FinetuneSettings(hide_ego_acceleration=fine), seen, TYPES, "sha", fine_tune=tuned).key()
             for fine in (False, True) for seen in (plain, hidden) for tuned in (True, False)}

@@ -1,5 +1,6 @@
 """A backbone's own fine-tuning defaults (Backbone.finetune_defaults): the Pluto-like backbone fine-tunes with the
-speed-profile term unless told otherwise, the PGP-like backbone (whose loss refuses it) without."""
+speed-profile and clearance terms and the ego's acceleration hidden unless told otherwise, the PGP-like backbone
+(whose loss refuses both terms) without."""
 
 from __future__ import annotations
 
@@ -23,7 +24,13 @@ def _settings(argv: list[str]) -> FinetuneSettings:
 
 
 def test_each_backbone_fills_in_its_own_default_and_an_explicit_value_wins() -> None:
-    assert FINETUNE_DEFAULTS == {"speed_weight": 1.0, "hide_ego_acceleration": True}
+    assert FINETUNE_DEFAULTS == {"speed_weight": 1.0, "hide_ego_acceleration": True, "clearance_weight": 3.0}
+    assert FinetuneSettings().clearance_weight == 3.0  # pluto: the clearance term (stplug.losses.clearance)
+    assert FinetuneSettings(backbone="pgp").clearance_weight == 0.0  # its loss has no supervised plan for it
+    assert FinetuneSettings(clearance_weight=0.0).clearance_weight == 0.0
+    resolve(FinetuneSettings(backbone="pgp"))  # accepted with its own defaults
+    with pytest.raises(ValueError, match="clearance"):
+        resolve(FinetuneSettings(backbone="pgp", clearance_weight=3.0))
     assert FinetuneSettings().hide_ego_acceleration is True  # pluto: the acceleration hidden (stplug.sim.ego_view)
     assert FinetuneSettings(backbone="pgp").hide_ego_acceleration is False  # its features never read it
     assert FinetuneSettings(hide_ego_acceleration=False).hide_ego_acceleration is False
@@ -49,35 +56,44 @@ def test_the_command_line_leaves_the_default_to_the_backbone() -> None:
     assert _settings(["--no-hide-ego-acceleration"]).hide_ego_acceleration is False
     assert _settings(["--backbone", "pgp"]).hide_ego_acceleration is False
     assert _settings(["--backbone", "pgp", "--hide-ego-acceleration"]).hide_ego_acceleration is True
+    assert _settings([]).clearance_weight == 3.0
+    assert _settings(["--clearance-weight", "0"]).clearance_weight == 0.0
+    assert _settings(["--backbone", "pgp"]).clearance_weight == 0.0
     with pytest.raises(SystemExit):  # the PGP-like backbone's loss has no supervised plan for the term
         _settings(["--backbone", "pgp", "--speed-weight", "1"])
     parser = argparse.ArgumentParser(prog="stplug finetune")
     add_arguments(parser)
     assert "backbone's own: pgp 0, pluto 1" in " ".join(parser.format_help().split())  # read from the records
     assert "backbone's own: pgp off, pluto on" in " ".join(parser.format_help().split())
+    assert "backbone's own: pgp 0, pluto 3" in " ".join(parser.format_help().split())
 
 
 def test_the_default_fine_tuning_loss_carries_the_speed_term() -> None:
     planner = PlutoPlanner(TINY)
     assert BACKBONE.loss(planner, FinetuneSettings()).speed_weight == 1.0
     assert BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.0)).speed_weight == 0.0
+    assert BACKBONE.loss(planner, FinetuneSettings()).clearance_weight == 3.0
 
 
 def test_the_default_run_is_keyed_as_the_runs_measured_with_the_term_set_by_hand() -> None:
-    """Runs recorded with ``--grid speed_weight=1`` (and, since 2026-12-24, ``hide_ego_acceleration=true``) before
-    each was the default are the default's runs (reused, not recomputed); runs without them keep their own keys."""
+    """Runs recorded with ``--grid speed_weight=1`` (and, since 2026-12-24, ``hide_ego_acceleration=true`` and
+    ``clearance_weight=3``) before each was the default are the default's runs (reused, not recomputed); runs without
+    them keep their own keys."""
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
     default = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha")
-    assert default.key() == Run(FinetuneSettings(speed_weight=1.0, hide_ego_acceleration=True), evaluation,
-                                ("following_lane_with_lead",), "sha").key()
-    assert Run(FinetuneSettings(hide_ego_acceleration=False), evaluation, ("following_lane_with_lead",),
+    assert default.key() == Run(FinetuneSettings(speed_weight=1.0, hide_ego_acceleration=True, clearance_weight=3.0),
+                                evaluation, ("following_lane_with_lead",), "sha").key()
+    assert Run(FinetuneSettings(clearance_weight=0.0), evaluation, ("following_lane_with_lead",),
+               "sha").key() == "d56d1b974f3fe537"  # pinned: the default before the clearance term
+    assert Run(FinetuneSettings(hide_ego_acceleration=False, clearance_weight=0.0), evaluation,
+               ("following_lane_with_lead",),
                "sha").key() == "6cba949710679a35"  # pinned: the default before the acceleration was hidden
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), evaluation, ("following_lane_with_lead",),
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), evaluation, ("following_lane_with_lead",),
                "sha").key() == "b671ff7e097ddbc6"  # the runs without it, as before
 
 
 def test_a_backbone_may_only_default_the_settings_meant_for_it() -> None:
-    assert set(FINETUNE_DEFAULTED) == {"speed_weight", "hide_ego_acceleration"}
+    assert set(FINETUNE_DEFAULTED) == {"speed_weight", "hide_ego_acceleration", "clearance_weight"}
     with pytest.raises(ValueError, match=r"finetune_defaults names \['epochs'\]"):
         dataclasses.replace(BACKBONE, finetune_defaults={"epochs": 3})
     assert get_backbone("pgp").finetune_default("speed_weight") == 0.0

@@ -159,7 +159,7 @@ def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
     keys = {Run(FinetuneSettings(perception_dropout=fine), dataclasses.replace(plain, perception_dropout=seen),
                 ("following_lane_with_lead",), "sha", fine_tune=tuned).key()
             for fine in (0.0, 0.3) for seen in (None, 0.3) for tuned in (True, False)}
@@ -325,7 +325,7 @@ def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypa
     from stplug.sim.perception import LineOfSight
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
+    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
     keys = {Run(FinetuneSettings(perception_occlusion=fine), dataclasses.replace(plain, perception_occlusion=seen),
                 ("following_lane_with_lead",), "sha").key() for fine in (False, True) for seen in (False, True)}
     assert len(keys) == 4

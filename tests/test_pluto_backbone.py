@@ -246,13 +246,16 @@ def test_the_fine_tuning_settings_reach_the_pluto_loss(samples: list) -> None:
     from stplug.recipes.finetune import FinetuneSettings
 
     planner = PlutoPlanner(TINY).eval()
-    loss = BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.3, comfort_weight=0.01, comfort="hinge"))
-    assert (loss.speed_weight, loss.comfort_weight, loss.comfort, loss.prepend_origin) == (0.3, 0.01, "hinge", True)
+    loss = BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.3, comfort_weight=0.01, comfort="hinge",
+                                                   clearance_weight=0.5))
+    assert (loss.speed_weight, loss.comfort_weight, loss.comfort, loss.prepend_origin, loss.clearance_weight) == (
+        0.3, 0.01, "hinge", True, 0.5)
     model = stplug.attach(planner, config=stplug.STConfig(dropout=0.0))
     result = stplug.finetune(model, samples, loss, epochs=1, batch_size=8, progress=False)
-    assert result.history[0]["speed"] > 0.0
-    assert result.history[0]["loss"] == pytest.approx(
-        result.history[0]["imitation"] + 0.01 * result.history[0]["comfort"] + 0.3 * result.history[0]["speed"], rel=1e-5)
+    first = result.history[0]
+    assert first["speed"] > 0.0 and first["clearance"] >= 0.0
+    assert first["loss"] == pytest.approx(
+        first["imitation"] + 0.01 * first["comfort"] + 0.3 * first["speed"] + 0.5 * first["clearance"], rel=1e-5)
 
 
 def test_closed_loop_planner_drives_in_the_simulator() -> None:

@@ -1,6 +1,7 @@
 """The other road users of a Pluto-like batch along the plan's steps, for the clearance term.
 
-``batch_obstacles(batch)`` reads what a fine-tuning sample already carries (stplug.backbones.pluto.data):
+``batch_obstacles(batch)`` gives them as the four tensors of stplug.losses.Obstacles (xy, heading, size,
+valid: what PlutoLoss.obstacles wraps). It reads what a fine-tuning sample already carries (stplug.backbones.pluto.data):
 the chosen agents' logged futures, "agent_future" (b, A, T, 2) with "agent_future_mask" (b, A, T), their
 present boxes from the features' "agents" (b, A, H+1, 9: x, y, cos, sin, vx, vy, length, width, valid),
 and the static objects of "static" (b, S, 5: x, y, heading, length, width), which stand where they are over
@@ -15,8 +16,6 @@ from typing import Any
 
 import torch
 from torch import Tensor
-
-from stplug.losses.clearance import Obstacles
 
 MOVING_STEP = 0.05  # m per 0.1 s step (0.5 m/s): shorter steps keep the agent's present heading
 AGENT_X, AGENT_Y, AGENT_COS, AGENT_SIN, AGENT_LENGTH, AGENT_WIDTH = 0, 1, 2, 3, 6, 7  # channels of "agents"
@@ -39,8 +38,9 @@ def future_headings(present_xy: Tensor, present_heading: Tensor, future_xy: Tens
     return torch.where(moving, travel, present_heading[:, :, None].expand_as(travel))
 
 
-def batch_obstacles(batch: Mapping[str, Any]) -> Obstacles:
-    """The batch's agents (along their logged futures) and static objects as Obstacles (b, A + S, T)."""
+def batch_obstacles(batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The batch's agents (along their logged futures) and static objects, N = A + S of them: xy (b, N, T, 2),
+    heading (b, N, T), size (b, N, 2) and valid (b, N, T)."""
     inputs = batch.get("inputs")
     if not isinstance(inputs, Mapping):
         raise KeyError(f"the clearance term needs the batch's 'inputs' (the planner's features); the batch has keys "
@@ -62,9 +62,8 @@ def batch_obstacles(batch: Mapping[str, Any]) -> Obstacles:
     static_xy = static[..., STATIC_XY].to(now.dtype)[:, :, None].expand(b, s, t, 2)
     static_heading = static[..., STATIC_HEADING].to(now.dtype)[:, :, None].expand(b, s, t)
     static_valid = (~static_padding)[..., None].expand(b, s, t)
-    return Obstacles(torch.cat([future, static_xy], 1), torch.cat([agent_heading, static_heading], 1),
-                     torch.cat([agent_size, static[..., STATIC_SIZE].to(now.dtype)], 1),
-                     torch.cat([agent_valid, static_valid], 1))
+    return (torch.cat([future, static_xy], 1), torch.cat([agent_heading, static_heading], 1),
+            torch.cat([agent_size, static[..., STATIC_SIZE].to(now.dtype)], 1), torch.cat([agent_valid, static_valid], 1))
 
 
 __all__ = ["MOVING_STEP", "batch_obstacles", "future_headings"]

@@ -34,7 +34,9 @@ ego-box corners further off the drivable area than the ground truth's; off: it r
 costs lane following, docs/drivable-area.md) and ``--cross-track-weight`` the cross-track term
 (stplug.losses.cross_track: the plan's distance to the ground truth's path; off: worse); ``--clearance-weight``
 the clearance term (stplug.losses.clearance: the plan's ego box closer than the ground truth's to the other road
-users' logged futures; off by default). History by
+users' logged futures; the Pluto-like backbone's own default since 2026-12-24 at weight 3: validation R 93.46 against
+91.97, on test once R +2.69 against the backbone over 5 seeds, +0.44 over the default without it; the PGP-like
+backbone refuses it). History by
 replay of the logged frame ``interval`` steps earlier (default) or by duplication of
 the present (the paper's code), or ``self-rollout``: the log samples plus samples at
 the states the frozen backbone itself visits in closed loop on the same scenarios,
@@ -144,7 +146,7 @@ class FinetuneSettings:
     consistency_weight: float = 0.0  # the consistency term against the nearest past slot's plan; 0: off
     drivable_weight: float = 0.0  # the drivable-area term (stplug.losses.drivable); 0: off
     cross_track_weight: float = 0.0  # the cross-track term (stplug.losses.cross_track); 0: off
-    clearance_weight: float = 0.0  # the clearance term (stplug.losses.clearance); 0: off
+    clearance_weight: float | None = None  # the clearance term (stplug.losses.clearance); 0: off; None: the backbone's default
     history: str = "replay"
     rollout_reactive: bool = True  # --history self-rollout: the other agents react (default) or replay the log
     rollout_labels: str = DEFAULT_ROLLOUT_LABELS  # --history self-rollout: the expert's plan from a visited state, or what it drives
@@ -300,10 +302,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cross-track-weight", type=non_negative_float, default=d.cross_track_weight,
                         help="weight of the cross-track term: the mean distance (m) of the supervised plan's points to "
                              "the ground truth's path (stplug.losses.cross_track; default %(default)s: off)")
-    parser.add_argument("--clearance-weight", type=non_negative_float, default=d.clearance_weight,
+    clearance_defaults = ", ".join(f"{name} {get_backbone(name).finetune_default('clearance_weight'):g}"
+                                   for name in backbone_names())
+    parser.add_argument("--clearance-weight", type=non_negative_float, default=None,
                         help="weight of the clearance term: how much closer (m) than the ground truth the supervised "
                              f"plan's ego box comes to the other road users' logged futures, within "
-                             f"{CLEARANCE_MARGIN:g} m (stplug.losses.clearance; default %(default)s: off)")
+                             f"{CLEARANCE_MARGIN:g} m (stplug.losses.clearance; 0: off; default: the backbone's own: "
+                             f"{clearance_defaults})")
     parser.add_argument("--history", choices=HISTORY_CHOICES, default=d.history)
     parser.add_argument("--rollout-labels", choices=ROLLOUT_LABELS, default=d.rollout_labels,
                         help="--history self-rollout: label a visited state with the expert's 8 s plan from it "

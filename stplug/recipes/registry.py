@@ -22,7 +22,7 @@ from stplug.sim.start_speed import start_speed_aligned
 Example = dict[str, Any]
 # fine-tuning settings (stplug.recipes.finetune.FinetuneSettings fields) whose default is the backbone's own
 # (Backbone.finetune_defaults), with the value that switches the thing off: a backbone that names none gets that
-FINETUNE_DEFAULTED: Mapping[str, Any] = {"speed_weight": 0.0, "hide_ego_acceleration": False}
+FINETUNE_DEFAULTED: Mapping[str, Any] = {"speed_weight": 0.0, "hide_ego_acceleration": False, "clearance_weight": 0.0}
 
 
 def _unchanged(planner: Any, samples: list[Example]) -> list[Example]:
