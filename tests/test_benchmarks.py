@@ -83,6 +83,13 @@ def test_the_finetune_cache_benchmark_prints_each_epoch_against_the_backbone(tmp
         assert figure(re.escape(line) + r" +[0-9.]+ s += " + NUMBER + " x backbone epoch", out) > 0
 
 
+def test_the_clearance_cost_benchmark_prints_the_epoch_with_the_term_against_without(tmp_path: Path) -> None:
+    out = run_benchmark(tmp_path, "clearance_cost.py", "--types", "starting_left_turn", "--repeats", "1")
+    assert figure(r"^" + NUMBER + " samples", out) > 0
+    assert figure(r"epoch without the clearance term +" + NUMBER + " s", out) > 0
+    assert figure(r"epoch with it \(weight 3\) +[0-9.]+ s += " + NUMBER + " x without", out) > 0
+
+
 def test_the_self_rollout_preparation_benchmark_prints_its_ratio_and_one_entry_per_scenario(tmp_path: Path) -> None:
     out = run_benchmark(tmp_path, "self_rollout_prep.py", "--types", "following_lane_with_lead", "starting_left_turn",
                         "--duration", "2", "--labels", "plan")
