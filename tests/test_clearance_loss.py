@@ -78,6 +78,33 @@ def test_a_positive_gap_means_the_worlds_boxes_do_not_touch(x: float, y: float, 
         assert not bool(boxes_overlap(ego_box, car_box))
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.1, 3.0))
+def test_gaps_within_a_bound_are_exact_and_the_rest_read_at_least_the_bound(seed: int, within: float) -> None:
+    g = torch.Generator().manual_seed(seed)
+    b, n, t = 3, 5, 7
+    xy, heading = torch.randn(b, t, 2, generator=g, dtype=torch.float64) * 4, torch.randn(b, t, generator=g, dtype=torch.float64)
+    obstacles = Obstacles(torch.randn(b, n, t, 2, generator=g, dtype=torch.float64) * 8,
+                          torch.randn(b, n, t, generator=g, dtype=torch.float64),
+                          torch.rand(b, n, 2, generator=g, dtype=torch.float64) * 4 + 0.5,
+                          torch.rand(b, n, t, generator=g) > 0.3)
+    exact, bounded = ego_gaps(xy, heading, obstacles), ego_gaps(xy, heading, obstacles, within=within)
+    near = exact < within
+    assert torch.equal(bounded[near], exact[near])
+    assert bool((bounded[~near] >= within).all())
+    plan = xy.clone().requires_grad_(True)
+    target = xy + 0.5
+    got = clearance_loss(plan, heading, target, heading, obstacles, margin=within)
+    expected = torch.relu(torch.relu(within - ego_gaps(xy, heading, obstacles))
+                          - torch.relu(within - ego_gaps(target, heading, obstacles))).mean(-1)
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+    got.sum().backward()
+    reference = xy.clone().requires_grad_(True)
+    torch.relu(torch.relu(within - ego_gaps(reference, heading, obstacles))
+               - torch.relu(within - ego_gaps(target, heading, obstacles))).mean(-1).sum().backward()
+    torch.testing.assert_close(plan.grad, reference.grad, rtol=0, atol=1e-12)
+
+
 def test_invalid_obstacles_and_steps_without_any_are_never_near() -> None:
     xy, heading = straight([0.0, 1.0])
     hidden = one_obstacle([(3.0, 0.0), (3.0, 0.0)], valid=[False, True])  # on top of the ego, known at step 1 only

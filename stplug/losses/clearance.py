@@ -78,9 +78,19 @@ def circle_cover(centre: Tensor, heading: Tensor, length: Tensor, width: Tensor)
     return centres, radius[..., None]
 
 
-def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles) -> Tensor:
+def _reach(length: Tensor, width: Tensor) -> Tensor:
+    """How far (m) from a box's centre its circle cover reaches: the farthest circle's offset plus its radius."""
+    return length * (0.5 - 0.5 / CIRCLES) + torch.sqrt((length / (2 * CIRCLES)) ** 2 + (width / 2) ** 2)
+
+
+def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | None = None) -> Tensor:
     """The gap (m) between the ego box at rear-axle poses xy (b, T, 2), heading (b, T) and the nearest valid
-    obstacle at each step: (b, T); _NO_OBSTACLE where none is valid. Negative where the covers overlap."""
+    obstacle at each step: (b, T); _NO_OBSTACLE where none is valid. Negative where the covers overlap.
+
+    ``within`` (m): the circles are compared only for the obstacle steps whose centres are close enough for a gap
+    under ``within`` (the centres' distance less both covers' reach); a step whose nearest gap is ``within`` or more
+    may then read any value of at least ``within`` (a lower bound of its gap), every smaller gap is exact. None:
+    every gap exact. ``clearance_loss`` passes its margin: it reads only gaps under it."""
     if xy.ndim != 3 or xy.shape[-1] != 2 or heading.shape != xy.shape[:-1]:
         raise ValueError(f"clearance: xy must be (b, T, 2) and heading (b, T), got {tuple(xy.shape)} and "
                          f"{tuple(heading.shape)}")
@@ -88,16 +98,26 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles) -> Tensor:
         raise ValueError(f"clearance: obstacles (b, N, T) = {tuple(obstacles.valid.shape)} must share b and T with "
                          f"the plans {tuple(xy.shape[:2])}")
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], -1)
-    ego_c, ego_r = circle_cover(xy + REAR_AXLE_TO_CENTER * direction, heading, torch.tensor(EGO_LENGTH),
-                                torch.tensor(EGO_WIDTH))  # (b, T, C, 2), (b, T, 1)
-    size = obstacles.size.to(xy.dtype)
-    obs_c, obs_r = circle_cover(obstacles.xy.to(xy.dtype), obstacles.heading.to(xy.dtype),
-                                size[:, :, None, 0], size[:, :, None, 1])  # (b, N, T, C, 2), (b, N, T, 1)
-    between = ego_c[:, None, :, :, None, :] - obs_c[:, :, :, None, :, :]  # (b, N, T, C, C, 2)
-    distance = torch.sqrt((between**2).sum(-1) + 1e-9)  # (b, N, T, C, C)
-    gap = distance - ego_r[:, None, :, :, None] - obs_r[..., None, :]
-    gap = gap.flatten(-2).min(-1).values  # (b, N, T)
-    gap = gap.masked_fill(~obstacles.valid, _NO_OBSTACLE)
+    ego_centre = xy + REAR_AXLE_TO_CENTER * direction  # (b, T, 2)
+    obs_xy, obs_heading = obstacles.xy.to(xy.dtype), obstacles.heading.to(xy.dtype)
+    size = obstacles.size.to(xy.dtype)[:, :, None].expand(*obs_heading.shape, 2)  # (b, N, T, 2)
+    ego_length, ego_width = xy.new_tensor(EGO_LENGTH), xy.new_tensor(EGO_WIDTH)
+    if within is None:
+        rows = obstacles.valid  # (b, N, T): every valid obstacle step
+    else:  # a lower bound of each obstacle step's gap: the centres' distance less both covers' reach
+        centre_distance = (ego_centre[:, None] - obs_xy).norm(dim=-1)  # (b, N, T)
+        bound = centre_distance - _reach(ego_length, ego_width) - _reach(size[..., 0], size[..., 1])
+        rows = obstacles.valid & (bound < within)
+    b, n, t = rows.nonzero(as_tuple=True)  # the obstacle steps compared circle by circle
+    ego_c, ego_r = circle_cover(ego_centre[b, t], heading[b, t], ego_length, ego_width)  # (M, C, 2), (M, 1)
+    obs_c, obs_r = circle_cover(obs_xy[b, n, t], obs_heading[b, n, t], size[b, n, t, 0], size[b, n, t, 1])
+    between = ego_c[:, :, None] - obs_c[:, None]  # (M, C, C, 2)
+    distance = torch.sqrt((between**2).sum(-1) + 1e-9)  # (M, C, C)
+    near = (distance - ego_r[:, :, None] - obs_r[:, None]).flatten(1).min(-1).values  # (M,)
+    fill = _NO_OBSTACLE if within is None else max(float(within), 0.0) + _NO_OBSTACLE
+    gap = torch.full(rows.shape, fill, dtype=xy.dtype, device=xy.device).index_put((b, n, t), near)
+    if within is not None:  # the steps left out read at least ``within`` (their bound, or _NO_OBSTACLE if invalid)
+        gap = torch.where(obstacles.valid & ~rows, bound.clamp(min=float(within)), gap)
     return gap.min(1).values
 
 
@@ -113,9 +133,9 @@ def clearance_loss(xy: Tensor, heading: Tensor, target_xy: Tensor, target_headin
                          f"match the plan {tuple(xy.shape)}, {tuple(heading.shape)}")
     if not margin > 0:
         raise ValueError(f"clearance_loss: margin must be > 0 m, got {margin!r}")
-    plan = torch.relu(margin - ego_gaps(xy, heading, obstacles))
+    plan = torch.relu(margin - ego_gaps(xy, heading, obstacles, within=margin))
     with torch.no_grad():
-        expert = torch.relu(margin - ego_gaps(target_xy, target_heading, obstacles))
+        expert = torch.relu(margin - ego_gaps(target_xy, target_heading, obstacles, within=margin))
     excess = torch.relu(plan - expert)  # (b, T)
     if valid is None:
         return excess.mean(-1)
