@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from ..conventions import EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER
+from .steps import mean_over_valid_steps
 
 CIRCLES = 3  # circles per box, along its length
 CLEARANCE_MARGIN = 0.5  # m: gaps under this count (where the expert's gap is larger)
@@ -137,12 +138,7 @@ def clearance_loss(xy: Tensor, heading: Tensor, target_xy: Tensor, target_headin
     with torch.no_grad():
         expert = torch.relu(margin - ego_gaps(target_xy, target_heading, obstacles, within=margin))
     excess = torch.relu(plan - expert)  # (b, T)
-    if valid is None:
-        return excess.mean(-1)
-    if valid.shape != heading.shape:
-        raise ValueError(f"clearance_loss: valid must be {tuple(heading.shape)}, got {tuple(valid.shape)}")
-    weight = valid.to(excess.dtype)
-    return (excess * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return mean_over_valid_steps(excess, valid, "clearance_loss")
 
 
 __all__ = ["CIRCLES", "CLEARANCE_MARGIN", "Obstacles", "circle_cover", "clearance_loss", "ego_gaps"]

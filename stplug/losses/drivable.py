@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..conventions import DRIVABLE_GRID, EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTER, MapGrid
+from .steps import mean_over_valid_steps
 
 
 CORNERS = ((0.5, 0.5), (0.5, -0.5), (-0.5, -0.5), (-0.5, 0.5))  # front-left .. rear-left, in box lengths/widths
@@ -85,12 +86,7 @@ def drivable_loss(xy: Tensor, heading: Tensor, target_xy: Tensor, target_heading
     plan = outside_at_corners(xy, heading, maps, grid)
     expert = outside_at_corners(target_xy, target_heading, maps, grid).detach()
     excess = torch.relu(plan - expert).mean(-1)  # (b, T)
-    if valid is None:
-        return excess.mean(-1)
-    if valid.shape != heading.shape:
-        raise ValueError(f"drivable_loss: valid must be {tuple(heading.shape)}, got {tuple(valid.shape)}")
-    weight = valid.to(excess.dtype)
-    return (excess * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return mean_over_valid_steps(excess, valid, "drivable_loss")
 
 
 __all__ = ["CORNERS", "DRIVABLE_GRID", "MapGrid", "drivable_loss", "ego_corners", "outside_at_corners", "sample_map"]
