@@ -165,7 +165,13 @@ def test_obstacles_and_the_loss_refuse_what_they_cannot_read() -> None:
         Obstacles(good.xy, good.heading, good.size, good.valid.float())
     with pytest.raises(ValueError, match="xy holds NaN or inf at valid steps"):
         Obstacles(good.xy.clone().fill_(float("nan")), good.heading, good.size, good.valid)
-    Obstacles(good.xy.clone().fill_(float("nan")), good.heading, good.size, torch.zeros_like(good.valid))  # unknown steps
+    unknown = Obstacles(torch.tensor([[[[5.0, 0.0], [float("nan"), float("nan")]]]], dtype=torch.float64),
+                        good.heading, good.size, torch.tensor([[[True, False]]]))  # unknown steps may hold NaN
+    plan = torch.tensor([[[0.0, 0.0], [4.0, 0.0]]], dtype=torch.float64, requires_grad=True)
+    steps = torch.zeros(1, 2, dtype=torch.float64)
+    loss = clearance_loss(plan, steps, plan.detach() - torch.tensor([10.0, 0.0], dtype=torch.float64), steps, unknown)
+    loss.sum().backward()
+    assert torch.isfinite(loss).all() and float(loss) > 0 and torch.isfinite(plan.grad).all()
     xy, heading = straight([0.0, 1.0, 2.0])
     with pytest.raises(ValueError, match="must share b and T"):
         ego_gaps(xy, heading, good)

@@ -100,7 +100,10 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | 
                          f"the plans {tuple(xy.shape[:2])}")
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], -1)
     ego_centre = xy + REAR_AXLE_TO_CENTER * direction  # (b, T, 2)
-    obs_xy, obs_heading = obstacles.xy.to(xy.dtype), obstacles.heading.to(xy.dtype)
+    known = obstacles.valid
+    # unknown steps may hold anything (NaN included): read as 0, so that no NaN reaches a gradient
+    obs_xy = torch.where(known[..., None], obstacles.xy.to(xy.dtype), 0.0)
+    obs_heading = torch.where(known, obstacles.heading.to(xy.dtype), 0.0)
     size = obstacles.size.to(xy.dtype)[:, :, None].expand(*obs_heading.shape, 2)  # (b, N, T, 2)
     ego_length, ego_width = xy.new_tensor(EGO_LENGTH), xy.new_tensor(EGO_WIDTH)
     if within is None:
