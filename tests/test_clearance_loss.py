@@ -171,7 +171,7 @@ def test_obstacles_and_the_loss_refuse_what_they_cannot_read() -> None:
     steps = torch.zeros(1, 2, dtype=torch.float64)
     loss = clearance_loss(plan, steps, plan.detach() - torch.tensor([10.0, 0.0], dtype=torch.float64), steps, unknown)
     loss.sum().backward()
-    assert torch.isfinite(loss).all() and float(loss) > 0 and torch.isfinite(plan.grad).all()
+    assert torch.isfinite(loss).all() and float(loss.detach()) > 0 and torch.isfinite(plan.grad).all()
     xy, heading = straight([0.0, 1.0, 2.0])
     with pytest.raises(ValueError, match="must share b and T"):
         ego_gaps(xy, heading, good)
