@@ -75,13 +75,17 @@ def circle_cover(centre: Tensor, heading: Tensor, length: Tensor, width: Tensor)
     fractions = (torch.arange(CIRCLES, dtype=centre.dtype, device=centre.device) + 0.5) / CIRCLES - 0.5  # (C,)
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # (..., 2)
     centres = centre[..., None, :] + (fractions * length[..., None])[..., None] * direction[..., None, :]
-    radius = torch.sqrt((length / (2 * CIRCLES)) ** 2 + (width / 2) ** 2)
-    return centres, radius[..., None]
+    return centres, _radius(length, width)[..., None]
+
+
+def _radius(length: Tensor, width: Tensor) -> Tensor:
+    """The radius (m) of each of a box's CIRCLES covering circles: half the diagonal of its share of the length."""
+    return torch.sqrt((length / (2 * CIRCLES)) ** 2 + (width / 2) ** 2)
 
 
 def _reach(length: Tensor, width: Tensor) -> Tensor:
     """How far (m) from a box's centre its circle cover reaches: the farthest circle's offset plus its radius."""
-    return length * (0.5 - 0.5 / CIRCLES) + torch.sqrt((length / (2 * CIRCLES)) ** 2 + (width / 2) ** 2)
+    return length * (0.5 - 0.5 / CIRCLES) + _radius(length, width)
 
 
 def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | None = None) -> Tensor:
@@ -107,11 +111,11 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | 
     size = obstacles.size.to(xy.dtype)[:, :, None].expand(*obs_heading.shape, 2)  # (b, N, T, 2)
     ego_length, ego_width = xy.new_tensor(EGO_LENGTH), xy.new_tensor(EGO_WIDTH)
     if within is None:
-        rows = obstacles.valid  # (b, N, T): every valid obstacle step
+        rows = known  # (b, N, T): every valid obstacle step
     else:  # a lower bound of each obstacle step's gap: the centres' distance less both covers' reach
         centre_distance = (ego_centre[:, None] - obs_xy).norm(dim=-1)  # (b, N, T)
         bound = centre_distance - _reach(ego_length, ego_width) - _reach(size[..., 0], size[..., 1])
-        rows = obstacles.valid & (bound < within)
+        rows = known & (bound < within)
     b, n, t = rows.nonzero(as_tuple=True)  # the obstacle steps compared circle by circle
     ego_c, ego_r = circle_cover(ego_centre[b, t], heading[b, t], ego_length, ego_width)  # (M, C, 2), (M, 1)
     obs_c, obs_r = circle_cover(obs_xy[b, n, t], obs_heading[b, n, t], size[b, n, t, 0], size[b, n, t, 1])
@@ -121,7 +125,7 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | 
     fill = _NO_OBSTACLE if within is None else max(float(within), 0.0) + _NO_OBSTACLE
     gap = torch.full(rows.shape, fill, dtype=xy.dtype, device=xy.device).index_put((b, n, t), near)
     if within is not None:  # the steps left out read at least ``within`` (their bound, or _NO_OBSTACLE if invalid)
-        gap = torch.where(obstacles.valid & ~rows, bound.clamp(min=float(within)), gap)
+        gap = torch.where(known & ~rows, bound.clamp(min=float(within)), gap)
     return gap.min(1).values
 
 

@@ -21,6 +21,8 @@ import numpy as np
 import torch.nn.functional as F
 from torch import Tensor
 
+from .steps import mean_over_valid_steps
+
 
 def shift_past_plan(plan_xy: np.ndarray, past_pose: np.ndarray, offset: int) -> tuple[np.ndarray, np.ndarray]:
     """A plan made ``offset`` frames ago (offset < 0), on the present ego frame's time grid.
@@ -62,8 +64,7 @@ def consistency_loss(xy: Tensor, past_xy: Tensor, valid: Tensor) -> Tensor:
     mask = valid.bool()
     past_xy = past_xy.masked_fill(~mask[..., None], 0.0)  # steps outside the overlap never reach the loss
     per_step = F.smooth_l1_loss(xy, past_xy, reduction="none").mean(-1)  # (b, T)
-    weight = mask.to(per_step.dtype)
-    return (per_step * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return mean_over_valid_steps(per_step, mask, "consistency_loss")
 
 
 __all__ = ["consistency_loss", "shift_past_plan"]

@@ -20,6 +20,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .steps import mean_over_valid_steps
+
 _EPS = 1e-9  # m^2: a segment of a standing target (zero length) projects onto its start
 _SQRT_EPS = 1e-12  # m^2: keeps the distance differentiable on the path (it reads 1e-6 m there)
 
@@ -50,11 +52,7 @@ def path_distances(xy: Tensor, target_xy: Tensor, valid: Tensor | None = None) -
 
 def cross_track_loss(xy: Tensor, target_xy: Tensor, valid: Tensor | None = None) -> Tensor:
     """Mean distance (m) of plans xy (b, T, 2) to the targets' paths over the valid steps (b, T): (b,); 0 without any."""
-    distances = path_distances(xy, target_xy, valid)
-    if valid is None:
-        return distances.mean(-1)
-    weight = valid.to(distances.dtype)
-    return (distances * weight).sum(-1) / weight.sum(-1).clamp(min=1.0)
+    return mean_over_valid_steps(path_distances(xy, target_xy, valid), valid, "cross_track_loss")
 
 
 __all__ = ["cross_track_loss", "path_distances"]
