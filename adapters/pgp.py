@@ -24,15 +24,16 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from stplug.backbones.pgp.data import collate_logs, visited_samples
-from stplug.backbones.pgp.files import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pgp.checkpoint import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pgp.data import collate_logs
 from stplug.backbones.pgp.model import PRESETS, PGPPlanner
 from stplug.backbones.pgp.planner import PGPSimPlanner
 from stplug.backbones.pgp.train import pgp_loss, train_backbone
-from stplug.recipes.registry import Backbone, register_backbone
-from stplug.registry import register_tap
+
+from stplug.recipes.backbone import Backbone, register_backbone
 from stplug.sim.commonroad import COMMONROAD_PROTOCOL_DURATION, INTERSECTION_TYPES
 from stplug.tap import Tap
+from stplug.tap_registry import register_tap
 
 TAP = Tap(
     planning=("target_context", "b d"),
@@ -54,53 +55,53 @@ def _own_view_only(past_view: str) -> None:
         raise ValueError(f"the PGP-like backbone builds past frames in their own frame only (asked for {past_view!r})")
 
 
-def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
-             speed_warped: int = 0) -> list[dict[str, Any]]:
-    if perturbed or speed_warped:
-        raise ValueError("the PGP-like backbone has no perturbed or speed-warped samples "
-                         f"(asked for {perturbed} and {speed_warped} per sample)")
+def _samples(
+    logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
+) -> list[dict[str, Any]]:
+    if perturbed:
+        raise ValueError(f"the PGP-like backbone has no perturbed samples (asked for {perturbed} per sample)")
     _own_view_only(past_view)
     return collate_logs(logs, past_offsets=past_offsets)  # type: ignore[return-value]
 
 
-def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:
-    _own_view_only(past_view)
-    return visited_samples(visits, past_offsets=past_offsets)  # type: ignore[return-value]
-
-
-def _train(planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,
-           seed: int) -> list[dict[str, float]]:
+def _train(
+    planner: PGPPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float, seed: int
+) -> list[dict[str, float]]:
     return train_backbone(planner, samples, epochs, batch_size, lr, seed=seed)
 
 
 class PGPLoss:
     """Fine-tuning loss: phase 1's (minADE_5 + minADE_10 + MR_5 + MR_10 + 0.5 pi_bc) on the wrapped output."""
 
-    def __call__(self, output: Mapping[str, Any], captured: Any, batch: Mapping[str, Any]) -> tuple[Any, dict[str, float]]:
+    def __call__(
+        self, output: Mapping[str, Any], captured: Any, batch: Mapping[str, Any]
+    ) -> tuple[Any, dict[str, float]]:
         return pgp_loss(output, batch)
 
 
-PLAN_TERMS = (("speed_weight", "speed-profile"), ("speed_start_weight", "start-speed"),
-              ("consistency_weight", "consistency"), ("drivable_weight", "drivable-area"),
-              ("cross_track_weight", "cross-track"), ("clearance_weight", "clearance"))  # terms on one supervised plan
+PLAN_TERMS = (("speed_weight", "speed-profile"), ("clearance_weight", "clearance"))  # terms on one supervised plan
+# its part of the recipes (stplug.recipes.settings): the paper's L-PGP is fine-tuned without a comfort term, its
+# decoder retrained (RETRAINED), past frames in their own frame
+RECIPES = {"paper": {"comfort_weight": 0.0, "history": "replay"}}
 
 
 def _check_settings(settings: Any) -> None:
     if settings.comfort_weight > 0:
-        raise ValueError("the PGP-like backbone is fine-tuned without a comfort term, as the paper's L-PGP "
-                         f"(got --comfort-weight {settings.comfort_weight})")
-    if settings.perturbed > 0:
-        raise ValueError(f"the PGP-like backbone has no perturbed samples (got --perturbed {settings.perturbed})")
-    if settings.speed_warped > 0:
-        raise ValueError(f"the PGP-like backbone has no speed-warped samples (got --speed-warped {settings.speed_warped})")
+        raise ValueError(
+            "the PGP-like backbone is fine-tuned without a comfort term, as the paper's L-PGP "
+            f"(got comfort_weight {settings.comfort_weight})"
+        )
     for field, term in PLAN_TERMS:
         weight = getattr(settings, field)
         if weight > 0:
-            raise ValueError("the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
-                             f"supervised plan to take a {term} term (got --{field.replace('_', '-')} {weight})")
+            raise ValueError(
+                "the PGP-like backbone's loss scores trajectories as a set (minADE, miss rate) and has no "
+                f"supervised plan to take a {term} term (got {field} {weight})"
+            )
     if settings.slot_motion and TAP.ego_pose is None:
-        raise ValueError("the PGP-like backbone's features carry no ego pose for motion-aware past slots "
-                         "(got --slot-motion)")
+        raise ValueError(
+            "the PGP-like backbone's features carry no ego pose for motion-aware past slots (got slot_motion)"
+        )
 
 
 def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:
@@ -109,10 +110,24 @@ def _loss(planner: PGPPlanner, settings: Any) -> PGPLoss:
 
 
 BACKBONE = Backbone(
-    name="pgp", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PGPPlanner,
-    load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train,
-    loss=_loss, check_settings=_check_settings, drive=PGPSimPlanner, retrained=RETRAINED,
-    train_seeds=TRAIN_SEEDS, train_epochs=TRAIN_EPOCHS,
-    train_types=INTERSECTION_TYPES, log_duration=COMMONROAD_PROTOCOL_DURATION, protocol="commonroad",
+    name="pgp",
+    weights=SHIPPED_SMALL,
+    presets=PRESETS,
+    default_preset="small",
+    new=PGPPlanner,
+    load=load_planner,
+    save=save_planner,
+    samples=_samples,
+    train=_train,
+    recipes=RECIPES,
+    loss=_loss,
+    check_settings=_check_settings,
+    drive=PGPSimPlanner,
+    retrained=RETRAINED,
+    train_seeds=TRAIN_SEEDS,
+    train_epochs=TRAIN_EPOCHS,
+    train_types=INTERSECTION_TYPES,
+    log_duration=COMMONROAD_PROTOCOL_DURATION,
+    protocol="commonroad",
 )
 register_backbone(BACKBONE)

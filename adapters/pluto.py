@@ -13,19 +13,19 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-
-from stplug.backbones.pluto.cache import with_encodings
 from stplug.backbones.past_frames import PAST_VIEWS
-from stplug.backbones.pluto.data import collate_logs, select_targets, visited_samples
-from stplug.backbones.pluto.files import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pluto.checkpoint import SHIPPED_SMALL, load_planner, save_planner
+from stplug.backbones.pluto.data import collate_logs, select_targets
+from stplug.backbones.pluto.encoder_cache import with_encodings
 from stplug.backbones.pluto.model import PRESETS, PlutoPlanner
 from stplug.backbones.pluto.obstacles import batch_obstacles
 from stplug.backbones.pluto.planner import PlutoSimPlanner
 from stplug.backbones.pluto.train import train_backbone
+
 from stplug.losses import Obstacles, PlanningLoss
-from stplug.recipes.registry import Backbone, register_backbone
-from stplug.registry import register_tap
+from stplug.recipes.backbone import Backbone, register_backbone
 from stplug.tap import Tap
+from stplug.tap_registry import register_tap
 
 TAP = Tap(
     planning=("planning_decoder", "b r m d"),
@@ -38,23 +38,23 @@ TAP = Tap(
     ego_pose=("@0[ego_pose]", "b pose"),  # the batch's world pose: read only by adapters with STConfig.slot_motion
     trajectory_channels="x y cos sin vx vy",
 )
-HEADS = ("trajectory_head", "score_head")  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
+HEADS = (
+    "trajectory_head",
+    "score_head",
+)  # --train-heads: trained with the adapter, as copies (the paper's STD + MLP heads)
 TRAIN_SEEDS = "100-111"  # the shipped weights' log seeds per type
 TRAIN_EPOCHS = 15
-PERTURBED = 2  # perturbed copies per sample in phase 1 (docs/backbone-perturbation.md)
-# the fine-tuning's defaults of its own, each chosen on the validation seeds for the shipped weights (3 fine-tuning
-# seeds; docs/ablation-test-reference.md): the speed-profile term at weight 1 (R 90.99 against 89.23 without it), and
-# the ego's acceleration hidden from the frozen backbone (stplug.sim.ego_view; R 91.97 against 90.99; on test once,
-# 2026-12-24, R +2.25 against the backbone over 5 seeds, +1.32 with it shown, +1.76 the backbone's own when driven so),
-# and the clearance term at weight 3 (stplug.losses.clearance; validation R 93.46 against 91.97, weight 1: 91.97; on
-# test once, 2026-12-24, R +2.69 against the backbone over 5 seeds, +0.44 over the default before it)
-FINETUNE_DEFAULTS = {"speed_weight": 1.0, "hide_ego_acceleration": True, "clearance_weight": 3.0}
+PERTURBED = 2  # perturbed copies per sample in phase 1 (Pluto's ego-state augmentation)
+# its part of the recipes (stplug.recipes.settings): "default" adds the speed-profile and clearance terms and
+# hides the ego's acceleration (stplug.sim.ego_view), each of which improved closed-loop driving of the shipped weights
+RECIPES = {"default": {"speed_weight": 1.0, "hide_ego_acceleration": True, "clearance_weight": 3.0}}
 
 register_tap(PlutoPlanner, TAP)
 
 
 class PlutoLoss(PlanningLoss):
-    """PlanningLoss (imitation + comfort, weights 1.0) supervising Pluto's (r*, m*) candidate."""
+    """PlanningLoss supervising Pluto's (r*, m*) candidate (the reference line nearest the ground truth and the
+    progress bin along it, data.select_targets); the terms' weights are the recipe's (``_loss``)."""
 
     def __init__(self, modes: int, **kwargs: Any) -> None:
         super().__init__(TAP.channels, prepend_origin=True, **kwargs)
@@ -70,38 +70,48 @@ class PlutoLoss(PlanningLoss):
         return Obstacles(*batch_obstacles(batch))
 
 
-def _samples(logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own",
-             speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
-             warp_targets: str = "log") -> list[dict[str, Any]]:
-    return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view,  # type: ignore[return-value]
-                        speed_warped=speed_warped, warped_steps=warped_steps, warp_held=warp_held,
-                        warp_targets=warp_targets)
+def _samples(
+    logs: Sequence[Any], past_offsets: tuple[int, ...], perturbed: int, past_view: str = "own"
+) -> list[dict[str, Any]]:
+    return collate_logs(logs, past_offsets=past_offsets, perturbed=perturbed, past_view=past_view)  # type: ignore[return-value]
 
 
-def _visited_samples(visits: Sequence[Any], past_offsets: tuple[int, ...], past_view: str = "own") -> list[dict[str, Any]]:
-    return visited_samples(visits, past_offsets=past_offsets, past_view=past_view)  # type: ignore[return-value]
-
-
-def _train(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float,
-           seed: int) -> list[dict[str, float]]:
+def _train(
+    planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int, batch_size: int, lr: float, seed: int
+) -> list[dict[str, float]]:
     return train_backbone(planner, samples, epochs, batch_size, lr, seed=seed)
 
 
 def _loss(planner: PlutoPlanner, settings: Any) -> PlutoLoss:
     """The fine-tuning loss for stplug.recipes.finetune's FinetuneSettings."""
-    return PlutoLoss(planner.cfg.modes, comfort_weight=settings.comfort_weight,
-                     comfort_smoothing=settings.comfort_smoothing, comfort=settings.comfort,
-                     comfort_heading=settings.comfort_heading == "channels", speed_weight=settings.speed_weight,
-                     speed_start_weight=settings.speed_start_weight, consistency_weight=settings.consistency_weight,
-                     drivable_weight=settings.drivable_weight, cross_track_weight=settings.cross_track_weight,
-                     clearance_weight=settings.clearance_weight)
+    return PlutoLoss(
+        planner.cfg.modes,
+        comfort_weight=settings.comfort_weight,
+        comfort_smoothing=settings.comfort_smoothing,
+        comfort=settings.comfort,
+        speed_weight=settings.speed_weight,
+        clearance_weight=settings.clearance_weight,
+    )
 
 
 BACKBONE = Backbone(
-    name="pluto", weights=SHIPPED_SMALL, presets=PRESETS, default_preset="small", new=PlutoPlanner,
-    load=load_planner, save=save_planner, samples=_samples, visited_samples=_visited_samples, train=_train, loss=_loss,
-    drive=PlutoSimPlanner, past_views=PAST_VIEWS,
-    heads=HEADS, frozen_cache=with_encodings, finetune_defaults=FINETUNE_DEFAULTS, train_seeds=TRAIN_SEEDS,
-    train_epochs=TRAIN_EPOCHS, perturbed=PERTURBED,
+    name="pluto",
+    weights=SHIPPED_SMALL,
+    presets=PRESETS,
+    default_preset="small",
+    new=PlutoPlanner,
+    load=load_planner,
+    save=save_planner,
+    samples=_samples,
+    train=_train,
+    loss=_loss,
+    drive=PlutoSimPlanner,
+    past_views=PAST_VIEWS,
+    heads=HEADS,
+    frozen_cache=with_encodings,
+    recipes=RECIPES,
+    train_seeds=TRAIN_SEEDS,
+    train_epochs=TRAIN_EPOCHS,
+    perturbed=PERTURBED,
 )
 register_backbone(BACKBONE)

@@ -5,8 +5,7 @@ adapter's default interval 10, or (-5, -10, -15) for interval 5), the features o
 observation at f + o under ``sample["past"][o]``, and ``sample["past_valid"][o]``: False where f + o
 lies before the log's start (an observation there would lack its full history; the log's first
 observation stands in and is masked), and ``sample["past_pose"][o]``: the past ego's (x, y, heading)
-in the present ego frame (what puts a plan made there into the present's frame,
-stplug.losses.consistency).
+in the present ego frame.
 """
 
 from __future__ import annotations
@@ -45,13 +44,19 @@ def past_pose(past: EgoStates, present: EgoStates) -> np.ndarray:
     return np.array([xy[0], xy[1], heading], np.float32)
 
 
-def add_past(sample: dict[str, object], log: Log, frame: int, offsets: Sequence[int],
-             build: Callable[[Observation], Mapping[str, np.ndarray]], present: EgoStates | None = None,
-             observe: Callable[[int], Observation | None] | None = None) -> None:
+def add_past(
+    sample: dict[str, object],
+    log: Log,
+    frame: int,
+    offsets: Sequence[int],
+    build: Callable[[Observation], Mapping[str, np.ndarray]],
+    present: EgoStates | None = None,
+    observe: Callable[[int], Observation | None] | None = None,
+) -> None:
     """Give ``sample`` (at ``frame`` of ``log``) the features ``build(observation)`` of each past offset and
     the past ego's pose in the present ego frame; ``present``: the sample's ego state (default the log's at
     ``frame``; a perturbed sample's moved pose); ``observe(offset)``: the observation a past offset shows, None
-    where it lies before the log's start (default the log's own; a speed-warped sample's has the warped ego)."""
+    where it lies before the log's start (default the log's own)."""
     if not offsets:
         return
     now = log.ego[frame] if present is None else present

@@ -51,16 +51,19 @@ class BatchedSimPlanner:
         self.offsets: tuple[int, ...] = ()  # slot offsets re-run in the present frame each step (re-centred views)
         if getattr(config, "past_view", "own") == "current":
             if type(self).build_in_frame is None:
-                raise ValueError(f"{type(self).__name__} cannot build past views in the present frame, which this "
-                                 "adapter (STConfig.past_view 'current') was trained on")
+                raise ValueError(
+                    f"{type(self).__name__} cannot build past views in the present frame, which this "
+                    "adapter (STConfig.past_view 'current') was trained on"
+                )
             self.offsets = tuple(config.slot_offsets[1:])
         self.seen: dict[str, list[Observation]] = {}  # per stream: its recent observations, newest last
 
     def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
         return _collate([type(self).build(o, self.features) for o in observations])
 
-    def recentred_past(self, observations: Sequence[Observation], stream_ids: Sequence[str]
-                       ) -> tuple[dict[int, dict[str, torch.Tensor] | None], dict[int, torch.Tensor]]:
+    def recentred_past(
+        self, observations: Sequence[Observation], stream_ids: Sequence[str]
+    ) -> tuple[dict[int, dict[str, torch.Tensor] | None], dict[int, torch.Tensor]]:
         """Remember this step's observations; the past batches {offset: batch} in each row's present ego
         frame, and which rows have that frame ({offset: (b,) bool}; a row without one carries its present
         observation as padding)."""
@@ -73,8 +76,16 @@ class BatchedSimPlanner:
         for offset in self.offsets:
             rows = [self.seen[s][offset - 1] if len(self.seen[s]) >= 1 - offset else None for s in stream_ids]
             valid[offset] = torch.tensor([row is not None for row in rows])
-            past[offset] = _collate([build(row if row is not None else now, self.features, now)  # type: ignore[misc]
-                                     for row, now in zip(rows, observations)]) if valid[offset].any() else None
+            past[offset] = (
+                _collate(
+                    [
+                        build(row if row is not None else now, self.features, now)  # type: ignore[misc]
+                        for row, now in zip(rows, observations)
+                    ]
+                )
+                if valid[offset].any()
+                else None
+            )
         return past, valid
 
     def plans(self, batch: dict[str, torch.Tensor], out: Any, observations: Sequence[Observation]) -> np.ndarray:

@@ -13,13 +13,13 @@ import statistics
 import time
 
 import torch
+from stplug.adapters.pluto import BACKBONE, PlutoLoss
+from stplug.backbones.pluto.data import PAST_OFFSET, collate_logs
+from stplug.backbones.pluto.encoder_cache import with_encodings
 
 import stplug
-from stplug.adapters.pluto import BACKBONE, PlutoLoss
-from stplug.backbones.pluto.cache import with_encodings
-from stplug.backbones.pluto.data import PAST_OFFSET, collate_logs
 from stplug.recipes.finetune import FinetuneSettings
-from stplug.recipes.past_frames import with_past_frames
+from stplug.recipes.frozen_frames import with_past_frames
 from stplug.sim import SCENARIO_TYPES, cached_log
 
 
@@ -52,8 +52,10 @@ def main() -> None:
         without.append(epoch(0.0))
         with_term.append(epoch(weight))
     plain, clear = statistics.median(without), statistics.median(with_term)
-    print(f"{len(data)} samples, the shipped weights, batch 32, CPU ({torch.get_num_threads()} threads), "
-          f"median of {args.repeats}")
+    print(
+        f"{len(data)} samples, the shipped weights, batch 32, CPU ({torch.get_num_threads()} threads), "
+        f"median of {args.repeats}"
+    )
     print(f"epoch without the clearance term   {plain:6.2f} s")
     print(f"epoch with it (weight {weight:g})         {clear:6.2f} s  = {clear / plain:.2f} x without")
 

@@ -2,7 +2,7 @@
 
 The small Pluto-like backbone on CPU; samples from one expert log per scenario type,
 history by replay (frame -10). Prints seconds per epoch and the ratios
-(target, issue 4: cached fine-tuning epoch <= 0.2 x backbone epoch).
+(target: cached fine-tuning epoch <= 0.2 x backbone epoch).
 Run: python benchmarks/finetune_cache.py [--types TYPE ...]
 """
 
@@ -12,14 +12,14 @@ import argparse
 import time
 
 import torch
-
-import stplug
 from stplug.adapters.pluto import PlutoLoss
 from stplug.backbones.pluto import SMALL, PlutoPlanner
-from stplug.backbones.pluto.cache import with_encodings
-from stplug.recipes.past_frames import with_past_frames
 from stplug.backbones.pluto.data import collate_logs
+from stplug.backbones.pluto.encoder_cache import with_encodings
 from stplug.backbones.pluto.train import train_backbone
+
+import stplug
+from stplug.recipes.frozen_frames import with_past_frames
 from stplug.sim import SCENARIO_TYPES, cached_log
 
 
@@ -31,8 +31,14 @@ def seconds(fn) -> float:  # type: ignore[no-untyped-def]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE",
-                        help="the scenario types whose seed-300 log gives the samples (default: every type)")
+    parser.add_argument(
+        "--types",
+        nargs="+",
+        default=list(SCENARIO_TYPES),
+        choices=SCENARIO_TYPES,
+        metavar="TYPE",
+        help="the scenario types whose seed-300 log gives the samples (default: every type)",
+    )
     args = parser.parse_args()
     logs = [cached_log(t, 300) for t in args.types]
     samples = collate_logs(logs)
@@ -61,8 +67,10 @@ def main() -> None:
     print(f"encoding once (current + past)    {t_encode:6.1f} s")
     print(f"adapter epoch, cached encodings   {t_cached:6.1f} s  = {t_cached / t_backbone:.2f} x backbone epoch")
     print(f"past planning frames once         {t_frames:6.1f} s")
-    print(f"adapter epoch, + cached past frames {t_frames_epoch:4.1f} s  = {t_frames_epoch / t_backbone:.2f} x backbone epoch"
-          "  (what stplug finetune runs)")
+    print(
+        f"adapter epoch, + cached past frames {t_frames_epoch:4.1f} s  = {t_frames_epoch / t_backbone:.2f} x backbone epoch"
+        "  (what stplug finetune runs)"
+    )
 
 
 if __name__ == "__main__":

@@ -28,8 +28,9 @@ def fine_tune(launcher: list[str], out: Path, options: list[str], threads: int |
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
     start = time.perf_counter()
-    done = subprocess.run([*launcher, "-m", "stplug", "finetune", *options, "--out", str(out)], env=env,
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [*launcher, "-m", "stplug", "finetune", *options, "--out", str(out)], env=env, capture_output=True, text=True
+    )
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(launcher)} failed:\n{done.stderr[-3000:]}")
     return time.perf_counter() - start
@@ -46,8 +47,16 @@ def main() -> None:
     parser.add_argument("--finetune-seeds", default="100-111")
     parser.add_argument("--epochs", default="5")
     args = parser.parse_args()
-    options = ["--types", *args.types, "--finetune-seeds", args.finetune_seeds, "--epochs", args.epochs,
-               "--adapter-dropout", "0"]
+    options = [
+        "--set",
+        f"finetune_types={','.join(args.types)}",
+        "--set",
+        f"finetune_seeds={args.finetune_seeds}",
+        "--epochs",
+        args.epochs,
+        "--set",
+        "adapter_dropout=0",
+    ]
     one_process = [sys.executable]
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={args.nproc}"]
     with tempfile.TemporaryDirectory() as folder:
@@ -59,11 +68,15 @@ def main() -> None:
         a = load_file(str(root / "one" / "adapter" / "adapter.safetensors"))
         b = load_file(str(root / "many" / "adapter" / "adapter.safetensors"))
         gap = max(float((a[k] - b[k]).abs().max()) for k in a)
-    print(f"stplug finetune, {len(args.types)} types x seeds {args.finetune_seeds}, {args.epochs} epochs, "
-          f"{os.cpu_count()} CPUs, warm caches")
+    print(
+        f"stplug finetune, {len(args.types)} types x seeds {args.finetune_seeds}, {args.epochs} epochs, "
+        f"{os.cpu_count()} CPUs, warm caches"
+    )
     print(f"one process (torch's threads)       {t_one:7.1f} s wall, epochs {e_one:6.1f} s")
-    print(f"torchrun, {args.nproc} one-thread processes   {t_many:7.1f} s wall = {t_many / t_one:.2f} x, "
-          f"epochs {e_many:6.1f} s = {e_many / e_one:.2f} x")
+    print(
+        f"torchrun, {args.nproc} one-thread processes   {t_many:7.1f} s wall = {t_many / t_one:.2f} x, "
+        f"epochs {e_many:6.1f} s = {e_many / e_one:.2f} x"
+    )
     print(f"adapters differ by at most {gap:.2e}")
 
 

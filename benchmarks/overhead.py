@@ -12,7 +12,7 @@ batch 1 and 32 it prints the median time per step of
                      past slot's ego motion; the batch carries an ego_pose entry the tap reads)
 
 and the pool's bytes per stream. Run: python benchmarks/overhead.py [--repeats N]
-Targets (issue 2): wrapped@10 / backbone <= 1.25; wrapped@1 / wrapped@10 <= 1.10.
+Targets: wrapped@10 / backbone <= 1.25; wrapped@1 / wrapped@10 <= 1.10.
 """
 
 from __future__ import annotations
@@ -69,14 +69,16 @@ def measure(batch_size: int, repeats: int, decoder_layers: int) -> dict[str, flo
         for name, interval, motion in (("10", 10, False), ("1", 1, False), ("motion10", 10, True)):
             config = stplug.STConfig(interval=interval, window=20, decoder_layers=decoder_layers, slot_motion=motion)
             # one adapter per planner: each variant wraps its own copy of the same weights
-            model = stplug.attach(copy.deepcopy(planner), tap.replace(ego_pose=POSE_SITE) if motion else tap,
-                                  config).eval()
+            model = stplug.attach(
+                copy.deepcopy(planner), tap.replace(ego_pose=POSE_SITE) if motion else tap, config
+            ).eval()
             inputs = posed if motion else batch
             for _ in range(config.span):  # fill the pool: every slot has a frame
                 closed_loop_step(model, ids, inputs)()
             variants[f"wrapped@{name}"] = closed_loop_step(model, ids, inputs)
             pool_bytes[f"pool_bytes@{name}"] = float(model.pool.nbytes(ids[0]))
             if name == "10":
+
                 def replay(model: stplug.STModel = model) -> None:
                     with model.replay({-10: batch}):
                         model(batch)
@@ -93,18 +95,41 @@ def main() -> None:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 32])
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, decoder_layers={args.decoder_layers}")
-    header = ("batch", "backbone ms", "wrapped@10 ms", "x backbone", "wrapped@1 ms", "@1 / @10",
-              "replay@10 ms", "replay / pool", "motion@10 ms", "motion / @10", "pool B/stream @10", "@1")
+    header = (
+        "batch",
+        "backbone ms",
+        "wrapped@10 ms",
+        "x backbone",
+        "wrapped@1 ms",
+        "@1 / @10",
+        "replay@10 ms",
+        "replay / pool",
+        "motion@10 ms",
+        "motion / @10",
+        "pool B/stream @10",
+        "@1",
+    )
     print(" | ".join(header))
     for b in args.batches:
         r = measure(b, args.repeats, args.decoder_layers)
-        print(" | ".join([
-            str(b), f"{1e3 * r['backbone']:.1f}", f"{1e3 * r['wrapped@10']:.1f}",
-            f"{r['wrapped@10'] / r['backbone']:.3f}", f"{1e3 * r['wrapped@1']:.1f}",
-            f"{r['wrapped@1'] / r['wrapped@10']:.3f}", f"{1e3 * r['replay@10']:.1f}",
-            f"{r['replay@10'] / r['wrapped@10']:.3f}", f"{1e3 * r['wrapped@motion10']:.1f}",
-            f"{r['wrapped@motion10'] / r['wrapped@10']:.3f}", f"{r['pool_bytes@10']:.0f}", f"{r['pool_bytes@1']:.0f}",
-        ]))
+        print(
+            " | ".join(
+                [
+                    str(b),
+                    f"{1e3 * r['backbone']:.1f}",
+                    f"{1e3 * r['wrapped@10']:.1f}",
+                    f"{r['wrapped@10'] / r['backbone']:.3f}",
+                    f"{1e3 * r['wrapped@1']:.1f}",
+                    f"{r['wrapped@1'] / r['wrapped@10']:.3f}",
+                    f"{1e3 * r['replay@10']:.1f}",
+                    f"{r['replay@10'] / r['wrapped@10']:.3f}",
+                    f"{1e3 * r['wrapped@motion10']:.1f}",
+                    f"{r['wrapped@motion10'] / r['wrapped@10']:.3f}",
+                    f"{r['pool_bytes@10']:.0f}",
+                    f"{r['pool_bytes@1']:.0f}",
+                ]
+            )
+        )
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ thread (the closed-loop workers' setting), it prints the median time per call of
   wrapped            the same wrapped by stplug (the registered tap), inside model.streams, pool full
 
 Run: python benchmarks/pgp_speed.py [--repeats N] [--samples S]
-Targets (issue 11): backbone <= 30 ms at 1,000 samples; wrapped / backbone <= 1.15.
+Targets: backbone <= 30 ms at 1,000 samples; wrapped / backbone <= 1.15.
 """
 
 from __future__ import annotations
@@ -17,14 +17,13 @@ import argparse
 import dataclasses
 
 import torch
+from overhead import round_robin  # this folder's timing helper (run as a script, the folder is on sys.path)
+from stplug.backbones.pgp.checkpoint import SHIPPED_SMALL, load_planner
+from stplug.backbones.pgp.features import build_features
 from torch.utils.data import default_collate
 
 import stplug
-from stplug.backbones.pgp.features import build_features
-from stplug.backbones.pgp.files import SHIPPED_SMALL, load_planner
 from stplug.sim import generate_log, make_scenario
-
-from overhead import round_robin  # this folder's timing helper (run as a script, the folder is on sys.path)
 
 STREAM_FILL_CALLS = 25  # calls that fill the pool's 2 s window before timing
 
@@ -52,10 +51,13 @@ def main() -> None:
             model(batch)
 
     with torch.no_grad():
-        t = round_robin({"features": lambda: build_features(obs), "backbone": lambda: planner(batch),
-                         "wrapped": wrapped}, args.repeats)
-    print(f"PGP-like planner, batch 1, {planner.cfg.samples} traversal samples, 1 torch thread, "
-          f"median of {args.repeats}:")
+        t = round_robin(
+            {"features": lambda: build_features(obs), "backbone": lambda: planner(batch), "wrapped": wrapped},
+            args.repeats,
+        )
+    print(
+        f"PGP-like planner, batch 1, {planner.cfg.samples} traversal samples, 1 torch thread, median of {args.repeats}:"
+    )
     for name, seconds in t.items():
         print(f"  {name:<10} {seconds * 1e3:7.2f} ms")
     print(f"  wrapped / backbone = {t['wrapped'] / t['backbone']:.3f}   (target <= 1.15)")

@@ -19,13 +19,12 @@ import time
 
 import numpy as np
 
-from stplug.sim import SCENARIO_TYPES, ExpertPlanner, generate_log, make_scenario, run_closed_loop
-from stplug.sim import agents as ag
-from stplug.sim import maps
-from stplug.sim.ego import PLAN_DT, PLAN_STEPS, plans_to_world, track_many
-from stplug.sim.scenarios import CAR, AgentSpec, lane_path
-from stplug.sim.geometry import Array
 from stplug.conventions import DT
+from stplug.sim import SCENARIO_TYPES, ExpertPlanner, generate_log, make_scenario, maps, run_closed_loop
+from stplug.sim import agents as ag
+from stplug.sim.ego import PLAN_DT, PLAN_STEPS, plans_to_world, track_many
+from stplug.sim.geometry import Array
+from stplug.sim.scenarios import CAR, AgentSpec, lane_path
 from stplug.sim.state import EgoStates
 from stplug.sim.world import blockers, build_agents
 
@@ -41,8 +40,15 @@ def highway_env_rate(steps: int) -> float | None:
     except ImportError:
         return None
     env = gymnasium.make("highway-v0", render_mode=None)
-    env.unwrapped.configure({"vehicles_count": VEHICLES, "simulation_frequency": 10, "policy_frequency": 10,
-                             "duration": 10_000, "lanes_count": LANES})
+    env.unwrapped.configure(
+        {
+            "vehicles_count": VEHICLES,
+            "simulation_frequency": 10,
+            "policy_frequency": 10,
+            "duration": 10_000,
+            "lanes_count": LANES,
+        }
+    )
     env.reset(seed=0)
     idle = 1
     start = time.perf_counter()
@@ -65,12 +71,27 @@ def highway_scenario(seed: int) -> tuple[ag.Agents, Array, Array]:
         lane = k % LANES
         s = 60.0 + SPACING * (k // LANES) + rng.uniform(0, 5)
         road_lane = roadmap.lanes[lane]
-        neighbours = tuple(lane_path(roadmap, [n]) if n is not None else None for n in (road_lane.left, road_lane.right))
-        specs.append(AgentSpec(ag.VEHICLE, CAR, lane_path(roadmap, [lane]), s, rng.uniform(20, 25),
-                               v0=rng.uniform(22, 28), neighbours=neighbours))
+        neighbours = tuple(
+            lane_path(roadmap, [n]) if n is not None else None for n in (road_lane.left, road_lane.right)
+        )
+        specs.append(
+            AgentSpec(
+                ag.VEHICLE,
+                CAR,
+                lane_path(roadmap, [lane]),
+                s,
+                rng.uniform(20, 25),
+                v0=rng.uniform(22, 28),
+                neighbours=neighbours,
+            )
+        )
     t = np.arange(1, PLAN_STEPS + 1) * PLAN_DT
     plan = np.stack([25.0 * t, np.zeros_like(t), np.zeros_like(t)], -1)
-    return build_agents(specs, lane_changes=True), EgoStates.from_fields(x=40.0, y=-3.5, heading=0.0, v=25.0, acc=0.0, steer=0.0), plan
+    return (
+        build_agents(specs, lane_changes=True),
+        EgoStates.from_fields(x=40.0, y=-3.5, heading=0.0, v=25.0, acc=0.0, steer=0.0),
+        plan,
+    )
 
 
 def stplug_rate(steps: int, scenarios: int, mobil_period: int) -> float:
@@ -94,23 +115,38 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE",
-                        help="the scenario types whose expert log is generated and driven (default: every type)")
+    parser.add_argument(
+        "--types",
+        nargs="+",
+        default=list(SCENARIO_TYPES),
+        choices=SCENARIO_TYPES,
+        metavar="TYPE",
+        help="the scenario types whose expert log is generated and driven (default: every type)",
+    )
     args = parser.parse_args()
     reference = highway_env_rate(args.steps)
-    print(f"highway-env highway-v0, {VEHICLES} vehicles: "
-          + (f"{reference:.1f} steps/s" if reference else "not installed (pip install 'stplug[bench]')"))
-    for period, label in ((ag.MOBIL_PERIOD, "lane changes decided every 1 s (as in the logs)"), (1, "decided every step")):
+    print(
+        f"highway-env highway-v0, {VEHICLES} vehicles: "
+        + (f"{reference:.1f} steps/s" if reference else "not installed (pip install 'stplug[bench]')")
+    )
+    for period, label in (
+        (ag.MOBIL_PERIOD, "lane changes decided every 1 s (as in the logs)"),
+        (1, "decided every step"),
+    ):
         one = stplug_rate(args.steps, 1, period)
         many = stplug_rate(max(args.steps // 10, 10), args.batch, period)
         ratio = (lambda r: f" = {r / reference:.1f}x highway-env") if reference else (lambda r: "")
-        print(f"stplug.sim, {label}: one scenario {one:.0f} steps/s{ratio(one)}; "
-              f"{args.batch} together {many:.0f} scenario-steps/s{ratio(many)}")
+        print(
+            f"stplug.sim, {label}: one scenario {one:.0f} steps/s{ratio(one)}; "
+            f"{args.batch} together {many:.0f} scenario-steps/s{ratio(many)}"
+        )
     start = time.perf_counter()
     logs = [generate_log(make_scenario(t, 0)) for t in args.types]
     per_log = (time.perf_counter() - start) / len(logs)
-    print(f"expert logs of 15 s: {per_log:.2f} s each (one per scenario type, {len(logs)} types), so about {1000 * per_log / 60:.0f} min "
-          "for 1,000 on one core")
+    print(
+        f"expert logs of 15 s: {per_log:.2f} s each (one per scenario type, {len(logs)} types), so about {1000 * per_log / 60:.0f} min "
+        "for 1,000 on one core"
+    )
     start = time.perf_counter()
     run_closed_loop(logs, ExpertPlanner(), reactive=True)
     print(f"expert in reactive closed loop: {(time.perf_counter() - start) / len(logs):.2f} s per 15 s scenario")

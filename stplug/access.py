@@ -47,8 +47,9 @@ def _step(value: Any, key: Key, where: str) -> Any:
         if alt is not None and alt in value:
             return value[alt]
         close = nearest(str(key), [str(k) for k in value])
-        raise TapError(f"{where}: key {key!r} not found; keys are {list(value)[:12]}" + (
-            f" (nearest: {close})" if close else ""))
+        raise TapError(
+            f"{where}: key {key!r} not found; keys are {list(value)[:12]}" + (f" (nearest: {close})" if close else "")
+        )
     if isinstance(value, Sequence) and not isinstance(value, str):
         if not isinstance(key, int):
             raise TapError(f"{where}: {type(value).__name__} needs an integer index, got [{key}]")
@@ -115,8 +116,7 @@ class ArgumentResolver:
         if self.signature is None:
             return []
         return [
-            p.name for p in self.signature.parameters.values()
-            if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
+            p.name for p in self.signature.parameters.values() if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
         ]
 
     def locate(self, argument: str | int, args: tuple, kwargs: dict, where: str) -> tuple[str, int | str]:

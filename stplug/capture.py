@@ -115,7 +115,9 @@ class CaptureSession:
             return value
         new = self.on_planning(self, value)
         if new.shape != value.shape:
-            raise TapError(f"the adapter changed the planning embedding's shape {tuple(value.shape)} -> {tuple(new.shape)}")
+            raise TapError(
+                f"the adapter changed the planning embedding's shape {tuple(value.shape)} -> {tuple(new.shape)}"
+            )
         return new
 
     # ---------------------------------------------------------------- hooks

@@ -29,10 +29,8 @@ class STConfig:
     """Configuration of the spatio-temporal adapter.
 
     fusion          name of a registered fusion: "sum" (Proj(concat(Q0, sum of
-                    valid slots)), the paper's), "attention" (Q0 attends over
-                    its slots) or "difference" (the change of the planning
-                    embedding since the past slots, normalised, beside Q0 and
-                    the present); see ``stplug.fusion.register_fusion``.
+                    valid slots)), the paper's) or "attention" (Q0 attends over
+                    its slots); see ``stplug.fusion.register_fusion``.
     interval        frames between two slots: slots are frames 0, -interval, ...
                     inside the window. interval == window keeps the current
                     frame only; interval 1 keeps every frame.
@@ -116,8 +114,9 @@ class STConfig:
         object.__setattr__(self, "train_modules", tuple(self.train_modules))
         object.__setattr__(self, "observation_views", tuple(self.observation_views))
         if not all(isinstance(view, str) and view for view in self.observation_views):
-            raise ConfigError(f"STConfig.observation_views must be names (non-empty strings), got "
-                              f"{self.observation_views!r}")
+            raise ConfigError(
+                f"STConfig.observation_views must be names (non-empty strings), got {self.observation_views!r}"
+            )
         for name in ("interval", "window", "heads", "ffn_ratio"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -138,8 +137,10 @@ class STConfig:
         if not isinstance(self.slot_motion, bool):
             raise ConfigError(f"STConfig.slot_motion must be True or False, got {self.slot_motion!r}")
         if self.slot_motion and self.past_view != "own":
-            raise ConfigError("STConfig.slot_motion conditions past frames seen in their own ego frame on the ego's "
-                              f"motion since; past_view {self.past_view!r} already shows them in the present frame")
+            raise ConfigError(
+                "STConfig.slot_motion conditions past frames seen in their own ego frame on the ego's "
+                f"motion since; past_view {self.past_view!r} already shows them in the present frame"
+            )
         if self.max_streams is not None and (
             not isinstance(self.max_streams, int) or isinstance(self.max_streams, bool) or self.max_streams < 1
         ):

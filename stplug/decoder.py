@@ -59,14 +59,11 @@ class DecoderLayer(nn.Module):
         super().__init__()
         self.query_axes = tuple(query_axes)
         self.self_attention = nn.ModuleDict(
-            {a: nn.MultiheadAttention(d_model, heads, dropout=dropout, batch_first=True)
-             for a in self.query_axes}
+            {a: nn.MultiheadAttention(d_model, heads, dropout=dropout, batch_first=True) for a in self.query_axes}
         )
         self.self_norm = nn.ModuleDict({a: nn.LayerNorm(d_model) for a in self.query_axes})
         self.cross_attention = (
-            nn.MultiheadAttention(
-                d_model, heads, dropout=dropout, batch_first=True, kdim=scene_dim, vdim=scene_dim
-            )
+            nn.MultiheadAttention(d_model, heads, dropout=dropout, batch_first=True, kdim=scene_dim, vdim=scene_dim)
             if scene_dim is not None
             else None
         )

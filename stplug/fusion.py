@@ -88,28 +88,3 @@ class AttentionFusion(Fusion):
         kv = self.norm_kv(slots) + self.slot_embedding[: slots.shape[1]]
         out, _ = self.attention(self.norm_q(q0).unsqueeze(1), kv, kv, key_padding_mask=missing, need_weights=False)
         return q0 + out.squeeze(1)
-
-
-@register_fusion("difference")
-class DifferenceFusion(Fusion):
-    """Q_st = Proj(concat(Q0, slot 0, LN(slot 0 - mean of the valid past slots))).
-
-    A planner's embeddings one second apart are nearly parallel (cosine about 0.99 on the
-    shipped backbone), so in a sum the past is a small perturbation of the present. This
-    fusion hands the change itself to the decoder, normalised to unit scale: what the plan
-    was then and is no longer. Without a valid past slot the change is zero (its normalised
-    form is the LayerNorm's bias), so an episode's start is one fixed, learnable input.
-    """
-
-    def __init__(self, d_model: int, config: STConfig) -> None:
-        super().__init__(d_model, config)
-        self.norm_change = nn.LayerNorm(d_model)
-        self.proj = nn.Linear(3 * d_model, d_model)
-
-    def forward(self, q0: Tensor, slots: Tensor, missing: Tensor) -> Tensor:
-        current = slots[:, 0]  # (N, d)
-        past_valid = (~missing[:, 1:]).unsqueeze(-1).to(slots.dtype)  # (N, S-1, 1)
-        count = past_valid.sum(dim=1)  # (N, 1)
-        past_mean = (slots[:, 1:] * past_valid).sum(dim=1) / count.clamp(min=1.0)
-        change = (current - past_mean) * (count > 0).to(slots.dtype)  # zero where no past slot is valid
-        return self.proj(torch.cat([q0, current, self.norm_change(change)], dim=-1))

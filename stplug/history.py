@@ -82,8 +82,9 @@ def assemble_slots(
             embs.append(emb.to(current.dtype))
             masks.append(missing)
         slot_tensors.append(torch.stack(embs) if embs else current.new_zeros(current.shape))
-        slot_missing.append(torch.stack(masks) if masks else torch.ones(current.shape[:-1], dtype=torch.bool,
-                                                                         device=current.device))
+        slot_missing.append(
+            torch.stack(masks) if masks else torch.ones(current.shape[:-1], dtype=torch.bool, device=current.device)
+        )
     if repeat_missing:
         for s in range(1, len(slot_tensors)):
             hole = slot_missing[s]
@@ -115,9 +116,11 @@ def slot_poses(current: Tensor, past: Sequence[Sequence[Frame | None]]) -> Tenso
             if frame is None:
                 row_poses.append(poses[-1][i])
             elif frame.pose is None:
-                raise ValueError(f"the frame of row {i} at slot {s} has no ego pose, which STConfig.slot_motion needs "
-                                 "(a frame stored by an adapter without slot_motion, or a past frame precomputed "
-                                 "without its pose)")
+                raise ValueError(
+                    f"the frame of row {i} at slot {s} has no ego pose, which STConfig.slot_motion needs "
+                    "(a frame stored by an adapter without slot_motion, or a past frame precomputed "
+                    "without its pose)"
+                )
             else:
                 row_poses.append(frame.pose.to(current.dtype))
         poses.append(torch.stack(row_poses))

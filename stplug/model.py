@@ -30,17 +30,17 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from . import files
+from . import adapter_files as files
 from .access import find_module
-from .adapter import STAdapter
 from .candidates import candidates, query_padding
 from .capture import CaptureSession
 from .config import STConfig
 from .history import assemble_slots, duplicate_slots, slot_poses
 from .motion import POSE_CHANNELS, relative_motion
 from .pool import Frame, IntentionPool, StreamId, detach_frame, normalise_ids
-from .registry import tap_for
+from .st_adapter import STAdapter
 from .tap import Binding, Tap, TapError
+from .tap_registry import tap_for
 
 FRAME_ROLES = ("planning", "query_mask", "keys")
 
@@ -123,9 +123,11 @@ class STModel(nn.Module):
     def __init__(self, planner: nn.Module, tap: Tap, config: STConfig, d_model: int, scene_dim: int | None) -> None:
         super().__init__()
         if config.slot_motion and tap.ego_pose is None:
-            raise TapError("STConfig.slot_motion conditions past slots on the ego's motion and needs the tap's ego_pose "
-                           "site: each row's pose (x, y, heading) in a frame fixed for the stream, e.g. "
-                           "Tap(..., ego_pose=('@0[ego_pose]', 'b pose')) for an entry of the input batch")
+            raise TapError(
+                "STConfig.slot_motion conditions past slots on the ego's motion and needs the tap's ego_pose "
+                "site: each row's pose (x, y, heading) in a frame fixed for the stream, e.g. "
+                "Tap(..., ego_pose=('@0[ego_pose]', 'b pose')) for an entry of the input batch"
+            )
         self.planner = planner
         self.tap = tap
         self.config = config
@@ -236,8 +238,9 @@ class STModel(nn.Module):
         self._context = context
 
     @contextmanager
-    def streams(self, ids: Iterable[object] | str, t: float | Sequence[float] | Tensor | None = None
-                ) -> Iterator["STModel"]:
+    def streams(
+        self, ids: Iterable[object] | str, t: float | Sequence[float] | Tensor | None = None
+    ) -> Iterator["STModel"]:
         """Closed loop: each call in the block is one step of the streams ``ids`` (one per batch row).
 
         Without ``t``, slot k is the frame of k * interval calls ago. With ``t`` (seconds: one number
@@ -249,15 +252,17 @@ class STModel(nn.Module):
             raise RuntimeError(
                 "this adapter was trained on past views re-expressed in the present ego frame "
                 "(STConfig.past_view 'current'), which a stream's stored embeddings are not: call it inside "
-                "replay({offset: past batch in the present frame}) every step instead of streams()")
+                "replay({offset: past batch in the present frame}) every step instead of streams()"
+            )
         stream_ids = normalise_ids(ids)
         times = None
         if t is not None:
             values = torch.as_tensor(t, dtype=torch.float64).flatten().tolist()
             times = values * len(stream_ids) if len(values) == 1 else values
             if len(times) != len(stream_ids) or not all(map(math.isfinite, times)):
-                raise ValueError(f"streams(t=...) needs one finite time for all rows or one per id "
-                                 f"({len(stream_ids)}), got {t!r}")
+                raise ValueError(
+                    f"streams(t=...) needs one finite time for all rows or one per id ({len(stream_ids)}), got {t!r}"
+                )
         self._enter(_Streams(stream_ids, times))
         try:
             yield self
@@ -289,7 +294,9 @@ class STModel(nn.Module):
         elif isinstance(past, Sequence) and not isinstance(past, (str, bytes)):
             chosen = {o: past[len(past) + o] for o in offsets if -o <= len(past)}
         else:
-            raise TypeError(f"replay() takes a mapping {{offset: batch}} or a sequence of batches, got {type(past).__name__}")
+            raise TypeError(
+                f"replay() takes a mapping {{offset: batch}} or a sequence of batches, got {type(past).__name__}"
+            )
         valid_map = {int(k): torch.as_tensor(v, dtype=torch.bool) for k, v in (valid or {}).items()}
         self._enter(_Replay(chosen, valid_map))
         try:
@@ -324,7 +331,10 @@ class STModel(nn.Module):
             replayed = self._replay_frames(context) if isinstance(context, _Replay) else None
             self._staged = None
             session = CaptureSession(
-                self.planner, self.tap, self._adapt_roles, self.config.check_finite,
+                self.planner,
+                self.tap,
+                self._adapt_roles,
+                self.config.check_finite,
                 on_planning=lambda s, q: self._adapt(s, q, context, replayed),
                 tolerate_skip=self.config.skipped_calls == "pass",
             )
@@ -371,15 +381,24 @@ class STModel(nn.Module):
         if original is None:
             return
         planning_module = site.module
-        others = sorted({name for name, tensors in seen if name != planning_module
-                         and not planning_module.startswith(name + ".") and name != ""
-                         and any(t is original for t in tensors)})
+        others = sorted(
+            {
+                name
+                for name, tensors in seen
+                if name != planning_module
+                and not planning_module.startswith(name + ".")
+                and name != ""
+                and any(t is original for t in tensors)
+            }
+        )
         others = [n for n in others if not any(n.startswith(o + ".") for o in others)]  # outermost modules only
         if others:
             warnings.warn(
                 f"the planning site {site.text!r} is an argument of {planning_module!r}, but {others} take the same "
                 "tensor: they decode the backbone's embedding, not the adapter's. Tap the module whose output it "
-                "is, so that every head reads the replacement.", PlanningSiteWarning, stacklevel=4,
+                "is, so that every head reads the replacement.",
+                PlanningSiteWarning,
+                stacklevel=4,
             )
 
     def _skipped(self, output: Any, context: _Streams | _Replay | None) -> Any:
@@ -420,8 +439,11 @@ class STModel(nn.Module):
         ``model.load_state_dict`` would expect the wrapper's own keys (``planner.*`` and ``adapter.*``);
         this takes the planner's checkpoint as the planner saved it. Returns torch's key report."""
         prefix = "planner."
-        own = {k[len(prefix):] if k.startswith(prefix) else k: v for k, v in state.items()
-               if not k.startswith(("adapter.", "trained."))}
+        own = {
+            k[len(prefix) :] if k.startswith(prefix) else k: v
+            for k, v in state.items()
+            if not k.startswith(("adapter.", "trained."))
+        }
         return self.planner.load_state_dict(own, strict=strict)
 
     def _frame(self, session: CaptureSession, q: Tensor) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
@@ -437,19 +459,26 @@ class STModel(nn.Module):
             return None
         pose = session.value("ego_pose")
         if pose is None:
-            raise TapError(f"site ego_pose={self.tap.ego_pose.site.text!r} was not reached before the planning "  # type: ignore[union-attr]
-                           "site; STConfig.slot_motion needs it")
+            raise TapError(
+                f"site ego_pose={self.tap.ego_pose.site.text!r} was not reached before the planning "  # type: ignore[union-attr]
+                "site; STConfig.slot_motion needs it"
+            )
         if tuple(pose.shape) != (rows, POSE_CHANNELS) or not pose.is_floating_point():
-            raise TapError(f"site ego_pose={self.tap.ego_pose.site.text!r} must hold ({rows}, {POSE_CHANNELS}) "  # type: ignore[union-attr]
-                           f"floats (x, y, heading per row), found {pose.dtype} {tuple(pose.shape)}")
+            raise TapError(
+                f"site ego_pose={self.tap.ego_pose.site.text!r} must hold ({rows}, {POSE_CHANNELS}) "  # type: ignore[union-attr]
+                f"floats (x, y, heading per row), found {pose.dtype} {tuple(pose.shape)}"
+            )
         return pose.detach()
 
     def _query_padding(self, session: CaptureSession, q: Tensor) -> Tensor:
         return query_padding(self.tap, session.value("query_mask"), session.axis_sizes(), q.device)
 
     def _require_before_planning(self, session: CaptureSession) -> None:
-        late = [r for r in ("queries", "scene", "scene_mask", "query_mask", "keys", "ego_pose")
-                if r in session.bindings and session.value(r) is None]
+        late = [
+            r
+            for r in ("queries", "scene", "scene_mask", "query_mask", "keys", "ego_pose")
+            if r in session.bindings and session.value(r) is None
+        ]
         if late:
             plan = self.tap.planning.site.text
             where = ", ".join(f"{r}={session.bindings[r].site.text!r}" for r in late)
@@ -474,14 +503,19 @@ class STModel(nn.Module):
             if len(context.ids) != b:
                 raise ValueError(f"streams() got {len(context.ids)} ids but the batch has {b} rows")
             if context.times is not None:
-                past = (self.pool.lookup_at(context.ids, context.times, self.config.slot_offsets[1:], self.config.dt)
-                        if n_past else [])
+                past = (
+                    self.pool.lookup_at(context.ids, context.times, self.config.slot_offsets[1:], self.config.dt)
+                    if n_past
+                    else []
+                )
             else:
                 past = self.pool.lookup(context.ids, self.config.slot_offsets[1:]) if n_past else []
             slots, missing = assemble_slots(emb, keys, past, key_dim, self.config.missing == "repeat")
             self._staged = [
-                detach_frame(Frame(emb[i], pad[i], keys[i] if keys is not None else None,
-                                   pose[i] if pose is not None else None)) for i in range(b)
+                detach_frame(
+                    Frame(emb[i], pad[i], keys[i] if keys is not None else None, pose[i] if pose is not None else None)
+                )
+                for i in range(b)
             ]
         elif isinstance(context, _Replay):
             past = [replayed.get(offset, [None] * b) for offset in self.config.slot_offsets[1:]]
@@ -504,7 +538,13 @@ class STModel(nn.Module):
                 f"for scene_dim={self.scene_dim}; pass STConfig(scene_dim={scene.shape[-1]})"
             )
         adapted = self.adapter(
-            q, q0, padding, slots, missing, scene, scene_padding.bool() if scene_padding is not None else None,
+            q,
+            q0,
+            padding,
+            slots,
+            missing,
+            scene,
+            scene_padding.bool() if scene_padding is not None else None,
             motion,
         )
         session.values["adapted"] = adapted
@@ -536,19 +576,6 @@ class STModel(nn.Module):
             out[PAST_POSE] = pose
         return out
 
-    @torch.no_grad()
-    def backbone_plan(self, batch: Any) -> Tensor:
-        """The frozen backbone's best-scored candidate for a batch: (b, T, C) in the tap's trajectory channels.
-
-        The planner alone (no adapter, no history), as ``disabled()`` calls it; e.g. the plan made at a
-        past frame, for a consistency term (stplug.losses.consistency)."""
-        roles = ("planning", "query_mask", "trajectory", "score")
-        session = CaptureSession(self.planner, self.tap, roles, self.config.check_finite)
-        session.run(batch)
-        session.require(("trajectory", "score"))
-        found = candidates(self.tap, session.values, session.axis_sizes())
-        return Captured(session.value("planning"), None, found.trajectory, found.score, found.mode_padding).best()
-
     def _replay_frames(self, context: _Replay) -> dict[int, list[Frame | None]]:
         """Each past batch's frames (run through the frozen backbone unless precomputed): {offset: per-row frames}."""
         frames: dict[int, list[Frame | None]] = {}
@@ -559,8 +586,10 @@ class STModel(nn.Module):
                 emb, pad, keys = batch[PAST_EMBEDDING], batch[PAST_PADDING].bool(), batch.get(PAST_KEYS)
                 pose = batch.get(PAST_POSE)
                 if emb.shape[-1] != self.d_model:
-                    raise ValueError(f"precomputed past frame at offset {offset} has d={emb.shape[-1]}, "
-                                     f"the adapter's d_model is {self.d_model}")
+                    raise ValueError(
+                        f"precomputed past frame at offset {offset} has d={emb.shape[-1]}, "
+                        f"the adapter's d_model is {self.d_model}"
+                    )
             else:
                 computed = self.past_frame(batch)
                 emb, pad, keys = computed[PAST_EMBEDDING], computed[PAST_PADDING], computed.get(PAST_KEYS)
@@ -569,9 +598,11 @@ class STModel(nn.Module):
             if valid is not None and valid.shape != (emb.shape[0],):
                 raise ValueError(f"replay valid[{offset}] has shape {tuple(valid.shape)}, expected ({emb.shape[0]},)")
             frames[offset] = [
-                Frame(emb[i], pad[i], keys[i].long() if keys is not None else None,
-                      pose[i] if pose is not None else None)
-                if valid is None or bool(valid[i]) else None
+                Frame(
+                    emb[i], pad[i], keys[i].long() if keys is not None else None, pose[i] if pose is not None else None
+                )
+                if valid is None or bool(valid[i])
+                else None
                 for i in range(emb.shape[0])
             ]
         return frames
@@ -579,7 +610,9 @@ class STModel(nn.Module):
     def _collect(self, session: CaptureSession) -> Captured:
         sites = dict(session.values)
         found = candidates(self.tap, sites, session.axis_sizes())
-        return Captured(sites["planning"], sites.get("adapted"), found.trajectory, found.score, found.mode_padding, sites)
+        return Captured(
+            sites["planning"], sites.get("adapted"), found.trajectory, found.score, found.mode_padding, sites
+        )
 
 
 # planner -> a weak reference to the STModel attached to it (neither is kept alive by this table, and the
@@ -603,7 +636,8 @@ def attach(
     """Wrap ``planner`` with a fresh (identity) adapter.
 
     tap      where the planner's tensors live; None looks the planner's class
-             up in the registry of bundled backbones (stplug.register_tap).
+             up in the tap registry (stplug.register_tap; the bundled backbones'
+             taps and those announced as entry points, stplug.tap_registry).
     config   STConfig; default STConfig().
     example  optional input batch: one call of the planner (read only) gives
              the exact feature sizes instead of inferring them from modules.
@@ -622,9 +656,13 @@ def attach(
         guessed = example is None and config.d_model is None
         raise TapError(
             f"d_model {d_model} is not divisible by STConfig.heads={config.heads}"
-            + (f"; {d_model} was guessed from the last layer of planning={tap.planning.site.text!r}. If that site "
-               f"holds a tuple or dict, add an accessor ({tap.planning.site.text}[0] or [key]); or pass "
-               "attach(..., example=batch) to read the exact size, or STConfig(d_model=...)" if guessed else "")
+            + (
+                f"; {d_model} was guessed from the last layer of planning={tap.planning.site.text!r}. If that site "
+                f"holds a tuple or dict, add an accessor ({tap.planning.site.text}[0] or [key]); or pass "
+                "attach(..., example=batch) to read the exact size, or STConfig(d_model=...)"
+                if guessed
+                else ""
+            )
         )
     if _owner(planner) is not None:
         raise RuntimeError(
@@ -674,7 +712,7 @@ def _site_dim(planner: nn.Module, binding: Binding) -> int | None:
 
 
 def save_adapter(model: STModel, path: str | os.PathLike[str]) -> Path:
-    """Write ``model``'s adapter folder atomically; returns its path (see stplug.files for the format)."""
+    """Write ``model``'s adapter folder atomically; returns its path (see stplug.adapter_files for the format)."""
     if not isinstance(model, STModel):
         raise TypeError(f"save_adapter() needs the model returned by stplug.attach, got {type(model).__name__}")
     return files.save_adapter(model, path)
@@ -699,7 +737,8 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
             raise files.AdapterFileError(f"{saved.folder} was saved for another planner: " + "; ".join(diffs))
         trained = tuple(model.config.train_modules)
         other_weights = files.planner_weights_difference(
-            saved.fingerprint, found, lambda: files.legacy_frozen_weights_digest(model.planner, trained))
+            saved.fingerprint, found, lambda: files.legacy_frozen_weights_digest(model.planner, trained)
+        )
         if other_weights:
             warnings.warn(f"{saved.folder}: {other_weights}", files.PlannerWeightsWarning, stacklevel=2)
     try:

@@ -34,10 +34,17 @@ def relative_motion(now: Tensor, past: Tensor) -> Tensor:
 
     Each past pose is expressed in the present ego frame (x forward, y left), then scaled; a slot
     whose pose equals the present's gives zeros."""
-    if now.dim() != 2 or now.shape[-1] != POSE_CHANNELS or past.dim() != 3 or past.shape[-1] != POSE_CHANNELS \
-            or past.shape[0] != now.shape[0]:
-        raise ValueError(f"relative_motion expects now (b, {POSE_CHANNELS}) and past (b, S, {POSE_CHANNELS}), "
-                         f"got {tuple(now.shape)} and {tuple(past.shape)}")
+    if (
+        now.dim() != 2
+        or now.shape[-1] != POSE_CHANNELS
+        or past.dim() != 3
+        or past.shape[-1] != POSE_CHANNELS
+        or past.shape[0] != now.shape[0]
+    ):
+        raise ValueError(
+            f"relative_motion expects now (b, {POSE_CHANNELS}) and past (b, S, {POSE_CHANNELS}), "
+            f"got {tuple(now.shape)} and {tuple(past.shape)}"
+        )
     heading = now[:, None, 2]
     cos, sin = heading.cos(), heading.sin()
     delta = past[..., :2] - now[:, None, :2]  # (b, S, 2) in the stream's frame
@@ -60,8 +67,10 @@ class MotionModulation(nn.Module):
     def forward(self, slots: Tensor, motion: Tensor) -> Tensor:
         b, s, d = slots.shape[0], slots.shape[1], slots.shape[-1]
         if motion.shape != (b, s, MOTION_CHANNELS):
-            raise ValueError(f"motion must be (b, S, {MOTION_CHANNELS}) = ({b}, {s}, {MOTION_CHANNELS}) for slots "
-                             f"{tuple(slots.shape)}, got {tuple(motion.shape)}")
+            raise ValueError(
+                f"motion must be (b, S, {MOTION_CHANNELS}) = ({b}, {s}, {MOTION_CHANNELS}) for slots "
+                f"{tuple(slots.shape)}, got {tuple(motion.shape)}"
+            )
         if s < 2:
             return slots
         gamma, beta = self.mlp(motion[:, 1:].to(slots.dtype)).chunk(2, dim=-1)  # (b, S-1, d) each

@@ -137,8 +137,9 @@ class IntentionPool:
             if stream in self._streams:
                 self._streams.move_to_end(stream)
 
-    def lookup_at(self, ids: Sequence[StreamId], times: Sequence[float], offsets: Sequence[int],
-                  dt: float) -> list[list[Frame | None]]:
+    def lookup_at(
+        self, ids: Sequence[StreamId], times: Sequence[float], offsets: Sequence[int], dt: float
+    ) -> list[list[Frame | None]]:
         """Timed lookup: for offset -k, the frame whose time is nearest ``times[i] - k * dt`` within dt / 2.
 
         Frames are placed by time, not by call count, so a dropped or repeated call does not shift
@@ -165,8 +166,13 @@ class IntentionPool:
         self._touch(ids)
         return result
 
-    def push(self, ids: Sequence[StreamId], frames: Sequence[Frame | None],
-             times: Sequence[float] | None = None, dt: float | None = None) -> None:
+    def push(
+        self,
+        ids: Sequence[StreamId],
+        frames: Sequence[Frame | None],
+        times: Sequence[float] | None = None,
+        dt: float | None = None,
+    ) -> None:
         """Append each stream's current frame (a new id starts a new stream); None is an empty step.
 
         With ``times`` (seconds, one per stream) and ``dt``, frames are kept by time: those older than
@@ -181,8 +187,10 @@ class IntentionPool:
             buffer = self._streams.get(stream)
             timed = times is not None
             if buffer is not None and timed != (stream in self._times):
-                raise ValueError(f"stream {stream!r} was stepped {'without' if timed else 'with'} times before; "
-                                 "give t on every call of a stream or on none")
+                raise ValueError(
+                    f"stream {stream!r} was stepped {'without' if timed else 'with'} times before; "
+                    "give t on every call of a stream or on none"
+                )
             if buffer is None:
                 buffer = self._streams[stream] = deque(maxlen=None if timed else self.span)
                 if timed:
@@ -195,8 +203,10 @@ class IntentionPool:
             assert times is not None and dt is not None
             now, stamps = float(times[i]), self._times[stream]
             if stamps and now < stamps[-1] - dt / 2 - TIME_TOLERANCE:
-                raise ValueError(f"stream {stream!r} got t={now} after t={stamps[-1]}: times must not go back "
-                                 "(end the stream with end_streams to start it again)")
+                raise ValueError(
+                    f"stream {stream!r} got t={now} after t={stamps[-1]}: times must not go back "
+                    "(end the stream with end_streams to start it again)"
+                )
             if stamps and abs(now - stamps[-1]) <= dt / 2 + TIME_TOLERANCE:
                 buffer.pop()
                 stamps.pop()
@@ -217,7 +227,8 @@ class IntentionPool:
             warnings.warn(
                 f"the intention pool holds more than max_streams={self.max_streams} streams; forgetting the least "
                 "recently used (end finished episodes with model.end_streams(ids), or raise STConfig.max_streams)",
-                PoolEvictionWarning, stacklevel=4,
+                PoolEvictionWarning,
+                stacklevel=4,
             )
         for stream in oldest:
             del self._streams[stream]

@@ -47,7 +47,7 @@ def savgol(x: Array, window: int, order: int, deriv: int = 0, delta: float = 1.0
     vander = np.vander(np.arange(window, dtype=float), order + 1, increasing=True)
     for positions, segment, target in (
         (np.arange(half), x[:window], slice(0, half)),
-        (np.arange(window - half, window), x[n - window:], slice(n - half, n)),
+        (np.arange(window - half, window), x[n - window :], slice(n - half, n)),
     ):
         poly = np.linalg.lstsq(vander, segment, rcond=None)[0]
         derived = np.polynomial.polynomial.polyder(poly, deriv) if deriv else poly

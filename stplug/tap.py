@@ -1,6 +1,6 @@
 """Where a planner's tensors live: sites, layouts and the Tap that names them.
 
-A *site* is a string in a small grammar (see DESIGN.md):
+A *site* is a string in a small grammar:
 
     "decoder"                          the output of module ``decoder``
     "decoder@query" / "decoder@0"      an argument of its call (keyword or position)
@@ -67,9 +67,7 @@ class Site:
             raise TapError(
                 f"site {text!r}: accessors must look like [key] or [0], found trailing {_ACCESSOR.sub('', tail)!r}"
             )
-        keys: tuple[Key, ...] = tuple(
-            int(k) if k.lstrip("-").isdigit() else k for k in _ACCESSOR.findall(tail)
-        )
+        keys: tuple[Key, ...] = tuple(int(k) if k.lstrip("-").isdigit() else k for k in _ACCESSOR.findall(tail))
         module, at, arg = head.partition("@")
         if not _PATH.match(module) or module.startswith(".") or module.endswith(".") or ".." in module:
             raise TapError(f"site {text!r}: {module!r} is not a module path like 'decoder.layers.3'")
@@ -198,8 +196,15 @@ class Tap:
         trajectory_channels: str = "x y",
     ) -> None:
         values = dict(
-            planning=planning, queries=queries, scene=scene, scene_mask=scene_mask,
-            query_mask=query_mask, keys=keys, trajectory=trajectory, score=score, ego_pose=ego_pose,
+            planning=planning,
+            queries=queries,
+            scene=scene,
+            scene_mask=scene_mask,
+            query_mask=query_mask,
+            keys=keys,
+            trajectory=trajectory,
+            score=score,
+            ego_pose=ego_pose,
         )
         for role, value in values.items():
             object.__setattr__(self, role, _binding(role, value))
@@ -284,8 +289,10 @@ class Tap:
             if "x" not in self.channels or "y" not in self.channels:
                 raise TapError(f"trajectory_channels {self.trajectory_channels!r} must name 'x' and 'y'")
         if self.ego_pose is not None and self.ego_pose.layout.axes != (BATCH_AXIS, POSE_AXIS):
-            raise TapError(f"ego_pose layout '{self.ego_pose.layout.text}' must be '{BATCH_AXIS} {POSE_AXIS}' "
-                           "(one pose x, y, heading per row)")
+            raise TapError(
+                f"ego_pose layout '{self.ego_pose.layout.text}' must be '{BATCH_AXIS} {POSE_AXIS}' "
+                "(one pose x, y, heading per row)"
+            )
         if self.score is not None and self.trajectory is not None:
             if self.score.layout.axes[1:] != self.trajectory.layout.axes[1:-2]:
                 raise TapError(
@@ -320,4 +327,3 @@ class Tap:
     def __repr__(self) -> str:
         parts = ", ".join(f"{role}={b.site.text!r}:{b.layout.text!r}" for role, b in self.bindings().items())
         return f"Tap({parts})"
-

@@ -1,7 +1,7 @@
 """Helpers for testing a planner wrapped by stplug (used by stplug's own tests).
 
-    from stplug.testing import max_abs_diff
-    assert max_abs_diff(model(batch), planner(batch)) <= 1e-5
+from stplug.testing import max_abs_diff
+assert max_abs_diff(model(batch), planner(batch)) <= 1e-5
 """
 
 from __future__ import annotations

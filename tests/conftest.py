@@ -11,8 +11,8 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from stplug import fusion as fusion_registry
-from stplug import registry as tap_registry
-from stplug.recipes import registry as backbone_registry
+from stplug import tap_registry
+from stplug.recipes import backbone as backbone_registry
 from stplug.sim.metrics import base as metric_registry
 from stplug.toys import TOYS, Toy
 

@@ -14,8 +14,8 @@ import pytest
 import torch
 
 from stplug.recipes.ablate import EvalSet, Run, configurations, main, parse_axis, parse_grid
-from stplug.recipes.stats import seed_scenario_interval
 from stplug.recipes.finetune import FinetuneSettings
+from stplug.recipes.stats import seed_scenario_interval
 
 
 def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
@@ -29,8 +29,13 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
     configs = configurations(base, grids)
     labels = [label for label, _ in configs]
     # interval=10 is the default, and so is fusion=sum comfort=off: one run, listed once
-    assert labels == ["interval=10", "interval=20", "fusion=sum comfort=relative", "fusion=attention comfort=off",
-                      "fusion=attention comfort=relative"]
+    assert labels == [
+        "interval=10",
+        "interval=20",
+        "fusion=sum comfort=relative",
+        "fusion=attention comfort=off",
+        "fusion=attention comfort=relative",
+    ]
     settings = {label: s for label, s in configs}
     assert settings["interval=20"].interval == 20 and settings["interval=10"].comfort_weight == 0.0
     assert settings["fusion=sum comfort=relative"].comfort_weight == 1.0
@@ -40,10 +45,14 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
     assert [s.slot_motion for _, s in flags] == [True, False]
     with pytest.raises(ValueError, match="'maybe' is not a yes/no value"):
         configurations(base, [{"slot_motion": ("maybe",)}])  # not silently False
+    recipes = dict(configurations(FinetuneSettings(epochs=2), [{"recipe": ("default", "paper")}]))
+    assert recipes["recipe=paper"].decoder_layers == 4 and recipes["recipe=default"].decoder_layers == 1
+    assert recipes["recipe=paper"].epochs == recipes["recipe=default"].epochs == 2  # set for every run: kept
 
 
 def test_repeated_grids_are_their_union_and_an_axis_named_twice_in_one_grid_is_refused(
-        capsys: pytest.CaptureFixture[str]) -> None:
+    capsys: pytest.CaptureFixture[str],
+) -> None:
     assert parse_grid(["interval=10,20", "epochs=1"]) == {"interval": ("10", "20"), "epochs": ("1",)}
     with pytest.raises(ValueError, match="'interval' is given twice"):
         parse_grid(["interval=10", "interval=20"])
@@ -65,65 +74,21 @@ def test_run_keys_change_with_what_determines_a_run() -> None:
     evaluation = EvalSet(("changing_lane",), (300,))
     run = Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc")
     assert run.key() == Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc").key()
-    others = [Run(FinetuneSettings(seed=1), evaluation, ("changing_lane",), "abc"),
-              Run(FinetuneSettings(), EvalSet(("changing_lane",), (301,)), ("changing_lane",), "abc"),
-              Run(FinetuneSettings(), evaluation, ("changing_lane",), "other weights"),
-              Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc", fine_tune=False)]
+    others = [
+        Run(FinetuneSettings(seed=1), evaluation, ("changing_lane",), "abc"),
+        Run(FinetuneSettings(), EvalSet(("changing_lane",), (301,)), ("changing_lane",), "abc"),
+        Run(FinetuneSettings(), evaluation, ("changing_lane",), "other weights"),
+        Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc", fine_tune=False),
+    ]
     assert len({run.key(), *(o.key() for o in others)}) == 5
     backbone_only = Run(FinetuneSettings(epochs=1), evaluation, ("changing_lane",), "abc", fine_tune=False)
     assert backbone_only.key() == others[-1].key()  # fine-tuning settings do not change the backbone's run
     speed = Run(FinetuneSettings(speed_weight=0.3), evaluation, ("changing_lane",), "abc")
     assert speed.key() not in {run.key(), *(o.key() for o in others)}
-    plan = Run(FinetuneSettings(history="self-rollout"), evaluation, ("changing_lane",), "abc")
-    driven = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven"), evaluation, ("changing_lane",), "abc")
-    replayed = Run(FinetuneSettings(history="self-rollout", rollout_labels="driven", rollout_reactive=False), evaluation,
-                   ("changing_lane",), "abc")
+    recentred = Run(FinetuneSettings(history="recentred"), evaluation, ("changing_lane",), "abc")
+    paper = Run(FinetuneSettings(recipe="paper"), evaluation, ("changing_lane",), "abc")
     motion = Run(FinetuneSettings(slot_motion=True), evaluation, ("changing_lane",), "abc")
-    assert len({plan.key(), driven.key(), replayed.key(), speed.key(), run.key(), motion.key()}) == 6
-
-
-def test_a_setting_added_later_keeps_the_keys_of_runs_recorded_before_it_at_its_neutral_value() -> None:
-    """Runs recorded before speed_weight and rollout_labels existed were hashed without them; at their neutral
-    values (speed term off, plan labels) they are left out of the key."""
-    evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    run = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), evaluation, ("following_lane_with_lead",), "sha")
-    assert run.key() == "b671ff7e097ddbc6"  # the key of this run before the settings existed
-
-
-def test_runs_driven_with_aligned_start_speeds_have_keys_of_their_own() -> None:
-    """--align-start-speed changes how every run (the backbone's too) is driven: other keys; without it, the old ones."""
-    plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
-    keys = {Run(FinetuneSettings(), dataclasses.replace(plain, align_start_s=s), ("following_lane_with_lead",), "sha",
-                fine_tune=tuned).key() for s in (None, 1.0, 2.0) for tuned in (True, False)}
-    assert len(keys) == 6
-    aligned = dataclasses.replace(plain, align_start_s=2.0)
-    # the key the same run had when plans were re-timed both ways (the first rule): not this run's
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), aligned, ("following_lane_with_lead",), "sha").key() != "8d610901e077b303"
-
-
-def test_a_run_with_an_alignment_drives_its_planner_aligned_and_records_it(tmp_path: Path,
-                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import stplug.recipes.ablate as ablate
-    import stplug.sim.report as report
-    from stplug.sim.start_speed import StartSpeedAligned
-
-    driven: list[object] = []
-
-    def capture(planners: dict[str, object], *_: object, **__: object) -> list:
-        driven.extend(factory() for factory in planners.values())  # type: ignore[operator]
-        return []
-
-    monkeypatch.setattr(report, "evaluate", capture)
-    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
-    for align in (None, 2.0):
-        evaluation = EvalSet(("following_lane_with_lead",), (300,), align_start_s=align)
-        run = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha", fine_tune=False)
-        record = json.loads(ablate.execute(run, tmp_path, "test", tmp_path / "adapters").read_text())
-        assert record["evaluation"]["align_start_s"] == align
-        assert record["evaluation"]["align_start_rule"] == (None if align is None else "slower-only")
-    assert [isinstance(p, StartSpeedAligned) for p in driven] == [False, True]
-    assert driven[1].blend_s == 2.0  # type: ignore[attr-defined]
+    assert len({recentred.key(), paper.key(), speed.key(), run.key(), motion.key()}) == 5
 
 
 def test_paired_difference_pairs_runs_by_seed() -> None:
@@ -153,9 +118,13 @@ def test_interval_resamples_scenarios_and_seeds() -> None:
 
 def _ablate(out: Path, cache: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "stplug", "ablate", "--quick", "--versus", "interval=20",
-                           "--out", str(out), *extra], env=env,
-                          capture_output=True, text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "stplug", "ablate", "--quick", "--versus", "interval=20", "--out", str(out), *extra],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
 
 
 def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
@@ -189,7 +158,7 @@ def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> 
     """--weights: every run, the backbone's own included, is of that file, and recorded with its SHA-256."""
     import hashlib
 
-    from stplug.recipes.registry import get_backbone
+    from stplug.recipes.backbone import get_backbone
 
     backbone = get_backbone("pluto")
     planner = backbone.load(backbone.weights)
@@ -208,99 +177,101 @@ def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> 
 def test_finetune_settings_refuse_bad_values() -> None:
     with pytest.raises(ValueError, match="comfort='squared'"):
         FinetuneSettings(comfort="squared")
-    with pytest.raises(ValueError, match="history_dropout=1.5"):
-        FinetuneSettings(history_dropout=1.5)
+    with pytest.raises(ValueError, match="history='self-rollout'"):
+        FinetuneSettings(history="self-rollout")
     with pytest.raises(ValueError, match="epochs=0"):
         FinetuneSettings(epochs=0)
     with pytest.raises(ValueError, match="speed_weight=-0.1"):
         FinetuneSettings(speed_weight=-0.1)
 
 
-def test_history_dropout_hides_the_past_slot_of_about_its_share_reproducibly() -> None:
-    import torch
-
-    from stplug.recipes.finetune import hiding_history
-
-    examples = [{"inputs": torch.zeros(2), "past": {-10: torch.zeros(2)}, "past_valid": {-10: torch.tensor(True)}}
-                for _ in range(400)]
-    hidden = hiding_history(0.25, seed=3)(examples)["past_valid"][-10]
-    assert 0.18 < 1 - hidden.float().mean() < 0.32
-    again = hiding_history(0.25, seed=3)(examples)["past_valid"][-10]
-    assert torch.equal(hidden, again)
-    assert hiding_history(0.0, seed=3)(examples)["past_valid"][-10].all()
-    examples[0]["past_valid"][-10] = torch.tensor(False)  # a slot missing in the data stays missing
-    assert not hiding_history(0.25, seed=3)(examples)["past_valid"][-10][0]
-
-
-def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(monkeypatch: pytest.MonkeyPatch,
-                                                                               tmp_path: Path) -> None:
+def test_fine_tuning_fills_every_past_slot_and_such_runs_have_their_own_keys(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     from stplug.recipes import finetune as finetune_module
-    from stplug.recipes.ablate import EvalSet, Run
     from stplug.recipes.finetune import FinetuneSettings, finetune_adapter, replayed_offsets
 
     asked: list[tuple[int, ...]] = []
     backbone = finetune_module.get_backbone("pluto")
     original = backbone.samples
 
-    def spying(logs: object, offsets: tuple[int, ...], perturbed: int, view: str, speed_warped: int = 0) -> list:
+    def spying(logs: object, offsets: tuple[int, ...], perturbed: int, view: str) -> list:
         asked.append(offsets)
-        return original(logs, offsets, perturbed, view, speed_warped=speed_warped)  # type: ignore[arg-type]
+        return original(logs, offsets, perturbed, view)  # type: ignore[arg-type]
 
     monkeypatch.setattr(finetune_module, "get_backbone", lambda name: dataclasses.replace(backbone, samples=spying))
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     for interval in (5, 10, 20):
-        finetune_adapter(FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"), tmp_path / f"i{interval}",
-                         ["following_lane_with_lead"], duration=1.0, progress=False)
+        finetune_adapter(
+            FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"),
+            tmp_path / f"i{interval}",
+            ["following_lane_with_lead"],
+            duration=1.0,
+            progress=False,
+        )
     assert asked == [(-5, -10, -15), (-10,), ()]
     assert [len(replayed_offsets(FinetuneSettings(interval=i))) for i in (1, 5, 10, 20)] == [19, 3, 1, 0]
     assert replayed_offsets(FinetuneSettings(interval=5, history="duplicate")) == ()
-    evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    key = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, interval=10), evaluation, ("following_lane_with_lead",), "sha").key()
-    assert key == "b671ff7e097ddbc6"  # a one-slot run keeps the key it had before every slot was replayed
+    assert [len(replayed_offsets(FinetuneSettings(interval=5, window=w))) for w in (10, 20, 30)] == [1, 3, 5]
 
 
 def test_the_learning_rate_setting_scales_the_whole_schedule_and_keys_runs_of_its_own(
-        monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """--lr is the peak of the same warm-up + cosine schedule; at the default a run keeps its old key."""
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """--set lr= is the peak of the same warm-up + cosine schedule, and keys runs of its own."""
     from stplug.recipes.ablate import EvalSet, Run
     from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     lrs = {}
     for lr in (1e-3, 1e-2):
-        done = finetune_adapter(FinetuneSettings(lr=lr, epochs=3, finetune_seeds="100"), tmp_path / f"lr{lr}",
-                                ["following_lane_with_lead"], duration=1.0, progress=False)
+        done = finetune_adapter(
+            FinetuneSettings(lr=lr, epochs=3, finetune_seeds="100"),
+            tmp_path / f"lr{lr}",
+            ["following_lane_with_lead"],
+            duration=1.0,
+            progress=False,
+        )
         lrs[lr] = [epoch["lr"] for epoch in done.result.history]
     assert lrs[1e-2][0] == pytest.approx(10 * lrs[1e-3][0], rel=1e-6)  # the same warm-up, ten times higher
     assert max(lrs[1e-2]) <= 1e-2 and max(lrs[1e-3]) <= 1e-3  # the setting is the schedule's peak
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, lr=1e-3), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    default = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha").key()
+    assert Run(FinetuneSettings(lr=1e-3), evaluation, ("following_lane_with_lead",), "sha").key() == default
+    assert Run(FinetuneSettings(lr=3e-4), evaluation, ("following_lane_with_lead",), "sha").key() != default
     with pytest.raises(ValueError, match="lr=0"):
         FinetuneSettings(lr=0)
 
 
-def test_the_decoder_depth_setting_builds_that_adapter_and_keys_runs_of_its_own(monkeypatch: pytest.MonkeyPatch,
-                                                                                 tmp_path: Path) -> None:
-    import stplug.files
+def test_the_decoder_depth_setting_builds_that_adapter_and_keys_runs_of_its_own(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import stplug.adapter_files
     from stplug.recipes.ablate import EvalSet, Run
     from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
-    done = finetune_adapter(FinetuneSettings(decoder_layers=2, epochs=1, finetune_seeds="100"), tmp_path / "d2",
-                            ["following_lane_with_lead"], duration=1.0, progress=False)
+    done = finetune_adapter(
+        FinetuneSettings(decoder_layers=2, epochs=1, finetune_seeds="100"),
+        tmp_path / "d2",
+        ["following_lane_with_lead"],
+        duration=1.0,
+        progress=False,
+    )
     assert done.model.config.decoder_layers == 2
-    saved = stplug.files.read_adapter(tmp_path / "d2" / "adapter")  # what the drivers that load it will build
+    saved = stplug.adapter_files.read_adapter(tmp_path / "d2" / "adapter")  # what the drivers that load it will build
     assert saved.config.decoder_layers == 2
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, decoder_layers=1), evaluation, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0, decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != "b671ff7e097ddbc6"
+    default = Run(FinetuneSettings(), evaluation, ("following_lane_with_lead",), "sha").key()
+    assert Run(FinetuneSettings(decoder_layers=1), evaluation, ("following_lane_with_lead",), "sha").key() == default
+    assert Run(FinetuneSettings(decoder_layers=2), evaluation, ("following_lane_with_lead",), "sha").key() != default
     with pytest.raises(ValueError, match="decoder_layers=0"):
         FinetuneSettings(decoder_layers=0)
 
 
 def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_way(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Runs that differ only in how they are driven share one fine-tuning key: the second drives the adapter
     the first kept (read back from its folder, the same weights), and fine-tunes nothing."""
     from types import SimpleNamespace
@@ -308,8 +279,8 @@ def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_w
     import stplug
     import stplug.recipes.ablate as ablate
     import stplug.sim.report as report
-    from stplug.utils import write_file_atomic
     from stplug.recipes.finetune import resolve
+    from stplug.utils import write_file_atomic
 
     tuned: list[FinetuneSettings] = []
 
@@ -340,8 +311,10 @@ def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_w
     monkeypatch.setattr(report, "evaluate", evaluate)
     types = ("following_lane_with_lead",)
     plain = EvalSet(types, (300,))
-    runs = [Run(FinetuneSettings(seed=seed), evaluation, types, "sha") for seed, evaluation in
-            ((0, plain), (0, dataclasses.replace(plain, perception_occlusion=True)), (1, plain))]
+    runs = [
+        Run(FinetuneSettings(seed=seed), evaluation, types, "sha")
+        for seed, evaluation in ((0, plain), (0, dataclasses.replace(plain, perception_occlusion=True)), (1, plain))
+    ]
     assert runs[0].finetune_key() == runs[1].finetune_key() != runs[2].finetune_key()
     assert runs[0].key() != runs[1].key()
     adapters = tmp_path / "adapters"
@@ -370,9 +343,12 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
             shard_text(bad)
     types = ("following_lane_with_lead",)
     plain = EvalSet(types, (300,))
-    runs = [Run(FinetuneSettings(seed=seed, interval=interval), evaluation, types, "sha")
-            for seed in range(6) for interval in (5, 10, 20)
-            for evaluation in (plain, dataclasses.replace(plain, perception_occlusion=True))]
+    runs = [
+        Run(FinetuneSettings(seed=seed, interval=interval), evaluation, types, "sha")
+        for seed in range(6)
+        for interval in (5, 10, 20)
+        for evaluation in (plain, dataclasses.replace(plain, perception_occlusion=True))
+    ]
     runs.append(Run(FinetuneSettings(), plain, types, "sha", fine_tune=False))
     for n in (1, 2, 3):
         homes = [[k for k in range(n) if in_shard(run, (k, n))] for run in runs]
@@ -395,25 +371,3 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
     again = _ablate(out, cache)  # without --shard: everything cached, the same table
     assert again.returncode == 0 and "5 of 5 runs cached" in again.stderr
     assert (out / "ablation.md").read_text().split("\n\n", 2)[2] == table.split("\n\n", 2)[2]
-
-
-def test_self_rollout_data_is_prepared_only_for_the_runs_that_will_fine_tune(tmp_path: Path,
-                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
-    """run_all fills the self-rollout cache before dealing runs to workers, for runs without a kept adapter only."""
-    import stplug.recipes.ablate as ablate
-
-    asked: list[tuple[list[FinetuneSettings], tuple[str, ...], int]] = []
-    monkeypatch.setattr(ablate, "cache_driven_data",
-                        lambda settings, types, workers: asked.append((list(settings), types, workers)) or 1)
-    evaluation = EvalSet(("changing_lane",), (300,))
-    rollout = [Run(FinetuneSettings(history="self-rollout", seed=k), evaluation, ("changing_lane",), "abc")
-               for k in (0, 1)]
-    backbone_run = Run(FinetuneSettings(), evaluation, ("changing_lane",), "abc", fine_tune=False)
-    kept = tmp_path / rollout[1].finetune_key()
-    kept.mkdir()
-    (kept / ablate.TRAINING_RECORD).write_text("[]")  # seed 1's adapter is kept: it will not fine-tune
-    assert ablate.driven_data_first(rollout + [backbone_run], tmp_path, workers=2) == 1
-    assert asked == [([rollout[0].settings], ("changing_lane",), 2)]
-    asked.clear()
-    assert ablate.driven_data_first([rollout[1], backbone_run], tmp_path, workers=2) == 0
-    assert asked == []

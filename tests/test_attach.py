@@ -64,8 +64,12 @@ def test_only_adapter_trains_and_outputs_change(toy: Toy, fusion: str) -> None:
 
 
 def test_train_modules_are_copies_and_train(toy: Toy) -> None:
-    head = {"pluto": "trajectory_head", "upstream_pluto": "planning_decoder.trajectory_head",
-            "plantf": "trajectory_head", "single": "head"}[toy.name]
+    head = {
+        "pluto": "trajectory_head",
+        "upstream_pluto": "planning_decoder.trajectory_head",
+        "plantf": "trajectory_head",
+        "single": "head",
+    }[toy.name]
     planner, model = make(toy, stplug.STConfig(train_modules=(head,)))
     original = dict(planner.named_modules())[head]
     assert all(p.requires_grad for p in model.trained.parameters())
@@ -100,7 +104,9 @@ def test_trainable_parameter_summary(capsys: pytest.CaptureFixture[str]) -> None
     assert capsys.readouterr().out.strip() == line
     n_adapter = sum(p.numel() for p in model.adapter.parameters())
     n_all = n_adapter + sum(p.numel() for p in model.planner.parameters())
-    assert line == f"trainable params: {n_adapter:,} || all params: {n_all:,} || trainable%: {100 * n_adapter / n_all:.4f}"
+    assert (
+        line == f"trainable params: {n_adapter:,} || all params: {n_all:,} || trainable%: {100 * n_adapter / n_all:.4f}"
+    )
 
 
 def test_unload_restores_requires_grad() -> None:
@@ -168,7 +174,9 @@ def test_inconsistent_axis_sizes_between_sites() -> None:
         TOYS["pluto"].tap(TINY).replace(scene_mask=("encoder@mask", "b m"))
     bad = TOYS["pluto"].tap(TINY).replace(query_mask=("encoder@mask", "b r"))  # (b, 12) is no mask over r
     model = stplug.attach(planner, bad)
-    with pytest.raises(stplug.TapError, match=r"queries='decoder@query'.*axis 'r' of size 3.*query_mask='encoder@mask'.*gave 12"):
+    with pytest.raises(
+        stplug.TapError, match=r"queries='decoder@query'.*axis 'r' of size 3.*query_mask='encoder@mask'.*gave 12"
+    ):
         model(TOYS["pluto"].inputs(TINY, 2, seed=0))
 
 
@@ -288,8 +296,13 @@ class _MeanPlanner(torch.nn.Module):
 def test_an_empty_batch_gives_an_empty_result(use_streams: bool) -> None:
     torch.manual_seed(0)
     planner = _MeanPlanner().eval()
-    tap = stplug.Tap(planning=("decoder", "b m d"), scene=("encoder", "b n d"),
-                     trajectory=("[trajectory]", "b m t c"), score=("[score]", "b m"), trajectory_channels="x y")
+    tap = stplug.Tap(
+        planning=("decoder", "b m d"),
+        scene=("encoder", "b n d"),
+        trajectory=("[trajectory]", "b m t c"),
+        score=("[score]", "b m"),
+        trajectory_channels="x y",
+    )
     model = stplug.attach(planner, tap, stplug.STConfig(interval=5, heads=2))
     randomise_adapter(model)
     empty = torch.zeros(0, 6, 4)

@@ -12,16 +12,19 @@ from pathlib import Path
 
 import pytest
 
+from stplug.sim.commonroad import bundled_files
+
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-COMMONROAD_FILES = sorted((Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad").glob("*.xml"))
+COMMONROAD_FILES = bundled_files()
 NUMBER = r"([0-9]+(?:\.[0-9]+)?)"
 
 
 def launch_benchmark(cache: Path, script: str, *args: str) -> subprocess.CompletedProcess[str]:
     """``benchmarks/script args`` with ``cache`` as the stplug cache, finished."""
     env = dict(os.environ, STPLUG_CACHE=str(cache), PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, str(BENCHMARKS / script), *args], env=env, capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), *args], env=env, capture_output=True, text=True, timeout=600
+    )
 
 
 def succeeded(done: subprocess.CompletedProcess[str]) -> str:
@@ -52,8 +55,17 @@ def test_the_adapter_overhead_benchmark_prints_its_ratios(tmp_path: Path) -> Non
 
 
 def test_the_closed_loop_speed_benchmark_finds_the_same_rollouts_every_way(tmp_path: Path) -> None:
-    out = run_benchmark(tmp_path, "closed_loop_speed.py", "--seeds", "0", "--duration", "1",
-                        "--types", "following_lane_with_lead", "changing_lane")
+    out = run_benchmark(
+        tmp_path,
+        "closed_loop_speed.py",
+        "--seeds",
+        "0",
+        "--duration",
+        "1",
+        "--types",
+        "following_lane_with_lead",
+        "changing_lane",
+    )
     assert out.startswith("2 scenarios, reactive")
     # valid tokens only against every token, and two one-thread processes against one: float rounding
     # only (a token wrongly dropped, or a scenario driven twice, moves a score by whole points)
@@ -90,16 +102,7 @@ def test_the_clearance_cost_benchmark_prints_the_epoch_with_the_term_against_wit
     assert figure(r"epoch with it \(weight 3\) +[0-9.]+ s += " + NUMBER + " x without", out) > 0
 
 
-def test_the_self_rollout_preparation_benchmark_prints_its_ratio_and_one_entry_per_scenario(tmp_path: Path) -> None:
-    out = run_benchmark(tmp_path, "self_rollout_prep.py", "--types", "following_lane_with_lead", "starting_left_turn",
-                        "--duration", "2", "--labels", "plan")
-    assert figure(r"^" + NUMBER + " scenarios", out) == 2
-    assert figure(r"whole set \(before\) +[0-9.]+ s +cache entries " + NUMBER, out) == 2
-    assert figure(r"dealt to the workers +[0-9.]+ s +cache entries " + NUMBER, out) == 2
-    assert figure(r"= " + NUMBER + " x before", out) > 0
-
-
-@pytest.mark.skipif(not COMMONROAD_FILES, reason="the shared CommonRoad files are absent")
+@pytest.mark.skipif(not COMMONROAD_FILES, reason="the CommonRoad files are absent")
 def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) -> None:
     folder = tmp_path / "files"
     folder.mkdir()
@@ -110,11 +113,21 @@ def test_the_commonroad_speed_benchmark_loads_and_drives_a_file(tmp_path: Path) 
     assert figure(r"scenes written: " + NUMBER + " per second", out) > 0
 
 
-def test_the_torchrun_benchmark_prints_its_ratios_and_the_same_adapter(tmp_path: Path,
-                                                                      torchrun_attempts) -> None:  # type: ignore[no-untyped-def]
-    out = succeeded(torchrun_attempts(lambda attempt: launch_benchmark(
-        tmp_path / f"cache-{attempt}", "finetune_torchrun.py", "--types", "following_lane_with_lead",
-        "--finetune-seeds", "100-101", "--epochs", "1")))
+def test_the_torchrun_benchmark_prints_its_ratios_and_the_same_adapter(tmp_path: Path, torchrun_attempts) -> None:  # type: ignore[no-untyped-def]
+    out = succeeded(
+        torchrun_attempts(
+            lambda attempt: launch_benchmark(
+                tmp_path / f"cache-{attempt}",
+                "finetune_torchrun.py",
+                "--types",
+                "following_lane_with_lead",
+                "--finetune-seeds",
+                "100-101",
+                "--epochs",
+                "1",
+            )
+        )
+    )
     assert figure(r"one-thread processes +[0-9.]+ s wall = " + NUMBER + " x", out) > 0
     assert figure(r"epochs +[0-9.]+ s = " + NUMBER + " x", out) > 0
     gap = re.search(r"adapters differ by at most (\S+)", out)

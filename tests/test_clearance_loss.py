@@ -22,13 +22,20 @@ from stplug.sim.geometry import box_corners, boxes_overlap
 CAR = (4.5, 1.9)  # m, length and width of an obstacle car
 
 
-def one_obstacle(xy: list[tuple[float, float]], heading: float = 0.0, size: tuple[float, float] = CAR,
-                 valid: list[bool] | None = None) -> Obstacles:
+def one_obstacle(
+    xy: list[tuple[float, float]],
+    heading: float = 0.0,
+    size: tuple[float, float] = CAR,
+    valid: list[bool] | None = None,
+) -> Obstacles:
     """One obstacle (b=1, N=1) at the positions xy over T steps."""
     t = len(xy)
-    return Obstacles(torch.tensor(xy, dtype=torch.float64)[None, None], torch.full((1, 1, t), heading, dtype=torch.float64),
-                     torch.tensor([[size]], dtype=torch.float64),
-                     torch.tensor([valid if valid is not None else [True] * t])[None])
+    return Obstacles(
+        torch.tensor(xy, dtype=torch.float64)[None, None],
+        torch.full((1, 1, t), heading, dtype=torch.float64),
+        torch.tensor([[size]], dtype=torch.float64),
+        torch.tensor([valid if valid is not None else [True] * t])[None],
+    )
 
 
 def straight(xs: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -38,11 +45,16 @@ def straight(xs: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.floats(0.5, 20.0), st.floats(0.3, 4.0), st.floats(-math.pi, math.pi), st.floats(-1.0, 1.0),
-       st.floats(-1.0, 1.0))
+@given(
+    st.floats(0.5, 20.0), st.floats(0.3, 4.0), st.floats(-math.pi, math.pi), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)
+)
 def test_the_circles_cover_the_box(length: float, width: float, heading: float, u: float, v: float) -> None:
-    centres, radius = circle_cover(torch.tensor([3.0, -2.0], dtype=torch.float64), torch.tensor(heading, dtype=torch.float64),
-                                   torch.tensor(length, dtype=torch.float64), torch.tensor(width, dtype=torch.float64))
+    centres, radius = circle_cover(
+        torch.tensor([3.0, -2.0], dtype=torch.float64),
+        torch.tensor(heading, dtype=torch.float64),
+        torch.tensor(length, dtype=torch.float64),
+        torch.tensor(width, dtype=torch.float64),
+    )
     assert centres.shape == (CIRCLES, 2) and radius.shape == (1,)
     direction = np.array([math.cos(heading), math.sin(heading)])
     normal = np.array([-direction[1], direction[0]])
@@ -83,11 +95,16 @@ def test_a_positive_gap_means_the_worlds_boxes_do_not_touch(x: float, y: float, 
 def test_gaps_within_a_bound_are_exact_and_the_rest_read_at_least_the_bound(seed: int, within: float) -> None:
     g = torch.Generator().manual_seed(seed)
     b, n, t = 3, 5, 7
-    xy, heading = torch.randn(b, t, 2, generator=g, dtype=torch.float64) * 4, torch.randn(b, t, generator=g, dtype=torch.float64)
-    obstacles = Obstacles(torch.randn(b, n, t, 2, generator=g, dtype=torch.float64) * 8,
-                          torch.randn(b, n, t, generator=g, dtype=torch.float64),
-                          torch.rand(b, n, 2, generator=g, dtype=torch.float64) * 4 + 0.5,
-                          torch.rand(b, n, t, generator=g) > 0.3)
+    xy, heading = (
+        torch.randn(b, t, 2, generator=g, dtype=torch.float64) * 4,
+        torch.randn(b, t, generator=g, dtype=torch.float64),
+    )
+    obstacles = Obstacles(
+        torch.randn(b, n, t, 2, generator=g, dtype=torch.float64) * 8,
+        torch.randn(b, n, t, generator=g, dtype=torch.float64),
+        torch.rand(b, n, 2, generator=g, dtype=torch.float64) * 4 + 0.5,
+        torch.rand(b, n, t, generator=g) > 0.3,
+    )
     exact, bounded = ego_gaps(xy, heading, obstacles), ego_gaps(xy, heading, obstacles, within=within)
     near = exact < within
     assert torch.equal(bounded[near], exact[near])
@@ -95,13 +112,17 @@ def test_gaps_within_a_bound_are_exact_and_the_rest_read_at_least_the_bound(seed
     plan = xy.clone().requires_grad_(True)
     target = xy + 0.5
     got = clearance_loss(plan, heading, target, heading, obstacles, margin=within)
-    expected = torch.relu(torch.relu(within - ego_gaps(xy, heading, obstacles))
-                          - torch.relu(within - ego_gaps(target, heading, obstacles))).mean(-1)
+    expected = torch.relu(
+        torch.relu(within - ego_gaps(xy, heading, obstacles))
+        - torch.relu(within - ego_gaps(target, heading, obstacles))
+    ).mean(-1)
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
     got.sum().backward()
     reference = xy.clone().requires_grad_(True)
-    torch.relu(torch.relu(within - ego_gaps(reference, heading, obstacles))
-               - torch.relu(within - ego_gaps(target, heading, obstacles))).mean(-1).sum().backward()
+    torch.relu(
+        torch.relu(within - ego_gaps(reference, heading, obstacles))
+        - torch.relu(within - ego_gaps(target, heading, obstacles))
+    ).mean(-1).sum().backward()
     torch.testing.assert_close(plan.grad, reference.grad, rtol=0, atol=1e-12)
 
 
@@ -124,15 +145,21 @@ def test_the_loss_counts_only_how_much_closer_than_the_target_the_plan_comes() -
     plan_gaps = ego_gaps(into_xy, target_heading, car)[0]
     expected = torch.relu(CLEARANCE_MARGIN - plan_gaps).mean()
     assert float(clearance_loss(into_xy, target_heading, target_xy, target_heading, car)) == pytest.approx(
-        float(expected), abs=1e-9)
+        float(expected), abs=1e-9
+    )
     assert float(expected) > 0
     valid = torch.tensor([[True, True, False]])  # the step closest to the car not supervised
     masked = torch.relu(CLEARANCE_MARGIN - plan_gaps[:2]).sum() / 2
     assert float(masked) < float(expected)  # the masked step was the one into the car
     assert float(clearance_loss(into_xy, target_heading, target_xy, target_heading, car, valid)) == pytest.approx(
-        float(masked), abs=1e-9)
-    assert float(clearance_loss(into_xy, target_heading, target_xy, target_heading, car,
-                                torch.zeros(1, 3, dtype=torch.bool))) == 0.0
+        float(masked), abs=1e-9
+    )
+    assert (
+        float(
+            clearance_loss(into_xy, target_heading, target_xy, target_heading, car, torch.zeros(1, 3, dtype=torch.bool))
+        )
+        == 0.0
+    )
 
 
 def test_where_the_expert_passes_close_only_the_plans_extra_closeness_costs() -> None:
@@ -165,8 +192,12 @@ def test_obstacles_and_the_loss_refuse_what_they_cannot_read() -> None:
         Obstacles(good.xy, good.heading, good.size, good.valid.float())
     with pytest.raises(ValueError, match="xy holds NaN or inf at valid steps"):
         Obstacles(good.xy.clone().fill_(float("nan")), good.heading, good.size, good.valid)
-    unknown = Obstacles(torch.tensor([[[[5.0, 0.0], [float("nan"), float("nan")]]]], dtype=torch.float64),
-                        good.heading, good.size, torch.tensor([[[True, False]]]))  # unknown steps may hold NaN
+    unknown = Obstacles(
+        torch.tensor([[[[5.0, 0.0], [float("nan"), float("nan")]]]], dtype=torch.float64),
+        good.heading,
+        good.size,
+        torch.tensor([[[True, False]]]),
+    )  # unknown steps may hold NaN
     plan = torch.tensor([[[0.0, 0.0], [4.0, 0.0]]], dtype=torch.float64, requires_grad=True)
     steps = torch.zeros(1, 2, dtype=torch.float64)
     loss = clearance_loss(plan, steps, plan.detach() - torch.tensor([10.0, 0.0], dtype=torch.float64), steps, unknown)
@@ -192,13 +223,17 @@ def test_planning_loss_adds_the_weighted_term_on_the_supervised_candidate() -> N
     loss = PlanningLoss(channels, comfort_weight=0.0, clearance_weight=2.0)
     total, logs = loss(None, candidates, {"target": target_xy.float(), "obstacles": car})
     # headings from the direction of travel: 0 along the x axis
-    expected = clearance_loss(plan_xy, torch.zeros(1, 3, dtype=torch.float64), target_xy,
-                              torch.zeros(1, 3, dtype=torch.float64), car)
+    expected = clearance_loss(
+        plan_xy, torch.zeros(1, 3, dtype=torch.float64), target_xy, torch.zeros(1, 3, dtype=torch.float64), car
+    )
     assert logs["clearance"] == pytest.approx(float(expected), rel=1e-5) and logs["clearance"] > 0
     assert float(total.detach()) == pytest.approx(logs["imitation"] + 2.0 * logs["clearance"], rel=1e-5)
     with pytest.raises(KeyError, match="needs batch\\['obstacles'\\]"):
         loss(None, candidates, {"target": target_xy.float()})
-    assert "clearance" not in PlanningLoss(channels, comfort_weight=0.0)(None, candidates, {"target": target_xy.float()})[1]
+    assert (
+        "clearance"
+        not in PlanningLoss(channels, comfort_weight=0.0)(None, candidates, {"target": target_xy.float()})[1]
+    )
     with pytest.raises(ValueError, match="clearance_weight must be"):
         PlanningLoss(channels, clearance_weight=-1.0)
 
@@ -207,6 +242,7 @@ def test_planning_loss_adds_the_weighted_term_on_the_supervised_candidate() -> N
 @pytest.fixture(scope="module")
 def turn_batch():  # noqa: ANN201 - (log, collated samples) of a left turn with traffic
     from stplug.backbones.pluto.data import log_samples
+
     from stplug.sim import generate_log, make_scenario
 
     log = generate_log(make_scenario("starting_left_turn", 0, duration=3.0))
@@ -240,6 +276,7 @@ def test_pluto_obstacles_are_the_agents_logged_futures_and_the_parked_objects(tu
 def test_pluto_loss_reads_the_batch_and_the_setting_reaches_it(turn_batch) -> None:  # noqa: ANN001
     from stplug.adapters.pluto import BACKBONE, PlutoLoss
     from stplug.backbones.pluto import TINY, PlutoPlanner
+
     from stplug.recipes.ablate import EvalSet, Run
     from stplug.recipes.finetune import FinetuneSettings
 
@@ -257,10 +294,11 @@ def test_pluto_loss_reads_the_batch_and_the_setting_reaches_it(turn_batch) -> No
     with pytest.raises(ValueError, match="clearance_weight"):
         FinetuneSettings(clearance_weight=-1.0)
     evaluation = EvalSet(("following_lane_with_lead",), (300,))
-    off = Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), evaluation,
-              ("following_lane_with_lead",), "sha")
-    assert off.key() == "b671ff7e097ddbc6"  # the pinned key of the run without the speed term (tests/test_ablate.py)
-    assert Run(FinetuneSettings(clearance_weight=1.0), evaluation, ("following_lane_with_lead",), "sha").key() != off.key()
+    keys = {
+        Run(FinetuneSettings(clearance_weight=w), evaluation, ("following_lane_with_lead",), "sha").key()
+        for w in (0.0, 1.0, 3.0)
+    }
+    assert len(keys) == 3  # the term's weight keys runs of its own
 
 
 def test_fine_tuning_with_the_term_reports_it(turn_batch, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: ANN001
@@ -270,8 +308,13 @@ def test_fine_tuning_with_the_term_reports_it(turn_batch, tmp_path: Path, monkey
     log, _ = turn_batch
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(finetune, "logs_for", lambda *_args, **_kw: [log])
-    done = finetune_adapter(FinetuneSettings(clearance_weight=1.0, epochs=1), tmp_path / "out",
-                            ["starting_left_turn"], seeds=[0], progress=False)
+    done = finetune_adapter(
+        FinetuneSettings(clearance_weight=1.0, epochs=1),
+        tmp_path / "out",
+        ["starting_left_turn"],
+        seeds=[0],
+        progress=False,
+    )
     first = done.result.history[0]
     assert "clearance" in first and first["clearance"] >= 0.0
     # the Pluto-like backbone's default speed-profile term (weight 1) beside it
@@ -282,5 +325,5 @@ def test_pgp_refuses_the_term_before_any_work(tmp_path: Path, capsys: pytest.Cap
     from stplug.recipes import finetune
 
     with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--clearance-weight", "1", "--out", str(tmp_path / "out")])
+        finetune.main(["--backbone", "pgp", "--set", "clearance_weight=1", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and "no supervised plan to take a clearance term" in capsys.readouterr().err

@@ -22,63 +22,75 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     return err[-1]
 
 
-@pytest.mark.parametrize(("argv", "message"), [
-    (["ablate", "--seeds", "abc"], "'abc' is not a seed or a range"),
-    (["ablate", "--seeds", "-3"], "'-3' is not a seed or a range"),
-    (["ablate", "--seeds", "1-2-3"], "'1-2-3' is not a seed or a range"),
-    (["ablate", "--seeds", "5-1"], "the range '5-1' is empty"),
-    (["ablate", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
-    (["ablate", "--grid", "fusion=nope"], "invalid fusion='nope' \\(registered fusions: attention, difference, sum\\)"),
-    (["ablate", "--grid", "interval=0"], "invalid interval=0"),
-    (["ablate", "--grid", "colour=red"], "'colour' is not a fine-tuning setting"),
-    (["ablate", "--grid", "interval=10", "--quick"], "--grid and --quick each choose the grid"),
-    (["ablate", "--grid", "interval=10,20", "--versus", "interval=5"], "'interval=5' is not a configuration"),
-    (["eval", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
-    (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
-    (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
-    (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
-    (["eval", "--align-start-speed", "0"], "--align-start-speed: '0' is not a number > 0"),
-    (["eval", "--csv", "/nonexistent-folder/rows.csv"], "--csv: /nonexistent-folder/rows.csv: its folder "
-     "/nonexistent-folder does not exist"),
-    (["ablate", "--align-start-speed", "-2"], "--align-start-speed: '-2' is not a number > 0"),
-    (["openloop", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
-    (["openloop", "--seeds", "5-1"], "the range '5-1' is empty"),
-    (["finetune", "--history", "later"], "invalid choice: 'later'"),
-    (["finetune", "--epochs", "-1"], "--epochs: '-1' is not an integer >= 1"),
-    (["finetune", "--history-dropout", "1.5"], "'1.5' is not a share in \\[0, 1\\)"),
-    (["finetune", "--comfort-weight", "nan"], "'nan' is not a number >= 0"),
-    (["finetune", "--speed-weight", "-1"], "--speed-weight: '-1' is not a number >= 0"),
-    (["finetune", "--lr", "0"], "--lr: '0' is not a number > 0"),
-    (["finetune", "--decoder-layers", "0"], "--decoder-layers: '0' is not an integer >= 1"),
-    (["finetune", "--consistency-weight", "-1"], "--consistency-weight: '-1' is not a number >= 0"),
-    (["finetune", "--consistency-weight", "0.1", "--interval", "20"], "needs a logged past slot in the window"),
-    (["finetune", "--rollout-labels", "driven"], "rollout_labels='driven' sets up self-rollout samples"),
-    (["finetune", "--rollout-non-reactive"], "rollout_reactive=False sets up self-rollout samples"),
-    (["finetune", "--history", "self-rollout", "--rollout-labels", "dreamt"], "invalid choice: 'dreamt'"),
-    (["finetune", "--perturbed", "-1"], "--perturbed: '-1' is not an integer >= 0"),
-    (["finetune", "--speed-warped", "-1"], "--speed-warped: '-1' is not an integer >= 0"),
-    (["ablate", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
-    (["finetune", "--finetune-seeds", "x"], "'x' is not a seed or a range"),
-    (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
-    (["train-backbone", "--set", "ref_features"], "--set: expected FIELD=VALUE"),
-    (["train-backbone", "--set", "width=64"], "--set: PlutoConfig has no field 'width'; its fields: d, heads"),
-    (["train-backbone", "--set", "d=wide"], "--set: d=wide: invalid literal for int"),
-    (["train-backbone", "--set", "ref_features=curved"], "--set: ref_features must be one of \\['pose', 'relative'\\], got 'curved'"),
-    (["train-backbone", "--set", "trajectory_frame=frenet"],
-     "--set: trajectory_frame must be one of \\['ego', 'reference'\\], got 'frenet'"),
-    (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
-    (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
-    (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
-])
-def test_bad_arguments_end_the_command_at_once(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["ablate", "--seeds", "abc"], "'abc' is not a seed or a range"),
+        (["ablate", "--seeds", "-3"], "'-3' is not a seed or a range"),
+        (["ablate", "--seeds", "1-2-3"], "'1-2-3' is not a seed or a range"),
+        (["ablate", "--seeds", "5-1"], "the range '5-1' is empty"),
+        (["ablate", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+        (["ablate", "--grid", "fusion=nope"], "invalid fusion='nope' \\(registered fusions: attention, sum\\)"),
+        (["ablate", "--grid", "interval=0"], "invalid interval=0"),
+        (["ablate", "--grid", "colour=red"], "'colour' is not a fine-tuning setting"),
+        (["ablate", "--grid", "recipe=fast"], "no recipe 'fast'"),
+        (["ablate", "--grid", "interval=10", "--quick"], "--grid and --quick each choose the grid"),
+        (["ablate", "--grid", "interval=10,20", "--versus", "interval=5"], "'interval=5' is not a configuration"),
+        (["ablate", "--set", "lr=fast"], "setting 'lr': 'fast' is not a float"),
+        (["eval", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
+        (["eval", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
+        (["eval", "--seeds", "2-1"], "the range '2-1' is empty"),
+        (["eval", "--workers", "0"], "--workers: '0' is not an integer >= 1"),
+        (
+            ["eval", "--csv", "/nonexistent-folder/rows.csv"],
+            "--csv: /nonexistent-folder/rows.csv: its folder /nonexistent-folder does not exist",
+        ),
+        (["openloop", "--adapter", "wrongdir"], "--adapter: wrongdir: no such folder"),
+        (["openloop", "--seeds", "5-1"], "the range '5-1' is empty"),
+        (["finetune", "--set", "history=later"], "invalid history='later'"),
+        (["finetune", "--epochs", "-1"], "--epochs: '-1' is not an integer >= 1"),
+        (["finetune", "--set", "comfort_weight=nan"], "invalid comfort_weight=nan"),
+        (["finetune", "--set", "speed_weight=-1"], "invalid speed_weight=-1"),
+        (["finetune", "--set", "lr=0"], "invalid lr=0"),
+        (["finetune", "--set", "adapter_dropout=1.5"], "invalid adapter_dropout=1.5"),
+        (["finetune", "--set", "speed_warped=1"], "'speed_warped' is not a fine-tuning setting"),
+        (["finetune", "--set", "interval"], "--set 'interval': expected key=value"),
+        (["finetune", "--recipe", "fast"], "invalid choice: 'fast'"),
+        (["finetune", "--decoder-layers", "0"], "--decoder-layers: '0' is not an integer >= 1"),
+        (["finetune", "--comfort", "loud"], "invalid choice: 'loud'"),
+        (["finetune", "--set", "finetune_seeds=x"], "'x' is not a seed or a range"),
+        (["finetune", "--set", "finetune_types=nowhere"], "finetune_types='nowhere' names no scenario type"),
+        (["ablate", "--weights", "/nonexistent.safetensors"], "--weights: /nonexistent.safetensors: no such file"),
+        (["train-backbone", "--lr", "0"], "--lr: '0' is not a number > 0"),
+        (["train-backbone", "--set", "ref_features"], "--set: expected FIELD=VALUE"),
+        (["train-backbone", "--set", "width=64"], "--set: PlutoConfig has no field 'width'; its fields: d, heads"),
+        (["train-backbone", "--set", "d=wide"], "--set: d=wide: invalid literal for int"),
+        (
+            ["train-backbone", "--set", "ref_features=curved"],
+            "--set: ref_features must be one of \\['pose', 'relative'\\], got 'curved'",
+        ),
+        (
+            ["train-backbone", "--set", "trajectory_frame=frenet"],
+            "--set: trajectory_frame must be one of \\['ego', 'reference'\\], got 'frenet'",
+        ),
+        (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
+        (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
+        (["demo", "--set", "epochs=0"], "invalid epochs=0"),
+        (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
+    ],
+)
+def test_bad_arguments_end_the_command_at_once(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
     import re
 
     line = fails(argv, capsys)
     assert re.search(message, line), line
 
 
-def test_an_output_folder_with_foreign_files_is_refused_before_training(tmp_path: Path,
-                                                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_an_output_folder_with_foreign_files_is_refused_before_training(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     (tmp_path / "notes.txt").write_text("precious")
     line = fails(["finetune", "--out", str(tmp_path)], capsys)
     assert "holds files this command does not write (notes.txt)" in line
@@ -92,8 +104,12 @@ def test_eval_writes_every_scenario_to_a_new_csv(tmp_path: Path, capsys: pytest.
     main(["eval", "--types", "following_lane_with_lead", "--seeds", "0", "--workers", "1", "--csv", str(path)])
     printed = capsys.readouterr().out
     rows = list(csv.DictReader(path.open()))
-    assert [(r["planner"], r["mode"]) for r in rows] == [("expert", "NR"), ("expert", "R"), ("backbone", "NR"),
-                                                          ("backbone", "R")]
+    assert [(r["planner"], r["mode"]) for r in rows] == [
+        ("expert", "NR"),
+        ("expert", "R"),
+        ("backbone", "NR"),
+        ("backbone", "R"),
+    ]
     assert {r["scenario"] for r in rows} == {"following_lane_with_lead-0"}
     for row in rows:  # the printed table's score is the one scenario's score
         assert f"| {row['planner']} | {row['mode']} | 1 | {100 * float(row['score']):.2f} |" in printed
@@ -112,9 +128,10 @@ def test_a_corrupt_adapter_is_refused_before_driving(tmp_path: Path, capsys: pyt
     assert "adapter_config.json is not valid JSON" in line
 
 
-def test_errors_after_parsing_are_one_line_unless_debugging(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    import stplug.recipes.evaluate as evaluate
+def test_errors_after_parsing_are_one_line_unless_debugging(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import stplug.recipes.evaluation as evaluate
 
     def broken(*_: object, **__: object) -> None:
         raise FileNotFoundError(f"{tmp_path}/gone.npz: no such file")
@@ -127,8 +144,9 @@ def test_errors_after_parsing_are_one_line_unless_debugging(tmp_path: Path, monk
         main(["eval", "--seeds", "0"])
 
 
-@pytest.mark.parametrize(("text", "seeds"), [("0-3", [0, 1, 2, 3]), ("0,3,5", [0, 3, 5]), ("7", [7]),
-                                             ("0-2,7", [0, 1, 2, 7]), (" 4 ", [4])])
+@pytest.mark.parametrize(
+    ("text", "seeds"), [("0-3", [0, 1, 2, 3]), ("0,3,5", [0, 3, 5]), ("7", [7]), ("0-2,7", [0, 1, 2, 7]), (" 4 ", [4])]
+)
 def test_seed_lists(text: str, seeds: list[int]) -> None:
     assert parse_seeds(text) == seeds
 
@@ -147,19 +165,23 @@ def test_a_recorded_command_reads_back_as_the_same_arguments(argv: list[str]) ->
 
 def test_a_label_with_a_space_is_recorded_quoted() -> None:
     assert command_line("stplug ablate", ["--versus", "perception_occlusion=false interval=20"]) == (
-        "stplug ablate --versus 'perception_occlusion=false interval=20'")
+        "stplug ablate --versus 'perception_occlusion=false interval=20'"
+    )
     assert command_line("stplug demo", []) == "stplug demo"
 
 
 def test_eval_in_worker_processes_matches_one_process(tmp_path: Path) -> None:
     """`stplug eval --workers 2` deals the scenarios to two processes: the same rows, in the same order."""
-    from stplug.recipes.registry import DrivenPlanner, get_backbone
+    from stplug.recipes.backbone import DrivenPlanner, get_backbone
     from stplug.recipes.workers import evaluate_in_workers
     from stplug.sim import ExpertPlanner, generate_log, make_scenario
     from stplug.sim.report import evaluate
 
-    logs = [generate_log(make_scenario(t, s, duration=1.0)) for t in ("following_lane_with_lead", "starting_left_turn")
-            for s in (0, 1)]
+    logs = [
+        generate_log(make_scenario(t, s, duration=1.0))
+        for t in ("following_lane_with_lead", "starting_left_turn")
+        for s in (0, 1)
+    ]
     planners = {"expert": ExpertPlanner, "backbone": DrivenPlanner("pluto", get_backbone("pluto").weights)}
     here = evaluate(planners, logs, progress=False)
     there = evaluate_in_workers(planners, logs, 2)
@@ -187,26 +209,53 @@ def test_config_fields_are_set_from_text_as_their_own_type() -> None:
         flag: bool = False
         scale: float = 1  # declared a float, an int by default: set as a float
 
-    assert with_fields(Config(), [("layers", "4"), ("rate", "0.25"), ("kind", "relative"), ("flag", "yes"),
-                                  ("scale", "0.5")]) == Config(4, 0.25, "relative", True, 0.5)
+    assert with_fields(
+        Config(), [("layers", "4"), ("rate", "0.25"), ("kind", "relative"), ("flag", "yes"), ("scale", "0.5")]
+    ) == Config(4, 0.25, "relative", True, 0.5)
     assert with_fields(Config(), []) == Config()
-    for pair, message in [(("layers", "2.5"), "layers=2.5: invalid literal for int"),
-                          (("rate", "nan"), "rate=nan: expected a finite number"),
-                          (("flag", "maybe"), "flag=maybe: expected one of 1, true"),
-                          (("depth", "3"), "Config has no field 'depth'; its fields: layers, rate, kind, flag, scale")]:
+    for pair, message in [
+        (("layers", "2.5"), "layers=2.5: invalid literal for int"),
+        (("rate", "nan"), "rate=nan: expected a finite number"),
+        (("flag", "maybe"), "flag=maybe: expected one of 1, true"),
+        (("depth", "3"), "Config has no field 'depth'; its fields: layers, rate, kind, flag, scale"),
+    ]:
         with pytest.raises(ValueError, match=message):
             with_fields(Config(), [pair])
 
 
 def test_train_backbone_sets_a_config_field_of_the_preset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from stplug.backbones.pluto.files import load_planner
+    from stplug.backbones.pluto.checkpoint import load_planner
 
     out = tmp_path / "relative.safetensors"
-    main(["train-backbone", "--preset", "tiny", "--types", "following_lane_with_lead", "--seeds", "100",
-          "--epochs", "1", "--perturbed", "0", "--set", "ref_features=relative", "--set", "modes=3",
-          "--set", "trajectory_frame=reference", "--out", str(out)])
+    main(
+        [
+            "train-backbone",
+            "--preset",
+            "tiny",
+            "--types",
+            "following_lane_with_lead",
+            "--seeds",
+            "100",
+            "--epochs",
+            "1",
+            "--perturbed",
+            "0",
+            "--set",
+            "ref_features=relative",
+            "--set",
+            "modes=3",
+            "--set",
+            "trajectory_frame=reference",
+            "--out",
+            str(out),
+        ]
+    )
     assert f"wrote {out}" in capsys.readouterr().out
     planner = load_planner(out)
     assert (planner.cfg.ref_features, planner.cfg.modes, planner.cfg.trajectory_frame, planner.cfg.d) == (
-        "relative", 3, "reference", 32)  # the rest: tiny's
+        "relative",
+        3,
+        "reference",
+        32,
+    )  # the rest: tiny's
     assert planner.ref_encoder.point[0].in_features == 6

@@ -9,19 +9,17 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
-from stplug.backbones.pluto.files import SHIPPED_SMALL
-from stplug.backbones.pluto.files import load_planner
+from stplug.backbones.pluto.checkpoint import SHIPPED_SMALL, load_planner
 
 MAX_SHIPPED_BYTES = 5 * 2**20
 
 
 def test_shipped_weights_load_and_plan_a_valid_trajectory() -> None:
     assert SHIPPED_SMALL.is_file() and SHIPPED_SMALL.stat().st_size < MAX_SHIPPED_BYTES
-    from stplug.backbones.pluto.planner import PlutoSimPlanner
-    from stplug.sim import generate_log, make_scenario
-
     from stplug.backbones.pluto import SMALL
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
+
+    from stplug.sim import generate_log, make_scenario
 
     planner = load_planner(SHIPPED_SMALL)
     assert planner.cfg.d == 64 and not planner.training
@@ -37,12 +35,24 @@ def test_shipped_weights_load_and_plan_a_valid_trajectory() -> None:
 def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
     out = tmp_path / "report"
-    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--quick", "--out", str(out)],
-                          env=env, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [sys.executable, "-m", "stplug", "demo", "--quick", "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
-    planners = ("log_replay", "idm", "expert", "backbone", "backbone+adapter", "adapter_no_history",
-                "backbone_no_acceleration")  # the default adapters do not see the acceleration: the backbone so, too
+    planners = (
+        "log_replay",
+        "idm",
+        "expert",
+        "backbone",
+        "backbone+adapter",
+        "adapter_no_history",
+        "backbone_no_acceleration",
+    )  # the default adapters do not see the acceleration: the backbone so, too
     for planner in planners:
         assert f"| {planner} | NR |" in table and f"| {planner} | R |" in table
     assert "adapter - backbone" in table and "adapter - adapter without history" in table
@@ -57,22 +67,44 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     assert (out / "adapter" / "adapter_config.json").is_file()
     assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
     assert "trainable params:" in done.stdout
+    printed = done.stdout.splitlines()  # the headline, not the full tables: those are in the report
+    assert printed[-1] == f"report: {out / 'closed_loop.md'} (full tables; every scenario in closed_loop.csv)"
+    assert any(line.startswith("backbone+adapter ") for line in printed)
+    assert any(line.startswith("reactive: adapter - backbone = ") for line in printed)
+    assert "## Per scenario type" not in done.stdout and len(printed) < 40
 
 
 def test_finetune_stage_writes_an_adapter_that_loads_and_differs_from_the_backbone(tmp_path: Path) -> None:
     import json
 
     import torch
+    from stplug.backbones.pluto.planner import PlutoSimPlanner
 
     import stplug
-    from stplug.backbones.pluto.planner import PlutoSimPlanner
     from stplug.sim import generate_log, make_scenario
 
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"))
     out = tmp_path / "tuned"
-    done = subprocess.run([sys.executable, "-m", "stplug", "finetune", "--types", "following_lane_with_lead",
-                           "--finetune-seeds", "200", "--epochs", "1", "--out", str(out)],
-                          env=env, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "stplug",
+            "finetune",
+            "--set",
+            "finetune_types=following_lane_with_lead",
+            "--set",
+            "finetune_seeds=200",
+            "--epochs",
+            "1",
+            "--out",
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     assert len(json.loads((out / "training.json").read_text())) == 1
     model = stplug.load_adapter(load_planner(SHIPPED_SMALL), out / "adapter")
@@ -85,9 +117,10 @@ def test_finetune_stage_writes_an_adapter_that_loads_and_differs_from_the_backbo
 
 
 def test_shipped_pgp_weights_load_and_plan() -> None:
-    from stplug.backbones.pgp.files import SHIPPED_SMALL as PGP_WEIGHTS
-    from stplug.backbones.pgp.files import load_planner as load_pgp
+    from stplug.backbones.pgp.checkpoint import SHIPPED_SMALL as PGP_WEIGHTS
+    from stplug.backbones.pgp.checkpoint import load_planner as load_pgp
     from stplug.backbones.pgp.planner import PGPSimPlanner
+
     from stplug.sim import generate_log, make_scenario
 
     assert PGP_WEIGHTS.is_file() and PGP_WEIGHTS.stat().st_size < MAX_SHIPPED_BYTES
@@ -101,15 +134,24 @@ def test_shipped_pgp_weights_load_and_plan() -> None:
 def test_pgp_demo_quick_writes_the_commonroad_table(tmp_path: Path) -> None:
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
     out = tmp_path / "report"
-    files = sorted(str(p) for p in (Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad").glob("*.xml"))
-    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--backbone", "pgp", "--quick", "--out", str(out),
-                           "--files", *files[:1]], env=env, capture_output=True, text=True, timeout=900)
+    from stplug.sim.commonroad import bundled_files
+
+    files = [str(f) for f in bundled_files()]
+    assert len(files) == 4  # shipped with the package
+    done = subprocess.run(
+        [sys.executable, "-m", "stplug", "demo", "--backbone", "pgp", "--quick", "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
     for planner in ("CA", "N-CA", "PGP", "L-PGP"):
         assert f"| {planner} | R | 3 |" in table
     assert "DIST: L-PGP - PGP" in table and "JERK: L-PGP - PGP" in table and "exact two-sided binomial" in table
-    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 4 * (3 + (1 if files else 0))
+    assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 4 * (3 + 1)  # --quick: the first shipped file
+    assert done.stdout.splitlines()[-1] == f"report: {out / 'closed_loop.md'} (every scene in closed_loop.csv)"
     config = json.loads((out / "adapter" / "adapter_config.json").read_text())
     assert config["config"]["train_modules"] == ["decoder"]
     assert (out / "backbone_vs_adapter.gif").is_file()

@@ -22,8 +22,15 @@ def _load_script():  # type: ignore[no-untyped-def]
 
 def _torchrun(out: Path) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-               str(SCRIPT), str(out)]
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node=2",
+        str(SCRIPT),
+        str(out),
+    ]
     return subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
 
 
@@ -45,7 +52,6 @@ def test_two_processes_match_one(tmp_path: Path, torchrun_attempts) -> None:  # 
     update = float(single["adapter.out.weight"].abs().max())  # this layer starts at zero
     assert update > 1e-3, "the run did not train"
     assert worst <= 1e-4 and worst <= 0.01 * update, f"largest difference {worst} (update {update})"
-
 
 
 ABORTED = "Root Cause (first observed failure):\n  rank      : 1 (local_rank: 1)\n  exitcode  : -6 (pid: 18668)\n"

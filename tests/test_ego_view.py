@@ -53,14 +53,17 @@ def test_the_acceleration_is_hidden_in_every_frame_and_nothing_else_changes(log)
 def test_the_drivers_perception_puts_it_after_the_objects() -> None:
     assert perception_at(None, False, True) == EgoAccelerationHidden()
     assert perception_at(None, False, False) is None
-    assert perception_at(0.3, True, True) == Perceptions((LineOfSight(), PerceptionDropout(0.3), EgoAccelerationHidden()))
+    assert perception_at(0.3, True, True) == Perceptions(
+        (LineOfSight(), PerceptionDropout(0.3), EgoAccelerationHidden())
+    )
 
 
 def test_the_pluto_features_lose_exactly_their_acceleration_channel(log) -> None:
     """The option gives what the scratch patch of the twenty-third session measured (ego_state channel 4 set to 0),
     and the frozen backbone reads that channel (its plan changes)."""
     from stplug.backbones.pluto.features import build_features
-    from stplug.recipes.registry import get_backbone
+
+    from stplug.recipes.backbone import get_backbone
 
     obs = log.observation(log.start + 10)
     shown, hidden = build_features(obs), build_features(EgoAccelerationHidden().observe(obs))
@@ -84,8 +87,9 @@ def test_the_planner_is_shown_no_acceleration_in_closed_loop_and_the_world_keeps
     assert np.abs(np.asarray(rollout.ego.acc)).max() > 0.1  # the tracked ego accelerates all the same
     plain = Recorder()
     run_closed_loop([log], plain, reactive=False)
-    np.testing.assert_array_equal(np.asarray(run_closed_loop([log], Recorder(), reactive=False)[0].ego.array),
-                                  np.asarray(rollout.ego.array))  # the drive is the world's: only the view differs
+    np.testing.assert_array_equal(
+        np.asarray(run_closed_loop([log], Recorder(), reactive=False)[0].ego.array), np.asarray(rollout.ego.array)
+    )  # the drive is the world's: only the view differs
     assert any(np.abs(obs.ego.acc).max() > 0.1 for obs in plain.seen)
 
 
@@ -107,11 +111,18 @@ def test_fine_tuning_samples_show_it_present_and_past(monkeypatch: pytest.Monkey
     states, targets = {}, {}
     for hide in (False, True):
         built.clear()
-        finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", hide_ego_acceleration=hide),
-                         tmp_path / f"h{hide}", ["starting_left_turn"], duration=2.0, progress=False)
+        finetune_adapter(
+            FinetuneSettings(epochs=1, finetune_seeds="100", hide_ego_acceleration=hide),
+            tmp_path / f"h{hide}",
+            ["starting_left_turn"],
+            duration=2.0,
+            progress=False,
+        )
         samples = built[0]
-        states[hide] = (np.stack([s["inputs"]["ego_state"] for s in samples]),
-                        np.stack([s["past"][-10]["ego_state"] for s in samples]))
+        states[hide] = (
+            np.stack([s["inputs"]["ego_state"] for s in samples]),
+            np.stack([s["past"][-10]["ego_state"] for s in samples]),
+        )
         targets[hide] = torch.stack([s["target"] for s in samples])
     torch.testing.assert_close(targets[True], targets[False])  # the expert's future is the target either way
     for hide in (False, True):  # the adapter's folder says how it was shown its observations
@@ -123,30 +134,11 @@ def test_fine_tuning_samples_show_it_present_and_past(monkeypatch: pytest.Monkey
         np.testing.assert_array_equal(np.delete(hidden, 4, axis=1), np.delete(shown, 4, axis=1))
 
 
-def test_self_rollout_history_is_driven_and_sampled_without_the_acceleration(monkeypatch: pytest.MonkeyPatch,
-                                                                               tmp_path, log) -> None:
-    from stplug.recipes.finetune import FinetuneSettings, self_rollout_data_set, self_rollout_samples
-    from stplug.recipes.registry import get_backbone
-    from stplug.utils import cache_dir
-
-    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
-    backbone = get_backbone("pluto")
-    made = {hide: self_rollout_samples(backbone, backbone.weights, [log], (-10,), hide_ego_acceleration=hide)
-            for hide in (False, True)}
-    assert len(list(cache_dir("self_rollout").glob("*.npz"))) == 2  # two closed loops, cached apart
-    for hide, samples in made.items():
-        accelerations = np.array([[s["inputs"]["ego_state"][4], s["past"][-10]["ego_state"][4]] for s in samples])
-        assert np.all(accelerations == 0) if hide else np.abs(accelerations).max() > 0.1
-    drives = [torch.stack([s["target"] for s in made[hide]]) for hide in (False, True)]
-    assert drives[0].shape != drives[1].shape or not torch.equal(*drives)  # the backbone drove another way
-    assert self_rollout_data_set(FinetuneSettings(history="self-rollout")) != self_rollout_data_set(
-        FinetuneSettings(history="self-rollout", hide_ego_acceleration=False))
-
-
 def test_eval_and_the_demo_show_the_learned_rows_no_acceleration_and_the_expert_its_own(
-        monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+    monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
     import stplug.recipes.demo as demo
-    import stplug.recipes.evaluate as evaluate
+    import stplug.recipes.evaluation as evaluate
     from stplug.sim import ExpertPlanner
 
     given: dict[str, object] = {}
@@ -161,10 +153,10 @@ def test_eval_and_the_demo_show_the_learned_rows_no_acceleration_and_the_expert_
     assert "acceleration as 0" in capsys.readouterr().out
     monkeypatch.setattr(demo, "evaluate", lambda planners, *_, **__: given.update(planners) or [])
     monkeypatch.setattr(demo, "cached_logs", lambda *_, **__: [])
-    demo.learned_rows("backbone", "pluto", "weights.safetensors", None, [], 1.0, True, None, None, False, True)
+    demo.learned_rows("backbone", "pluto", "weights.safetensors", None, [], 1.0, True, None, False, True)
     assert given["backbone"].hide_ego_acceleration  # type: ignore[attr-defined]
     with pytest.raises(SystemExit):  # the CommonRoad demo does not drive so: refused, not ignored
-        demo.main(["--backbone", "pgp", "--hide-ego-acceleration", "--quick"])
+        demo.main(["--backbone", "pgp", "--set", "hide_ego_acceleration=yes", "--quick"])
 
 
 def test_ablate_keys_records_and_drives_it(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -174,10 +166,13 @@ def test_ablate_keys_records_and_drives_it(tmp_path, monkeypatch: pytest.MonkeyP
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(TYPES, (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, TYPES, "sha").key() == "b671ff7e097ddbc6"  # as before
     hidden = dataclasses.replace(plain, hide_ego_acceleration=True)
-    keys = {Run(FinetuneSettings(hide_ego_acceleration=fine), seen, TYPES, "sha", fine_tune=tuned).key()
-            for fine in (False, True) for seen in (plain, hidden) for tuned in (True, False)}
+    keys = {
+        Run(FinetuneSettings(hide_ego_acceleration=fine), seen, TYPES, "sha", fine_tune=tuned).key()
+        for fine in (False, True)
+        for seen in (plain, hidden)
+        for tuned in (True, False)
+    }
     assert len(keys) == 5  # a backbone run ignores its settings, an adapter fine-tuned so is driven so: 5 of 8 differ
 
     tuned: list[FinetuneSettings] = []
@@ -189,10 +184,13 @@ def test_ablate_keys_records_and_drives_it(tmp_path, monkeypatch: pytest.MonkeyP
 
     monkeypatch.setattr(ablate, "finetune_adapter", finetune_adapter)
     monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
-    monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
+    monkeypatch.setattr(
+        report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or []
+    )
     settings = FinetuneSettings(hide_ego_acceleration=True)
-    record = json.loads(ablate.execute(Run(settings, hidden, TYPES, "sha"), tmp_path, "test", tmp_path / "adapters")
-                        .read_text())
+    record = json.loads(
+        ablate.execute(Run(settings, hidden, TYPES, "sha"), tmp_path, "test", tmp_path / "adapters").read_text()
+    )
     assert tuned == [settings] and record["settings"]["hide_ego_acceleration"] is True
     assert record["evaluation"]["hide_ego_acceleration"] is True
     assert isinstance(driven[0], Occluded) and driven[0].perception == EgoAccelerationHidden()  # type: ignore[attr-defined]
@@ -215,7 +213,7 @@ def test_an_adapter_fine_tuned_without_the_acceleration_is_driven_without_it_and
 def test_an_adapter_folder_says_it_was_fine_tuned_so_and_every_driver_shows_it_so(tmp_path) -> None:
     import stplug
     from stplug.config import ConfigError, STConfig
-    from stplug.recipes.registry import get_backbone
+    from stplug.recipes.backbone import get_backbone
     from stplug.sim.ego_view import VIEW, hides_ego_acceleration
 
     backbone = get_backbone("pluto")
@@ -235,37 +233,23 @@ def test_an_adapter_folder_says_it_was_fine_tuned_so_and_every_driver_shows_it_s
 
 
 def test_demo_quick_with_the_acceleration_shown_drives_every_row_as_before(tmp_path) -> None:
-    """The default hides it (tests/test_demo.py); ``--no-hide-ego-acceleration`` is the demo before 2026-12-24."""
+    """The default recipe hides it (tests/test_demo.py); ``--set hide_ego_acceleration=no`` shows it."""
     import os
     import subprocess
     import sys
 
     env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
     out = tmp_path / "report"
-    done = subprocess.run([sys.executable, "-m", "stplug", "demo", "--quick", "--no-hide-ego-acceleration",
-                           "--out", str(out)], env=env, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [sys.executable, "-m", "stplug", "demo", "--quick", "--set", "hide_ego_acceleration=no", "--out", str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     table = (out / "closed_loop.md").read_text()
     assert "| backbone+adapter | R |" in table and "backbone_no_acceleration" not in table
     assert "shown as 0" not in table  # the report's opening says nothing of it
     for folder in (out / "adapter", out / "no_history" / "adapter"):
         assert json.loads((folder / "adapter_config.json").read_text())["config"]["observation_views"] == []
-
-
-def test_speed_warped_copies_are_shown_without_the_acceleration_too(log) -> None:
-    """A warped copy's ego is its own (another speed and acceleration), seen through the log's perception as the
-    logged samples are: with the acceleration hidden, its acceleration is hidden too, its speed is still the copy's."""
-    from stplug.recipes.registry import get_backbone
-    from stplug.sim.perception import occluded_logs
-
-    backbone = get_backbone("pluto")
-    shown = backbone.samples([log], (-10,), 0, "own", speed_warped=1)
-    hidden = backbone.samples(occluded_logs([log], EgoAccelerationHidden()), (-10,), 0, "own", speed_warped=1)
-    assert len(shown) == len(hidden) and len(shown) % 2 == 0  # a logged sample, then its warped copy
-    for a, b in zip(shown, hidden):
-        for state_a, state_b in ((a["inputs"]["ego_state"], b["inputs"]["ego_state"]),
-                                 (a["past"][-10]["ego_state"], b["past"][-10]["ego_state"])):
-            assert state_b[4] == 0
-            np.testing.assert_array_equal(np.delete(state_b, 4), np.delete(state_a, 4))
-        torch.testing.assert_close(a["target"], b["target"])
-    assert np.abs(np.array([s["inputs"]["ego_state"][4] for s in shown[1::2]])).max() > 0.1

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 import stplug
-from stplug.files import CONFIG_NAME, WEIGHTS_NAME
-from stplug.utils import atomic_folder
+from stplug.adapter_files import CONFIG_NAME, WEIGHTS_NAME
 from stplug.testing import max_abs_diff, randomise_adapter
 from stplug.toys import TINY, TOYS, Toy, ToySize
+from stplug.utils import atomic_folder
 
 
 def trained_model(toy: Toy, config: stplug.STConfig | None = None) -> stplug.STModel:
@@ -67,10 +67,15 @@ def test_adapter_for_another_backbone_is_rejected(tmp_path: Path) -> None:
     model = trained_model(TOYS["pluto"])
     model.save_adapter(tmp_path / "a")
     bigger = TOYS["pluto"].build(ToySize(d=32))
-    with pytest.raises(stplug.AdapterFileError, match=r"saved for another planner: d_model: adapter made for 16, this planner has 32.*module 'decoder'"):
+    with pytest.raises(
+        stplug.AdapterFileError,
+        match=r"saved for another planner: d_model: adapter made for 16, this planner has 32.*module 'decoder'",
+    ):
         stplug.load_adapter(bigger, tmp_path / "a")
     assert all(p.requires_grad for p in bigger.parameters())  # a failed load leaves the planner as it was
-    with pytest.raises(stplug.AdapterFileError, match="planner: adapter made for 'PlutoShaped', this planner has 'PlanTFShaped'"):
+    with pytest.raises(
+        stplug.AdapterFileError, match="planner: adapter made for 'PlutoShaped', this planner has 'PlanTFShaped'"
+    ):
         stplug.load_adapter(TOYS["plantf"].build(TINY), tmp_path / "a")
     with pytest.raises(stplug.TapError, match="'decoder' does not exist"):
         stplug.load_adapter(TOYS["single"].build(TINY), tmp_path / "a")
@@ -96,8 +101,9 @@ def test_corrupt_or_incomplete_folders_are_errors(tmp_path: Path) -> None:
 
 
 def test_missing_keys_are_named(tmp_path: Path) -> None:
-    from safetensors.torch import load_file, save_file
     import hashlib
+
+    from safetensors.torch import load_file, save_file
 
     model = trained_model(TOYS["pluto"])
     path = model.save_adapter(tmp_path / "a")
@@ -107,7 +113,7 @@ def test_missing_keys_are_named(tmp_path: Path) -> None:
     save_file(state, str(path / WEIGHTS_NAME))
     config = json.loads((path / CONFIG_NAME).read_text())
     config["weights_sha256"] = hashlib.sha256((path / WEIGHTS_NAME).read_bytes()).hexdigest()
-    config["config_sha256"] = stplug.files._config_digest(config)  # a consistent, deliberately edited folder
+    config["config_sha256"] = stplug.adapter_files._config_digest(config)  # a consistent, deliberately edited folder
     (path / CONFIG_NAME).write_text(json.dumps(config))
     with pytest.raises(stplug.AdapterFileError, match=f"missing keys: \\['{dropped}'\\]"):
         stplug.load_adapter(model.unload(), path)
@@ -136,8 +142,9 @@ def test_refuses_to_replace_a_folder_with_other_files(tmp_path: Path) -> None:
     assert (tmp_path / "results" / "notes.txt").read_text() == "precious"
 
 
-def test_a_crash_between_the_two_renames_is_rolled_back_and_the_error_raised(tmp_path: Path,
-                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_crash_between_the_two_renames_is_rolled_back_and_the_error_raised(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import os
 
     from stplug.utils import atomic
@@ -186,7 +193,7 @@ def _killed_mid_swap(tmp_path: Path, finished_tmp: bool) -> tuple[stplug.STModel
 @pytest.mark.parametrize("finished_tmp", [False, True])
 def test_loading_after_a_killed_save_recovers_the_folder(tmp_path: Path, finished_tmp: bool) -> None:
     model, path, old_weights, new_weights = _killed_mid_swap(tmp_path, finished_tmp)
-    with pytest.warns(stplug.files.AdapterFileWarning, match="finished" if finished_tmp else "restored"):
+    with pytest.warns(stplug.adapter_files.AdapterFileWarning, match="finished" if finished_tmp else "restored"):
         planner = TOYS["pluto"].build(TINY)
         planner.load_state_dict(model.planner.state_dict())  # the weights it was saved from: no weights warning
         stplug.load_adapter(planner, path)
@@ -221,13 +228,18 @@ def test_an_edited_config_is_caught_by_its_checksum(tmp_path: Path) -> None:
         stplug.load_adapter(TOYS["pluto"].build(TINY), path)
 
 
-@pytest.mark.parametrize(("field", "value", "message"), [
-    ("fingerprint", "abc", "fingerprint is str, expected dict"),
-    ("weights_sha256", None, "weights_sha256 is None, expected 64 hex digits"),
-    ("config", [1, 2], "config is list, expected dict"),
-    ("tap", 3, "tap is int, expected dict"),
-])
-def test_malformed_config_fields_are_adapter_file_errors(tmp_path: Path, field: str, value: object, message: str) -> None:
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("fingerprint", "abc", "fingerprint is str, expected dict"),
+        ("weights_sha256", None, "weights_sha256 is None, expected 64 hex digits"),
+        ("config", [1, 2], "config is list, expected dict"),
+        ("tap", 3, "tap is int, expected dict"),
+    ],
+)
+def test_malformed_config_fields_are_adapter_file_errors(
+    tmp_path: Path, field: str, value: object, message: str
+) -> None:
     model = trained_model(TOYS["pluto"])
     path = model.save_adapter(tmp_path / "a")
     data = json.loads((path / CONFIG_NAME).read_text())
@@ -241,8 +253,11 @@ def test_fingerprint_error_names_the_first_parameter_whose_shape_differs(tmp_pat
     model = trained_model(TOYS["pluto"])
     model.save_adapter(tmp_path / "a")
     wider = TOYS["pluto"].build(ToySize(d=32))
-    with pytest.raises(stplug.AdapterFileError, match=r"module 'decoder': parameter 'blocks.0.cross_attention.in_proj_bias' "
-                                                      r"has shape \(48,\) in the adapter's planner, \(96,\) here"):
+    with pytest.raises(
+        stplug.AdapterFileError,
+        match=r"module 'decoder': parameter 'blocks.0.cross_attention.in_proj_bias' "
+        r"has shape \(48,\) in the adapter's planner, \(96,\) here",
+    ):
         stplug.load_adapter(wider, tmp_path / "a")
 
 
@@ -253,7 +268,7 @@ def test_an_adapter_on_other_frozen_weights_of_the_same_shapes_warns(tmp_path: P
     data = json.loads((tmp_path / "a" / CONFIG_NAME).read_text())
     same = toy.build(TINY).eval()
     same.load_state_dict(model.planner.state_dict())
-    assert data["fingerprint"]["planner_sha256"] == stplug.files.frozen_weights_digest(same)
+    assert data["fingerprint"]["planner_sha256"] == stplug.adapter_files.frozen_weights_digest(same)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the weights it was fine-tuned on: no warning
         stplug.load_adapter(same, tmp_path / "a")
@@ -261,9 +276,12 @@ def test_an_adapter_on_other_frozen_weights_of_the_same_shapes_warns(tmp_path: P
     with torch.no_grad():
         for p in other.parameters():
             p.add_(0.01)
-    digest = stplug.files.frozen_weights_digest(other)
-    with pytest.warns(stplug.PlannerWeightsWarning, match=rf"frozen weights \(sha256 {digest[:12]}\.\.\.\) are not the ones "
-                                                          rf"the adapter was fine-tuned on \(sha256 {data['fingerprint']['planner_sha256'][:12]}"):
+    digest = stplug.adapter_files.frozen_weights_digest(other)
+    with pytest.warns(
+        stplug.PlannerWeightsWarning,
+        match=rf"frozen weights \(sha256 {digest[:12]}\.\.\.\) are not the ones "
+        rf"the adapter was fine-tuned on \(sha256 {data['fingerprint']['planner_sha256'][:12]}",
+    ):
         loaded = stplug.load_adapter(other, tmp_path / "a")
     assert loaded.adapter_state_dict().keys() == model.adapter_state_dict().keys()  # it still loads
 
@@ -272,10 +290,10 @@ def test_the_weights_digest_leaves_out_train_modules_and_sees_one_changed_value(
     toy = TOYS["pluto"]
     model = trained_model(toy, stplug.STConfig(train_modules=("trajectory_head",)))
     planner = model.planner
-    digest = stplug.files.frozen_weights_digest(planner, ("trajectory_head",))
+    digest = stplug.adapter_files.frozen_weights_digest(planner, ("trajectory_head",))
     with torch.no_grad():
         next(planner.trajectory_head.parameters()).add_(1.0)  # the adapter runs its own copy of this module
-    assert stplug.files.frozen_weights_digest(planner, ("trajectory_head",)) == digest
+    assert stplug.adapter_files.frozen_weights_digest(planner, ("trajectory_head",)) == digest
     model.save_adapter(tmp_path / "a")
     fresh = toy.build(TINY).eval()
     fresh.load_state_dict(planner.state_dict())
@@ -285,9 +303,12 @@ def test_the_weights_digest_leaves_out_train_modules_and_sees_one_changed_value(
         warnings.simplefilter("error")
         stplug.load_adapter(fresh, tmp_path / "a")
     name, value = next((n, v) for n, v in planner.state_dict().items() if not n.startswith("trajectory_head"))
-    changed = {**planner.state_dict(), name: value.clone().view(-1).index_fill_(0, torch.tensor([0]), 7.0).view_as(value)}
+    changed = {
+        **planner.state_dict(),
+        name: value.clone().view(-1).index_fill_(0, torch.tensor([0]), 7.0).view_as(value),
+    }
     fresh.load_state_dict(changed)
-    assert stplug.files.frozen_weights_digest(fresh, ("trajectory_head",)) != digest
+    assert stplug.adapter_files.frozen_weights_digest(fresh, ("trajectory_head",)) != digest
 
 
 def test_a_file_written_before_the_weights_digest_loads_without_a_warning(tmp_path: Path) -> None:
@@ -295,7 +316,7 @@ def test_a_file_written_before_the_weights_digest_loads_without_a_warning(tmp_pa
     path = model.save_adapter(tmp_path / "a")
     data = json.loads((path / CONFIG_NAME).read_text())
     del data["fingerprint"]["planner_sha256"]
-    data["config_sha256"] = stplug.files._config_digest(data)
+    data["config_sha256"] = stplug.adapter_files._config_digest(data)
     (path / CONFIG_NAME).write_text(json.dumps(data))
     other = TOYS["pluto"].build(TINY).eval()
     with torch.no_grad():
@@ -308,9 +329,9 @@ def test_a_file_written_before_the_weights_digest_loads_without_a_warning(tmp_pa
 
 def test_the_weights_digest_reads_zero_dim_buffers() -> None:
     norm = torch.nn.BatchNorm1d(3)  # num_batches_tracked: a 0-dim int64 buffer
-    digest = stplug.files.frozen_weights_digest(norm)
+    digest = stplug.adapter_files.frozen_weights_digest(norm)
     norm.num_batches_tracked += 1
-    assert stplug.files.frozen_weights_digest(norm) != digest
+    assert stplug.adapter_files.frozen_weights_digest(norm) != digest
 
 
 def test_a_file_with_the_earlier_digest_scheme_on_the_same_weights_loads_without_a_warning(tmp_path: Path) -> None:
@@ -320,10 +341,10 @@ def test_a_file_with_the_earlier_digest_scheme_on_the_same_weights_loads_without
     model = trained_model(toy, stplug.STConfig(train_modules=("trajectory_head",)))
     path = model.save_adapter(tmp_path / "a")
     data = json.loads((path / CONFIG_NAME).read_text())
-    legacy = stplug.files.legacy_frozen_weights_digest(model.planner, ("trajectory_head",))
+    legacy = stplug.adapter_files.legacy_frozen_weights_digest(model.planner, ("trajectory_head",))
     assert legacy != data["fingerprint"]["planner_sha256"]  # two schemes: the check must know both
     data["fingerprint"]["planner_sha256"] = legacy
-    data["config_sha256"] = stplug.files._config_digest(data)
+    data["config_sha256"] = stplug.adapter_files._config_digest(data)
     (path / CONFIG_NAME).write_text(json.dumps(data))
     same = toy.build(TINY).eval()
     same.load_state_dict(model.planner.state_dict())

@@ -63,7 +63,9 @@ def test_checkpoint_per_epoch_and_resume_matches_an_uninterrupted_run(tmp_path: 
 
     first = fresh()
     with pytest.raises(KeyboardInterrupt):
-        stplug.finetune(first, data(), interrupted, epochs=4, batch_size=16, checkpoint_dir=tmp_path / "r", progress=False)
+        stplug.finetune(
+            first, data(), interrupted, epochs=4, batch_size=16, checkpoint_dir=tmp_path / "r", progress=False
+        )
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["epoch-0001", "epoch-0002"]
     resumed = fresh()
     result = stplug.finetune(resumed, data(), epochs=4, batch_size=16, checkpoint_dir=tmp_path / "r", progress=False)
@@ -102,8 +104,9 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_good_epoch(tmp_path: Pa
     straight = fresh()
     stplug.finetune(straight, data(), epochs=4, batch_size=16, progress=False)
     with pytest.raises(KeyboardInterrupt):
-        stplug.finetune(fresh(), data(), _interrupted_after(3), epochs=4, batch_size=16, checkpoint_dir=tmp_path,
-                        progress=False)
+        stplug.finetune(
+            fresh(), data(), _interrupted_after(3), epochs=4, batch_size=16, checkpoint_dir=tmp_path, progress=False
+        )
     newest = tmp_path / "epoch-0003"
     if damage == "flip weights":
         blob = bytearray((newest / "adapter.safetensors").read_bytes())
@@ -127,34 +130,55 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_good_epoch(tmp_path: Pa
     assert all(torch.allclose(ws[k], wr[k], atol=1e-6) for k in ws)
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    ({"lr": 5e-4}, "lr: checkpoint 0.001, now 0.0005"),
-    ({"seed": 3}, "seed: checkpoint 0, now 3"),
-    ({"clip_norm": 1.0}, "clip_norm: checkpoint 5.0, now 1.0"),
-    ({"other_data": True}, "data: checkpoint"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"lr": 5e-4}, "lr: checkpoint 0.001, now 0.0005"),
+        ({"seed": 3}, "seed: checkpoint 0, now 3"),
+        ({"clip_norm": 1.0}, "clip_norm: checkpoint 5.0, now 1.0"),
+        ({"other_data": True}, "data: checkpoint"),
+    ],
+)
 def test_resuming_another_run_is_refused_unless_forced(tmp_path: Path, change: dict, message: str) -> None:
     with pytest.raises(KeyboardInterrupt):
-        stplug.finetune(fresh(), data(), _interrupted_after(1), epochs=2, batch_size=16, checkpoint_dir=tmp_path,
-                        progress=False)
+        stplug.finetune(
+            fresh(), data(), _interrupted_after(1), epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False
+        )
     other = dict(change)
     examples_ = examples(TOY, TINY, 48, seed=2, past_offset=-10) if other.pop("other_data", False) else data()
     with pytest.raises(ValueError, match=f"made by another run.*{message}"):
         stplug.finetune(fresh(), examples_, epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False, **other)
     with pytest.warns(stplug.training.finetuning.CheckpointWarning, match="resume='force'"):
-        result = stplug.finetune(fresh(), examples_, epochs=2, batch_size=16, checkpoint_dir=tmp_path, progress=False,
-                                 resume="force", **other)
+        result = stplug.finetune(
+            fresh(),
+            examples_,
+            epochs=2,
+            batch_size=16,
+            checkpoint_dir=tmp_path,
+            progress=False,
+            resume="force",
+            **other,
+        )
     assert [h["epoch"] for h in result.history] == [1, 2]
 
 
-@pytest.mark.parametrize(("argument", "value", "message"), [
-    ("clip_norm", -1.0, "clip_norm must be a number > 0"), ("clip_norm", 0.0, "clip_norm must be a number > 0"),
-    ("epochs", 1.5, "epochs must be an integer >= 1, got 1.5"), ("epochs", 0, "epochs must be an integer >= 1"),
-    ("batch_size", True, "batch_size must be an integer"), ("lr", float("nan"), "lr must be a number > 0"),
-    ("lr", -1e-3, "lr must be a number > 0"), ("weight_decay", -1.0, "weight_decay must be a number >= 0"),
-    ("warmup_epochs", -1, "warmup_epochs must be a number >= 0"), ("min_lr", 1.0, "min_lr .* cannot exceed lr"),
-    ("seed", -1, "seed must be an integer >= 0"), ("resume", "yes", "resume must be True, False or 'force'"),
-])
+@pytest.mark.parametrize(
+    ("argument", "value", "message"),
+    [
+        ("clip_norm", -1.0, "clip_norm must be a number > 0"),
+        ("clip_norm", 0.0, "clip_norm must be a number > 0"),
+        ("epochs", 1.5, "epochs must be an integer >= 1, got 1.5"),
+        ("epochs", 0, "epochs must be an integer >= 1"),
+        ("batch_size", True, "batch_size must be an integer"),
+        ("lr", float("nan"), "lr must be a number > 0"),
+        ("lr", -1e-3, "lr must be a number > 0"),
+        ("weight_decay", -1.0, "weight_decay must be a number >= 0"),
+        ("warmup_epochs", -1, "warmup_epochs must be a number >= 0"),
+        ("min_lr", 1.0, "min_lr .* cannot exceed lr"),
+        ("seed", -1, "seed must be an integer >= 0"),
+        ("resume", "yes", "resume must be True, False or 'force'"),
+    ],
+)
 def test_every_numeric_argument_is_validated_by_name(argument: str, value: object, message: str) -> None:
     with pytest.raises(ValueError, match=f"finetune\\(\\): {message}"):
         stplug.finetune(fresh(), data(8), progress=False, **{argument: value})
@@ -162,8 +186,9 @@ def test_every_numeric_argument_is_validated_by_name(argument: str, value: objec
 
 def test_nan_in_a_masked_target_step_does_not_reach_the_loss() -> None:
     clean = data(32)
-    poisoned = [dict(e, target=e["target"].clone(), target_mask=torch.ones(len(e["target"]), dtype=torch.bool))
-                for e in clean]
+    poisoned = [
+        dict(e, target=e["target"].clone(), target_mask=torch.ones(len(e["target"]), dtype=torch.bool)) for e in clean
+    ]
     reference = [dict(e, target_mask=p["target_mask"].clone()) for e, p in zip(clean, poisoned)]
     for e, r in zip(poisoned, reference):
         e["target"][-2:] = float("nan")

@@ -17,8 +17,17 @@ from stplug.training import distributed
 
 # two short fine-tunings on two logs (62 samples, 2 steps an epoch); no adapter dropout, so that the
 # two processes' halves of each batch compute what one process computes for the whole batch
-ARGS = ["finetune", "--types", "following_lane_with_lead", "--finetune-seeds", "100-101", "--epochs", "2",
-        "--adapter-dropout", "0"]
+ARGS = [
+    "finetune",
+    "--set",
+    "finetune_types=following_lane_with_lead",
+    "--set",
+    "finetune_seeds=100-101",
+    "--epochs",
+    "2",
+    "--set",
+    "adapter_dropout=0",
+]
 
 
 def _launch(command: list[str], cache: Path) -> subprocess.CompletedProcess[str]:
@@ -35,9 +44,21 @@ def _succeeded(done: subprocess.CompletedProcess[str]) -> subprocess.CompletedPr
 def test_two_processes_fine_tune_as_one(tmp_path: Path, torchrun_attempts) -> None:  # type: ignore[no-untyped-def]
     def two_processes(attempt: int) -> subprocess.CompletedProcess[str]:
         # an empty cache: the main rank writes the logs while the other waits, then reads them
-        return _launch([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-                        "-m", "stplug", *ARGS, "--out", str(tmp_path / f"two-{attempt}")],
-                       tmp_path / f"cache-{attempt}")
+        return _launch(
+            [
+                sys.executable,
+                "-m",
+                "torch.distributed.run",
+                "--standalone",
+                "--nproc_per_node=2",
+                "-m",
+                "stplug",
+                *ARGS,
+                "--out",
+                str(tmp_path / f"two-{attempt}"),
+            ],
+            tmp_path / f"cache-{attempt}",
+        )
 
     two = _succeeded(torchrun_attempts(two_processes))
     two_out = Path(two.args[-1])
@@ -48,7 +69,7 @@ def test_two_processes_fine_tune_as_one(tmp_path: Path, torchrun_attempts) -> No
     assert two.stderr.count("fine-tuning logs") == 1, two.stderr[-2000:]  # ... and shows the logs' progress
     assert sorted(p.name for p in two_out.iterdir()) == ["adapter", "checkpoints", "training.json"]
     config = json.loads((two_out / "adapter" / "adapter_config.json").read_text())["config"]
-    assert config["dropout"] == 0.0  # --adapter-dropout is the adapter's STConfig.dropout
+    assert config["dropout"] == 0.0  # adapter_dropout is the adapter's STConfig.dropout
     a = load_file(str(two_out / "adapter" / "adapter.safetensors"))
     b = load_file(str(tmp_path / "one" / "adapter" / "adapter.safetensors"))
     assert set(a) == set(b)
@@ -85,8 +106,9 @@ def test_device_words(monkeypatch: pytest.MonkeyPatch) -> None:
         distributed.process_device("cuda:3")
 
 
-def test_device_refused_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_device_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for word, expected in (("cuda", "torch sees no GPU"), ("gpu", "expected one of")):
         with pytest.raises(SystemExit) as stopped:
@@ -103,8 +125,9 @@ def test_adapter_dropout_setting() -> None:
         finetune.FinetuneSettings(adapter_dropout=1.0)
 
 
-def test_other_commands_refuse_to_run_under_torchrun(monkeypatch: pytest.MonkeyPatch,
-                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_other_commands_refuse_to_run_under_torchrun(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     from stplug.recipes import cli
 
     monkeypatch.setenv("WORLD_SIZE", "2")

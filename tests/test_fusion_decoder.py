@@ -6,9 +6,9 @@ import pytest
 import torch
 
 import stplug
-from stplug.adapter import STAdapter
 from stplug.decoder import SpatioTemporalDecoder
 from stplug.fusion import FUSIONS, AttentionFusion, Fusion, SumFusion, build_fusion
+from stplug.st_adapter import STAdapter
 
 D = 8
 
@@ -21,7 +21,7 @@ def test_sum_fusion_is_proj_of_concat_with_sum_of_valid_slots() -> None:
     assert torch.allclose(fusion(q0, slots, missing), expected, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["sum", "attention", "difference"])
+@pytest.mark.parametrize("name", ["sum", "attention"])
 def test_missing_slots_do_not_matter(name: str) -> None:
     fusion = build_fusion(D, stplug.STConfig(fusion=name, interval=5, window=20, heads=2)).eval()
     q0, slots = torch.randn(6, D), torch.randn(6, 4, D)
@@ -116,26 +116,3 @@ def test_adapter_is_zero_initialised_and_keeps_padded_positions() -> None:
     padding[:, 1] = True
     out = adapter(q, q, padding, slots, missing, None, None)
     assert torch.equal(out[:, 1], q[:, 1]) and not torch.allclose(out[:, 0], q[:, 0])
-
-
-def test_difference_fusion_sees_the_change_since_the_valid_past_slots() -> None:
-    from stplug.fusion import DifferenceFusion
-
-    fusion = DifferenceFusion(D, stplug.STConfig(fusion="difference", interval=5, window=20))
-    q0, slots = torch.randn(6, D), torch.randn(6, 4, D)
-    missing = torch.tensor([[False, True, False, False]] * 6)
-    change = slots[:, 0] - (slots[:, 2] + slots[:, 3]) / 2
-    expected = fusion.proj(torch.cat([q0, slots[:, 0], fusion.norm_change(change)], -1))
-    assert torch.allclose(fusion(q0, slots, missing), expected, atol=1e-6)
-    # no valid past slot: the change is zero whatever the masked slots hold
-    none = torch.tensor([[False, True, True, True]] * 6)
-    zero = fusion.proj(torch.cat([q0, slots[:, 0], fusion.norm_change(torch.zeros(6, D))], -1))
-    assert torch.allclose(fusion(q0, slots, none), zero, atol=1e-6)
-    # the change is scale-free: a past slot 0.1 away moves the output as much as one 10 away
-    base = slots[:, :1].expand(6, 2, D).clone()
-    small, large = base.clone(), base.clone()
-    direction = torch.randn(6, D)
-    small[:, 1] += 0.1 * direction
-    large[:, 1] += 10.0 * direction
-    both = torch.zeros(6, 2, dtype=torch.bool)
-    assert torch.allclose(fusion(q0, small, both), fusion(q0, large, both), atol=1e-3)

@@ -11,7 +11,7 @@ from torch import nn
 import stplug
 from stplug.testing import max_abs_diff, randomise_adapter
 from stplug.toys import TINY, TOYS, Toy, stream_inputs
-from stplug.toys.data import unbatch
+from stplug.toys.toy_data import unbatch
 
 
 def adapted(toy: Toy, seed: int = 0, **config: object) -> stplug.STModel:
@@ -226,8 +226,9 @@ def test_unaligned_axes_are_pooled_per_frame() -> None:
             a = model(now)
         with model.replay({-10: shuffled}):
             b = model(now)
-        stored, _ = model.adapter.frame(planner.samples(planner.encoder(past["x"]), past["noise"]),
-                                        torch.zeros(3, 5, dtype=torch.bool))
+        stored, _ = model.adapter.frame(
+            planner.samples(planner.encoder(past["x"]), past["noise"]), torch.zeros(3, 5, dtype=torch.bool)
+        )
     assert max_abs_diff(a, b) <= 1e-5
     assert stored.shape == (3, 16)  # the frame in the pool has no sample axis
     assert max_abs_diff(a, model(now)) > 1e-4

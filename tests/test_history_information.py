@@ -32,8 +32,9 @@ def _data(n: int, seed: int, past: bool, hide_speed: bool = True) -> list[dict[s
     return out
 
 
-def _held_out_loss(model: stplug.STModel, data: list[dict[str, Any]], loss: PlanningLoss,
-                   past_valid: bool = True) -> float:
+def _held_out_loss(
+    model: stplug.STModel, data: list[dict[str, Any]], loss: PlanningLoss, past_valid: bool = True
+) -> float:
     batch = default_collate(data)
     with torch.no_grad():
         if "past" in batch:
@@ -58,8 +59,10 @@ def test_the_adapter_reads_from_its_past_slot_what_the_present_frame_hides() -> 
     assert hidden > 1.3 * full  # the speed matters to the expert's future
 
     held_out: dict[str, float] = {}
-    for name, config, past in (("memory", stplug.STConfig(interval=10), True),
-                               ("no past slot", stplug.STConfig(interval=20), False)):
+    for name, config, past in (
+        ("memory", stplug.STConfig(interval=10), True),
+        ("no past slot", stplug.STConfig(interval=20), False),
+    ):
         torch.manual_seed(0)
         model = stplug.attach(planner, tap, config)
         stplug.finetune(model, _data(512, 1, past), loss, epochs=15, progress=False)

@@ -9,7 +9,6 @@ import torch
 import torch.nn.functional as F
 
 from stplug.candidates import Candidates
-
 from stplug.losses import (
     NUPLAN_LIMITS,
     PlanningLoss,
@@ -40,7 +39,9 @@ def circle(speed: float, radius: float, start_heading: float = 0.0) -> tuple[tor
     return xy, torch.atan2(torch.sin(theta), torch.cos(theta))  # headings wrapped into (-pi, pi]
 
 
-@pytest.mark.parametrize(("acc", "term", "excess"), [(3.0, "lon_acc_max", 0.6), (-5.0, "lon_acc_min", 0.95), (1.0, None, 0.0)])
+@pytest.mark.parametrize(
+    ("acc", "term", "excess"), [(3.0, "lon_acc_max", 0.6), (-5.0, "lon_acc_min", 0.95), (1.0, None, 0.0)]
+)
 def test_constant_acceleration(acc: float, term: str | None, excess: float) -> None:
     t = times()
     xy, heading = straight(20.0 * t + 0.5 * acc * t**2)
@@ -207,7 +208,8 @@ def test_relative_comfort_penalises_only_the_excess_the_expert_does_not_show() -
     excess = (6.0 - NUPLAN_LIMITS.lon_acc_max) ** 2  # relu(excess)^2 of the plan, the expert's is 0
     expected = excess - 0.5  # smooth-L1 (beta 1) of a difference above 1, one term of seven, every step
     assert float(relative_comfort_loss(harsh, gentle, heading, heading, smoothing="none")) == pytest.approx(
-        expected, rel=1e-6)
+        expected, rel=1e-6
+    )
     further = relative_comfort_loss(harsher, harsh, heading, heading, smoothing="none")
     assert float(further) == pytest.approx((8.0 - 2.4) ** 2 - (6.0 - 2.4) ** 2 - 0.5, rel=1e-6)
 

@@ -51,8 +51,13 @@ def _sample(x_end: float, valid_steps: int) -> dict[str, Any]:
     target = torch.zeros(T, 2)
     target[:, 0] = torch.linspace(0.0, x_end, T)
     mask = torch.arange(T) < valid_steps
-    return {"inputs": {"target_copy": target}, "target": target, "target_mask": mask,
-            "past": {-10: {"x": torch.zeros(1)}}, "past_valid": {-10: torch.tensor(True)}}
+    return {
+        "inputs": {"target_copy": target},
+        "target": target,
+        "target_mask": mask,
+        "past": {-10: {"x": torch.zeros(1)}},
+        "past_valid": {-10: torch.tensor(True)},
+    }
 
 
 def test_ade_and_fde_are_of_the_best_scored_candidate_on_valid_steps() -> None:
@@ -72,29 +77,41 @@ def test_the_start_error_is_along_the_heading_at_the_tracker_s_preview_point() -
     from stplug.sim.ego import PREVIEW_STEPS
 
     assert START_STEP == PREVIEW_STEPS - 1 and START_STEP < T  # the point 0.5 s ahead
-    row = open_loop_row("stub", _StubModel(ahead=0.6), [_sample(3.0, T), _sample(6.0, T)],
-                        lambda *_: (torch.tensor(0.0), {}))
+    row = open_loop_row(
+        "stub", _StubModel(ahead=0.6), [_sample(3.0, T), _sample(6.0, T)], lambda *_: (torch.tensor(0.0), {})
+    )
     assert row.start == pytest.approx(0.6, abs=1e-6)
     short = _sample(6.0, START_STEP)  # its target ends before the preview point: not counted there
     short["inputs"]["target_copy"] = short["target"].clone()  # the plan is made from the true target ...
     short["target"][START_STEP:] = 99.0  # ... and the invalid steps hold anything (98.4 m off, were they read)
-    assert open_loop_row("stub", _StubModel(ahead=0.6), [_sample(3.0, T), short],
-                         lambda *_: (torch.tensor(0.0), {})).start == pytest.approx(0.6, abs=1e-6)
+    assert open_loop_row(
+        "stub", _StubModel(ahead=0.6), [_sample(3.0, T), short], lambda *_: (torch.tensor(0.0), {})
+    ).start == pytest.approx(0.6, abs=1e-6)
     assert row.ade == pytest.approx((1.0 + 0.36) ** 0.5, abs=1e-6)
 
 
 def test_open_loop_rows_of_the_shipped_backbone_and_adapters(tmp_path: Path) -> None:
     from stplug.adapters.pluto import BACKBONE
+
     from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
     from stplug.recipes.logs import logs_for
 
     for interval in (10, 20):
-        finetune_adapter(FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"), tmp_path / f"i{interval}",
-                         ["following_lane_with_lead"], duration=1.0, progress=False)
+        finetune_adapter(
+            FinetuneSettings(interval=interval, epochs=1, finetune_seeds="100"),
+            tmp_path / f"i{interval}",
+            ["following_lane_with_lead"],
+            duration=1.0,
+            progress=False,
+        )
     adapters = [tmp_path / "i10" / "adapter", tmp_path / "i20" / "adapter"]
     rows = open_loop("pluto", None, adapters, ["following_lane_with_lead"], [300], duration=2.0)
-    assert [r.planner for r in rows] == ["backbone", str(adapters[0]), f"{adapters[0]}, past slots hidden",
-                                         str(adapters[1])]  # interval 20 has no past slot to hide
+    assert [r.planner for r in rows] == [
+        "backbone",
+        str(adapters[0]),
+        f"{adapters[0]}, past slots hidden",
+        str(adapters[1]),
+    ]  # interval 20 has no past slot to hide
     assert len({r.samples for r in rows}) == 1 and rows[0].samples == 5  # every 0.5 s of 2 s, both ends
     # the backbone's row is the planner's own best candidate, computed here without stplug
     log = logs_for(["following_lane_with_lead"], [300], "log", 2.0)
@@ -110,14 +127,3 @@ def test_open_loop_rows_of_the_shipped_backbone_and_adapters(tmp_path: Path) -> 
     mask = batch["target_mask"].bool()
     ade = float(((error * mask).sum(-1) / mask.sum(-1)).mean())
     assert rows[0].ade == pytest.approx(ade, abs=1e-5)
-
-
-def test_open_loop_on_speed_warped_copies(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """--speed-warped plans one expert-labelled copy per logged sample, and the frozen backbone, which plans the
-    logged speed whatever its own, starts further from those labels than from the logged futures."""
-    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
-    logged = open_loop("pluto", None, [], ["following_lane_with_lead"], [300], duration=3.0)
-    warped = open_loop("pluto", None, [], ["following_lane_with_lead"], [300], duration=3.0, speed_warped=True)
-    assert logged[0].samples == warped[0].samples == 7  # every 0.5 s of 3 s, both ends
-    assert warped[0].start > logged[0].start
-    assert list((tmp_path / "cache" / "warp_labels").glob("*.npz"))  # labelled by the expert (cached)

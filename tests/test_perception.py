@@ -66,7 +66,8 @@ def test_a_lost_object_is_missing_from_every_frame_and_nothing_else_changes(log)
 @settings(max_examples=40, deadline=None)
 @given(st.floats(0.05, 0.95), st.floats(0.1, 3.0), st.integers(0, 200), st.text(min_size=1, max_size=12))
 def test_the_lost_objects_are_the_same_through_a_window_and_a_function_of_the_scenario_and_time(
-        rate: float, window_s: float, window: int, name: str) -> None:
+    rate: float, window_s: float, window: int, name: str
+) -> None:
     dropout = PerceptionDropout(rate, window_s)
     steps = max(int(np.floor(window_s / DT + 1e-9)), 1)
     start = window * window_s
@@ -100,19 +101,24 @@ def test_the_planner_sees_the_dropped_observations_in_closed_loop(log) -> None:
         lost_any |= bool(lost.any())
     assert lost_any
     frame = log.start + 12  # the world's observation at a step and the log's at the same frame hide the same objects
-    np.testing.assert_array_equal(dropout.hidden(log.scenario.name, (frame - log.start) * DT, 4),
-                                  dropout.hidden(inner.seen[12].scenario, inner.seen[12].t, 4))
+    np.testing.assert_array_equal(
+        dropout.hidden(log.scenario.name, (frame - log.start) * DT, 4),
+        dropout.hidden(inner.seen[12].scenario, inner.seen[12].t, 4),
+    )
     assert inner.ended == [f"{log.scenario.name}/NR"]
 
 
-@pytest.mark.parametrize("rate, window_s", [(-0.1, 1.0), (1.0, 1.0), (float("nan"), 1.0), (0.3, 0.05), (0.3, float("inf"))])
+@pytest.mark.parametrize(
+    "rate, window_s", [(-0.1, 1.0), (1.0, 1.0), (float("nan"), 1.0), (0.3, 0.05), (0.3, float("inf"))]
+)
 def test_bad_settings_are_refused(rate: float, window_s: float) -> None:
     with pytest.raises(ValueError, match="PerceptionDropout"):
         PerceptionDropout(rate, window_s)
 
 
-def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkeypatch: pytest.MonkeyPatch,
-                                                                          tmp_path) -> None:
+def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(
+    monkeypatch: pytest.MonkeyPatch, tmp_path
+) -> None:
     """Every log the backbone's samples are built from is seen through the perception (dropout, line of
     sight), so its present frame and its past frames (one window back: other objects lost to dropout)
     hide what the planner in closed loop would not see."""
@@ -124,8 +130,8 @@ def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkey
     backbone = finetune_module.get_backbone("pluto")
     original = backbone.samples
 
-    def spying(logs, offsets, perturbed, view, speed_warped=0):
-        made = original(logs, offsets, perturbed, view, speed_warped=speed_warped)
+    def spying(logs, offsets, perturbed, view):
+        made = original(logs, offsets, perturbed, view)
         built.append([(logs[0], made)])
         return made
 
@@ -134,14 +140,24 @@ def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkey
     agents, targets = {}, {}
     for rate, occlusion in ((0.0, False), (0.6, False), (0.0, True)):
         built.clear()
-        finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perception_dropout=rate,
-                                          perception_occlusion=occlusion, hide_ego_acceleration=False),
-                         tmp_path / f"r{rate}-{occlusion}",
-                         ["stationary_in_traffic"], duration=2.0, progress=False)
-        (log, samples), = built[0]
+        finetune_adapter(
+            FinetuneSettings(
+                epochs=1,
+                finetune_seeds="100",
+                perception_dropout=rate,
+                perception_occlusion=occlusion,
+                hide_ego_acceleration=False,
+            ),
+            tmp_path / f"r{rate}-{occlusion}",
+            ["stationary_in_traffic"],
+            duration=2.0,
+            progress=False,
+        )
+        ((log, samples),) = built[0]
         assert isinstance(log, OccludedLog) == (rate > 0 or occlusion)
-        agents[rate, occlusion] = [(int((~s["inputs"]["agents_mask"]).sum()), int((~s["past"][-10]["agents_mask"]).sum()))
-                                   for s in samples]  # tracked agents the planner sees now and 1 s back
+        agents[rate, occlusion] = [
+            (int((~s["inputs"]["agents_mask"]).sum()), int((~s["past"][-10]["agents_mask"]).sum())) for s in samples
+        ]  # tracked agents the planner sees now and 1 s back
         targets[rate, occlusion] = torch.stack([s["target"] for s in samples])
     for seen in ((0.6, False), (0.0, True)):
         torch.testing.assert_close(targets[seen], targets[0.0, False])  # the expert's future is the target either way
@@ -150,7 +166,9 @@ def test_fine_tuning_data_is_seen_through_the_perception_present_and_past(monkey
         assert present.any() and past.any()
 
 
-def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import json
 
     import stplug.recipes.ablate as ablate
@@ -159,26 +177,45 @@ def test_ablate_runs_under_dropout_have_keys_of_their_own_and_record_it(tmp_path
     from stplug.recipes.finetune import FinetuneSettings
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
-    keys = {Run(FinetuneSettings(perception_dropout=fine), dataclasses.replace(plain, perception_dropout=seen),
-                ("following_lane_with_lead",), "sha", fine_tune=tuned).key()
-            for fine in (0.0, 0.3) for seen in (None, 0.3) for tuned in (True, False)}
+    keys = {
+        Run(
+            FinetuneSettings(perception_dropout=fine),
+            dataclasses.replace(plain, perception_dropout=seen),
+            ("following_lane_with_lead",),
+            "sha",
+            fine_tune=tuned,
+        ).key()
+        for fine in (0.0, 0.3)
+        for seen in (None, 0.3)
+        for tuned in (True, False)
+    }
     assert len(keys) == 6  # a backbone run ignores its settings: 2 of the 8 coincide
 
     driven: list[object] = []
-    monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
+    monkeypatch.setattr(
+        report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or []
+    )
     monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
     for rate in (None, 0.3):
-        run = Run(FinetuneSettings(), dataclasses.replace(plain, perception_dropout=rate), ("following_lane_with_lead",),
-                  "sha", fine_tune=False)
-        assert json.loads(ablate.execute(run, tmp_path, "test", tmp_path / "adapters").read_text())[
-            "evaluation"]["perception_dropout"] == rate
+        run = Run(
+            FinetuneSettings(),
+            dataclasses.replace(plain, perception_dropout=rate),
+            ("following_lane_with_lead",),
+            "sha",
+            fine_tune=False,
+        )
+        assert (
+            json.loads(ablate.execute(run, tmp_path, "test", tmp_path / "adapters").read_text())["evaluation"][
+                "perception_dropout"
+            ]
+            == rate
+        )
     assert [isinstance(p, Occluded) for p in driven] == [False, True]
     assert driven[1].perception == PerceptionDropout(0.3)  # type: ignore[attr-defined]
 
 
 def test_eval_shows_every_perceiving_planner_the_dropout(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
-    import stplug.recipes.evaluate as evaluate
+    import stplug.recipes.evaluation as evaluate
     from stplug.sim import ExpertPlanner
 
     given: dict[str, object] = {}
@@ -208,7 +245,7 @@ def test_the_demos_rows_are_driven_through_the_dropout_it_was_fine_tuned_with(mo
         assert isinstance(expert, Occluded) == seen and isinstance(idm, Occluded) == seen
         assert isinstance(expert.planner if seen else expert, ExpertPlanner)
         assert isinstance(idm.planner if seen else idm, IDMPlanner)
-        demo.learned_rows("backbone", "pluto", "weights.safetensors", None, [], 1.0, True, None, rate)
+        demo.learned_rows("backbone", "pluto", "weights.safetensors", None, [], 1.0, True, rate)
         assert given["backbone"].perception_dropout == rate  # type: ignore[attr-defined]
     with pytest.raises(SystemExit):  # the CommonRoad demo does not drive through it: refused, not ignored
         demo.main(["--backbone", "pgp", "--perception-dropout", "0.3", "--quick"])
@@ -218,10 +255,14 @@ def test_open_loop_plans_the_samples_as_the_dropout_shows_them(tmp_path, monkeyp
     from stplug.recipes.openloop import open_loop
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
-    rows = {rate: open_loop("pluto", None, [], ["stationary_in_traffic"], [300], duration=2.0, perception_dropout=rate)[0]
-            for rate in (None, 0.0, 0.6)}
+    rows = {
+        rate: open_loop("pluto", None, [], ["stationary_in_traffic"], [300], duration=2.0, perception_dropout=rate)[0]
+        for rate in (None, 0.0, 0.6)
+    }
     assert rows[None] == rows[0.0]  # rate 0: every object, the same samples
-    assert rows[0.6].samples == rows[None].samples and rows[0.6].loss != rows[None].loss  # the same targets, other views
+    assert (
+        rows[0.6].samples == rows[None].samples and rows[0.6].loss != rows[None].loss
+    )  # the same targets, other views
 
 
 # ------------------------------------------------------------------ line of sight (LineOfSight)
@@ -229,8 +270,15 @@ def test_open_loop_plans_the_samples_as_the_dropout_shows_them(tmp_path, monkeyp
 CAR = (4.5, 1.9)  # m: length, width
 
 
-def scene(log, boxes: list[tuple[float, float, float]], valid: list[bool] | None = None, sizes=None,
-          ego_heading: float = 0.0, shift=(0.0, 0.0), turn: float = 0.0) -> Observation:
+def scene(
+    log,
+    boxes: list[tuple[float, float, float]],
+    valid: list[bool] | None = None,
+    sizes=None,
+    ego_heading: float = 0.0,
+    shift=(0.0, 0.0),
+    turn: float = 0.0,
+) -> Observation:
     """A log's observation with its objects replaced by ``boxes`` (x, y, heading) seen from an ego whose
     centre is at the origin; the whole scene turned by ``turn`` rad about the origin and moved by ``shift`` m."""
     from stplug.sim.state import REAR_AXLE_TO_CENTER
@@ -244,10 +292,17 @@ def scene(log, boxes: list[tuple[float, float, float]], valid: list[bool] | None
         agents[:, i, :3] = (*place(x, y), h + turn)
         agents[:, i, 4] = 1.0 if valid is None or valid[i] else 0.0
     ego = obs.ego.array.copy()
-    ego[:, :3] = (*place(-REAR_AXLE_TO_CENTER * np.cos(ego_heading), -REAR_AXLE_TO_CENTER * np.sin(ego_heading)),
-                  ego_heading + turn)
-    return dataclasses.replace(obs, ego=ego, agents=agents, kind=np.zeros(n, dtype=int),
-                               size=np.array(sizes if sizes is not None else [CAR] * n, dtype=float))
+    ego[:, :3] = (
+        *place(-REAR_AXLE_TO_CENTER * np.cos(ego_heading), -REAR_AXLE_TO_CENTER * np.sin(ego_heading)),
+        ego_heading + turn,
+    )
+    return dataclasses.replace(
+        obs,
+        ego=ego,
+        agents=agents,
+        kind=np.zeros(n, dtype=int),
+        size=np.array(sizes if sizes is not None else [CAR] * n, dtype=float),
+    )
 
 
 def test_an_object_behind_another_is_out_of_sight_and_one_beside_it_is_not(log) -> None:
@@ -255,7 +310,14 @@ def test_an_object_behind_another_is_out_of_sight_and_one_beside_it_is_not(log) 
 
     los = LineOfSight()
     #            the blocker,   right behind it, beside it (7 m left), corner showing past its edge, far behind an invalid one
-    boxes = [(10.0, 0.0, 0.0), (20.0, 0.0, 0.0), (20.0, 7.0, 0.0), (20.0, 2.2, 0.0), (30.0, 30.0, 0.0), (15.0, 15.0, 0.0)]
+    boxes = [
+        (10.0, 0.0, 0.0),
+        (20.0, 0.0, 0.0),
+        (20.0, 7.0, 0.0),
+        (20.0, 2.2, 0.0),
+        (30.0, 30.0, 0.0),
+        (15.0, 15.0, 0.0),
+    ]
     valid = [True, True, True, True, True, False]
     hidden = los.hidden(scene(log, boxes, valid))
     assert hidden.tolist() == [False, True, False, False, False, False]
@@ -280,10 +342,16 @@ def test_out_of_sight_objects_are_missing_from_every_frame_and_the_rest_is_uncha
 
 
 @settings(max_examples=30, deadline=None)
-@given(st.lists(st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-np.pi, np.pi)), min_size=2, max_size=10),
-       st.floats(-np.pi, np.pi), st.floats(-500, 500), st.floats(-500, 500), st.floats(-np.pi, np.pi))
-def test_what_is_out_of_sight_does_not_depend_on_the_world_frame(log, boxes, ego_heading: float, dx: float, dy: float,
-                                                                 turn: float) -> None:
+@given(
+    st.lists(st.tuples(st.floats(-40, 40), st.floats(-40, 40), st.floats(-np.pi, np.pi)), min_size=2, max_size=10),
+    st.floats(-np.pi, np.pi),
+    st.floats(-500, 500),
+    st.floats(-500, 500),
+    st.floats(-np.pi, np.pi),
+)
+def test_what_is_out_of_sight_does_not_depend_on_the_world_frame(
+    log, boxes, ego_heading: float, dx: float, dy: float, turn: float
+) -> None:
     from stplug.sim.perception import LineOfSight
 
     here = LineOfSight().hidden(scene(log, boxes, ego_heading=ego_heading))
@@ -317,20 +385,27 @@ def test_the_planner_sees_the_world_through_line_of_sight_in_closed_loop(log) ->
     assert hid > 0  # stationary_in_traffic: the queue hides the cars ahead of its first car
 
 
-def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypatch: pytest.MonkeyPatch, capsys) -> None:
+def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(
+    monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
     import stplug.recipes.demo as demo
-    import stplug.recipes.evaluate as evaluate
+    import stplug.recipes.evaluation as evaluate
     from stplug.recipes.ablate import EvalSet, Run
     from stplug.recipes.finetune import FinetuneSettings
     from stplug.sim.perception import LineOfSight
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
-    assert Run(FinetuneSettings(speed_weight=0.0, hide_ego_acceleration=False, clearance_weight=0.0), plain, ("following_lane_with_lead",), "sha").key() == "b671ff7e097ddbc6"  # as before
-    keys = {Run(FinetuneSettings(perception_occlusion=fine), dataclasses.replace(plain, perception_occlusion=seen),
-                ("following_lane_with_lead",), "sha").key() for fine in (False, True) for seen in (False, True)}
+    keys = {
+        Run(
+            FinetuneSettings(perception_occlusion=fine),
+            dataclasses.replace(plain, perception_occlusion=seen),
+            ("following_lane_with_lead",),
+            "sha",
+        ).key()
+        for fine in (False, True)
+        for seen in (False, True)
+    }
     assert len(keys) == 4
-    with pytest.raises(ValueError, match="perception_occlusion"):
-        FinetuneSettings(perception_occlusion=True, history="self-rollout")
 
     given: dict[str, object] = {}
     monkeypatch.setattr(evaluate, "evaluate_in_workers", lambda planners, *_, **__: given.update(planners) or [])
@@ -346,7 +421,8 @@ def test_occlusion_is_a_setting_of_fine_tuning_eval_ablate_and_the_demo(monkeypa
 
 
 def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_commands(
-        tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """``--perception-occlusion --grid perception_occlusion=false``: fine-tuned with full perception, driven through
     line of sight (train on clean views, deploy on occluded ones); a run of its own, recorded as such."""
     import json
@@ -359,18 +435,24 @@ def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_comma
     from stplug.sim.perception import LineOfSight
 
     base = FinetuneSettings(perception_occlusion=True, perception_dropout=0.3)
-    configs = dict(ablate.configurations(base, [ablate.parse_grid(["perception_occlusion=false,true",
-                                                                   "perception_dropout=0"])]))
-    clean, occluded_only = configs["perception_occlusion=false perception_dropout=0"], configs[
-        "perception_occlusion=true perception_dropout=0"]
+    configs = dict(
+        ablate.configurations(base, [ablate.parse_grid(["perception_occlusion=false,true", "perception_dropout=0"])])
+    )
+    clean, occluded_only = (
+        configs["perception_occlusion=false perception_dropout=0"],
+        configs["perception_occlusion=true perception_dropout=0"],
+    )
     assert clean == FinetuneSettings()  # the default fine-tuning, full perception
     assert occluded_only == FinetuneSettings(perception_occlusion=True)
 
     plain = EvalSet(("following_lane_with_lead",), (300,))
     seen = dataclasses.replace(plain, perception_occlusion=True)
     types = ("following_lane_with_lead",)
-    keys = {Run(clean, plain, types, "sha").key(), Run(clean, seen, types, "sha").key(),
-            Run(occluded_only, seen, types, "sha").key()}
+    keys = {
+        Run(clean, plain, types, "sha").key(),
+        Run(clean, seen, types, "sha").key(),
+        Run(occluded_only, seen, types, "sha").key(),
+    }
     assert len(keys) == 3  # neither the default run nor the one fine-tuned through line of sight is taken for it
 
     tuned: list[FinetuneSettings] = []
@@ -382,13 +464,18 @@ def test_ablate_fine_tunes_under_the_grids_perception_and_drives_under_the_comma
 
     monkeypatch.setattr(ablate, "finetune_adapter", finetune_adapter)
     monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
-    monkeypatch.setattr(report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or [])
-    record = json.loads(ablate.execute(Run(clean, seen, types, "sha"), tmp_path, "test", tmp_path / "adapters")
-                        .read_text())
+    monkeypatch.setattr(
+        report, "evaluate", lambda planners, *_, **__: driven.extend(f() for f in planners.values()) or []
+    )
+    record = json.loads(
+        ablate.execute(Run(clean, seen, types, "sha"), tmp_path, "test", tmp_path / "adapters").read_text()
+    )
     assert tuned == [clean] and record["settings"]["perception_occlusion"] is False
     assert record["evaluation"]["perception_occlusion"] is True
     from stplug.sim.ego_view import EgoAccelerationHidden
     from stplug.sim.perception import Perceptions
 
-    seen_as = Perceptions((LineOfSight(), EgoAccelerationHidden()))  # the default adapter is driven without the acceleration
+    seen_as = Perceptions(
+        (LineOfSight(), EgoAccelerationHidden())
+    )  # the default adapter is driven without the acceleration
     assert isinstance(driven[0], Occluded) and driven[0].perception == seen_as  # type: ignore[attr-defined]

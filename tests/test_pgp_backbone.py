@@ -9,17 +9,24 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from torch.utils.data import default_collate
-
-import stplug
+from stplug.backbones.pgp.checkpoint import load_planner, save_planner
 from stplug.backbones.pgp.data import log_samples
 from stplug.backbones.pgp.features import (
-    NODE_POSES, PROXIMAL, SUCCESSOR, FeatureConfig, build_features, lane_graph, node_sequence, traversal_targets,
+    NODE_POSES,
+    PROXIMAL,
+    SUCCESSOR,
+    FeatureConfig,
+    build_features,
+    lane_graph,
+    node_sequence,
+    traversal_targets,
 )
-from stplug.backbones.pgp.files import load_planner, save_planner
 from stplug.backbones.pgp.model import PGPConfig, PGPPlanner, kmeans, sample_traversals
 from stplug.backbones.pgp.planner import PGPSimPlanner, on_route, resample_plan
 from stplug.backbones.pgp.train import min_ade, miss_rate, pgp_loss, train_backbone, traversal_nll
+from torch.utils.data import default_collate
+
+import stplug
 from stplug.sim import generate_log, make_scenario
 from stplug.sim.agents import VEHICLE
 from stplug.sim.observation import HISTORY_STEPS, Observation
@@ -34,10 +41,12 @@ def hand_map() -> RoadMap:
     """Lane 0 (0..38 m, y = 0) continues into lane 1 (38..76 m); lane 2 runs beside lane 0 at y = 3.5 the same
     way; lane 3 at y = -3.5 the other way."""
     line = lambda x0, x1, y: np.stack([np.linspace(x0, x1, 39), np.full(39, y)], -1)  # noqa: E731
-    lanes = {0: Lane.from_points(0, line(0, 38, 0.0), 3.5, 10.0, successors=[1]),
-             1: Lane.from_points(1, line(38, 76, 0.0), 3.5, 10.0, predecessors=[0]),
-             2: Lane.from_points(2, line(0, 38, 3.5), 3.5, 10.0),
-             3: Lane.from_points(3, line(38, 0, -3.5), 3.5, 10.0)}
+    lanes = {
+        0: Lane.from_points(0, line(0, 38, 0.0), 3.5, 10.0, successors=[1]),
+        1: Lane.from_points(1, line(38, 76, 0.0), 3.5, 10.0, predecessors=[0]),
+        2: Lane.from_points(2, line(0, 38, 3.5), 3.5, 10.0),
+        3: Lane.from_points(3, line(38, 0, -3.5), 3.5, 10.0),
+    }
     return RoadMap(lanes)
 
 
@@ -45,8 +54,9 @@ def hand_observation(roadmap: RoadMap, agent_x: float = 25.0) -> Observation:
     t = np.arange(-HISTORY_STEPS, 1) * 0.1
     ego = EgoStates.from_fields(x=5 + 8 * t, y=0.0, heading=0.0, v=8.0, acc=0.0, steer=0.0)
     car = AgentStates.from_fields(x=np.full(H, agent_x), y=3.5, heading=0.0, v=0.0, valid=1.0)
-    return Observation("hand", 0.0, ego, AgentStates.stack([car], axis=1), np.array([VEHICLE]),
-                       np.array([[4.7, 1.9]]), roadmap, (0, 1))
+    return Observation(
+        "hand", 0.0, ego, AgentStates.stack([car], axis=1), np.array([VEHICLE]), np.array([[4.7, 1.9]]), roadmap, (0, 1)
+    )
 
 
 def _nodes_by_lane(f: dict[str, np.ndarray]) -> dict[int, list[int]]:
@@ -105,10 +115,12 @@ def test_sampled_traversals_follow_real_edges() -> None:
     torch.manual_seed(0)
     batch = _batch()
     log_pi = torch.log_softmax(torch.randn(*batch["edges"].shape[:2], batch["edges"].shape[2] + 1), -1)
-    log_pi = log_pi.masked_fill(torch.cat([batch["edge_type"] == 0, torch.zeros_like(batch["edge_type"][..., :1],
-                                                                                          dtype=torch.bool)], -1), -1e9)
-    paths, valid = sample_traversals(log_pi, batch["edges"], batch["init_nodes"], 200, 15,
-                                     torch.Generator().manual_seed(1))
+    log_pi = log_pi.masked_fill(
+        torch.cat([batch["edge_type"] == 0, torch.zeros_like(batch["edge_type"][..., :1], dtype=torch.bool)], -1), -1e9
+    )
+    paths, valid = sample_traversals(
+        log_pi, batch["edges"], batch["init_nodes"], 200, 15, torch.Generator().manual_seed(1)
+    )
     assert paths.shape == (3, 200, 16) and valid[..., 0].all()
     for b in range(3):
         assert batch["init_nodes"][b, paths[b, :, 0]].all()
@@ -118,7 +130,7 @@ def test_sampled_traversals_follow_real_edges() -> None:
                 if valid[b, s, k + 1]:
                     assert v in batch["edges"][b, u].tolist()
                 else:
-                    assert v == u and not valid[b, s, k + 1:].any()  # stopped: stays, and stays stopped
+                    assert v == u and not valid[b, s, k + 1 :].any()  # stopped: stays, and stays stopped
     assert (valid.sum(-1) > 1).any()
 
 
@@ -207,7 +219,7 @@ def test_weight_files_round_trip_and_refuse_other_files(tmp_path: Path) -> None:
     back = load_planner(path)
     assert back.cfg == SMALL and not back.training
     assert all(torch.equal(a, b) for a, b in zip(planner.state_dict().values(), back.state_dict().values()))
-    from stplug.backbones.pluto.files import SHIPPED_SMALL
+    from stplug.backbones.pluto.checkpoint import SHIPPED_SMALL
 
     with pytest.raises(ValueError, match="holds no stplug PGP weights"):
         load_planner(SHIPPED_SMALL)
@@ -224,8 +236,10 @@ def test_a_short_training_lowers_the_loss() -> None:
     history = train_backbone(planner, samples, epochs=6, batch_size=8, lr=3e-3, progress=False)
     assert history[-1]["loss"] < 0.7 * history[0]["loss"]
     assert not planner.training
-    total, logs = pgp_loss(planner(default_collate([s["inputs"] for s in samples[:4]])),
-                           default_collate([{k: v for k, v in s.items() if k != "inputs"} for s in samples[:4]]))
+    total, logs = pgp_loss(
+        planner(default_collate([s["inputs"] for s in samples[:4]])),
+        default_collate([{k: v for k, v in s.items() if k != "inputs"} for s in samples[:4]]),
+    )
     assert torch.isfinite(total) and set(logs) >= {"min_ade_5", "min_ade_10", "mr_5", "mr_10", "pi_bc"}
 
 
@@ -267,11 +281,13 @@ def test_the_plan_is_the_most_probable_mode_that_stays_on_the_route() -> None:
     np.testing.assert_allclose(lost[4::5][:12, :2], off_route, atol=1e-9)  # none stays: the most probable
 
 
-def test_train_backbone_cli_writes_pgp_weights_with_their_command(tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+def test_train_backbone_cli_writes_pgp_weights_with_their_command(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import json
 
-    from stplug.backbones.pgp.files import read_metadata
+    from stplug.backbones.pgp.checkpoint import read_metadata
+
     from stplug.recipes import train_backbone
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
@@ -291,27 +307,20 @@ def test_ablate_refuses_a_commonroad_backbone(capsys: pytest.CaptureFixture[str]
     assert stop.value.code == 2 and "stplug demo --backbone pgp" in capsys.readouterr().err
 
 
-def test_finetune_refuses_a_comfort_term_for_pgp_before_any_work(tmp_path: Path,
-                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+def test_finetune_refuses_a_comfort_term_for_pgp_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from stplug.recipes import finetune
 
     with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--comfort-weight", "1", "--out", str(tmp_path / "out")])
+        finetune.main(["--backbone", "pgp", "--comfort", "relative", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and "without a comfort term" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
     with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--speed-weight", "0.3", "--out", str(tmp_path / "out")])
+        finetune.main(["--backbone", "pgp", "--set", "speed_weight=0.3", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and "no supervised plan to take a speed-profile term" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
     with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--perturbed", "2", "--out", str(tmp_path / "out")])
-    assert stop.value.code == 2 and "has no perturbed samples (got --perturbed 2)" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
-    with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--speed-warped", "1", "--out", str(tmp_path / "out")])
-    assert stop.value.code == 2 and "has no speed-warped samples (got --speed-warped 1)" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()
-    with pytest.raises(SystemExit) as stop:
-        finetune.main(["--backbone", "pgp", "--slot-motion", "--out", str(tmp_path / "out")])
+        finetune.main(["--backbone", "pgp", "--set", "slot_motion=yes", "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and "no ego pose for motion-aware past slots" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()

@@ -68,9 +68,13 @@ class Planner(nn.Module):
 
 
 def tap(planning: str = "decoder") -> stplug.Tap:
-    return stplug.Tap(planning=(planning, "b m d"), scene=("encoder", "b n d"),
-                      trajectory=("[trajectory]", "b m t c"), score=("score_head", "b m"),
-                      trajectory_channels="x y")
+    return stplug.Tap(
+        planning=(planning, "b m d"),
+        scene=("encoder", "b n d"),
+        trajectory=("[trajectory]", "b m t c"),
+        score=("score_head", "b m"),
+        trajectory_channels="x y",
+    )
 
 
 def batch(seed: int, skip: bool = False, rows: int = 2) -> dict[str, torch.Tensor]:
@@ -137,7 +141,9 @@ def test_the_wrapper_stands_where_the_planner_stood() -> None:
     planner = Planner().eval()
     model = stplug.attach(planner, tap(), stplug.STConfig(heads=2))
     assert model.get_list_of_required_feature() == ["scene"]
-    with pytest.raises(AttributeError, match="neither the STModel nor its planner \\(Planner\\) has an attribute 'nope'"):
+    with pytest.raises(
+        AttributeError, match="neither the STModel nor its planner \\(Planner\\) has an attribute 'nope'"
+    ):
         model.nope  # noqa: B018
     checkpoint = Planner().state_dict()
     for keys in (checkpoint, {f"planner.{k}": v for k, v in checkpoint.items()}):
@@ -150,10 +156,16 @@ def test_the_wrapper_stands_where_the_planner_stood() -> None:
 
 def test_an_argument_planning_site_read_by_other_heads_warns() -> None:
     torch.manual_seed(0)
-    model = stplug.attach(Planner(shared_heads=True).eval(),
-                          stplug.Tap(planning=("trajectory_head@0", "b m d"), scene=("encoder", "b n d"),
-                                     trajectory=("[trajectory]", "b m t c"), trajectory_channels="x y"),
-                          stplug.STConfig(heads=2))
+    model = stplug.attach(
+        Planner(shared_heads=True).eval(),
+        stplug.Tap(
+            planning=("trajectory_head@0", "b m d"),
+            scene=("encoder", "b n d"),
+            trajectory=("[trajectory]", "b m t c"),
+            trajectory_channels="x y",
+        ),
+        stplug.STConfig(heads=2),
+    )
     with pytest.warns(PlanningSiteWarning, match=r"argument of 'trajectory_head', but \['score_head'\]"):
         model(batch(6))
     import warnings
@@ -174,13 +186,20 @@ def _timed(model: stplug.STModel, schedule: list[tuple[float, int]]) -> dict:
     return out
 
 
-@pytest.mark.parametrize(("schedule", "past_seed"), [
-    ([(0.0, 10), (0.2, 11), (0.4, 12)], 11),  # dropped calls at 0.1 and 0.3: 0.2 s back from 0.4 is the frame of 0.2
-    ([(0.0, 20), (0.1, 21), (0.1, 22), (0.2, 23)], 20),  # a repeated call at 0.1: 0.2 s back from 0.2 is 0.0's
-    ([(0.0, 30), (0.35, 31)], None),  # no frame within half a step of 0.15: masked, as at an episode's start
-])
+@pytest.mark.parametrize(
+    ("schedule", "past_seed"),
+    [
+        (
+            [(0.0, 10), (0.2, 11), (0.4, 12)],
+            11,
+        ),  # dropped calls at 0.1 and 0.3: 0.2 s back from 0.4 is the frame of 0.2
+        ([(0.0, 20), (0.1, 21), (0.1, 22), (0.2, 23)], 20),  # a repeated call at 0.1: 0.2 s back from 0.2 is 0.0's
+        ([(0.0, 30), (0.35, 31)], None),  # no frame within half a step of 0.15: masked, as at an episode's start
+    ],
+)
 def test_timed_streams_place_frames_by_time_when_calls_are_dropped_or_repeated(
-        schedule: list[tuple[float, int]], past_seed: int | None) -> None:
+    schedule: list[tuple[float, int]], past_seed: int | None
+) -> None:
     torch.manual_seed(0)
     model = stplug.attach(Planner().eval(), tap(), stplug.STConfig(heads=2, interval=2, window=4, dt=0.1))
     randomise_adapter(model)

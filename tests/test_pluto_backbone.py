@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from stplug.backbones.pluto import FULL, TINY, FeatureConfig, PlutoPlanner, build_features, future_target
 from torch.utils.data import default_collate
 
 import stplug
-from stplug.backbones.pluto import FULL, TINY, FeatureConfig, PlutoPlanner, build_features, future_target
 from stplug.sim import maps
 from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.sim.observation import HISTORY_STEPS, Observation
@@ -29,8 +29,9 @@ def known_scene(heading: float = 0.0, box_kind: int = STATIC) -> Observation:
     lead = AgentStates.from_fields(x=60 + 5 * t, y=-3.5, heading=0.0, v=5.0, valid=1.0)
     parked = AgentStates.from_fields(x=np.full(H, 80.0), y=0.0, heading=0.0, v=0.0, valid=1.0)
     agents = AgentStates.stack([lead, parked], axis=1)
-    return Observation("known", 0.0, ego, agents, np.array([VEHICLE, box_kind]), np.array([[4.7, 1.9], [4.7, 1.9]]),
-                       ROAD, (1,))
+    return Observation(
+        "known", 0.0, ego, agents, np.array([VEHICLE, box_kind]), np.array([[4.7, 1.9], [4.7, 1.9]]), ROAD, (1,)
+    )
 
 
 def test_features_on_a_known_scene() -> None:
@@ -41,7 +42,9 @@ def test_features_on_a_known_scene() -> None:
     now = f["agents"][0, -1]
     assert now[:2] == pytest.approx([10.0, 0.0], abs=1e-5)  # 10 m ahead in the ego frame
     assert now[4:6] == pytest.approx([5.0, 0.0], abs=1e-5)  # its velocity
-    assert f["agents"][0, 0, :2] == pytest.approx([0.0, 0.0], abs=1e-5)  # 2 s ago it was at x = 50, where the ego is now
+    assert f["agents"][0, 0, :2] == pytest.approx(
+        [0.0, 0.0], abs=1e-5
+    )  # 2 s ago it was at x = 50, where the ego is now
     assert f["static_mask"].tolist()[:2] == [False, True]
     assert f["static"][0, :3] == pytest.approx([30.0, 3.5, 0.0], abs=1e-5)
     assert f["refs_mask"].tolist() == [False, False, True, True]
@@ -50,7 +53,9 @@ def test_features_on_a_known_scene() -> None:
     assert f["refs"][1, :, 1] == pytest.approx(np.full(cfg.ref_points, 3.5), abs=1e-5)
     assert f["refs"][0, 5, 0] == pytest.approx(5.0, abs=1e-5)
     assert f["ego_state"].tolist()[:4] == pytest.approx([0, 0, 0, 10.0])
-    assert (~f["polylines_mask"]).sum() > 0 and f["polyline_attr"][~f["polylines_mask"]][:, 2].max() == pytest.approx(13.4)
+    assert (~f["polylines_mask"]).sum() > 0 and f["polyline_attr"][~f["polylines_mask"]][:, 2].max() == pytest.approx(
+        13.4
+    )
 
 
 def test_a_parked_car_is_an_agent_at_speed_zero_not_a_static_object() -> None:
@@ -88,7 +93,9 @@ def test_future_target_in_the_ego_frame() -> None:
 
 
 def _batch(n: int = 3) -> dict[str, torch.Tensor]:
-    return default_collate([{k: torch.as_tensor(v) for k, v in build_features(known_scene()).items()} for _ in range(n)])
+    return default_collate(
+        [{k: torch.as_tensor(v) for k, v in build_features(known_scene()).items()} for _ in range(n)]
+    )
 
 
 @pytest.mark.parametrize("cfg", [TINY, FULL], ids=["tiny", "full"])
@@ -126,7 +133,9 @@ def test_target_selection_on_a_hand_built_reference_line() -> None:
     refs = torch.stack([straight, left, straight])[None]  # (1, 3, 120, 3)
     refs_mask = torch.tensor([[False, False, True]])
     t = torch.arange(1, 81, dtype=torch.float32) * 0.1
-    target = torch.stack([5.0 * t, 3.0 * t / 8, torch.ones(80), torch.zeros(80), torch.full((80,), 5.0), torch.zeros(80)], -1)[None]
+    target = torch.stack(
+        [5.0 * t, 3.0 * t / 8, torch.ones(80), torch.zeros(80), torch.full((80,), 5.0), torch.zeros(80)], -1
+    )[None]
     modes = 6
     r, m = select_targets(refs, refs_mask, target, torch.ones(1, 80, dtype=torch.bool), modes)
     # After 8 s the ground truth is at (40, 3): nearest the left line, 40 m along -> bin 40 / 20 = 2.
@@ -140,9 +149,12 @@ def test_target_selection_on_a_hand_built_reference_line() -> None:
 @pytest.fixture(scope="module")
 def samples() -> list:
     from stplug.backbones.pluto.data import collate_logs
+
     from stplug.sim import generate_log, make_scenario
 
-    logs = [generate_log(make_scenario(t, 0, duration=3.0)) for t in ("following_lane_with_lead", "starting_right_turn")]
+    logs = [
+        generate_log(make_scenario(t, 0, duration=3.0)) for t in ("following_lane_with_lead", "starting_right_turn")
+    ]
     return collate_logs(logs, stride=5)
 
 
@@ -156,13 +168,24 @@ def test_samples_from_logs(samples: list) -> None:
 
 
 def test_perturbed_samples_start_off_the_log_and_return_to_it() -> None:
-    from stplug.backbones.pluto.data import (PERTURB_HEADING, PERTURB_LATERAL, PERTURB_LONGITUDINAL,
-                                             RECOVERY_STEPS, perturb)
+    from stplug.backbones.pluto.data import (
+        PERTURB_HEADING,
+        PERTURB_LATERAL,
+        PERTURB_LONGITUDINAL,
+        RECOVERY_STEPS,
+        perturb,
+    )
 
     obs = known_scene(heading=0.4)
     t = np.arange(1, 81) * 0.1
-    future = EgoStates.from_fields(x=50 + 10 * t * np.cos(0.4), y=-3.5 + 10 * t * np.sin(0.4),  # straight on at 10 m/s
-                                   heading=0.4, v=10.0, acc=0.0, steer=0.0).array
+    future = EgoStates.from_fields(
+        x=50 + 10 * t * np.cos(0.4),
+        y=-3.5 + 10 * t * np.sin(0.4),  # straight on at 10 m/s
+        heading=0.4,
+        v=10.0,
+        acc=0.0,
+        steer=0.0,
+    ).array
     rng = np.random.default_rng(0)
     for _ in range(20):
         moved, recovering = perturb(obs, future, rng)
@@ -172,22 +195,25 @@ def test_perturbed_samples_start_off_the_log_and_return_to_it() -> None:
         assert abs(along) <= PERTURB_LONGITUDINAL and abs(across) <= PERTURB_LATERAL
         assert abs(moved.ego_now.heading - 0.4) <= PERTURB_HEADING
         np.testing.assert_array_equal(moved.ego[:-1].array, obs.ego[:-1].array)  # only the present pose moves
-        np.testing.assert_allclose(recovering[RECOVERY_STEPS - 1:].array, future[RECOVERY_STEPS - 1:], atol=1e-12)
+        np.testing.assert_allclose(recovering[RECOVERY_STEPS - 1 :].array, future[RECOVERY_STEPS - 1 :], atol=1e-12)
         assert np.linalg.norm(recovering[0].xy - future[0, :2] - shift) < 0.01 * np.linalg.norm(shift) + 1e-9
         # headings follow the path back: towards the log's line while returning to it
         step = np.diff(recovering[: RECOVERY_STEPS - 1].xy, axis=0)
-        np.testing.assert_allclose(recovering[1 : RECOVERY_STEPS - 1].heading, np.arctan2(step[:, 1], step[:, 0]),
-                                   atol=1e-9)
+        np.testing.assert_allclose(
+            recovering[1 : RECOVERY_STEPS - 1].heading, np.arctan2(step[:, 1], step[:, 0]), atol=1e-9
+        )
     sample_sets = [log_samples_of_known(n) for n in (0, 2)]
     assert len(sample_sets[1]) == 3 * len(sample_sets[0])
 
 
 def log_samples_of_known(perturbed: int) -> list:
     from stplug.backbones.pluto.data import log_samples
+
     from stplug.sim import generate_log, make_scenario
 
-    return log_samples(generate_log(make_scenario("following_lane_with_lead", 1, duration=1.0)),
-                       past_offsets=None, perturbed=perturbed)
+    return log_samples(
+        generate_log(make_scenario("following_lane_with_lead", 1, duration=1.0)), past_offsets=None, perturbed=perturbed
+    )
 
 
 def test_map_pieces_are_computed_once_per_map() -> None:
@@ -211,7 +237,7 @@ def replace_roadmap(obs: Observation, roadmap: object) -> Observation:
 
 
 def test_phase_one_loss_decreases_and_weights_round_trip(samples: list, tmp_path: object) -> None:
-    from stplug.backbones.pluto.files import load_planner, save_planner
+    from stplug.backbones.pluto.checkpoint import load_planner, save_planner
     from stplug.backbones.pluto.train import train_backbone
 
     torch.manual_seed(0)
@@ -241,25 +267,34 @@ def test_fine_tuning_the_adapter_with_pluto_targets_and_replay(samples: list) ->
 
 
 def test_the_fine_tuning_settings_reach_the_pluto_loss(samples: list) -> None:
-    """--speed-weight (and the comfort options) of `stplug finetune` are what the loss applies."""
+    """The speed, clearance and comfort settings of a fine-tuning are what the loss applies."""
     from stplug.adapters.pluto import BACKBONE
+
     from stplug.recipes.finetune import FinetuneSettings
 
     planner = PlutoPlanner(TINY).eval()
-    loss = BACKBONE.loss(planner, FinetuneSettings(speed_weight=0.3, comfort_weight=0.01, comfort="hinge",
-                                                   clearance_weight=0.5))
+    loss = BACKBONE.loss(
+        planner, FinetuneSettings(speed_weight=0.3, comfort_weight=0.01, comfort="hinge", clearance_weight=0.5)
+    )
     assert (loss.speed_weight, loss.comfort_weight, loss.comfort, loss.prepend_origin, loss.clearance_weight) == (
-        0.3, 0.01, "hinge", True, 0.5)
+        0.3,
+        0.01,
+        "hinge",
+        True,
+        0.5,
+    )
     model = stplug.attach(planner, config=stplug.STConfig(dropout=0.0))
     result = stplug.finetune(model, samples, loss, epochs=1, batch_size=8, progress=False)
     first = result.history[0]
     assert first["speed"] > 0.0 and first["clearance"] >= 0.0
     assert first["loss"] == pytest.approx(
-        first["imitation"] + 0.01 * first["comfort"] + 0.3 * first["speed"] + 0.5 * first["clearance"], rel=1e-5)
+        first["imitation"] + 0.01 * first["comfort"] + 0.3 * first["speed"] + 0.5 * first["clearance"], rel=1e-5
+    )
 
 
 def test_closed_loop_planner_drives_in_the_simulator() -> None:
     from stplug.backbones.pluto.planner import PlutoSimPlanner
+
     from stplug.sim import generate_log, make_scenario, run_closed_loop
 
     torch.manual_seed(0)
@@ -273,10 +308,13 @@ def test_closed_loop_planner_drives_in_the_simulator() -> None:
     assert model.pool.stream_ids == ["s"]  # the closed-loop episode's stream was ended; "s" was never ended
 
 
-def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_cached_encodings_change_nothing_but_the_work(
+    samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from stplug.adapters.pluto import PlutoLoss
-    from stplug.backbones.pluto.cache import with_encodings
-    from stplug.recipes.past_frames import with_past_frames
+    from stplug.backbones.pluto.encoder_cache import with_encodings
+
+    from stplug.recipes.frozen_frames import with_past_frames
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
     torch.manual_seed(0)
@@ -289,6 +327,7 @@ def test_cached_encodings_change_nothing_but_the_work(samples: list, tmp_path: o
     fast = default_collate([s["inputs"] for s in cached[:4]])
     with torch.no_grad():
         assert max_abs_diff(planner(fast), planner(batch)) <= 1e-5
+
     def wrapped() -> stplug.STModel:
         model = stplug.attach(PlutoPlanner(TINY).eval(), config=stplug.STConfig(dropout=0.0))
         model.planner.load_state_dict(planner.state_dict())
@@ -316,10 +355,12 @@ def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
     with torch.no_grad():
         compact = planner(batch)
         planner._valid_only = lambda encode, x, padding: pluto_model.valid_only(  # type: ignore[method-assign]
-            encode, x, padding, TINY.d, enabled=False)  # every token encoded, as in training mode
+            encode, x, padding, TINY.d, enabled=False
+        )  # every token encoded, as in training mode
         full = planner(batch)
     del planner._valid_only
     refs, agents = ~batch["refs_mask"], ~batch["agents_mask"]
+
     # the same to float32 rounding: fewer tokens make smaller matrix products, which the BLAS of some
     # CPUs blocks differently (bit-equal on the machine of earlier sessions, 2.4e-7 apart on an AMD
     # EPYC); a token wrongly kept or dropped moves the outputs by far more than this
@@ -361,6 +402,7 @@ class _Interrupting:
 
 def test_an_interrupted_closed_loop_leaves_no_history_behind() -> None:
     from stplug.backbones.pluto.planner import PlutoSimPlanner
+
     from stplug.sim import generate_log, make_scenario, run_closed_loop
     from stplug.testing import randomise_adapter
 
@@ -381,6 +423,7 @@ def test_an_interrupted_closed_loop_leaves_no_history_behind() -> None:
 def test_samples_replay_every_past_slot_of_a_short_interval() -> None:
     from stplug.backbones.past_frames import as_offsets
     from stplug.backbones.pluto.data import log_samples
+
     from stplug.sim import generate_log, make_scenario
 
     log = generate_log(make_scenario("following_lane_with_lead", 1, duration=2.0))
@@ -396,12 +439,15 @@ def test_samples_replay_every_past_slot_of_a_short_interval() -> None:
         as_offsets((-5, 5))
 
 
-def test_freezing_samples_in_chunks_gives_the_numbers_of_one_pass(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
-    from stplug.backbones.pluto.cache import with_encodings
+def test_freezing_samples_in_chunks_gives_the_numbers_of_one_pass(
+    tmp_path: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from stplug.backbones.pluto.data import log_samples
+    from stplug.backbones.pluto.encoder_cache import with_encodings
+
+    from stplug.recipes.backbone import get_backbone
     from stplug.recipes.finetune import frozen_samples
-    from stplug.recipes.past_frames import with_past_frames
-    from stplug.recipes.registry import get_backbone
+    from stplug.recipes.frozen_frames import with_past_frames
     from stplug.sim import generate_log, make_scenario
 
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
@@ -418,28 +464,9 @@ def test_freezing_samples_in_chunks_gives_the_numbers_of_one_pass(tmp_path: obje
         assert "agents" not in b["past"][-5]  # only the frozen frame is kept of a past view
 
 
-def test_fine_tuning_on_perturbed_copies_as_the_backbone_was_trained(tmp_path: object) -> None:
-    """--perturbed N: each log sample and N perturbed copies of it (the backbone's own augmentation)."""
-    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
-    from stplug.recipes.registry import get_backbone
-    from stplug.sim import generate_log, make_scenario
-
-    short, types = 2.0, ["following_lane_with_lead"]
-    runs = {n: finetune_adapter(FinetuneSettings(epochs=1, finetune_seeds="100", perturbed=n), tmp_path / f"p{n}",  # type: ignore[operator]
-                                types, duration=short, progress=False) for n in (0, 2)}
-    assert runs[2].samples == 3 * runs[0].samples
-    log = generate_log(make_scenario(types[0], 100, duration=short))
-    made = get_backbone("pluto").samples([log], (-10,), 2, "own")
-    assert len(made) == runs[2].samples
-    plain, first_copy = made[0]["inputs"], made[1]["inputs"]
-    assert not all(torch.equal(plain[k], first_copy[k]) for k in plain)  # a copy's scene is seen from a moved pose
-    assert not torch.equal(made[0]["target"], made[1]["target"])  # and its target leads back to the log
-
-
 def test_relative_reference_features_are_the_lines_shape_wherever_it_starts() -> None:
     from hypothesis import given, settings
     from hypothesis import strategies as st
-
     from stplug.backbones.pluto.model import REF_FEATURES, ref_point_features
 
     @settings(max_examples=25, deadline=None)
@@ -470,8 +497,7 @@ def test_the_reference_line_encoding_is_a_config_field_kept_in_the_weight_file(t
     import json
 
     from safetensors.torch import load_file, save_file
-
-    from stplug.backbones.pluto.files import load_planner, save_planner
+    from stplug.backbones.pluto.checkpoint import load_planner, save_planner
 
     with pytest.raises(ValueError, match="ref_features must be one of \\['pose', 'relative'\\], got 'xy'"):
         dataclasses.replace(TINY, ref_features="xy")

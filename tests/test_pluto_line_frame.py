@@ -12,11 +12,11 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from stplug.backbones.pluto import TINY, PlutoPlanner, build_features
+from stplug.backbones.pluto.checkpoint import load_planner, save_planner
+from stplug.backbones.pluto.line_frame import to_ego_frame
 from torch.utils.data import default_collate
 
-from stplug.backbones.pluto import TINY, PlutoPlanner, build_features
-from stplug.backbones.pluto.files import load_planner, save_planner
-from stplug.backbones.pluto.line_frame import to_ego_frame
 from stplug.sim import maps
 from stplug.sim.agents import VEHICLE
 from stplug.sim.observation import HISTORY_STEPS, Observation
@@ -36,8 +36,9 @@ def _curve_batch(n: int = 2) -> dict[str, torch.Tensor]:
     t = np.arange(-HISTORY_STEPS, 1) * 0.1
     ego = EgoStates.from_fields(x=-10 + 8 * t, y=0.0, heading=0.0, v=8.0, acc=0.0, steer=0.0)
     lead = AgentStates.from_fields(x=-30 + 5 * t, y=-3.5, heading=0.0, v=5.0, valid=1.0)[:, None]
-    obs = Observation("bend", 0.0, ego, lead, np.array([VEHICLE]), np.array([[4.7, 1.9]]),
-                      maps.curved_road(radius=30.0), (0,))
+    obs = Observation(
+        "bend", 0.0, ego, lead, np.array([VEHICLE]), np.array([[4.7, 1.9]]), maps.curved_road(radius=30.0), (0,)
+    )
     return default_collate([{k: torch.as_tensor(v) for k, v in build_features(obs).items()} for _ in range(n)])
 
 
@@ -60,8 +61,17 @@ def test_on_a_straight_line_the_line_frame_is_the_ego_frame_shifted() -> None:
     refs = torch.stack([xs, torch.full_like(xs, -1.5), torch.zeros_like(xs)], -1)[None, None]  # y = -1.5, heading +x
     s = torch.tensor([0.0, 2.5, 9.0, 14.0, -3.0], dtype=torch.float64)  # on, between, at the end, past both ends
     out = to_ego_frame(refs, local(s, d=1.5, heading=0.3, v_s=4.0, v_d=-1.0))[0, 0, 0]
-    expected = torch.stack([s, torch.zeros_like(s), torch.full_like(s, math.cos(0.3)), torch.full_like(s, math.sin(0.3)),
-                            torch.full_like(s, 4.0), torch.full_like(s, -1.0)], -1)
+    expected = torch.stack(
+        [
+            s,
+            torch.zeros_like(s),
+            torch.full_like(s, math.cos(0.3)),
+            torch.full_like(s, math.sin(0.3)),
+            torch.full_like(s, 4.0),
+            torch.full_like(s, -1.0),
+        ],
+        -1,
+    )
     assert max_abs_diff(out, expected) < 1e-12
 
 
@@ -88,7 +98,9 @@ def test_past_the_last_point_the_line_goes_on_along_its_last_segment() -> None:
     out = to_ego_frame(refs, local((length + 10.0)[None]))[0, 0, 0, 0]
     assert max_abs_diff(out[:2], end + 10.0 * tangent) < 1e-9
     heading = refs[0, 0, -1, 2]
-    assert max_abs_diff(out[2:4], torch.stack([heading.cos(), heading.sin()])) < 1e-12  # the tangent is not extrapolated
+    assert (
+        max_abs_diff(out[2:4], torch.stack([heading.cos(), heading.sin()])) < 1e-12
+    )  # the tangent is not extrapolated
 
 
 def test_moving_the_line_rigidly_moves_the_trajectory_with_it() -> None:
@@ -125,7 +137,10 @@ def test_the_map_is_differentiable_and_padding_stays_finite() -> None:
 
 
 def test_shapes_that_do_not_fit_are_refused() -> None:
-    with pytest.raises(ValueError, match=r"expected refs \(b, r, Q>=2, 3\) and local \(b, r, m, T, 6\).*got \(1, 1, 60, 3\) and \(1, 2, 1, 4, 6\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"expected refs \(b, r, Q>=2, 3\) and local \(b, r, m, T, 6\).*got \(1, 1, 60, 3\) and \(1, 2, 1, 4, 6\)",
+    ):
         to_ego_frame(arc_line(), torch.zeros(1, 2, 1, 4, 6, dtype=torch.float64))
 
 

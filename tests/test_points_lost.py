@@ -29,8 +29,10 @@ def perfect() -> dict[str, float]:
 
 
 @settings(max_examples=200, deadline=None)
-@given(multipliers=st.lists(st.sampled_from([0.0, 0.5, 1.0]), min_size=len(MULTIPLIERS), max_size=len(MULTIPLIERS)),
-       weighted=st.lists(st.floats(0.0, 1.0), min_size=len(WEIGHTED), max_size=len(WEIGHTED)))
+@given(
+    multipliers=st.lists(st.sampled_from([0.0, 0.5, 1.0]), min_size=len(MULTIPLIERS), max_size=len(MULTIPLIERS)),
+    weighted=st.lists(st.floats(0.0, 1.0), min_size=len(WEIGHTED), max_size=len(WEIGHTED)),
+)
 def test_the_losses_and_the_score_add_to_one(multipliers: list[float], weighted: list[float]) -> None:
     metrics = cls({**dict(zip(MULTIPLIERS, multipliers)), **dict(zip(WEIGHTED, weighted))})
     lost = points_lost(metrics)
@@ -40,8 +42,9 @@ def test_the_losses_and_the_score_add_to_one(multipliers: list[float], weighted:
 
 
 def test_a_collision_takes_the_whole_drive_and_comfort_its_weight() -> None:
-    crashed = cls({**perfect(), "no_at_fault_collisions": 0.0, "drivable_area_compliance": 0.0,
-                   "ego_is_comfortable": 0.0})
+    crashed = cls(
+        {**perfect(), "no_at_fault_collisions": 0.0, "drivable_area_compliance": 0.0, "ego_is_comfortable": 0.0}
+    )
     lost = points_lost(crashed)
     assert lost["no_at_fault_collisions"] == 1.0  # the first multiplier at 0 takes everything
     assert sum(v for n, v in lost.items() if n != "no_at_fault_collisions") == 0.0
@@ -64,12 +67,15 @@ def test_the_table_rows_add_to_100_on_real_drives() -> None:
     from stplug.sim import ExpertPlanner, IDMPlanner, generate_log, make_scenario, run_closed_loop
     from stplug.sim.metrics import score_rollout
 
-    logs = [generate_log(make_scenario(t, 300, duration=3.0)) for t in ("following_lane_with_lead", "starting_left_turn")]
+    logs = [
+        generate_log(make_scenario(t, 300, duration=3.0)) for t in ("following_lane_with_lead", "starting_left_turn")
+    ]
     rows = []
     for name, planner in (("expert", ExpertPlanner()), ("idm", IDMPlanner())):
         for rollout in run_closed_loop(logs, planner, reactive=True):
-            rows.append(Row(name, True, rollout.scenario.name, rollout.scenario.type, score_rollout(rollout).metrics,
-                            None))
+            rows.append(
+                Row(name, True, rollout.scenario.name, rollout.scenario.type, score_rollout(rollout).metrics, None)
+            )
     rows.append(Row("idm", True, "failed", "t", rows[-1].metrics, "planner raised"))
     lines = points_lost_table(rows).splitlines()
     head = lines[0].strip("| ").split(" | ")

@@ -9,15 +9,15 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from torch.utils.data import default_collate
-
-import stplug
 from stplug.backbones.pluto import TINY, PlutoPlanner, build_features
 from stplug.backbones.pluto.data import log_samples
 from stplug.backbones.pluto.features import ego_frame
 from stplug.backbones.pluto.planner import PlutoSimPlanner
+from torch.utils.data import default_collate
+
+import stplug
+from stplug.recipes.backbone import get_backbone
 from stplug.recipes.finetune import FinetuneSettings, finetune_adapter, resolve
-from stplug.recipes.registry import get_backbone
 from stplug.sim import generate_log, make_scenario, run_closed_loop
 from stplug.sim.geometry import to_frame, wrap_angle
 from stplug.testing import randomise_adapter
@@ -56,8 +56,16 @@ def test_a_view_in_another_frame_is_the_same_scene_moved_rigidly(log: object, dx
     own = ego_frame(obs)
     frame = (own[0] + np.array([dx, dy]), own[1] + dh)
     a, b = build_features(obs), build_features(obs, frame=frame)
-    for key in ("agents_mask", "agents_kind", "agents_index", "static_mask", "polylines_mask", "polyline_attr",
-                "refs_mask", "refs_ids"):
+    for key in (
+        "agents_mask",
+        "agents_kind",
+        "agents_index",
+        "static_mask",
+        "polylines_mask",
+        "polyline_attr",
+        "refs_mask",
+        "refs_ids",
+    ):
         assert np.array_equal(a[key], b[key]), key  # the same things are seen, only their coordinates move
     assert np.array_equal(a["ego_state"][3:], b["ego_state"][3:])
     pose, heading = _move(np.zeros(2), np.zeros(()), own, frame)
@@ -82,8 +90,10 @@ def test_recentred_samples_see_the_past_from_the_present_pose(log: object) -> No
     frame, past_frame = log.start + 15, log.start + 5  # type: ignore[attr-defined]
     expected = build_features(log.observation(past_frame), frame=ego_frame(log.observation(frame)))  # type: ignore[attr-defined]
     assert all(np.array_equal(recentred[k]["past"][-10][key].numpy(), expected[key]) for key in expected)
-    assert all(np.array_equal(own[k]["past"][-10][key].numpy(), v)
-               for key, v in build_features(log.observation(past_frame)).items())  # type: ignore[attr-defined]
+    assert all(
+        np.array_equal(own[k]["past"][-10][key].numpy(), v)
+        for key, v in build_features(log.observation(past_frame)).items()
+    )  # type: ignore[attr-defined]
     assert not np.allclose(own[k]["past"][-10]["agents"].numpy(), recentred[k]["past"][-10]["agents"].numpy())
     for a, b in zip(own, recentred):  # the present and the targets are the same
         assert all(torch.equal(a["inputs"][key], b["inputs"][key]) for key in a["inputs"])
@@ -126,9 +136,11 @@ def test_closed_loop_replays_the_recent_observations_in_the_present_frame(log: o
         assert np.array_equal(plans[k], by_hand(observations[k], observations[k - 2]))
     own_view = default_collate([_tensors(build_features(observations[2]))])
     with torch.no_grad(), model.replay({-2: own_view}):
-        not_recentred = planner.plans(default_collate([_tensors(build_features(observations[4]))]),
-                                      model(default_collate([_tensors(build_features(observations[4]))])),
-                                      [observations[4]])
+        not_recentred = planner.plans(
+            default_collate([_tensors(build_features(observations[4]))]),
+            model(default_collate([_tensors(build_features(observations[4]))])),
+            [observations[4]],
+        )
     assert not np.allclose(plans[4], not_recentred)  # the frame of the past view matters
     planner.end(["s"])
     assert planner.seen == {} and np.array_equal(planner.plan([observations[0]], ["s"]), plans[0])
@@ -149,8 +161,9 @@ def test_a_planner_without_present_frame_views_refuses_such_an_adapter() -> None
         PGPSimPlanner(_recentred_model())
 
 
-def test_finetuning_on_recentred_views_saves_an_adapter_that_drives_them(tmp_path: Path, log: object,
-                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+def test_finetuning_on_recentred_views_saves_an_adapter_that_drives_them(
+    tmp_path: Path, log: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     settings = FinetuneSettings(history="recentred", epochs=1, finetune_seeds="100")
     finetune_adapter(settings, tmp_path / "out", ["following_lane_with_lead"], duration=SHORT, progress=False)
@@ -168,7 +181,7 @@ def test_a_backbone_without_present_frame_views_refuses_recentred_history() -> N
 
 
 def test_the_encoder_cache_tells_past_views_in_other_frames_apart(log: object) -> None:
-    from stplug.backbones.pluto.cache import _fingerprint
+    from stplug.backbones.pluto.encoder_cache import _fingerprint
 
     planner = PlutoPlanner(TINY).eval()
     own = log_samples(log, stride=5, past_offsets=-10)  # type: ignore[arg-type]
@@ -179,6 +192,7 @@ def test_the_encoder_cache_tells_past_views_in_other_frames_apart(log: object) -
 
 def test_the_backbones_know_the_past_views_of_the_core_config() -> None:
     from stplug.backbones.past_frames import PAST_VIEWS
+
     from stplug.config import PAST_VIEWS as CORE_PAST_VIEWS
 
     assert PAST_VIEWS == CORE_PAST_VIEWS  # mirrored: backbones do not import the core's config

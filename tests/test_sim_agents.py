@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from stplug.conventions import DT
 from stplug.sim import agents as ag
 from stplug.sim import maps
-from stplug.conventions import DT
 from stplug.sim.scenarios import CAR, AgentSpec, lane_path
 from stplug.sim.state import EgoStates
 from stplug.sim.world import blockers, build_agents
@@ -24,8 +24,17 @@ def scene(seed: int, vehicles: int) -> tuple[ag.Agents, EgoStates]:
     for k in range(vehicles):
         lane = ROAD.lanes[k % 3]
         sides = tuple(lane_path(ROAD, [n]) if n is not None else None for n in (lane.left, lane.right))
-        specs.append(AgentSpec(ag.VEHICLE, CAR, lane_path(ROAD, [k % 3]), 30.0 + 12.0 * k + rng.uniform(0, 4),
-                               rng.uniform(5, 15), v0=rng.uniform(10, 16), neighbours=sides))
+        specs.append(
+            AgentSpec(
+                ag.VEHICLE,
+                CAR,
+                lane_path(ROAD, [k % 3]),
+                30.0 + 12.0 * k + rng.uniform(0, 4),
+                rng.uniform(5, 15),
+                v0=rng.uniform(10, 16),
+                neighbours=sides,
+            )
+        )
     ego = EgoStates.from_fields(x=10.0, y=-3.5 * rng.integers(0, 3), heading=0.0, v=8.0, acc=0.0, steer=0.0)
     return build_agents(specs, lane_changes=True), ego
 

@@ -5,8 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stplug.sim import Branch, ExpertPlanner, PlannerError, Replanning, drive_branches, generate_log, make_scenario
-from stplug.sim import run_closed_loop
+from stplug.sim import (
+    Branch,
+    ExpertPlanner,
+    PlannerError,
+    Replanning,
+    drive_branches,
+    generate_log,
+    make_scenario,
+    run_closed_loop,
+)
 from stplug.sim.world import EXPERT_REPLAN_STEPS
 
 SHORT = 3.0  # s of closed loop

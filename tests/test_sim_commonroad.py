@@ -1,9 +1,8 @@
-"""CommonRoad files in stplug.sim: every shared file loads, replays its recording exactly and drives in closed loop."""
+"""CommonRoad files in stplug.sim: every shipped file loads, replays its recording exactly and drives in closed loop."""
 
 from __future__ import annotations
 
 import dataclasses
-
 from pathlib import Path
 
 import numpy as np
@@ -12,15 +11,15 @@ import pytest
 pytest.importorskip("commonroad", reason="commonroad-io is not installed (pip install 'stplug[commonroad]')")
 
 from stplug.sim import ExpertPlanner, IDMPlanner, LogReplayPlanner, generate_log, run_closed_loop  # noqa: E402
-from stplug.sim.commonroad import CommonRoadError, load_commonroad  # noqa: E402
+from stplug.sim.commonroad import BUNDLED_FOLDER, CommonRoadError, load_commonroad  # noqa: E402
 from stplug.sim.metrics import score_rollout  # noqa: E402
-from stplug.sim.stv_search import CAPlanner, NCAPlanner  # noqa: E402
 from stplug.sim.observation import HISTORY_STEPS  # noqa: E402
 from stplug.sim.state import rear_axle_to_centre  # noqa: E402
+from stplug.sim.stv_search import CAPlanner, NCAPlanner  # noqa: E402
 
-FOLDER = Path(__file__).resolve().parents[2] / "shared" / "data" / "commonroad"
+FOLDER = BUNDLED_FOLDER  # the real files shipped with the package
 FILES = sorted(FOLDER.glob("*.xml")) if FOLDER.is_dir() else []
-needs_files = pytest.mark.skipif(not FILES, reason=f"the shared CommonRoad files are absent ({FOLDER})")
+needs_files = pytest.mark.skipif(not FILES, reason=f"the CommonRoad files are absent ({FOLDER})")
 
 
 def _xml(path: Path):  # type: ignore[no-untyped-def]
@@ -116,9 +115,14 @@ def test_a_lanelet_with_one_bound_is_a_clear_error(tmp_path: Path) -> None:
     right = re.compile(r"<rightBound>.*?</rightBound>", re.S).search(text, start)
     assert right is not None
     broken = tmp_path / "one_bound.xml"
-    broken.write_text(text[: right.start()] + "<rightBound><point><x>0</x><y>0</y></point></rightBound>" + text[right.end():])
-    with pytest.raises(CommonRoadError, match=rf"one_bound.xml: (lanelet {first.group(1)} needs a left and a right bound"
-                                              r"|commonroad-io cannot read it)"):
+    broken.write_text(
+        text[: right.start()] + "<rightBound><point><x>0</x><y>0</y></point></rightBound>" + text[right.end() :]
+    )
+    with pytest.raises(
+        CommonRoadError,
+        match=rf"one_bound.xml: (lanelet {first.group(1)} needs a left and a right bound"
+        r"|commonroad-io cannot read it)",
+    ):
         load_commonroad(broken)
 
 
@@ -136,7 +140,7 @@ def test_a_commonroad_scene_renders_to_png(tmp_path: Path) -> None:
 
 @needs_files
 def test_sim_eval_runs_the_commonroad_protocol_on_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from stplug.sim.evaluate import main
+    from stplug.sim.baseline_eval import main
 
     main(["--protocol", "commonroad", "--files", str(FOLDER / "USA_US101-3_3_T-1.xml"), "--out", str(tmp_path)])
     text = (tmp_path / "closed_loop.md").read_text()
@@ -157,10 +161,9 @@ def test_the_commonroad_protocol_runs_20_s_past_the_recording() -> None:
 @pytest.mark.parametrize("scenario_type", ["starting_left_turn", "traversing_pickup_dropoff", "changing_lane"])
 def test_a_generated_scene_round_trips_through_a_commonroad_file(tmp_path: Path, scenario_type: str) -> None:
     from stplug.sim import make_scenario
+    from stplug.sim.agents import STATIC
     from stplug.sim.commonroad import lanelet_id, to_commonroad
     from stplug.sim.geometry import wrap_angle
-
-    from stplug.sim.agents import STATIC
     from stplug.sim.scenarios import AgentSpec
 
     scenario = make_scenario(scenario_type, 1, duration=4.0)
@@ -176,8 +179,12 @@ def test_a_generated_scene_round_trips_through_a_commonroad_file(tmp_path: Path,
         other = back.roadmap.lanes[lanelet_id(lane_id)]
         assert np.abs(other.centerline.points - lane.centerline.points).max() < 1e-6
         assert abs(other.width - lane.width) < 1e-6 and abs(other.speed_limit - lane.speed_limit) < 1e-6
-        assert (other.successors, other.left, other.right, other.is_connector) == \
-            ([lanelet_id(i) for i in lane.successors], same(lane.left), same(lane.right), lane.is_connector)
+        assert (other.successors, other.left, other.right, other.is_connector) == (
+            [lanelet_id(i) for i in lane.successors],
+            same(lane.left),
+            same(lane.right),
+            lane.is_connector,
+        )
     recorded = back.recorded.states.array[HISTORY_STEPS:]
     logged = log.agents.array[log.start : log.start + len(recorded)]
     valid = logged[..., 4] > 0
@@ -209,8 +216,10 @@ def test_goal_reached_is_reported_for_commonroad_goals_only() -> None:
     log = generate_log(scenario)
     (rollout,) = run_closed_loop([log], LogReplayPlanner([log]), reactive=False)
     reached = score_rollout(rollout).metrics["goal_reached"]
-    on_goal = any(set(scenario.goal.lanelets) & set(lanes)
-                  for lanes in scenario.roadmap.lanes_containing(rollout.ego.centre[-2:], margin=0.5))
+    on_goal = any(
+        set(scenario.goal.lanelets) & set(lanes)
+        for lanes in scenario.roadmap.lanes_containing(rollout.ego.centre[-2:], margin=0.5)
+    )
     assert reached == float(on_goal)
     elsewhere = replace(scenario, goal=Goal(tuple(scenario.route[:1]), None, (0.0, 0.0)))  # the start lanelet at t=0
     (at_start,) = run_closed_loop([replace(log, scenario=elsewhere)], LogReplayPlanner([log]), reactive=False)

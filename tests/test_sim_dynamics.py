@@ -54,7 +54,9 @@ def test_idm_params_per_agent_take_and_concat() -> None:
 
 # ------------------------------------------------------------------------------------------ MOBIL
 def _car(lane: int, s: float, v: float, kind: int = ag.VEHICLE) -> AgentSpec:
-    sides = tuple(lane_path(ROAD, [n]) if n is not None else None for n in (ROAD.lanes[lane].left, ROAD.lanes[lane].right))
+    sides = tuple(
+        lane_path(ROAD, [n]) if n is not None else None for n in (ROAD.lanes[lane].left, ROAD.lanes[lane].right)
+    )
     return AgentSpec(kind, CAR, lane_path(ROAD, [lane]), s, v, v0=14.0 if kind == ag.VEHICLE else 0.0, neighbours=sides)
 
 
@@ -86,8 +88,14 @@ def _track_circle(start_offset: float, steps: int) -> tuple[np.ndarray, np.ndarr
     """The ego on a counter-clockwise circle about the origin, replanning along it every step (as the
     closed loop does); its radial error (m) and speed error (m/s) after each step."""
     t = np.arange(1, PLAN_STEPS + 1) * DT
-    ego = EgoStates.from_fields(x=np.array([RADIUS + start_offset]), y=0.0, heading=np.pi / 2, v=SPEED, acc=0.0,
-                                steer=np.arctan(WHEELBASE / RADIUS))
+    ego = EgoStates.from_fields(
+        x=np.array([RADIUS + start_offset]),
+        y=0.0,
+        heading=np.pi / 2,
+        v=SPEED,
+        acc=0.0,
+        steer=np.arctan(WHEELBASE / RADIUS),
+    )
     radial, speed = [], []
     for _ in range(steps):
         angle = np.arctan2(ego.y[0], ego.x[0]) + SPEED * t / RADIUS
@@ -131,11 +139,15 @@ def test_expert_keeps_its_lane_behind_a_slower_car_on_a_one_lane_road() -> None:
     assert np.abs(ego.v[-30:] - 3.0).max() < 0.3  # settled at the slow car's speed
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the expert never overtakes: each candidate path's progress is normalised by its own best proposal, so "
-    "staying behind a slow or stopped car always scores full progress, and the neighbour lane is off the "
-    "lane-path route (x 0.6). PDM-Closed normalises progress over all proposals; fixing it changes every "
-    "expert log and the shipped backbone's training data (left for its own change)"))
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "the expert never overtakes: each candidate path's progress is normalised by its own best proposal, so "
+        "staying behind a slow or stopped car always scores full progress, and the neighbour lane is off the "
+        "lane-path route (x 0.6). PDM-Closed normalises progress over all proposals; fixing it changes every "
+        "expert log and the shipped backbone's training data (left for its own change)"
+    ),
+)
 def test_expert_overtakes_a_slow_car_on_a_two_lane_road() -> None:
     ego, gap = _expert_behind_slow_car(2, 1.0)
     assert gap[-1] < 0  # the ego is ahead of the slow car at the end

@@ -28,10 +28,20 @@ def separating_axis(a: np.ndarray, b: np.ndarray) -> bool:
 def test_overlap_matches_the_plain_test(seed: int, spread: float) -> None:
     rng = np.random.default_rng(seed)
     n, m = 12, 7
-    a = box_corners(rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n), rng.uniform(-3, 3, n),
-                    rng.uniform(0.5, 6, n), rng.uniform(0.3, 2.5, n))
-    b = box_corners(rng.uniform(-spread, spread, m), rng.uniform(-spread, spread, m), rng.uniform(-3, 3, m),
-                    rng.uniform(0.5, 6, m), rng.uniform(0.3, 2.5, m))
+    a = box_corners(
+        rng.uniform(-spread, spread, n),
+        rng.uniform(-spread, spread, n),
+        rng.uniform(-3, 3, n),
+        rng.uniform(0.5, 6, n),
+        rng.uniform(0.3, 2.5, n),
+    )
+    b = box_corners(
+        rng.uniform(-spread, spread, m),
+        rng.uniform(-spread, spread, m),
+        rng.uniform(-3, 3, m),
+        rng.uniform(0.5, 6, m),
+        rng.uniform(0.3, 2.5, m),
+    )
     got = boxes_overlap(a[:, None], b[None])
     assert got.shape == (n, m)
     expected = np.array([[separating_axis(a[i], b[j]) for j in range(m)] for i in range(n)])

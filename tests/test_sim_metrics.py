@@ -5,21 +5,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from stplug.conventions import COMFORT_TERMS, DT
+from stplug.savgol import savgol
 from stplug.sim import maps
 from stplug.sim.agents import PARKED, STATIC, VEHICLE
-from stplug.conventions import COMFORT_TERMS, DT
 from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH
 from stplug.sim.geometry import Polyline
 from stplug.sim.metrics import RolloutRecord, closed_loop_score, commonroad, nuplan
 from stplug.sim.state import AgentStates, EgoStates, centre_to_rear_axle
-from stplug.savgol import savgol
 
 ROAD = maps.straight_road(300.0, 2, 15.0)  # lane 0 centred on y = 0, lane 1 on y = -3.5, x in [0, 300]
 CAR = np.array([[4.7, 1.9]])
 
 
-def ego_states(x: np.ndarray, y: np.ndarray, heading: np.ndarray | float = 0.0, v: np.ndarray | float | None = None,
-               a: np.ndarray | float = 0.0) -> EgoStates:
+def ego_states(
+    x: np.ndarray,
+    y: np.ndarray,
+    heading: np.ndarray | float = 0.0,
+    v: np.ndarray | float | None = None,
+    a: np.ndarray | float = 0.0,
+) -> EgoStates:
     """Ego states (N,) from box-centre positions."""
     heading = np.broadcast_to(np.asarray(heading, float), x.shape)
     if v is None:
@@ -36,7 +41,9 @@ def agent_states(x: np.ndarray, y: np.ndarray, heading: float, v: float) -> Agen
 def test_rear_end_by_another_car_is_not_at_fault() -> None:
     n = 20
     ego = ego_states(50 + 5 * DT * np.arange(n), np.zeros(n), v=5.0)
-    behind = agent_states(50 + 5 * DT * np.arange(n) - (EGO_LENGTH + 4.7) / 2 + 0.3, np.zeros(n), 0.0, 8.0)  # into the rear
+    behind = agent_states(
+        50 + 5 * DT * np.arange(n) - (EGO_LENGTH + 4.7) / 2 + 0.3, np.zeros(n), 0.0, 8.0
+    )  # into the rear
     found = nuplan.collisions(ego, behind, np.array([VEHICLE]), CAR, ROAD)
     assert [c.category for c in found] == [nuplan.ACTIVE_REAR] and not found[0].at_fault
     assert nuplan.collision_score(found) == 1.0

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from stplug.sim import ExpertPlanner, IDMPlanner, cached_log, run_closed_loop
-from stplug.sim.world import LogCacheWarning
 from stplug.sim.report import evaluate, markdown_table, summarise, write_csv
+from stplug.sim.world import LogCacheWarning
 
 SHORT = 3.0
 
@@ -73,11 +73,14 @@ def test_a_cached_log_of_another_scenario_under_this_name_is_caught(cache: Path)
     assert log.scenario.seed == 0 and not np.array_equal(log.ego, other.ego)
 
 
-@pytest.mark.parametrize(("seed", "duration", "message"), [
-    (-3, SHORT, "seed is a non-negative integer, got -3"),
-    (0, 0.0, "duration is a positive number of seconds, got 0.0"),
-    (0, -5.0, "duration is a positive number of seconds, got -5.0"),
-])
+@pytest.mark.parametrize(
+    ("seed", "duration", "message"),
+    [
+        (-3, SHORT, "seed is a non-negative integer, got -3"),
+        (0, 0.0, "duration is a positive number of seconds, got 0.0"),
+        (0, -5.0, "duration is a positive number of seconds, got -5.0"),
+    ],
+)
 def test_cached_log_rejects_bad_seeds_and_durations(cache: Path, seed: int, duration: float, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         cached_log("changing_lane", seed, duration)
@@ -89,7 +92,12 @@ def test_tables_and_csv(tmp_path: Path) -> None:
     rows = evaluate({"expert": ExpertPlanner, "idm": IDMPlanner}, logs)
     assert len(rows) == 2 * 2 * 2
     summary = summarise(rows)
-    assert {(e["planner"], e["mode"]) for e in summary} == {("expert", "NR"), ("expert", "R"), ("idm", "NR"), ("idm", "R")}
+    assert {(e["planner"], e["mode"]) for e in summary} == {
+        ("expert", "NR"),
+        ("expert", "R"),
+        ("idm", "NR"),
+        ("idm", "R"),
+    }
     for entry in summary:
         assert 0.0 <= float(entry["Score"]) <= 100.0 and entry["n"] == 2
     by_type = summarise(rows, by_type=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from stplug.sim import generate_log, make_scenario, run_closed_loop
-from stplug.sim.metrics.commonroad import front_side_collisions
+from stplug.sim.metrics.commonroad_scores import front_side_collisions
 from stplug.sim.stv_search import LAYER_DT, CAPlanner, NCAPlanner
 
 

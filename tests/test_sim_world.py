@@ -16,9 +16,9 @@ from stplug.sim import (
     ScenarioError,
     generate_log,
     make_scenario,
+    maps,
     run_closed_loop,
 )
-from stplug.sim import maps
 from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.sim.metrics import score_rollout
 from stplug.sim.roadmap import Lane
@@ -29,8 +29,10 @@ SHORT = 4.0  # s of closed loop in these tests
 
 @pytest.fixture(scope="module")
 def logs() -> list:
-    return [generate_log(make_scenario(t, 0, duration=SHORT))
-            for t in ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")]
+    return [
+        generate_log(make_scenario(t, 0, duration=SHORT))
+        for t in ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
+    ]
 
 
 @pytest.mark.parametrize("scenario_type", SCENARIO_TYPES)
@@ -133,7 +135,9 @@ def test_an_agent_outside_every_lane_is_an_error() -> None:
     scenario = make_scenario("following_lane_with_lead", 0)
     stray = AgentSpec(VEHICLE, (4.7, 1.9), np.stack([np.linspace(0, 50, 51), np.full(51, 30.0)], -1), 5.0, 5.0)
     scenario.agents.append(stray)
-    with pytest.raises(ScenarioError, match=r"scenario following_lane_with_lead-0: vehicle \d+ starts at .* outside every lane"):
+    with pytest.raises(
+        ScenarioError, match=r"scenario following_lane_with_lead-0: vehicle \d+ starts at .* outside every lane"
+    ):
         scenario.validate()
 
 
@@ -142,7 +146,9 @@ def test_unknown_scenario_type() -> None:
         make_scenario("nope", 0)
 
 
-def test_logs_written_by_worker_processes_equal_logs_written_here(tmp_path: object, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_logs_written_by_worker_processes_equal_logs_written_here(
+    tmp_path: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from stplug.sim import cached_logs
 
     jobs = [("following_lane_with_lead", 5), ("starting_right_turn", 5)]
@@ -165,10 +171,15 @@ def test_a_planner_without_plan_is_refused_before_driving(logs: list) -> None:
         run_closed_loop(logs, ExpertPlanner(), reactive=False, duration=0.0)
 
 
-@pytest.mark.parametrize(("seed", "duration", "message"), [
-    (-1, 4.0, "non-negative integer, got -1"), (1.5, 4.0, "non-negative integer, got 1.5"),
-    (0, 0, "positive number of seconds, got 0"), (0, float("nan"), "positive number of seconds, got nan"),
-])
+@pytest.mark.parametrize(
+    ("seed", "duration", "message"),
+    [
+        (-1, 4.0, "non-negative integer, got -1"),
+        (1.5, 4.0, "non-negative integer, got 1.5"),
+        (0, 0, "positive number of seconds, got 0"),
+        (0, float("nan"), "positive number of seconds, got nan"),
+    ],
+)
 def test_make_scenario_rejects_bad_seeds_and_durations(seed: object, duration: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         make_scenario("changing_lane", seed, duration)  # type: ignore[arg-type]

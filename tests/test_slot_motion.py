@@ -9,22 +9,22 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from torch.utils.data import default_collate
-
-import stplug
 from stplug.backbones.pluto import TINY, PlutoPlanner, build_features
 from stplug.backbones.pluto.data import log_samples
 from stplug.backbones.pluto.planner import PlutoSimPlanner
+from torch.utils.data import default_collate
+
+import stplug
 from stplug.config import ConfigError
 from stplug.history import slot_poses
 from stplug.motion import MOTION_SCALE_M, MotionModulation, relative_motion
 from stplug.pool import Frame
+from stplug.recipes.backbone import get_backbone
 from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
-from stplug.recipes.past_frames import with_past_frames
-from stplug.recipes.registry import get_backbone
+from stplug.recipes.frozen_frames import with_past_frames
 from stplug.sim import generate_log, make_scenario, run_closed_loop
-from stplug.registry import tap_for
 from stplug.tap import TapError
+from stplug.tap_registry import tap_for
 from stplug.testing import randomise_adapter
 
 SHORT = 2.0  # s of log
@@ -58,16 +58,19 @@ def _moved(pose: torch.Tensor, dx: float, dy: float, turn: float) -> torch.Tenso
 
 def test_the_motion_of_a_slot_is_its_pose_in_the_present_ego_frame() -> None:
     now = torch.tensor([[10.0, 5.0, np.pi / 2]], dtype=torch.float64)  # heading north
-    past = torch.tensor([[[10.0, 5.0, np.pi / 2], [10.0, -5.0, np.pi / 2], [12.0, 5.0, np.pi / 4]]],
-                        dtype=torch.float64)
+    past = torch.tensor(
+        [[[10.0, 5.0, np.pi / 2], [10.0, -5.0, np.pi / 2], [12.0, 5.0, np.pi / 4]]], dtype=torch.float64
+    )
     motion = relative_motion(now, past)  # (1, 3, 4)
     assert torch.allclose(motion[0, 0], torch.zeros(4, dtype=torch.float64))  # the present: no motion
     # 10 m south of an ego heading north: 10 m behind it
-    assert torch.allclose(motion[0, 1], torch.tensor([-10.0 / MOTION_SCALE_M, 0.0, 0.0, 0.0], dtype=torch.float64),
-                          atol=1e-12)
+    assert torch.allclose(
+        motion[0, 1], torch.tensor([-10.0 / MOTION_SCALE_M, 0.0, 0.0, 0.0], dtype=torch.float64), atol=1e-12
+    )
     # 2 m east of it: 2 m to its right, heading 45 degrees to its right
-    expected = torch.tensor([0.0, -2.0 / MOTION_SCALE_M, -np.sin(np.pi / 4), 1 - np.cos(np.pi / 4)],
-                            dtype=torch.float64)
+    expected = torch.tensor(
+        [0.0, -2.0 / MOTION_SCALE_M, -np.sin(np.pi / 4), 1 - np.cos(np.pi / 4)], dtype=torch.float64
+    )
     assert torch.allclose(motion[0, 2], expected, atol=1e-12)
     with pytest.raises(ValueError, match="expects now"):
         relative_motion(now[0], past)
@@ -75,8 +78,9 @@ def test_the_motion_of_a_slot_is_its_pose_in_the_present_ego_frame() -> None:
 
 @settings(max_examples=40, deadline=None)
 @given(x=metres, y=metres, h=angles, px=metres, py=metres, ph=angles, dx=metres, dy=metres, turn=angles)
-def test_the_motion_does_not_depend_on_the_world_frame(x: float, y: float, h: float, px: float, py: float,
-                                                       ph: float, dx: float, dy: float, turn: float) -> None:
+def test_the_motion_does_not_depend_on_the_world_frame(
+    x: float, y: float, h: float, px: float, py: float, ph: float, dx: float, dy: float, turn: float
+) -> None:
     now = torch.tensor([[x, y, h]], dtype=torch.float64)
     past = torch.tensor([[[x, y, h], [px, py, ph]]], dtype=torch.float64)
     a = relative_motion(now, past)
@@ -192,8 +196,9 @@ def test_an_adapter_without_slot_motion_never_reads_the_pose(log: object) -> Non
         model(_batch([features]))
 
 
-def test_finetuning_with_slot_motion_saves_an_adapter_that_drives(tmp_path: Path, log: object,
-                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_finetuning_with_slot_motion_saves_an_adapter_that_drives(
+    tmp_path: Path, log: object, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
     settings = FinetuneSettings(slot_motion=True, epochs=2, finetune_seeds="100")  # the output layer is zero at
     # init, so what lies before it gets gradients from the second step on

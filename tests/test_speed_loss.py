@@ -39,8 +39,13 @@ def test_speed_profile_loss_is_smooth_l1_of_the_speed_gap() -> None:
 def test_a_path_of_the_same_speeds_costs_nothing_whatever_its_shape(speed: float, lateral: float, turn: float) -> None:
     """The term is on speeds only: a shifted or rotated path driven at the target's speeds costs 0."""
     truth = straight_at(speed)
-    rotation = torch.tensor([[torch.cos(torch.tensor(turn)), -torch.sin(torch.tensor(turn))],
-                             [torch.sin(torch.tensor(turn)), torch.cos(torch.tensor(turn))]], dtype=torch.float64)
+    rotation = torch.tensor(
+        [
+            [torch.cos(torch.tensor(turn)), -torch.sin(torch.tensor(turn))],
+            [torch.sin(torch.tensor(turn)), torch.cos(torch.tensor(turn))],
+        ],
+        dtype=torch.float64,
+    )
     pred = truth @ rotation.T + torch.tensor([0.0, lateral], dtype=torch.float64)
     assert float(speed_profile_loss(pred[None], truth[None], dt=DT)) == pytest.approx(0.0, abs=1e-5)
 

@@ -21,9 +21,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {"stplug": ROOT / "stplug", "stplug.backbones": ROOT / "backbones", "stplug.adapters": ROOT / "adapters"}
 BASE = ("stplug.version", "stplug.conventions", "stplug.savgol", "stplug.utils")
-BACKBONE_MAY_USE_FROM_CORE = ("stplug.training.loop", "stplug.training.schedule", "stplug.training.phase1",
-                             "stplug.training.devices")
-ADAPTER_LAYERS = ("stplug.decoder", "stplug.fusion", "stplug.adapter")
+BACKBONE_MAY_USE_FROM_CORE = (
+    "stplug.training.loop",
+    "stplug.training.schedule",
+    "stplug.training.phase1",
+    "stplug.training.devices",
+)
+ADAPTER_LAYERS = ("stplug.decoder", "stplug.fusion", "stplug.st_adapter")
 
 
 def _module_name(package: str, root: Path, path: Path) -> str:
@@ -111,12 +115,15 @@ def test_no_module_imports_a_layer_above_its_own(name: str) -> None:
         if mine == "backbones" and layer(target) == "core":
             assert target.startswith(BACKBONE_MAY_USE_FROM_CORE), f"backbone module {name} imports {target}"
         if mine == "adapters" and layer(target) == "recipes":
-            assert target == "stplug.recipes.registry", f"adapter module {name} imports {target}"
+            assert target == "stplug.recipes.backbone", f"adapter module {name} imports {target}"
 
 
 def test_no_backbone_module_imports_the_adapters_layers() -> None:
-    offenders = {name: sorted(t for t in imports_of(name) if t.startswith(ADAPTER_LAYERS))
-                 for name in MODULES if layer(name) == "backbones"}
+    offenders = {
+        name: sorted(t for t in imports_of(name) if t.startswith(ADAPTER_LAYERS))
+        for name in MODULES
+        if layer(name) == "backbones"
+    }
     assert not any(offenders.values()), offenders
     assert any(layer(n) == "backbones" for n in MODULES)  # the check saw the bundled backbone
 
@@ -131,7 +138,7 @@ def test_the_import_graph_has_no_cycle() -> None:
         path.append(node)
         for nxt in sorted(graph[node]):
             if state.get(nxt) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(path[path.index(nxt):] + [nxt]))
+                raise AssertionError("import cycle: " + " -> ".join(path[path.index(nxt) :] + [nxt]))
             if nxt not in state:
                 walk(nxt)
         path.pop()
@@ -140,13 +147,13 @@ def test_the_import_graph_has_no_cycle() -> None:
     for name in sorted(graph):
         if name not in state:
             walk(name)
-    assert "stplug.files" in graph["stplug.model"] and "stplug.model" not in graph["stplug.files"]
+    assert "stplug.adapter_files" in graph["stplug.model"] and "stplug.model" not in graph["stplug.adapter_files"]
 
 
 def test_the_graph_reader_sees_relative_and_function_level_imports() -> None:
     assert "stplug.sim.world" in imports_of("stplug.sim.metrics.score")  # from ..world import Rollout
-    assert "stplug.files" in imports_of("stplug.model")  # from . import files
-    assert "stplug.recipes.registry" in imports_of("stplug.recipes.cli")  # inside a function
+    assert "stplug.adapter_files" in imports_of("stplug.model")  # from . import adapter_files
+    assert "stplug.recipes.backbone" in imports_of("stplug.recipes.cli")  # inside a function
 
 
 def _fresh(code: str) -> str:
@@ -156,25 +163,33 @@ def _fresh(code: str) -> str:
 
 
 def test_the_world_imports_without_torch() -> None:
-    code = ("import sys, stplug.sim, stplug.sim.metrics, stplug.sim.report, stplug.sim.evaluate; "
-            "print('torch' in sys.modules)")
+    code = (
+        "import sys, stplug.sim, stplug.sim.metrics, stplug.sim.report, stplug.sim.baseline_eval; "
+        "print('torch' in sys.modules)"
+    )
     assert _fresh(code) == "False"
 
 
 def test_import_stplug_loads_the_core_lazily() -> None:
     assert _fresh("import sys, stplug; print('torch' in sys.modules)") == "False"
-    assert _fresh("import stplug; print(stplug.STConfig.__module__, stplug.losses.__name__)") == \
-        "stplug.config stplug.losses"
+    assert (
+        _fresh("import stplug; print(stplug.STConfig.__module__, stplug.losses.__name__)")
+        == "stplug.config stplug.losses"
+    )
 
 
 def test_lazy_names_are_the_functions_not_their_modules() -> None:
-    code = ("import stplug, stplug.training; import stplug.training.finetuning, stplug.training.loop; "
-            "print(callable(stplug.finetune), callable(stplug.training.finetune), stplug.attach.__module__, "
-            "stplug.load_adapter.__module__)")
+    code = (
+        "import stplug, stplug.training; import stplug.training.finetuning, stplug.training.loop; "
+        "print(callable(stplug.finetune), callable(stplug.training.finetune), stplug.attach.__module__, "
+        "stplug.load_adapter.__module__)"
+    )
     assert _fresh(code) == "True True stplug.model stplug.model"
 
 
 def test_the_world_does_not_import_commonroad_io_until_a_file_is_opened() -> None:
-    code = ("import sys, stplug.sim, stplug.sim.commonroad, stplug.sim.evaluate; "
-            "print(any(m == 'commonroad' or m.startswith('commonroad.') for m in sys.modules), 'torch' in sys.modules)")
+    code = (
+        "import sys, stplug.sim, stplug.sim.commonroad, stplug.sim.baseline_eval; "
+        "print(any(m == 'commonroad' or m.startswith('commonroad.') for m in sys.modules), 'torch' in sys.modules)"
+    )
     assert _fresh(code) == "False False"

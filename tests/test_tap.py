@@ -32,7 +32,9 @@ def test_site_grammar(text: str, module: str, argument: object, keys: tuple) -> 
     assert (site.module, site.argument, site.keys) == (module, argument, keys)
 
 
-@pytest.mark.parametrize("text", ["", "decoder@", "dec oder", "decoder[x", "decoder[a]b", ".decoder", "a..b", "decoder@1x"])
+@pytest.mark.parametrize(
+    "text", ["", "decoder@", "dec oder", "decoder[x", "decoder[a]b", ".decoder", "a..b", "decoder@1x"]
+)
 def test_bad_sites(text: str) -> None:
     with pytest.raises(stplug.TapError):
         Site.parse(text)

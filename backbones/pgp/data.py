@@ -13,9 +13,9 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets
 from torch import Tensor
 
-from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets
 from stplug.conventions import DT
 from stplug.sim.geometry import to_frame
 from stplug.sim.observation import Observation
@@ -48,25 +48,34 @@ def future_target(future: np.ndarray, obs: Observation, features: dict[str, np.n
     target = np.zeros((FUTURE_STEPS, 2), np.float32)
     mask = picks < n
     target[mask] = xy[picks[mask]]
-    sequence = node_sequence(np.concatenate([[[0.0, 0.0]], xy]), np.concatenate([[0.0], heading]), features,
-                             TRAVERSAL_MATCH)
-    return {"target": torch.as_tensor(target), "target_mask": torch.as_tensor(mask),
-            "traversal": torch.as_tensor(traversal_targets(sequence, features))}
+    sequence = node_sequence(
+        np.concatenate([[[0.0, 0.0]], xy]), np.concatenate([[0.0], heading]), features, TRAVERSAL_MATCH
+    )
+    return {
+        "target": torch.as_tensor(target),
+        "target_mask": torch.as_tensor(mask),
+        "traversal": torch.as_tensor(traversal_targets(sequence, features)),
+    }
 
 
-def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offsets: PastOffsets = None) -> list[dict[str, object]]:
+def log_samples(
+    log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE, past_offsets: PastOffsets = None
+) -> list[dict[str, object]]:
     """Samples every ``stride`` frames of the scenario (the last one at its end)."""
     samples: list[dict[str, object]] = []
     end = log.start + int(round(log.scenario.duration / DT))
     for frame in range(log.start, end + 1, stride):
-        samples.append(frame_sample(log, frame, np.asarray(log.ego[frame + 1 : frame + 1 + FUTURE_STEPS * FUTURE_STRIDE]),
-                                    cfg, past_offsets))
+        samples.append(
+            frame_sample(
+                log, frame, np.asarray(log.ego[frame + 1 : frame + 1 + FUTURE_STEPS * FUTURE_STRIDE]), cfg, past_offsets
+            )
+        )
     return samples
 
 
-def frame_sample(log: Log, frame: int, future: np.ndarray, cfg: FeatureConfig,
-                 past_offsets: PastOffsets) -> dict[str, object]:
+def frame_sample(
+    log: Log, frame: int, future: np.ndarray, cfg: FeatureConfig, past_offsets: PastOffsets
+) -> dict[str, object]:
     """One sample at ``frame`` of ``log`` with the ego's ``future`` (T, 6) world-frame states."""
     obs = log.observation(frame)
     features = build_features(obs, cfg)
@@ -75,21 +84,13 @@ def frame_sample(log: Log, frame: int, future: np.ndarray, cfg: FeatureConfig,
     return sample
 
 
-def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offsets: PastOffsets = None) -> list[dict[str, object]]:
+def collate_logs(
+    logs: Sequence[Log],
+    cfg: FeatureConfig = FeatureConfig(),
+    stride: int = SAMPLE_STRIDE,
+    past_offsets: PastOffsets = None,
+) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
         out += log_samples(log, cfg, stride, past_offsets)
     return out
-
-
-def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
-                    past_offsets: PastOffsets = None) -> list[dict[str, object]]:
-    """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there
-    (stplug.recipes.self_rollout.Visit: a visited log, its sampled frames, the expert's future from each)."""
-    samples = []
-    for visit in visits:
-        log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
-        for k, frame in enumerate(int(f) for f in frames):
-            samples.append(frame_sample(log, frame, np.asarray(futures[k]), cfg, past_offsets))
-    return samples

@@ -128,16 +128,24 @@ def lane_graph(roadmap: RoadMap) -> LaneGraph:
     reach = NODE_POSES * POSE_SPACING + PROXIMAL_DISTANCE
     proximal: list[list[int]] = [[] for _ in range(m)]
     for i in range(m):
-        near = np.flatnonzero((np.linalg.norm(centre - centre[i], axis=1) <= reach)
-                              & (np.abs(wrap_angle(mean_heading - mean_heading[i])) <= PROXIMAL_ANGLE))
+        near = np.flatnonzero(
+            (np.linalg.norm(centre - centre[i], axis=1) <= reach)
+            & (np.abs(wrap_angle(mean_heading - mean_heading[i])) <= PROXIMAL_ANGLE)
+        )
         for j in near:
             if j == i or (i, j) in successor_pairs or (j, i) in successor_pairs:
                 continue
             a, b = poses[i, valid[i], :2], poses[j, valid[j], :2]
             if np.linalg.norm(a[:, None] - b[None], axis=-1).min() <= PROXIMAL_DISTANCE:
                 proximal[i].append(int(j))
-    graph = LaneGraph(poses, valid, flags, np.array(lane_of, dtype=np.int64),
-                      tuple(map(tuple, successors)), tuple(map(tuple, proximal)))
+    graph = LaneGraph(
+        poses,
+        valid,
+        flags,
+        np.array(lane_of, dtype=np.int64),
+        tuple(map(tuple, successors)),
+        tuple(map(tuple, proximal)),
+    )
     roadmap.derived[GRAPH_KEY] = graph
     return graph
 
@@ -183,8 +191,9 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> di
         axy, ah = to_frame(hist.xy, hist.heading, origin, heading)
         motion = _motion(axy, ah, hist.v, hist.valid > 0)
         flag = (obs.kind[chosen] == PEDESTRIAN).astype(np.float64)
-        agents[: len(chosen)] = np.concatenate([motion, np.broadcast_to(flag, motion.shape[:2])[..., None]],
-                                               -1).transpose(1, 0, 2)
+        agents[: len(chosen)] = np.concatenate(
+            [motion, np.broadcast_to(flag, motion.shape[:2])[..., None]], -1
+        ).transpose(1, 0, 2)
         agents_mask[: len(chosen)] = False
         agent_xy_now = axy[-1]
     # the lane graph near the ego
@@ -206,8 +215,13 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> di
     if n:
         k = np.asarray(keep)
         valid = graph.poses_valid[k]
-        rows_ = np.stack([pxy[k, :, 0], pxy[k, :, 1], np.cos(ph[k]), np.sin(ph[k]),
-                          graph.flags[k, :, 0], graph.flags[k, :, 1]], -1) * valid[..., None]
+        rows_ = (
+            np.stack(
+                [pxy[k, :, 0], pxy[k, :, 1], np.cos(ph[k]), np.sin(ph[k]), graph.flags[k, :, 0], graph.flags[k, :, 1]],
+                -1,
+            )
+            * valid[..., None]
+        )
         nodes[:n], poses_mask[:n], nodes_mask[:n] = rows_, ~valid, False
         lane_ids[:n] = graph.lane[k]
         for row, g in enumerate(keep):
@@ -227,13 +241,24 @@ def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig()) -> di
             start = np.zeros(n, bool)
             start[int(np.argmin(near)) if np.isfinite(near).any() else 0] = True
         init_nodes[:n] = start
-    return {"target": target.astype(np.float32), "agents": agents, "agents_mask": agents_mask, "nodes": nodes,
-            "poses_mask": poses_mask, "nodes_mask": nodes_mask, "edges": edges, "edge_type": edge_type,
-            "links": links, "init_nodes": init_nodes, "lane_ids": lane_ids}
+    return {
+        "target": target.astype(np.float32),
+        "agents": agents,
+        "agents_mask": agents_mask,
+        "nodes": nodes,
+        "poses_mask": poses_mask,
+        "nodes_mask": nodes_mask,
+        "edges": edges,
+        "edge_type": edge_type,
+        "links": links,
+        "init_nodes": init_nodes,
+        "lane_ids": lane_ids,
+    }
 
 
-def node_sequence(points: np.ndarray, headings: np.ndarray, features: dict[str, np.ndarray],
-                  max_distance: float = 2.0) -> list[int]:
+def node_sequence(
+    points: np.ndarray, headings: np.ndarray, features: dict[str, np.ndarray], max_distance: float = 2.0
+) -> list[int]:
     """The nodes a path visits, in order (consecutive repeats dropped): each point (T, 2) in the ego frame
     goes to the node whose poses are nearest (within ``max_distance`` m and INIT_ANGLE of the point's heading);
     points near no node are skipped."""

@@ -154,15 +154,18 @@ class Policy(nn.Module):
         src = nodes.unsqueeze(2).expand(-1, -1, e, -1)
         dst = gather_nodes(nodes, edges)
         kind = F.one_hot(edge_type, EDGE_TYPES).to(nodes.dtype)
-        edge_logits = self.edge(torch.cat([ctx, src, dst, kind], -1)).squeeze(-1).masked_fill(edge_type == NONE, NEG_INF)
+        edge_logits = (
+            self.edge(torch.cat([ctx, src, dst, kind], -1)).squeeze(-1).masked_fill(edge_type == NONE, NEG_INF)
+        )
         terminal = self.terminal(torch.cat([context[:, None].expand(-1, n, -1), nodes], -1))
         logits = torch.cat([edge_logits, terminal], -1)
         logits = logits.masked_fill(node_mask[..., None], 0.0)  # padded nodes: any edge (never visited)
         return torch.log_softmax(logits, dim=-1)
 
 
-def sample_traversals(log_pi: Tensor, edges: Tensor, init_nodes: Tensor, samples: int, max_steps: int,
-                      generator: torch.Generator | None) -> tuple[Tensor, Tensor]:
+def sample_traversals(
+    log_pi: Tensor, edges: Tensor, init_nodes: Tensor, samples: int, max_steps: int, generator: torch.Generator | None
+) -> tuple[Tensor, Tensor]:
     """Traversals drawn from the policy, all samples of all rows at once.
 
     log_pi (b, N, E + 1); edges (b, N, E); init_nodes (b, N) bool -> nodes (b, S, L + 1), valid (b, S, L + 1).
@@ -177,8 +180,9 @@ def sample_traversals(log_pi: Tensor, edges: Tensor, init_nodes: Tensor, samples
     alive = torch.ones_like(current, dtype=torch.bool)
     probs = log_pi.detach().exp()
     for _ in range(max_steps):
-        choice = torch.multinomial(probs[rows, current].reshape(-1, e1), 1, replacement=True,
-                                   generator=generator).reshape(b, samples)
+        choice = torch.multinomial(
+            probs[rows, current].reshape(-1, e1), 1, replacement=True, generator=generator
+        ).reshape(b, samples)
         stop = choice == e1 - 1
         nxt = edges[rows, current, choice.clamp(max=e1 - 2)]
         alive = alive & ~stop & (nxt >= 0)
@@ -201,7 +205,7 @@ class Aggregator(nn.Module):
         b, n, d = nodes.shape
         on_path = torch.zeros(b, paths.shape[1], n, dtype=torch.bool, device=nodes.device)
         on_path.scatter_(2, torch.where(valid, paths, paths[..., :1]), True)  # invalid steps: the start again
-        logits = (self.k(nodes) @ self.q(context).unsqueeze(-1)).squeeze(-1) / d ** 0.5  # (b, N)
+        logits = (self.k(nodes) @ self.q(context).unsqueeze(-1)).squeeze(-1) / d**0.5  # (b, N)
         weight = torch.softmax(logits[:, None].expand(-1, paths.shape[1], -1).masked_fill(~on_path, NEG_INF), -1)
         attended = weight @ self.v(nodes)  # (b, S, d)
         return torch.cat([context[:, None].expand(-1, paths.shape[1], -1), attended], -1)
@@ -216,8 +220,13 @@ class LatentDecoder(nn.Module):
     def __init__(self, d_in: int, latent: int, hidden: int, steps: int) -> None:
         super().__init__()
         self.steps = steps
-        self.mlp = nn.Sequential(nn.Linear(d_in + latent, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, steps * 2))
+        self.mlp = nn.Sequential(
+            nn.Linear(d_in + latent, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, steps * 2),
+        )
 
     def forward(self, aggregated: Tensor, z: Tensor) -> Tensor:
         out = self.mlp(torch.cat([aggregated, z], -1)) * OUTPUT_SCALE
@@ -278,7 +287,10 @@ class PGPPlanner(nn.Module):
         agents = self.agent_encoder(batch["agents"].flatten(0, 1)).reshape(b, a, -1)
         nodes = self.node_encoder(batch["nodes"].flatten(0, 1), batch["poses_mask"].flatten(0, 1)).reshape(b, n, -1)
         everyone = torch.cat([target[:, None], agents], 1)
-        links = batch["links"] & torch.cat([torch.ones_like(batch["agents_mask"][:, :1]), ~batch["agents_mask"]], 1)[:, None]
+        links = (
+            batch["links"]
+            & torch.cat([torch.ones_like(batch["agents_mask"][:, :1]), ~batch["agents_mask"]], 1)[:, None]
+        )
         nodes = self.agent_node_attention(nodes, everyone, links)
         for layer in self.graph_layers:
             nodes = layer(nodes, batch["edges"], batch["edge_type"])
@@ -287,8 +299,9 @@ class PGPPlanner(nn.Module):
         log_pi = self.policy(context, nodes, batch["edges"], batch["edge_type"], node_mask)
         generator = None if self.learning else torch.Generator(device=context.device).manual_seed(cfg.sample_seed)
         samples = cfg.train_samples if self.learning else cfg.samples
-        paths, paths_valid = sample_traversals(log_pi, batch["edges"], batch["init_nodes"] & ~node_mask, samples,
-                                               cfg.max_steps, generator)
+        paths, paths_valid = sample_traversals(
+            log_pi, batch["edges"], batch["init_nodes"] & ~node_mask, samples, cfg.max_steps, generator
+        )
         aggregated = self.aggregator(context, nodes, paths, paths_valid)
         z = torch.randn(b, samples, cfg.latent, generator=generator, device=context.device, dtype=context.dtype)
         futures = self.decoder(aggregated, z)  # (b, S, T, 2)
@@ -296,8 +309,15 @@ class PGPPlanner(nn.Module):
         order = sizes.argsort(dim=1, descending=True, stable=True)
         centres = torch.gather(centres, 1, order[..., None].expand_as(centres))
         probability = torch.gather(sizes, 1, order) / samples
-        return {"trajectory": centres.reshape(b, cfg.modes, cfg.future_steps, 2), "probability": probability,
-                "samples": futures, "log_pi": log_pi, "paths": paths, "paths_valid": paths_valid, "context": context}
+        return {
+            "trajectory": centres.reshape(b, cfg.modes, cfg.future_steps, 2),
+            "probability": probability,
+            "samples": futures,
+            "log_pi": log_pi,
+            "paths": paths,
+            "paths_valid": paths_valid,
+            "context": context,
+        }
 
 
 __all__ = ["PGPConfig", "PGPPlanner", "PRESETS", "kmeans", "sample_traversals", "SUCCESSOR", "PROXIMAL"]

@@ -15,8 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
 from stplug.backbones.sim_planner import BatchedSimPlanner
+
 from stplug.sim.ego import PLAN_STEPS, plans_to_world
 from stplug.sim.observation import Observation
 
@@ -59,8 +59,9 @@ class PGPSimPlanner(BatchedSimPlanner):
     build = staticmethod(build_features)
     default_features = FeatureConfig()
 
-    def plans(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
-              observations: Sequence[Observation]) -> np.ndarray:
+    def plans(
+        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], observations: Sequence[Observation]
+    ) -> np.ndarray:
         modes = out["trajectory"].double().numpy()  # (b, K, T, 2), most probable first
         plans = []
         for obs, own in zip(observations, modes):

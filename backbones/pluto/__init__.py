@@ -8,6 +8,14 @@ from .features import FeatureConfig, build_features, future_target, reference_la
 from .model import FULL, PRESETS, SMALL, TINY, PlutoConfig, PlutoPlanner
 
 __all__ = [
-    "FULL", "FeatureConfig", "PRESETS", "PlutoConfig", "PlutoPlanner", "SMALL", "TINY", "build_features",
-    "future_target", "reference_lanes",
+    "FULL",
+    "FeatureConfig",
+    "PRESETS",
+    "PlutoConfig",
+    "PlutoPlanner",
+    "SMALL",
+    "TINY",
+    "build_features",
+    "future_target",
+    "reference_lanes",
 ]

@@ -14,16 +14,6 @@ closed loop): the ego's present pose is moved by a random offset in its own fram
 and the target leaves the moved pose and blends smoothly back into the logged
 future within RECOVERY_STEPS, so the planner sees off-centre states with their
 way back.
-
-Speed-warped samples (``speed_warped`` copies; .speed_warp): the same frame at another ego speed, with
-a past and a future that agree with it, against the backbone's habit of planning the logged speed
-whatever its own. With ``warped_steps`` set, every sample carries a "loss_mask" (T,): all steps for the
-logged samples and their perturbed copies, only the first ``warped_steps`` for the speed-warped copies, so
-the copies teach only how a plan starts from the ego's own speed (their later seconds, a few metres off the
-log, no longer answer the traffic); the target mask still names the whole target, from which Pluto's
-supervised candidate is chosen (stplug.losses.PlanningLoss). With ``warp_targets="expert"`` a copy's target
-is instead what the embedded expert drives from the warped state, the log's agents replaying (.warp_labels):
-it starts from the copy's speed and answers the traffic, so it is supervised whole.
 """
 
 from __future__ import annotations
@@ -33,9 +23,9 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets, check_past_view
 from torch import Tensor
 
-from stplug.backbones.past_frames import PastOffsets, add_past, as_offsets, check_past_view
 from stplug.conventions import DT
 from stplug.sim.geometry import to_frame, wrap_angle
 from stplug.sim.observation import Observation
@@ -43,8 +33,6 @@ from stplug.sim.state import EgoStates, as_ego_states
 from stplug.sim.world import Log
 
 from .features import FeatureConfig, build_features, features_in_present_frame, future_target
-from .speed_warp import SpeedWarp, draw_acc, draw_scale
-from .warp_labels import expert_warp_futures
 
 SAMPLE_STRIDE = 5  # log frames between samples (0.5 s)
 PAST_OFFSET = -10  # frames: the slot 1 s ago (the adapter's interval)
@@ -55,12 +43,6 @@ PERTURB_LATERAL = 1.0  # m, uniform +- across it
 PERTURB_HEADING = 0.1  # rad, uniform +-
 RECOVERY_STEPS = 30  # 3 s at 10 Hz: the perturbed target is back on the logged future
 PERTURB_STREAM = 4241  # random stream of the perturbations, apart from the scenario's others
-SPEED_WARP_STREAM = 4242  # random stream of the speed warps' scales
-ACC_STREAM = 4243  # random stream of the redrawn accelerations of "expert-acc" copies
-# the speed-warped copies' targets: the re-timed log, the expert's drive, or that from a redrawn present acceleration
-WARP_TARGETS = ("log", "expert", "expert-acc", "expert-acc-view")
-EXPERT_TARGETS = ("expert", "expert-acc", "expert-acc-view")
-REDRAWN_VIEW = ("expert-acc", "expert-acc-view")  # copies shown a redrawn present acceleration
 MIN_STEP = 0.05  # m: shorter target steps keep the blended heading instead of the path's tangent
 
 
@@ -68,8 +50,9 @@ def _tensors(features: dict[str, np.ndarray]) -> dict[str, Tensor]:
     return {k: torch.as_tensor(v) for k, v in features.items()}
 
 
-def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int,
-                  origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def agent_futures(
+    log: Log, frame: int, index: np.ndarray, steps: int, origin: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The chosen agents' next ``steps`` positions in the ego frame (6,) ``origin`` (default: the log's ego at
     ``frame``): (A, T, 2), valid (A, T)."""
     frame_ego = log.ego[frame] if origin is None else origin
@@ -86,7 +69,9 @@ def agent_futures(log: Log, frame: int, index: np.ndarray, steps: int,
     return out, valid
 
 
-def perturb(obs: Observation, ego_future: EgoStates | np.ndarray, rng: np.random.Generator) -> tuple[Observation, EgoStates]:
+def perturb(
+    obs: Observation, ego_future: EgoStates | np.ndarray, rng: np.random.Generator
+) -> tuple[Observation, EgoStates]:
     """The observation with the ego's present pose moved at random, and a future (<= T,) that recovers.
 
     The offset (dx, dy, dheading) is drawn in the ego's frame; the future's positions carry
@@ -129,105 +114,43 @@ def _past_builder(cfg: FeatureConfig, present: Observation, past_view: str) -> C
     return lambda past: build_features(past, cfg)
 
 
-def _with_loss_mask(sample: dict[str, object], steps: int | None) -> dict[str, object]:
-    """``sample`` with "loss_mask" (T,): its first ``steps`` target steps (None: all of them)."""
-    horizon = len(sample["target_mask"])  # type: ignore[arg-type]
-    mask = torch.zeros(horizon, dtype=torch.bool)
-    mask[: horizon if steps is None else steps] = True
-    sample["loss_mask"] = mask
-    return sample
-
-
 def sample_frames(log: Log, stride: int = SAMPLE_STRIDE) -> range:
     """The log frames that are samples: every ``stride``-th from the start to the end of the scenario."""
     end = log.start + int(round(log.scenario.duration / DT))
     return range(log.start, end + 1, stride)
 
 
-def speed_warps(log: Log, stride: int = SAMPLE_STRIDE, copies: int = 1, held: bool = False,
-                redraw_acc: bool = False) -> list[list[SpeedWarp]]:
-    """The speed warps of log_samples' copies, per sample frame: ``copies`` each, their scales drawn from the
-    scenario's own stream in the order the copies are made (so one scenario always gets the same); with
-    ``redraw_acc`` each also gets a present acceleration drawn from another stream (the same scales either way)."""
-    warp_rng = np.random.default_rng([log.scenario.seed, SPEED_WARP_STREAM])
-    acc_rng = np.random.default_rng([log.scenario.seed, ACC_STREAM])
-    return [[SpeedWarp(log, frame, draw_scale(warp_rng), held=held, acc=draw_acc(acc_rng) if redraw_acc else None)
-             for _ in range(copies)] for frame in sample_frames(log, stride)]
-
-
-def log_samples(log: Log, cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                speed_warped: int = 0, warped_steps: int | None = None, warp_held: bool = False,
-                warp_targets: str = "log") -> list[dict[str, object]]:
-    """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies and
-    ``speed_warped`` speed-warped copies (both reproducible from the scenario's seed; see the module
-    docstring), and the frames at ``past_offsets`` (stplug.backbones.past_frames). ``warped_steps``: the
-    speed-warped copies supervised over their first that many target steps only (a "loss_mask" on every
-    sample); None: no loss mask, every copy supervised over its whole target. ``warp_held``: the copies' rate
-    held at their scale over the future (SpeedWarp.held), no return to the logged speed. ``warp_targets``: the
-    copies' targets, "log" (the logged path re-timed, SpeedWarp.future), "expert" (what the expert drives from
-    the warped state, .warp_labels), "expert-acc" (so, from the warped state with its present acceleration
-    redrawn over ACC_RANGE: the copy shows an acceleration the plan should not simply continue) or
-    "expert-acc-view" (the redrawn acceleration only shown, the label "expert"'s: the plan should not depend on it)."""
+def log_samples(
+    log: Log,
+    cfg: FeatureConfig = FeatureConfig(),
+    stride: int = SAMPLE_STRIDE,
+    past_offsets: PastOffsets = PAST_OFFSET,
+    perturbed: int = 0,
+    past_view: str = "own",
+) -> list[dict[str, object]]:
+    """Samples every ``stride`` frames of the scenario, each with ``perturbed`` perturbed copies (reproducible
+    from the scenario's seed; see the module docstring), and the frames at ``past_offsets``
+    (stplug.backbones.past_frames)."""
     check_past_view(past_view)
-    if perturbed < 0 or speed_warped < 0:
-        raise ValueError(f"copies per sample must be >= 0, got perturbed={perturbed}, speed_warped={speed_warped}")
-    if warped_steps is not None and not 1 <= warped_steps <= cfg.future_steps:
-        raise ValueError(f"warped_steps must be 1 .. {cfg.future_steps} target steps (or None: all), got {warped_steps}")
-    if warp_targets not in WARP_TARGETS:
-        raise ValueError(f"warp_targets must be one of {WARP_TARGETS}, got {warp_targets!r}")
-    if warp_targets in EXPERT_TARGETS and (warped_steps is not None or warp_held):
-        raise ValueError("speed-warped copies with the expert's targets are supervised whole and never held "
-                         f"(got warped_steps={warped_steps}, warp_held={warp_held})")
-    masked = warped_steps is not None
+    if perturbed < 0:
+        raise ValueError(f"perturbed copies per sample must be >= 0, got {perturbed}")
     offsets = as_offsets(past_offsets)
     samples = []
-    frames = sample_frames(log, stride)
     rng = np.random.default_rng([log.scenario.seed, PERTURB_STREAM])
-    warps = speed_warps(log, stride, speed_warped, warp_held, redraw_acc=warp_targets in REDRAWN_VIEW)
-    labelled = speed_warps(log, stride, speed_warped) if warp_targets == "expert-acc-view" else warps
-    if warp_targets in EXPERT_TARGETS:  # one batch of branches for the whole log (cached)
-        driven = expert_warp_futures(log, [w for per_frame in labelled for w in per_frame])
-        expert_futures = iter(driven[k] for k in range(len(driven)))
-    for frame, frame_warps in zip(frames, warps):
+    for frame in sample_frames(log, stride):
         obs = log.observation(frame)
         future = log.ego[frame + 1 : frame + 1 + cfg.future_steps]
         variants = [(obs, future)] + [perturb(obs, future, rng) for _ in range(perturbed)]
         for view, view_future in variants:
             sample = _sample(log, frame, view, view_future, cfg)
             add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now)
-            samples.append(_with_loss_mask(sample, None) if masked else sample)
-        for warp in frame_warps:
-            view = warp.observation()
-            warped_future = next(expert_futures) if warp_targets in EXPERT_TARGETS else warp.future(cfg.future_steps)
-            sample = _sample(log, frame, view, warped_future[: cfg.future_steps], cfg)
-            add_past(sample, log, frame, offsets, _past_builder(cfg, view, past_view), view.ego_now,
-                     warp.past_observation)
-            samples.append(_with_loss_mask(sample, warped_steps) if masked else sample)
-    return samples
-
-
-def visited_samples(visits: Sequence[object], cfg: FeatureConfig = FeatureConfig(),
-                    past_offsets: PastOffsets = PAST_OFFSET, past_view: str = "own") -> list[dict[str, object]]:
-    """Samples at states the frozen planner visited in closed loop, targets from the expert's plan there.
-
-    Each visit (stplug.recipes.self_rollout.Visit) holds a visited log, its sampled frames and the
-    expert's future (T,) from each; the past slots are the visited states ``past_offsets`` frames away
-    (the planner's own history), valid once such a frame is inside the episode."""
-    check_past_view(past_view)
-    offsets = as_offsets(past_offsets)
-    samples = []
-    for visit in visits:
-        log, frames, futures = visit.log, visit.frames, visit.futures  # type: ignore[attr-defined]
-        for k, frame in enumerate(int(f) for f in frames):
-            obs = log.observation(frame)
-            sample = _sample(log, frame, obs, futures[k], cfg)
-            add_past(sample, log, frame, offsets, _past_builder(cfg, obs, past_view), obs.ego_now)
             samples.append(sample)
     return samples
 
 
-def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask: Tensor, modes: int) -> tuple[Tensor, Tensor]:
+def select_targets(
+    refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask: Tensor, modes: int
+) -> tuple[Tensor, Tensor]:
     """Pluto's target: the reference line closest to the ground truth's last valid 1 s step, and the
     progress bin of the ground truth along it. refs (b, R, Q, 3), target (b, T, C) -> r* (b,), m* (b,)."""
     valid_steps = target_mask.sum(-1)
@@ -243,12 +166,15 @@ def select_targets(refs: Tensor, refs_mask: Tensor, target: Tensor, target_mask:
     return r, m
 
 
-def collate_logs(logs: Sequence[Log], cfg: FeatureConfig = FeatureConfig(), stride: int = SAMPLE_STRIDE,
-                 past_offsets: PastOffsets = PAST_OFFSET, perturbed: int = 0, past_view: str = "own",
-                 speed_warped: int = 0, warped_steps: int | None = None,
-                 warp_held: bool = False, warp_targets: str = "log") -> list[dict[str, object]]:
+def collate_logs(
+    logs: Sequence[Log],
+    cfg: FeatureConfig = FeatureConfig(),
+    stride: int = SAMPLE_STRIDE,
+    past_offsets: PastOffsets = PAST_OFFSET,
+    perturbed: int = 0,
+    past_view: str = "own",
+) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for log in logs:
-        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view, speed_warped, warped_steps, warp_held,
-                           warp_targets)
+        out += log_samples(log, cfg, stride, past_offsets, perturbed, past_view)
     return out

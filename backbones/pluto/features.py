@@ -88,8 +88,23 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
         v = hist.v
         valid = hist.valid.astype(np.float64)
         size = np.broadcast_to(obs.size[chosen], (h, n, 2))
-        rows = np.stack([xy[..., 0], xy[..., 1], np.cos(hd), np.sin(hd), v * np.cos(hd), v * np.sin(hd),
-                         size[..., 0], size[..., 1], valid], -1) * valid[..., None]  # (H+1, n, 9)
+        rows = (
+            np.stack(
+                [
+                    xy[..., 0],
+                    xy[..., 1],
+                    np.cos(hd),
+                    np.sin(hd),
+                    v * np.cos(hd),
+                    v * np.sin(hd),
+                    size[..., 0],
+                    size[..., 1],
+                    valid,
+                ],
+                -1,
+            )
+            * valid[..., None]
+        )  # (H+1, n, 9)
         out[:n] = rows.transpose(1, 0, 2)
         mask[:n] = False
         kind[:n] = np.where(obs.kind[chosen] == PEDESTRIAN, 1, 0)
@@ -99,8 +114,9 @@ def _agents(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: f
 
 def _static(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
     now = obs.agents_now
-    idx = [i for i in np.argsort(np.linalg.norm(now.xy - obs.ego_now.xy, axis=1))
-           if obs.kind[i] == STATIC and now.valid[i]][: cfg.max_static]
+    idx = [
+        i for i in np.argsort(np.linalg.norm(now.xy - obs.ego_now.xy, axis=1)) if obs.kind[i] == STATIC and now.valid[i]
+    ][: cfg.max_static]
     out = np.zeros((cfg.max_static, 5), np.float32)
     mask = np.ones(cfg.max_static, bool)
     for row, i in enumerate(idx):
@@ -128,7 +144,7 @@ def map_pieces(roadmap: RoadMap, cfg: FeatureConfig) -> tuple[np.ndarray, np.nda
             for line in (centre, left, right):
                 chunk = line[start:stop]
                 if len(chunk) < 2:
-                    chunk = line[max(stop - 2, 0):stop]
+                    chunk = line[max(stop - 2, 0) : stop]
                 samples = np.linspace(0, len(chunk) - 1, cfg.polyline_points)
                 lines.append(np.stack([np.interp(samples, np.arange(len(chunk)), chunk[:, k]) for k in (0, 1)], -1))
             points.append(np.stack(lines))
@@ -139,8 +155,9 @@ def map_pieces(roadmap: RoadMap, cfg: FeatureConfig) -> tuple[np.ndarray, np.nda
     return pieces
 
 
-def _polylines(roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, centre: np.ndarray, origin: np.ndarray,
-               heading: float) -> dict[str, np.ndarray]:
+def _polylines(
+    roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, centre: np.ndarray, origin: np.ndarray, heading: float
+) -> dict[str, np.ndarray]:
     """The lane pieces nearest ``centre`` within cfg.radius (by their centre line's closest point), in the frame
     (origin, heading)."""
     points, attrs, ids = map_pieces(roadmap, cfg)
@@ -219,8 +236,9 @@ def world_pose(obs: Observation) -> np.ndarray:
     return np.array([float(now.xy[0]), float(now.xy[1]), float(now.heading)], np.float64)
 
 
-def build_features(obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame: Frame | None = None
-                   ) -> dict[str, np.ndarray]:
+def build_features(
+    obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame: Frame | None = None
+) -> dict[str, np.ndarray]:
     """One sample's inputs (see the module docstring), in the observation's ego frame or in ``frame``."""
     origin, heading = ego_frame(obs) if frame is None else (np.asarray(frame[0], float), float(frame[1]))
     features = {"ego_state": ego_state(obs, frame), "ego_pose": world_pose(obs)}
@@ -236,8 +254,9 @@ def features_in_present_frame(past: Observation, cfg: FeatureConfig, present: Ob
     return build_features(past, cfg, ego_frame(present))
 
 
-def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
-                  cfg: FeatureConfig = FeatureConfig()) -> dict[str, np.ndarray]:
+def future_target(
+    ego_future: EgoStates | np.ndarray, obs: Observation, cfg: FeatureConfig = FeatureConfig()
+) -> dict[str, np.ndarray]:
     """The ego's logged future (<= T states) as targets [x, y, cos, sin, vx, vy] in the ego frame: (T, 6), (T,) valid."""
     ego_future = as_ego_states(ego_future)
     origin, heading = ego_frame(obs)
@@ -254,6 +273,11 @@ def future_target(ego_future: EgoStates | np.ndarray, obs: Observation,
 
 
 __all__ = [
-    "FeatureConfig", "Frame", "build_features", "ego_frame", "features_in_present_frame", "future_target",
+    "FeatureConfig",
+    "Frame",
+    "build_features",
+    "ego_frame",
+    "features_in_present_frame",
+    "future_target",
     "reference_lanes",
 ]

@@ -8,8 +8,8 @@ in the order of Pluto's planning decoder:
     x = x + CrossAttn(LN(x), scene, scene_mask)    (all r x m queries at once)
     x = x + FFN(LN(x))
 
-The shipped weights name these parameters; ``files.py`` maps the names of files
-written before this layer existed (layout 1) onto them.
+The shipped weights name these parameters; ``checkpoint.py`` maps the names of
+the older layout-1 files onto them.
 """
 
 from __future__ import annotations
@@ -38,11 +38,14 @@ class PlanningDecoderLayer(nn.Module):
         self.scene_attention = nn.MultiheadAttention(d, heads, dropout=dropout, batch_first=True)
         self.scene_norm = nn.LayerNorm(d)
         self.ffn_norm = nn.LayerNorm(d)
-        self.ffn = nn.Sequential(nn.Linear(d, FFN_RATIO * d), nn.GELU(), nn.Dropout(dropout), nn.Linear(FFN_RATIO * d, d))
+        self.ffn = nn.Sequential(
+            nn.Linear(d, FFN_RATIO * d), nn.GELU(), nn.Dropout(dropout), nn.Linear(FFN_RATIO * d, d)
+        )
         self.dropout = nn.Dropout(dropout)
 
-    def _along(self, x: Tensor, padding: Tensor, attention: nn.MultiheadAttention, norm: nn.LayerNorm,
-               axis: str, other: str) -> Tensor:
+    def _along(
+        self, x: Tensor, padding: Tensor, attention: nn.MultiheadAttention, norm: nn.LayerNorm, axis: str, other: str
+    ) -> Tensor:
         """x + attention along ``axis`` ("r" or "m"), the ``other`` axis folded into the batch."""
         h = rearrange(norm(x), f"b r m d -> (b {other}) {axis} d")
         key_padding = _unmask_empty_rows(rearrange(padding, f"b r m -> (b {other}) {axis}"))
@@ -53,7 +56,8 @@ class PlanningDecoderLayer(nn.Module):
         x = self._along(x, padding, self.lateral_attention, self.lateral_norm, "r", "m")
         x = self._along(x, padding, self.longitudinal_attention, self.longitudinal_norm, "m", "r")
         flat = rearrange(self.scene_norm(x), "b r m d -> b (r m) d")
-        h, _ = self.scene_attention(flat, scene, scene, key_padding_mask=_unmask_empty_rows(scene_padding),
-                                    need_weights=False)
+        h, _ = self.scene_attention(
+            flat, scene, scene, key_padding_mask=_unmask_empty_rows(scene_padding), need_weights=False
+        )
         x = x + self.dropout(h.reshape(x.shape))
         return x + self.dropout(self.ffn(self.ffn_norm(x)))

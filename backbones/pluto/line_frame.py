@@ -32,6 +32,7 @@ def _rotate(cos: Tensor, sin: Tensor, a: Tensor, b: Tensor) -> tuple[Tensor, Ten
 
 def _between(values: Tensor, lower: Tensor, upper: Tensor, w: Tensor) -> Tensor:
     """values (b, r, Q, 2) per line point, indices and weights (b, r, n) -> (b, r, n, 2) linear between them."""
+
     def at(index: Tensor) -> Tensor:
         return values.gather(-2, index[..., None].expand(*index.shape, values.shape[-1]))
 
@@ -43,8 +44,10 @@ def to_ego_frame(refs: Tensor, local: Tensor) -> Tensor:
     """refs (b, r, Q, 3) ego-frame line points (x, y, heading), local (b, r, m, T, 6) in each
     line's frame (module docstring) -> (b, r, m, T, 6) [x, y, cos, sin, vx, vy] in the ego frame."""
     if refs.shape[:2] != local.shape[:2] or refs.shape[-1] != 3 or local.shape[-1] != 6 or refs.shape[2] < 2:
-        raise ValueError(f"expected refs (b, r, Q>=2, 3) and local (b, r, m, T, 6) with the same b, r; "
-                         f"got {tuple(refs.shape)} and {tuple(local.shape)}")
+        raise ValueError(
+            f"expected refs (b, r, Q>=2, 3) and local (b, r, m, T, 6) with the same b, r; "
+            f"got {tuple(refs.shape)} and {tuple(local.shape)}"
+        )
     modes = local.shape[2]
     points, heading = refs[..., :2], refs[..., 2]
     segment = torch.linalg.vector_norm(points.diff(dim=-2), dim=-1)  # (b, r, Q-1)

@@ -1,4 +1,4 @@
-"""A planner shaped like Pluto (../shared/reference/pluto-and-lhpf.md), sized by PlutoConfig.
+"""A planner shaped like Pluto (Cheng et al., "PLUTO: Pushing the Limit of Imitation Learning-based Planning", 2024), sized by PlutoConfig.
 
     ego encoder        MLP on the ego state (velocity, acceleration, steering dropped
                        together with probability state_dropout while training)
@@ -69,16 +69,19 @@ class PlutoConfig:
         if self.ref_features not in REF_FEATURES:
             raise ValueError(f"ref_features must be one of {sorted(REF_FEATURES)}, got {self.ref_features!r}")
         if self.trajectory_frame not in TRAJECTORY_FRAMES:
-            raise ValueError(f"trajectory_frame must be one of {list(TRAJECTORY_FRAMES)}, got {self.trajectory_frame!r}")
+            raise ValueError(
+                f"trajectory_frame must be one of {list(TRAJECTORY_FRAMES)}, got {self.trajectory_frame!r}"
+            )
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
 
 
 FULL = PlutoConfig()
-# the shipped recipe: its trajectories read along each reference line (docs/trajectory-frame.md)
-SMALL = PlutoConfig(d=64, heads=4, encoder_layers=2, decoder_layers=2, modes=6, dropout=0.1,
-                    trajectory_frame="reference")
+# the shipped weights' preset: its trajectories read in each reference line's own frame (line_frame.py)
+SMALL = PlutoConfig(
+    d=64, heads=4, encoder_layers=2, decoder_layers=2, modes=6, dropout=0.1, trajectory_frame="reference"
+)
 TINY = PlutoConfig(d=32, heads=2, encoder_layers=1, decoder_layers=1, modes=4, dropout=0.0)
 PRESETS = {"full": FULL, "small": SMALL, "tiny": TINY}
 
@@ -230,26 +233,45 @@ class PlutoPlanner(nn.Module):
         agent_tok = self._agents(agents, batch["agents_mask"])
         static_feat = torch.cat([static[..., :2], static[..., 2:3].cos(), static[..., 2:3].sin(), static[..., 3:5]], -1)
         static_tok = self.static_encoder(static_feat)
-        map_tok = (self._valid_only(self.map_encoder, point_features(polylines), batch["polylines_mask"])
-                   + self.lane_attributes(batch["polyline_attr"]))
+        map_tok = self._valid_only(
+            self.map_encoder, point_features(polylines), batch["polylines_mask"]
+        ) + self.lane_attributes(batch["polyline_attr"])
         now = agents[:, :, -1]
         lane_dir = polylines[:, :, 0, 1] - polylines[:, :, 0, 0]
-        poses = torch.cat([
-            torch.zeros(b, 1, 3, device=agents.device),  # the ego is the frame's origin
-            torch.stack([now[..., 0], now[..., 1], torch.atan2(now[..., 3], now[..., 2])], -1),
-            static[..., :3],
-            torch.cat([polylines[:, :, 0, 0], torch.atan2(lane_dir[..., 1], lane_dir[..., 0])[..., None]], -1),
-        ], 1)
-        types = torch.cat([torch.full((n,), t, dtype=torch.long) for t, n in
-                           enumerate((1, agent_tok.shape[1], static_tok.shape[1], map_tok.shape[1]))]).to(agents.device)
-        tokens = torch.cat([ego_tok, agent_tok, static_tok, map_tok], 1) + self.pose_embedding(poses) + self.type_embedding(types)
-        mask = torch.cat([torch.zeros(b, 1, dtype=torch.bool, device=agents.device), batch["agents_mask"],
-                          batch["static_mask"], batch["polylines_mask"]], 1)
+        poses = torch.cat(
+            [
+                torch.zeros(b, 1, 3, device=agents.device),  # the ego is the frame's origin
+                torch.stack([now[..., 0], now[..., 1], torch.atan2(now[..., 3], now[..., 2])], -1),
+                static[..., :3],
+                torch.cat([polylines[:, :, 0, 0], torch.atan2(lane_dir[..., 1], lane_dir[..., 0])[..., None]], -1),
+            ],
+            1,
+        )
+        types = torch.cat(
+            [
+                torch.full((n,), t, dtype=torch.long)
+                for t, n in enumerate((1, agent_tok.shape[1], static_tok.shape[1], map_tok.shape[1]))
+            ]
+        ).to(agents.device)
+        tokens = (
+            torch.cat([ego_tok, agent_tok, static_tok, map_tok], 1)
+            + self.pose_embedding(poses)
+            + self.type_embedding(types)
+        )
+        mask = torch.cat(
+            [
+                torch.zeros(b, 1, dtype=torch.bool, device=agents.device),
+                batch["agents_mask"],
+                batch["static_mask"],
+                batch["polylines_mask"],
+            ],
+            1,
+        )
         return self.encoder(tokens, mask), mask
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """Plan from features; a batch that carries "encoding" and "encoding_mask" (the frozen
-        encoder's output, see cache.py) skips the encoder."""
+        encoder's output, see encoder_cache.py) skips the encoder."""
         refs, agents = batch["refs"], batch["agents"]
         b = refs.shape[0]
         if "encoding" in batch:
@@ -257,7 +279,9 @@ class PlutoPlanner(nn.Module):
         else:
             enc, mask = self.encode(batch)
         ref_points = ref_point_features(refs, self.cfg.ref_features)
-        lateral = self._valid_only(self.ref_encoder, ref_points, batch["refs_mask"]) + self.pose_embedding(refs[:, :, 0])
+        lateral = self._valid_only(self.ref_encoder, ref_points, batch["refs_mask"]) + self.pose_embedding(
+            refs[:, :, 0]
+        )
         lateral = repeat(lateral, "b r d -> b r m d", m=self.cfg.modes)
         longitudinal = repeat(self.mode_queries, "m d -> b r m d", b=b, r=refs.shape[1])
         query = self.query_proj(torch.cat([lateral, longitudinal], -1))

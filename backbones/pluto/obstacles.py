@@ -24,8 +24,10 @@ STATIC_XY, STATIC_HEADING, STATIC_SIZE = slice(0, 2), 2, slice(3, 5)  # channels
 
 def _required(mapping: Mapping[str, Any], key: str, where: str) -> Tensor:
     if key not in mapping:
-        raise KeyError(f"the clearance term needs {where}[{key!r}] (stplug.backbones.pluto.data's samples); "
-                       f"{where} has keys {sorted(mapping)}")
+        raise KeyError(
+            f"the clearance term needs {where}[{key!r}] (stplug.backbones.pluto.data's samples); "
+            f"{where} has keys {sorted(mapping)}"
+        )
     return torch.as_tensor(mapping[key])
 
 
@@ -43,15 +45,19 @@ def batch_obstacles(batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor, T
     heading (b, N, T), size (b, N, 2) and valid (b, N, T)."""
     inputs = batch.get("inputs")
     if not isinstance(inputs, Mapping):
-        raise KeyError(f"the clearance term needs the batch's 'inputs' (the planner's features); the batch has keys "
-                       f"{sorted(batch)}")
+        raise KeyError(
+            f"the clearance term needs the batch's 'inputs' (the planner's features); the batch has keys "
+            f"{sorted(batch)}"
+        )
     agents, padding = _required(inputs, "agents", "inputs"), _required(inputs, "agents_mask", "inputs").bool()
     future, known = _required(batch, "agent_future", "batch"), _required(batch, "agent_future_mask", "batch").bool()
     static, static_padding = _required(inputs, "static", "inputs"), _required(inputs, "static_mask", "inputs").bool()
     b, a, t, _ = future.shape
     if agents.shape[:2] != (b, a) or known.shape != (b, a, t) or padding.shape != (b, a):
-        raise ValueError(f"the clearance term: agents {tuple(agents.shape)}, agents_mask {tuple(padding.shape)} and "
-                         f"agent_future_mask {tuple(known.shape)} do not match agent_future {tuple(future.shape)}")
+        raise ValueError(
+            f"the clearance term: agents {tuple(agents.shape)}, agents_mask {tuple(padding.shape)} and "
+            f"agent_future_mask {tuple(known.shape)} do not match agent_future {tuple(future.shape)}"
+        )
     now = agents[:, :, -1]  # (b, A, 9)
     heading_now = torch.atan2(now[..., AGENT_SIN], now[..., AGENT_COS])
     future = future.to(now.dtype)
@@ -62,8 +68,12 @@ def batch_obstacles(batch: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor, T
     static_xy = static[..., STATIC_XY].to(now.dtype)[:, :, None].expand(b, s, t, 2)
     static_heading = static[..., STATIC_HEADING].to(now.dtype)[:, :, None].expand(b, s, t)
     static_valid = (~static_padding)[..., None].expand(b, s, t)
-    return (torch.cat([future, static_xy], 1), torch.cat([agent_heading, static_heading], 1),
-            torch.cat([agent_size, static[..., STATIC_SIZE].to(now.dtype)], 1), torch.cat([agent_valid, static_valid], 1))
+    return (
+        torch.cat([future, static_xy], 1),
+        torch.cat([agent_heading, static_heading], 1),
+        torch.cat([agent_size, static[..., STATIC_SIZE].to(now.dtype)], 1),
+        torch.cat([agent_valid, static_valid], 1),
+    )
 
 
 __all__ = ["MOVING_STEP", "batch_obstacles", "future_headings"]

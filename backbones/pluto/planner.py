@@ -12,8 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-
 from stplug.backbones.sim_planner import BatchedSimPlanner
+
 from stplug.sim.observation import Observation
 
 from .features import FeatureConfig, build_features, features_in_present_frame
@@ -24,8 +24,9 @@ class PlutoSimPlanner(BatchedSimPlanner):
     build_in_frame = staticmethod(features_in_present_frame)
     default_features = FeatureConfig()
 
-    def plans(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor],
-              observations: Sequence[Observation]) -> np.ndarray:
+    def plans(
+        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], observations: Sequence[Observation]
+    ) -> np.ndarray:
         score = out["score"].masked_fill(batch["refs_mask"][:, :, None], float("-inf")).flatten(1)
         best = score.argmax(dim=1)
         trajectory = out["trajectory"].flatten(1, 2)[torch.arange(len(best), device=best.device), best]  # (b, T, 6)

@@ -20,8 +20,8 @@ from torch import Tensor
 
 from stplug.training.phase1 import train_planner
 
+from .checkpoint import save_planner
 from .data import select_targets
-from .files import save_planner
 from .model import PlutoPlanner
 
 
@@ -47,11 +47,28 @@ def pluto_loss(out: Mapping[str, Tensor], batch: Mapping[str, Any], modes: int) 
     return total, {k: float(v.detach()) for k, v in logs.items()}
 
 
-def train_backbone(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]], epochs: int = 10,
-                   batch_size: int = 32, lr: float = 1e-3, weight_decay: float = 1e-4, seed: int = 0,
-                   checkpoint: str | Path | None = None, progress: bool = True) -> list[dict[str, float]]:
+def train_backbone(
+    planner: PlutoPlanner,
+    samples: Sequence[Mapping[str, Any]],
+    epochs: int = 10,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    weight_decay: float = 1e-4,
+    seed: int = 0,
+    checkpoint: str | Path | None = None,
+    progress: bool = True,
+) -> list[dict[str, float]]:
     """Train every planner weight (stplug.training.phase1); returns per-epoch mean logs and leaves eval mode."""
     save = None if checkpoint is None else lambda history: save_planner(planner, checkpoint, {"history": history})
-    return train_planner(planner, samples, lambda out, batch: pluto_loss(out, batch, planner.cfg.modes), epochs=epochs,
-                         batch_size=batch_size, lr=lr, weight_decay=weight_decay, seed=seed, progress=progress,
-                         save=save)
+    return train_planner(
+        planner,
+        samples,
+        lambda out, batch: pluto_loss(out, batch, planner.cfg.modes),
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        seed=seed,
+        progress=progress,
+        save=save,
+    )

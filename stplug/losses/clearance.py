@@ -4,7 +4,7 @@ Imitation weighs a metre of the plan ahead of the expert's timing the same wheth
 or the box of a car crossing in front; in closed loop the second is an at-fault collision, a multiplier that
 makes the whole scenario 0 (nuPlan's). This term reads the other road users along the plan's time steps
 (their logged futures in the sample's ego frame, parked objects where they stand) and, like LHPF's relative
-comfort term and the drivable-area term, counts only what the expert does not do:
+comfort term, counts only what the expert does not do:
 
     gap_t(P)  the distance (m) between the ego box at pose P_t and the nearest obstacle's box at step t,
               each box covered by CIRCLES circles along its length (the circles cover the box, so the gap is
@@ -53,12 +53,16 @@ class Obstacles:
         if self.xy.ndim != 4 or self.xy.shape[-1] != 2:
             raise ValueError(f"Obstacles: xy must be (b, N, T, 2), got {tuple(self.xy.shape)}")
         b, n, t, _ = self.xy.shape
-        expected = {"heading": ((b, n, t), self.heading), "size": ((b, n, 2), self.size),
-                    "valid": ((b, n, t), self.valid)}
+        expected = {
+            "heading": ((b, n, t), self.heading),
+            "size": ((b, n, 2), self.size),
+            "valid": ((b, n, t), self.valid),
+        }
         for name, (shape, value) in expected.items():
             if tuple(value.shape) != shape:
-                raise ValueError(f"Obstacles: {name} must be {shape} for xy {tuple(self.xy.shape)}, got "
-                                 f"{tuple(value.shape)}")
+                raise ValueError(
+                    f"Obstacles: {name} must be {shape} for xy {tuple(self.xy.shape)}, got {tuple(value.shape)}"
+                )
         if self.valid.dtype != torch.bool:
             raise ValueError(f"Obstacles: valid must be a bool tensor, got {self.valid.dtype}")
         for name in ("xy", "heading", "size"):
@@ -97,11 +101,14 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | 
     may then read any value of at least ``within`` (a lower bound of its gap), every smaller gap is exact. None:
     every gap exact. ``clearance_loss`` passes its margin: it reads only gaps under it."""
     if xy.ndim != 3 or xy.shape[-1] != 2 or heading.shape != xy.shape[:-1]:
-        raise ValueError(f"clearance: xy must be (b, T, 2) and heading (b, T), got {tuple(xy.shape)} and "
-                         f"{tuple(heading.shape)}")
+        raise ValueError(
+            f"clearance: xy must be (b, T, 2) and heading (b, T), got {tuple(xy.shape)} and {tuple(heading.shape)}"
+        )
     if obstacles.xy.shape[0] != xy.shape[0] or obstacles.xy.shape[2] != xy.shape[1]:
-        raise ValueError(f"clearance: obstacles (b, N, T) = {tuple(obstacles.valid.shape)} must share b and T with "
-                         f"the plans {tuple(xy.shape[:2])}")
+        raise ValueError(
+            f"clearance: obstacles (b, N, T) = {tuple(obstacles.valid.shape)} must share b and T with "
+            f"the plans {tuple(xy.shape[:2])}"
+        )
     direction = torch.stack([torch.cos(heading), torch.sin(heading)], -1)
     ego_centre = xy + REAR_AXLE_TO_CENTER * direction  # (b, T, 2)
     known = obstacles.valid
@@ -129,16 +136,25 @@ def ego_gaps(xy: Tensor, heading: Tensor, obstacles: Obstacles, within: float | 
     return gap.min(1).values
 
 
-def clearance_loss(xy: Tensor, heading: Tensor, target_xy: Tensor, target_heading: Tensor, obstacles: Obstacles,
-                   valid: Tensor | None = None, margin: float = CLEARANCE_MARGIN) -> Tensor:
+def clearance_loss(
+    xy: Tensor,
+    heading: Tensor,
+    target_xy: Tensor,
+    target_heading: Tensor,
+    obstacles: Obstacles,
+    valid: Tensor | None = None,
+    margin: float = CLEARANCE_MARGIN,
+) -> Tensor:
     """How much closer (m) than the target the plan comes to the obstacles, within ``margin``: (b,).
 
     Plans xy (b, T, 2) with headings (b, T) and targets target_xy, target_heading on the same steps, valid (b, T)
     the target's valid steps (None: all). Per row: the mean over valid steps of
     relu(relu(margin - gap(plan)) - relu(margin - gap(target))); a row without valid steps gives 0."""
     if target_xy.shape != xy.shape or target_heading.shape != heading.shape:
-        raise ValueError(f"clearance_loss: the target {tuple(target_xy.shape)}, {tuple(target_heading.shape)} must "
-                         f"match the plan {tuple(xy.shape)}, {tuple(heading.shape)}")
+        raise ValueError(
+            f"clearance_loss: the target {tuple(target_xy.shape)}, {tuple(target_heading.shape)} must "
+            f"match the plan {tuple(xy.shape)}, {tuple(heading.shape)}"
+        )
     if not margin > 0:
         raise ValueError(f"clearance_loss: margin must be > 0 m, got {margin!r}")
     plan = torch.relu(margin - ego_gaps(xy, heading, obstacles, within=margin))

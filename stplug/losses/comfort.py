@@ -28,8 +28,8 @@ ones its comfort metric applies, stplug.savgol), all points on one grid:
 
 Why it is the default: a learned planner's points carry centimetres of noise,
 which three finite differences at 0.1 s turn into jerks of hundreds of m/s^3;
-unfiltered, that noise, not the plan's real dynamics, dominates the loss (on the
-small Pluto-like backbone about 400 against an imitation loss near 1).
+unfiltered, that noise, not the plan's real dynamics, dominates the loss (by orders of
+magnitude over the imitation loss).
 """
 
 from __future__ import annotations
@@ -136,7 +136,10 @@ def filtered_kinematics(xy: Tensor, heading: Tensor | None = None, dt: float = D
 
 
 def excess_series(
-    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    xy: Tensor,
+    heading: Tensor | None = None,
+    dt: float = DEFAULT_DT,
+    limits: ComfortLimits = NUPLAN_LIMITS,
     smoothing: Smoothing = "nuplan",
 ) -> dict[str, Tensor]:
     """Per limit, relu(signal beyond the limit) at every step of that signal's grid, each (..., T_k)."""
@@ -155,7 +158,10 @@ def excess_series(
 
 
 def comfort_excess(
-    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    xy: Tensor,
+    heading: Tensor | None = None,
+    dt: float = DEFAULT_DT,
+    limits: ComfortLimits = NUPLAN_LIMITS,
     smoothing: Smoothing = "nuplan",
 ) -> dict[str, Tensor]:
     """Per-limit mean hinge over time, each (...,)."""
@@ -163,8 +169,13 @@ def comfort_excess(
 
 
 def relative_comfort_loss(
-    xy: Tensor, target_xy: Tensor, heading: Tensor | None = None, target_heading: Tensor | None = None,
-    valid: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    xy: Tensor,
+    target_xy: Tensor,
+    heading: Tensor | None = None,
+    target_heading: Tensor | None = None,
+    valid: Tensor | None = None,
+    dt: float = DEFAULT_DT,
+    limits: ComfortLimits = NUPLAN_LIMITS,
     smoothing: Smoothing = "none",
 ) -> Tensor:
     """The comfort term of LHPF's code: discomfort the ground truth does not show, (...,).
@@ -197,7 +208,10 @@ def relative_comfort_loss(
 
 
 def comfort_loss(
-    xy: Tensor, heading: Tensor | None = None, dt: float = DEFAULT_DT, limits: ComfortLimits = NUPLAN_LIMITS,
+    xy: Tensor,
+    heading: Tensor | None = None,
+    dt: float = DEFAULT_DT,
+    limits: ComfortLimits = NUPLAN_LIMITS,
     smoothing: Smoothing = "nuplan",
 ) -> Tensor:
     """Sum over the seven limits of the mean hinge: (...,)."""
@@ -212,4 +226,3 @@ def heading_from_channels(trajectory: Tensor, channels: tuple[str, ...]) -> Tens
     if "cos" in channels and "sin" in channels:
         return torch.atan2(trajectory[..., channels.index("sin")], trajectory[..., channels.index("cos")])
     return None
-

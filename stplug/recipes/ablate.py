@@ -1,11 +1,13 @@
 """``stplug ablate``: a grid of fine-tuning configurations x fine-tuning seeds, each evaluated in closed loop.
 
     stplug ablate --grid fusion=sum,attention comfort=relative,hinge,off --seeds 0-2
+    stplug ablate --grid recipe=default,paper --versus recipe=default
     stplug ablate --paper            # the paper's interval, epochs and fusion x comfort studies
     stplug ablate --quick            # a 2 x 2 smoke grid (minutes)
 
-Every axis is a field of FinetuneSettings (``comfort=off`` is comfort_weight 0; ``comfort=hinge`` or
-``comfort=relative`` switches that term on with weight 1 unless the grid sets comfort_weight). Each run fine-tunes
+Every axis is a fine-tuning setting (stplug finetune --list-settings), ``recipe`` or ``finetune_seeds``
+(``comfort=off`` is comfort_weight 0; ``comfort=hinge`` or ``comfort=relative`` switches that term on with
+weight 1 unless the grid sets comfort_weight); ``--set`` changes a setting for every run. Each run fine-tunes
 one adapter and drives it, non-reactive and reactive, on the evaluation scenarios; the frozen
 backbone is driven once per evaluation set as the reference. Runs are cached under --out/runs by
 the hash of what determines them (settings, seed, evaluation set, the backbone's weight file), one
@@ -15,9 +17,8 @@ fine-tuned adapter is kept under --out/adapters/<fine-tuning key> (adapter/ and 
 record names it): a run that fine-tunes the same but drives another way (``--perception-occlusion
 --grid perception_occlusion=false``: fine-tuned with full perception, driven through line of sight)
 reuses it, and ``stplug eval --adapter`` drives it. An adapter fine-tuned with the ego's acceleration hidden
-(stplug.sim.ego_view; the Pluto-like backbone's default, ``--grid hide_ego_acceleration=false`` shows it) is always
-driven so; the backbone's row is driven so only with ``--hide-ego-acceleration``, so that one grid sets such adapters
-against the backbone as shipped, and that option's grid against the backbone driven so.
+(stplug.sim.ego_view; the Pluto-like backbone's default) is always driven so; the backbone's row is driven so only
+with ``--hide-ego-acceleration``.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
 --out on a shared file system), and the call that finds every record writes the tables. Evaluation is on
@@ -44,40 +45,29 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import as_completed
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
-from stplug.sim.start_speed import START_SPEED_RULE
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import YES_NO_WORDS, command_line, positive_int, seeds_text, yes_no
+from stplug.utils.arguments import command_line, positive_int, seeds_text
 
-from .evaluate import add_perception_arguments, add_start_speed_argument, aligned_note, perception_note
-from .finetune import (FinetuneSettings, cache_driven_data, existing_file_text, finetune_adapter, replayed_offsets,
-                       resolve)
-from .registry import Backbone, get_backbone
+from .backbone import Backbone, get_backbone
+from .evaluation import add_perception_arguments, perception_note
+from .finetune import add_weights_argument, finetune_adapter, resolve
+from .logs import parse_seeds
+from .settings import DATA_SETTINGS, SETTINGS, FinetuneSettings, parse_set, setting_changes
+from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
-from .logs import parse_seeds
-from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 
-FORMAT = 1  # of the run records; part of every run's key
+FORMAT = 2  # of the run records; part of every run's key
 ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named by its fine-tuning key
 TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch
-# settings added after runs were recorded, at the value that changes nothing: left out of a run's key there,
-# so every run recorded before the setting existed keeps its key (and is not recomputed)
-KEYED_FROM_CHANGE: dict[str, object] = {"speed_weight": 0.0, "speed_start_weight": 0.0, "rollout_labels": "plan",
-                                           "rollout_reactive": True, "perturbed": 0, "consistency_weight": 0.0,
-                                           "lr": 1e-3, "decoder_layers": 1, "speed_warped": 0,
-                                           "perception_dropout": 0.0, "slot_motion": False,
-                                           "perception_occlusion": False, "drivable_weight": 0.0,
-                                           "cross_track_weight": 0.0, "adapter_dropout": 0.1,
-                                           "speed_warped_targets": "whole", "hide_ego_acceleration": False,
-                                           "clearance_weight": 0.0}
-DEFAULT_COMFORT_WEIGHT = 1.0  # the weight a grid's comfort=hinge / relative switches the term on with
+AXES = ("recipe", *DATA_SETTINGS, *SETTINGS)  # what a --grid axis may name
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
 MODES = ("NR", "R")
@@ -87,8 +77,13 @@ PAPER_GRIDS: tuple[dict[str, tuple[str, ...]], ...] = (  # the paper's ablation 
     {"fusion": ("sum", "attention"), "comfort": ("off", "relative")},  # its fusion x comfort table
 )
 PAPER_SEEDS = "0-2"
-QUICK = {"types": ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross"),
-         "finetune_seeds": "100", "eval_seeds": "300", "duration": 4.0, "epochs": 1}
+QUICK = {
+    "types": ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross"),
+    "finetune_seeds": "100",
+    "eval_seeds": "300",
+    "duration": 4.0,
+    "epochs": 1,
+}
 
 
 @dataclass(frozen=True)
@@ -98,8 +93,9 @@ class EvalSet:
     types: tuple[str, ...]
     seeds: tuple[int, ...]
     duration: float | None = None  # None: each scenario's own 15 s
-    align_start_s: float | None = None  # plans re-timed never to start faster than the ego (sim.start_speed); None: off
-    perception_dropout: float | None = None  # the planners' perception loses objects at this rate (sim.perception); None: off
+    perception_dropout: float | None = (
+        None  # the planners' perception loses objects at this rate (sim.perception); None: off
+    )
     perception_occlusion: bool = False  # the planners' perception loses what is out of the ego's line of sight
     hide_ego_acceleration: bool = False  # the learned planners are shown the ego's acceleration as 0 (sim.ego_view)
 
@@ -120,13 +116,13 @@ class Run:
 
     def _described(self) -> dict[str, Any]:
         """What determines the fine-tuning (or, for the backbone run, which backbone): every key's part."""
-        settings = {k: v for k, v in self.settings.to_dict().items() if KEYED_FROM_CHANGE.get(k, object()) != v}
-        described = {"format": FORMAT, "settings": settings if self.fine_tune else None,
-                     "backbone": self.settings.backbone, "train_types": list(self.train_types),
-                     "weights": self.weights_sha}
-        slots = len(replayed_offsets(self.settings)) if self.fine_tune else 0
-        if slots > 1:  # every past slot replayed: runs before that (only the nearest one was) have other keys
-            described["replayed_slots"] = slots
+        described = {
+            "format": FORMAT,
+            "settings": self.settings.to_dict() if self.fine_tune else None,
+            "backbone": self.settings.backbone,
+            "train_types": list(self.train_types),
+            "weights": self.weights_sha,
+        }
         return described
 
     @property
@@ -146,9 +142,6 @@ class Run:
     def key(self) -> str:
         described = self._described()
         described["evaluation"] = [list(self.evaluation.types), list(self.evaluation.seeds), self.evaluation.duration]
-        if self.evaluation.align_start_s is not None:  # runs driven before the option existed keep their keys
-            described["align_start_s"] = self.evaluation.align_start_s
-            described["align_start_rule"] = START_SPEED_RULE  # runs re-timed both ways (before 2026-12-18) differ
         if self.evaluation.perception_dropout is not None:
             described["perception_dropout"] = self.evaluation.perception_dropout
         if self.evaluation.perception_occlusion:
@@ -184,14 +177,13 @@ def _digest(described: Mapping[str, Any]) -> str:
 
 # ------------------------------------------------------------------------------------------ grid
 def parse_axis(text: str) -> tuple[str, tuple[str, ...]]:
-    """'fusion=sum,attention' -> ("fusion", ("sum", "attention")); the name must be a FinetuneSettings field."""
+    """'fusion=sum,attention' -> ("fusion", ("sum", "attention")); the name must be one of AXES."""
     if "=" not in text:
         raise ValueError(f"grid axis {text!r}: expected name=value1,value2,...")
     name, values = text.split("=", 1)
     name = name.strip().replace("-", "_")
-    known = [f.name for f in fields(FinetuneSettings) if f.name not in ("seed", "backbone", "weights")]
-    if name not in known:
-        raise ValueError(f"grid axis {name!r} is not a fine-tuning setting; known: {', '.join(known)}")
+    if name not in AXES:
+        raise ValueError(f"grid axis {name!r} is not a fine-tuning setting; known: {', '.join(AXES)}")
     parsed = tuple(v.strip() for v in values.split(",") if v.strip())
     if not parsed:
         raise ValueError(f"grid axis {name!r} has no values")
@@ -204,28 +196,24 @@ def parse_grid(axes: Sequence[str]) -> dict[str, tuple[str, ...]]:
     for text in axes:
         name, values = parse_axis(text)
         if name in grid:
-            raise ValueError(f"grid axis {name!r} is given twice in one --grid ({grid[name]} and {values}); "
-                             f"list its values once (name=v1,v2) or give another --grid for a union")
+            raise ValueError(
+                f"grid axis {name!r} is given twice in one --grid ({grid[name]} and {values}); "
+                f"list its values once (name=v1,v2) or give another --grid for a union"
+            )
         grid[name] = values
     return grid
 
 
 def _typed(name: str, value: str) -> dict[str, Any]:
-    """A grid value as FinetuneSettings fields (comfort=off is the comfort term switched off)."""
-    if name == "comfort":
-        return {"comfort_weight": 0.0} if value == "off" else {"comfort": value, "comfort_weight": DEFAULT_COMFORT_WEIGHT}
-    default = getattr(FinetuneSettings(), name)  # the field's type, from its default (None: a string)
-    if isinstance(default, bool):
-        flag = yes_no(value)
-        if flag is None:
-            raise ValueError(f"grid axis {name!r}: {value!r} is not a yes/no value ({YES_NO_WORDS})")
-        return {name: flag}
-    if isinstance(default, (int, float)):
-        return {name: type(default)(value)}
-    return {name: value}
+    """A grid value as FinetuneSettings fields (``comfort=off`` is the comfort term switched off)."""
+    if name == "recipe":
+        return {name: value}
+    return setting_changes(name, value)
 
 
-def configurations(base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence[str]]]) -> list[tuple[str, FinetuneSettings]]:
+def configurations(
+    base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence[str]]]
+) -> list[tuple[str, FinetuneSettings]]:
     """Every (label, settings) of the grids (their union, in order, without repeats)."""
     out: dict[FinetuneSettings, str] = {}
     for grid in grids:
@@ -243,14 +231,21 @@ def configurations(base: FinetuneSettings, grids: Sequence[Mapping[str, Sequence
 # -------------------------------------------------------------------------------------- running
 def _commit() -> str:
     try:
-        done = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10,
-                              cwd=Path(__file__).resolve().parent)
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            cwd=Path(__file__).resolve().parent,
+        )
         return done.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
 
-def kept_fine_tuning(run: Run, kept: Path, backbone: Backbone, weights: Path) -> tuple[Any, list[dict[str, float]], bool]:
+def kept_fine_tuning(
+    run: Run, kept: Path, backbone: Backbone, weights: Path
+) -> tuple[Any, list[dict[str, float]], bool]:
     """``run``'s fine-tuned model, its training history and whether it was reused: read from the folder
     ``kept`` (its adapter/ and training.json) when an earlier run fine-tuned the same, else fine-tuned now and
     kept there (the folder appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints
@@ -269,7 +264,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     """Fine-tune (unless the backbone run) and evaluate ``run``; writes and returns its JSON record.
 
     Each fine-tuned adapter is kept in adapters/<its fine-tuning key> and reused by every run that fine-tunes
-    the same (one driven another way: another perception, another start-speed rule)."""
+    the same (one driven another way: another perception)."""
     from stplug.sim.report import evaluate
 
     path = folder / f"{run.key()}.json"
@@ -287,42 +282,46 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     else:
         kept = adapters / run.finetune_key()
         model, training, reused = kept_fine_tuning(run, kept, backbone, weights)
-    driven = lambda: backbone.driven(model, run.evaluation.align_start_s, run.evaluation.perception_dropout,  # noqa: E731
-                                     run.evaluation.perception_occlusion, run.hides_ego_acceleration)
-    rows = evaluate({"planner": driven}, logs,
-                    duration=run.evaluation.duration, progress=False)
+
+    def driven() -> Any:
+        return backbone.driven(
+            model, run.evaluation.perception_dropout, run.evaluation.perception_occlusion, run.hides_ego_acceleration
+        )
+
+    rows = evaluate({"planner": driven}, logs, duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
     record = {
-        "format": FORMAT, "key": run.key(), "kind": "adapter" if run.fine_tune else "backbone",
-        "command": command, "settings": settings.to_dict() if run.fine_tune else None,
+        "format": FORMAT,
+        "key": run.key(),
+        "kind": "adapter" if run.fine_tune else "backbone",
+        "command": command,
+        "settings": settings.to_dict() if run.fine_tune else None,
         "seed": settings.seed if run.fine_tune else None,
-        "evaluation": {"types": list(run.evaluation.types), "seeds": list(run.evaluation.seeds),
-                       "duration": run.evaluation.duration, "align_start_s": run.evaluation.align_start_s,
-                       "align_start_rule": None if run.evaluation.align_start_s is None else START_SPEED_RULE,
-                       "perception_dropout": run.evaluation.perception_dropout,
-                       "perception_occlusion": run.evaluation.perception_occlusion,
-                       "hide_ego_acceleration": run.hides_ego_acceleration},
-        "train_types": list(run.train_types), "weights_sha256": run.weights_sha, "commit": _commit(),
-        "seconds": time.perf_counter() - started, "training": training, "scores": scores,
-        "adapter": None if kept is None else str(kept), "adapter_reused": reused,
+        "evaluation": {
+            "types": list(run.evaluation.types),
+            "seeds": list(run.evaluation.seeds),
+            "duration": run.evaluation.duration,
+            "perception_dropout": run.evaluation.perception_dropout,
+            "perception_occlusion": run.evaluation.perception_occlusion,
+            "hide_ego_acceleration": run.hides_ego_acceleration,
+        },
+        "train_types": list(run.train_types),
+        "weights_sha256": run.weights_sha,
+        "commit": _commit(),
+        "seconds": time.perf_counter() - started,
+        "training": training,
+        "scores": scores,
+        "adapter": None if kept is None else str(kept),
+        "adapter_reused": reused,
         "types": {r.scenario: r.scenario_type for r in rows},
     }
     write_file_atomic(path, json.dumps(record, indent=1).encode())
     return path
 
 
-def driven_data_first(todo: Sequence[Run], adapters: Path, workers: int) -> int:
-    """Drive and label, once and in ``workers`` processes, the driven data (self-rollout history, the expert's
-    labels of speed-warped copies: finetune.driven_data_sets) of the runs of ``todo`` that will fine-tune (no
-    adapter kept for them yet), before the runs are dealt to the workers: else each worker whose fine-tuning
-    finds the cache empty builds the whole set itself. Returns how many data sets were prepared."""
-    fine_tuned = [r for r in todo if r.fine_tune and not (adapters / r.finetune_key() / TRAINING_RECORD).is_file()]
-    return sum(cache_driven_data([r.settings for r in fine_tuned if r.train_types == types], types, workers)
-               for types in dict.fromkeys(r.train_types for r in fine_tuned))
-
-
-def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapters: Path,
-            shard: tuple[int, int] = (0, 1)) -> list[dict[str, Any]] | None:
+def run_all(
+    runs: Sequence[Run], folder: Path, command: str, workers: int, adapters: Path, shard: tuple[int, int] = (0, 1)
+) -> list[dict[str, Any]] | None:
     """Every run's record; missing ones computed by ``workers`` processes of one torch thread each (fine-tuned
     adapters kept in and reused from ``adapters``: see execute). With ``shard`` (K, N), N > 1, only the missing
     runs of share K (in_shard) are computed; None when records of other shares are still missing."""
@@ -330,9 +329,11 @@ def run_all(runs: Sequence[Run], folder: Path, command: str, workers: int, adapt
     missing = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
     todo = [r for r in missing if in_shard(r, shard)]
     share = f" (shard {shard[0]}/{shard[1]}: {len(todo)} of the {len(missing)} missing)" if shard[1] > 1 else ""
-    print(f"{len(runs) - len(missing)} of {len(runs)} runs cached in {folder}{share}; running {len(todo)} "
-          f"with {workers} worker process(es)", file=sys.stderr)
-    driven_data_first(todo, adapters, workers)
+    print(
+        f"{len(runs) - len(missing)} of {len(runs)} runs cached in {folder}{share}; running {len(todo)} "
+        f"with {workers} worker process(es)",
+        file=sys.stderr,
+    )
     if todo:
         with worker_pool(workers) as pool:
             futures = {pool.submit(execute, r, folder, command, adapters): r for r in todo}
@@ -366,13 +367,16 @@ def summarise(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], backbone
             score[mode] = float(PERCENT * runs.mean())
             delta[mode] = seed_scenario_interval(diff)
             types = [backbone["types"][s] for s in scenarios]
-            per_type[mode] = {t: float(diff[:, [i for i, x in enumerate(types) if x == t]].mean()) for t in sorted(set(types))}
+            per_type[mode] = {
+                t: float(diff[:, [i for i, x in enumerate(types) if x == t]].mean()) for t in sorted(set(types))
+            }
         out.append(Summary(label, len(records), score, delta, per_type))
     return out
 
 
-def paired_difference(records: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]],
-                      mode: str) -> tuple[float, float, float]:
+def paired_difference(
+    records: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]], mode: str
+) -> tuple[float, float, float]:
     """Mean and interval of (configuration - reference) x100, paired by fine-tuning seed and scenario."""
     by_seed = {r["seed"]: r for r in reference}
     pairs = [(r, by_seed[r["seed"]]) for r in records if r["seed"] in by_seed]
@@ -393,14 +397,19 @@ def comparison(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], referen
         if label == reference:
             continue
         cells = [paired_difference(runs, records[reference], m) for m in MODES]
-        lines.append(f"| {label} | {len(runs)} | " + " | ".join(f"{c[0]:+.2f} ({c[1]:+.2f} .. {c[2]:+.2f})" for c in cells)
-                     + " |")
+        lines.append(
+            f"| {label} | {len(runs)} | "
+            + " | ".join(f"{c[0]:+.2f} ({c[1]:+.2f} .. {c[2]:+.2f})" for c in cells)
+            + " |"
+        )
     return "\n".join(lines)
 
 
 def markdown(summaries: Sequence[Summary], backbone: dict[str, Any]) -> str:
-    head = ("| configuration | seeds | NR | R | NR - backbone (95 % interval) | R - backbone (95 % interval) |\n"
-            "|---|---|---|---|---|---|")
+    head = (
+        "| configuration | seeds | NR | R | NR - backbone (95 % interval) | R - backbone (95 % interval) |\n"
+        "|---|---|---|---|---|---|"
+    )
     base = {m: PERCENT * float(np.mean(list(backbone["scores"][m].values()))) for m in MODES}
     lines = [head, f"| backbone | - | {base['NR']:.2f} | {base['R']:.2f} | | |"]
     for s in summaries:
@@ -429,7 +438,9 @@ def plots(summaries: Sequence[Summary], out: Path) -> list[Path]:
         return []
     written = []
     for axis in ("interval", "epochs"):
-        points = [(int(s.label.split("=")[1]), s) for s in summaries if s.label.startswith(f"{axis}=") and " " not in s.label]
+        points = [
+            (int(s.label.split("=")[1]), s) for s in summaries if s.label.startswith(f"{axis}=") and " " not in s.label
+        ]
         if len(points) < 2:
             continue
         points.sort(key=lambda p: p[0])
@@ -437,8 +448,10 @@ def plots(summaries: Sequence[Summary], out: Path) -> list[Path]:
         for mode in MODES:
             x = [p[0] for p in points]
             mean = [p[1].delta[mode][0] for p in points]
-            err = [[p[1].delta[mode][0] - p[1].delta[mode][1] for p in points],
-                   [p[1].delta[mode][2] - p[1].delta[mode][0] for p in points]]
+            err = [
+                [p[1].delta[mode][0] - p[1].delta[mode][1] for p in points],
+                [p[1].delta[mode][2] - p[1].delta[mode][0] for p in points],
+            ]
             ax.errorbar(x, mean, yerr=err, marker="o", capsize=3, label=mode)
         ax.axhline(0.0, color="grey", linewidth=0.8)
         ax.set_xlabel(axis)
@@ -454,7 +467,10 @@ def plots(summaries: Sequence[Summary], out: Path) -> list[Path]:
         x = np.arange(len(bars))
         for k, mode in enumerate(MODES):
             mean = [s.delta[mode][0] for s in bars]
-            err = [[s.delta[mode][0] - s.delta[mode][1] for s in bars], [s.delta[mode][2] - s.delta[mode][0] for s in bars]]
+            err = [
+                [s.delta[mode][0] - s.delta[mode][1] for s in bars],
+                [s.delta[mode][2] - s.delta[mode][0] for s in bars],
+            ]
             ax.bar(x + 0.4 * k, mean, 0.4, yerr=err, capsize=3, label=mode)
         ax.set_xticks(x + 0.2, [s.label.replace(" ", "\n") for s in bars], fontsize=7)
         ax.axhline(0.0, color="grey", linewidth=0.8)
@@ -486,50 +502,98 @@ def _weights_sha(settings: FinetuneSettings) -> str:
     return hashlib.sha256(weights.read_bytes()).hexdigest()
 
 
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stplug ablate", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser.add_argument(
+        "--grid",
+        nargs="*",
+        action="append",
+        default=None,
+        metavar="NAME=V1,V2",
+        help="axes of one grid (their product): fine-tuning settings, recipe or finetune_seeds; "
+        "repeated, the union of the grids",
+    )
+    parser.add_argument(
+        "--paper", action="store_true", help="the paper's interval, epochs and fusion x comfort studies"
+    )
+    parser.add_argument("--quick", action="store_true", help="interval 10 vs 20 x 2 seeds on 3 short scenarios")
+    parser.add_argument(
+        "--seeds",
+        type=seeds_text,
+        default=None,
+        help=f"fine-tuning seeds of every configuration (default {PAPER_SEEDS}; --quick 0-1)",
+    )
+    parser.add_argument(
+        "--test",
+        action="store_true",
+        help=f"evaluate on the test seeds {TEST_SEEDS} instead of the validation seeds "
+        f"{VALIDATION_SEEDS}: choose on validation, report the chosen configuration once",
+    )
+    add_backbone_argument(parser)
+    add_weights_argument(parser)
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=None,
+        metavar="KEY=VALUE",
+        help="a fine-tuning setting for every run (repeatable; stplug finetune --list-settings)",
+    )
+    parser.add_argument("--workers", type=positive_int, default=2, help="processes of one torch thread (default 2)")
+    parser.add_argument(
+        "--shard",
+        type=shard_text,
+        default=(0, 1),
+        metavar="K/N",
+        help="run only the K-th of N shares of the grid (one per cluster node, one --out on a "
+        "shared file system); the call that finds every record writes the tables",
+    )
+    parser.add_argument(
+        "--versus",
+        default=None,
+        metavar="LABEL",
+        help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed",
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path("stplug-ablation"),
+        help="folder for runs/, adapters/, ablation.md, ablation.csv and the plots (default stplug-ablation)",
+    )
+    add_perception_arguments(parser, fine_tunes=True)
+    return parser
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[2:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="stplug ablate", description=__doc__.splitlines()[0])
-    parser.add_argument("--grid", nargs="*", action="append", default=None, metavar="NAME=V1,V2",
-                        help="axes of one grid (their product); repeated, the union of the grids (e.g. "
-                             "--grid history=recentred --grid interval=20 --versus interval=20)")
-    parser.add_argument("--paper", action="store_true", help="the paper's interval, epochs and fusion x comfort studies")
-    parser.add_argument("--quick", action="store_true", help="interval 10 vs 20 x 2 seeds on 3 short scenarios")
-    parser.add_argument("--seeds", type=seeds_text, default=None, help=f"fine-tuning seeds (default {PAPER_SEEDS}; --quick 0-1)")
-    parser.add_argument("--test", action="store_true", help=f"evaluate on the test seeds {TEST_SEEDS} (report once)")
-    parser.add_argument("--eval-seeds", type=seeds_text, default=None, help=f"per type (default {VALIDATION_SEEDS}, --test {TEST_SEEDS})")
-    parser.add_argument("--types", nargs="+", default=list(SCENARIO_TYPES), choices=SCENARIO_TYPES, metavar="TYPE")
-    add_backbone_argument(parser)
-    parser.add_argument("--weights", type=existing_file_text, default=None,
-                        help="the frozen backbone's weight file (default: the shipped weights); a run's key holds "
-                             "the file's SHA-256, so runs on other weights are never taken for these")
-    parser.add_argument("--workers", type=positive_int, default=2)
-    parser.add_argument("--shard", type=shard_text, default=(0, 1), metavar="K/N",
-                        help="run only the K-th of N shares of the grid's runs (0 <= K < N; runs that share a "
-                             "fine-tuning share a shard), e.g. one share per cluster node with one --out on a "
-                             "shared file system; the tables are written by the call that finds every record "
-                             "(any shard's last, or a call without --shard)")
-    parser.add_argument("--versus", default=None, metavar="LABEL",
-                        help="also tabulate every configuration minus this one (e.g. 'interval=20'), paired by seed")
-    parser.add_argument("--out", type=Path, default=Path("stplug-ablation"),
-                        help="folder for runs/ (one record per run), adapters/ (each fine-tuned adapter, reused by "
-                             "runs that drive it another way), ablation.md, ablation.csv and the plots "
-                             "(default stplug-ablation)")
-    add_start_speed_argument(parser)
-    add_perception_arguments(parser, fine_tunes=True)
+    parser = build_parser()
     args = parser.parse_args(argv)
     dropout = args.perception_dropout or None  # 0: off, the same runs as without the option
     protocol = get_backbone(args.backbone).protocol
     if protocol != "nuplan":
-        parser.error(f"stplug ablate scores the nuPlan protocol (CLS); backbone {args.backbone!r} is evaluated in the "
-                     f"{protocol} protocol: use stplug demo --backbone {args.backbone}")
-    chosen = [flag for flag, on in (("--grid", bool(args.grid)), ("--quick", args.quick), ("--paper", args.paper)) if on]
+        parser.error(
+            f"stplug ablate scores the nuPlan protocol (CLS); backbone {args.backbone!r} is evaluated in the "
+            f"{protocol} protocol: use stplug demo --backbone {args.backbone}"
+        )
+    chosen = [
+        flag for flag, on in (("--grid", bool(args.grid)), ("--quick", args.quick), ("--paper", args.paper)) if on
+    ]
     if len(chosen) > 1:
         parser.error(f"{' and '.join(chosen)} each choose the grid; give one of them")
 
     occlusion, hide = args.perception_occlusion, args.hide_ego_acceleration
-    base = FinetuneSettings(backbone=args.backbone, weights=args.weights, perception_dropout=dropout or 0.0,
-                            perception_occlusion=occlusion, hide_ego_acceleration=True if hide else None)
-    types = tuple(args.types)
+    try:
+        changes = parse_set(args.set)  # the evaluation conditions are the fine-tuning's too, unless --set says
+        for name, value, on in (
+            ("perception_dropout", dropout, dropout is not None),
+            ("perception_occlusion", True, occlusion),
+            ("hide_ego_acceleration", True, hide),
+        ):
+            if on:
+                changes.setdefault(name, value)
+        base = FinetuneSettings(backbone=args.backbone, weights=args.weights, **changes)
+    except ValueError as err:
+        parser.error(str(err))
+    types = tuple(SCENARIO_TYPES)
     if args.quick:
         base = base.replace(finetune_seeds=QUICK["finetune_seeds"], epochs=int(QUICK["epochs"]))  # type: ignore[arg-type]
         types = tuple(QUICK["types"])  # type: ignore[arg-type]
@@ -542,32 +606,55 @@ def main(argv: list[str] | None = None) -> None:
         except ValueError as err:
             parser.error(str(err))
     seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
-    eval_seeds = parse_seeds(args.eval_seeds or (QUICK["eval_seeds"] if args.quick  # type: ignore[arg-type]
-                                                   else TEST_SEEDS if args.test else VALIDATION_SEEDS))
-    evaluation = EvalSet(types, tuple(eval_seeds), QUICK["duration"] if args.quick else None,  # type: ignore[arg-type]
-                         args.align_start_speed, dropout, occlusion, hide)
+    eval_seeds = parse_seeds(
+        QUICK["eval_seeds"]
+        if args.quick  # type: ignore[arg-type]
+        else TEST_SEEDS
+        if args.test
+        else VALIDATION_SEEDS
+    )
+    evaluation = EvalSet(
+        types,
+        tuple(eval_seeds),
+        QUICK["duration"] if args.quick else None,  # type: ignore[arg-type]
+        dropout,
+        occlusion,
+        hide,
+    )
     sha = _weights_sha(base)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
     except ValueError as err:
         parser.error(str(err))
     if args.versus and args.versus not in dict(configs):
-        parser.error(f"--versus {args.versus!r} is not a configuration of this grid; its labels: "
-                     f"{', '.join(repr(label) for label, _ in configs)}")
+        parser.error(
+            f"--versus {args.versus!r} is not a configuration of this grid; its labels: "
+            f"{', '.join(repr(label) for label, _ in configs)}"
+        )
     runs = {label: [Run(s.replace(seed=seed), evaluation, types, sha) for seed in seeds] for label, s in configs}
-    reference = Run(FinetuneSettings(backbone=base.backbone, weights=base.weights), evaluation, types, sha,
-                    fine_tune=False)
+    reference = Run(
+        FinetuneSettings(backbone=base.backbone, weights=base.weights), evaluation, types, sha, fine_tune=False
+    )  # the frozen backbone: only its name and weights are read
     started = time.perf_counter()
     # every log written once here (2 processes), then only read by the workers
     _, _, train_seeds = resolve(base)
     cached_logs(evaluation.jobs(), evaluation.duration, workers=2)
     cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
     command = command_line("stplug ablate", argv)
-    records = run_all([reference] + [r for rs in runs.values() for r in rs], args.out / "runs", command,
-                      args.workers, args.out / ADAPTERS, args.shard)
+    records = run_all(
+        [reference] + [r for rs in runs.values() for r in rs],
+        args.out / "runs",
+        command,
+        args.workers,
+        args.out / ADAPTERS,
+        args.shard,
+    )
     if records is None:
-        print(f"shard {args.shard[0]}/{args.shard[1]} done; other shards' runs are still missing from "
-              f"{args.out / 'runs'}: the tables are written when every record is there", file=sys.stderr)
+        print(
+            f"shard {args.shard[0]}/{args.shard[1]} done; other shards' runs are still missing from "
+            f"{args.out / 'runs'}: the tables are written when every record is there",
+            file=sys.stderr,
+        )
         return
     by_key = {r["key"]: r for r in records}
     backbone = by_key[reference.key()]
@@ -576,15 +663,17 @@ def main(argv: list[str] | None = None) -> None:
     table = markdown(summaries, backbone)
     if args.versus:
         table += "\n\n" + comparison(labelled, args.versus)
-    which = ("test" if args.test else "validation" if eval_seeds == parse_seeds(VALIDATION_SEEDS)
-             else "evaluation")  # --eval-seeds of another set (e.g. a development set) are not called validation
-    text = (f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
-            f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
-            f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
-            f"this call.{aligned_note(args.align_start_speed)}{perception_note(dropout, occlusion, hide)}\n\n{table}\n")
+    which = (
+        "test" if args.test else "validation" if eval_seeds == parse_seeds(VALIDATION_SEEDS) else "evaluation"
+    )  # --eval-seeds of another set (e.g. a development set) are not called validation
+    text = (
+        f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
+        f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
+        f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s "
+        f"this call.{perception_note(dropout, occlusion, hide)}\n\n{table}\n"
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     write_file_atomic(args.out / "ablation.md", text.encode())
     write_csv(summaries, args.out / "ablation.csv")
     drawn = plots(summaries, args.out)
     print(text + ("\nplots: " + ", ".join(str(p) for p in drawn) if drawn else ""))
-

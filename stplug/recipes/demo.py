@@ -7,20 +7,19 @@ second experiment instead (recipes/demo_commonroad.py); with the Pluto-like back
    process that scores log replay, IDM and the expert on them;
 2. meanwhile load the shipped backbone (frozen) and write fine-tuning logs
    (seeds disjoint from the evaluation's);
-3. fine-tune the adapter for 5 epochs (stplug finetune's defaults: the backbone's training
-   logs, sum fusion, interval 10 over 20 frames, no comfort term, the backbone's own defaults
-   (the Pluto-like backbone's speed-profile term at weight 1), history by replay of the
-   frame 1 s earlier), and the control: the same fine-tuning with interval 20, which
-   leaves no past slot in the window (the paper's "degenerates to the baseline", still
-   fine-tuned); the backbone stays frozen, and with --train-heads copies of its output heads
-   train too (the paper's choice);
+3. fine-tune the adapter by the recipe (``--recipe``, default ``default``: 5 epochs on the
+   backbone's training logs, sum fusion, interval 10 over 20 frames, history by replay of the
+   logged past frames, and the backbone's own part of the recipe), and the control: the same
+   fine-tuning with interval 20, which leaves no past slot in the window (the paper's
+   "degenerates to the baseline", still fine-tuned); the backbone stays frozen;
 4. evaluate the backbone, backbone + adapter and the no-history control in closed loop,
    non-reactive and reactive, on the held-out scenarios of every type, next to the worker's
    rule-based rows (where the adapters are fine-tuned and driven with the ego's acceleration shown as 0,
    the Pluto-like backbone's default, also the backbone driven so: what the hiding alone does);
-5. print and write the table, the paired bootstrap 95 % intervals of the adapter's score
-   difference from the backbone and from the control (what history itself adds), the
-   training curves, and a GIF of one scenario driven by the backbone and the adapter.
+5. write the report (closed_loop.md with the full tables, closed_loop.csv, the training curves,
+   and a GIF of one scenario driven by the backbone and the adapter) and print its headline: each
+   planner's score and the paired bootstrap 95 % intervals of the adapter's score difference from
+   the backbone and from the control (what history itself adds).
 """
 
 from __future__ import annotations
@@ -35,55 +34,86 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.perception import Perceiving
-from stplug.sim.report import Row, evaluate, markdown_table, points_lost_table, write_csv
+from stplug.sim.report import Row, evaluate, markdown_table, points_lost_table, score_table, write_csv
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import command_line, output_folder, seeds_text
+from stplug.utils.arguments import command_line, existing_file, output_folder, seeds_text
 
 from . import demo_commonroad
+from .backbone import Backbone, DrivenPlanner
+from .evaluation import add_perception_arguments, perception_note
 from .finetune import OUTPUT_NAMES, add_arguments, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
-from .evaluate import add_start_speed_argument, aligned_note, perception_note
-from .registry import Backbone, DrivenPlanner
 from .stats import CONFIDENCE, paired_bootstrap
 from .workers import worker_pool
 
-DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {"no_history", "closed_loop.md", "closed_loop.csv", "training.png",
-                                    "backbone_vs_adapter.gif"}
+DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {
+    "no_history",
+    "closed_loop.md",
+    "closed_loop.csv",
+    "training.png",
+    "backbone_vs_adapter.gif",
+}
 EVAL_WORKERS = 2  # processes of one torch thread each that drive the learned planners (this machine: 2 cores)
 
 EVAL_SEEDS = "0-9"
 NO_HISTORY_INTERVAL = 20  # a slot interval as long as the window: no past slot, only the present
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
-HIDDEN_BACKBONE = "backbone_no_acceleration"  # with --hide-ego-acceleration: the backbone shown the acceleration as 0
+HIDDEN_BACKBONE = "backbone_no_acceleration"  # when the recipe hides the acceleration: the backbone shown it as 0
 
 
-def rule_based_rows(jobs: list[tuple[str, int]], duration: float | None,
-                    perception_dropout: float | None = None, perception_occlusion: bool = False) -> list[Row]:
+def rule_based_rows(
+    jobs: list[tuple[str, int]],
+    duration: float | None,
+    perception_dropout: float | None = None,
+    perception_occlusion: bool = False,
+) -> list[Row]:
     """Log replay, IDM and the expert on the (cached) logs of ``jobs``: run in a worker process."""
     started = time.perf_counter()
     logs = cached_logs(jobs, duration)
     seeing = (perception_dropout, perception_occlusion)
-    rows = evaluate({"log_replay": lambda: LogReplayPlanner(logs), "idm": Perceiving(IDMPlanner, *seeing),
-                     "expert": Perceiving(ExpertPlanner, *seeing)},
-                    logs, progress=False)
-    print(f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
-          f"{time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr)
+    rows = evaluate(
+        {
+            "log_replay": lambda: LogReplayPlanner(logs),
+            "idm": Perceiving(IDMPlanner, *seeing),
+            "expert": Perceiving(ExpertPlanner, *seeing),
+        },
+        logs,
+        progress=False,
+    )
+    print(
+        f"rule-based baselines (log replay, IDM, expert) on {len(logs)} scenarios: "
+        f"{time.perf_counter() - started:.0f} s in a worker process",
+        file=sys.stderr,
+    )
     return rows
 
 
-def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
-                 duration: float | None, reactive: bool, align_start_s: float | None = None,
-                 perception_dropout: float | None = None, perception_occlusion: bool = False,
-                 hide_ego_acceleration: bool = False) -> list[Row]:
-    """One learned planner (the frozen backbone, with the adapter folder if given; its plans re-timed never to
-    start faster than the ego over ``align_start_s`` s when given; its perception losing objects at
+def learned_rows(
+    name: str,
+    backbone: str,
+    weights: str,
+    adapter: str | None,
+    jobs: list[tuple[str, int]],
+    duration: float | None,
+    reactive: bool,
+    perception_dropout: float | None = None,
+    perception_occlusion: bool = False,
+    hide_ego_acceleration: bool = False,
+) -> list[Row]:
+    """One learned planner (the frozen backbone, with the adapter folder if given; its perception losing objects at
     ``perception_dropout`` when given, and those out of sight with ``perception_occlusion``; shown the ego's
     acceleration as 0 with ``hide_ego_acceleration``) in one mode on the (cached) logs of
     ``jobs``: run in a worker process of one torch thread. Python builds each step's features while torch
     waits, so two such processes keep both cores busy where one process with two threads would not."""
-    planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s,
-                            perception_dropout, perception_occlusion, hide_ego_acceleration)
+    planner = DrivenPlanner(
+        backbone,
+        Path(weights),
+        Path(adapter) if adapter else None,
+        perception_dropout,
+        perception_occlusion,
+        hide_ego_acceleration,
+    )
     return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
 
@@ -91,29 +121,63 @@ def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
     return {r.scenario: r.metrics["score"] for r in rows if r.planner == planner and r.reactive == reactive}
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     parser.add_argument("--quick", action="store_true", help="3 scenario types, 1 seed each, 1 epoch (a smoke run)")
-    add_arguments(parser)
-    parser.add_argument("--eval-seeds", type=seeds_text, default=None,
-                        help=f"per type (default {EVAL_SEEDS}; {demo_commonroad.EVAL_SEEDS} for a CommonRoad backbone)")
-    demo_commonroad.add_arguments(parser)
-    parser.add_argument("--out", type=output_folder(DEMO_OUTPUT_NAMES), default=Path("stplug-demo"))
-    add_start_speed_argument(parser)
+    add_arguments(parser, axes=False)
+    parser.add_argument(
+        "--eval-seeds",
+        type=seeds_text,
+        default=None,
+        help=f"held-out scenario seeds per type (default {EVAL_SEEDS}; "
+        f"{demo_commonroad.EVAL_SEEDS} for a CommonRoad backbone)",
+    )
+    add_perception_arguments(parser, fine_tunes=True, hide=False)
+    parser.add_argument(
+        "--files",
+        nargs="*",
+        type=existing_file,
+        default=None,
+        metavar="XML",
+        help="a CommonRoad backbone's real scenario files (default: the four shipped with stplug; --files alone: none)",
+    )
+    parser.add_argument(
+        "--out",
+        type=output_folder(DEMO_OUTPUT_NAMES),
+        default=Path("stplug-demo"),
+        help="the report folder (default stplug-demo)",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
     args = parser.parse_args(argv)
+    if args.perception_dropout:  # fine-tuned on logs seen so (a --set perception_dropout= wins)
+        args.set = [f"perception_dropout={args.perception_dropout}"] + (args.set or [])
+    if args.perception_occlusion:
+        args.set = ["perception_occlusion=yes"] + (args.set or [])
     settings = settings_or_exit(parser, args)
     backbone, weights, train_seeds = resolve(settings)
-    dropout = settings.perception_dropout or None  # fine-tuned on logs seen so, and driven so (every perceiving row)
-    occlusion = settings.perception_occlusion
+    dropout = args.perception_dropout or None  # every perceiving row is driven so
+    occlusion = args.perception_occlusion
     hide = settings.hide_ego_acceleration  # the adapters are driven so (their folders say so); the backbone as shipped,
     # and beside it the control of what hiding alone does: the backbone shown the ego's acceleration as 0
     if backbone.protocol == "commonroad":  # the PGP-like backbone: LHPF's CommonRoad experiment
-        for flag, on in (("--perception-dropout", dropout is not None), ("--perception-occlusion", occlusion),
-                         ("--hide-ego-acceleration", hide)):
+        for flag, on in (
+            ("--perception-dropout", dropout is not None),
+            ("--perception-occlusion", occlusion),
+            ("hide_ego_acceleration", hide),
+        ):
             if on:
-                parser.error(f"{flag} is not built for the CommonRoad demo (--backbone "
-                             f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself")
-        demo_commonroad.main(args, settings, backbone, weights, train_seeds, sys.argv[2:] if argv is None else argv)
+                parser.error(
+                    f"{flag} is not built for the CommonRoad demo (--backbone "
+                    f"{settings.backbone}); use stplug finetune and evaluate the adapter yourself"
+                )
+        headline = demo_commonroad.main(
+            args, settings, backbone, weights, train_seeds, sys.argv[2:] if argv is None else argv, args.files
+        )
+        print(f"{headline}\nreport: {args.out / 'closed_loop.md'} (every scene in closed_loop.csv)")
         return
     control = settings.replace(interval=NO_HISTORY_INTERVAL)
 
@@ -121,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     types = list(QUICK_TYPES) if args.quick else list(SCENARIO_TYPES)
     ft_seeds = train_seeds[:1] if args.quick else train_seeds
     eval_seeds = parse_seeds("0" if args.quick else args.eval_seeds or EVAL_SEEDS)
-    epochs = 1 if args.quick else args.epochs
+    epochs = 1 if args.quick else settings.epochs
     duration = QUICK_DURATION if args.quick else None
     held_out = logs_for(types, eval_seeds, "evaluation logs", duration)
     jobs = [(t, s) for t in types for s in eval_seeds]
@@ -133,13 +197,30 @@ def main(argv: list[str] | None = None) -> None:
         finetune_adapter(control, args.out / "no_history", types, ft_seeds, epochs, duration)  # the control
         model, result = tuned.model, tuned.result
         frozen = backbone.load(weights)
-        adapters = {"backbone": (None, False), "backbone+adapter": (str(args.out / "adapter"), False),
-                    "adapter_no_history": (str(args.out / "no_history" / "adapter"), False)}
+        adapters = {
+            "backbone": (None, False),
+            "backbone+adapter": (str(args.out / "adapter"), False),
+            "adapter_no_history": (str(args.out / "no_history" / "adapter"), False),
+        }
         if hide:
             adapters[HIDDEN_BACKBONE] = (None, True)
-        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, duration, reactive,
-                               args.align_start_speed, dropout, occlusion, hidden)
-                   for name, (folder, hidden) in adapters.items() for reactive in (False, True)]
+        learned = [
+            pool.submit(
+                learned_rows,
+                name,
+                backbone.name,
+                str(weights),
+                folder,
+                jobs,
+                duration,
+                reactive,
+                dropout,
+                occlusion,
+                hidden,
+            )
+            for name, (folder, hidden) in adapters.items()
+            for reactive in (False, True)
+        ]
         rows = baselines.result() + [row for job in learned for row in job.result()]
     lines = []
     for reactive in (False, True):
@@ -150,30 +231,45 @@ def main(argv: list[str] | None = None) -> None:
             a, b = _scores(rows, "backbone+adapter", reactive), _scores(rows, other, reactive)
             keys = sorted(a)
             mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
-            lines.append(f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
-                         f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
+            lines.append(
+                f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
+                f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)"
+            )
     command = command_line("stplug demo", sys.argv[2:] if argv is None else argv)
-    hidden_note = (f" The adapters were fine-tuned and driven with the ego's acceleration shown as 0 "
-                   f"(--hide-ego-acceleration); {HIDDEN_BACKBONE}: the backbone driven so, the control of what "
-                   "hiding alone does.")
-    text = (f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
-            f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
-            f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
-            f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}"
-            f"{perception_note(dropout, occlusion)}{hidden_note if hide else ''}\n\n"
-            f"{markdown_table(rows)}\n\n" + "\n".join(f"- {l}" for l in lines)
-            + f"\n\n## Where the points go\n\nCLS points lost to each scored metric (x100, mean over the drives; "
-            f"with Score they add to 100; stplug.sim.report.points_lost):\n\n{points_lost_table(rows)}\n"
-            + f"\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n")
-    print(text)
+    hidden_note = (
+        f" The adapters were fine-tuned and driven with the ego's acceleration shown as 0 "
+        f"(the recipe's hide_ego_acceleration); {HIDDEN_BACKBONE}: the backbone driven so, the control of what "
+        "hiding alone does."
+    )
+    text = (
+        f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
+        f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
+        f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
+        f"{time.perf_counter() - started:.0f} s; recipe {settings.recipe}."
+        f"{perception_note(dropout, occlusion)}{hidden_note if hide else ''}\n\n"
+        f"{markdown_table(rows)}\n\n"
+        + "\n".join(f"- {line}" for line in lines)
+        + f"\n\n## Where the points go\n\nCLS points lost to each scored metric (x100, mean over the drives; "
+        f"with Score they add to 100; stplug.sim.report.points_lost):\n\n{points_lost_table(rows)}\n"
+        + f"\n## Per scenario type\n\n{markdown_table(rows, by_type=True)}\n"
+    )
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _plots(args.out, result.history, held_out[0], backbone, frozen, model, args.align_start_speed, dropout, occlusion)
+    _plots(args.out, result.history, held_out[0], backbone, frozen, model, dropout, occlusion)
+    print(f"{score_table(rows)}\n\n" + "\n".join(lines))
+    print(f"report: {args.out / 'closed_loop.md'} (full tables; every scenario in closed_loop.csv)")
 
 
-def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backbone, frozen: Any, model: Any,
-           align_start_s: float | None = None, perception_dropout: float | None = None,
-           perception_occlusion: bool = False) -> None:
+def _plots(
+    out: Path,
+    history: list[dict[str, float]],
+    log: Log,
+    backbone: Backbone,
+    frozen: Any,
+    model: Any,
+    perception_dropout: float | None = None,
+    perception_occlusion: bool = False,
+) -> None:
     """Training curves (PNG) and a side-by-side GIF, when matplotlib is installed."""
     try:
         import matplotlib
@@ -192,7 +288,8 @@ def _plots(out: Path, history: list[dict[str, float]], log: Log, backbone: Backb
     ax.legend()
     fig.savefig(out / "training.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
-    pair = [run_closed_loop([log], backbone.driven(m, align_start_s, perception_dropout, perception_occlusion),
-                            reactive=True)[0]
-            for m in (frozen, model)]
+    pair = [
+        run_closed_loop([log], backbone.driven(m, perception_dropout, perception_occlusion), reactive=True)[0]
+        for m in (frozen, model)
+    ]
     render_gif(pair, ["backbone", "backbone + adapter"], out / "backbone_vs_adapter.gif", stride=5)

@@ -2,8 +2,8 @@
 
 1. write the 54 generated intersection scenes held out from the backbone's training (seeds 0-17
    of the three intersection types, 20 s; the shipped PGP-like weights train on seeds 100-139),
-   and read the real CommonRoad files when there are any (``--files``; by default the files in
-   ../shared/data/commonroad when that folder exists);
+   and read the real CommonRoad files (by default the four shipped with stplug,
+   stplug.sim.commonroad.bundled_files; ``--files A.xml B.xml`` for others, ``--files`` alone for none);
 2. a worker process drives CA and N-CA (the s-t-v search with and without predictions) while
    this process fine-tunes the adapter on the frozen backbone (the paper's L-PGP: the adapter
    at the target context, the latent decoder retrained, no comfort term; the backbone's own
@@ -28,12 +28,11 @@ import numpy as np
 from stplug.sim import Log, cached_logs, generate_log, run_closed_loop
 from stplug.sim.report import Row, commonroad_table, evaluate, write_csv
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import command_line, existing_file
+from stplug.utils.arguments import command_line
 
+from .backbone import Backbone, DrivenPlanner
 from .finetune import FinetuneSettings, finetune_adapter
 from .logs import logs_for, parse_seeds
-from .evaluate import aligned_note
-from .registry import Backbone, DrivenPlanner
 from .stats import CONFIDENCE, exact_count_test, paired_bootstrap
 from .workers import worker_pool
 
@@ -41,15 +40,8 @@ EVAL_SEEDS = "0-17"  # per intersection type: 3 x 18 = the paper's 54 scenes
 QUICK_SEEDS = "0"
 QUICK_DURATION = 6.0  # s of closed loop in --quick
 QUICK_FINETUNE_SEEDS = 2  # fine-tuning log seeds per type in --quick
-SHARED_FILES = Path("../shared/data/commonroad")  # where this project keeps real files for its tests
 EVAL_WORKERS = 2
 CA, NCA, BACKBONE_ROW, ADAPTER_ROW = "CA", "N-CA", "PGP", "L-PGP"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--files", nargs="*", type=existing_file, default=None,
-                        help=f"CommonRoad XML files to evaluate too (default: {SHARED_FILES}/*.xml when that "
-                             "folder exists; --files with no path: none)")
 
 
 def scene_logs(jobs: list[tuple[str, int]], files: list[str], duration: float | None) -> list[Log]:
@@ -67,18 +59,26 @@ def search_rows(jobs: list[tuple[str, int]], files: list[str], duration: float |
     started = time.perf_counter()
     logs = scene_logs(jobs, files, duration)
     rows = evaluate({CA: CAPlanner, NCA: NCAPlanner}, logs, modes=(True,), progress=False, protocol="commonroad")
-    print(f"CA and N-CA on {len(logs)} scenes: {time.perf_counter() - started:.0f} s in a worker process",
-          file=sys.stderr)
+    print(
+        f"CA and N-CA on {len(logs)} scenes: {time.perf_counter() - started:.0f} s in a worker process", file=sys.stderr
+    )
     return rows
 
 
-def learned_rows(name: str, backbone: str, weights: str, adapter: str | None, jobs: list[tuple[str, int]],
-                 files: list[str], duration: float | None, align_start_s: float | None = None) -> list[Row]:
-    """The frozen backbone (with the adapter folder if given; its plans re-timed over ``align_start_s`` s when
-    given), reactive, CommonRoad protocol: in a worker."""
-    planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None, align_start_s)
-    return evaluate({name: planner}, scene_logs(jobs, files, duration), modes=(True,), progress=False,
-                    protocol="commonroad")
+def learned_rows(
+    name: str,
+    backbone: str,
+    weights: str,
+    adapter: str | None,
+    jobs: list[tuple[str, int]],
+    files: list[str],
+    duration: float | None,
+) -> list[Row]:
+    """The frozen backbone (with the adapter folder if given), reactive, CommonRoad protocol: in a worker."""
+    planner = DrivenPlanner(backbone, Path(weights), Path(adapter) if adapter else None)
+    return evaluate(
+        {name: planner}, scene_logs(jobs, files, duration), modes=(True,), progress=False, protocol="commonroad"
+    )
 
 
 def _per_scene(rows: list[Row], planner: str, metric: str, names: set[str]) -> dict[str, float]:
@@ -94,27 +94,41 @@ def comparison(rows: list[Row], names: set[str]) -> list[str]:
         if not keys:
             continue
         mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]), scale=1.0)
-        lines.append(f"{metric}: L-PGP - PGP = {mean:+.2f}{unit} ({CONFIDENCE:.0%} paired bootstrap interval "
-                     f"{lo:+.2f} .. {hi:+.2f}, {len(keys)} scenes)")
+        lines.append(
+            f"{metric}: L-PGP - PGP = {mean:+.2f}{unit} ({CONFIDENCE:.0%} paired bootstrap interval "
+            f"{lo:+.2f} .. {hi:+.2f}, {len(keys)} scenes)"
+        )
     for metric in ("FCT", "SCT"):
         a = int(sum(_per_scene(rows, ADAPTER_ROW, metric, names).values()))
         b = int(sum(_per_scene(rows, BACKBONE_ROW, metric, names).values()))
-        lines.append(f"{metric}: L-PGP {a} vs PGP {b} (exact two-sided binomial test of equal rates, "
-                     f"p = {exact_count_test(a, b):.3f})")
+        lines.append(
+            f"{metric}: L-PGP {a} vs PGP {b} (exact two-sided binomial test of equal rates, "
+            f"p = {exact_count_test(a, b):.3f})"
+        )
     return lines
 
 
 def default_files(files: list[Path] | None) -> list[str]:
-    """--files (each checked to exist when parsed), or by default the shared folder's files."""
+    """The CommonRoad files to evaluate on: ``files`` when given, else the ones shipped with stplug."""
     if files is not None:
         return [str(f) for f in files]
-    return sorted(str(f) for f in SHARED_FILES.glob("*.xml")) if SHARED_FILES.is_dir() else []
+    from stplug.sim.commonroad import bundled_files
+
+    return [str(f) for f in bundled_files()]
 
 
-def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbone, weights: Path,
-         train_seeds: list[int], argv: list[str]) -> None:
+def main(
+    args: argparse.Namespace,
+    settings: FinetuneSettings,
+    backbone: Backbone,
+    weights: Path,
+    train_seeds: list[int],
+    argv: list[str],
+    files: list[Path] | None = None,
+) -> str:
+    """Run the CommonRoad demo; writes its report under args.out and returns its headline lines."""
     started = time.perf_counter()
-    files = default_files(args.files)
+    files = default_files(files)
     types = list(backbone.log_types)
     eval_seeds = parse_seeds(QUICK_SEEDS if args.quick else args.eval_seeds or EVAL_SEEDS)
     ft_seeds = train_seeds[:QUICK_FINETUNE_SEEDS] if args.quick else train_seeds
@@ -126,34 +140,40 @@ def main(args: argparse.Namespace, settings: FinetuneSettings, backbone: Backbon
     with worker_pool(EVAL_WORKERS) as pool:
         searches = pool.submit(search_rows, jobs, files, duration)
         tuned = finetune_adapter(settings, args.out, types, ft_seeds, epochs, duration)
-        learned = [pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, files, duration,
-                               args.align_start_speed)
-                   for name, folder in ((BACKBONE_ROW, None), (ADAPTER_ROW, str(args.out / "adapter")))]
+        learned = [
+            pool.submit(learned_rows, name, backbone.name, str(weights), folder, jobs, files, duration)
+            for name, folder in ((BACKBONE_ROW, None), (ADAPTER_ROW, str(args.out / "adapter")))
+        ]
         rows = searches.result() + [row for job in learned for row in job.result()]
     generated_names = {log.scenario.name for log in generated}
     file_rows = [r for r in rows if r.scenario not in generated_names]
     command = command_line("stplug demo", argv)
-    text = (f"# stplug demo --backbone {backbone.name}\n\n`{command}`: the CommonRoad protocol, reactive, "
-            f"{duration:g} s; {len(generated)} generated intersection scenes held out from training (seeds "
-            f"{eval_seeds[0]}..{eval_seeds[-1]} of {', '.join(types)}); L-PGP fine-tuned on {tuned.samples} "
-            f"samples from {tuned.logs} logs, {epochs} epochs (the latent decoder retrained, no comfort term); "
-            f"{time.perf_counter() - started:.0f} s.{aligned_note(args.align_start_speed)}\n\n"
-            f"## Generated intersection scenes\n\n"
-            f"{commonroad_table([r for r in rows if r.scenario in generated_names])}\n\n"
-            + "\n".join(f"- {line}" for line in comparison(rows, generated_names)))
+    text = (
+        f"# stplug demo --backbone {backbone.name}\n\n`{command}`: the CommonRoad protocol, reactive, "
+        f"{duration:g} s; {len(generated)} generated intersection scenes held out from training (seeds "
+        f"{eval_seeds[0]}..{eval_seeds[-1]} of {', '.join(types)}); L-PGP fine-tuned on {tuned.samples} "
+        f"samples from {tuned.logs} logs, {epochs} epochs (the latent decoder retrained, no comfort term); "
+        f"{time.perf_counter() - started:.0f} s.\n\n"
+        f"## Generated intersection scenes\n\n"
+        f"{commonroad_table([r for r in rows if r.scenario in generated_names])}\n\n"
+        + "\n".join(f"- {line}" for line in comparison(rows, generated_names))
+    )
     if file_rows:
         names = {r.scenario for r in file_rows}
         problems = f"{len(names)} planning problem{'' if len(names) == 1 else 's'}"
-        text += (f"\n\n## CommonRoad files ({problems}: {', '.join(sorted(names))})\n\n"
-                 f"{commonroad_table(file_rows)}\n\n" + "\n".join(f"- {line}" for line in comparison(rows, names)))
+        text += (
+            f"\n\n## CommonRoad files ({problems}: {', '.join(sorted(names))})\n\n"
+            f"{commonroad_table(file_rows)}\n\n" + "\n".join(f"- {line}" for line in comparison(rows, names))
+        )
     text += "\n"
-    print(text)
     write_file_atomic(args.out / "closed_loop.md", text.encode())
     write_csv(rows, args.out / "closed_loop.csv")
-    _gif(args.out, generated[0], backbone, weights, tuned.model, args.align_start_speed)
+    _gif(args.out, generated[0], backbone, weights, tuned.model)
+    summary = commonroad_table([r for r in rows if r.scenario in generated_names])
+    return summary + "\n" + "\n".join(comparison(rows, generated_names))
 
 
-def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any, align_start_s: float | None = None) -> None:
+def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any) -> None:
     try:
         import matplotlib  # noqa: F401
     except ImportError:
@@ -161,6 +181,8 @@ def _gif(out: Path, log: Log, backbone: Backbone, weights: Path, model: Any, ali
         return
     from stplug.sim.render import render_gif
 
-    pair = [run_closed_loop([log], backbone.driven(m, align_start_s), reactive=True, protocol="commonroad")[0]
-            for m in (backbone.load(weights), model)]
+    pair = [
+        run_closed_loop([log], backbone.driven(m), reactive=True, protocol="commonroad")[0]
+        for m in (backbone.load(weights), model)
+    ]
     render_gif(pair, [BACKBONE_ROW, ADAPTER_ROW], out / "backbone_vs_adapter.gif", stride=5)

@@ -13,8 +13,14 @@ __all__ = ["LOG_WORKERS", "logs_for", "parse_seeds"]
 LOG_WORKERS = 2  # processes that write missing expert logs (this machine has 2 cores)
 
 
-def logs_for(types: Sequence[str], seeds: Sequence[int], label: str, duration: float | None = None,
-             workers: int = LOG_WORKERS, progress: bool = True) -> list[Log]:
+def logs_for(
+    types: Sequence[str],
+    seeds: Sequence[int],
+    label: str,
+    duration: float | None = None,
+    workers: int = LOG_WORKERS,
+    progress: bool = True,
+) -> list[Log]:
     """Expert logs of every (type, seed), from the cache or written by ``workers`` processes."""
     jobs = [(t, s) for t in types for s in seeds]
     with Progress(len(jobs), label, enabled=progress) as bar:

@@ -11,10 +11,7 @@ difference between those two rows is what the memory tells the adapter about the
 beyond the present. Columns: the backbone's fine-tuning loss without comfort or speed terms (for
 the Pluto-like backbone: imitation), ADE and FDE (m) of the best-scored candidate, its start error (m: the
 distance along the ego's heading between the plan's point and the target's at 0.5 s, the point whose progress
-sets the tracker's speed command, stplug.sim.ego.PREVIEW_STEPS), samples. ``--speed-warped`` plans the logs'
-speed-warped copies instead (the same places at 0.6-1.2 times the logged speed, each labelled with what the
-embedded expert drives from there: stplug.backbones.pluto.warp_labels), where the start has to follow the
-ego's own speed.
+sets the tracker's speed command, stplug.sim.ego.PREVIEW_STEPS), samples.
 ``--perception-dropout RATE`` and ``--perception-occlusion`` plan every sample from the logs as a
 perception that loses objects shows them (stplug.sim.perception; the targets stay what the expert did).
 """
@@ -32,7 +29,7 @@ import torch
 from torch.utils.data import default_collate
 
 import stplug
-from stplug.files import AdapterFileError, read_adapter
+from stplug.adapter_files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
 from stplug.sim.ego import PREVIEW_STEPS
@@ -40,10 +37,10 @@ from stplug.sim.ego_view import hides_ego_acceleration
 from stplug.sim.perception import occluded_logs, perception_at
 from stplug.utils.arguments import existing_file, existing_folder, seeds_text
 
-from .evaluate import add_perception_arguments
+from .backbone import Backbone, get_backbone
+from .evaluation import add_perception_arguments
 from .finetune import FinetuneSettings, frozen_samples
 from .logs import logs_for, parse_seeds
-from .registry import Backbone, get_backbone
 from .train_backbone import add_backbone_argument
 
 OPEN_LOOP_SEEDS = "300-309"  # the validation seeds of stplug ablate
@@ -68,8 +65,9 @@ def _hidden(valid: dict[int, torch.Tensor] | None, past: dict[int, Any], rows: i
     return {o: torch.zeros(rows, dtype=torch.bool) for o in (valid or past)}
 
 
-def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, Any]], loss: Any,
-                  hide_past: bool = False) -> OpenLoopRow:
+def open_loop_row(
+    name: str, model: stplug.STModel, samples: Sequence[dict[str, Any]], loss: Any, hide_past: bool = False
+) -> OpenLoopRow:
     """The open-loop figures of ``model`` on ``samples`` (targets (T, C) with target_mask (T,)), past slots replayed
     from the samples' "past" frames, or all hidden with ``hide_past``."""
     totals = {"loss": 0.0, "ade": 0.0, "fde": 0.0, "start": 0.0}
@@ -98,44 +96,55 @@ def open_loop_row(name: str, model: stplug.STModel, samples: Sequence[dict[str, 
         starts += int(mask[:, START_STEP].sum())
         totals["loss"] += float(value) * rows
         count += rows
-    return OpenLoopRow(name, totals["loss"] / count, totals["ade"] / count, totals["fde"] / count,
-                       totals["start"] / max(starts, 1), count)
+    return OpenLoopRow(
+        name,
+        totals["loss"] / count,
+        totals["ade"] / count,
+        totals["fde"] / count,
+        totals["start"] / max(starts, 1),
+        count,
+    )
 
 
-def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any], speed_warped: bool = False
-             ) -> list[dict[str, Any]]:
-    """The samples of ``logs`` for ``model`` (its past slots' frames included), or with ``speed_warped`` their
-    expert-labelled speed-warped copies only (one per logged sample, which log_samples puts right after it)."""
+def _samples(backbone: Backbone, model: stplug.STModel, logs: Sequence[Any]) -> list[dict[str, Any]]:
+    """The samples of ``logs`` for ``model``, its past slots' frames included."""
     offsets = tuple(model.config.slot_offsets[1:])
-    if not speed_warped:
-        groups = (backbone.samples([log], offsets, 0, model.config.past_view) for log in logs)
-    else:
-        groups = (backbone.samples([log], offsets, 0, model.config.past_view, speed_warped=1,
-                                   warp_targets="expert")[1::2] for log in logs)
+    groups = (backbone.samples([log], offsets, 0, model.config.past_view) for log in logs)
     return frozen_samples(backbone, model, groups)
 
 
-def open_loop(backbone_name: str, weights: Path | None, adapters: Sequence[Path], types: Sequence[str],
-              seeds: Sequence[int], duration: float | None = None,
-              perception_dropout: float | None = None, perception_occlusion: bool = False,
-              speed_warped: bool = False, hide_ego_acceleration: bool = False) -> list[OpenLoopRow]:
+def open_loop(
+    backbone_name: str,
+    weights: Path | None,
+    adapters: Sequence[Path],
+    types: Sequence[str],
+    seeds: Sequence[int],
+    duration: float | None = None,
+    perception_dropout: float | None = None,
+    perception_occlusion: bool = False,
+    hide_ego_acceleration: bool = False,
+) -> list[OpenLoopRow]:
     """The backbone's row, then each adapter's (and its past-hidden row where it has past slots); every sample
     seen through perception dropout of that rate when given, line of sight with ``perception_occlusion`` and the
-    ego's acceleration as 0 with ``hide_ego_acceleration``;
-    with ``speed_warped`` the logs' expert-labelled speed-warped copies instead of their samples."""
+    ego's acceleration as 0 with ``hide_ego_acceleration``."""
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
     seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
-    hidden = (seen if hide_ego_acceleration  # for an adapter fine-tuned with the acceleration hidden: shown so
-              else occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, True)))
+    hidden = (
+        seen
+        if hide_ego_acceleration  # for an adapter fine-tuned with the acceleration hidden: shown so
+        else occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, True))
+    )
     planner = backbone.load(weights)
-    loss = backbone.loss(planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0))  # the imitation term alone
+    loss = backbone.loss(
+        planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0, clearance_weight=0.0, comfort_weight=0.0)
+    )  # the imitation term alone
     fresh = stplug.attach(planner)  # exactly the backbone at initialisation
-    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, seen, speed_warped), loss)]
+    rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, seen), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)
-        samples = _samples(backbone, model, hidden if hides_ego_acceleration(model) else seen, speed_warped)
+        samples = _samples(backbone, model, hidden if hides_ego_acceleration(model) else seen)
         rows.append(open_loop_row(str(folder), model, samples, loss))
         if len(model.config.slot_offsets) > 1:
             rows.append(open_loop_row(f"{folder}, past slots hidden", model, samples, loss, hide_past=True))
@@ -148,21 +157,35 @@ def markdown(rows: Sequence[OpenLoopRow]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="stplug openloop", description=__doc__.splitlines()[0])
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stplug openloop", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     add_backbone_argument(parser)
-    parser.add_argument("--weights", type=existing_file, default=None, help="weight file (default: the shipped weights)")
-    parser.add_argument("--adapter", type=existing_folder, action="append", default=[],
-                        help="an adapter folder (repeat for several)")
-    parser.add_argument("--seeds", type=seeds_text, default=OPEN_LOOP_SEEDS,
-                        help=f"log seeds per type (default {OPEN_LOOP_SEEDS}, the validation seeds)")
-    parser.add_argument("--types", nargs="+", default=None, choices=SCENARIO_TYPES, metavar="TYPE",
-                        help="scenario types (default: the backbone's log types)")
+    parser.add_argument(
+        "--weights", type=existing_file, default=None, help="the backbone's weight file (default: the shipped weights)"
+    )
+    parser.add_argument(
+        "--adapter", type=existing_folder, action="append", default=[], help="an adapter folder (repeat for several)"
+    )
+    parser.add_argument(
+        "--seeds",
+        type=seeds_text,
+        default=OPEN_LOOP_SEEDS,
+        help=f"log seeds per type (default {OPEN_LOOP_SEEDS}, the validation seeds)",
+    )
+    parser.add_argument(
+        "--types",
+        nargs="+",
+        default=None,
+        choices=SCENARIO_TYPES,
+        metavar="TYPE",
+        help="scenario types (default: the backbone's log types)",
+    )
     add_perception_arguments(parser)
-    parser.add_argument("--speed-warped", action="store_true",
-                        help="plan the logs' speed-warped copies (0.6-1.2 times the logged speed, labelled with what "
-                             "the expert drives from there) instead of their samples: does the start follow the "
-                             "ego's own speed?")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
     args = parser.parse_args(argv)
     for folder in args.adapter:  # checked now, before any log is written
         try:
@@ -170,8 +193,14 @@ def main(argv: list[str] | None = None) -> None:
         except AdapterFileError as err:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
-    rows = open_loop(args.backbone, args.weights, args.adapter, args.types or list(backbone.log_types),
-                     parse_seeds(args.seeds), perception_dropout=args.perception_dropout,
-                     perception_occlusion=args.perception_occlusion, speed_warped=args.speed_warped,
-                     hide_ego_acceleration=args.hide_ego_acceleration)
+    rows = open_loop(
+        args.backbone,
+        args.weights,
+        args.adapter,
+        args.types or list(backbone.log_types),
+        parse_seeds(args.seeds),
+        perception_dropout=args.perception_dropout,
+        perception_occlusion=args.perception_occlusion,
+        hide_ego_acceleration=args.hide_ego_acceleration,
+    )
     print(markdown(rows))

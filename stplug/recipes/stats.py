@@ -48,5 +48,5 @@ def exact_count_test(a: int, b: int) -> float:
     n = a + b
     if n == 0:
         return 1.0
-    tail = sum(math.comb(n, k) for k in range(0, min(a, b) + 1)) / 2.0 ** n
+    tail = sum(math.comb(n, k) for k in range(0, min(a, b) + 1)) / 2.0**n
     return min(1.0, 2.0 * tail)

@@ -1,8 +1,7 @@
 """``stplug train-backbone``: phase-1 training of a bundled backbone on expert logs.
 
-    stplug train-backbone --seeds 100-111 --epochs 15 --perturbed 2 --seed 1 --out pluto_small.safetensors   # the shipped weights
+    stplug train-backbone --seed 1 --out pluto_small.safetensors                         # the shipped weights
     stplug train-backbone --set ref_features=relative --out pluto_relative.safetensors   # a preset's field changed
-    stplug train-backbone --set trajectory_frame=ego --out pluto_ego.safetensors   # the earlier shipped form (docs/trajectory-frame.md)
 
 Training seeds and evaluation seeds are disjoint by default (100+ vs 0+). The
 defaults of --seeds, --epochs and --perturbed are the backbone's own (its Backbone record).
@@ -17,19 +16,88 @@ from pathlib import Path
 import torch
 
 from stplug.sim import SCENARIO_TYPES
+from stplug.utils.arguments import (
+    command_line,
+    field_assignment,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    seeds_text,
+    with_fields,
+)
 
-from stplug.utils.arguments import (command_line, field_assignment, non_negative_int, positive_float, positive_int,
-                                    seeds_text, with_fields)
-
+from .backbone import backbone_names, get_backbone
 from .logs import logs_for, parse_seeds
-from .registry import backbone_names, get_backbone
 
 DEFAULT_BACKBONE = "pluto"
 
 
 def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backbone", default=DEFAULT_BACKBONE, choices=backbone_names(),
-                        help=f"the bundled planner (default {DEFAULT_BACKBONE})")
+    parser.add_argument(
+        "--backbone",
+        default=DEFAULT_BACKBONE,
+        choices=backbone_names(),
+        help=f"the registered planner (default {DEFAULT_BACKBONE})",
+    )
+
+
+def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentParser:
+    """The options of ``stplug train-backbone``, their defaults the backbone's own."""
+    backbone = get_backbone(backbone_name)
+    parser = argparse.ArgumentParser(
+        prog="stplug train-backbone", description="phase-1 training of a backbone on expert logs"
+    )
+    add_backbone_argument(parser)
+    parser.add_argument(
+        "--preset",
+        choices=sorted(backbone.presets),
+        default=backbone.default_preset,
+        help=f"the model size (default {backbone.default_preset})",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=seeds_text,
+        default=backbone.train_seeds,
+        help=f"log seeds per type (default {backbone.train_seeds})",
+    )
+    parser.add_argument(
+        "--types",
+        nargs="+",
+        default=list(backbone.log_types),
+        choices=SCENARIO_TYPES,
+        metavar="TYPE",
+        help="scenario types of the training logs (default: the backbone's)",
+    )
+    parser.add_argument(
+        "--epochs",
+        type=positive_int,
+        default=backbone.train_epochs,
+        help=f"training epochs (default {backbone.train_epochs})",
+    )
+    parser.add_argument("--batch-size", type=positive_int, default=32, help="samples per batch (default 32)")
+    parser.add_argument("--lr", type=positive_float, default=1e-3, help="AdamW's learning rate (default 1e-3)")
+    parser.add_argument(
+        "--perturbed",
+        type=non_negative_int,
+        default=backbone.perturbed,
+        help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})",
+    )
+    parser.add_argument(
+        "--set",
+        type=field_assignment,
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a field of the preset's config to change (repeatable), e.g. trajectory_frame=ego",
+    )
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="the training seed (default 0)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"),
+        help=f"the weight file to write (default {backbone.name}_{backbone.default_preset}.safetensors)",
+    )
+    return parser
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -37,22 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     pre = argparse.ArgumentParser(add_help=False)
     add_backbone_argument(pre)
     backbone = get_backbone(pre.parse_known_args(argv)[0].backbone)
-    parser = argparse.ArgumentParser(prog="stplug train-backbone", description="phase-1 training on expert logs")
-    add_backbone_argument(parser)
-    parser.add_argument("--preset", choices=sorted(backbone.presets), default=backbone.default_preset)
-    parser.add_argument("--seeds", type=seeds_text, default=backbone.train_seeds, help=f"log seeds per type (default {backbone.train_seeds})")
-    parser.add_argument("--types", nargs="+", default=list(backbone.log_types),
-                        choices=SCENARIO_TYPES, metavar="TYPE",
-                        help="scenario types of the training logs (default: the backbone's)")
-    parser.add_argument("--epochs", type=positive_int, default=backbone.train_epochs)
-    parser.add_argument("--batch-size", type=positive_int, default=32)
-    parser.add_argument("--lr", type=positive_float, default=1e-3)
-    parser.add_argument("--perturbed", type=non_negative_int, default=backbone.perturbed,
-                        help=f"perturbed copies of each sample, ego-state augmentation (default {backbone.perturbed})")
-    parser.add_argument("--set", type=field_assignment, action="append", default=[], metavar="FIELD=VALUE",
-                        help="a field of the preset's config to change (repeatable), e.g. trajectory_frame=ego")
-    parser.add_argument("--seed", type=non_negative_int, default=0)
-    parser.add_argument("--out", type=Path, default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"))
+    parser = build_parser(backbone.name)
     args = parser.parse_args(argv)
     try:
         config = with_fields(backbone.presets[args.preset], args.set)
@@ -65,7 +118,12 @@ def main(argv: list[str] | None = None) -> None:
     planner = backbone.new(config)
     history = backbone.train(planner, samples, args.epochs, args.batch_size, args.lr, args.seed)
     command = command_line("stplug train-backbone", argv)
-    backbone.save(planner, args.out, {"command": command, "samples": len(samples), "history": history,
-                                      "seconds": time.perf_counter() - started})
-    print(f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f}; "
-          f"wrote {args.out} in {time.perf_counter() - started:.0f} s")
+    backbone.save(
+        planner,
+        args.out,
+        {"command": command, "samples": len(samples), "history": history, "seconds": time.perf_counter() - started},
+    )
+    print(
+        f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f}; "
+        f"wrote {args.out} in {time.perf_counter() - started:.0f} s"
+    )

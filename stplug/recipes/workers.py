@@ -27,8 +27,9 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=one_torch_thread)
 
 
-def evaluate_in_workers(planners: Mapping[str, Callable[[], Any]], logs: Sequence[Any], workers: int,
-                        **options: Any) -> list[Any]:
+def evaluate_in_workers(
+    planners: Mapping[str, Callable[[], Any]], logs: Sequence[Any], workers: int, **options: Any
+) -> list[Any]:
     """``stplug.sim.report.evaluate(planners, logs, **options)`` with the logs dealt round-robin to ``workers``
     processes of one torch thread each; the rows come back in evaluate's order (planner, mode, log).
 
@@ -37,7 +38,7 @@ def evaluate_in_workers(planners: Mapping[str, Callable[[], Any]], logs: Sequenc
     with the other rows of its batch at the float rounding level (about 1e-5 m for the Pluto-like
     planner, as between any two evaluation sets), so a learned planner's rows match one process's to
     that level, not to the bit; rule-based planners match exactly. Planners must be picklable
-    factories (a class, or stplug.recipes.registry.DrivenPlanner), built afresh in each process."""
+    factories (a class, or stplug.recipes.backbone.DrivenPlanner), built afresh in each process."""
     from stplug.sim.report import evaluate
 
     if workers <= 1 or len(logs) < 2:

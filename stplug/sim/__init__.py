@@ -7,24 +7,55 @@
     rollouts = run_closed_loop(logs, ExpertPlanner(), reactive=True)
     scores = [score_rollout(r).score for r in rollouts]
 
-Layout: roadmap.py / maps.py (lane graphs), scenarios.py (the 14 types), agents.py
-(IDM, MOBIL, pedestrians), ego.py (bicycle and tracker), expert.py (PDM-like expert,
-IDM planner), world.py (logs, closed loop and branches from a driven state, log replay),
-replanning.py (a planner asked every few steps, as the logging expert is), metrics/ (nuPlan CLS,
-CommonRoad), report.py (tables), render.py (pictures, needs matplotlib).
+Layout: state.py (ego and agent state records), geometry.py (polylines, boxes), roadmap.py /
+maps.py (lane graphs), scenarios.py (the 14 types), idm.py and agents.py (IDM, MOBIL, pedestrians),
+ego.py (bicycle and tracker), observation.py (what a planner sees, the planner interface),
+expert.py (PDM-like expert, IDM planner), stv_search.py (the CommonRoad baselines CA and N-CA),
+world.py (logs, closed loop and branches from a driven state, log replay), replanning.py (a
+planner asked every few steps, as the logging expert is), perception.py / ego_view.py (what a
+planner is shown: dropout, line of sight, the ego's acceleration hidden), commonroad.py
+(CommonRoad files), metrics/ (nuPlan CLS, CommonRoad), report.py (tables), render.py (pictures,
+needs matplotlib), baseline_eval.py (``stplug sim-eval``).
 """
 
 from .expert import ExpertPlanner, IDMPlanner
 from .observation import Observation, Planner, PlannerError
+from .replanning import Replanning
 from .roadmap import Lane, MapError, RoadMap
 from .scenarios import SCENARIO_TYPES, Scenario, ScenarioError, make_scenario
-from .replanning import Replanning
 from .world import (
-    Branch, Log, LogReplayPlanner, Rollout, cached_log, cached_logs, drive_branches, generate_log, run_closed_loop,
+    Branch,
+    Log,
+    LogReplayPlanner,
+    Rollout,
+    cached_log,
+    cached_logs,
+    drive_branches,
+    generate_log,
+    run_closed_loop,
 )
 
 __all__ = [
-    "Branch", "ExpertPlanner", "IDMPlanner", "Lane", "Log", "LogReplayPlanner", "MapError", "Observation", "Planner",
-    "PlannerError", "Replanning", "RoadMap", "Rollout", "SCENARIO_TYPES", "Scenario", "ScenarioError", "cached_log", "cached_logs",
-    "drive_branches", "generate_log", "make_scenario", "run_closed_loop",
+    "Branch",
+    "ExpertPlanner",
+    "IDMPlanner",
+    "Lane",
+    "Log",
+    "LogReplayPlanner",
+    "MapError",
+    "Observation",
+    "Planner",
+    "PlannerError",
+    "Replanning",
+    "RoadMap",
+    "Rollout",
+    "SCENARIO_TYPES",
+    "Scenario",
+    "ScenarioError",
+    "cached_log",
+    "cached_logs",
+    "drive_branches",
+    "generate_log",
+    "make_scenario",
+    "run_closed_loop",
 ]

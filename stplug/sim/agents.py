@@ -81,19 +81,33 @@ class Agents:
         return self.scene
 
     def copy(self) -> "Agents":
-        return replace(self, s=self.s.copy(), d=self.d.copy(), v=self.v.copy(), paths=self.paths.copy(),
-                       side_paths=None if self.side_paths is None else self.side_paths.copy(),
-                       has_side=None if self.has_side is None else self.has_side.copy())
+        return replace(
+            self,
+            s=self.s.copy(),
+            d=self.d.copy(),
+            v=self.v.copy(),
+            paths=self.paths.copy(),
+            side_paths=None if self.side_paths is None else self.side_paths.copy(),
+            has_side=None if self.has_side is None else self.has_side.copy(),
+        )
 
     def take(self, index: Array) -> "Agents":
         """The agents at ``index`` (integer or boolean over A), scenes renumbered 0.. in order of first use."""
         index = np.flatnonzero(index) if np.asarray(index).dtype == bool else np.asarray(index, dtype=int)
-        per_agent = {f.name: getattr(self, f.name)[index]
-                     for f in fields(self) if f.name in ("kind", "length", "width", "paths", "s", "d", "v", "v0", "start_delay")}
+        per_agent = {
+            f.name: getattr(self, f.name)[index]
+            for f in fields(self)
+            if f.name in ("kind", "length", "width", "paths", "s", "d", "v", "v0", "start_delay")
+        }
         _, scene = np.unique(self.scenes[index], return_inverse=True)
-        return replace(self, **per_agent, idm=self.idm.take(index), scene=scene.astype(int),
-                       side_paths=None if self.side_paths is None else self.side_paths[:, index],
-                       has_side=None if self.has_side is None else self.has_side[:, index])
+        return replace(
+            self,
+            **per_agent,
+            idm=self.idm.take(index),
+            scene=scene.astype(int),
+            side_paths=None if self.side_paths is None else self.side_paths[:, index],
+            has_side=None if self.has_side is None else self.has_side[:, index],
+        )
 
     @classmethod
     def concat(cls, parts: Sequence["Agents"]) -> "Agents":
@@ -108,11 +122,22 @@ class Agents:
         if with_agents and all(p.side_paths is not None and p.has_side is not None for p in with_agents):
             side_paths = np.concatenate([pad_paths(p.side_paths, longest) for p in with_agents], axis=1)  # type: ignore[arg-type]
             has_side = np.concatenate([p.has_side for p in with_agents], axis=1)  # type: ignore[misc]
-        return cls(kind=cat("kind"), length=cat("length"), width=cat("width"),
-                   paths=np.concatenate([pad_paths(p.paths, longest) for p in parts]), s=cat("s"), d=cat("d"),
-                   v=cat("v"), v0=cat("v0"), idm=idm, start_delay=cat("start_delay"), side_paths=side_paths,
-                   has_side=has_side, lane_changes=all(p.lane_changes for p in parts),
-                   scene=np.concatenate([np.full(len(p), i, dtype=int) for i, p in enumerate(parts)]))
+        return cls(
+            kind=cat("kind"),
+            length=cat("length"),
+            width=cat("width"),
+            paths=np.concatenate([pad_paths(p.paths, longest) for p in parts]),
+            s=cat("s"),
+            d=cat("d"),
+            v=cat("v"),
+            v0=cat("v0"),
+            idm=idm,
+            start_delay=cat("start_delay"),
+            side_paths=side_paths,
+            has_side=has_side,
+            lane_changes=all(p.lane_changes for p in parts),
+            scene=np.concatenate([np.full(len(p), i, dtype=int) for i, p in enumerate(parts)]),
+        )
 
     # ----------------------------------------------------------- geometry
     def _point(self, s: Array) -> tuple[Array, Array]:
@@ -204,8 +229,16 @@ def _window(paths: Array, s: Array, behind: float, ahead: float) -> tuple[Array,
     return pts, np.arctan2(seg[..., 1], seg[..., 0]), idx * PATH_SPACING
 
 
-def locate(paths: Array, s: Array, xy: Array, agent_scene: Array, other_scene: Array,
-           behind: float, ahead: float, pairs: tuple[Array, Array] | None = None) -> Located:
+def locate(
+    paths: Array,
+    s: Array,
+    xy: Array,
+    agent_scene: Array,
+    other_scene: Array,
+    behind: float,
+    ahead: float,
+    pairs: tuple[Array, Array] | None = None,
+) -> Located:
     """Where points xy (O, 2) lie along each path (A, P, 2) between s - behind and s + ahead.
 
     Only pairs of one scene (or the given ``pairs``) whose point is within reach of the window are projected.
@@ -245,8 +278,9 @@ def _first_per_agent(agent: Array, key: Array, value: Array, n: int, fill: float
     return best, chosen
 
 
-def nearest_along(paths: Array, s: Array, d: Array, length: Array, width: Array, scene: Array,
-                  boxes: Blockers, ahead: bool = True) -> tuple[Array, Array]:
+def nearest_along(
+    paths: Array, s: Array, d: Array, length: Array, width: Array, scene: Array, boxes: Blockers, ahead: bool = True
+) -> tuple[Array, Array]:
     """Bumper gap (m, inf if none) and box index of the nearest box ahead of (or behind) each agent on its path."""
     stride = WINDOW_STRIDE * PATH_SPACING
     loc = locate(paths, s, boxes.xy, scene, boxes.scene, *((stride, LOOKAHEAD) if ahead else (LOOKBEHIND, stride)))
@@ -264,7 +298,9 @@ def leaders(agents: Agents, boxes: Blockers) -> tuple[Array, Array]:
     return np.maximum(gap, 0.0), np.where(np.isfinite(gap), boxes.v[j], 0.0)
 
 
-def crosswalk_stops(agents: Agents, roadmaps: Sequence[RoadMap], pedestrian_xy: Array, pedestrian_scene: Array) -> Array:
+def crosswalk_stops(
+    agents: Agents, roadmaps: Sequence[RoadMap], pedestrian_xy: Array, pedestrian_scene: Array
+) -> Array:
     """Distance (m) from each vehicle to the entry of a crosswalk ahead that a pedestrian occupies; inf if none.
 
     roadmaps[i] is scene i's map; pedestrians (Q, 2) carry their scene (Q,).
@@ -290,8 +326,15 @@ def crosswalk_stops(agents: Agents, roadmaps: Sequence[RoadMap], pedestrian_xy: 
     return result
 
 
-def step(agents: Agents, dt: float, boxes: Blockers, roadmaps: RoadMap | Sequence[RoadMap], t: float,
-         rng: np.random.Generator | None = None, speed_noise: float = 0.0) -> Agents:
+def step(
+    agents: Agents,
+    dt: float,
+    boxes: Blockers,
+    roadmaps: RoadMap | Sequence[RoadMap],
+    t: float,
+    rng: np.random.Generator | None = None,
+    speed_noise: float = 0.0,
+) -> Agents:
     """Advance every agent by dt (s); returns a new Agents (paths are shared, they do not change here).
 
     roadmaps: the map of each scene (one RoadMap when there is one scene).
@@ -349,16 +392,25 @@ def mobil(agents: Agents, boxes: Blockers) -> Agents:
         s_new[found.agent], d_new[found.agent] = found.s, found.lateral
         zeros = np.zeros(len(agents))
         g, j = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes)
-        there = idm_acceleration(agents.v, agents.v0, np.maximum(g, 0.0), np.where(np.isfinite(g), boxes.v[j], 0.0),
-                                 agents.idm)
+        there = idm_acceleration(
+            agents.v, agents.v0, np.maximum(g, 0.0), np.where(np.isfinite(g), boxes.v[j], 0.0), agents.idm
+        )
         g_back, f = nearest_along(paths, s_new, zeros, agents.length, agents.width, agents.scenes, boxes, ahead=False)
         follower_v = boxes.v[f]
         follower_v0 = np.maximum(follower_v, GENERIC_FOLLOWER_MIN_SPEED)  # a generic follower with nuPlan's settings
-        follower_acc = np.where(np.isfinite(g_back),
-                                idm_acceleration(follower_v, follower_v0, np.maximum(g_back, 0.1), agents.v, NUPLAN_IDM), 0.0)
+        follower_acc = np.where(
+            np.isfinite(g_back),
+            idm_acceleration(follower_v, follower_v0, np.maximum(g_back, 0.1), agents.v, NUPLAN_IDM),
+            0.0,
+        )
         gain = there - here
-        ok = (vehicle & agents.has_side[side] & np.isfinite(d_new) & (gain > MOBIL_GAIN)
-              & (follower_acc > -MOBIL_SAFE_BRAKE))
+        ok = (
+            vehicle
+            & agents.has_side[side]
+            & np.isfinite(d_new)
+            & (gain > MOBIL_GAIN)
+            & (follower_acc > -MOBIL_SAFE_BRAKE)
+        )
         better = ok & (gain > best_gain)
         best_gain = np.where(better, gain, best_gain)
         choice = np.where(better, side, choice)

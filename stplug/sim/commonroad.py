@@ -66,17 +66,40 @@ from .state import AgentStates, centre_to_rear_axle, rear_axle_to_centre
 
 URBAN_SPEED_LIMIT = 50 / 3.6  # m/s
 DEFAULT_SPEED_LIMITS = {  # m/s by CommonRoad lanelet type, where the lanelet has no MAX_SPEED sign
-    "interstate": 130 / 3.6, "highway": 130 / 3.6, "country": 100 / 3.6, "urban": URBAN_SPEED_LIMIT,
-    "intersection": URBAN_SPEED_LIMIT, "driveWay": 30 / 3.6, "busLane": URBAN_SPEED_LIMIT,
-    "accessRamp": 80 / 3.6, "exitRamp": 80 / 3.6, "shoulder": 60 / 3.6,
+    "interstate": 130 / 3.6,
+    "highway": 130 / 3.6,
+    "country": 100 / 3.6,
+    "urban": URBAN_SPEED_LIMIT,
+    "intersection": URBAN_SPEED_LIMIT,
+    "driveWay": 30 / 3.6,
+    "busLane": URBAN_SPEED_LIMIT,
+    "accessRamp": 80 / 3.6,
+    "exitRamp": 80 / 3.6,
+    "shoulder": 60 / 3.6,
 }
-VEHICLE_TYPES = {"car", "truck", "bus", "motorcycle", "bicycle", "priorityVehicle", "taxi", "parkedVehicle",
-                 "unknown", "train"}
+VEHICLE_TYPES = {
+    "car",
+    "truck",
+    "bus",
+    "motorcycle",
+    "bicycle",
+    "priorityVehicle",
+    "taxi",
+    "parkedVehicle",
+    "unknown",
+    "train",
+}
 PEDESTRIAN_TYPES = {"pedestrian"}
 PARKED_TYPES = VEHICLE_TYPES - {"unknown"}  # static obstacles of these types are parked vehicles
 MIN_DURATION = 1.0  # s
 CONTINUATION = 200.0  # m of lanelets followed past the end of a recorded path
 TIME_TOLERANCE = 1e-9  # s
+BUNDLED_FOLDER = Path(__file__).resolve().parent / "data" / "commonroad"  # real files shipped with the package
+
+
+def bundled_files() -> list[Path]:
+    """The real CommonRoad scenario files shipped with stplug (BSD-3, see the folder's README), sorted."""
+    return sorted(BUNDLED_FOLDER.glob("*.xml"))
 
 
 class CommonRoadError(ValueError):
@@ -118,8 +141,11 @@ def _reader() -> Any:
 def _quiet() -> Iterator[None]:
     """commonroad-io's chatter silenced (printed lines, warnings, log records): it reports every deprecated tag
     of older files, and the mapping it applies is what we want; failures still raise."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()), \
-            warnings.catch_warnings():
+    with (
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
+        warnings.catch_warnings(),
+    ):
         warnings.simplefilter("ignore")
         logging.disable(logging.WARNING)
         try:
@@ -163,8 +189,11 @@ def _default_limit(lanelet: Any) -> float:
 
 def _connectors(network: Any) -> set[int]:
     """The lanelets an intersection's incomings lead into, and those typed "intersection"."""
-    out: set[int] = {lanelet.lanelet_id for lanelet in network.lanelets
-                     if any(getattr(t, "value", str(t)) == "intersection" for t in (lanelet.lanelet_type or ()))}
+    out: set[int] = {
+        lanelet.lanelet_id
+        for lanelet in network.lanelets
+        if any(getattr(t, "value", str(t)) == "intersection" for t in (lanelet.lanelet_type or ()))
+    }
     for intersection in network.intersections:
         for incoming in intersection.incomings:
             for name in ("outgoing_right", "outgoing_straight", "outgoing_left"):
@@ -179,8 +208,9 @@ def _lanes(path: Path, network: Any) -> dict[int, Lane]:
         where = f"{path}: lanelet {lanelet.lanelet_id}"
         left, right = np.asarray(lanelet.left_vertices, float), np.asarray(lanelet.right_vertices, float)
         if left.ndim != 2 or right.ndim != 2 or len(left) < 2 or len(right) < 2 or left.shape != right.shape:
-            raise CommonRoadError(f"{where} needs a left and a right bound of >= 2 vertices each, found "
-                                  f"{left.shape} and {right.shape}")
+            raise CommonRoadError(
+                f"{where} needs a left and a right bound of >= 2 vertices each, found {left.shape} and {right.shape}"
+            )
         centre = (left + right) / 2
         if np.linalg.norm(np.diff(centre, axis=0), axis=1).sum() < 1e-3:
             raise CommonRoadError(f"{where} has a centreline of zero length")
@@ -190,13 +220,21 @@ def _lanes(path: Path, network: Any) -> dict[int, Lane]:
         # resampled every LANE_SPACING m, unless the vertices are that dense already (a file stplug wrote)
         dense = np.linalg.norm(np.diff(centre, axis=0), axis=1).max() <= LANE_SPACING * (1 + 1e-6)
         lanes[lanelet.lanelet_id] = Lane(
-            lanelet.lanelet_id, Polyline(centre if dense else resample(centre, LANE_SPACING)), width,
+            lanelet.lanelet_id,
+            Polyline(centre if dense else resample(centre, LANE_SPACING)),
+            width,
             limits.get(lanelet.lanelet_id, _default_limit(lanelet)),
-            successors=list(lanelet.successor or ()), predecessors=list(lanelet.predecessor or ()),
-            left=same_left, right=same_right, is_connector=lanelet.lanelet_id in connectors,
-            left_oncoming=lanelet.adj_left if lanelet.adj_left is not None and not lanelet.adj_left_same_direction else None,
-            right_oncoming=(lanelet.adj_right if lanelet.adj_right is not None and not lanelet.adj_right_same_direction
-                            else None),
+            successors=list(lanelet.successor or ()),
+            predecessors=list(lanelet.predecessor or ()),
+            left=same_left,
+            right=same_right,
+            is_connector=lanelet.lanelet_id in connectors,
+            left_oncoming=lanelet.adj_left
+            if lanelet.adj_left is not None and not lanelet.adj_left_same_direction
+            else None,
+            right_oncoming=(
+                lanelet.adj_right if lanelet.adj_right is not None and not lanelet.adj_right_same_direction else None
+            ),
         )
     if not lanes:
         raise CommonRoadError(f"{path}: the lanelet network has no lanelets")
@@ -282,8 +320,10 @@ def _size(path: Path, obstacle: Any) -> tuple[float, float]:
     if length is None or width is None:
         radius = getattr(shape, "radius", None)
         if radius is None:
-            raise CommonRoadError(f"{path}: obstacle {obstacle.obstacle_id} has a {type(shape).__name__} shape; "
-                                  "rectangles and circles are supported")
+            raise CommonRoadError(
+                f"{path}: obstacle {obstacle.obstacle_id} has a {type(shape).__name__} shape; "
+                "rectangles and circles are supported"
+            )
         length = width = 2 * float(radius)
     return float(length), float(width)
 
@@ -316,8 +356,9 @@ def _lanelets_at(roadmap: RoadMap, xy: Array) -> list[int]:
 def _route(where: str, roadmap: RoadMap, start_xy: Array, heading: float, goal: Goal) -> tuple[int, ...]:
     """The lanelet route of a planning problem; ``where`` (file and problem) opens every error message."""
     if not _lanelets_at(roadmap, start_xy):
-        raise CommonRoadError(f"{where}: the planning problem starts at {np.round(start_xy, 2).tolist()}, "
-                              "off every lanelet")
+        raise CommonRoadError(
+            f"{where}: the planning problem starts at {np.round(start_xy, 2).tolist()}, off every lanelet"
+        )
     start = roadmap.nearest_lane(start_xy, heading)
     targets = set(goal.lanelets)
     if not targets and goal.centre is not None:
@@ -356,8 +397,9 @@ def _route(where: str, roadmap: RoadMap, start_xy: Array, heading: float, goal: 
             if total < best.get(nxt, math.inf):
                 best[nxt], parent[nxt] = total, (lane, lateral)
                 heapq.heappush(queue, (total, nxt))
-    raise CommonRoadError(f"{where}: no lanelet path from the start lanelets {sources} to the goal lanelets "
-                          f"{sorted(targets)}")
+    raise CommonRoadError(
+        f"{where}: no lanelet path from the start lanelets {sources} to the goal lanelets {sorted(targets)}"
+    )
 
 
 LANE_CHANGE_COST = 30.0  # m: a lane change costs as much as this much driving, in the route search
@@ -427,8 +469,11 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
         t0 = first_step * dt
         ends = [track[0][-1] - t0 for track in tracks if track is not None] + [0.0]
         goal = _goal(problem, dt, first_step)
-        length = float(duration) if duration is not None else max(max(ends), goal.time[1] if goal.time else 0.0,
-                                                                  MIN_DURATION)
+        length = (
+            float(duration)
+            if duration is not None
+            else max(max(ends), goal.time[1] if goal.time else 0.0, MIN_DURATION)
+        )
         frames = HISTORY_STEPS + int(round(length / DT)) + 1
         states = np.zeros((frames, len(obstacles), 5))
         reactive = np.zeros(len(obstacles), bool)
@@ -438,8 +483,16 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
                 xy = _point(obstacle.initial_state.position)
                 heading_s = _value(obstacle.initial_state.orientation)
                 direction = np.array([np.cos(heading_s), np.sin(heading_s)])
-                specs.append(AgentSpec(_static_kind(obstacle), _size(path, obstacle), np.stack([xy, xy + direction * PATH_SPACING]),
-                                       0.0, 0.0, v0=0.0))
+                specs.append(
+                    AgentSpec(
+                        _static_kind(obstacle),
+                        _size(path, obstacle),
+                        np.stack([xy, xy + direction * PATH_SPACING]),
+                        0.0,
+                        0.0,
+                        v0=0.0,
+                    )
+                )
                 states[:, a, :2], states[:, a, 2], states[:, a, 4] = xy, heading_s, 1.0
                 continue
             times, xy, heading, v = recording
@@ -451,22 +504,43 @@ def load_commonroad(path: str | os.PathLike[str], duration: float | None = None)
             kind = _kind(obstacle)
             reactive[a] = bool(valid[0]) and kind == VEHICLE
             if not valid.any():
-                raise CommonRoadError(f"{path}: obstacle {obstacle.obstacle_id} is recorded only outside planning "
-                                      f"problem {problem.planning_problem_id}'s time")
+                raise CommonRoadError(
+                    f"{path}: obstacle {obstacle.obstacle_id} is recorded only outside planning "
+                    f"problem {problem.planning_problem_id}'s time"
+                )
             recorded = track[valid, :2]
-            agent_path = _continued_path(roadmap, recorded) if kind == VEHICLE else resample(
-                recorded if len(recorded) >= 2 else np.concatenate([recorded, recorded + [[0.1, 0.0]]]), PATH_SPACING)
+            agent_path = (
+                _continued_path(roadmap, recorded)
+                if kind == VEHICLE
+                else resample(
+                    recorded if len(recorded) >= 2 else np.concatenate([recorded, recorded + [[0.1, 0.0]]]),
+                    PATH_SPACING,
+                )
+            )
             first = track[valid][0]
-            specs.append(AgentSpec(kind, _size(path, obstacle), agent_path, 0.0, float(first[3]),
-                                   v0=float(max(v.max(), 1.0))))
+            specs.append(
+                AgentSpec(kind, _size(path, obstacle), agent_path, 0.0, float(first[3]), v0=float(max(v.max(), 1.0)))
+            )
         centre = _point(initial.position)
         heading = _value(initial.orientation)
         rear = centre_to_rear_axle(centre, np.asarray(heading))
         ego = EgoState(float(rear[0]), float(rear[1]), heading, _value(getattr(initial, "velocity", 0.0) or 0.0))
         route = _route(where, roadmap, centre, heading, goal)
         recorded_traffic = RecordedTraffic(AgentStates(states), tuple(int(o.obstacle_id) for o in obstacles), reactive)
-        out.append(Scenario(benchmark, int(problem.planning_problem_id), roadmap, route, ego, specs, length,
-                            recorded=recorded_traffic, goal=goal, source=str(path)))
+        out.append(
+            Scenario(
+                benchmark,
+                int(problem.planning_problem_id),
+                roadmap,
+                route,
+                ego,
+                specs,
+                length,
+                recorded=recorded_traffic,
+                goal=goal,
+                source=str(path),
+            )
+        )
     return out
 
 
@@ -475,8 +549,9 @@ INTERSECTION_TYPES = ("starting_left_turn", "starting_right_turn", "starting_str
 INTERSECTION_SEEDS = 18  # per type: 3 x 18 = the paper's 54 intersection scenarios
 
 
-def intersection_scenarios(seeds: Sequence[int] = range(INTERSECTION_SEEDS),
-                           duration: float = COMMONROAD_PROTOCOL_DURATION) -> list[Scenario]:
+def intersection_scenarios(
+    seeds: Sequence[int] = range(INTERSECTION_SEEDS), duration: float = COMMONROAD_PROTOCOL_DURATION
+) -> list[Scenario]:
     """Generated intersection scenes for the CommonRoad protocol (LHPF evaluates L-PGP on 54 of them):
     every intersection type of stplug.sim x ``seeds``, ``duration`` s each. ``to_commonroad`` writes any of
     them as a CommonRoad file."""
@@ -543,18 +618,31 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
         if np.isfinite(lane.speed_limit):
             sign_id = next_id
             next_id += 1
-            signs.append(TrafficSign(sign_id, [TrafficSignElement(TrafficSignIDZamunda.MAX_SPEED,
-                                                                  [repr(float(lane.speed_limit))])],
-                                     {lanelet_id(lane.id)}, lane.centerline.points[0].copy(), virtual=True))
-        lanelets.append(Lanelet(left, lane.centerline.points.copy(), right, lanelet_id(lane.id),
-                                predecessor=[lanelet_id(i) for i in lane.predecessors],
-                                successor=[lanelet_id(i) for i in lane.successors],
-                                adjacent_left=None if adj_left is None else lanelet_id(adj_left),
-                                adjacent_left_same_direction=same_left if adj_left is not None else None,
-                                adjacent_right=None if adj_right is None else lanelet_id(adj_right),
-                                adjacent_right_same_direction=same_right if adj_right is not None else None,
-                                lanelet_type={LaneletType.INTERSECTION if lane.is_connector else LaneletType.URBAN},
-                                traffic_signs={sign_id} if sign_id is not None else None))
+            signs.append(
+                TrafficSign(
+                    sign_id,
+                    [TrafficSignElement(TrafficSignIDZamunda.MAX_SPEED, [repr(float(lane.speed_limit))])],
+                    {lanelet_id(lane.id)},
+                    lane.centerline.points[0].copy(),
+                    virtual=True,
+                )
+            )
+        lanelets.append(
+            Lanelet(
+                left,
+                lane.centerline.points.copy(),
+                right,
+                lanelet_id(lane.id),
+                predecessor=[lanelet_id(i) for i in lane.predecessors],
+                successor=[lanelet_id(i) for i in lane.successors],
+                adjacent_left=None if adj_left is None else lanelet_id(adj_left),
+                adjacent_left_same_direction=same_left if adj_left is not None else None,
+                adjacent_right=None if adj_right is None else lanelet_id(adj_right),
+                adjacent_right_same_direction=same_right if adj_right is not None else None,
+                lanelet_type={LaneletType.INTERSECTION if lane.is_connector else LaneletType.URBAN},
+                traffic_signs={sign_id} if sign_id is not None else None,
+            )
+        )
     cr.add_objects(lanelets)
     for sign in signs:
         cr.add_objects(sign, lanelet_ids=set(sign.first_occurrence))
@@ -572,9 +660,13 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
 
         def state(k: int, initial: bool = False) -> Any:
             kind = InitialState if initial else CustomState
-            return kind(time_step=int(k), position=np.array([track.x[k], track.y[k]]),
-                        orientation=float(track.heading[k]), velocity=float(track.v[k]),
-                        **({"acceleration": 0.0, "yaw_rate": 0.0, "slip_angle": 0.0} if initial else {}))
+            return kind(
+                time_step=int(k),
+                position=np.array([track.x[k], track.y[k]]),
+                orientation=float(track.heading[k]),
+                velocity=float(track.v[k]),
+                **({"acceleration": 0.0, "yaw_rate": 0.0, "slip_angle": 0.0} if initial else {}),
+            )
 
         if log.kind[a] in (STATIC, PARKED):
             obstacle_type = ObstacleType.PARKED_VEHICLE if log.kind[a] == PARKED else ObstacleType.UNKNOWN
@@ -588,12 +680,29 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
         cr.add_objects(DynamicObstacle(obstacle_id, obstacle_type, shape, state(first, True), prediction))
     ego = log.ego[start]
     centre = rear_axle_to_centre(np.array([ego.x, ego.y]), np.asarray(ego.heading))
-    initial = InitialState(time_step=0, position=centre, orientation=float(ego.heading), velocity=float(ego.v),
-                           acceleration=0.0, yaw_rate=0.0, slip_angle=0.0)
+    initial = InitialState(
+        time_step=0,
+        position=centre,
+        orientation=float(ego.heading),
+        velocity=float(ego.v),
+        acceleration=0.0,
+        yaw_rate=0.0,
+        slip_angle=0.0,
+    )
     goal_lane = scenario.route[-1] if scenario.route else roadmap.nearest_lane(centre)
-    end_xy, end_heading = roadmap.lanes[goal_lane].centerline.interpolate(roadmap.lanes[goal_lane].centerline.length / 2)
-    area = OccupancyGroup((RectOccupancy(shapely.Point(*end_xy), roadmap.lanes[goal_lane].width,
-                                         roadmap.lanes[goal_lane].centerline.length, float(end_heading)),))
+    end_xy, end_heading = roadmap.lanes[goal_lane].centerline.interpolate(
+        roadmap.lanes[goal_lane].centerline.length / 2
+    )
+    area = OccupancyGroup(
+        (
+            RectOccupancy(
+                shapely.Point(*end_xy),
+                roadmap.lanes[goal_lane].width,
+                roadmap.lanes[goal_lane].centerline.length,
+                float(end_heading),
+            ),
+        )
+    )
     goal = GoalRegion([CustomState(time_step=Interval(0, steps), position=area)], {0: [lanelet_id(goal_lane)]})
     problems = PlanningProblemSet([PlanningProblem(max(next_id, 1), initial, goal)])
     path = Path(path)
@@ -601,10 +710,16 @@ def to_commonroad(log: Any, path: str | os.PathLike[str]) -> Path:
     tmp = path.with_name(f".{path.name}.writing.xml")
     try:
         with _quiet():
-            CommonRoadFileWriter(cr, problems, author=WRITE_AUTHOR, affiliation=WRITE_AUTHOR,
-                                 source=f"{WRITE_AUTHOR} {scenario.name}", tags={Tag.URBAN},
-                                 decimal_precision=WRITE_DECIMALS, file_format=FileFormat.XML).write_to_file(
-                str(tmp), OverwriteExistingFile.ALWAYS)
+            CommonRoadFileWriter(
+                cr,
+                problems,
+                author=WRITE_AUTHOR,
+                affiliation=WRITE_AUTHOR,
+                source=f"{WRITE_AUTHOR} {scenario.name}",
+                tags={Tag.URBAN},
+                decimal_precision=WRITE_DECIMALS,
+                file_format=FileFormat.XML,
+            ).write_to_file(str(tmp), OverwriteExistingFile.ALWAYS)
         write_file_atomic(path, tmp.read_bytes())
     finally:
         tmp.unlink(missing_ok=True)

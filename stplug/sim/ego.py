@@ -1,6 +1,6 @@
 """The ego vehicle: a kinematic bicycle with actuator lags, and a trajectory tracker.
 
-Settings follow nuPlan's (../shared/reference/nuplan-metrics.md): maximum
+Settings follow nuPlan's (nuplan-devkit's simulation controller and ego model): maximum
 steering pi/3, acceleration time constant 0.2 s, steering time constant
 0.05 s. The tracker plays the role of nuPlan's LQR: longitudinally a
 proportional speed controller with the plan's acceleration as feed-forward,
@@ -63,8 +63,14 @@ class EgoState:
     @classmethod
     def from_states(cls, states: EgoStates) -> "EgoState":
         """From a record of shape ()."""
-        return cls(float(states.x), float(states.y), float(states.heading), float(states.v), float(states.acc),
-                   float(states.steer))
+        return cls(
+            float(states.x),
+            float(states.y),
+            float(states.heading),
+            float(states.v),
+            float(states.acc),
+            float(states.steer),
+        )
 
 
 def bicycle_steps(states: EgoStates, accel_cmd: Array, steer_cmd: Array, dt: float) -> EgoStates:
@@ -76,8 +82,14 @@ def bicycle_steps(states: EgoStates, accel_cmd: Array, steer_cmd: Array, dt: flo
     mean_v = (v0 + v) / 2
     heading = heading0 + mean_v * np.tan(steer) / WHEELBASE * dt
     mid = (heading0 + heading) / 2
-    return EgoStates.from_fields(x=x + mean_v * np.cos(mid) * dt, y=y + mean_v * np.sin(mid) * dt,
-                                 heading=wrap_angle(heading), v=v, acc=np.where((v > 0) | (a > 0), a, 0.0), steer=steer)
+    return EgoStates.from_fields(
+        x=x + mean_v * np.cos(mid) * dt,
+        y=y + mean_v * np.sin(mid) * dt,
+        heading=wrap_angle(heading),
+        v=v,
+        acc=np.where((v > 0) | (a > 0), a, 0.0),
+        steer=steer,
+    )
 
 
 def plan_to_world(plan: Array, state: EgoState) -> Array:
@@ -106,7 +118,7 @@ def track_many(states: EgoStates, plans_world: Array, dt: float, elapsed: int = 
     feed-forward acceleration; pure pursuit steers towards the first plan point at
     least the lookahead distance ahead.
     """
-    plan = plans_world[:, min(elapsed, plans_world.shape[1] - 2):]
+    plan = plans_world[:, min(elapsed, plans_world.shape[1] - 2) :]
     n = plan.shape[1]
     rows = np.arange(len(states))
     here, heading, v = states.xy, states.heading, states.v
@@ -116,7 +128,7 @@ def track_many(states: EgoStates, plans_world: Array, dt: float, elapsed: int = 
     v_cmd = np.maximum(along[:, k] / ((k + 1) * PLAN_DT), 0.0)
     speeds = np.linalg.norm(np.diff(plan[..., :2], axis=1), axis=-1) / PLAN_DT
     if speeds.shape[1] > 2 * k:
-        a_ff = (speeds[:, k: 2 * k + 1].mean(1) - speeds[:, : k + 1].mean(1)) / ((k + 1) * PLAN_DT)
+        a_ff = (speeds[:, k : 2 * k + 1].mean(1) - speeds[:, : k + 1].mean(1)) / ((k + 1) * PLAN_DT)
     else:
         a_ff = np.zeros(len(states))
     accel = np.where((v_cmd < 0.05) & (v < 0.5), -MAX_DECEL, a_ff + SPEED_GAIN * (v_cmd - v))  # hold still
@@ -126,8 +138,11 @@ def track_many(states: EgoStates, plans_world: Array, dt: float, elapsed: int = 
     rel = plan[rows, first, :2] - here
     distance = np.linalg.norm(rel, axis=1)
     nothing_ahead = (distance < 0.5) | (along[:, -1] < 0.5)  # keep the plan's heading
-    alpha = np.where(nothing_ahead, wrap_angle(plan[:, min(k, n - 1), 2] - heading),
-                     wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - heading))
+    alpha = np.where(
+        nothing_ahead,
+        wrap_angle(plan[:, min(k, n - 1), 2] - heading),
+        wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - heading),
+    )
     distance = np.where(nothing_ahead, MIN_LOOKAHEAD, distance)
     steer = np.arctan2(2 * WHEELBASE * np.sin(alpha), distance)
     return bicycle_steps(states, accel, steer, dt)

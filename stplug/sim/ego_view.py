@@ -4,10 +4,8 @@ In closed loop the ego's acceleration is what the tracker commanded a step ago: 
 than the ego drives, the tracker accelerates to catch up (stplug.sim.ego), a planner that reads its
 acceleration sees that catch-up and plans to continue it, and the next plan starts faster still. The logs a
 learned planner is trained on never show that loop (their acceleration is the expert's own, smooth). On the
-shipped Pluto-like backbone this feedback costs comfort: the default adapter's ten drives of
-starting_right_turn and waiting_for_pedestrian_to_cross 300-304 exceed nuPlan's 2.4 m/s^2 bound on 102 steps
-as shown and on 35 with the acceleration shown as 0, and the backbone alone drives the validation scenarios at
-R 90.49 instead of 88.24 (docs/ablation-test-reference.md, twenty-second and twenty-third sessions).
+shipped Pluto-like backbone this feedback costs comfort (steps over nuPlan's 2.4 m/s^2 acceleration bound)
+and closed-loop score; with the acceleration shown as 0 the loop is cut.
 
 ``EgoAccelerationHidden`` shows the planner the ego's acceleration as 0 in every frame of the observation;
 the speed, steering and pose are the ego's, and the world, its tracker and its scoring are not changed. It is
@@ -18,7 +16,7 @@ adds it, so the drivers (``--hide-ego-acceleration``) and the fine-tuning logs s
     samples = backbone.samples(occluded_logs(logs, EgoAccelerationHidden()), ...)
 
 An adapter fine-tuned so names VIEW in its STConfig.observation_views (saved in its folder), and every driver
-(stplug.recipes.registry.Backbone.driven, stplug openloop) shows it its observations so whatever its options say.
+(stplug.recipes.backbone.Backbone.driven, stplug openloop) shows it its observations so whatever its options say.
 
 A backbone whose features do not read the acceleration (the PGP-like one) is shown the same features.
 """

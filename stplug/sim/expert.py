@@ -162,8 +162,12 @@ class RulePlanner:
         proposals: list[list[tuple[Candidate, ProposalRollout]]] = [[] for _ in observations]
         for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
             proposals[owner].append((job.candidate, roll))
-        return np.stack([self.choose(obs, stream, mine, forecast)
-                         for obs, stream, mine, forecast in zip(observations, stream_ids, proposals, forecasts)])
+        return np.stack(
+            [
+                self.choose(obs, stream, mine, forecast)
+                for obs, stream, mine, forecast in zip(observations, stream_ids, proposals, forecasts)
+            ]
+        )
 
     # ---------------------------------------------------------------- steps
     def candidates(self, obs: Observation, stream: str) -> list[Candidate]:
@@ -197,7 +201,7 @@ class RulePlanner:
         full = Polyline(roadmap.extended_path(lanes, PATH_AHEAD))  # past the map's end: straight on
         s, d = full.project(centre)
         window, s_local = _path_window(full, float(s))
-        on_route = any(l in set(route) for l in lanes) if route else True
+        on_route = any(lane in set(route) for lane in lanes) if route else True
         return Candidate(lanes, window, s_local, float(d), on_route, change)
 
     def _slow_leader_ahead(self, obs: Observation, cand: Candidate) -> bool:
@@ -244,8 +248,9 @@ class RulePlanner:
                 half_w[j, :n], half_l[j, :n], v_f[j, :n] = size[:, 1] / 2, size[:, 0] / 2, job.forecast.v
         per_row = lambda a: np.repeat(a, k, axis=0)  # noqa: E731  (jobs, ...) -> (rows, ...)
         s_f, d_f, half_w, half_l, v_f = map(per_row, (s_f, d_f, half_w, half_l, v_f))
-        s0, d0, settle = (per_row(np.array([getattr(job.candidate, name) for job in jobs], float))
-                          for name in ("s0", "d0", "settle"))
+        s0, d0, settle = (
+            per_row(np.array([getattr(job.candidate, name) for job in jobs], float)) for name in ("s0", "d0", "settle")
+        )
         v_targets = np.concatenate([job.targets for job in jobs])
         curve_speed = None
         if self.slows_for_curves:
@@ -268,8 +273,9 @@ class RulePlanner:
             if curve_speed is not None:
                 index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), curve_speed.shape[1] - 1)
                 v0 = np.minimum(v_targets, curve_speed[row, index])
-            a = np.minimum(np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -MAX_BRAKE),
-                           self.idm.a_max)
+            a = np.minimum(
+                np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -MAX_BRAKE), self.idm.a_max
+            )
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
@@ -296,19 +302,31 @@ class RulePlanner:
         padded = np.concatenate([speed, np.full(window, speed[-1])])
         return np.lib.stride_tricks.sliding_window_view(padded, window + 1)[: len(speed)].min(axis=1)
 
-    def score(self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast) -> tuple[Array, Array]:
+    def score(
+        self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast
+    ) -> tuple[Array, Array]:
         """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none."""
         xy_f, heading_f, size_f, v_f = forecast.xy, forecast.heading, forecast.size, forecast.v
         k, steps = roll.s.shape[0], SCORED_STEPS
         collide = np.zeros(k, dtype=bool)
         first_collision = np.full(k, np.inf)
         if xy_f.shape[1]:
-            ego_boxes = box_corners(roll.xy[:, 1:steps + 1, 0], roll.xy[:, 1:steps + 1, 1],
-                                    roll.heading[:, 1:steps + 1], EGO_LENGTH, EGO_WIDTH)  # (K, T, 4, 2)
-            other = box_corners(xy_f[:steps, :, 0], xy_f[:steps, :, 1], heading_f[None].repeat(steps, 0),
-                                size_f[None, :, 0], size_f[None, :, 1])  # (T, A, 4, 2)
+            ego_boxes = box_corners(
+                roll.xy[:, 1 : steps + 1, 0],
+                roll.xy[:, 1 : steps + 1, 1],
+                roll.heading[:, 1 : steps + 1],
+                EGO_LENGTH,
+                EGO_WIDTH,
+            )  # (K, T, 4, 2)
+            other = box_corners(
+                xy_f[:steps, :, 0],
+                xy_f[:steps, :, 1],
+                heading_f[None].repeat(steps, 0),
+                size_f[None, :, 0],
+                size_f[None, :, 1],
+            )  # (T, A, 4, 2)
             hits = boxes_overlap(ego_boxes[:, :, None], other[None])  # (K, T, A)
-            moving = roll.v[:, 1:steps + 1, None] > 0.05  # a stopped ego is never at fault
+            moving = roll.v[:, 1 : steps + 1, None] > 0.05  # a stopped ego is never at fault
             hits &= moving
             collide = hits.any(axis=(1, 2))
             any_t = hits.any(axis=2)
@@ -319,11 +337,16 @@ class RulePlanner:
         # TTC proxy: time headway to the leader along the rollout.
         ttc_ok = np.ones(k, dtype=bool)
         if xy_f.shape[1]:
-            d_xy = roll.xy[:, 1:steps + 1, None, :] - xy_f[None, :steps]
+            d_xy = roll.xy[:, 1 : steps + 1, None, :] - xy_f[None, :steps]
             dist = np.linalg.norm(d_xy, axis=-1) - (EGO_LENGTH + size_f[None, None, :, 0]) / 2
-            closing = roll.v[:, 1:steps + 1, None] - v_f[None, None]
+            closing = roll.v[:, 1 : steps + 1, None] - v_f[None, None]
             ttc = np.where(closing > 0.1, dist / np.maximum(closing, 1e-3), np.inf)
-            ahead = (d_xy * np.stack([np.cos(roll.heading[:, 1:steps + 1]), np.sin(roll.heading[:, 1:steps + 1])], -1)[:, :, None]).sum(-1) < 0
+            ahead = (
+                d_xy
+                * np.stack([np.cos(roll.heading[:, 1 : steps + 1]), np.sin(roll.heading[:, 1 : steps + 1])], -1)[
+                    :, :, None
+                ]
+            ).sum(-1) < 0
             ttc = np.where(ahead, ttc, np.inf)
             ttc_ok = ~(ttc < TTC_BOUND).any(axis=(1, 2))
         comfort = (roll.acc[:, :steps] >= -COMFORT_DECEL).all(axis=1)
@@ -331,8 +354,9 @@ class RulePlanner:
         factor = (1.0 if cand.on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
         return np.where(collide, 0.0, weighted * factor), first_collision
 
-    def choose(self, obs: Observation, stream: str, proposals: Sequence[tuple[Candidate, ProposalRollout]],
-               forecast: Forecast) -> Array:
+    def choose(
+        self, obs: Observation, stream: str, proposals: Sequence[tuple[Candidate, ProposalRollout]], forecast: Forecast
+    ) -> Array:
         """The best-scoring proposal among the candidates' rollouts, as an ego-frame plan (T, 3)."""
         v_ego = float(obs.ego_now.v)
         best_score, best = -1.0, None
@@ -391,6 +415,8 @@ class IDMPlanner(RulePlanner):
     lane_changes = False
     slows_for_curves = False
 
-    def score(self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast) -> tuple[Array, Array]:
+    def score(
+        self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast
+    ) -> tuple[Array, Array]:
         k = roll.s.shape[0]
         return np.ones(k), np.full(k, np.inf)  # nothing to choose between, no emergency brake

@@ -101,9 +101,9 @@ def box_corners(x: Array, y: Array, heading: Array, length: Array, width: Array)
     x, y, heading, length, width = np.broadcast_arrays(*map(np.asarray, (x, y, heading, length, width)))
     c, s = np.cos(heading), np.sin(heading)
     hl, hw = length / 2, width / 2
-    local = np.stack([
-        np.stack([hl, hw], -1), np.stack([hl, -hw], -1), np.stack([-hl, -hw], -1), np.stack([-hl, hw], -1)
-    ], axis=-2)  # (..., 4, 2)
+    local = np.stack(
+        [np.stack([hl, hw], -1), np.stack([hl, -hw], -1), np.stack([-hl, -hw], -1), np.stack([-hl, hw], -1)], axis=-2
+    )  # (..., 4, 2)
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=-2)  # (..., 2, 2)
     return np.einsum("...ij,...kj->...ki", rot, local) + np.stack([x, y], -1)[..., None, :]
 
@@ -115,7 +115,9 @@ def boxes_overlap(a: Array, b: Array) -> Array:
     """
     shape = np.broadcast_shapes(a.shape[:-2], b.shape[:-2])
     centre_a, centre_b = a.mean(-2), b.mean(-2)
-    reach = np.linalg.norm(a - centre_a[..., None, :], axis=-1).max(-1) + np.linalg.norm(b - centre_b[..., None, :], axis=-1).max(-1)
+    reach = np.linalg.norm(a - centre_a[..., None, :], axis=-1).max(-1) + np.linalg.norm(
+        b - centre_b[..., None, :], axis=-1
+    ).max(-1)
     near = np.broadcast_to(np.linalg.norm(centre_a - centre_b, axis=-1) <= reach, shape)
     overlap = np.zeros(shape, dtype=bool)
     if not near.any():
@@ -135,8 +137,9 @@ def boxes_overlap(a: Array, b: Array) -> Array:
     return overlap
 
 
-def segments_cross_boxes(start: Array, ends: Array, centre: Array, heading: Array, length: Array,
-                         width: Array) -> Array:
+def segments_cross_boxes(
+    start: Array, ends: Array, centre: Array, heading: Array, length: Array, width: Array
+) -> Array:
     """Which segments from one point cross which oriented boxes: (P,) ends -> (P, K) bool.
 
     start (2,) the segments' common first point; ends (P, 2) their last points; the K boxes by their

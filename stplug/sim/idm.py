@@ -43,8 +43,10 @@ class IDMParams:
         exponents = {p.exponent for p in parts}
         if len(exponents) > 1:
             raise ValueError(f"IDM groups with different exponents {sorted(exponents)} cannot be joined")
-        return IDMParams(*(np.concatenate([np.asarray(getattr(p, f), dtype=float) for p in parts])
-                           for f in _ARRAY_FIELDS), parts[0].exponent if parts else 4.0)
+        return IDMParams(
+            *(np.concatenate([np.asarray(getattr(p, f), dtype=float) for p in parts]) for f in _ARRAY_FIELDS),
+            parts[0].exponent if parts else 4.0,
+        )
 
 
 _ARRAY_FIELDS = tuple(f.name for f in fields(IDMParams) if f.name != "exponent")

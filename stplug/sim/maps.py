@@ -30,13 +30,9 @@ def _link_neighbours(lanes: list[Lane]) -> None:
         left.right, right.left = right.id, left.id
 
 
-def multilane_road(
-    reference: Array, n_lanes: int, speed_limit: float, name: str, width: float = LANE_WIDTH
-) -> RoadMap:
+def multilane_road(reference: Array, n_lanes: int, speed_limit: float, name: str, width: float = LANE_WIDTH) -> RoadMap:
     """Parallel lanes along a reference polyline (the leftmost lane's centre), ids 0..n-1 left to right."""
-    lanes = [
-        Lane.from_points(i, _offset(reference, -i * width), width, speed_limit) for i in range(n_lanes)
-    ]
+    lanes = [Lane.from_points(i, _offset(reference, -i * width), width, speed_limit) for i in range(n_lanes)]
     _link_neighbours(lanes)
     return RoadMap({lane.id: lane for lane in lanes}, name=name).validate()
 
@@ -46,8 +42,13 @@ def straight_road(length: float = 300.0, n_lanes: int = 3, speed_limit: float = 
     return multilane_road(np.stack([xs, np.zeros_like(xs)], -1), n_lanes, speed_limit, "straight")
 
 
-def curved_road(radius: float = 60.0, angle: float = np.pi, n_lanes: int = 2, speed_limit: float = URBAN_LIMIT,
-                lead_in: float = 40.0) -> RoadMap:
+def curved_road(
+    radius: float = 60.0,
+    angle: float = np.pi,
+    n_lanes: int = 2,
+    speed_limit: float = URBAN_LIMIT,
+    lead_in: float = 40.0,
+) -> RoadMap:
     """A straight lead-in, then a left-hand arc of ``radius`` (m) over ``angle`` (rad), then a straight."""
     lead = np.stack([np.linspace(-lead_in, 0, int(lead_in) + 1), np.full(int(lead_in) + 1, 0.0)], -1)
     theta = np.linspace(0, angle, max(int(radius * angle), 8))
@@ -56,8 +57,9 @@ def curved_road(radius: float = 60.0, angle: float = np.pi, n_lanes: int = 2, sp
     return multilane_road(np.concatenate([lead, arc[1:], end]), n_lanes, speed_limit, "curved")
 
 
-def intersection(arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: float = URBAN_LIMIT,
-                 crosswalks: bool = True) -> RoadMap:
+def intersection(
+    arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: float = URBAN_LIMIT, crosswalks: bool = True
+) -> RoadMap:
     """A 4-way intersection of two-lane roads (one lane each way) around a square of side 2*half.
 
     Arms k = 0..3 point east, north, west, south. Ids: incoming lane of arm k = 10 + k,
@@ -90,8 +92,12 @@ def intersection(arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: 
             reach = np.linalg.norm(exit_ - entry) * 0.5
             control = np.stack([entry, entry + entry_heading * reach, exit_ - exit_heading * reach, exit_])
             t = np.linspace(0, 1, 40)[:, None]
-            curve = ((1 - t) ** 3 * control[0] + 3 * (1 - t) ** 2 * t * control[1]
-                     + 3 * (1 - t) * t**2 * control[2] + t**3 * control[3])
+            curve = (
+                (1 - t) ** 3 * control[0]
+                + 3 * (1 - t) ** 2 * t * control[1]
+                + 3 * (1 - t) * t**2 * control[2]
+                + t**3 * control[3]
+            )
             cid = 100 + 10 * i + j
             lanes[cid] = Lane.from_points(cid, curve, LANE_WIDTH, speed_limit, is_connector=True)
             lanes[10 + i].successors.append(cid)
@@ -101,15 +107,18 @@ def intersection(arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: 
     return RoadMap(lanes, walks, stop_lines, [square], name="intersection").validate()
 
 
-def on_ramp(length: float = 500.0, merge_at: float = 120.0, ramp_length: float = 80.0,
-            speed_limit: float = 22.0) -> RoadMap:
+def on_ramp(
+    length: float = 500.0, merge_at: float = 120.0, ramp_length: float = 80.0, speed_limit: float = 22.0
+) -> RoadMap:
     """A two-lane road (ids 0 left, 1 right until the merge, 2 right after) and a ramp 3 joining lane 2."""
     xs_before = np.linspace(0, merge_at, int(merge_at) + 1)
     xs_after = np.linspace(merge_at, length, int(length - merge_at) + 1)
     xs_all = np.linspace(0, length, int(length) + 1)
     lanes = {
         0: Lane.from_points(0, np.stack([xs_all, np.zeros_like(xs_all)], -1), LANE_WIDTH, speed_limit),
-        1: Lane.from_points(1, np.stack([xs_before, np.full_like(xs_before, -LANE_WIDTH)], -1), LANE_WIDTH, speed_limit),
+        1: Lane.from_points(
+            1, np.stack([xs_before, np.full_like(xs_before, -LANE_WIDTH)], -1), LANE_WIDTH, speed_limit
+        ),
         2: Lane.from_points(2, np.stack([xs_after, np.full_like(xs_after, -LANE_WIDTH)], -1), LANE_WIDTH, speed_limit),
     }
     t = np.linspace(0, 1, int(ramp_length) + 1)

@@ -1,8 +1,7 @@
 """Perception dropout: objects the planner's perception loses for whole windows of time.
 
 The embedded world hands a planner every object around it at every step, so what the planner saw a
-second ago tells it nothing that the present frame does not (docs/ablation-validation-format3.md:
-the logged past improves the prediction of the expert's next 8 s by 0.3 %). A deployed planner's
+second ago tells it little that the present frame does not. A deployed planner's
 perception loses objects now and then (occlusion, a missed detection, a track that breaks), and then
 its own past is the only place where a lost object still is: the setting LHPF's memory of past
 planning embeddings is for. ``PerceptionDropout`` hides each object from the planner, with
@@ -108,8 +107,9 @@ class LineOfSight:
         corners = box_corners(centres[:, 0], centres[:, 1], heading, length, width)  # (A, 4, 2)
         points = np.concatenate([centres[:, None], corners], 1)  # (A, 5, 2)
         agents = len(present)
-        crossed = segments_cross_boxes(sensor, points.reshape(-1, 2), centres, heading, length,
-                                       width).reshape(agents, 5, agents)  # (A, 5, K): object, point, blocker
+        crossed = segments_cross_boxes(sensor, points.reshape(-1, 2), centres, heading, length, width).reshape(
+            agents, 5, agents
+        )  # (A, 5, K): object, point, blocker
         holds_sensor = np.array([point_in_polygon(sensor, box) for box in corners], dtype=bool)  # (K,)
         blocks = present & ~holds_sensor
         crossed &= blocks[None, None, :] & ~np.eye(agents, dtype=bool)[:, None, :]
@@ -138,15 +138,18 @@ class Perceptions:
         return obs
 
 
-def perception_at(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False
-                  ) -> Perception | None:
+def perception_at(
+    rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False
+) -> Perception | None:
     """The perception the drivers' options ask for: line of sight when ``occlusion``, then dropout of
     ``rate``, then the ego's acceleration shown as 0 when ``hide_ego_acceleration`` (ego_view); None when
     none of them (everything shown). Line of sight comes first, on every real object: an object the detector
     loses still blocks the view."""
-    models: list[Perception] = (([LineOfSight()] if occlusion else [])
-                                + ([] if rate is None or rate == 0.0 else [PerceptionDropout(rate)])
-                                + ([EgoAccelerationHidden()] if hide_ego_acceleration else []))
+    models: list[Perception] = (
+        ([LineOfSight()] if occlusion else [])
+        + ([] if rate is None or rate == 0.0 else [PerceptionDropout(rate)])
+        + ([EgoAccelerationHidden()] if hide_ego_acceleration else [])
+    )
     if not models:
         return None
     return models[0] if len(models) == 1 else Perceptions(tuple(models))
@@ -190,8 +193,10 @@ def occluded_logs(logs: Sequence[Log], perception: Perception | None) -> list[Lo
     """Every log seen through ``perception`` (``OccludedLog``); None (or dropout of rate 0): the logs themselves."""
     if shows_everything(perception):
         return list(logs)
-    return [OccludedLog(**{f.name: getattr(log, f.name) for f in fields(Log)}, perception=perception)  # type: ignore[arg-type]
-            for log in logs]
+    return [
+        OccludedLog(**{f.name: getattr(log, f.name) for f in fields(Log)}, perception=perception)  # type: ignore[arg-type]
+        for log in logs
+    ]
 
 
 @dataclass(frozen=True)

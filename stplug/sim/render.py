@@ -43,11 +43,18 @@ def draw_map(ax, roadmap: RoadMap, route: Sequence[int]) -> None:  # type: ignor
     for lane in roadmap.lanes.values():
         left, right = lane.boundaries()
         if lane.id in route:
-            ax.fill(np.concatenate([left[:, 0], right[::-1, 0]]), np.concatenate([left[:, 1], right[::-1, 1]]),
-                    color="#2ca02c", alpha=0.12, linewidth=0)
+            ax.fill(
+                np.concatenate([left[:, 0], right[::-1, 0]]),
+                np.concatenate([left[:, 1], right[::-1, 1]]),
+                color="#2ca02c",
+                alpha=0.12,
+                linewidth=0,
+            )
         for edge in (left, right):
             ax.plot(edge[:, 0], edge[:, 1], color="#bbbbbb", linewidth=0.6)
-        ax.plot(lane.centerline.points[:, 0], lane.centerline.points[:, 1], color="#dddddd", linewidth=0.5, linestyle="--")
+        ax.plot(
+            lane.centerline.points[:, 0], lane.centerline.points[:, 1], color="#dddddd", linewidth=0.5, linestyle="--"
+        )
     for walk in roadmap.crosswalks:
         ax.fill(walk.polygon[:, 0], walk.polygon[:, 1], color="#cccccc", alpha=0.5, hatch="//", linewidth=0)
 
@@ -86,8 +93,9 @@ def render_png(rollout: Rollout, frame: int, path: str | os.PathLike[str], title
     return path
 
 
-def render_gif(rollouts: Sequence[Rollout], titles: Sequence[str], path: str | os.PathLike[str],
-               stride: int = 2) -> Path:
+def render_gif(
+    rollouts: Sequence[Rollout], titles: Sequence[str], path: str | os.PathLike[str], stride: int = 2
+) -> Path:
     """An animated GIF of rollouts of the same scenario side by side (every ``stride``-th frame)."""
     plt = _pyplot()
     from matplotlib.animation import FuncAnimation, PillowWriter

@@ -1,10 +1,10 @@
 """Closed-loop evaluation tables like the paper's (Score, Collisions, Drivable, Progress, Comfort, Speed, Direction).
 
-    results = evaluate({"expert": ExpertPlanner()}, logs)
-    print(markdown_table(results))            # one row per planner and mode
-    print(markdown_table(results, by_type=True))
-    write_csv(results, "report/closed_loop.csv")
-    print(points_lost_table(results))         # where each planner's missing CLS points are
+results = evaluate({"expert": ExpertPlanner()}, logs)
+print(markdown_table(results))            # one row per planner and mode
+print(markdown_table(results, by_type=True))
+write_csv(results, "report/closed_loop.csv")
+print(points_lost_table(results))         # where each planner's missing CLS points are
 """
 
 from __future__ import annotations
@@ -47,9 +47,14 @@ class Row:
     error: str | None
 
 
-def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequence[Log],
-             modes: Sequence[bool] = (False, True), duration: float | None = None, progress: bool = True,
-             protocol: str = "nuplan") -> list[Row]:
+def evaluate(
+    planners: Mapping[str, Planner | Callable[[], Planner]],
+    logs: Sequence[Log],
+    modes: Sequence[bool] = (False, True),
+    duration: float | None = None,
+    progress: bool = True,
+    protocol: str = "nuplan",
+) -> list[Row]:
     """Every planner on every log, non-reactive and reactive; a planner factory gives a fresh one per mode.
 
     With ``progress`` a bar per planner and mode is shown on stderr; ``protocol`` as run_closed_loop's."""
@@ -58,8 +63,14 @@ def evaluate(planners: Mapping[str, Planner | Callable[[], Planner]], logs: Sequ
         for reactive in modes:
             instance = planner if hasattr(planner, "plan") and not isinstance(planner, type) else planner()
             label = f"{name} {'R' if reactive else 'NR'}" if progress else None
-            for rollout in run_closed_loop(logs, instance, reactive, duration, label,  # type: ignore[arg-type]
-                                           protocol=protocol):
+            for rollout in run_closed_loop(
+                logs,
+                instance,
+                reactive,
+                duration,
+                label,  # type: ignore[arg-type]
+                protocol=protocol,
+            ):
                 result = score_rollout(rollout)
                 metrics = dict(result.metrics, planning_failures=float(rollout.planning_failures))
                 rows.append(Row(name, reactive, rollout.scenario.name, rollout.scenario.type, metrics, rollout.error))
@@ -103,6 +114,21 @@ def markdown_table(rows: Sequence[Row], by_type: bool = False) -> str:
     return "\n".join(lines)
 
 
+def score_table(rows: Sequence[Row]) -> str:
+    """The headline: each planner's mean CLS (x100), non-reactive and reactive, one row per planner."""
+    means: dict[str, dict[str, float]] = {}
+    for (planner, mode), members in grouped(rows).items():
+        means.setdefault(planner, {})[mode] = 100 * float(np.mean([m.metrics["score"] for m in members]))
+    if not means:
+        return "(no results)"
+    width = max(len("planner"), *map(len, means))
+    lines = [f"{'planner':<{width}}  {'NR':>6}  {'R':>6}"]
+    for planner, by_mode in means.items():
+        cells = "  ".join(f"{by_mode[m]:6.2f}" if m in by_mode else f"{'-':>6}" for m in ("NR", "R"))
+        lines.append(f"{planner:<{width}}  {cells}")
+    return "\n".join(lines)
+
+
 def comfort_table(rows: Sequence[Row]) -> str:
     """Per planner and mode, the share of scenarios (x100) that keep each of nuPlan's seven comfort bounds:
     which bound a planner's uncomfortable drives break (ego_is_comfortable needs all seven)."""
@@ -112,9 +138,13 @@ def comfort_table(rows: Sequence[Row]) -> str:
     head = ["planner", "mode", "n", "comfortable", *COMFORT_TERMS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for (planner, mode), members in groups.items():
-        cells = [planner, mode, str(len(members)),
-                 f"{100 * np.mean([m.metrics['ego_is_comfortable'] for m in members]):.2f}",
-                 *(f"{100 * np.mean([m.metrics[COMFORT_BOUND_PREFIX + t] for m in members]):.2f}" for t in COMFORT_TERMS)]
+        cells = [
+            planner,
+            mode,
+            str(len(members)),
+            f"{100 * np.mean([m.metrics['ego_is_comfortable'] for m in members]):.2f}",
+            *(f"{100 * np.mean([m.metrics[COMFORT_BOUND_PREFIX + t] for m in members]):.2f}" for t in COMFORT_TERMS),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -146,8 +176,10 @@ def points_lost(metrics: Mapping[str, float], failed: bool = False) -> dict[str,
     for name, weight in weighted.items():
         lost[name] = product * weight * (1.0 - metrics[name]) / total if total else 0.0
     if abs(1.0 - sum(lost.values()) - metrics["score"]) > SCORE_TOLERANCE:
-        raise ValueError(f"the drive's score {metrics['score']!r} is not the CLS of its metrics "
-                         f"({1.0 - sum(lost.values())!r}): a score changed after scoring?")
+        raise ValueError(
+            f"the drive's score {metrics['score']!r} is not the CLS of its metrics "
+            f"({1.0 - sum(lost.values())!r}): a score changed after scoring?"
+        )
     return lost
 
 
@@ -164,8 +196,13 @@ def points_lost_table(rows: Sequence[Row]) -> str:
     for (planner, mode), members in groups.items():
         per_drive = losses[(planner, mode)]
         score = 100 * np.mean([0.0 if m.error is not None else m.metrics["score"] for m in members])
-        cells = [planner, mode, str(len(members)), f"{score:.2f}",
-                 *(f"{100 * np.mean([lost.get(n, 0.0) for lost in per_drive]):.2f}" for n in names)]
+        cells = [
+            planner,
+            mode,
+            str(len(members)),
+            f"{score:.2f}",
+            *(f"{100 * np.mean([lost.get(n, 0.0) for lost in per_drive]):.2f}" for n in names),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -182,15 +219,23 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
     groups = grouped(rows, by_type)
     if not groups:
         return "(no results)"
-    head = ["planner", "mode"] + (["type"] if by_type else []) + ["n", "DIST", "JERK", "FCT", "SCT", "failures",
-                                                                  "goal reached"]
+    head = (
+        ["planner", "mode"]
+        + (["type"] if by_type else [])
+        + ["n", "DIST", "JERK", "FCT", "SCT", "failures", "goal reached"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for key, members in groups.items():
-        cells = [*key, str(len(members)), f"{np.mean([m.metrics['DIST'] for m in members]):.2f}",
-                 f"{np.mean([m.metrics['JERK'] for m in members]):.2f}",
-                 str(int(sum(m.metrics["FCT"] for m in members))), str(int(sum(m.metrics["SCT"] for m in members))),
-                 str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members))),
-                 _goal_share([m.metrics.get("goal_reached", float("nan")) for m in members])]
+        cells = [
+            *key,
+            str(len(members)),
+            f"{np.mean([m.metrics['DIST'] for m in members]):.2f}",
+            f"{np.mean([m.metrics['JERK'] for m in members]):.2f}",
+            str(int(sum(m.metrics["FCT"] for m in members))),
+            str(int(sum(m.metrics["SCT"] for m in members))),
+            str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members))),
+            _goal_share([m.metrics.get("goal_reached", float("nan")) for m in members]),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -204,6 +249,14 @@ def write_csv(rows: Sequence[Row], path: str | os.PathLike[str]) -> None:
     writer = csv.writer(buffer)
     writer.writerow(["planner", "mode", "scenario", "type", *metric_names, "error"])
     for r in rows:
-        writer.writerow([r.planner, "R" if r.reactive else "NR", r.scenario, r.scenario_type,
-                         *(f"{r.metrics.get(k, float('nan')):.6g}" for k in metric_names), r.error or ""])
+        writer.writerow(
+            [
+                r.planner,
+                "R" if r.reactive else "NR",
+                r.scenario,
+                r.scenario_type,
+                *(f"{r.metrics.get(k, float('nan')):.6g}" for k in metric_names),
+                r.error or "",
+            ]
+        )
     write_file_atomic(path, buffer.getvalue().encode())

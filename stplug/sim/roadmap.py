@@ -106,9 +106,18 @@ class _Segments:
         counts = np.bincount(self.lane_of[keep], minlength=len(self.ids))
         lanes = np.flatnonzero(counts)
         counts = counts[lanes]
-        return _Segments(self.version, self.ids[lanes], self.a[keep], self.ab[keep], self.length2[keep],
-                         self.s_start[keep], np.cumsum(counts) - counts, counts, self.opens[keep],
-                         self.closes[keep]), lanes
+        return _Segments(
+            self.version,
+            self.ids[lanes],
+            self.a[keep],
+            self.ab[keep],
+            self.length2[keep],
+            self.s_start[keep],
+            np.cumsum(counts) - counts,
+            counts,
+            self.opens[keep],
+            self.closes[keep],
+        ), lanes
 
 
 def _project_all(seg: _Segments, flat: Array) -> tuple[Array, Array, Array]:
@@ -162,7 +171,6 @@ class RoadMap:
     name: str = "map"
     derived: dict = field(default_factory=dict, repr=False, compare=False)  # fixed per map, computed once by users
 
-
     def validate(self) -> "RoadMap":
         for lane in self.lanes.values():
             for kind, links in (("successor", lane.successors), ("predecessor", lane.predecessors)):
@@ -209,8 +217,18 @@ class RoadMap:
         opens = np.zeros(len(a), dtype=bool)
         closes = np.zeros(len(a), dtype=bool)
         opens[first], closes[first + counts - 1] = True, True
-        segments = _Segments(version, np.array(ids), a, ab, np.maximum((ab**2).sum(-1), 1e-12),
-                             np.concatenate([line.s[:-1] for line in lines]), first, counts, opens, closes)
+        segments = _Segments(
+            version,
+            np.array(ids),
+            a,
+            ab,
+            np.maximum((ab**2).sum(-1), 1e-12),
+            np.concatenate([line.s[:-1] for line in lines]),
+            first,
+            counts,
+            opens,
+            closes,
+        )
         self.derived["lane_segments"] = segments
         return segments
 
@@ -268,8 +286,9 @@ class RoadMap:
         s, d, ids = self.lane_offsets(np.atleast_2d(xy), LANE_REACH)
         return self.nearest_of(s[0], d[0], ids, heading, prefer)
 
-    def nearest_of(self, s: Array, d: Array, ids: Array, heading: float | None = None,
-                   prefer: Sequence[int] = ()) -> int:
+    def nearest_of(
+        self, s: Array, d: Array, ids: Array, heading: float | None = None, prefer: Sequence[int] = ()
+    ) -> int:
         """``nearest_lane`` from one point's row of ``lane_offsets(xy, LANE_REACH)``: s (L,), d (L,), ids (L,)."""
         s, d = s[None], d[None]
         lengths = self.lane_lengths(ids)
@@ -278,8 +297,9 @@ class RoadMap:
             lane_heading = np.zeros(len(ids))
             for j in np.flatnonzero(np.isfinite(cost)):
                 line = self.lanes[ids[j]].centerline  # heading_at, clamped here, for one arc length
-                lane_heading[j] = np.interp(min(max(float(s[0, j]), 0.0), float(lengths[j])), line.s,
-                                            line.unwrapped_heading)
+                lane_heading[j] = np.interp(
+                    min(max(float(s[0, j]), 0.0), float(lengths[j])), line.s, line.unwrapped_heading
+                )
             cost = cost + 5.0 * (1 - np.cos(lane_heading - heading))
         if prefer:
             cost = cost + PREFERENCE_MARGIN * ~self._among(ids, prefer)

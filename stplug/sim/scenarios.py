@@ -1,7 +1,7 @@
 """Scenario types modelled on Val14's 14, each a pure function of (type, seed).
 
 A Scenario holds the map, the ego's route and start, and the other agents'
-starting states, paths and driver parameters; stplug.sim.log runs it with the
+starting states, paths and driver parameters; stplug.sim.world.generate_log runs it with the
 expert to make the log. The state given is the one at the log's first frame,
 2 s (HISTORY) before the closed-loop start.
 """
@@ -9,7 +9,6 @@ expert to make the log. The state given is the one at the log's first frame,
 from __future__ import annotations
 
 import math
-
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,10 +24,20 @@ from .state import centre_to_rear_axle
 
 # The 14 Val14 types; the position of a type numbers its random stream (make_scenario), so the order is fixed.
 SCENARIO_TYPES = (
-    "following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle", "changing_lane",
-    "near_multiple_vehicles", "stationary_in_traffic", "high_magnitude_speed", "low_magnitude_speed",
-    "high_lateral_acceleration", "starting_left_turn", "starting_right_turn",
-    "starting_straight_intersection_traversal", "waiting_for_pedestrian_to_cross", "traversing_pickup_dropoff",
+    "following_lane_with_lead",
+    "stopping_with_lead",
+    "behind_long_vehicle",
+    "changing_lane",
+    "near_multiple_vehicles",
+    "stationary_in_traffic",
+    "high_magnitude_speed",
+    "low_magnitude_speed",
+    "high_lateral_acceleration",
+    "starting_left_turn",
+    "starting_right_turn",
+    "starting_straight_intersection_traversal",
+    "waiting_for_pedestrian_to_cross",
+    "traversing_pickup_dropoff",
 )
 DURATION = 15.0  # s of closed loop, like nuPlan
 CAR = (4.7, 1.9)  # m length, width
@@ -90,7 +99,9 @@ class Scenario:
                 continue
             xy = agent.path[min(int(agent.s / PATH_SPACING), len(agent.path) - 1)]
             if not self.roadmap.lanes_containing(xy[None], margin=AGENT_LANE_MARGIN)[0]:
-                raise ScenarioError(f"scenario {self.name}: vehicle {i} starts at {xy.round(2).tolist()}, outside every lane")
+                raise ScenarioError(
+                    f"scenario {self.name}: vehicle {i} starts at {xy.round(2).tolist()}, outside every lane"
+                )
         return self
 
 
@@ -114,18 +125,22 @@ class _Builder:
 
     def human(self, limit: float) -> dict[str, float]:
         r = self.rng
-        return dict(v0=limit * r.uniform(0.8, 1.05), headway=r.uniform(1.0, 2.0), min_gap=r.uniform(1.5, 3.0),
-                    a_max=r.uniform(0.8, 2.0), b=r.uniform(1.5, 3.0))
+        return dict(
+            v0=limit * r.uniform(0.8, 1.05),
+            headway=r.uniform(1.0, 2.0),
+            min_gap=r.uniform(1.5, 3.0),
+            a_max=r.uniform(0.8, 2.0),
+            b=r.uniform(1.5, 3.0),
+        )
 
     def vehicle(self, lanes: list[int], s: float, v: float, size: tuple[float, float] = CAR, **params: float) -> None:
         lane = self.roadmap.lanes[lanes[0]]
         limit = lane.speed_limit
-        neighbours = tuple(
-            lane_path(self.roadmap, [n]) if n is not None else None for n in (lane.left, lane.right)
-        )
+        neighbours = tuple(lane_path(self.roadmap, [n]) if n is not None else None for n in (lane.left, lane.right))
         spec = {**self.human(limit), **params}
-        self.agents.append(AgentSpec(VEHICLE, size, lane_path(self.roadmap, lanes), s, v,
-                                     neighbours=neighbours, **spec))  # type: ignore[arg-type]
+        self.agents.append(
+            AgentSpec(VEHICLE, size, lane_path(self.roadmap, lanes), s, v, neighbours=neighbours, **spec)
+        )  # type: ignore[arg-type]
 
     def parked(self, xy: Array, heading: float, size: tuple[float, float] = CAR) -> None:
         """A parked or stalled car: a vehicle at speed 0 that never moves (agents.PARKED)."""
@@ -137,7 +152,9 @@ class _Builder:
         path = resample(np.stack([start, end, end + (end - start)]), PATH_SPACING)
         self.agents.append(AgentSpec(PEDESTRIAN, PEDESTRIAN_SIZE, path, 0.0, speed, v0=speed, start_delay=delay))
 
-    def traffic(self, lanes: list[int], count: int, avoid: tuple[int, float] | None, spread: tuple[float, float]) -> None:
+    def traffic(
+        self, lanes: list[int], count: int, avoid: tuple[int, float] | None, spread: tuple[float, float]
+    ) -> None:
         """``count`` vehicles on random lanes at random gaps, keeping clear of ``avoid`` = (lane, s)."""
         placed: dict[int, list[float]] = {}
         if avoid is not None:
@@ -315,8 +332,9 @@ def waiting_for_pedestrian_to_cross(rng: np.random.Generator) -> Setup:
     b = _Builder(roadmap, rng)
     for k in range(int(rng.integers(1, 3))):
         start = np.array([x + 1 + 2 * k, y_top + 1.0])
-        b.pedestrian(start, np.array([x + 1 + 2 * k, y_bottom - 1.0]), float(rng.uniform(1.0, 1.5)),
-                     float(rng.uniform(0.5, 3.0)))
+        b.pedestrian(
+            start, np.array([x + 1 + 2 * k, y_bottom - 1.0]), float(rng.uniform(1.0, 1.5)), float(rng.uniform(0.5, 3.0))
+        )
     b.traffic([0], 1, None, (0, 150))
     return Setup(roadmap, 1, 40.0, float(rng.uniform(7, 10)), b, (1,))
 
@@ -350,7 +368,9 @@ def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> 
     setup = BUILDERS[scenario_type](rng)
     setup.roadmap.name = f"{scenario_type}-{seed}"
     ego = _ego_on(setup.roadmap, setup.ego_lane, setup.ego_s, setup.ego_v)
-    return Scenario(scenario_type, seed, setup.roadmap, tuple(setup.route), ego, setup.builder.agents, duration).validate()
+    return Scenario(
+        scenario_type, seed, setup.roadmap, tuple(setup.route), ego, setup.builder.agents, duration
+    ).validate()
 
 
 def route_baseline(scenario: Scenario) -> Polyline:

@@ -59,8 +59,10 @@ class _States:
     def __post_init__(self) -> None:
         array = np.asarray(self.array, dtype=np.float64)
         if array.ndim == 0 or array.shape[-1] != len(self.FIELDS):
-            raise ValueError(f"{type(self).__name__} needs an array (..., {len(self.FIELDS)}) "
-                             f"[{', '.join(self.FIELDS)}], got shape {array.shape}")
+            raise ValueError(
+                f"{type(self).__name__} needs an array (..., {len(self.FIELDS)}) "
+                f"[{', '.join(self.FIELDS)}], got shape {array.shape}"
+            )
         object.__setattr__(self, "array", array)
 
     # -------------------------------------------------------------- containers

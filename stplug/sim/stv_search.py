@@ -123,7 +123,10 @@ class STVSearchPlanner:
             ok = np.isfinite(cost)[:, None] & (v_new >= -1e-9) & (v_new <= bins[-1] + 1e-9)
             v_new = np.clip(v_new, 0.0, bins[-1])
             s_new = s_at[:, None] + (v_now[:, None] + v_new) / 2 * LAYER_DT
-            step_cost = ACCELERATION_WEIGHT * ACCELERATIONS[None] ** 2 + JERK_WEIGHT * (ACCELERATIONS[None] - a_at[:, None]) ** 2
+            step_cost = (
+                ACCELERATION_WEIGHT * ACCELERATIONS[None] ** 2
+                + JERK_WEIGHT * (ACCELERATIONS[None] - a_at[:, None]) ** 2
+            )
             total = cost[:, None] + step_cost - (s_new - s_at[:, None])
             if blocked is not None:
                 when = blocked[k]  # where the agents are at the edge's end

@@ -39,6 +39,7 @@ from .idm import NUPLAN_IDM, IDMParams
 from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans, end_streams
 from .scenarios import DURATION, Scenario, make_scenario
 from .state import AgentStates, EgoStates
+
 FUTURE_STEPS = 80  # 8 s of future kept after the scenario's end (training targets)
 EXPERT_REPLAN_STEPS = 5  # the logging expert replans every 0.5 s and tracks its plan in between
 LOG_SPEED_NOISE = 0.3  # m/s^2, human-like acceleration noise of log agents
@@ -70,9 +71,16 @@ class Log:
     def observation(self, frame: int) -> Observation:
         """What a planner sees at a log frame (>= HISTORY)."""
         lo = frame - HISTORY_STEPS
-        return Observation(self.scenario.name, (frame - self.start) * DT, self.ego[lo:frame + 1],
-                           self.agents[lo:frame + 1], self.kind, self.size, self.scenario.roadmap,
-                           self.scenario.route)
+        return Observation(
+            self.scenario.name,
+            (frame - self.start) * DT,
+            self.ego[lo : frame + 1],
+            self.agents[lo : frame + 1],
+            self.kind,
+            self.size,
+            self.scenario.roadmap,
+            self.scenario.route,
+        )
 
 
 def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
@@ -80,23 +88,50 @@ def build_agents(specs: Sequence, lane_changes: bool) -> ag.Agents:
     n = len(specs)
     if n == 0:
         empty = np.zeros(0)
-        return ag.Agents(kind=np.zeros(0, int), length=empty, width=empty, paths=np.zeros((0, 2, 2)), s=empty,
-                         d=empty, v=empty, v0=empty, idm=IDMParams(empty, empty, empty, empty), start_delay=empty,
-                         lane_changes=lane_changes)
+        return ag.Agents(
+            kind=np.zeros(0, int),
+            length=empty,
+            width=empty,
+            paths=np.zeros((0, 2, 2)),
+            s=empty,
+            d=empty,
+            v=empty,
+            v0=empty,
+            idm=IDMParams(empty, empty, empty, empty),
+            start_delay=empty,
+            lane_changes=lane_changes,
+        )
     longest = max(len(s.path) for s in specs)
     paths = np.stack([ag.pad_paths(s.path, longest) for s in specs])
     field_ = lambda name: np.array([getattr(s, name) for s in specs], float)  # noqa: E731
     idm = IDMParams(min_gap=field_("min_gap"), headway=field_("headway"), a_max=field_("a_max"), b_comfort=field_("b"))
-    side_paths = np.stack([
-        np.stack([ag.pad_paths(s.neighbours[side], longest) if s.neighbours[side] is not None else paths[i]
-                  for i, s in enumerate(specs)])
-        for side in (0, 1)
-    ])
+    side_paths = np.stack(
+        [
+            np.stack(
+                [
+                    ag.pad_paths(s.neighbours[side], longest) if s.neighbours[side] is not None else paths[i]
+                    for i, s in enumerate(specs)
+                ]
+            )
+            for side in (0, 1)
+        ]
+    )
     has_side = np.array([[s.neighbours[side] is not None for s in specs] for side in (0, 1)])
-    return ag.Agents(kind=np.array([s.kind for s in specs]), length=np.array([s.size[0] for s in specs], float),
-                     width=np.array([s.size[1] for s in specs], float), paths=paths, s=field_("s"), d=np.zeros(n),
-                     v=field_("v"), v0=field_("v0"), idm=idm, start_delay=field_("start_delay"),
-                     side_paths=side_paths, has_side=has_side, lane_changes=lane_changes)
+    return ag.Agents(
+        kind=np.array([s.kind for s in specs]),
+        length=np.array([s.size[0] for s in specs], float),
+        width=np.array([s.size[1] for s in specs], float),
+        paths=paths,
+        s=field_("s"),
+        d=np.zeros(n),
+        v=field_("v"),
+        v0=field_("v0"),
+        idm=idm,
+        start_delay=field_("start_delay"),
+        side_paths=side_paths,
+        has_side=has_side,
+        lane_changes=lane_changes,
+    )
 
 
 def _agent_frame(agents: ag.Agents) -> AgentStates:
@@ -110,10 +145,14 @@ def blockers(agents: ag.Agents, egos: EgoStates) -> ag.Blockers:
     xy, _ = agents.poses()
     centres = egos.centre
     n = len(egos)
-    return ag.Blockers(np.concatenate([xy, centres]), np.concatenate([agents.v, egos.v]),
-                       np.concatenate([agents.width / 2, np.full(n, EGO_WIDTH / 2)]),
-                       np.concatenate([agents.length / 2, np.full(n, EGO_LENGTH / 2)]),
-                       np.concatenate([agents.scenes, np.arange(n)]), np.arange(len(agents)))
+    return ag.Blockers(
+        np.concatenate([xy, centres]),
+        np.concatenate([agents.v, egos.v]),
+        np.concatenate([agents.width / 2, np.full(n, EGO_WIDTH / 2)]),
+        np.concatenate([agents.length / 2, np.full(n, EGO_LENGTH / 2)]),
+        np.concatenate([agents.scenes, np.arange(n)]),
+        np.arange(len(agents)),
+    )
 
 
 def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
@@ -140,11 +179,16 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
         if plan_world is None or since >= EXPERT_REPLAN_STEPS:
             lo = max(f - HISTORY_STEPS, 0)
             pad = HISTORY_STEPS - (f - lo)
-            obs = Observation(scenario.name, (f - HISTORY_STEPS) * DT,
-                              np.concatenate([np.repeat(ego_log[:1], pad, 0), ego_log[lo:f + 1]]),
-                              np.concatenate([np.repeat(agent_log[:1], pad, 0), agent_log[lo:f + 1]]),
-                              agents.kind, np.stack([agents.length, agents.width], 1), scenario.roadmap,
-                              scenario.route)
+            obs = Observation(
+                scenario.name,
+                (f - HISTORY_STEPS) * DT,
+                np.concatenate([np.repeat(ego_log[:1], pad, 0), ego_log[lo : f + 1]]),
+                np.concatenate([np.repeat(agent_log[:1], pad, 0), agent_log[lo : f + 1]]),
+                agents.kind,
+                np.stack([agents.length, agents.width], 1),
+                scenario.roadmap,
+                scenario.route,
+            )
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
         boxes = blockers(agents, EgoStates(ego.as_array()[None]))
         if f % ag.MOBIL_PERIOD == 0:
@@ -180,21 +224,30 @@ def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
     plan_world, since = None, 0
     for f in range(HISTORY_STEPS, frames - 1):
         if plan_world is None or since >= EXPERT_REPLAN_STEPS:
-            obs = Observation(scenario.name, (f - HISTORY_STEPS) * DT, ego_log[f - HISTORY_STEPS : f + 1],
-                              agent_log[f - HISTORY_STEPS : f + 1], kind, size, scenario.roadmap, scenario.route)
+            obs = Observation(
+                scenario.name,
+                (f - HISTORY_STEPS) * DT,
+                ego_log[f - HISTORY_STEPS : f + 1],
+                agent_log[f - HISTORY_STEPS : f + 1],
+                kind,
+                size,
+                scenario.roadmap,
+                scenario.route,
+            )
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
         ego = track(ego, plan_world, DT, elapsed=since)
         since += 1
         ego_log[f + 1] = ego.as_array()
     expert.end([scenario.name])
     longest = max((len(a.path) for a in scenario.agents), default=2)
-    paths = (np.stack([ag.pad_paths(a.path, longest) for a in scenario.agents]) if scenario.agents
-             else np.zeros((0, 2, 2)))
+    paths = (
+        np.stack([ag.pad_paths(a.path, longest) for a in scenario.agents]) if scenario.agents else np.zeros((0, 2, 2))
+    )
     zeros = np.zeros(len(scenario.agents))
     return Log(scenario, ego_log, agent_log, kind, size, paths, zeros, zeros.copy())
 
 
-LOG_FORMAT = 3  # 3: parked and stalled cars are vehicles (agents.PARKED). Bump when the world's dynamics or the file's contents change, so cached logs are regenerated
+LOG_FORMAT = 3  # of the cached log files: bump it when the world's dynamics or the files' contents change, so cached logs are regenerated
 _LOG_ARRAYS = ("ego", "agents", "kind", "size", "paths", "s0", "d0")
 
 
@@ -209,8 +262,13 @@ def _log_path(scenario_type: str, seed: int, duration: float) -> Path:
 
 def _log_identity(scenario: Scenario) -> dict[str, object]:
     """What a cached log file must say it is: its scenario and the file format."""
-    return {"type": scenario.type, "seed": int(scenario.seed), "duration": float(scenario.duration),
-            "format": LOG_FORMAT, "version": __version__}
+    return {
+        "type": scenario.type,
+        "seed": int(scenario.seed),
+        "duration": float(scenario.duration),
+        "format": LOG_FORMAT,
+        "version": __version__,
+    }
 
 
 def _read_cached_log(path: Path, scenario: Scenario) -> Log:
@@ -255,8 +313,12 @@ def _write_log(job: tuple[str, int, float | None]) -> None:
     cached_log(*job)
 
 
-def cached_logs(jobs: Sequence[tuple[str, int]], duration: float | None = None, workers: int = 1,
-                on_done: Callable[[], None] | None = None) -> list[Log]:
+def cached_logs(
+    jobs: Sequence[tuple[str, int]],
+    duration: float | None = None,
+    workers: int = 1,
+    on_done: Callable[[], None] | None = None,
+) -> list[Log]:
     """cached_log for many (type, seed), the missing ones generated by ``workers`` processes at once."""
     length = DURATION if duration is None else duration
     missing = [(t, s, duration) for t, s in jobs if not _log_path(t, s, length).is_file()]
@@ -314,8 +376,9 @@ class _Episode:
         self.seconds = 0.0  # the planner's wall time spent on this episode
         self.failures = 0  # planning failures braked through (the CommonRoad protocol)
         recorded = log.scenario.recorded  # agents that only a recording knows (appearing later) always replay it
-        self.simulated_mask = (np.asarray(recorded.reactive, bool) if recorded is not None
-                               else np.ones(len(log.kind), bool))
+        self.simulated_mask = (
+            np.asarray(recorded.reactive, bool) if recorded is not None else np.ones(len(log.kind), bool)
+        )
 
     def reactive_agents(self) -> ag.Agents:
         """The log's agents from the scenario's start, driving with nuPlan's IDM settings along their logged paths."""
@@ -343,9 +406,16 @@ class _Episode:
         return self.script is not None and self.k < len(self.script) - 1
 
     def observation(self) -> Observation:
-        return Observation(self.log.scenario.name, self.k * DT, EgoStates(np.stack(self.ego_history[-HISTORY_STEPS - 1:])),
-                           AgentStates(np.stack(self.agent_history[-HISTORY_STEPS - 1:])), self.log.kind, self.log.size,
-                           self.log.scenario.roadmap, self.log.scenario.route)
+        return Observation(
+            self.log.scenario.name,
+            self.k * DT,
+            EgoStates(np.stack(self.ego_history[-HISTORY_STEPS - 1 :])),
+            AgentStates(np.stack(self.agent_history[-HISTORY_STEPS - 1 :])),
+            self.log.kind,
+            self.log.size,
+            self.log.scenario.roadmap,
+            self.log.scenario.route,
+        )
 
     def record(self, plan: Array, ego: Array, simulated: AgentStates | None) -> None:
         """Append one step: the plan, the tracked ego's state row, the reactive agents' states (A,) or None."""
@@ -364,9 +434,16 @@ class _Episode:
 
     def rollout(self, seconds: float) -> Rollout:
         start = self.log.start
-        return Rollout(self.log, self.reactive, EgoStates(np.stack(self.ego_history[start:])),
-                       AgentStates(np.stack(self.agent_history[start:])), self.plans, self.error, seconds,
-                       self.failures)
+        return Rollout(
+            self.log,
+            self.reactive,
+            EgoStates(np.stack(self.ego_history[start:])),
+            AgentStates(np.stack(self.agent_history[start:])),
+            self.plans,
+            self.error,
+            seconds,
+            self.failures,
+        )
 
 
 class _Traffic:
@@ -393,8 +470,14 @@ PROTOCOLS = ("nuplan", "commonroad")
 COMMONROAD_BRAKE = -4.0  # m/s^2: the CommonRoad protocol's answer to a planning failure
 
 
-def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, duration: float | None = None,
-                    label: str | None = None, protocol: str = "nuplan") -> list[Rollout]:
+def run_closed_loop(
+    logs: Sequence[Log],
+    planner: Planner,
+    reactive: bool,
+    duration: float | None = None,
+    label: str | None = None,
+    protocol: str = "nuplan",
+) -> list[Rollout]:
     """Drive every log's scenario with ``planner``, all scenarios stepped together (see module docstring).
 
     The egos of all active scenarios are tracked as one batch, and so are the reactive agents.
@@ -408,10 +491,14 @@ def run_closed_loop(logs: Sequence[Log], planner: Planner, reactive: bool, durat
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
     if not callable(getattr(planner, "plan", None)):
-        raise TypeError(f"run_closed_loop needs a planner with a plan(observations, stream_ids) method; "
-                        f"{type(planner).__name__} has none")
+        raise TypeError(
+            f"run_closed_loop needs a planner with a plan(observations, stream_ids) method; "
+            f"{type(planner).__name__} has none"
+        )
     if duration is not None and not duration > 0:
-        raise ValueError(f"duration must be a positive number of seconds (or None for each scenario's own), got {duration!r}")
+        raise ValueError(
+            f"duration must be a positive number of seconds (or None for each scenario's own), got {duration!r}"
+        )
     episodes = [_Episode(log, reactive, int(round((duration or log.scenario.duration) / DT))) for log in logs]
     ids = [f"{log.scenario.name}/{'R' if reactive else 'NR'}" for log in logs]
     try:
@@ -427,7 +514,7 @@ class Branch:
 
     log     the scenario's expert log: its replayed agents and the paths its reactive agents follow
     script  (K+1,) ego states from the start (frame HISTORY), e.g. a Rollout's ego up to step K:
-            the start state (which need not be the log's: a speed-warped sample's) and the K steps before
+            the start state (which need not be the log's) and the K steps before
             the branch point, which the other agents react to as in that rollout
     """
 
@@ -439,8 +526,9 @@ class Branch:
         return len(self.script) - 1
 
 
-def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool, steps: int,
-                   label: str | None = None) -> list[EgoStates]:
+def drive_branches(
+    branches: Sequence[Branch], planner: Planner, reactive: bool, steps: int, label: str | None = None
+) -> list[EgoStates]:
     """What ``planner`` drives from each branch point: the ego's states (steps,), one step apart after it.
 
     All branches are stepped together as ``run_closed_loop`` steps scenarios; the agents are
@@ -451,11 +539,15 @@ def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool,
     for b in branches:
         last = b.log.start + b.steps_before + steps
         if len(b.script) < 1 or last >= len(b.log.ego):
-            raise ValueError(f"branch of {b.log.scenario.name}: {b.steps_before} scripted steps and {steps} driven "
-                             f"need log frames up to {last}, the log has {len(b.log.ego)}")
+            raise ValueError(
+                f"branch of {b.log.scenario.name}: {b.steps_before} scripted steps and {steps} driven "
+                f"need log frames up to {last}, the log has {len(b.log.ego)}"
+            )
         episodes.append(_Episode(b.log, reactive, b.steps_before + steps, script=b.script.array))
     # one stream per branch, also for branches of one scenario at one frame (another script each)
-    ids = [f"{b.log.scenario.name}/branch{b.steps_before}/{'R' if reactive else 'NR'}/{i}" for i, b in enumerate(branches)]
+    ids = [
+        f"{b.log.scenario.name}/branch{b.steps_before}/{'R' if reactive else 'NR'}/{i}" for i, b in enumerate(branches)
+    ]
     try:
         _drive(episodes, ids, planner, reactive, label)
     finally:
@@ -463,7 +555,7 @@ def drive_branches(branches: Sequence[Branch], planner: Planner, reactive: bool,
     failed = [(i, e.error) for i, e in zip(ids, episodes) if e.error is not None]
     if failed:
         raise PlannerError(f"{len(failed)} branch(es) failed, first {failed[0][0]}: {failed[0][1]}")
-    return [EgoStates(np.stack(e.ego_history[e.log.start + len(e.script):])) for e in episodes]  # type: ignore[arg-type]
+    return [EgoStates(np.stack(e.ego_history[e.log.start + len(e.script) :])) for e in episodes]  # type: ignore[arg-type]
 
 
 def _braking_plan(ego: Array) -> Array:
@@ -480,12 +572,19 @@ def place_on_plans(egos: EgoStates, plans_world: Array, dt: float) -> EgoStates:
     speed from the step, acceleration from the speed change, no steering state."""
     xy, heading = plans_world[:, 0, :2], plans_world[:, 0, 2]
     v = np.linalg.norm(xy - egos.xy, axis=1) / dt
-    return EgoStates.from_fields(x=xy[:, 0], y=xy[:, 1], heading=heading, v=v, acc=(v - egos.v) / dt,
-                                 steer=np.zeros(len(v)))
+    return EgoStates.from_fields(
+        x=xy[:, 0], y=xy[:, 1], heading=heading, v=v, acc=(v - egos.v) / dt, steer=np.zeros(len(v))
+    )
 
 
-def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive: bool, label: str | None,
-           protocol: str = "nuplan") -> None:
+def _drive(
+    episodes: list[_Episode],
+    ids: list[str],
+    planner: Planner,
+    reactive: bool,
+    label: str | None,
+    protocol: str = "nuplan",
+) -> None:
     """Step every episode until all are done; planning time per episode accumulates in ``episode.seconds``."""
     traffic = _Traffic(episodes) if reactive else None
     bar = Progress(max((e.steps for e in episodes), default=0), label or "", enabled=label is not None)
@@ -527,7 +626,9 @@ def _drive(episodes: list[_Episode], ids: list[str], planner: Planner, reactive:
     bar.close()
 
 
-def _plan_isolating_failures(planner: Planner, observations: list[Observation], ids: list[str]) -> list[Array | PlannerError]:
+def _plan_isolating_failures(
+    planner: Planner, observations: list[Observation], ids: list[str]
+) -> list[Array | PlannerError]:
     try:
         return check_plans(planner.plan(observations, ids), observations, PLAN_STEPS)
     except Exception as batch_error:  # noqa: BLE001 - find which scenario fails, keep the others
@@ -550,7 +651,7 @@ class LogReplayPlanner:
         for obs in observations:
             log = self.logs[obs.scenario]
             frame = log.start + int(round(obs.t / DT))
-            future = log.ego[frame + 1: frame + 1 + PLAN_STEPS]
+            future = log.ego[frame + 1 : frame + 1 + PLAN_STEPS]
             if len(future) < PLAN_STEPS:
                 future = EgoStates.concatenate([future] + [future[-1:]] * (PLAN_STEPS - len(future)))
             now = obs.ego_now

@@ -10,7 +10,7 @@ They differ the way real planners do:
 - SingleEmbedding:      one embedding "b d", no scene, bare-tensor trajectory.
 
 Each class has ``TAP`` (its stplug.Tap) and ``CHANNELS``. Inputs are made by
-``stplug.toys.data``. Sizes come from ToySize; ``PLUTO_SIZED`` matches
+``stplug.toys.toy_data``. Sizes come from ToySize; ``PLUTO_SIZED`` matches
 Pluto's shapes (D 128, 4 + 4 layers, 6 x 12 queries, about 200 scene tokens).
 """
 
@@ -44,8 +44,17 @@ class ToySize:
 
 TINY = ToySize()
 PLUTO_SIZED = ToySize(
-    d=128, heads=4, encoder_layers=4, decoder_layers=4, refs=6, modes=12, agents=32, polylines=160,
-    points=20, history=21, steps=80,
+    d=128,
+    heads=4,
+    encoder_layers=4,
+    decoder_layers=4,
+    refs=6,
+    modes=12,
+    agents=32,
+    polylines=160,
+    points=20,
+    history=21,
+    steps=80,
 )
 
 AGENT_CHANNELS = 4  # x, y, vx, vy per history step
@@ -88,10 +97,13 @@ class SceneEncoder(nn.Module):
         ego = self.ego(data["ego"]).unsqueeze(1)
         agents = self.agents(rearrange(data["agents"], "b a h c -> b a (h c)"))
         lanes = self.map(data["map"])
-        types = torch.cat([
-            torch.zeros(1, dtype=torch.long), torch.ones(agents.shape[1], dtype=torch.long),
-            torch.full((lanes.shape[1],), 2, dtype=torch.long),
-        ]).to(ego.device)
+        types = torch.cat(
+            [
+                torch.zeros(1, dtype=torch.long),
+                torch.ones(agents.shape[1], dtype=torch.long),
+                torch.full((lanes.shape[1],), 2, dtype=torch.long),
+            ]
+        ).to(ego.device)
         x = torch.cat([ego, agents, lanes], dim=1) + self.type_embedding(types)
         mask = torch.cat([torch.zeros_like(data["agents_mask"][:, :1]), data["agents_mask"], data["map_mask"]], 1)
         return x, mask

@@ -1,6 +1,6 @@
 """Phase-1 training of a toy planner (all its weights) on expert examples.
 
-Gives the quick start and the tests a backbone that plans something sensible
+Gives the tests a backbone that plans something sensible
 before the adapter is attached. Candidates are read through the toy's tap,
 so the same loss (stplug.losses.PlanningLoss) serves every toy shape.
 """
@@ -26,8 +26,13 @@ CLIP_NORM = 5.0
 
 
 def pretrain(
-    planner: nn.Module, tap: Tap, data: Sequence[Mapping[str, Any]], epochs: int = 10, batch_size: int = 32,
-    lr: float = PHASE1_LR, seed: int = 0,
+    planner: nn.Module,
+    tap: Tap,
+    data: Sequence[Mapping[str, Any]],
+    epochs: int = 10,
+    batch_size: int = 32,
+    lr: float = PHASE1_LR,
+    seed: int = 0,
 ) -> list[float]:
     """Train every planner weight with PlanningLoss at a constant rate (stplug.training's loop); returns
     the mean loss per epoch. Leaves eval mode."""
@@ -43,6 +48,17 @@ def pretrain(
         session.require(roles)
         return loss_fn(None, candidates(tap, session.values, session.axis_sizes()), batch)
 
-    history = run_epochs(planner, list(planner.parameters()), len(data), step, optimiser, constant_rate(optimiser),
-                         epochs=epochs, batch_size=batch_size, seed=seed, clip_norm=CLIP_NORM, progress=False)
+    history = run_epochs(
+        planner,
+        list(planner.parameters()),
+        len(data),
+        step,
+        optimiser,
+        constant_rate(optimiser),
+        epochs=epochs,
+        batch_size=batch_size,
+        seed=seed,
+        clip_norm=CLIP_NORM,
+        progress=False,
+    )
     return [h["loss"] for h in history]

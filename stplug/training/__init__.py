@@ -1,5 +1,5 @@
-"""Training: the one loop (loop.py), adapter fine-tuning on it (finetuning.py), schedules, torch.distributed glue,
-batches moved to a device (devices.py).
+"""Training: the one loop (loop.py), adapter fine-tuning on it (finetuning.py), phase 1 of the bundled backbones
+(phase1.py), schedules (schedule.py), torch.distributed glue (distributed.py), batches moved to a device (devices.py).
 
 Names load their modules on first use, so a backbone's phase-1 training can use the
 loop (``stplug.training.loop``) without loading the adapter.
@@ -19,10 +19,10 @@ _EXPORTS = {
 }
 __all__ = sorted(_EXPORTS)
 
-if TYPE_CHECKING:
-    from .devices import move_to
-    from .finetuning import FinetuneResult, finetune
-    from .loop import epoch_batches, run_epochs
+if TYPE_CHECKING:  # for type checkers: the names are loaded lazily by __getattr__
+    from .devices import move_to  # noqa: F401
+    from .finetuning import FinetuneResult, finetune  # noqa: F401
+    from .loop import epoch_batches, run_epochs  # noqa: F401
 
 
 def __getattr__(name: str) -> Any:

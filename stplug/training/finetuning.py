@@ -37,12 +37,12 @@ from torch import Tensor
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import default_collate
 
-from ..files import CONFIG_NAME, WEIGHTS_NAME, AdapterFileError, read_adapter, write_adapter_files
+from ..adapter_files import CONFIG_NAME, WEIGHTS_NAME, AdapterFileError, read_adapter, write_adapter_files
 from ..losses import PlanningLoss
 from ..model import STModel
-from . import distributed
 from ..utils import atomic_folder
 from ..utils.digests import update_digest
+from . import distributed
 from .devices import move_to
 from .loop import epoch_batches, run_epochs
 from .schedule import warmup_cosine
@@ -56,6 +56,7 @@ DATA_PROBES = 64  # examples hashed (evenly spaced) into a run's data fingerprin
 
 class CheckpointWarning(UserWarning):
     """A fine-tuning checkpoint could not be used; an earlier one (or a fresh start) was taken instead."""
+
 
 LossFn = Callable[[Any, Any, Mapping[str, Any]], "Tensor | tuple[Tensor, dict[str, float]]"]
 
@@ -98,8 +99,10 @@ def _read_checkpoint(path: Path) -> tuple[dict[str, Tensor], dict[str, Any], dic
     blob = state_file.read_bytes()
     digest = hashlib.sha256(blob).hexdigest()
     if digest != digest_file.read_text().strip():
-        raise CheckpointError(f"{state_file} is corrupt: sha256 {digest[:12]}..., {TRAINER_DIGEST} says "
-                              f"{digest_file.read_text().strip()[:12]}...")
+        raise CheckpointError(
+            f"{state_file} is corrupt: sha256 {digest[:12]}..., {TRAINER_DIGEST} says "
+            f"{digest_file.read_text().strip()[:12]}..."
+        )
     try:
         state = torch.load(io.BytesIO(blob), weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unreadable state is the same failure
@@ -113,8 +116,9 @@ def _latest_good_checkpoint(folder: Path) -> tuple[Path, dict[str, Tensor], dict
         try:
             return (path, *_read_checkpoint(path))
         except CheckpointError as err:
-            warnings.warn(f"checkpoint {path} is not usable ({err}); trying the previous epoch", CheckpointWarning,
-                          stacklevel=4)
+            warnings.warn(
+                f"checkpoint {path} is not usable ({err}); trying the previous epoch", CheckpointWarning, stacklevel=4
+            )
     return None
 
 
@@ -198,10 +202,16 @@ def finetune(
     progress: bool = True,
     collate: Callable[[list[Any]], Any] = default_collate,
 ) -> FinetuneResult:
-    """Fine-tune the adapter of ``model`` on ``data``; returns the per-epoch history.
+    """Fine-tune the adapter of ``model`` on ``data``; returns a FinetuneResult: the per-epoch history and
+    the newest checkpoint folder written or resumed from (None without ``checkpoint_dir``).
 
-    loss_fn(output, captured, batch) -> loss or (loss, logs); default
-    PlanningLoss for the model's tap. With ``checkpoint_dir`` an adapter
+    loss_fn(output, captured, batch) -> loss or (loss, logs). Without one, the loss is
+    ``stplug.losses.PlanningLoss.for_tap(model.tap)``: imitation (smooth-L1 on the candidate nearest the
+    target plus cross-entropy on the scores) and the comfort hinge over nuPlan's limits on that candidate,
+    each at weight 1 -- the paper's two terms, in the form that needs nothing but the tap's trajectory
+    channels. The recipes of stplug.recipes (``stplug finetune --recipe``) build their own loss per backbone
+    instead: the ``default`` recipe switches comfort off and adds the terms chosen for the backbone, the
+    ``paper`` recipe uses LHPF's relative comfort term. With ``checkpoint_dir`` an adapter
     folder plus trainer state is written after every epoch, and (resume=True)
     a later call continues from the newest checkpoint whose files verify (a
     corrupt one is reported and the epoch before it is used). A resume whose
@@ -211,8 +221,17 @@ def finetune(
     """
     if not isinstance(model, STModel):
         raise TypeError(f"finetune() needs the model returned by stplug.attach, got {type(model).__name__}")
-    _check_arguments(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay,
-                     warmup_epochs=warmup_epochs, min_lr=min_lr, clip_norm=clip_norm, seed=seed, resume=resume)
+    _check_arguments(
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        weight_decay=weight_decay,
+        warmup_epochs=warmup_epochs,
+        min_lr=min_lr,
+        clip_norm=clip_norm,
+        seed=seed,
+        resume=resume,
+    )
     if not isinstance(data, Sequence) or len(data) == 0:
         raise ValueError("finetune() needs a non-empty sequence of examples (a list or a map-style dataset)")
     params = model.trainable_parameters()
@@ -223,19 +242,46 @@ def finetune(
     info = distributed.setup(device)
     try:
         return _train(
-            model, data, loss_fn, info, device, epochs, batch_size, lr, weight_decay, warmup_epochs, min_lr,
-            clip_norm, seed, Path(checkpoint_dir) if checkpoint_dir is not None else None, resume,
-            progress and info.is_main, collate,
+            model,
+            data,
+            loss_fn,
+            info,
+            device,
+            epochs,
+            batch_size,
+            lr,
+            weight_decay,
+            warmup_epochs,
+            min_lr,
+            clip_norm,
+            seed,
+            Path(checkpoint_dir) if checkpoint_dir is not None else None,
+            resume,
+            progress and info.is_main,
+            collate,
         )
     finally:
         distributed.teardown(info)
 
 
 def _train(
-    model: STModel, data: Sequence[Mapping[str, Any]], loss_fn: LossFn, info: distributed.DistInfo,
-    device: torch.device, epochs: int, batch_size: int, lr: float, weight_decay: float,
-    warmup_epochs: float, min_lr: float, clip_norm: float, seed: int, checkpoint_dir: Path | None,
-    resume: bool | str, show_progress: bool, collate: Callable[[list[Any]], Any],
+    model: STModel,
+    data: Sequence[Mapping[str, Any]],
+    loss_fn: LossFn,
+    info: distributed.DistInfo,
+    device: torch.device,
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    weight_decay: float,
+    warmup_epochs: float,
+    min_lr: float,
+    clip_norm: float,
+    seed: int,
+    checkpoint_dir: Path | None,
+    resume: bool | str,
+    show_progress: bool,
+    collate: Callable[[list[Any]], Any],
 ) -> FinetuneResult:
     torch.manual_seed(seed)
     params = model.trainable_parameters()
@@ -248,9 +294,17 @@ def _train(
     scheduler = warmup_cosine(optimizer, total_steps, warmup, min_lr)
     result = FinetuneResult()
     start_epoch = 0
-    settings = {"epochs": epochs, "batch_size": batch_size, "lr": lr, "weight_decay": weight_decay,
-                "warmup_epochs": warmup_epochs, "min_lr": min_lr, "clip_norm": clip_norm, "seed": seed,
-                "world_size": info.world_size}
+    settings = {
+        "epochs": epochs,
+        "batch_size": batch_size,
+        "lr": lr,
+        "weight_decay": weight_decay,
+        "warmup_epochs": warmup_epochs,
+        "min_lr": min_lr,
+        "clip_norm": clip_norm,
+        "seed": seed,
+        "world_size": info.world_size,
+    }
     fingerprint = data_fingerprint(data) if checkpoint_dir is not None else None
     found = _latest_good_checkpoint(checkpoint_dir) if checkpoint_dir is not None and resume else None
     if found is not None:
@@ -262,16 +316,22 @@ def _train(
                 f"checkpoint {latest} was made for {state['epochs']} epochs of {state['steps_per_epoch']} steps; "
                 f"this run has {epochs} of {steps_per_epoch}"
             )
-        changed = [f"{k}: checkpoint {state.get('settings', {}).get(k)!r}, now {v!r}" for k, v in settings.items()
-                   if state.get("settings", {}).get(k) != v]
+        changed = [
+            f"{k}: checkpoint {state.get('settings', {}).get(k)!r}, now {v!r}"
+            for k, v in settings.items()
+            if state.get("settings", {}).get(k) != v
+        ]
         if state.get("data") != fingerprint:
             changed.append(f"data: checkpoint {state.get('data')}, now {fingerprint}")
         if changed and resume != "force":
-            raise ValueError(f"checkpoint {latest} was made by another run ({'; '.join(changed)}); resuming would mix "
-                             "two runs' schedules. Use a fresh checkpoint_dir, or resume='force' to continue anyway")
+            raise ValueError(
+                f"checkpoint {latest} was made by another run ({'; '.join(changed)}); resuming would mix "
+                "two runs' schedules. Use a fresh checkpoint_dir, or resume='force' to continue anyway"
+            )
         if changed:
-            warnings.warn(f"resuming {latest} although {'; '.join(changed)} (resume='force')", CheckpointWarning,
-                          stacklevel=3)
+            warnings.warn(
+                f"resuming {latest} although {'; '.join(changed)} (resume='force')", CheckpointWarning, stacklevel=3
+            )
         model.load_adapter_state_dict(adapter_state)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -279,9 +339,7 @@ def _train(
         start_epoch = state["epoch"]
         result.history = json.loads(state["history"])
         result.checkpoint = latest
-    trained = (
-        DistributedDataParallel(model, find_unused_parameters=False) if info.world_size > 1 else model
-    )
+    trained = DistributedDataParallel(model, find_unused_parameters=False) if info.world_size > 1 else model
     epoch_of_step = {"epoch": start_epoch}
 
     def step(indices: list[int]) -> tuple[Tensor, dict[str, float]]:
@@ -310,18 +368,36 @@ def _train(
         result.history = history
         if checkpoint_dir is not None and info.is_main:
             state = {
-                "epoch": len(history), "epochs": epochs, "steps_per_epoch": steps_per_epoch,
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "rng": torch.get_rng_state(), "history": json.dumps(history),
-                "settings": settings, "data": fingerprint,
+                "epoch": len(history),
+                "epochs": epochs,
+                "steps_per_epoch": steps_per_epoch,
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "rng": torch.get_rng_state(),
+                "history": json.dumps(history),
+                "settings": settings,
+                "data": fingerprint,
             }
             result.checkpoint = _save_checkpoint(model, checkpoint_dir, state)
         distributed.barrier(info)
 
     result.history = run_epochs(
-        model, params, len(data), step, optimizer, scheduler, epochs=epochs, batch_size=batch_size, seed=seed,
-        clip_norm=clip_norm, start_epoch=start_epoch, world_size=info.world_size, label="epoch",
-        progress=show_progress, history=result.history, reduce=lambda means: distributed.mean_across(means, info),
+        model,
+        params,
+        len(data),
+        step,
+        optimizer,
+        scheduler,
+        epochs=epochs,
+        batch_size=batch_size,
+        seed=seed,
+        clip_norm=clip_norm,
+        start_epoch=start_epoch,
+        world_size=info.world_size,
+        label="epoch",
+        progress=show_progress,
+        history=result.history,
+        reduce=lambda means: distributed.mean_across(means, info),
         on_epoch_end=epoch_done,
     )
     return result

@@ -26,9 +26,19 @@ HISTORY_KEYS = ("past", "past_valid")  # sample entries for fine-tuning only
 Loss = Callable[[Any, Mapping[str, Any]], "tuple[Tensor, dict[str, float]]"]
 
 
-def train_planner(planner: nn.Module, samples: Sequence[Mapping[str, Any]], loss: Loss, *, epochs: int,
-                  batch_size: int, lr: float, weight_decay: float, seed: int, progress: bool = True,
-                  save: Callable[[list[dict[str, float]]], None] | None = None) -> list[dict[str, float]]:
+def train_planner(
+    planner: nn.Module,
+    samples: Sequence[Mapping[str, Any]],
+    loss: Loss,
+    *,
+    epochs: int,
+    batch_size: int,
+    lr: float,
+    weight_decay: float,
+    seed: int,
+    progress: bool = True,
+    save: Callable[[list[dict[str, float]]], None] | None = None,
+) -> list[dict[str, float]]:
     """Train every weight of ``planner``; returns per-epoch mean logs and leaves eval mode."""
     torch.manual_seed(seed)
     optimizer = torch.optim.AdamW(planner.parameters(), lr=lr, weight_decay=weight_decay)
@@ -39,6 +49,18 @@ def train_planner(planner: nn.Module, samples: Sequence[Mapping[str, Any]], loss
         batch = default_collate([{k: v for k, v in samples[i].items() if k not in HISTORY_KEYS} for i in indices])
         return loss(planner(batch["inputs"]), batch)
 
-    return run_epochs(planner, list(planner.parameters()), len(samples), step, optimizer, schedule, epochs=epochs,
-                      batch_size=batch_size, seed=seed, clip_norm=CLIP_NORM, label="backbone epoch",
-                      progress=progress, on_epoch_end=save)
+    return run_epochs(
+        planner,
+        list(planner.parameters()),
+        len(samples),
+        step,
+        optimizer,
+        schedule,
+        epochs=epochs,
+        batch_size=batch_size,
+        seed=seed,
+        clip_norm=CLIP_NORM,
+        label="backbone epoch",
+        progress=progress,
+        on_epoch_end=save,
+    )

@@ -1,7 +1,9 @@
-"""Small torch-free helpers shared by every layer: atomic file writes, the cache folder, a progress bar.
+"""Small helpers shared by every layer: atomic file writes, the cache folder, a progress bar, command-line
+argument types (``arguments``).
 
-Nothing here imports torch or any other part of stplug, so the embedded world
-(``stplug.sim``) and the command-line drivers can use them without the core.
+The package and those modules import neither torch nor any other part of stplug, so the embedded world
+(``stplug.sim``) and the command-line drivers can use them without the core. ``digests`` and ``weight_files``
+need torch and are imported only where they are used.
 """
 
 from .atomic import atomic_folder, fsync_write, recover_folder, write_file_atomic

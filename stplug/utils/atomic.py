@@ -49,7 +49,7 @@ def _pid_alive(pid: int) -> bool:
 
 def _token_parts(name: str, prefix: str) -> tuple[int | None, str]:
     """'.a.tmp-123-abcd' -> (123, 'abcd'); a name without a pid (older stplug) -> (None, token)."""
-    rest = name[len(prefix):]
+    rest = name[len(prefix) :]
     pid, _, token = rest.partition("-")
     return (int(pid), token) if token and pid.isdigit() else (None, rest)
 
@@ -79,7 +79,7 @@ def recover_folder(path: str | os.PathLike[str]) -> list[str]:
             olds.append(entry)
     if not path.exists() and olds:
         newest = max(olds, key=lambda p: p.stat().st_mtime_ns)
-        token = newest.name[len(old_prefix):]
+        token = newest.name[len(old_prefix) :]
         finished = temporaries.pop(token, None)
         if finished is not None:
             os.rename(finished, path)

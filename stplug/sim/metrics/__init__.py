@@ -1,16 +1,25 @@
 """Closed-loop metrics: nuPlan's CLS terms and the CommonRoad-style DIST / JERK / FCT / SCT.
 
 base.py is the interface (a RolloutRecord and the metric registry), nuplan.py and
-commonroad.py register their metrics, score.py combines them per scenario.
+commonroad_scores.py register their metrics, score.py combines them per scenario.
 """
 
 from __future__ import annotations
 
 from .base import METRICS, MetricSpec, RolloutRecord, register_metric, scored_metrics, unregister_metric
-from .commonroad import commonroad_metrics
+from .commonroad_scores import commonroad_metrics
 from .score import ScenarioScore, closed_loop_score, rollout_record, score_rollout
 
 __all__ = [
-    "METRICS", "MetricSpec", "RolloutRecord", "ScenarioScore", "closed_loop_score", "commonroad_metrics",
-    "register_metric", "rollout_record", "score_rollout", "scored_metrics", "unregister_metric",
+    "METRICS",
+    "MetricSpec",
+    "RolloutRecord",
+    "ScenarioScore",
+    "closed_loop_score",
+    "commonroad_metrics",
+    "register_metric",
+    "rollout_record",
+    "score_rollout",
+    "scored_metrics",
+    "unregister_metric",
 ]

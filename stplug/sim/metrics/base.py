@@ -18,10 +18,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from ..geometry import Polyline
+from ..geometry import Array, Polyline
 from ..roadmap import RoadMap
 from ..state import AgentStates, EgoStates, as_agent_states, as_ego_states
-from ..geometry import Array
 
 Role = Literal["multiplier", "weighted", "reported"]
 ROLES = ("multiplier", "weighted", "reported")

@@ -1,4 +1,4 @@
-"""nuPlan's closed-loop score (CLS) terms, following ../shared/reference/nuplan-metrics.md.
+"""nuPlan's closed-loop score (CLS) terms, following nuplan-devkit's metric definitions.
 
 score = (at-fault collisions x drivable area x driving direction x making progress)
         x (5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16
@@ -18,14 +18,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...conventions import COMFORT_TERMS, DT, NUPLAN_LIMITS, TTC_BOUND
-from ...savgol import (ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW,
-                        savgol)
+from ...savgol import ACC_ORDER, ACC_WINDOW, JERK_ORDER, JERK_WINDOW, YAW_ACC_ORDER, YAW_ORDER, YAW_WINDOW, savgol
 from ..agents import PEDESTRIAN, STATIC
 from ..ego import EGO_LENGTH, EGO_WIDTH
 from ..geometry import Array, Polyline, box_corners, boxes_overlap, wrap_angle
 from ..roadmap import LANE_REACH, PREFERENCE_MARGIN, RoadMap
 from ..state import AgentStates, EgoStates, as_agent_states, as_ego_states
 from .base import RolloutRecord, register_metric
+
 STOPPED_SPEED = 0.05  # m/s
 REAR_ANGLE = np.deg2rad(150.0)  # a track beyond this angle from the ego's heading is behind
 AHEAD_ANGLE = np.deg2rad(30.0)  # TTC: a track within this angle of the ego's heading is ahead
@@ -44,7 +44,12 @@ COLLISION_THRESHOLDS = {"vru": 0, "vehicle": 0, "object": 1}
 WEIGHTS = {"progress": 5.0, "ttc": 5.0, "speed_limit": 4.0, "comfort": 2.0}
 
 STOPPED_EGO, STOPPED_TRACK, ACTIVE_REAR, ACTIVE_FRONT, ACTIVE_LATERAL = (
-    "stopped_ego", "stopped_track", "active_rear", "active_front", "active_lateral")
+    "stopped_ego",
+    "stopped_track",
+    "active_rear",
+    "active_front",
+    "active_lateral",
+)
 
 
 @dataclass(frozen=True)
@@ -85,8 +90,9 @@ def _one_lane_holds(roadmap: RoadMap, holders: Sequence[set[int]]) -> bool:
     return False
 
 
-def collisions(ego: EgoStates | Array, agents: AgentStates | Array, kind: Array, size: Array,
-               roadmap: RoadMap) -> list[Collision]:
+def collisions(
+    ego: EgoStates | Array, agents: AgentStates | Array, kind: Array, size: Array, roadmap: RoadMap
+) -> list[Collision]:
     """Each track's first contact with the ego, classified as nuPlan does."""
     ego, agents = as_ego_states(ego), as_agent_states(agents)
     centre, corners = ego_boxes(ego)
@@ -97,7 +103,8 @@ def collisions(ego: EgoStates | Array, agents: AgentStates | Array, kind: Array,
         n = int(np.argmax(touching[:, track]))
         category = classify(ego[n], centre[n], corners[n], agents[n, track], boxes[n, track], int(kind[track]))
         at_fault = category in (STOPPED_TRACK, ACTIVE_FRONT) or (
-            category == ACTIVE_LATERAL and not in_single_lane(roadmap, corners[n]))
+            category == ACTIVE_LATERAL and not in_single_lane(roadmap, corners[n])
+        )
         out.append(Collision(n, int(track), category, at_fault, int(kind[track])))
     return out
 
@@ -163,8 +170,9 @@ def ego_directions(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int
     return lane_directions(roadmap, centre, route)
 
 
-def wrong_way_distance(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
-                       directions: Directions | None = None) -> Array:
+def wrong_way_distance(
+    ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (), directions: Directions | None = None
+) -> Array:
     """Per step, the distance (m) driven against the direction of the lane under the ego (N-1,)."""
     centre, _ = ego_boxes(ego)
     heading = (directions or ego_directions(ego, roadmap, route))[0][:-1]
@@ -172,8 +180,9 @@ def wrong_way_distance(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence
     return np.maximum(0.0, -(step * np.stack([np.cos(heading), np.sin(heading)], -1)).sum(-1))
 
 
-def driving_direction(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
-                      directions: Directions | None = None) -> float:
+def driving_direction(
+    ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (), directions: Directions | None = None
+) -> float:
     """Worst 1 s window of wrong-way distance: < 2 m -> 1, < 6 m -> 0.5, else 0."""
     against = wrong_way_distance(ego, roadmap, route, directions)
     if len(against) == 0:
@@ -211,8 +220,14 @@ def ego_unconstrained(roadmap: RoadMap, corners: Array) -> Array:
     return out
 
 
-def time_to_collision(ego: EgoStates | Array, agents: AgentStates | Array, kind: Array, size: Array,
-                      found: Sequence[Collision], roadmap: RoadMap | None = None) -> float:
+def time_to_collision(
+    ego: EgoStates | Array,
+    agents: AgentStates | Array,
+    kind: Array,
+    size: Array,
+    found: Sequence[Collision],
+    roadmap: RoadMap | None = None,
+) -> float:
     """1 if the TTC exceeds TTC_BOUND at every frame, else 0.
 
     Ego and tracks are projected at constant velocity and heading in TTC_STEP steps to
@@ -233,8 +248,12 @@ def time_to_collision(ego: EgoStates | Array, agents: AgentStates | Array, kind:
     bearing = np.abs(wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - heading[:, None]))  # (N, A)
     # Pairs that can meet within the horizon: not behind, valid, near enough, ego moving.
     reach = (ego.v[:, None] + agents.v) * steps[-1] + EGO_LENGTH + size[None, :, 0]
-    candidates = (agents.valid & (bearing <= REAR_ANGLE) & (np.linalg.norm(rel, axis=-1) < reach)
-                  & (ego.v > TTC_MIN_SPEED)[:, None])
+    candidates = (
+        agents.valid
+        & (bearing <= REAR_ANGLE)
+        & (np.linalg.norm(rel, axis=-1) < reach)
+        & (ego.v > TTC_MIN_SPEED)[:, None]
+    )
     crossing = np.abs(wrap_angle(agents.heading - heading[:, None])) >= CROSSING_ANGLE
     lateral = candidates & (bearing > AHEAD_ANGLE) & ~crossing
     if roadmap is not None and lateral.any():
@@ -248,14 +267,16 @@ def time_to_collision(ego: EgoStates | Array, agents: AgentStates | Array, kind:
     ego_b = box_corners(ego_future[..., 0], ego_future[..., 1], heading[n_idx, None], EGO_LENGTH, EGO_WIDTH)
     track = agents[n_idx, a_idx]  # (P,)
     t_future = track.xy[:, None] + (track.v[:, None] * steps[None])[..., None] * track.direction[:, None]
-    t_b = box_corners(t_future[..., 0], t_future[..., 1], track.heading[:, None], size[a_idx, 0, None],
-                      size[a_idx, 1, None])
+    t_b = box_corners(
+        t_future[..., 0], t_future[..., 1], track.heading[:, None], size[a_idx, 0, None], size[a_idx, 1, None]
+    )
     early = boxes_overlap(ego_b, t_b).any(axis=1)
     return float(not early.any())
 
 
-def speed_limit(ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (),
-                directions: Directions | None = None) -> float:
+def speed_limit(
+    ego: EgoStates | Array, roadmap: RoadMap, route: Sequence[int] = (), directions: Directions | None = None
+) -> float:
     """max(0, 1 - integral(overspeed dt) / (SPEED_TOLERANCE * duration))."""
     ego = as_ego_states(ego)
     _, lanes = directions or ego_directions(ego, roadmap, route)
@@ -275,7 +296,10 @@ def comfort_signals(ego: EgoStates | Array) -> dict[str, Array]:
     lon_acc = savgol(ego.acc, ACC_WINDOW, ACC_ORDER)
     lat_acc = savgol(v * yaw_rate, ACC_WINDOW, ACC_ORDER)
     return {
-        "lon_acc": lon_acc, "lat_acc": lat_acc, "yaw_rate": yaw_rate, "yaw_acc": yaw_acc,
+        "lon_acc": lon_acc,
+        "lat_acc": lat_acc,
+        "yaw_rate": yaw_rate,
+        "yaw_acc": yaw_acc,
         "lon_jerk": savgol(lon_acc, JERK_WINDOW, JERK_ORDER, deriv=1, delta=DT),
         "jerk": savgol(np.hypot(lon_acc, lat_acc), JERK_WINDOW, JERK_ORDER, deriv=1, delta=DT),
     }
@@ -348,8 +372,9 @@ def ego_progress_along_expert_route(record: RolloutRecord) -> float:
 
 @register_metric("time_to_collision_within_bound", "weighted", WEIGHTS["ttc"])
 def time_to_collision_within_bound(record: RolloutRecord) -> float:
-    return time_to_collision(record.ego, record.agents, record.kind, record.size, record.memo(found_collisions),
-                             record.roadmap)
+    return time_to_collision(
+        record.ego, record.agents, record.kind, record.size, record.memo(found_collisions), record.roadmap
+    )
 
 
 @register_metric("speed_limit_compliance", "weighted", WEIGHTS["speed_limit"])
@@ -382,7 +407,22 @@ def ego_progress_m(record: RolloutRecord) -> float:
 
 
 __all__ = [
-    "ACTIVE_FRONT", "ACTIVE_LATERAL", "ACTIVE_REAR", "Collision", "STOPPED_EGO", "STOPPED_TRACK",
-    "COMFORT_BOUND_PREFIX", "classify", "collision_score", "collisions", "comfort", "comfort_bounds", "comfort_signals",
-    "driving_direction", "drivable_area", "progress_ratio", "speed_limit", "time_to_collision",
+    "ACTIVE_FRONT",
+    "ACTIVE_LATERAL",
+    "ACTIVE_REAR",
+    "Collision",
+    "STOPPED_EGO",
+    "STOPPED_TRACK",
+    "COMFORT_BOUND_PREFIX",
+    "classify",
+    "collision_score",
+    "collisions",
+    "comfort",
+    "comfort_bounds",
+    "comfort_signals",
+    "driving_direction",
+    "drivable_area",
+    "progress_ratio",
+    "speed_limit",
+    "time_to_collision",
 ]

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from ..scenarios import route_baseline
 from ..world import Rollout
-from . import commonroad, nuplan  # noqa: F401  (register their metrics)
+from . import commonroad_scores, nuplan  # noqa: F401  (register their metrics)
 from .base import METRICS, RolloutRecord, scored_metrics
 from .nuplan import Collision, found_collisions, progress_along
 
@@ -52,8 +52,17 @@ def rollout_record(rollout: Rollout) -> RolloutRecord:
     baseline = route_baseline(scenario) if scenario.route else None
     expert = log.ego[log.start : log.start + len(rollout.ego)]
     expert_progress = progress_along(baseline, expert) if baseline is not None else None
-    return RolloutRecord(rollout.ego, rollout.agents, log.kind, log.size, scenario.roadmap, scenario.route,
-                         baseline, expert_progress, scenario.goal)
+    return RolloutRecord(
+        rollout.ego,
+        rollout.agents,
+        log.kind,
+        log.size,
+        scenario.roadmap,
+        scenario.route,
+        baseline,
+        expert_progress,
+        scenario.goal,
+    )
 
 
 def score_rollout(rollout: Rollout) -> ScenarioScore:

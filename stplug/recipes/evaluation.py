@@ -1,0 +1,163 @@
+"""``stplug eval``: a backbone (and an adapter) in closed loop next to the expert.
+
+stplug eval --weights pluto_small.safetensors --adapter my-adapter/adapter --seeds 0-1
+stplug eval --types changing_lane --seeds 300-309 --csv rows.csv   # and every scenario's metrics
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Any
+
+from stplug.adapter_files import AdapterFileError, read_adapter
+from stplug.sim import SCENARIO_TYPES, ExpertPlanner
+from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
+from stplug.sim.report import comfort_table, commonroad_table, markdown_table, points_lost_table, write_csv
+from stplug.utils.arguments import existing_file, existing_folder, new_file, positive_int, seeds_text, share
+
+from .backbone import DrivenPlanner, get_backbone
+from .logs import logs_for, parse_seeds
+from .train_backbone import add_backbone_argument
+from .workers import evaluate_in_workers
+
+EVAL_SEEDS = "0-1"
+EVAL_WORKERS = min(2, os.cpu_count() or 1)  # processes of one torch thread (benchmarks/closed_loop_speed.py)
+
+
+def add_perception_arguments(parser: argparse.ArgumentParser, fine_tunes: bool = False, hide: bool = True) -> None:
+    """``--perception-dropout RATE``, ``--perception-occlusion`` and ``--hide-ego-acceleration``: the evaluation
+    conditions, what every perceiving planner is shown."""
+    also = " (the adapters fine-tuned on logs seen so too)" if fine_tunes else ""
+    parser.add_argument(
+        "--perception-dropout",
+        type=share,
+        default=None,
+        metavar="RATE",
+        help=f"the planners' perception loses each object for whole {DROPOUT_WINDOW_S:g} s windows "
+        f"at this rate, e.g. 0.3{also}; the world and its scoring see every object",
+    )
+    parser.add_argument(
+        "--perception-occlusion",
+        action="store_true",
+        help=f"the planners' perception loses every object out of the ego's line of sight{also}",
+    )
+    if not hide:
+        return
+    parser.add_argument(
+        "--hide-ego-acceleration",
+        action="store_true",
+        help="the backbone's row is shown the ego's acceleration as 0 too (an adapter fine-tuned "
+        "so is always driven so): what the hiding alone does",
+    )
+
+
+def perception_note(rate: float | None, occlusion: bool = False, hide_ego_acceleration: bool = False) -> str:
+    """What a report says of its planners' perception (a sentence, or nothing when it showed everything)."""
+    sight = (
+        (
+            " The planners' perception lost every object hidden behind another object's box, seen from the "
+            "ego's centre (--perception-occlusion)."
+        )
+        if occlusion
+        else ""
+    )
+    lost = (
+        ""
+        if rate is None
+        else f" The planners' perception lost each object with probability {rate:g} "
+        f"for each whole {DROPOUT_WINDOW_S:g} s window (--perception-dropout)."
+    )
+    return (
+        sight
+        + lost
+        + (
+            " The learned planners were shown the ego's acceleration as 0 (--hide-ego-acceleration)."
+            if hide_ego_acceleration
+            else ""
+        )
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="stplug eval", description="the backbone (and an adapter) in closed loop next to the expert"
+    )
+    add_backbone_argument(parser)
+    parser.add_argument(
+        "--weights", type=existing_file, default=None, help="the backbone's weight file (default: the shipped weights)"
+    )
+    parser.add_argument("--adapter", type=existing_folder, default=None, help="an adapter folder to evaluate as well")
+    parser.add_argument(
+        "--seeds",
+        type=seeds_text,
+        default=EVAL_SEEDS,
+        help=f"scenario seeds per type (default {EVAL_SEEDS}; test seeds 0-9, validation 300-309)",
+    )
+    parser.add_argument(
+        "--types",
+        nargs="+",
+        default=None,
+        choices=SCENARIO_TYPES,
+        metavar="TYPE",
+        help="scenario types (default: every type; a CommonRoad backbone's: its training types)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=positive_int,
+        default=EVAL_WORKERS,
+        help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS})",
+    )
+    parser.add_argument(
+        "--csv",
+        type=new_file,
+        default=None,
+        metavar="PATH",
+        help="also write every scenario's metrics, per planner and mode, to this new CSV file",
+    )
+    add_perception_arguments(parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
+        try:
+            read_adapter(args.adapter)
+        except AdapterFileError as err:
+            parser.error(str(err))
+    backbone = get_backbone(args.backbone)
+    weights = args.weights or backbone.weights
+    logs = logs_for(
+        args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs", backbone.log_duration
+    )
+    dropout, occlusion = args.perception_dropout, args.perception_occlusion
+    hide = args.hide_ego_acceleration  # the learned rows only: the expert plans from the world's own state
+    planners: dict[str, Any] = {
+        "expert": Perceiving(ExpertPlanner, dropout, occlusion),
+        "backbone": DrivenPlanner(backbone.name, weights, None, dropout, occlusion, hide),
+    }
+    if args.adapter is not None:
+        planners["backbone+adapter"] = DrivenPlanner(backbone.name, weights, args.adapter, dropout, occlusion, hide)
+    rows = evaluate_in_workers(planners, logs, args.workers, protocol=backbone.protocol)
+    if args.csv is not None:
+        write_csv(rows, args.csv)
+    table = commonroad_table if backbone.protocol == "commonroad" else markdown_table  # the PGP-like backbone's
+    if dropout is not None or occlusion or hide:
+        print(perception_note(dropout, occlusion, hide).strip())
+    print(table(rows))
+    print()
+    print(table(rows, by_type=True))
+    if backbone.protocol != "commonroad":
+        print()
+        print("Share of scenarios keeping each of nuPlan's comfort bounds (x100):")
+        print(comfort_table(rows))
+        print()
+        print(
+            "CLS points lost to each scored metric (x100, mean over the drives; with Score they add to 100; "
+            "a multiplier takes what the product before it loses, so a drive scored 0 loses all to it):"
+        )
+        print(points_lost_table(rows))
+    if args.csv is not None:
+        print(f"\nEvery scenario's metrics: {args.csv}")
