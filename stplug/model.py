@@ -117,6 +117,9 @@ def _infer_dim(module: nn.Module, output: bool) -> int | None:
     return candidates[-1] if output else candidates[0]
 
 
+WRAPPER_PREFIXES = ("planner.", "adapter.", "trained.")  # the wrapper's own state-dict keys start so
+
+
 class STModel(nn.Module):
     """A planner plus the spatio-temporal adapter; see the module docstring."""
 
@@ -432,6 +435,17 @@ class STModel(nn.Module):
                 raise AttributeError(
                     f"neither the STModel nor its planner ({type(planner).__name__}) has an attribute {name!r}"
                 ) from None
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False) -> Any:
+        """torch's ``load_state_dict``, that also takes the planner's own checkpoint.
+
+        A state dict of the wrapper (keys under ``planner.``, ``adapter.``, ``trained.``) loads as torch loads it.
+        One with none of those prefixes is the planner's checkpoint, as a planner's own code loads it (nuPlan's
+        planner wrappers call ``planner.load_state_dict(checkpoint)`` on whatever they were given): it goes to the
+        frozen planner, and the adapter is left as it is."""
+        if state_dict and not any(k.startswith(WRAPPER_PREFIXES) for k in state_dict):
+            return self.planner.load_state_dict(state_dict, strict=strict, assign=assign)
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def load_planner_state_dict(self, state: Mapping[str, Tensor], strict: bool = True) -> Any:
         """Load a backbone checkpoint into the (frozen) planner; keys may carry a ``planner.`` prefix.

@@ -316,3 +316,28 @@ def test_an_empty_batch_gives_an_empty_result(use_streams: bool) -> None:
             model(torch.randn(1, 6, 4))
     assert out["trajectory"].shape == (0, 3, 5, 2) and out["score"].shape == (0, 3)
     assert model.pool.stream_ids == ["a"]
+
+
+def test_the_wrapped_model_loads_the_planners_own_checkpoint_and_its_own_state() -> None:
+    """nuPlan's planner wrappers call ``load_state_dict(checkpoint)`` on the model they are given: a planner
+    checkpoint loads into the frozen planner (the adapter untouched); the wrapper's own state dict loads as torch's."""
+    from stplug.toys import TINY, TOYS
+
+    toy = TOYS["pluto"]
+    torch.manual_seed(0)
+    model = stplug.attach(toy.build(TINY), toy.tap(TINY))
+    trained = toy.build(TINY)  # other planner weights of the same shapes
+    adapter_before = {k: v.clone() for k, v in model.adapter_state_dict().items()}
+    report = model.load_state_dict(trained.state_dict())
+    assert not report.missing_keys and not report.unexpected_keys
+    assert all(torch.equal(v, trained.state_dict()[k]) for k, v in model.planner.state_dict().items())
+    assert all(torch.equal(v, adapter_before[k]) for k, v in model.adapter_state_dict().items())
+    assert not any(p.requires_grad for p in model.planner.parameters())  # still frozen
+    whole = {k: v.clone() for k, v in model.state_dict().items()}
+    with torch.no_grad():
+        for p in model.adapter.parameters():
+            p.add_(1.0)
+    model.load_state_dict(whole)  # the wrapper's own keys: torch's behaviour
+    assert all(torch.equal(v, adapter_before[k]) for k, v in model.adapter_state_dict().items())
+    with pytest.raises(RuntimeError, match="Missing key"):
+        model.load_state_dict({"no_such.weight": torch.zeros(1)})

@@ -129,6 +129,8 @@ def main(argv: list[str] | None = None) -> None:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
     weights = args.weights or backbone.weights
+    if weights is None:
+        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
     logs = logs_for(
         args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs", backbone.log_duration
     )

@@ -159,6 +159,8 @@ def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
             f"backbone {backbone.name!r} cannot build past views in the present frame "
             f"(history={settings.history!r}); use history=replay or history=duplicate"
         )
+    if settings.weights is None and backbone.weights is None:
+        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
     weights = Path(settings.weights) if settings.weights else backbone.weights
     if not weights.is_file():
         raise ValueError(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
@@ -253,13 +255,13 @@ def finetune_adapter(
     )
     groups = (backbone.samples([log], offsets, 0, config.past_view) for log in seen)
     torch.manual_seed(settings.seed)
-    model = stplug.attach(backbone.load(weights), config=config).to(group.device)
+    model = backbone.attached(backbone.load(weights), config).to(group.device)
     if progress:
         model.print_trainable_parameters()
     # every rank builds its samples at once (the same ones: a rank trains on its share of each batch); a cache
     # file two ranks write is written whole by each (stplug.utils.write_file_atomic), with the same content
     samples = frozen_samples(backbone, model, groups)
-    loss = backbone.loss(model.planner, settings)
+    loss = backbone.fine_tuning_loss(model.planner, settings)
     result = stplug.finetune(
         model,
         samples,

@@ -129,6 +129,8 @@ def open_loop(
     ego's acceleration as 0 with ``hide_ego_acceleration``."""
     backbone = get_backbone(backbone_name)
     weights = weights or backbone.weights
+    if weights is None:
+        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
     seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
     hidden = (
@@ -137,10 +139,10 @@ def open_loop(
         else occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, True))
     )
     planner = backbone.load(weights)
-    loss = backbone.loss(
+    loss = backbone.fine_tuning_loss(
         planner, FinetuneSettings(backbone=backbone_name, speed_weight=0.0, clearance_weight=0.0, comfort_weight=0.0)
     )  # the imitation term alone
-    fresh = stplug.attach(planner)  # exactly the backbone at initialisation
+    fresh = backbone.attached(planner, stplug.STConfig())  # exactly the backbone at initialisation
     rows = [open_loop_row("backbone", fresh, _samples(backbone, fresh, seen), loss)]
     for folder in adapters:
         model = backbone.frozen_model(weights, folder)

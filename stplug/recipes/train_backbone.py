@@ -32,18 +32,36 @@ from .logs import logs_for, parse_seeds
 DEFAULT_BACKBONE = "pluto"
 
 
+def backbone_spec(text: str) -> str:
+    """--backbone: a registered backbone's name or ``package.module:attribute`` (checked by importing it)."""
+    try:
+        get_backbone(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
 def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backbone",
+        type=backbone_spec,
         default=DEFAULT_BACKBONE,
-        choices=backbone_names(),
-        help=f"the registered planner (default {DEFAULT_BACKBONE})",
+        metavar="NAME",
+        help=f"the planner: a registered backbone ({', '.join(backbone_names())}; default {DEFAULT_BACKBONE}) or "
+        "package.module:attribute naming a Backbone record",
     )
 
 
 def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentParser:
-    """The options of ``stplug train-backbone``, their defaults the backbone's own."""
+    """The options of ``stplug train-backbone``, their defaults the backbone's own (a ValueError naming the
+    phase-1 parts a backbone lacks)."""
     backbone = get_backbone(backbone_name)
+    missing = backbone.phase_one_missing()
+    if missing:
+        raise ValueError(
+            f"backbone {backbone.name!r} has no phase-1 training: its record lacks {', '.join(missing)} "
+            "(stplug train-backbone needs them; finetune, eval, ablate and openloop do not)"
+        )
     parser = argparse.ArgumentParser(
         prog="stplug train-backbone", description="phase-1 training of a backbone on expert logs"
     )
