@@ -70,7 +70,7 @@ def test_the_commands_drive_a_backbone_of_ones_own_in_worker_processes(user_pack
         [sys.executable, "-m", "stplug", "finetune", "--backbone", "my_planners:NOT_A_RECORD"],
         env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
-    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].endswith("found int")
+    assert bad.returncode == 2 and "found int (see stplug finetune --help)" in bad.stderr.strip().splitlines()[-1]
 
 
 def test_a_minimal_record_fine_tunes_with_the_registered_tap_and_the_default_loss(

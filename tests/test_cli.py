@@ -18,7 +18,7 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         main(argv)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err and "Traceback" not in "\n".join(err)
+    assert len(err) == 1 and "Traceback" not in err[0], err  # one line, never the usage block
     return err[-1]
 
 
@@ -76,7 +76,11 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["demo", "--eval-seeds", "3-1"], "the range '3-1' is empty"),
         (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
         (["demo", "--set", "epochs=0"], "invalid epochs=0"),
-        (["sim-eval", "--seeds", "-1"], "'-1' is not an integer >= 0"),
+        (["sim-eval", "--seeds", "-1"], "'-1' is not a seed or a range"),
+        (
+            ["train-backbone", "--backbone", "nope"],
+            "stplug train-backbone: error: argument --backbone: no backbone 'nope'",
+        ),
     ],
 )
 def test_bad_arguments_end_the_command_at_once(
@@ -116,7 +120,9 @@ def test_eval_writes_every_scenario_to_a_new_csv(tmp_path: Path, capsys: pytest.
     assert f"Every scenario's metrics: {path}" in printed
     before = path.read_bytes()
     line = fails(["eval", "--seeds", "0", "--csv", str(path)], capsys)  # an existing file is never replaced
-    assert line.endswith(f"--csv: {path} exists; choose another path so that nothing there is replaced")
+    assert line.endswith(
+        f"--csv: {path} exists; choose another path so that nothing there is replaced (see stplug eval --help)"
+    )
     assert path.read_bytes() == before
 
 

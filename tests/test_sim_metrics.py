@@ -11,7 +11,7 @@ from stplug.sim import maps
 from stplug.sim.agents import PARKED, STATIC, VEHICLE
 from stplug.sim.ego import EGO_LENGTH, EGO_WIDTH
 from stplug.sim.geometry import Polyline
-from stplug.sim.metrics import RolloutRecord, closed_loop_score, commonroad, nuplan
+from stplug.sim.metrics import RolloutRecord, closed_loop_score, commonroad_scores, nuplan
 from stplug.sim.state import AgentStates, EgoStates, centre_to_rear_axle
 
 ROAD = maps.straight_road(300.0, 2, 15.0)  # lane 0 centred on y = 0, lane 1 on y = -3.5, x in [0, 300]
@@ -215,9 +215,9 @@ def test_commonroad_dist_jerk_and_collision_counts() -> None:
     n = 30
     t = np.arange(n) * DT
     ego = ego_states(20 + 5 * t + 0.5 * 2.0 * t**2, np.zeros(n), v=5 + 2.0 * t)
-    assert commonroad.dist(ego) == pytest.approx(float(np.sum(ego.v[:-1]) * DT))
-    assert commonroad.jerk_cost(ego) == pytest.approx(0.0, abs=1e-9)  # constant acceleration
+    assert commonroad_scores.dist(ego) == pytest.approx(float(np.sum(ego.v[:-1]) * DT))
+    assert commonroad_scores.jerk_cost(ego) == pytest.approx(0.0, abs=1e-9)  # constant acceleration
     wall = agent_states(np.full(n, 40.0), np.zeros(n), 0.0, 0.0)
     side = agent_states(20 + 5 * t + 0.5 * 2.0 * t**2 - 1.0, np.full(n, 2.0), np.pi, 3.0)
-    fct, sct = commonroad.front_side_collisions(ego, np.concatenate([wall, side], 1), np.array([[4.7, 1.9]] * 2))
+    fct, sct = commonroad_scores.front_side_collisions(ego, np.concatenate([wall, side], 1), np.array([[4.7, 1.9]] * 2))
     assert (fct, sct) == (1, 1)

@@ -53,7 +53,7 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import command_line, positive_int, seeds_text
+from stplug.utils.arguments import CommandParser, command_line, positive_int, seeds_text
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments, perception_note
@@ -503,7 +503,7 @@ def _weights_sha(settings: FinetuneSettings) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stplug ablate", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser = CommandParser(prog="stplug ablate", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     parser.add_argument(
         "--grid",
         nargs="*",

@@ -9,7 +9,8 @@ import importlib
 import os
 import sys
 
-USAGE_ERROR = 2  # argparse's exit status for bad input
+from stplug.utils.arguments import USAGE_ERROR, CommandParser
+
 DEBUG_VARIABLE = "STPLUG_DEBUG"  # =1: tracebacks instead of one-line errors
 # What bad input raises (ConfigError, TapError and AdapterFileError are ValueErrors; a missing or foreign file an
 # OSError): one line. Anything else is a bug and keeps its traceback.
@@ -33,9 +34,7 @@ def info(_: list[str]) -> None:
 
 
 def info_parser() -> argparse.ArgumentParser:
-    return argparse.ArgumentParser(
-        prog="stplug info", description="the version, registered fusions, backbones and recipes"
-    )
+    return CommandParser(prog="stplug info", description="the version, registered fusions, backbones and recipes")
 
 
 # command -> (the module whose build_parser() and main(argv) it runs, what it does)
@@ -67,7 +66,7 @@ def command_parser(command: str) -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="stplug", description="historical-intention adapters for planners")
+    parser = CommandParser(prog="stplug", description="historical-intention adapters for planners")
     parser.add_argument(
         "command", choices=sorted(COMMANDS), help="; ".join(f"{k}: {v[1]}" for k, v in COMMANDS.items())
     )

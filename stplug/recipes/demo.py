@@ -36,7 +36,7 @@ from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplay
 from stplug.sim.perception import Perceiving
 from stplug.sim.report import Row, evaluate, markdown_table, points_lost_table, score_table, write_csv
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import command_line, existing_file, output_folder, seeds_text
+from stplug.utils.arguments import CommandParser, command_line, existing_file, output_folder, seeds_text
 
 from . import demo_commonroad
 from .backbone import Backbone, DrivenPlanner
@@ -122,7 +122,7 @@ def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stplug demo", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser = CommandParser(prog="stplug demo", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     parser.add_argument("--quick", action="store_true", help="3 scenario types, 1 seed each, 1 epoch (a smoke run)")
     add_arguments(parser, axes=False)
     parser.add_argument(
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     text = (
         f"# stplug demo\n\n`{command}`: {len(held_out)} held-out scenarios (seeds {eval_seeds[0]}..{eval_seeds[-1]} "
-        f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epochs "
+        f"per type), fine-tuned on {tuned.samples} samples from {tuned.logs} logs, {epochs} epoch{'' if epochs == 1 else 's'} "
         f"(adapter_no_history: the same with interval {NO_HISTORY_INTERVAL}, no past slot), "
         f"{time.perf_counter() - started:.0f} s; recipe {settings.recipe}."
         f"{perception_note(dropout, occlusion)}{hidden_note if hide else ''}\n\n"

@@ -152,7 +152,7 @@ def main(
         f"# stplug demo --backbone {backbone.name}\n\n`{command}`: the CommonRoad protocol, reactive, "
         f"{duration:g} s; {len(generated)} generated intersection scenes held out from training (seeds "
         f"{eval_seeds[0]}..{eval_seeds[-1]} of {', '.join(types)}); L-PGP fine-tuned on {tuned.samples} "
-        f"samples from {tuned.logs} logs, {epochs} epochs (the latent decoder retrained, no comfort term); "
+        f"samples from {tuned.logs} logs, {epochs} epoch{'' if epochs == 1 else 's'} (the latent decoder retrained, no comfort term); "
         f"{time.perf_counter() - started:.0f} s.\n\n"
         f"## Generated intersection scenes\n\n"
         f"{commonroad_table([r for r in rows if r.scenario in generated_names])}\n\n"

@@ -14,7 +14,15 @@ from stplug.adapter_files import AdapterFileError, read_adapter
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
 from stplug.sim.report import comfort_table, commonroad_table, markdown_table, points_lost_table, write_csv
-from stplug.utils.arguments import existing_file, existing_folder, new_file, positive_int, seeds_text, share
+from stplug.utils.arguments import (
+    CommandParser,
+    existing_file,
+    existing_folder,
+    new_file,
+    positive_int,
+    seeds_text,
+    share,
+)
 
 from .backbone import DrivenPlanner, get_backbone
 from .logs import logs_for, parse_seeds
@@ -80,7 +88,7 @@ def perception_note(rate: float | None, occlusion: bool = False, hide_ego_accele
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="stplug eval", description="the backbone (and an adapter) in closed loop next to the expert"
     )
     add_backbone_argument(parser)

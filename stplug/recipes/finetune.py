@@ -34,7 +34,7 @@ from stplug.sim.perception import occluded_logs, perception_at
 from stplug.training import distributed
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import write_file_atomic
-from stplug.utils.arguments import existing_file, non_negative_int, output_folder, positive_int
+from stplug.utils.arguments import CommandParser, existing_file, non_negative_int, output_folder, positive_int
 
 from .backbone import Backbone, get_backbone
 from .frozen_frames import with_past_frames
@@ -86,29 +86,38 @@ def add_arguments(parser: argparse.ArgumentParser, axes: bool = True) -> None:
 
 def add_axis_arguments(parser: argparse.ArgumentParser) -> None:
     """The paper's axes as options of their own (each also a --set key)."""
-    parser.add_argument("--fusion", default=None, help="how past slots join the present queries: sum or attention")
+    parser.add_argument(
+        "--fusion",
+        default=None,
+        help="how past slots join the present queries: sum or attention (default: the recipe's)",
+    )
     parser.add_argument(
         "--interval",
         type=positive_int,
         default=None,
-        help="frames between pool slots at 10 Hz (10: now and 1 s ago; >= window: no memory)",
+        help="frames between pool slots at 10 Hz (10: now and 1 s ago; >= window: no memory; default: the recipe's)",
     )
-    parser.add_argument("--window", type=positive_int, default=None, help="frames of history the pool spans")
-    parser.add_argument("--epochs", type=positive_int, default=None, help="fine-tuning epochs")
+    parser.add_argument(
+        "--window", type=positive_int, default=None, help="frames of history the pool spans (default: the recipe's)"
+    )
+    parser.add_argument("--epochs", type=positive_int, default=None, help="fine-tuning epochs (default: the recipe's)")
     parser.add_argument(
         "--comfort",
         choices=("off",) + COMFORT_CHOICES,
         default=None,
-        help="the comfort term: off, relative (LHPF's) or hinge, at weight 1 unless --set comfort_weight=W",
+        help="the comfort term: off, relative (LHPF's) or hinge, at weight 1 unless --set comfort_weight=W (default: the recipe's)",
     )
     parser.add_argument(
-        "--decoder-layers", type=positive_int, default=None, help="layers of the adapter's spatio-temporal decoder"
+        "--decoder-layers",
+        type=positive_int,
+        default=None,
+        help="layers of the adapter's spatio-temporal decoder (default: the recipe's)",
     )
     parser.add_argument(
         "--train-heads",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="also train copies of the backbone's output heads, as the paper does",
+        help="also train copies of the backbone's output heads, as the paper does (default: the recipe's)",
     )
 
 
@@ -281,7 +290,7 @@ def finetune_adapter(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stplug finetune", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser = CommandParser(prog="stplug finetune", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     add_arguments(parser)
     parser.add_argument(
         "--out",

@@ -35,7 +35,7 @@ from stplug.sim import SCENARIO_TYPES
 from stplug.sim.ego import PREVIEW_STEPS
 from stplug.sim.ego_view import hides_ego_acceleration
 from stplug.sim.perception import occluded_logs, perception_at
-from stplug.utils.arguments import existing_file, existing_folder, seeds_text
+from stplug.utils.arguments import CommandParser, existing_file, existing_folder, seeds_text
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments
@@ -160,7 +160,7 @@ def markdown(rows: Sequence[OpenLoopRow]) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stplug openloop", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser = CommandParser(prog="stplug openloop", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     add_backbone_argument(parser)
     parser.add_argument(
         "--weights", type=existing_file, default=None, help="the backbone's weight file (default: the shipped weights)"

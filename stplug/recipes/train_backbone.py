@@ -17,6 +17,7 @@ import torch
 
 from stplug.sim import SCENARIO_TYPES
 from stplug.utils.arguments import (
+    CommandParser,
     command_line,
     field_assignment,
     non_negative_int,
@@ -62,9 +63,7 @@ def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentPars
             f"backbone {backbone.name!r} has no phase-1 training: its record lacks {', '.join(missing)} "
             "(stplug train-backbone needs them; finetune, eval, ablate and openloop do not)"
         )
-    parser = argparse.ArgumentParser(
-        prog="stplug train-backbone", description="phase-1 training of a backbone on expert logs"
-    )
+    parser = CommandParser(prog="stplug train-backbone", description="phase-1 training of a backbone on expert logs")
     add_backbone_argument(parser)
     parser.add_argument(
         "--preset",
@@ -120,7 +119,7 @@ def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentPars
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(argv or [])
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = CommandParser(prog="stplug train-backbone", add_help=False)
     add_backbone_argument(pre)
     backbone = get_backbone(pre.parse_known_args(argv)[0].backbone)
     parser = build_parser(backbone.name)

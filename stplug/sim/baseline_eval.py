@@ -1,6 +1,6 @@
 """``stplug sim-eval``: the rule-based baselines in closed loop, tables per planner and per scenario type.
 
-    stplug sim-eval --seeds 0 1 2 --out report/sim
+    stplug sim-eval --seeds 0-2 --out report/sim
 
 Log replay (the expert's own log), nuPlan's IDM planner and the PDM-like expert, each
 non-reactive and reactive, on every scenario type (or --types ...). Logs are cached.
@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..utils import Progress, write_file_atomic
-from ..utils.arguments import command_line, existing_file, non_negative_int, positive_float
+from ..utils.arguments import CommandParser, command_line, existing_file, parse_seeds, positive_float, seeds_text
 from .expert import ExpertPlanner, IDMPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
@@ -25,7 +25,7 @@ DEFAULT_SEEDS = (0, 1)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stplug sim-eval", description=__doc__.splitlines()[0].split(": ", 1)[-1])
+    parser = CommandParser(prog="stplug sim-eval", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     parser.add_argument(
         "--types",
         nargs="+",
@@ -36,10 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--seeds",
-        nargs="+",
-        type=non_negative_int,
+        type=seeds_text,
         default=None,
-        help="per type (default 0 1; the CommonRoad protocol's generated intersections: 0-17)",
+        help="scenario seeds per type, e.g. 0-9 (default 0-1; the CommonRoad protocol's generated intersections: 0-17)",
     )
     parser.add_argument("--duration", type=positive_float, default=DURATION, help="seconds of closed loop (default 15)")
     parser.add_argument(
@@ -77,10 +76,14 @@ def main(argv: list[str] | None = None) -> None:
     elif args.protocol == "commonroad":  # the generated intersection set (the paper's 54 scenes by default)
         from .commonroad import COMMONROAD_PROTOCOL_DURATION, INTERSECTION_SEEDS, INTERSECTION_TYPES
 
-        jobs = [(t, s) for t in INTERSECTION_TYPES for s in (args.seeds or range(INTERSECTION_SEEDS))]
+        jobs = [
+            (t, s)
+            for t in INTERSECTION_TYPES
+            for s in (parse_seeds(args.seeds) if args.seeds else range(INTERSECTION_SEEDS))
+        ]
         logs = cached_logs(jobs, COMMONROAD_PROTOCOL_DURATION, workers=2)
     else:
-        jobs = [(t, s) for t in args.types for s in (args.seeds or DEFAULT_SEEDS)]
+        jobs = [(t, s) for t in args.types for s in (parse_seeds(args.seeds) if args.seeds else DEFAULT_SEEDS)]
         with Progress(len(jobs), "logs", enabled=True) as bar:
             for scenario_type, seed in jobs:
                 logs.append(cached_log(scenario_type, seed, args.duration))

@@ -63,6 +63,9 @@ LossFn = Callable[[Any, Any, Mapping[str, Any]], "Tensor | tuple[Tensor, dict[st
 
 @dataclass
 class FinetuneResult:
+    """What ``finetune`` returns: one dict of mean losses (and the learning rate) per epoch, and the newest
+    checkpoint folder written or resumed from (None without ``checkpoint_dir``)."""
+
     history: list[dict[str, float]] = field(default_factory=list)
     checkpoint: Path | None = None
 

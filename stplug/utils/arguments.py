@@ -14,7 +14,18 @@ import re
 import shlex
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
+
+USAGE_ERROR = 2  # argparse's exit status for bad input
+
+
+class CommandParser(argparse.ArgumentParser):
+    """An ArgumentParser whose bad input ends the command with one line on stderr and exit status 2, naming
+    ``--help`` instead of printing the whole usage block."""
+
+    def error(self, message: str) -> NoReturn:  # type: ignore[override]
+        self.exit(USAGE_ERROR, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
 
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
