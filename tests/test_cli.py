@@ -77,6 +77,12 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["demo", "--backbone", "pgp", "--files", "/nonexistent.xml"], "--files: /nonexistent.xml: no such file"),
         (["demo", "--set", "epochs=0"], "invalid epochs=0"),
         (["sim-eval", "--seeds", "-1"], "'-1' is not a seed or a range"),
+        (["sim-eval", "--duration", "1e9"], "--duration: '1e9' is not a duration in \\(0, 3600\\] s"),
+        (["eval", "--seeds", "0-100000"], "more than 100000 seeds; name fewer"),
+        (
+            ["train-backbone", "--out", __file__],
+            "--out: .* exists; choose another path so that nothing there is replaced",
+        ),
         (
             ["train-backbone", "--backbone", "nope"],
             "stplug train-backbone: error: argument --backbone: no backbone 'nope'",
@@ -155,6 +161,20 @@ def test_errors_after_parsing_are_one_line_unless_debugging(
 )
 def test_seed_lists(text: str, seeds: list[int]) -> None:
     assert parse_seeds(text) == seeds
+
+
+def test_a_long_seed_list_is_checked_in_one_pass() -> None:
+    assert parse_seeds("0-99999") == list(range(100_000))  # the largest list allowed
+    with pytest.raises(ValueError, match=r"seed\(s\) \[5, 99999\] appear more than once"):
+        parse_seeds("0-99996,5,99999,99999")
+
+
+def test_train_backbone_never_replaces_its_default_output(tmp_path, monkeypatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pluto_small.safetensors").write_bytes(b"precious")
+    line = fails(["train-backbone", "--epochs", "1"], capsys)
+    assert "pluto_small.safetensors exists; choose another path" in line
+    assert (tmp_path / "pluto_small.safetensors").read_bytes() == b"precious"
 
 
 @pytest.mark.parametrize("text", ["", "a", "-1", "1-", "1-2-3", "3-1", "1,1", "0-2,2", "1.5"])

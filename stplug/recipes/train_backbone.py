@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import torch
 
@@ -20,6 +19,7 @@ from stplug.utils.arguments import (
     CommandParser,
     command_line,
     field_assignment,
+    new_file,
     non_negative_int,
     positive_float,
     positive_int,
@@ -110,9 +110,10 @@ def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentPars
     parser.add_argument("--seed", type=non_negative_int, default=0, help="the training seed (default 0)")
     parser.add_argument(
         "--out",
-        type=Path,
-        default=Path(f"{backbone.name}_{backbone.default_preset}.safetensors"),
-        help=f"the weight file to write (default {backbone.name}_{backbone.default_preset}.safetensors)",
+        type=new_file,
+        default=None,
+        help=f"the new weight file to write, never an existing one (default {backbone.name}_{backbone.default_preset}"
+        ".safetensors)",
     )
     return parser
 
@@ -124,6 +125,11 @@ def main(argv: list[str] | None = None) -> None:
     backbone = get_backbone(pre.parse_known_args(argv)[0].backbone)
     parser = build_parser(backbone.name)
     args = parser.parse_args(argv)
+    if args.out is None:  # the default, checked as --out is: an existing file is never replaced
+        try:
+            args.out = new_file(f"{backbone.name}_{backbone.default_preset}.safetensors")
+        except argparse.ArgumentTypeError as err:
+            parser.error(f"argument --out: {err}")
     try:
         config = with_fields(backbone.presets[args.preset], args.set)
     except ValueError as error:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..utils import Progress, write_file_atomic
-from ..utils.arguments import CommandParser, command_line, existing_file, parse_seeds, positive_float, seeds_text
+from ..utils.arguments import CommandParser, command_line, duration_s, existing_file, parse_seeds, seeds_text
 from .expert import ExpertPlanner, IDMPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="scenario seeds per type, e.g. 0-9 (default 0-1; the CommonRoad protocol's generated intersections: 0-17)",
     )
-    parser.add_argument("--duration", type=positive_float, default=DURATION, help="seconds of closed loop (default 15)")
+    parser.add_argument("--duration", type=duration_s, default=DURATION, help="seconds of closed loop (default 15)")
     parser.add_argument(
         "--files",
         nargs="+",

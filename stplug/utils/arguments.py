@@ -27,6 +27,8 @@ class CommandParser(argparse.ArgumentParser):
         self.exit(USAGE_ERROR, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 
+MAX_SEEDS = 100_000  # seeds one list may name: more is a typo, not a run
+MAX_DURATION_S = 3600.0  # s of closed loop a command may be asked for (a scenario is 15 s)
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
 
@@ -46,8 +48,11 @@ def parse_seeds(text: str) -> list[int]:
         hi = int(match.group(2)) if match.group(2) is not None else lo
         if hi < lo:
             raise ValueError(f"seeds {text!r}: the range {part.strip()!r} is empty (it runs downwards); {expected}")
-        out += list(range(lo, hi + 1))
-    repeated = sorted({s for s in out if out.count(s) > 1})
+        if len(out) + hi - lo + 1 > MAX_SEEDS:
+            raise ValueError(f"seeds {text!r}: more than {MAX_SEEDS} seeds; name fewer")
+        out += range(lo, hi + 1)
+    seen: set[int] = set()
+    repeated = sorted({s for s in out if s in seen or seen.add(s)})  # one pass: linear in the seeds
     if repeated:
         raise ValueError(f"seeds {text!r}: seed(s) {repeated} appear more than once")
     return out
@@ -81,6 +86,7 @@ positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
 positive_float = _number(float, lambda v: v > 0, "a number > 0")
 non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
 share = _number(float, lambda v: 0 <= v < 1, "a share in [0, 1)")
+duration_s = _number(float, lambda v: 0 < v <= MAX_DURATION_S, f"a duration in (0, {MAX_DURATION_S:g}] s")
 
 
 def existing_file(text: str) -> Path:
