@@ -742,7 +742,15 @@ def load_adapter(planner: nn.Module, path: str | os.PathLike[str], check_fingerp
     adapter is trainable, like a freshly attached one.
     """
     saved = files.read_adapter(path)
-    model = attach(planner, saved.tap, saved.config)
+    made_for, this = saved.fingerprint.get("planner"), type(planner).__qualname__
+    if check_fingerprint and made_for and made_for != this:
+        raise files.AdapterFileError(
+            f"{saved.folder} was made for {made_for}, not {this}: load it onto the planner it was fine-tuned on"
+        )
+    try:
+        model = attach(planner, saved.tap, saved.config)
+    except TapError as err:
+        raise files.AdapterFileError(f"{saved.folder} does not fit this {this}: {err}") from err
     if check_fingerprint:
         found = files.fingerprint(model)
         diffs = files.fingerprint_differences(saved.fingerprint, found)

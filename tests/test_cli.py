@@ -285,3 +285,27 @@ def test_train_backbone_sets_a_config_field_of_the_preset(tmp_path: Path, capsys
         32,
     )  # the rest: tiny's
     assert planner.ref_encoder.point[0].in_features == 6
+
+
+def test_weights_and_adapters_are_verified_before_any_log_is_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A weight file of zeros, or an adapter made for another backbone, ends the command before any work."""
+    import torch
+    from safetensors.torch import save_file
+
+    import stplug
+    from stplug.recipes.backbone import get_backbone
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    zeros = tmp_path / "zeros.safetensors"
+    save_file({"x": torch.zeros(3)}, str(zeros))
+    for command in (["finetune", "--out", str(tmp_path / "out")], ["eval"], ["openloop"], ["ablate", "--quick"]):
+        line = fails([*command, "--weights", str(zeros)], capsys)
+        assert f"{zeros} holds no stplug Pluto weights" in line, line
+    pgp = get_backbone("pgp")
+    stplug.attach(pgp.load(pgp.weights)).save_adapter(tmp_path / "pgp-adapter")
+    for command in ("eval", "openloop"):
+        line = fails([command, "--backbone", "pluto", "--adapter", str(tmp_path / "pgp-adapter")], capsys)
+        assert "pgp-adapter was made for PGPPlanner, not PlutoPlanner" in line, line
+    assert not (tmp_path / "cache").exists()  # no log was written

@@ -73,12 +73,12 @@ def test_adapter_for_another_backbone_is_rejected(tmp_path: Path) -> None:
     ):
         stplug.load_adapter(bigger, tmp_path / "a")
     assert all(p.requires_grad for p in bigger.parameters())  # a failed load leaves the planner as it was
-    with pytest.raises(
-        stplug.AdapterFileError, match="planner: adapter made for 'PlutoShaped', this planner has 'PlanTFShaped'"
-    ):
+    with pytest.raises(stplug.AdapterFileError, match="was made for PlutoShaped, not PlanTFShaped"):
         stplug.load_adapter(TOYS["plantf"].build(TINY), tmp_path / "a")
-    with pytest.raises(stplug.TapError, match="'decoder' does not exist"):
+    with pytest.raises(stplug.AdapterFileError, match="was made for PlutoShaped, not "):
         stplug.load_adapter(TOYS["single"].build(TINY), tmp_path / "a")
+    unchecked = stplug.load_adapter(TOYS["pluto"].build(TINY), tmp_path / "a", check_fingerprint=False)
+    unchecked.unload()
     wider = TOYS["pluto"].build(ToySize(decoder_layers=2))
     with pytest.raises(stplug.AdapterFileError, match="module 'decoder'"):
         stplug.load_adapter(wider, tmp_path / "a")
@@ -357,3 +357,15 @@ def test_a_file_with_the_earlier_digest_scheme_on_the_same_weights_loads_without
             p.add_(0.01)
     with pytest.warns(stplug.PlannerWeightsWarning, match=rf"fine-tuned on \(sha256 {legacy[:12]}"):
         stplug.load_adapter(other, path)
+
+
+def test_an_adapter_for_another_planner_class_is_an_adapter_file_error_naming_both(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import stplug
+    from stplug.recipes.backbone import get_backbone
+
+    pgp, pluto = get_backbone("pgp"), get_backbone("pluto")
+    stplug.attach(pgp.load(pgp.weights)).save_adapter(tmp_path / "pgp")
+    planner = pluto.load(pluto.weights)
+    with pytest.raises(stplug.AdapterFileError, match="was made for PGPPlanner, not PlutoPlanner"):
+        stplug.load_adapter(planner, tmp_path / "pgp")
+    stplug.attach(planner)  # nothing was left attached to the planner

@@ -621,6 +621,11 @@ def main(argv: list[str] | None = None) -> None:
         occlusion,
         hide,
     )
+    try:
+        backbone_record, weights_file, _ = resolve(base)
+        backbone_record.check_files(weights_file)  # the weight file loads, before any log is written
+    except ValueError as err:
+        parser.error(str(err))
     sha = _weights_sha(base)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)

@@ -9,7 +9,8 @@ name (``--backbone``), importing the modules announced under the entry-point gro
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,16 @@ class Backbone:
         import stplug
 
         return stplug.load_adapter(planner, adapter)
+
+    def check_files(self, weights: Path, adapters: Sequence[Path] = ()) -> None:
+        """Load ``weights``, and every adapter folder of ``adapters`` onto them, now: a wrong or corrupt file is a
+        ValueError (AdapterFileError for an adapter) naming it before any work starts, not after the logs."""
+        import stplug
+
+        with warnings.catch_warnings():  # other frozen weights: warned where the adapter is driven
+            warnings.simplefilter("ignore", stplug.PlannerWeightsWarning)
+            for adapter in adapters or (None,):
+                self.frozen_model(weights, adapter)
 
     def attached(self, planner: Any, config: Any) -> Any:
         """``planner`` wrapped by a fresh adapter of ``config`` (with its tap, or the registered one)."""

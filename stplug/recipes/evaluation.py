@@ -139,6 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     weights = args.weights or backbone.weights
     if weights is None:
         raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
+    backbone.check_files(weights, [args.adapter] if args.adapter else [])  # before any log is written
     logs = logs_for(
         args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs", backbone.log_duration
     )

@@ -144,7 +144,8 @@ def settings_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) 
     """The FinetuneSettings of parsed arguments; a value or combination they reject ends the command (exit 2)."""
     try:
         settings = settings_from_args(args)
-        resolve(settings)
+        backbone, weights, _ = resolve(settings)
+        backbone.check_files(weights)  # the weight file loads, before any log is written
     except (ValueError, KeyError) as err:
         parser.error(str(err.args[0] if err.args else err))
     return settings

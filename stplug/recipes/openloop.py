@@ -131,6 +131,7 @@ def open_loop(
     weights = weights or backbone.weights
     if weights is None:
         raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
+    backbone.check_files(weights, adapters)  # before any log is written
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
     seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
     hidden = (
