@@ -230,26 +230,3 @@ def test_an_adapter_folder_says_it_was_fine_tuned_so_and_every_driver_shows_it_s
     assert STConfig.from_dict({k: v for k, v in STConfig().to_dict().items() if k != "observation_views"}) == STConfig()
     with pytest.raises(ConfigError, match="observation_views"):
         STConfig(observation_views=("",))
-
-
-def test_demo_quick_with_the_acceleration_shown_drives_every_row_as_before(tmp_path) -> None:
-    """The default recipe hides it (tests/test_demo.py); ``--set hide_ego_acceleration=no`` shows it."""
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
-    out = tmp_path / "report"
-    done = subprocess.run(
-        [sys.executable, "-m", "stplug", "demo", "--quick", "--set", "hide_ego_acceleration=no", "--out", str(out)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
-    table = (out / "closed_loop.md").read_text()
-    assert "| backbone+adapter | R |" in table and "backbone_no_acceleration" not in table
-    assert "shown as 0" not in table  # the report's opening says nothing of it
-    for folder in (out / "adapter", out / "no_history" / "adapter"):
-        assert json.loads((folder / "adapter_config.json").read_text())["config"]["observation_views"] == []

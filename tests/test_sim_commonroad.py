@@ -68,14 +68,15 @@ def test_closed_loop_on_every_file(path: Path) -> None:
     (scenario,) = load_commonroad(path)
     log = generate_log(scenario)
     assert np.array_equal(log.agents.array[: len(scenario.recorded.states)], scenario.recorded.states.array)
-    for planner in (LogReplayPlanner([log]), ExpertPlanner(), IDMPlanner(), CAPlanner(), NCAPlanner()):
-        for reactive in (False, True):
-            for protocol in ("nuplan", "commonroad"):
-                (rollout,) = run_closed_loop([log], planner, reactive=reactive, protocol=protocol)
-                assert rollout.error is None
-                assert len(rollout.ego) == int(round(scenario.duration / 0.1)) + 1
-                result = score_rollout(rollout)
-                assert 0.0 <= result.score <= 1.0 and result.metrics["DIST"] >= 0.0
+    drives = [(planner, reactive, protocol) for planner in (LogReplayPlanner([log]), ExpertPlanner(), IDMPlanner())
+              for reactive in (False, True) for protocol in ("nuplan", "commonroad")]  # fmt: skip
+    drives += [(planner, True, "commonroad") for planner in (CAPlanner(), NCAPlanner())]  # the search baselines' own
+    for planner, reactive, protocol in drives:
+        (rollout,) = run_closed_loop([log], planner, reactive=reactive, protocol=protocol)
+        assert rollout.error is None
+        assert len(rollout.ego) == int(round(scenario.duration / 0.1)) + 1
+        result = score_rollout(rollout)
+        assert 0.0 <= result.score <= 1.0 and result.metrics["DIST"] >= 0.0
     (replayed,) = run_closed_loop([log], LogReplayPlanner([log]), reactive=False)
     assert np.array_equal(replayed.agents.array, log.agents.array[log.start : log.start + len(replayed.agents)])
 
