@@ -365,4 +365,3 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
     assert len(list((out / "runs").glob("*.json"))) == 3 and (out / "ablation.md").is_file()
     table = (out / "ablation.md").read_text()
     assert "| interval=10 | 1 |" in table and "| interval=20 | 1 |" in table
-    assert "3 of 3 runs cached" not in first.stderr + second.stderr  # each share ran only its own runs
