@@ -161,6 +161,9 @@ class STModel(nn.Module):
         self._context: _Streams | _Replay | None = None
         self._staged: list[Frame] | None = None
         self.train(planner.training)
+        reference = next((p for p in planner.parameters() if p.is_floating_point()), None)
+        if reference is not None:  # the adapter computes in the planner's dtype, on its device
+            self.adapter.to(device=reference.device, dtype=reference.dtype)
 
     # ----------------------------------------------------------- nn.Module
     def train(self, mode: bool = True) -> "STModel":

@@ -341,3 +341,26 @@ def test_the_wrapped_model_loads_the_planners_own_checkpoint_and_its_own_state()
     assert all(torch.equal(v, adapter_before[k]) for k, v in model.adapter_state_dict().items())
     with pytest.raises(RuntimeError, match="Missing key"):
         model.load_state_dict({"no_such.weight": torch.zeros(1)})
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_the_adapter_takes_the_planners_dtype(dtype: torch.dtype) -> None:
+    """attach(planner.double()) or .bfloat16(): the adapter is built in that dtype, so calls and fine-tuning work
+    and the identity at init holds."""
+    from stplug.toys import TINY, TOYS, examples
+
+    toy = TOYS["pluto"]
+    torch.manual_seed(0)
+    planner = toy.build(TINY).to(dtype).eval()
+    model = stplug.attach(planner, toy.tap(TINY))
+    assert {p.dtype for p in model.adapter.parameters()} == {dtype}
+    import torch.utils._pytree as pytree
+
+    data = [
+        pytree.tree_map(lambda v: v.to(dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() else v, e)
+        for e in examples(toy, TINY, 8, seed=1)
+    ]
+    batch = torch.utils.data.default_collate(data)["inputs"]
+    with torch.no_grad():
+        assert max_abs_diff(model(batch), planner(batch)) == 0.0
+    stplug.finetune(model, data, epochs=1, batch_size=4, progress=False)

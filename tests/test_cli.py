@@ -309,3 +309,25 @@ def test_weights_and_adapters_are_verified_before_any_log_is_written(
         line = fails([command, "--backbone", "pluto", "--adapter", str(tmp_path / "pgp-adapter")], capsys)
         assert "pgp-adapter was made for PGPPlanner, not PlutoPlanner" in line, line
     assert not (tmp_path / "cache").exists()  # no log was written
+
+
+def test_every_output_folder_is_checked_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--out inside a file, a file as --out, or a folder of someone else's files end the command at once; an
+    earlier run's half-written files (a kill during a save) do not count as someone else's."""
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    (theirs / "notes.txt").write_text("precious")
+    for command in (["finetune"], ["ablate"], ["sim-eval"], ["demo"]):
+        assert "is a file, so no folder can be made inside it" in fails([*command, "--out", f"{afile}/sub"], capsys)
+        assert "exists and is not a folder" in fails([*command, "--out", str(afile)], capsys)
+        assert "holds files this command does not write (notes.txt)" in fails([*command, "--out", str(theirs)], capsys)
+    assert (theirs / "notes.txt").read_text() == "precious"
+    from stplug.utils.arguments import output_folder
+
+    killed = tmp_path / "killed"
+    killed.mkdir()
+    (killed / ".training.json.tmp-1234-abcd").write_text("half")
+    (killed / ".adapter.old-abcd").mkdir()
+    assert output_folder({"adapter", "training.json"})(str(killed)) == killed

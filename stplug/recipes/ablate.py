@@ -53,7 +53,7 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import CommandParser, command_line, positive_int, seeds_text
+from stplug.utils.arguments import CommandParser, command_line, output_folder, positive_int, seeds_text
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments, perception_note
@@ -67,6 +67,9 @@ from .workers import worker_pool
 FORMAT = 2  # of the run records; part of every run's key
 ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named by its fine-tuning key
 TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch
+# what ablate writes under --out: records, kept adapters, the tables and the paper's plots
+OUTPUT_NAMES = {"runs", ADAPTERS, "ablation.md", "ablation.csv", "score_vs_interval.png", "score_vs_epochs.png",
+                "fusion_comfort.png", "per_type_reactive.png"}  # fmt: skip
 AXES = ("recipe", *DATA_SETTINGS, *SETTINGS)  # what a --grid axis may name
 VALIDATION_SEEDS = "300-309"
 TEST_SEEDS = "0-9"
@@ -555,7 +558,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--out",
-        type=Path,
+        type=output_folder(OUTPUT_NAMES),
         default=Path("stplug-ablation"),
         help="folder for runs/, adapters/, ablation.md, ablation.csv and the plots (default stplug-ablation)",
     )

@@ -11,10 +11,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 from ..utils import Progress, write_file_atomic
-from ..utils.arguments import CommandParser, command_line, duration_s, existing_file, parse_seeds, seeds_text
+from ..utils.arguments import (
+    CommandParser,
+    command_line,
+    duration_s,
+    existing_file,
+    output_folder,
+    parse_seeds,
+    seeds_text,
+)
 from .expert import ExpertPlanner, IDMPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
 from .scenarios import DURATION, SCENARIO_TYPES
@@ -57,7 +64,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="nuplan (default): a tracker, CLS; commonroad: the ego placed on its plan, 20 s, "
         "failures brake, DIST / JERK / FCT / SCT, on --files or the generated intersections",
     )
-    parser.add_argument("--out", type=Path, default=None, help="folder for closed_loop.md and closed_loop.csv")
+    parser.add_argument(
+        "--out",
+        type=output_folder({"closed_loop.md", "closed_loop.csv"}),
+        default=None,
+        help="folder for closed_loop.md and closed_loop.csv",
+    )
     return parser
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import re
 import shlex
 from collections.abc import Callable, Sequence
@@ -114,14 +115,24 @@ def new_file(text: str) -> Path:
 
 
 def output_folder(allowed: set[str]) -> Callable[[str], Path]:
-    """A folder to write into: absent, empty, or holding only ``allowed`` names (an earlier run's output)."""
+    """A folder to write into: absent (its nearest existing parent a writable folder), empty, or holding only
+    ``allowed`` names (an earlier run's output) and the half-written files of an earlier run that was killed
+    while saving one of them (``.NAME.tmp-*``, ``.NAME.old-*``: stplug.utils.atomic, recovered on the next save)."""
+
+    def _own_leftover(name: str) -> bool:
+        return any(name.startswith((f".{own}.tmp-", f".{own}.old-")) for own in allowed)
 
     def convert(text: str) -> Path:
         path = Path(text)
         if path.exists() and not path.is_dir():
             raise argparse.ArgumentTypeError(f"{text} exists and is not a folder")
+        ancestor = next(p for p in (path.absolute(), *path.absolute().parents) if p.exists())
+        if not ancestor.is_dir():
+            raise argparse.ArgumentTypeError(f"{text}: {ancestor} is a file, so no folder can be made inside it")
+        if not os.access(ancestor, os.W_OK | os.X_OK):
+            raise argparse.ArgumentTypeError(f"{text}: {ancestor} cannot be written to")
         if path.is_dir():
-            foreign = sorted(p.name for p in path.iterdir() if p.name not in allowed)
+            foreign = sorted(p.name for p in path.iterdir() if p.name not in allowed and not _own_leftover(p.name))
             if foreign:
                 raise argparse.ArgumentTypeError(
                     f"{text} holds files this command does not write ({', '.join(foreign[:5])}); "
