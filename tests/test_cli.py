@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -331,3 +334,47 @@ def test_every_output_folder_is_checked_before_any_work(tmp_path: Path, capsys: 
     (killed / ".training.json.tmp-1234-abcd").write_text("half")
     (killed / ".adapter.old-abcd").mkdir()
     assert output_folder({"adapter", "training.json"})(str(killed)) == killed
+
+
+WORKER_PARENT = """
+import os, time
+from stplug.recipes.workers import worker_pool
+
+
+def pid_after(seconds):
+    time.sleep(seconds)
+    return os.getpid()
+
+
+if __name__ == "__main__":
+    pool = worker_pool(2)
+    pids = [job.result() for job in [pool.submit(pid_after, 0.5) for _ in range(4)]]
+    print(" ".join(map(str, sorted(set(pids)))), flush=True)
+    time.sleep(600)
+"""
+
+
+def test_worker_processes_die_with_a_killed_parent(tmp_path: Path) -> None:
+    """kill -9 of a driver's process (no clean-up runs) leaves no worker behind."""
+    import signal
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(WORKER_PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    workers = [int(pid) for pid in parent.stdout.readline().split()]  # type: ignore[union-attr]
+    assert workers
+    parent.send_signal(signal.SIGKILL)
+    parent.wait(timeout=60)
+    deadline = time.monotonic() + 60  # a bound on the wait, not a timing: the watch looks every second
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return Path(f"/proc/{pid}/status").is_file() and "zombie" not in Path(f"/proc/{pid}/status").read_text()
+
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(pid) for pid in workers)

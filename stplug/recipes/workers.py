@@ -10,21 +10,43 @@ eval --workers``).
 from __future__ import annotations
 
 import multiprocessing
+import os
+import threading
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+PARENT_CHECK_S = 1.0  # s between a worker's looks at whether the process that started it is still alive
 
-def one_torch_thread() -> None:
-    """A worker's initializer: torch computes on one thread."""
+
+def _exit_with(parent: int) -> None:
+    """Watch ``parent`` from a daemon thread: when it is gone (killed, even by SIGKILL, which runs no clean-up),
+    this worker ends at once instead of waiting forever for work that will never come."""
+    while True:
+        time.sleep(PARENT_CHECK_S)
+        if os.getppid() != parent:
+            os._exit(1)
+
+
+def one_torch_thread(parent: int | None = None) -> None:
+    """A worker's initializer: torch computes on one thread, and the worker dies with ``parent``."""
     import torch
 
     torch.set_num_threads(1)
+    if parent is not None:
+        threading.Thread(target=_exit_with, args=(parent,), daemon=True, name="stplug-parent-watch").start()
 
 
 def worker_pool(workers: int) -> ProcessPoolExecutor:
-    """``workers`` spawned processes (no fork of a process that holds torch threads), one torch thread each."""
-    return ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=one_torch_thread)
+    """``workers`` spawned processes (no fork of a process that holds torch threads), one torch thread each, each
+    ending when this process does."""
+    return ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=one_torch_thread,
+        initargs=(os.getpid(),),
+    )
 
 
 def evaluate_in_workers(
