@@ -78,6 +78,11 @@ class PoolEvictionWarning(UserWarning):
     """More streams than ``max_streams`` were open: the least recently used ones were forgotten."""
 
 
+class PoolTimingWarning(UserWarning):
+    """A timed stream was called faster than every dt / 2: each call replaced the frame before it, so no frame
+    lives long enough to fill a past slot."""
+
+
 class IntentionPool:
     """Ring buffers of past frames, one per stream id.
 
@@ -97,6 +102,7 @@ class IntentionPool:
         self.evicted = 0  # streams forgotten so far because of max_streams
         self._streams: OrderedDict[StreamId, deque[Frame | None]] = OrderedDict()
         self._times: dict[StreamId, deque[float]] = {}  # timed streams only: one time (s) per frame
+        self._warned_timing = False
 
     def __contains__(self, stream: StreamId) -> bool:
         return stream in self._streams
@@ -208,6 +214,15 @@ class IntentionPool:
                     "(end the stream with end_streams to start it again)"
                 )
             if stamps and abs(now - stamps[-1]) <= dt / 2 + TIME_TOLERANCE:
+                if abs(now - stamps[-1]) > TIME_TOLERANCE and not self._warned_timing:  # not a repeated call
+                    self._warned_timing = True
+                    warnings.warn(
+                        f"stream {stream!r} was called {now - stamps[-1]:.3g} s after its last frame, within dt / 2 "
+                        f"= {dt / 2:g} s: each such call replaces the frame before it, so past slots stay empty; "
+                        "call every dt (STConfig.dt) or set STConfig.dt to your planning period",
+                        PoolTimingWarning,
+                        stacklevel=3,
+                    )
                 buffer.pop()
                 stamps.pop()
             buffer.append(frame)

@@ -134,3 +134,22 @@ def test_max_streams_is_validated() -> None:
     with pytest.raises(stplug.ConfigError, match="max_streams"):
         stplug.STConfig(max_streams=0)
     assert stplug.STConfig(max_streams=None).max_streams is None
+
+
+def test_timed_calls_faster_than_half_a_step_warn_once() -> None:
+    """At 20 Hz with dt 0.1 s every call replaces the frame before it: past slots would stay empty without a word."""
+    import warnings
+
+    from stplug.pool import IntentionPool, PoolTimingWarning
+
+    pool = IntentionPool(span=10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pool.push(["a"], [1], times=[0.0], dt=0.1)
+        pool.push(["a"], [2], times=[0.0], dt=0.1)  # a repeated call at the same time: no warning
+        pool.push(["a"], [3], times=[0.1], dt=0.1)  # one step on: kept beside the first
+    with pytest.warns(PoolTimingWarning, match="called 0.05 s after its last frame"):
+        pool.push(["a"], [4], times=[0.15], dt=0.1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pool.push(["a"], [5], times=[0.2], dt=0.1)  # once per pool
