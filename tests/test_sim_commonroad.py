@@ -228,3 +228,19 @@ def test_goal_reached_is_reported_for_commonroad_goals_only() -> None:
     generated = generate_log(make_scenario("changing_lane", 0, duration=1.0))
     (plain,) = run_closed_loop([generated], LogReplayPlanner([generated]), reactive=False)
     assert "goal_reached" not in score_rollout(plain).metrics  # no CommonRoad goal: the metric does not apply
+
+
+@needs_files
+def test_points_given_in_3d_are_read_in_the_plane(tmp_path: Path) -> None:
+    """commonroad-io's reader fails on points with a z coordinate; the planar world drops it and reads the rest."""
+    import re
+
+    source = FOLDER / "FRA_Anglet-1_1_T-1.xml"
+    lifted = tmp_path / source.name
+    lifted.write_text(re.sub(r"(<y>[^<]*</y>)", r"\1<z>0.5</z>", source.read_text()))
+    assert "<z>" in lifted.read_text()
+    (flat,), (read,) = load_commonroad(source), load_commonroad(lifted)
+    assert np.array_equal(read.recorded.states.array, flat.recorded.states.array)
+    assert sorted(read.roadmap.lanes) == sorted(flat.roadmap.lanes)
+    lanes = flat.roadmap.lanes
+    assert all(np.array_equal(read.roadmap.lanes[k].centerline.points, lanes[k].centerline.points) for k in lanes)

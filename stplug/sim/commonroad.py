@@ -47,6 +47,8 @@ import io
 import logging
 import math
 import os
+import re
+import tempfile
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -154,12 +156,21 @@ def _quiet() -> Iterator[None]:
             logging.disable(logging.NOTSET)
 
 
+Z_COORDINATE = re.compile(rb"\s*<z>[^<]*</z>")  # a point's height: the world is planar, so it is dropped
+
+
 def _open(path: Path) -> tuple[Any, Any]:
+    """The scenario and planning problems of a CommonRoad file; points given in 3-D are read in the plane."""
     if not path.is_file():
         raise CommonRoadError(f"{path}: no such CommonRoad file")
     reader = _reader()
+    data = path.read_bytes()
     try:
-        with _quiet():
+        with _quiet(), tempfile.TemporaryDirectory() as folder:
+            if Z_COORDINATE.search(data):
+                planar = Path(folder) / path.name
+                planar.write_bytes(Z_COORDINATE.sub(b"", data))
+                return reader(str(planar)).open()
             return reader(str(path)).open()
     except Exception as err:  # noqa: BLE001 - any parse failure is the file's fault
         raise CommonRoadError(f"{path}: commonroad-io cannot read it ({type(err).__name__}: {err})") from err
