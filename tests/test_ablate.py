@@ -365,3 +365,58 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
     assert len(list((out / "runs").glob("*.json"))) == 3 and (out / "ablation.md").is_file()
     table = (out / "ablation.md").read_text()
     assert "| interval=10 | 1 |" in table and "| interval=20 | 1 |" in table
+
+
+@pytest.mark.parametrize("damage", ["truncated", "another run's record", "not a record"])
+def test_a_broken_run_record_is_named_and_recomputed(
+    damage: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import stplug.recipes.ablate as ablate
+
+    evaluation = EvalSet(("following_lane_with_lead",), (300,))
+    runs = [Run(FinetuneSettings(seed=seed), evaluation, ("following_lane_with_lead",), "sha") for seed in (0, 1)]
+    folder = tmp_path / "runs"
+    folder.mkdir()
+    for run in runs:
+        record = {"key": run.key(), "kind": "adapter", "seed": run.settings.seed, "scores": {"NR": {}, "R": {}}}
+        (folder / f"{run.key()}.json").write_text(json.dumps(record))
+    victim = folder / f"{runs[0].key()}.json"
+    text = victim.read_text()
+    victim.write_text(
+        {"truncated": text[: len(text) // 2], "another run's record": (folder / f"{runs[1].key()}.json").read_text(),
+         "not a record": "[1, 2]"}[damage]
+    )  # fmt: skip
+    redone: list[Run] = []
+
+    def execute(run: Run, folder: Path, *_: object) -> Path:
+        redone.append(run)
+        path = folder / f"{run.key()}.json"
+        path.write_text(json.dumps({"key": run.key(), "kind": "adapter", "scores": {"NR": {}, "R": {}}}))
+        return path
+
+    monkeypatch.setattr(ablate, "execute", execute)
+    monkeypatch.setattr(ablate, "worker_pool", lambda workers: _InlinePool())
+    records = ablate.run_all(runs, folder, "test", 1, tmp_path / "adapters")
+    assert redone == [runs[0]] and [r["key"] for r in records] == [r.key() for r in runs]
+    err = [line for line in capsys.readouterr().err.splitlines() if "was broken" in line]
+    assert len(err) == 1 and str(victim) in err[0] and "recomputing it" in err[0]
+    history = tmp_path / "training.json"
+    history.write_text("[{")
+    assert ablate.read_record(history) is None  # a kept adapter's broken history: fine-tuned again
+
+
+class _InlinePool:
+    """A stand-in for the worker pool that runs each job at once in this process."""
+
+    def __enter__(self) -> "_InlinePool":
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        return None
+
+    def submit(self, fn, *args):  # type: ignore[no-untyped-def]
+        from concurrent.futures import Future
+
+        future: Future = Future()
+        future.set_result(fn(*args))
+        return future

@@ -527,3 +527,42 @@ def test_the_reference_line_encoding_is_a_config_field_kept_in_the_weight_file(t
     state = load_file(tmp_path / "relative.safetensors")  # type: ignore[operator]
     with pytest.raises(RuntimeError, match="ref_encoder.point.0.weight"):
         PlutoPlanner(TINY).load_state_dict(state)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bit rot", "another shard's values", "fewer rows", "no metadata"])
+def test_a_damaged_encoder_cache_shard_is_named_and_recomputed(
+    damage: str, samples: list, tmp_path: object, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Every shard carries its key, row count, a digest of its inputs and a checksum: one that does not match is
+    never used, but recomputed with one line naming it; the samples get exactly the encodings of a clean cache."""
+    from safetensors.torch import load as load_bytes
+    from safetensors.torch import save as save_bytes
+    from stplug.backbones.pluto.encoder_cache import with_encodings
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path))
+    torch.manual_seed(0)
+    planner = PlutoPlanner(TINY).eval()
+    clean = with_encodings(planner, samples)
+    (folder,) = (tmp_path / "encodings").iterdir()  # type: ignore[operator]
+    shard = folder / "inputs-00000.safetensors"
+    data = shard.read_bytes()
+    tensors = load_bytes(data)
+    if damage == "truncated":
+        shard.write_bytes(data[: len(data) // 2])
+    elif damage == "bit rot":
+        flipped = bytearray(data)
+        flipped[-5] ^= 0xFF
+        shard.write_bytes(bytes(flipped))
+    elif damage == "another shard's values":
+        shard.write_bytes((folder / "past-10-00000.safetensors").read_bytes())
+    elif damage == "fewer rows":
+        shard.write_bytes(save_bytes({k: v[:5].contiguous() for k, v in tensors.items()}))
+    else:
+        shard.write_bytes(save_bytes(tensors))
+    capsys.readouterr()
+    again = with_encodings(planner, samples)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(shard) in err[0] and "recomputing it" in err[0], err
+    assert all(torch.equal(a["inputs"]["encoding"], b["inputs"]["encoding"]) for a, b in zip(again, clean))
+    with_encodings(planner, samples)  # rewritten whole: read back without a word
+    assert capsys.readouterr().err == ""

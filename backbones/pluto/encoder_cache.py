@@ -2,7 +2,9 @@
 
 With the backbone frozen, its scene encoding of a sample never changes, so it is
 computed once and kept (in memory, and as safetensors shards under the cache
-directory, keyed by the weights' and the samples' fingerprints); the model then
+directory, keyed by the weights' and the samples' fingerprints, each shard carrying its key, row count, a digest
+of the inputs it encodes and a checksum, all checked on every read: a shard that does not match is recomputed,
+with one line on stderr naming it); the model then
 skips its encoder for batches that carry it (PlutoPlanner.forward). Past frames
 used for history by replay get their encodings too (stplug.recipes.frozen_frames
 then computes their planning frames once).
@@ -11,11 +13,12 @@ then computes their planning frames once).
 from __future__ import annotations
 
 import hashlib
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-from safetensors.torch import load as load_bytes
+from safetensors import safe_open
 from safetensors.torch import save as save_bytes
 from torch.utils.data import default_collate
 
@@ -26,6 +29,7 @@ from .model import PlutoPlanner
 
 ENCODE_BATCH = 64
 SHARD = 512  # samples per cache file
+SHARD_FORMAT = "1"  # of a shard's metadata: what it was computed from, checked on every read
 
 
 def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) -> str:
@@ -56,6 +60,51 @@ def _encode(planner: PlutoPlanner, inputs: list[Mapping[str, torch.Tensor]]) -> 
     return out
 
 
+def _inputs_digest(inputs: Sequence[Mapping[str, torch.Tensor]]) -> str:
+    """A digest of exactly what a shard encodes: every row's input tensors, in order."""
+    h = hashlib.sha256()
+    for row in inputs:
+        for key in sorted(row):
+            h.update(key.encode())
+            h.update(row[key].numpy().tobytes())
+    return h.hexdigest()
+
+
+def _tensors_digest(encoding: torch.Tensor, mask: torch.Tensor) -> str:
+    return hashlib.sha256(encoding.numpy().tobytes() + mask.numpy().tobytes()).hexdigest()
+
+
+def _write_shard(file: Any, key: str, inputs_digest: str, chunk: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+    encoding = torch.stack([e for e, _ in chunk]).contiguous()
+    mask = torch.stack([m for _, m in chunk]).contiguous()
+    metadata = {"format": SHARD_FORMAT, "key": key, "rows": str(len(chunk)), "inputs": inputs_digest,
+                "sha256": _tensors_digest(encoding, mask)}  # fmt: skip
+    write_file_atomic(file, save_bytes({"encoding": encoding, "mask": mask}, metadata=metadata))
+
+
+def _read_shard(file: Any, key: str, inputs_digest: str, rows: int) -> list[tuple[torch.Tensor, torch.Tensor]] | None:
+    """The shard's rows, or None (with one line on stderr naming the file and why) when it is not exactly what
+    these rows of these samples encode: unreadable, another key, row count or inputs, or a wrong checksum."""
+    try:
+        with safe_open(str(file), framework="pt") as reader:
+            metadata = reader.metadata() or {}
+            encoding, mask = reader.get_tensor("encoding"), reader.get_tensor("mask")
+    except Exception as err:  # noqa: BLE001 - any unreadable shard is recomputed
+        problem = f"unreadable ({type(err).__name__})"
+    else:
+        expected = {"format": SHARD_FORMAT, "key": key, "rows": str(rows), "inputs": inputs_digest}
+        wrong = [name for name, value in expected.items() if metadata.get(name) != value]
+        if (
+            not wrong
+            and len(encoding) == len(mask) == rows
+            and metadata.get("sha256") == _tensors_digest(encoding, mask)
+        ):
+            return list(zip(encoding, mask))
+        problem = f"its {', '.join(wrong)} do not match" if wrong else "its checksum or rows do not match"
+    print(f"stplug: encoder cache file {file} was broken ({problem}); recomputing it", file=sys.stderr)
+    return None
+
+
 def _set_past(sample: dict[str, Any], offset: int, inputs: Any) -> None:
     """Replace one past frame of a sample (a shallow copy: the caller's samples are not changed)."""
     sample["past"] = {**sample["past"], offset: inputs}
@@ -67,7 +116,8 @@ def with_encodings(
     """Samples whose inputs (and past inputs) carry the frozen encoder's output."""
     if planner.training:
         raise RuntimeError("encodings are cached from the frozen planner in eval mode; call planner.eval() first")
-    folder = cache_dir("encodings", _fingerprint(planner, samples)) if use_disk else None
+    key = _fingerprint(planner, samples)
+    folder = cache_dir("encodings", key) if use_disk else None
     keys = [("inputs", None)] + [("past", o) for o in sorted({o for s in samples for o in s.get("past", {})})]
     result = [dict(s) for s in samples]
     for field, offset in keys:
@@ -77,22 +127,16 @@ def with_encodings(
         for start in range(0, len(have), SHARD):
             rows = have[start : start + SHARD]
             file = folder / f"{name}-{start // SHARD:05d}.safetensors" if folder is not None else None
-            if file is not None and file.is_file():
-                shard = load_bytes(file.read_bytes())
-                encoded += list(zip(shard["encoding"], shard["mask"]))
-                continue
             inputs = [samples[i]["inputs"] if offset is None else samples[i]["past"][offset] for i in rows]
+            digest = _inputs_digest(inputs) if file is not None else ""
+            if file is not None and file.is_file():
+                cached = _read_shard(file, key, digest, len(rows))
+                if cached is not None:
+                    encoded += cached
+                    continue
             chunk = _encode(planner, inputs)
             if file is not None:
-                write_file_atomic(
-                    file,
-                    save_bytes(
-                        {
-                            "encoding": torch.stack([e for e, _ in chunk]).contiguous(),
-                            "mask": torch.stack([m for _, m in chunk]).contiguous(),
-                        }
-                    ),
-                )
+                _write_shard(file, key, digest, chunk)
             encoded += chunk
         for i, (enc, mask) in zip(have, encoded):
             if offset is None:

@@ -253,14 +253,36 @@ def kept_fine_tuning(
     ``kept`` (its adapter/ and training.json) when an earlier run fine-tuned the same, else fine-tuned now and
     kept there (the folder appears whole or not at all: stplug.utils.atomic_folder; the per-epoch checkpoints
     are not kept). ``backbone`` and ``weights``: the run's, as ``resolve(run.settings)`` gives them."""
-    if (kept / TRAINING_RECORD).is_file():
-        history = json.loads((kept / TRAINING_RECORD).read_text())
+    history = read_record(kept / TRAINING_RECORD)
+    if isinstance(history, list):
         return backbone.frozen_model(weights, kept / "adapter"), history, True
     with atomic_folder(kept, allowed={"adapter", TRAINING_RECORD}) as scratch:
         done = finetune_adapter(run.settings, scratch, run.train_types, progress=False)
         if (scratch / "checkpoints").is_dir():
             shutil.rmtree(scratch / "checkpoints")
     return done.model, done.result.history, False
+
+
+def read_record(path: Path, key: str | None = None, report: bool = True) -> Any:
+    """The JSON record at ``path`` (a run's, or a kept adapter's training history), or None when there is none;
+    a broken one (unreadable, not JSON, another run's key) is reported in one line naming the file and is then
+    recomputed (the next write replaces it atomically)."""
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        problem = f"not a readable JSON record ({type(err).__name__})"
+    else:
+        if key is None:
+            return record
+        if isinstance(record, dict) and record.get("key") == key and isinstance(record.get("scores"), dict):
+            return record
+        found = record.get("key") if isinstance(record, dict) else type(record).__name__
+        problem = f"it holds run {found!r}, not {key!r}"
+    if report:
+        print(f"stplug ablate: {path} was broken ({problem}); recomputing it", file=sys.stderr)
+    return None
 
 
 def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
@@ -271,7 +293,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
     from stplug.sim.report import evaluate
 
     path = folder / f"{run.key()}.json"
-    if path.is_file():
+    if read_record(path, run.key(), report=False) is not None:  # run_all has said which records were broken
         return path
     started = time.perf_counter()
     logs = cached_logs(run.evaluation.jobs(), run.evaluation.duration)
@@ -329,7 +351,7 @@ def run_all(
     adapters kept in and reused from ``adapters``: see execute). With ``shard`` (K, N), N > 1, only the missing
     runs of share K (in_shard) are computed; None when records of other shares are still missing."""
     folder.mkdir(parents=True, exist_ok=True)
-    missing = [r for r in runs if not (folder / f"{r.key()}.json").is_file()]
+    missing = [r for r in runs if read_record(folder / f"{r.key()}.json", r.key()) is None]
     todo = [r for r in missing if in_shard(r, shard)]
     share = f" (shard {shard[0]}/{shard[1]}: {len(todo)} of the {len(missing)} missing)" if shard[1] > 1 else ""
     print(
@@ -343,9 +365,10 @@ def run_all(
             for n, future in enumerate(as_completed(futures), 1):
                 future.result()  # a failed run raises here, naming itself in its traceback
                 print(f"run {n}/{len(todo)} done", file=sys.stderr)
-    if any(not (folder / f"{r.key()}.json").is_file() for r in runs):
+    records = [read_record(folder / f"{r.key()}.json", r.key()) for r in runs]
+    if any(record is None for record in records):
         return None  # other shards' runs: tabulated by the call that finds every record
-    return [json.loads((folder / f"{r.key()}.json").read_text()) for r in runs]
+    return records
 
 
 # --------------------------------------------------------------------------------------- tables
