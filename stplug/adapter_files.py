@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -261,13 +262,36 @@ def read_adapter_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     return data
 
 
+SAVE_WAIT_S = 5.0  # s a reader waits for another process's save of the same folder to finish
+SAVE_POLL_S = 0.02  # s between its tries
+
+
+def _save_in_progress(folder: Path) -> bool:
+    """Whether a save of ``folder`` is under way (its swap's temporary or old folder beside it)."""
+    prefixes = (f".{folder.name}.tmp-", f".{folder.name}.old-")
+    return folder.parent.is_dir() and any(p.name.startswith(prefixes) for p in folder.parent.iterdir())
+
+
 def read_adapter(path: str | os.PathLike[str]) -> SavedAdapter:
     """Read and verify an adapter folder (config fields, weights' SHA-256, readable safetensors).
 
     Raises AdapterFileError naming the file for a missing or corrupt folder;
-    ``stplug.load_adapter`` attaches what it returns to a planner.
+    ``stplug.load_adapter`` attaches what it returns to a planner. A reader that meets another process's save
+    of the same folder (between its two renames the folder is absent, and a read may see the old config beside
+    the new weights) tries again until the save is done, up to SAVE_WAIT_S: it sees the old folder or the new one,
+    whole, never a half.
     """
-    folder = Path(path)
+    deadline = time.monotonic() + SAVE_WAIT_S
+    while True:
+        try:
+            return _read_adapter_once(Path(path))
+        except AdapterFileError:
+            if not _save_in_progress(Path(path)) or time.monotonic() > deadline:
+                raise
+            time.sleep(SAVE_POLL_S)
+
+
+def _read_adapter_once(folder: Path) -> SavedAdapter:
     data = read_adapter_config(folder)
     weights_file = folder / WEIGHTS_NAME
     if not weights_file.is_file():

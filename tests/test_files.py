@@ -369,3 +369,46 @@ def test_an_adapter_for_another_planner_class_is_an_adapter_file_error_naming_bo
     with pytest.raises(stplug.AdapterFileError, match="was made for PGPPlanner, not PlutoPlanner"):
         stplug.load_adapter(planner, tmp_path / "pgp")
     stplug.attach(planner)  # nothing was left attached to the planner
+
+
+READER = """
+import sys, warnings
+import stplug
+from stplug.toys import TINY, TOYS
+
+warnings.simplefilter("ignore")
+toy = TOYS["pluto"]
+planner = toy.build(TINY)
+failures = 0
+for _ in range(int(sys.argv[2])):
+    try:
+        stplug.load_adapter(planner, sys.argv[1]).unload()
+    except Exception as err:
+        failures += 1
+        print(type(err).__name__, err, file=sys.stderr)
+print(failures)
+"""
+
+
+def test_a_reader_sees_the_old_or_the_new_folder_whole_while_another_process_saves(tmp_path: Path) -> None:
+    """One process saves an adapter over and over while another loads it: every load succeeds."""
+    import subprocess
+    import sys
+
+    torch.manual_seed(0)
+    toy = TOYS["pluto"]
+    model = stplug.attach(toy.build(TINY), toy.tap(TINY))
+    folder = model.save_adapter(tmp_path / "adapter")
+    script = tmp_path / "reader.py"
+    script.write_text(READER)
+    reader = subprocess.Popen([sys.executable, str(script), str(folder), "300"], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)  # fmt: skip
+    saves = 0
+    while reader.poll() is None:
+        with torch.no_grad():
+            next(iter(model.adapter.parameters())).add_(1e-3)
+        model.save_adapter(folder)
+        saves += 1
+    out, err = reader.communicate()
+    assert saves > 10, "the saves did not overlap the reads"
+    assert out.strip() == "0", err[-2000:]

@@ -56,6 +56,7 @@ def _token_parts(name: str, prefix: str) -> tuple[int | None, str]:
 
 def recover_folder(path: str | os.PathLike[str]) -> list[str]:
     """Finish or roll back a folder swap that a killed process left half done; remove stale temporaries.
+    A swap that a running process is in the middle of is left to it.
 
     A swap renames ``path`` to ``.NAME.old-T`` and then ``.NAME.tmp-PID-T`` to ``path``. Found
     with ``path`` missing: a complete ``tmp`` of the same token is moved into place (the swap is
@@ -70,13 +71,17 @@ def recover_folder(path: str | os.PathLike[str]) -> list[str]:
     tmp_prefix, old_prefix = f".{path.name}.tmp-", f".{path.name}.old-"
     temporaries = {}
     olds = []
+    live: set[str] = set()  # tokens of swaps another running process is in the middle of: not ours to touch
     for entry in parent.iterdir():
         if entry.name.startswith(tmp_prefix):
             pid, token = _token_parts(entry.name, tmp_prefix)
             if pid is None or not _pid_alive(pid) or pid == os.getpid():
                 temporaries[token] = entry
+            else:
+                live.add(token)
         elif entry.name.startswith(old_prefix):
             olds.append(entry)
+    olds = [old for old in olds if old.name[len(old_prefix) :] not in live]
     if not path.exists() and olds:
         newest = max(olds, key=lambda p: p.stat().st_mtime_ns)
         token = newest.name[len(old_prefix) :]
