@@ -281,14 +281,28 @@ def read_adapter(path: str | os.PathLike[str]) -> SavedAdapter:
     the new weights) tries again until the save is done, up to SAVE_WAIT_S: it sees the old folder or the new one,
     whole, never a half.
     """
+    folder = Path(path)
     deadline = time.monotonic() + SAVE_WAIT_S
     while True:
+        before = _identity(folder)
         try:
-            return _read_adapter_once(Path(path))
-        except AdapterFileError:
-            if not _save_in_progress(Path(path)) or time.monotonic() > deadline:
-                raise
+            return _read_adapter_once(folder)
+        except (AdapterFileError, OSError) as err:
+            replaced = _identity(folder) != before  # a save swapped the folder while it was being read
+            if not (replaced or _save_in_progress(folder)) or time.monotonic() > deadline:
+                if isinstance(err, AdapterFileError):
+                    raise
+                raise AdapterFileError(f"{folder} cannot be read ({type(err).__name__}: {err})") from err
             time.sleep(SAVE_POLL_S)
+
+
+def _identity(folder: Path) -> tuple[int, int] | None:
+    """The folder's inode and change time: another save puts a new folder in its place."""
+    try:
+        stat = folder.stat()
+    except OSError:
+        return None
+    return stat.st_ino, stat.st_ctime_ns
 
 
 def _read_adapter_once(folder: Path) -> SavedAdapter:
