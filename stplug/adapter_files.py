@@ -203,8 +203,10 @@ def write_adapter_files(model: Adapted, folder: Path) -> None:
 
 
 def save_adapter(model: Adapted, path: str | os.PathLike[str]) -> Path:
-    """Write the adapter folder atomically; returns its path."""
-    with atomic_folder(path, {CONFIG_NAME, WEIGHTS_NAME}) as tmp:
+    """Write the adapter folder atomically; returns its path. A symbolic link to a folder stays a link: the
+    folder it points to is the one replaced."""
+    target = Path(path).resolve() if Path(path).is_symlink() else Path(path)
+    with atomic_folder(target, {CONFIG_NAME, WEIGHTS_NAME}) as tmp:
         write_adapter_files(model, tmp)
     return Path(path)
 

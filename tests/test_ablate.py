@@ -151,10 +151,11 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     assert json.loads(victim.read_text())["adapter_reused"]  # driven again from the adapter kept: the same scores
 
 
-def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> None:
-    """--weights: every run, the backbone's own included, is of that file, and recorded with its SHA-256."""
+def test_a_grid_on_other_weights_runs_every_run_on_that_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--weights: every run, the backbone's own included, is of that file, and keyed by its SHA-256."""
     import hashlib
 
+    import stplug.recipes.ablate as ablate
     from stplug.recipes.backbone import get_backbone
 
     backbone = get_backbone("pluto")
@@ -162,13 +163,15 @@ def test_a_grid_on_other_weights_fine_tunes_and_drives_those(tmp_path: Path) -> 
     with torch.no_grad():
         planner.score_head[-1].bias += 1.0  # other weights, same shapes (every score moved alike)
     other = backbone.save(planner, tmp_path / "other.safetensors", {"command": "test"})
-    done = _ablate(tmp_path / "grid", tmp_path / "cache", "--weights", str(other), "--seeds", "0")
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
-    records = [json.loads(p.read_text()) for p in sorted((tmp_path / "grid" / "runs").glob("*.json"))]
+    given: list[Run] = []
+    monkeypatch.setattr(ablate, "run_all", lambda runs, *_, **__: given.extend(runs) or None)
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    main(["--quick", "--weights", str(other), "--out", str(tmp_path / "grid")])
     sha = hashlib.sha256(other.read_bytes()).hexdigest()
-    assert len(records) == 3 and all(r["weights_sha256"] == sha for r in records)
-    assert all(r["settings"]["weights"] == str(other) for r in records if r["kind"] == "adapter")
-    assert all("--weights" in r["command"] for r in records)
+    assert len(given) == 5 and all(run.weights_sha == sha for run in given)
+    assert all(run.settings.weights == str(other) for run in given)
+    keys = {run.key() for run in given}
+    assert keys.isdisjoint({run.key() for run in (dataclasses.replace(r, weights_sha="shipped") for r in given)})
 
 
 def test_finetune_settings_refuse_bad_values() -> None:

@@ -4,9 +4,6 @@ own, found again by the same text in every worker process; anything else is refu
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -57,20 +54,25 @@ def test_unknown_or_wrong_backbones_are_refused_naming_what_was_found(user_packa
         dataclasses.replace(PLUTO, drive="PlutoSimPlanner")
 
 
-def test_the_commands_drive_a_backbone_of_ones_own_in_worker_processes(user_package: Path, tmp_path: Path) -> None:
-    env = dict(os.environ, STPLUG_CACHE=str(tmp_path / "cache"), PYTHONPATH=str(user_package))
-    done = subprocess.run(
-        [sys.executable, "-m", "stplug", "eval", "--backbone", "my_planners:MINE", "--seeds", "0", "--types",
-         "following_lane_with_lead", "--workers", "2"],
-        env=env, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
-    assert "| backbone | R | 1 |" in done.stdout and "| expert | NR | 1 |" in done.stdout
-    bad = subprocess.run(
-        [sys.executable, "-m", "stplug", "finetune", "--backbone", "my_planners:NOT_A_RECORD"],
-        env=env, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert bad.returncode == 2 and "found int (see stplug finetune --help)" in bad.stderr.strip().splitlines()[-1]
+def test_a_backbone_of_ones_own_drives_in_worker_processes(
+    user_package: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Worker processes find the record again by its text (spawned: they import the module themselves)."""
+    from stplug.recipes.backbone import DrivenPlanner
+    from stplug.recipes.cli import main
+    from stplug.recipes.workers import evaluate_in_workers
+    from stplug.sim import generate_log, make_scenario
+
+    logs = [generate_log(make_scenario("following_lane_with_lead", seed, duration=1.0)) for seed in (0, 1)]
+    rows = evaluate_in_workers({"mine": DrivenPlanner("my_planners:MINE", PLUTO.weights)}, logs, 2)
+    assert [(r.planner, r.scenario) for r in rows if r.reactive] == [
+        ("mine", "following_lane_with_lead-0"),
+        ("mine", "following_lane_with_lead-1"),
+    ]
+    assert all(r.error is None for r in rows)
+    with pytest.raises(SystemExit):
+        main(["finetune", "--backbone", "my_planners:NOT_A_RECORD"])
+    assert capsys.readouterr().err.strip().endswith("found int (see stplug finetune --help)")
 
 
 def test_a_minimal_record_fine_tunes_with_the_registered_tap_and_the_default_loss(

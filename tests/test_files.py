@@ -412,3 +412,19 @@ def test_a_reader_sees_the_old_or_the_new_folder_whole_while_another_process_sav
     out, err = reader.communicate()
     assert saves > 10, "the saves did not overlap the reads"
     assert out.strip() == "0", err[-2000:]
+
+
+def test_saving_through_a_symlink_keeps_the_link_and_updates_its_target(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    toy = TOYS["pluto"]
+    model = stplug.attach(toy.build(TINY), toy.tap(TINY))
+    target = model.save_adapter(tmp_path / "v1")
+    link = tmp_path / "current"
+    link.symlink_to(target, target_is_directory=True)
+    with torch.no_grad():
+        next(iter(model.adapter.parameters())).add_(1.0)
+    model.save_adapter(link)
+    assert link.is_symlink() and link.resolve() == target.resolve()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["current", "v1"]  # no stale copy left beside either
+    saved = stplug.adapter_files.read_adapter(target).state
+    assert all(torch.equal(saved[k], v) for k, v in model.adapter_state_dict().items())
