@@ -332,7 +332,9 @@ def test_a_fine_tuning_is_kept_once_and_reused_by_a_run_that_drives_it_another_w
         Run(FinetuneSettings(), plain, types, "sha", fine_tune=False).finetune_key()
 
 
-def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path: Path) -> None:
+def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
     import argparse
 
     from stplug.recipes.ablate import EvalSet, Run, in_shard, shard_text
@@ -357,17 +359,31 @@ def test_shards_split_a_grid_by_fine_tuning_and_the_last_one_tabulates(tmp_path:
             assert a.finetune_key() == b.finetune_key() and in_shard(a, (0, n)) == in_shard(b, (0, n))
     assert 0 < sum(in_shard(run, (0, 2)) for run in runs) < len(runs)
 
-    out, cache = tmp_path / "grid", tmp_path / "cache"
-    first = _ablate(out, cache, "--shard", "0/2", "--seeds", "0")
-    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-3000:]
+    import stplug.recipes.ablate as ablate
+
+    def execute(run: Run, folder: Path, *_: object) -> Path:  # a record as a real run writes it, without the work
+        scores = {mode: {"following_lane_with_lead-300": 0.5 + 0.1 * run.fine_tune} for mode in ("NR", "R")}
+        record = {"key": run.key(), "kind": "adapter" if run.fine_tune else "backbone", "scores": scores,
+                  "seed": run.settings.seed if run.fine_tune else None,
+                  "types": {"following_lane_with_lead-300": "following_lane_with_lead"}}  # fmt: skip
+        path = folder / f"{run.key()}.json"
+        path.write_text(json.dumps(record))
+        return path
+
+    monkeypatch.setattr(ablate, "execute", execute)
+    monkeypatch.setattr(ablate, "worker_pool", lambda workers: _InlinePool())
+    monkeypatch.setattr(ablate, "cached_logs", lambda *_, **__: [])
+    out = tmp_path / "grid"
+    grid = ["--grid", "interval=5,10,20", "--seeds", "0-1", "--out", str(out), "--workers", "1"]
+    main([*grid, "--shard", "0/2"])
     done_first = len(list((out / "runs").glob("*.json")))
-    assert (out / "ablation.md").exists() == (done_first == 3)
-    second = _ablate(out, cache, "--shard", "1/2", "--seeds", "0")
-    assert second.returncode == 0, second.stdout[-2000:] + second.stderr[-3000:]
-    assert f"running {3 - done_first} with" in second.stderr
-    assert len(list((out / "runs").glob("*.json"))) == 3 and (out / "ablation.md").is_file()
+    assert 0 < done_first < 7 and not (out / "ablation.md").exists()  # another share's runs are missing
+    assert "other shards' runs are still missing" in capsys.readouterr().err
+    main([*grid, "--shard", "1/2"])
+    assert f"running {7 - done_first} with" in capsys.readouterr().err
+    assert len(list((out / "runs").glob("*.json"))) == 7 and (out / "ablation.md").is_file()
     table = (out / "ablation.md").read_text()
-    assert "| interval=10 | 1 |" in table and "| interval=20 | 1 |" in table
+    assert "| interval=5 | 2 |" in table and "| interval=20 | 2 |" in table
 
 
 @pytest.mark.parametrize("damage", ["truncated", "another run's record", "not a record"])
