@@ -136,6 +136,12 @@ class Backbone:
 
         return stplug.load_adapter(planner, adapter)
 
+    def weight_file(self, given: str | Path | None = None) -> Path:
+        """The weight file to load: ``given``, else the shipped one; a ValueError when there is neither."""
+        if given is None and self.weights is None:
+            raise ValueError(f"backbone {self.name!r} ships no weights: give its weight file (--weights PATH)")
+        return Path(given) if given is not None else Path(self.weights)  # type: ignore[arg-type]
+
     def check_files(self, weights: Path, adapters: Sequence[Path] = ()) -> None:
         """Load ``weights``, and every adapter folder of ``adapters`` onto them, now: a wrong or corrupt file is a
         ValueError (AdapterFileError for an adapter) naming it before any work starts, not after the logs."""

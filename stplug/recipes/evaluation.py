@@ -136,9 +136,7 @@ def main(argv: list[str] | None = None) -> None:
         except AdapterFileError as err:
             parser.error(str(err))
     backbone = get_backbone(args.backbone)
-    weights = args.weights or backbone.weights
-    if weights is None:
-        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
+    weights = backbone.weight_file(args.weights)
     backbone.check_files(weights, [args.adapter] if args.adapter else [])  # before any log is written
     logs = logs_for(
         args.types or list(backbone.log_types), parse_seeds(args.seeds), "expert logs", backbone.log_duration

@@ -169,9 +169,7 @@ def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
             f"backbone {backbone.name!r} cannot build past views in the present frame "
             f"(history={settings.history!r}); use history=replay or history=duplicate"
         )
-    if settings.weights is None and backbone.weights is None:
-        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
-    weights = Path(settings.weights) if settings.weights else backbone.weights
+    weights = backbone.weight_file(settings.weights)
     if not weights.is_file():
         raise ValueError(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
     return backbone, weights, parse_seeds(settings.finetune_seeds or backbone.train_seeds)

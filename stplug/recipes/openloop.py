@@ -128,9 +128,7 @@ def open_loop(
     seen through perception dropout of that rate when given, line of sight with ``perception_occlusion`` and the
     ego's acceleration as 0 with ``hide_ego_acceleration``."""
     backbone = get_backbone(backbone_name)
-    weights = weights or backbone.weights
-    if weights is None:
-        raise ValueError(f"backbone {backbone.name!r} ships no weights: give its weight file (--weights PATH)")
+    weights = backbone.weight_file(weights)
     backbone.check_files(weights, adapters)  # before any log is written
     logs = logs_for(types, seeds, "held-out logs", duration if duration is not None else backbone.log_duration)
     seen = occluded_logs(logs, perception_at(perception_dropout, perception_occlusion, hide_ego_acceleration))
