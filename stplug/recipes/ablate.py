@@ -57,7 +57,7 @@ from stplug.utils.arguments import CommandParser, command_line, output_folder, p
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments, perception_note
-from .finetune import add_weights_argument, finetune_adapter, resolve
+from .finetune import add_weights_argument, condition_defaults, finetune_adapter, resolve
 from .logs import parse_seeds
 from .settings import DATA_SETTINGS, SETTINGS, FinetuneSettings, parse_set, setting_changes
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
@@ -523,11 +523,6 @@ def plots(summaries: Sequence[Summary], out: Path) -> list[Path]:
 
 
 # ------------------------------------------------------------------------------------------ main
-def _weights_sha(settings: FinetuneSettings) -> str:
-    _, weights, _ = resolve(settings)
-    return hashlib.sha256(weights.read_bytes()).hexdigest()
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = CommandParser(prog="stplug ablate", description=__doc__.splitlines()[0].split(": ", 1)[-1])
     parser.add_argument(
@@ -608,14 +603,7 @@ def main(argv: list[str] | None = None) -> None:
 
     occlusion, hide = args.perception_occlusion, args.hide_ego_acceleration
     try:
-        changes = parse_set(args.set)  # the evaluation conditions are the fine-tuning's too, unless --set says
-        for name, value, on in (
-            ("perception_dropout", dropout, dropout is not None),
-            ("perception_occlusion", True, occlusion),
-            ("hide_ego_acceleration", True, hide),
-        ):
-            if on:
-                changes.setdefault(name, value)
+        changes = {**condition_defaults(dropout, occlusion, hide), **parse_set(args.set)}
         base = FinetuneSettings(backbone=args.backbone, weights=args.weights, **changes)
     except ValueError as err:
         parser.error(str(err))
@@ -648,11 +636,11 @@ def main(argv: list[str] | None = None) -> None:
         hide,
     )
     try:
-        backbone_record, weights_file, _ = resolve(base)
+        backbone_record, weights_file, train_seeds = resolve(base)
         backbone_record.check_files(weights_file)  # the weight file loads, before any log is written
     except ValueError as err:
         parser.error(str(err))
-    sha = _weights_sha(base)
+    sha = hashlib.sha256(weights_file.read_bytes()).hexdigest()
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
     except ValueError as err:
@@ -668,7 +656,6 @@ def main(argv: list[str] | None = None) -> None:
     )  # the frozen backbone: only its name and weights are read
     started = time.perf_counter()
     # every log written once here (2 processes), then only read by the workers
-    _, _, train_seeds = resolve(base)
     cached_logs(evaluation.jobs(), evaluation.duration, workers=2)
     cached_logs([(t, s) for t in types for s in train_seeds], None, workers=2)
     command = command_line("stplug ablate", argv)

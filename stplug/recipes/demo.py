@@ -41,7 +41,7 @@ from stplug.utils.arguments import CommandParser, command_line, existing_file, o
 from . import demo_commonroad
 from .backbone import Backbone, DrivenPlanner
 from .evaluation import add_perception_arguments, perception_note
-from .finetune import OUTPUT_NAMES, add_arguments, finetune_adapter, resolve, settings_or_exit
+from .finetune import OUTPUT_NAMES, add_arguments, condition_defaults, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
 from .stats import CONFIDENCE, paired_bootstrap
 from .workers import worker_pool
@@ -153,11 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.perception_dropout:  # fine-tuned on logs seen so (a --set perception_dropout= wins)
-        args.set = [f"perception_dropout={args.perception_dropout}"] + (args.set or [])
-    if args.perception_occlusion:
-        args.set = ["perception_occlusion=yes"] + (args.set or [])
-    settings = settings_or_exit(parser, args)
+    settings = settings_or_exit(parser, args, condition_defaults(args.perception_dropout, args.perception_occlusion))
     backbone, weights, train_seeds = resolve(settings)
     dropout = args.perception_dropout or None  # every perceiving row is driven so
     occlusion = args.perception_occlusion

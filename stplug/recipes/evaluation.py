@@ -10,7 +10,6 @@ import argparse
 import os
 from typing import Any
 
-from stplug.adapter_files import AdapterFileError, read_adapter
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner
 from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
 from stplug.sim.report import comfort_table, commonroad_table, markdown_table, points_lost_table, write_csv
@@ -130,11 +129,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.adapter is not None:  # verified now (checksums, format), not after minutes of closed loop
-        try:
-            read_adapter(args.adapter)
-        except AdapterFileError as err:
-            parser.error(str(err))
     backbone = get_backbone(args.backbone)
     weights = backbone.weight_file(args.weights)
     backbone.check_files(weights, [args.adapter] if args.adapter else [])  # before any log is written

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -129,9 +129,20 @@ def existing_file_text(text: str) -> str:
 FIRST_CLASS = ("fusion", "interval", "window", "epochs", "decoder_layers", "train_heads")  # options that are settings
 
 
-def settings_from_args(args: argparse.Namespace) -> FinetuneSettings:
-    """The FinetuneSettings of parsed fine-tuning options (a ValueError for a bad --set or combination)."""
-    changes = parse_set(args.set)
+def condition_defaults(
+    perception_dropout: float | None, perception_occlusion: bool, hide_ego_acceleration: bool = False
+) -> dict[str, Any]:
+    """The fine-tuning settings of the evaluation conditions a command drives under (``demo``, ``ablate``): an
+    adapter is fine-tuned on logs seen as it will be driven, unless ``--set`` says otherwise."""
+    conditions = {"perception_dropout": perception_dropout, "perception_occlusion": perception_occlusion or None,
+                  "hide_ego_acceleration": hide_ego_acceleration or None}  # fmt: skip
+    return {name: value for name, value in conditions.items() if value}
+
+
+def settings_from_args(args: argparse.Namespace, defaults: Mapping[str, Any] | None = None) -> FinetuneSettings:
+    """The FinetuneSettings of parsed fine-tuning options over ``defaults`` (settings the options and ``--set``
+    may still change); a ValueError for a bad --set or combination."""
+    changes = {**(defaults or {}), **parse_set(args.set)}
     for name in FIRST_CLASS:
         if getattr(args, name, None) is not None:
             changes[name] = getattr(args, name)
@@ -140,10 +151,13 @@ def settings_from_args(args: argparse.Namespace) -> FinetuneSettings:
     return FinetuneSettings(backbone=args.backbone, recipe=args.recipe, weights=args.weights, seed=args.seed, **changes)
 
 
-def settings_or_exit(parser: argparse.ArgumentParser, args: argparse.Namespace) -> FinetuneSettings:
-    """The FinetuneSettings of parsed arguments; a value or combination they reject ends the command (exit 2)."""
+def settings_or_exit(
+    parser: argparse.ArgumentParser, args: argparse.Namespace, defaults: Mapping[str, Any] | None = None
+) -> FinetuneSettings:
+    """The FinetuneSettings of parsed arguments (over ``defaults``, as settings_from_args); a value or combination
+    they reject ends the command (exit 2)."""
     try:
-        settings = settings_from_args(args)
+        settings = settings_from_args(args, defaults)
         backbone, weights, _ = resolve(settings)
         backbone.check_files(weights)  # the weight file loads, before any log is written
     except (ValueError, KeyError) as err:

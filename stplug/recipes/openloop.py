@@ -29,7 +29,6 @@ import torch
 from torch.utils.data import default_collate
 
 import stplug
-from stplug.adapter_files import AdapterFileError, read_adapter
 from stplug.losses import average_displacement
 from stplug.sim import SCENARIO_TYPES
 from stplug.sim.ego import PREVIEW_STEPS
@@ -188,11 +187,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> None:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for folder in args.adapter:  # checked now, before any log is written
-        try:
-            read_adapter(folder)
-        except AdapterFileError as err:
-            parser.error(str(err))
     backbone = get_backbone(args.backbone)
     rows = open_loop(
         args.backbone,
