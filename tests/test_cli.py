@@ -336,6 +336,29 @@ def test_every_output_folder_is_checked_before_any_work(tmp_path: Path, capsys: 
     assert output_folder({"adapter", "training.json"})(str(killed)) == killed
 
 
+def test_finetune_refuses_before_work_to_overwrite_an_unfinished_run_of_other_settings(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The checkpoints of an unfinished run made otherwise end `stplug finetune` at once in one line saying what
+    differs and how to start over instead (checked here only up to the decision, not a whole run)."""
+    import json
+
+    from stplug.recipes.finetune import prepare_checkpoints
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    (out / "checkpoints" / "epoch-0001").mkdir(parents=True)
+    other = {"epochs": 9, "types": ["x"]}
+    (out / "checkpoints" / "run.json").write_text(json.dumps({"run": other, "finished": False}))
+    line = fails(["finetune", "--out", str(out)], capsys)
+    assert "holds the checkpoints of an unfinished run made otherwise (epochs: 9 there," in line, line
+    assert f"or remove {out / 'checkpoints'} to start over" in line
+    assert not (tmp_path / "cache").exists()  # no log was written
+    assert prepare_checkpoints(out, {"epochs": 5}, resume=False, report=False) is False
+    (out / "checkpoints" / "run.json").write_text("{")  # unreadable: what it was made by is unknown
+    assert "run.json is not readable (JSONDecodeError)" in fails(["finetune", "--out", str(out)], capsys)
+
+
 WORKER_PARENT = """
 import os, time
 from stplug.recipes.workers import worker_pool

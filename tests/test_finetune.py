@@ -257,3 +257,60 @@ def test_warmup_then_cosine() -> None:
     assert rates[:4] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3])
     assert all(a >= b for a, b in zip(rates[3:], rates[4:]))
     assert optimiser.param_groups[0]["lr"] == pytest.approx(1e-6)
+
+
+def _recipe_run(tmp_path: Path, out: Path, epochs: int = 2, resume: bool = True):  # noqa: ANN202
+    from stplug.recipes.finetune import FinetuneSettings, finetune_adapter
+
+    settings = FinetuneSettings(epochs=epochs, finetune_seeds="100")
+    return finetune_adapter(settings, out, ["following_lane_with_lead"], duration=1.0, progress=False, resume=resume)
+
+
+def test_a_rerun_of_a_killed_finetune_clears_its_leftovers_and_resumes_to_the_same_adapter(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """stplug finetune killed after its first epoch checkpoint, with a killed save's temporaries under --out:
+    the rerun removes those of dead processes (not a running one's), resumes at epoch 2 and ends with the
+    adapter, bit for bit, of a run never stopped. An unfinished run of other settings is refused before work."""
+    import os
+
+    from stplug.recipes import finetune as recipe
+    from stplug.training import finetuning
+
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "cache"))
+    straight = _recipe_run(tmp_path, tmp_path / "straight")
+    saving = finetuning._save_checkpoint
+
+    def killed_after_epoch_1(model: stplug.STModel, folder: Path, state: dict) -> Path:
+        path = saving(model, folder, state)
+        if state["epoch"] == 1:
+            raise KeyboardInterrupt  # stands for kill -9 once the checkpoint is on disk
+        return path
+
+    out = tmp_path / "out"
+    monkeypatch.setattr(finetuning, "_save_checkpoint", killed_after_epoch_1)
+    with pytest.raises(KeyboardInterrupt):
+        _recipe_run(tmp_path, out)
+    monkeypatch.setattr(finetuning, "_save_checkpoint", saving)
+    dead, live = 999_999_999, os.getppid()  # no process has the first pid; the second one runs
+    (out / f".adapter.tmp-{dead}-deadbeef").mkdir()
+    (out / f".training.json.tmp-{dead}-deadbeef").write_text("[")
+    (out / f".training.json.tmp-{live}-cafecafe").write_text("[")
+    (out / "checkpoints" / f".epoch-0002.tmp-{dead}-deadbeef").mkdir()
+    with pytest.raises(recipe.ResumeRefused, match=r"unfinished run made otherwise \(epochs: 2 there, 3 now"):
+        _recipe_run(tmp_path, out, epochs=3)
+    trained_epochs = []
+    monkeypatch.setattr(
+        finetuning, "_save_checkpoint", lambda m, f, s: trained_epochs.append(s["epoch"]) or saving(m, f, s)
+    )
+    resumed = _recipe_run(tmp_path, out)
+    assert trained_epochs == [2]  # epoch 1 came from its checkpoint
+    ws, wr = straight.model.adapter_state_dict(), resumed.model.adapter_state_dict()
+    assert ws.keys() == wr.keys() and all(torch.equal(ws[k], wr[k]) for k in ws)
+    assert [h["loss"] for h in resumed.result.history] == [h["loss"] for h in straight.result.history]
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["adapter", "checkpoints", "training.json", f".training.json.tmp-{live}-cafecafe"]
+    )
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["epoch-0001", "epoch-0002", "run.json"]
+    # a finished run of other settings is replaced (a fresh start), not refused
+    assert recipe.prepare_checkpoints(out, {"other": "run"}, resume=True, report=False) is False

@@ -11,6 +11,14 @@ frames of every past slot. What the frozen backbone computes per sample is compu
 frozen_cache, then the past frames' planning frames). Writes the adapter folder, per-epoch checkpoints and
 training.json under --out.
 
+A rerun of the same command into the same --out resumes from its last epoch checkpoint (a run killed during
+its final save only writes its outputs again), to the same adapter as a run never stopped; what a killed save
+left under --out is cleared first. "The same command" is the same settings, scenario types, log seeds, epochs,
+log duration, weight file contents and process count (checkpoints/run.json records them). Checkpoints of a
+finished run made otherwise are replaced (a fresh start); those of an unfinished run made otherwise end the
+command before any work, saying what differs (rerun it as it was to resume it, or remove its checkpoints/ folder
+to start over).
+
 ``--device`` runs the backbone's passes and the training on a GPU; under torchrun
 (``torchrun --nproc-per-node N -m stplug finetune ...``) the N processes share each batch
 (torch.distributed: gloo on CPUs, nccl on GPUs, one GPU a process), the main rank writing
@@ -20,7 +28,10 @@ the logs first (the others read them) and --out.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import shutil
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +44,7 @@ from stplug.sim.ego_view import VIEW as EGO_VIEW
 from stplug.sim.perception import occluded_logs, perception_at
 from stplug.training import distributed
 from stplug.training.finetuning import FinetuneResult
-from stplug.utils import write_file_atomic
+from stplug.utils import recover_outputs, write_file_atomic
 from stplug.utils.arguments import CommandParser, existing_file, non_negative_int, output_folder, positive_int
 
 from .backbone import Backbone, get_backbone
@@ -44,6 +55,11 @@ from .train_backbone import add_backbone_argument
 
 FROZEN_CHUNK = 512  # samples frozen at once: the Pluto-like encoder cache's shard, 8 past-frame batches
 OUTPUT_NAMES = {"adapter", "checkpoints", "training.json"}  # what finetune_adapter writes under --out
+RUN_RECORD = "run.json"  # under checkpoints/: what the run was made by, and whether its outputs were written
+
+
+class ResumeRefused(ValueError):
+    """--out holds the checkpoints of an unfinished run made by other settings (found before any work)."""
 
 
 def add_weights_argument(parser: argparse.ArgumentParser) -> None:
@@ -240,6 +256,86 @@ def frozen_samples(
     return out
 
 
+def _read_run_record(path: Path) -> dict[str, Any] | str:
+    """checkpoints/run.json as a dict, or why it cannot be used (one phrase)."""
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        return f"{path} is not readable ({type(err).__name__})"
+    if not isinstance(record, dict) or not isinstance(record.get("run"), dict):
+        return f"{path} is not a run record"
+    return record
+
+
+def _differences(before: Mapping[str, Any], now: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """'epochs: 2 there, 1 now' for each entry that differs (nested settings by their own names)."""
+    found = []
+    for key in sorted(set(before) | set(now)):
+        a, b = before.get(key), now.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            found += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            found.append(f"{prefix}{key}: {a!r} there, {b!r} now")
+    return found
+
+
+def prepare_checkpoints(out: Path, run: Mapping[str, Any], resume: bool, report: bool = True) -> bool:
+    """Whether the run described by ``run`` resumes from the checkpoints under ``out``; checked before any work.
+
+    Returns True for checkpoints of the same ``run`` (and ``resume``), False when there are none to resume; a
+    ResumeRefused names what differs when they are an unfinished run's made otherwise (``resume`` False
+    discards them instead). Reads only: ``start_checkpoints`` applies the answer."""
+    checkpoints = out / "checkpoints"
+    epochs = sorted(checkpoints.glob("epoch-*")) if checkpoints.is_dir() else []
+    if not epochs:
+        return False
+    record = _read_run_record(checkpoints / RUN_RECORD)
+    if isinstance(record, dict) and record["run"] == dict(run):
+        return bool(resume)
+    if not resume or (isinstance(record, dict) and record.get("finished") is True):
+        if report:
+            print(f"stplug finetune: replacing the checkpoints in {checkpoints} (another run's)", file=sys.stderr)
+        return False
+    what = "; ".join(_differences(record["run"], run)[:4]) if isinstance(record, dict) else record
+    raise ResumeRefused(
+        f"{checkpoints} holds the checkpoints of an unfinished run made otherwise ({what}): rerun it as it "
+        f"was to resume it, or remove {checkpoints} to start over"
+    )
+
+
+def start_checkpoints(out: Path, run: Mapping[str, Any], resuming: bool) -> None:
+    """Clear what a killed save left under ``out`` (a running process's is left alone), discard the checkpoints
+    unless ``resuming``, and record ``run`` as unfinished in checkpoints/run.json."""
+    checkpoints = out / "checkpoints"
+    recover_outputs(out, OUTPUT_NAMES)
+    recover_outputs(checkpoints)
+    if not resuming and checkpoints.is_dir():
+        shutil.rmtree(checkpoints)
+    write_file_atomic(checkpoints / RUN_RECORD, json.dumps({"run": dict(run), "finished": False}, indent=1).encode())
+
+
+def run_description(
+    settings: FinetuneSettings,
+    weights: Path,
+    types: Sequence[str],
+    seeds: Sequence[int],
+    epochs: int,
+    duration: float | None,
+    world_size: int,
+) -> dict[str, Any]:
+    """What a fine-tuning run's result is a function of: the settings, the log types and seeds, epochs, log
+    duration (s), the weight file's SHA-256 and the process count (a resume must match all of them)."""
+    return {
+        "settings": settings.to_dict(),
+        "types": list(types),
+        "seeds": [int(s) for s in seeds],
+        "epochs": int(epochs),
+        "duration_s": duration,
+        "weights_sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "world_size": world_size,
+    }
+
+
 def finetune_adapter(
     settings: FinetuneSettings,
     out: Path,
@@ -249,6 +345,7 @@ def finetune_adapter(
     duration: float | None = None,
     progress: bool = True,
     group: distributed.DistInfo | None = None,
+    resume: bool = False,
 ) -> Finetuned:
     """Fine-tune an adapter on the frozen backbone by ``settings``; writes out/adapter, checkpoints, training.json.
 
@@ -258,19 +355,23 @@ def finetune_adapter(
     (distributed.process_group; default: this process alone on the CPU); the frozen backbone's passes and the
     training run on its device (the returned model is on the CPU); its main rank writes the logs first (the
     others then read them) and the files under ``out``; every rank builds the samples and trains on its share
-    of each batch."""
+    of each batch. What a killed save left under ``out`` is cleared first. With ``resume`` the run continues
+    from the last epoch checkpoint of the same run (prepare_checkpoints: a ResumeRefused, before any work, for
+    an unfinished run's made otherwise); without, earlier checkpoints are discarded."""
     group = group or distributed.DistInfo(0, 1, False)
     backbone, weights, default_seeds = resolve(settings)
     config = adapter_config(settings, backbone)
     progress = progress and group.is_main
+    types = list(types or settings.types or backbone.log_types)
+    seeds = list(seeds) if seeds is not None else default_seeds
+    epochs = epochs or settings.epochs
+    duration = duration if duration is not None else backbone.log_duration
+    run = run_description(settings, weights, types, seeds, epochs, duration, group.world_size)
+    resuming = prepare_checkpoints(out, run, resume, report=group.is_main)
     with distributed.main_first(group):
-        logs = logs_for(
-            list(types or settings.types or backbone.log_types),
-            list(seeds) if seeds is not None else default_seeds,
-            "fine-tuning logs",
-            duration if duration is not None else backbone.log_duration,
-            progress=progress,
-        )
+        if group.is_main:
+            start_checkpoints(out, run, resuming)
+        logs = logs_for(types, seeds, "fine-tuning logs", duration, progress=progress)
     offsets = replayed_offsets(settings)
     seen = occluded_logs(
         logs, perception_at(settings.perception_dropout, settings.perception_occlusion, settings.hide_ego_acceleration)
@@ -284,21 +385,26 @@ def finetune_adapter(
     # file two ranks write is written whole by each (stplug.utils.write_file_atomic), with the same content
     samples = frozen_samples(backbone, model, groups)
     loss = backbone.fine_tuning_loss(model.planner, settings)
+    if resuming and progress:
+        print(f"stplug finetune: resuming from the checkpoints in {out / 'checkpoints'}", file=sys.stderr)
     result = stplug.finetune(
         model,
         samples,
         loss,
-        epochs=epochs or settings.epochs,
+        epochs=epochs,
         lr=settings.lr,
         seed=settings.seed,
         checkpoint_dir=out / "checkpoints",
-        resume=False,
+        resume=resuming,
         progress=progress,
     )
     model.cpu()
     if group.is_main:
         model.save_adapter(out / "adapter")
         write_file_atomic(out / "training.json", json.dumps(result.history, indent=2).encode())
+        write_file_atomic(
+            out / "checkpoints" / RUN_RECORD, json.dumps({"run": run, "finished": True}, indent=1).encode()
+        )
     return Finetuned(model, result, len(samples), len(logs))
 
 
@@ -309,7 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=output_folder(OUTPUT_NAMES),
         default=Path("stplug-adapter"),
-        help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter)",
+        help="folder for adapter/, checkpoints/ and training.json (default stplug-adapter); the same "
+        "command run again resumes from its last epoch checkpoint, an unfinished run of other settings "
+        "there is refused",
     )
     parser.add_argument(
         "--device",
@@ -330,7 +438,10 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as err:
         parser.error(f"--device: {err}")
     with distributed.process_group(device) as group:
-        done = finetune_adapter(settings, args.out, group=group)
+        try:
+            done = finetune_adapter(settings, args.out, group=group, resume=True)
+        except ResumeRefused as err:  # raised before any work
+            parser.error(str(err))
     if not group.is_main:
         return
     last = done.result.history[-1]

@@ -6,8 +6,16 @@ The package and those modules import neither torch nor any other part of stplug,
 need torch and are imported only where they are used.
 """
 
-from .atomic import atomic_folder, fsync_write, recover_folder, write_file_atomic
+from .atomic import atomic_folder, fsync_write, recover_folder, recover_outputs, write_file_atomic
 from .cache import cache_dir
 from .progress import Progress
 
-__all__ = ["Progress", "atomic_folder", "cache_dir", "fsync_write", "recover_folder", "write_file_atomic"]
+__all__ = [
+    "Progress",
+    "atomic_folder",
+    "cache_dir",
+    "fsync_write",
+    "recover_folder",
+    "recover_outputs",
+    "write_file_atomic",
+]

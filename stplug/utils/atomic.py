@@ -25,10 +25,11 @@ def fsync_write(path: Path, data: bytes) -> None:
 
 
 def write_file_atomic(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename."""
+    """Write ``data`` to ``path`` through a temporary file (``.NAME.tmp-PID-T``, so that a killed writer's
+    temporary is told from a running one's: recover_folder) and a rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     try:
         fsync_write(tmp, data)
         os.replace(tmp, path)
@@ -55,8 +56,9 @@ def _token_parts(name: str, prefix: str) -> tuple[int | None, str]:
 
 
 def recover_folder(path: str | os.PathLike[str]) -> list[str]:
-    """Finish or roll back a folder swap that a killed process left half done; remove stale temporaries.
-    A swap that a running process is in the middle of is left to it.
+    """Finish or roll back a folder swap that a killed process left half done; remove stale temporaries
+    (of a folder, or of a file that write_file_atomic was writing). A swap or write that a running process
+    is in the middle of is left to it.
 
     A swap renames ``path`` to ``.NAME.old-T`` and then ``.NAME.tmp-PID-T`` to ``path``. Found
     with ``path`` missing: a complete ``tmp`` of the same token is moved into place (the swap is
@@ -98,8 +100,37 @@ def recover_folder(path: str | os.PathLike[str]) -> list[str]:
             shutil.rmtree(old, ignore_errors=True)
             done.append(f"removed the stale copy {old.name}")
     for tmp in temporaries.values():
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
         done.append(f"removed the stale temporary {tmp.name}")
+    return done
+
+
+def leftover_names(folder: str | os.PathLike[str]) -> set[str]:
+    """The NAMEs of ``folder``'s entries that a save left behind (``.NAME.tmp-*``, ``.NAME.old-*``)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return set()
+    found = set()
+    for entry in folder.iterdir():
+        for kind in (".tmp-", ".old-"):
+            name, sep, _ = entry.name[1:].rpartition(kind)
+            if entry.name.startswith(".") and sep and name:
+                found.add(name)
+    return found
+
+
+def recover_outputs(folder: str | os.PathLike[str], names: set[str] | None = None) -> list[str]:
+    """recover_folder for every entry of ``folder`` that a killed save left (of ``names`` only, when given):
+    what a killed process left is finished, rolled back or removed; a running process's is left alone.
+    Returns what was done, one line each."""
+    folder = Path(folder)
+    done: list[str] = []
+    for name in sorted(leftover_names(folder)):
+        if names is None or name in names:
+            done += recover_folder(folder / name)
     return done
 
 
