@@ -58,6 +58,7 @@ class CaptureSession:
         self.values: dict[str, Any] = {}
         self.originals: dict[str, Tensor] = {}
         self.sizes: dict[str, tuple[int, str]] = {}  # axis -> (size, role that set it)
+        self.deferred: tuple[str, TapError] | None = None  # a site's error before the planning site was reached
 
     # ------------------------------------------------------------ recording
     def _record(self, role: str, value: Any) -> None:
@@ -76,6 +77,32 @@ class CaptureSession:
                 "call: the planner skipped that module. If it does so on purpose (upstream Pluto skips its decoder "
                 "when a scene has no reference line), set STConfig(skipped_calls='pass') to pass such calls through"
             )
+        if role == "planning" and self.deferred is not None:
+            raise self.deferred[1]  # the call did reach the planning site: the earlier site's error stands
+        try:
+            self._check_shape(role, binding, value)
+        except TapError as err:
+            if "planning" in self.bindings and "planning" not in self.values and role != "planning":
+                # Before the planning site a call may still skip it; whether it did is known when the call returns.
+                self.deferred = self.deferred or (role, err)
+                return
+            raise
+        # One reduction: a NaN or inf anywhere makes the sum non-finite.
+        if self.check_finite and value.is_floating_point() and not bool(torch.isfinite(value.sum())):
+            bad = int((~torch.isfinite(value)).sum())
+            if bad:
+                raise FloatingPointError(
+                    f"site {role}={binding.site.text!r} holds NaN or inf in {bad} of {value.numel()} values "
+                    f"(shape {tuple(value.shape)})"
+                )
+        # A read-only site is kept as a copy: a planner that later modifies the tensor in place (upstream
+        # Pluto's masked_fill_ on its scores) must not change what was captured, nor what the adapter's
+        # autograd graph saved. The copy is differentiable; the planning site is replaced, not copied.
+        self.values[role] = value if role == "planning" else value.clone()
+
+    def _check_shape(self, role: str, binding: Binding, value: Any) -> None:
+        """A TapError unless ``value`` is a tensor of the site's layout whose axis sizes agree with the sites read
+        before it in this call (which it then records)."""
         if not isinstance(value, Tensor):
             raise TapError(
                 f"site {role}={binding.site.text!r} holds a {type(value).__name__}, not a tensor; add accessors "
@@ -92,18 +119,20 @@ class CaptureSession:
                     f"{other.site.text!r} (layout '{other.layout.text}') gave {known[0]}"
                 )
             self.sizes.setdefault(axis, (size, role))
-        # One reduction: a NaN or inf anywhere makes the sum non-finite.
-        if self.check_finite and value.is_floating_point() and not bool(torch.isfinite(value.sum())):
-            bad = int((~torch.isfinite(value)).sum())
-            if bad:
-                raise FloatingPointError(
-                    f"site {role}={binding.site.text!r} holds NaN or inf in {bad} of {value.numel()} values "
-                    f"(shape {tuple(value.shape)})"
-                )
-        # A read-only site is kept as a copy: a planner that later modifies the tensor in place (upstream
-        # Pluto's masked_fill_ on its scores) must not change what was captured, nor what the adapter's
-        # autograd graph saved. The copy is differentiable; the planning site is replaced, not copied.
-        self.values[role] = value if role == "planning" else value.clone()
+
+    def _skipped_call_error(self) -> TapError:
+        """The error of a call that returned without reaching the planning site after a site (``deferred``) that
+        did not fit the tap: it names the skip, the sites read, the site that failed and skipped_calls."""
+        role, err = self.deferred  # type: ignore[misc]
+        plan = self.bindings["planning"].site.text
+        read = ", ".join(f"{r}={self.bindings[r].site.text!r}" for r in self.values) or "none"
+        mode = "pass" if self.tolerate_skip else "error"
+        return TapError(
+            f"this call skipped the planning site {plan!r} (the planner returned without reaching it) after "
+            f"reading {read}, and site {role}={self.bindings[role].site.text!r} of the skipped call does not fit: "
+            f"{err}. With STConfig.skipped_calls={mode!r} a skipped call passes through only when the sites it "
+            "still reaches are None or fit those read before them"
+        )
 
     def _maybe_stop(self) -> None:
         if self.stop_early and all(r in self.values for r in self.bindings):
@@ -172,12 +201,17 @@ class CaptureSession:
                 handle.remove()
 
     def run(self, *args: Any, **kwargs: Any) -> Any:
-        """Call the root with the hooks installed; None when stopped early."""
+        """Call the root with the hooks installed; None when stopped early. A site that did not fit the tap
+        before the planning site was reached is an error once the call returns: naming the skipped call when
+        the planning site was never reached."""
         with self.installed():
             try:
-                return self.root(*args, **kwargs)
+                output = self.root(*args, **kwargs)
             except StopForward:
-                return None
+                output = None
+        if self.deferred is not None:
+            raise self._skipped_call_error() if "planning" not in self.values else self.deferred[1]
+        return output
 
     def require(self, roles: tuple[str, ...] | None = None) -> None:
         """Raise for any tapped role the call never reached."""

@@ -80,7 +80,10 @@ class STConfig:
                     "error" (default: a tap that is never reached is a mistake)
                     or "pass": the call returns the backbone's own output, the
                     adapter does nothing, and each stream gets an empty frame,
-                    so that its later slots stay aligned in time.
+                    so that its later slots stay aligned in time. A site the
+                    skipped call still reaches must be None or fit the sites
+                    read before it; one that does not is a TapError naming
+                    the skipped call.
     dt              seconds between two planning steps (10 Hz: 0.1). Used only
                     by timed streams, ``model.streams(ids, t=...)``: slot k is
                     then the frame nearest ``t - k * interval * dt``.

@@ -41,8 +41,9 @@ class Planner(nn.Module):
     """scene (b, n, 4) -> 3 candidates; skips its decoder when batch['skip'] (as upstream Pluto with no reference
     line), masks scores in place (as upstream Pluto's masked_fill_), and has a method of its own."""
 
-    def __init__(self, returns_tuple: bool = False, shared_heads: bool = False) -> None:
+    def __init__(self, returns_tuple: bool = False, shared_heads: bool = False, placeholder: bool = False) -> None:
         super().__init__()
+        self.placeholder = placeholder  # a skipped call returns a one-row trajectory instead of None
         self.encoder = nn.Linear(4, D)
         self.queries = nn.Parameter(torch.randn(MODES, D))
         self.decoder = Decoder(returns_tuple)
@@ -56,7 +57,7 @@ class Planner(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | None]:
         tokens = self.encoder(batch["scene"])
         if bool(batch.get("skip", torch.tensor(False))):
-            return {"trajectory": None, "score": None}
+            return {"trajectory": torch.zeros(1, MODES, STEPS, 2) if self.placeholder else None, "score": None}
         q = self.queries[None] + tokens.mean(dim=1, keepdim=True)
         decoded = self.decoder(q)
         q = decoded[0] if isinstance(decoded, tuple) else decoded
@@ -113,6 +114,36 @@ def test_skipped_calls_pass_through_and_keep_the_slots_aligned() -> None:
     assert model.pool.lookup(["a"], [-2])[0][0] is None  # the skipped step is an empty frame
     assert torch.equal(model.pool.lookup(["a"], [-1])[0][0].embedding, third_planning[0])
     assert not torch.equal(first, third_planning)
+
+
+@pytest.mark.parametrize("skipped_calls", ["pass", "error"])
+def test_a_skipped_call_whose_later_site_does_not_fit_is_named_as_skipped(skipped_calls: str) -> None:
+    """The scene site fires (batch 2), the planner skips its decoder and returns a one-row trajectory: the error
+    names the skipped call, the sites read, the site that does not fit and skipped_calls."""
+    torch.manual_seed(0)
+    config = stplug.STConfig(heads=2, skipped_calls=skipped_calls)  # type: ignore[arg-type]
+    model = stplug.attach(Planner(placeholder=True).eval(), tap(), config)
+    with pytest.raises(stplug.TapError) as caught, torch.no_grad():
+        model(batch(0, skip=True, rows=2))
+    message = str(caught.value)
+    assert "\n" not in message
+    assert message.startswith("this call skipped the planning site 'decoder'"), message
+    assert "after reading scene='encoder', and site trajectory='[trajectory]' of the skipped call" in message
+    assert "has axis 'b' of size 1, but site scene='encoder' (layout 'b n d') gave 2" in message
+    assert f"STConfig.skipped_calls={skipped_calls!r}" in message
+    with torch.no_grad():  # the same model still runs calls that reach the decoder
+        assert model(batch(1, rows=2))["trajectory"].shape == (2, MODES, STEPS, 2)
+
+
+def test_a_site_that_does_not_fit_before_the_planning_site_is_its_own_error_when_the_call_reaches_it() -> None:
+    torch.manual_seed(0)
+    bad = stplug.Tap(planning=("decoder", "b m d"), queries=("decoder@q", "b m d"), scene=("encoder", "b m d"))
+    model = stplug.attach(Planner().eval(), bad, stplug.STConfig(heads=2, skipped_calls="pass"))
+    with pytest.raises(
+        stplug.TapError,
+        match=r"^site queries='decoder@q' .* axis 'm' of size 3, but site scene='encoder' \(layout 'b m d'\) gave 6$",
+    ):
+        model(batch(0))
 
 
 def test_in_place_edits_after_the_site_do_not_change_what_was_captured() -> None:
