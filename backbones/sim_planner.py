@@ -4,7 +4,8 @@ Each step: the backbone's features for every active scenario, collated into one 
 forward pass (inside ``model.streams(stream_ids)`` when the model has streams, as a planner
 wrapped by stplug does, so that the intention pool follows each episode; nothing here imports
 stplug's adapter); the subclass turns the output into plans (B, T, 3) [x, y, heading] in the ego
-frame, as stplug.sim expects.
+frame, as stplug.sim expects; ``choose`` (optional) says which candidate each plan is, reported per
+stream by ``choices`` (stplug.sim.choices) for the temporal-consistency metrics.
 
 An adapter trained on re-centred past views (its STConfig.past_view is "current") cannot use the
 pool's stored embeddings, which were computed in the ego frame of their own time: the planner then
@@ -25,6 +26,7 @@ import torch
 from torch import nn
 from torch.utils.data import default_collate
 
+from stplug.sim.choices import Choice
 from stplug.sim.observation import Observation
 
 Features = Mapping[str, np.ndarray]
@@ -36,7 +38,8 @@ def _collate(features: Sequence[Features]) -> dict[str, torch.Tensor]:
 
 class BatchedSimPlanner:
     """Subclasses set ``build`` (observation, feature config -> arrays) and ``default_features`` (the
-    feature config used when none is given), and implement ``plans``; ``build_in_frame`` (past
+    feature config used when none is given), and implement ``plans``, and ``choose`` to report what each
+    plan chose (stplug.sim.choices; default: nothing); ``build_in_frame`` (past
     observation, feature config, present observation -> arrays in the present's ego frame) when the
     backbone supports adapters trained on re-centred past views."""
 
@@ -57,6 +60,7 @@ class BatchedSimPlanner:
                 )
             self.offsets = tuple(config.slot_offsets[1:])
         self.seen: dict[str, list[Observation]] = {}  # per stream: its recent observations, newest last
+        self.chosen: dict[str, Choice | None] = {}  # per stream: what its latest plan chose (choose)
 
     def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
         return _collate([type(self).build(o, self.features) for o in observations])
@@ -91,6 +95,16 @@ class BatchedSimPlanner:
     def plans(self, batch: dict[str, torch.Tensor], out: Any, observations: Sequence[Observation]) -> np.ndarray:
         raise NotImplementedError
 
+    def choose(
+        self, batch: dict[str, torch.Tensor], out: Any, observations: Sequence[Observation], plans: np.ndarray
+    ) -> Sequence[Choice | None]:
+        """What each row's plan (``plans`` (b, T, 3), as ``plans`` made them) chose: one Choice or None per row."""
+        return [None] * len(observations)
+
+    def choices(self, stream_ids: Sequence[str]) -> list[Choice | None]:
+        """What each stream's latest plan chose (stplug.sim.choices), None for a stream not planned yet."""
+        return [self.chosen.get(stream) for stream in stream_ids]
+
     @torch.no_grad()
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         batch = self.batch(observations)
@@ -101,11 +115,14 @@ class BatchedSimPlanner:
             context = streams(list(stream_ids)) if callable(streams) else nullcontext()
         with context:
             out = self.model(batch)
-        return self.plans(batch, out, observations)
+        plans = self.plans(batch, out, observations)
+        self.chosen.update(zip(stream_ids, self.choose(batch, out, observations, plans)))
+        return plans
 
     def end(self, stream_ids: Sequence[str]) -> None:
         for stream in stream_ids:
             self.seen.pop(stream, None)
+            self.chosen.pop(stream, None)
         end_streams = getattr(self.model, "end_streams", None)
         if callable(end_streams):
             end_streams(stream_ids)

@@ -4,6 +4,11 @@ Each step (stplug.backbones.sim_planner): features for every active scenario, on
 batched forward pass, then per scenario the best-scoring
 candidate on a real reference line, or the reference-free trajectory when the
 scene has none. Plans are [x, y, heading] in the ego frame, as stplug.sim expects.
+
+What each plan chose (``choose``, stplug.sim.choices): the best candidate's mode query (its index among
+the M modes of a line: the same learned query every frame) and its reference line, named by the lanes
+the line follows (``features.reference_lanes``: the lines are re-extracted every frame, so a line's row
+names nothing from one frame to the next); the reference-free plan chose no mode and no lane.
 """
 
 from __future__ import annotations
@@ -14,9 +19,15 @@ import numpy as np
 import torch
 from stplug.backbones.sim_planner import BatchedSimPlanner
 
+from stplug.sim.choices import Choice
 from stplug.sim.observation import Observation
 
-from .features import FeatureConfig, build_features, features_in_present_frame
+from .features import FeatureConfig, build_features, features_in_present_frame, reference_lanes
+
+
+def best_candidates(batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The best-scored candidate on a real reference line per row: (b,) indices into the flattened (R * M)."""
+    return out["score"].masked_fill(batch["refs_mask"][:, :, None], float("-inf")).flatten(1).argmax(dim=1)
 
 
 class PlutoSimPlanner(BatchedSimPlanner):
@@ -27,8 +38,7 @@ class PlutoSimPlanner(BatchedSimPlanner):
     def plans(
         self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], observations: Sequence[Observation]
     ) -> np.ndarray:
-        score = out["score"].masked_fill(batch["refs_mask"][:, :, None], float("-inf")).flatten(1)
-        best = score.argmax(dim=1)
+        best = best_candidates(batch, out)
         trajectory = out["trajectory"].flatten(1, 2)[torch.arange(len(best), device=best.device), best]  # (b, T, 6)
         no_line = batch["refs_mask"].all(dim=1)
         free = out["ref_free"]  # (b, T, 4)
@@ -36,3 +46,22 @@ class PlutoSimPlanner(BatchedSimPlanner):
         cos = torch.where(no_line[:, None], free[..., 2], trajectory[..., 2])
         sin = torch.where(no_line[:, None], free[..., 3], trajectory[..., 3])
         return torch.cat([xy, torch.atan2(sin, cos)[..., None]], -1).double().numpy()
+
+    def choose(
+        self,
+        batch: dict[str, torch.Tensor],
+        out: dict[str, torch.Tensor],
+        observations: Sequence[Observation],
+        plans: np.ndarray,
+    ) -> list[Choice]:
+        modes = out["score"].shape[-1]
+        best = best_candidates(batch, out).tolist()
+        no_line = batch["refs_mask"].all(dim=1).tolist()
+        chosen = []
+        for obs, index, free in zip(observations, best, no_line):
+            if free:
+                chosen.append(Choice())
+                continue
+            line = reference_lanes(obs)[: self.features.max_refs][index // modes]
+            chosen.append(Choice(mode=index % modes, lanes=tuple(int(lane) for lane in line)))
+        return chosen

@@ -9,7 +9,9 @@ returning, for each observation, 8 s of [x, y, heading] at 0.1 s steps in the
 heading relative to the ego's). It is called once per simulation step with
 every active scenario; ``stream_ids`` name the episodes (this is how
 stplug's intention pool follows each one). ``end(stream_ids)``, if the
-planner has it, is called when episodes finish.
+planner has it, is called when episodes finish. ``choices(stream_ids)``, if the
+planner has it, says which candidate each stream's latest plan is
+(stplug.sim.choices); the temporal-consistency metrics read it.
 """
 
 from __future__ import annotations

@@ -37,6 +37,7 @@ import numpy as np
 
 from stplug.conventions import DT
 
+from .choices import Choice, planner_choices
 from .ego_view import EgoAccelerationHidden
 from .geometry import box_corners, point_in_polygon, segments_cross_boxes
 from .observation import Observation, Planner, end_streams
@@ -163,6 +164,10 @@ class Occluded:
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         return self.planner.plan([self.perception.observe(o) for o in observations], stream_ids)
+
+    def choices(self, stream_ids: Sequence[str]) -> list[Choice | None]:
+        """The wrapped planner's report of what it chose (stplug.sim.choices)."""
+        return planner_choices(self.planner, stream_ids)
 
     def end(self, stream_ids: Sequence[str]) -> None:
         end_streams(self.planner, stream_ids)

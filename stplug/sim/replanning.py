@@ -4,7 +4,8 @@ The logging expert drives so (``world.EXPERT_REPLAN_STEPS``): it plans every 0.5
 tracker follows that plan for the steps between. ``Replanning`` gives any planner that
 rhythm inside ``run_closed_loop`` (which asks for a plan at every step): between calls it
 returns the plan it holds, moved on by the steps since and expressed in the present ego
-frame, so the tracker sees the same points as the log's ``track(..., elapsed=since)``.
+frame, so the tracker sees the same points as the log's ``track(..., elapsed=since)``. What the
+planner reported choosing for the held plan (stplug.sim.choices) is reported for every step it is held.
 
     expert = Replanning(ExpertPlanner(), every=EXPERT_REPLAN_STEPS)
     rollouts = run_closed_loop(logs, expert, reactive=True)
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .choices import Choice, planner_choices
 from .ego import PLAN_STEPS, plans_to_world
 from .geometry import Array, to_frame
 from .observation import Observation, Planner, end_streams
@@ -30,14 +32,17 @@ class Replanning:
             raise ValueError(f"Replanning needs 1 <= every < {PLAN_STEPS} steps (a plan's length), got {every}")
         self.planner, self.every = planner, every
         self.held: dict[str, tuple[Array, int]] = {}  # stream -> (world-frame plan (T, 3), steps since it was made)
+        self.chosen: dict[str, Choice | None] = {}  # stream -> the planner's report for the held plan
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         fresh = [j for j, sid in enumerate(stream_ids) if sid not in self.held or self.held[sid][1] >= self.every]
         if fresh:
-            plans = np.asarray(self.planner.plan([observations[j] for j in fresh], [stream_ids[j] for j in fresh]))
+            asked = [stream_ids[j] for j in fresh]
+            plans = np.asarray(self.planner.plan([observations[j] for j in fresh], asked))
             now = EgoStates.stack([observations[j].ego_now for j in fresh])
             for j, world in zip(fresh, plans_to_world(plans, now)):
                 self.held[stream_ids[j]] = (world, 0)
+            self.chosen.update(zip(asked, planner_choices(self.planner, asked)))
         out = []
         for obs, sid in zip(observations, stream_ids):
             world, since = self.held[sid]
@@ -49,7 +54,12 @@ class Replanning:
             self.held[sid] = (world, since + 1)
         return np.stack(out)
 
+    def choices(self, stream_ids: Sequence[str]) -> list[Choice | None]:
+        """What the planner chose for each stream's held plan (stplug.sim.choices)."""
+        return [self.chosen.get(sid) for sid in stream_ids]
+
     def end(self, stream_ids: Sequence[str]) -> None:
         for sid in stream_ids:
             self.held.pop(sid, None)
+            self.chosen.pop(sid, None)
         end_streams(self.planner, stream_ids)

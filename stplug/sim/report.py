@@ -1,4 +1,5 @@
-"""Closed-loop evaluation tables like the paper's (Score, Collisions, Drivable, Progress, Comfort, Speed, Direction).
+"""Closed-loop evaluation tables like the paper's (Score, Collisions, Drivable, Progress, Comfort, Speed, Direction),
+with the temporal consistency of the plans beside them (stplug.sim.metrics.consistency; not part of the score).
 
 results = evaluate({"expert": ExpertPlanner()}, logs)
 print(markdown_table(results))            # one row per planner and mode
@@ -34,6 +35,11 @@ COLUMNS = {  # table column -> metric (x100)
     "TTC": "time_to_collision_within_bound",
 }
 COMMONROAD_COLUMNS = ("DIST", "JERK", "FCT", "SCT")
+CONSISTENCY_COLUMNS = {  # table column -> reported metric, in its own unit (mean over the drives that have it)
+    "Switches/10s": "mode_switches_per_10s",
+    "Disagreement m": "plan_disagreement_m",
+}
+NOT_APPLICABLE = "n/a"  # a consistency column where no drive has the metric (a planner that reports no choice)
 LOSS_LABELS = {**{metric: column for column, metric in COLUMNS.items()}, "ego_is_making_progress": "Making progress"}
 
 
@@ -86,8 +92,15 @@ def grouped(rows: Sequence[Row], by_type: bool = False) -> dict[tuple[str, ...],
     return groups
 
 
+def mean_of_known(rows: Sequence[Row], metric: str) -> float | str:
+    """The mean of ``metric`` over the rows that have it; NOT_APPLICABLE when none has."""
+    known = [r.metrics[metric] for r in rows if metric in r.metrics]
+    return float(np.mean(known)) if known else NOT_APPLICABLE
+
+
 def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, object]]:
-    """Mean metrics per (planner, mode[, scenario type]); nuPlan's columns x100."""
+    """Mean metrics per (planner, mode[, scenario type]); nuPlan's columns x100, the consistency columns in their
+    own units (NOT_APPLICABLE where no drive has them)."""
     out = []
     for key, members in grouped(rows, by_type).items():
         entry: dict[str, object] = {"planner": key[0], "mode": key[1]}
@@ -98,6 +111,8 @@ def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, obje
             entry[column] = 100 * float(np.mean([m.metrics[metric] for m in members]))
         for column in COMMONROAD_COLUMNS:
             entry[column] = float(np.mean([m.metrics[column] for m in members]))
+        for column, metric in CONSISTENCY_COLUMNS.items():
+            entry[column] = mean_of_known(members, metric)
         entry["errors"] = sum(m.error is not None for m in members)
         out.append(entry)
     return out
@@ -207,6 +222,10 @@ def points_lost_table(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
+def _cell(value: float | str) -> str:
+    return f"{value:.2f}" if isinstance(value, float) else value
+
+
 def _goal_share(values: Sequence[float]) -> str:
     """'k / n' over the scenarios that have a goal; '-' when none has."""
     known = [v for v in values if not np.isnan(v)]
@@ -222,7 +241,7 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
     head = (
         ["planner", "mode"]
         + (["type"] if by_type else [])
-        + ["n", "DIST", "JERK", "FCT", "SCT", "failures", "goal reached"]
+        + ["n", "DIST", "JERK", "FCT", "SCT", "failures", "goal reached", *CONSISTENCY_COLUMNS]
     )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for key, members in groups.items():
@@ -235,6 +254,7 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
             str(int(sum(m.metrics["SCT"] for m in members))),
             str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members))),
             _goal_share([m.metrics.get("goal_reached", float("nan")) for m in members]),
+            *(_cell(mean_of_known(members, metric)) for metric in CONSISTENCY_COLUMNS.values()),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

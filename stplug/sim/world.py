@@ -32,6 +32,7 @@ from ..conventions import DT
 from ..utils import Progress, cache_dir, write_file_atomic
 from ..version import __version__
 from . import agents as ag
+from .choices import Choice, planner_choices
 from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, plan_to_world, plans_to_world, track, track_many
 from .expert import ExpertPlanner
 from .geometry import Array, extrapolated_back, to_frame
@@ -350,6 +351,7 @@ class Rollout:
     error: str | None = None
     planner_seconds: float = 0.0
     planning_failures: int = 0  # steps braked through after a failure (the CommonRoad protocol only)
+    choices: list[Choice | None] = field(default_factory=list)  # what the planner chose, one per plan (choices.py)
 
     def __post_init__(self) -> None:
         self.ego = self.ego if isinstance(self.ego, EgoStates) else EgoStates(self.ego)
@@ -373,6 +375,7 @@ class _Episode:
         self.k = 0
         self.error: str | None = None
         self.plans: list[Array] = []
+        self.choices: list[Choice | None] = []  # the planner's report per plan (None: none)
         self.seconds = 0.0  # the planner's wall time spent on this episode
         self.failures = 0  # planning failures braked through (the CommonRoad protocol)
         recorded = log.scenario.recorded  # agents that only a recording knows (appearing later) always replay it
@@ -417,8 +420,9 @@ class _Episode:
             self.log.scenario.route,
         )
 
-    def record(self, plan: Array, ego: Array, simulated: AgentStates | None) -> None:
-        """Append one step: the plan, the tracked ego's state row, the reactive agents' states (A,) or None."""
+    def record(self, plan: Array, ego: Array, simulated: AgentStates | None, choice: Choice | None = None) -> None:
+        """Append one step: the plan, the tracked ego's state row, the reactive agents' states (A,) or None, and
+        what the planner reported choosing for the plan (stplug.sim.choices; None: nothing)."""
         frame = self.log.start + self.k + 1
         states = self.log.agents.array[frame].copy()
         if simulated is not None:
@@ -427,6 +431,7 @@ class _Episode:
             own = (self.log.kind == ag.VEHICLE) & near & self.simulated_mask
             states[own] = simulated.array[own]
         self.plans.append(plan)
+        self.choices.append(choice)
         self.ego = ego
         self.ego_history.append(ego)
         self.agent_history.append(states)
@@ -443,6 +448,7 @@ class _Episode:
             self.error,
             seconds,
             self.failures,
+            self.choices,
         )
 
 
@@ -598,8 +604,10 @@ def _drive(
         start = time.perf_counter()
         results = _plan_isolating_failures(planner, observations, [ids[i] for i in planning]) if planning else []
         elapsed = (time.perf_counter() - start) / max(len(planning), 1)
+        reported = planner_choices(planner, [ids[i] for i in planning]) if planning else []
         planned: dict[int, Array] = {}
-        for i, result in zip(planning, results):
+        chosen: dict[int, Choice | None] = {}
+        for i, result, choice in zip(planning, results, reported):
             episodes[i].seconds += elapsed
             if isinstance(result, PlannerError) and protocol == "commonroad":
                 episodes[i].failures += 1
@@ -607,7 +615,7 @@ def _drive(
             elif isinstance(result, PlannerError):
                 episodes[i].error = str(result)
             else:
-                planned[i] = result
+                planned[i], chosen[i] = result, choice
         stepping = [i for i in active if episodes[i].scripted or i in planned]
         if not stepping:
             continue
@@ -618,11 +626,11 @@ def _drive(
         simulated = traffic.step(moving, egos, moving[0].k * DT) if traffic is not None else [None] * len(moving)
         world = plans_to_world(plans, egos)
         tracked = (place_on_plans(egos, world, DT) if protocol == "commonroad" else track_many(egos, world, DT)).array
-        for episode, plan, ego, states in zip(moving, plans, tracked, simulated):
+        for i, episode, plan, ego, states in zip(stepping, moving, plans, tracked, simulated):
             if episode.scripted:
                 assert episode.script is not None
                 ego = episode.script[episode.k + 1]
-            episode.record(plan, ego, states)
+            episode.record(plan, ego, states, chosen.get(i))
     bar.close()
 
 

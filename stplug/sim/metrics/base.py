@@ -38,6 +38,11 @@ class RolloutRecord:
     baseline         the route's centreline (progress is measured along it), None without a route
     expert_progress  the expert's progress along the baseline over the same time (m), None without a route
     goal             a CommonRoad planning problem's goal (stplug.sim.commonroad.Goal), None otherwise
+    plans            (K, T, 3) the planner's plans, world frame [x, y, heading] (m, rad), in the order made;
+                     None when not known
+    plan_times       (K,) s since the scenario's start at which each plan was made; None when not known
+    choices          (K,) what the planner reported choosing for each plan (stplug.sim.choices.Choice, or None
+                     for a plan it said nothing of); None when not known
     """
 
     ego: EgoStates
@@ -49,6 +54,9 @@ class RolloutRecord:
     baseline: Polyline | None = None
     expert_progress: float | None = None
     goal: Any = None
+    plans: Array | None = None
+    plan_times: Array | None = None
+    choices: tuple[Any, ...] | None = None
     _memo: dict[Callable[..., Any], Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:

@@ -7,9 +7,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
+
+from ...conventions import DT
+from ..ego import plans_to_world
 from ..scenarios import route_baseline
 from ..world import Rollout
-from . import commonroad_scores, nuplan  # noqa: F401  (register their metrics)
+from . import commonroad_scores, consistency, nuplan  # noqa: F401  (register their metrics)
 from .base import METRICS, RolloutRecord, scored_metrics
 from .nuplan import Collision, found_collisions, progress_along
 
@@ -47,8 +51,12 @@ def closed_loop_score(record: RolloutRecord) -> ScenarioScore:
 
 
 def rollout_record(rollout: Rollout) -> RolloutRecord:
-    """A rollout as the metrics read it; progress is compared with the expert's log over the same time."""
+    """A rollout as the metrics read it; progress is compared with the expert's log over the same time. Its plans
+    go to the world frame of the ego state each was made from (plan k at step k, time k DT)."""
     log, scenario = rollout.log, rollout.scenario
+    k = len(rollout.plans)
+    plans = plans_to_world(np.stack(rollout.plans), rollout.ego[:k]) if k else np.zeros((0, 0, 3))
+    choices = tuple(rollout.choices[:k]) + (None,) * (k - len(rollout.choices))
     baseline = route_baseline(scenario) if scenario.route else None
     expert = log.ego[log.start : log.start + len(rollout.ego)]
     expert_progress = progress_along(baseline, expert) if baseline is not None else None
@@ -62,6 +70,9 @@ def rollout_record(rollout: Rollout) -> RolloutRecord:
         baseline,
         expert_progress,
         scenario.goal,
+        plans,
+        np.arange(k) * DT,
+        choices,
     )
 
 
