@@ -401,3 +401,23 @@ def test_worker_processes_die_with_a_killed_parent(tmp_path: Path) -> None:
     while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(alive(pid) for pid in workers)
+
+
+def test_a_reader_that_goes_away_ends_a_command_quietly() -> None:
+    """`stplug info | head -1`: once the pipe's reader is gone the command ends with SIGPIPE's status and no
+    error (a process: the point is the pipe)."""
+    import os
+    import subprocess
+    import sys
+
+    from stplug.recipes.cli import BROKEN_PIPE_STATUS
+
+    read, write = os.pipe()
+    os.close(read)  # the reader has gone before the command writes
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "stplug", "info"], stdout=write, stderr=subprocess.PIPE, text=True, timeout=120
+        )
+    finally:
+        os.close(write)
+    assert (done.returncode, done.stderr) == (BROKEN_PIPE_STATUS, "")

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import select
 import sys
 
 from stplug.utils.arguments import USAGE_ERROR, CommandParser
@@ -15,6 +16,17 @@ DEBUG_VARIABLE = "STPLUG_DEBUG"  # =1: tracebacks instead of one-line errors
 # What bad input raises (ConfigError, TapError and AdapterFileError are ValueErrors; a missing or foreign file an
 # OSError): one line. Anything else is a bug and keeps its traceback.
 USER_ERRORS = (ValueError, KeyError, OSError)
+BROKEN_PIPE_STATUS = 128 + 13  # the exit status of a process that SIGPIPE ended: its reader went away (`| head`)
+
+
+def stdout_reader_gone() -> bool:
+    """Whether standard output is a pipe whose reading end was closed (``stplug info | head -1``)."""
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (AttributeError, OSError, ValueError):  # no real file descriptor (captured), or no poll here
+        return False
 
 
 def info(_: list[str]) -> None:
@@ -84,7 +96,11 @@ def main(argv: list[str] | None = None) -> None:
     command = getattr(importlib.import_module(module), ENTRY.get(module, ("main", "build_parser"))[0])
     try:
         command(rest + argv[1:])
+        sys.stdout.flush()  # a reader that went away is met here, not in the interpreter's exit
     except USER_ERRORS as err:
+        if isinstance(err, BrokenPipeError) and stdout_reader_gone():
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # nothing more can reach the reader
+            raise SystemExit(BROKEN_PIPE_STATUS) from None
         if os.environ.get(DEBUG_VARIABLE) == "1":
             raise
         message = str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
