@@ -140,6 +140,9 @@ def test_quick_grid_runs_caches_and_resumes(tmp_path: Path) -> None:
     adapter = next(r for r in records if r["kind"] == "adapter")
     assert {"command", "settings", "seed", "commit", "scores", "seconds", "training"} <= set(adapter)
     assert set(adapter["scores"]) == {"NR", "R"} and len(adapter["scores"]["R"]) == 3
+    switches = adapter["consistency"]["mode_switches_per_10s"]["R"]  # the Pluto-like planner reports its choices
+    assert set(switches) == set(adapter["scores"]["R"]) and all(v >= 0.0 for v in switches.values())
+    assert "| backbone | - | " in table.split("Temporal consistency", 1)[1]  # tabulated beside the score
     assert (out / "ablation.csv").read_text().count("\n") == 3
     victim = next(p for p in (out / "runs").glob("*.json") if json.loads(p.read_text())["kind"] == "adapter")
     assert len(list((out / "adapters").iterdir())) == 4  # each fine-tuned adapter kept, by its fine-tuning key
@@ -439,3 +442,46 @@ class _InlinePool:
         future: Future = Future()
         future.set_result(fn(*args))
         return future
+
+
+def test_consistency_is_tabulated_beside_the_score_with_seed_and_scenario_intervals(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import stplug.recipes.ablate as ablate
+
+    scenarios = [f"following_lane_with_lead-{i}" for i in range(3)]
+
+    def record(seed: int | None, switches: list[float | None], disagreement: list[float]) -> dict:
+        per = lambda values: {m: dict(zip(scenarios, values)) for m in ("NR", "R")}  # noqa: E731
+        return {"seed": seed, "scores": per([0.5] * 3), "types": {s: "following_lane_with_lead" for s in scenarios},
+                "consistency": {"mode_switches_per_10s": per(switches), "plan_disagreement_m": per(disagreement)}}  # fmt: skip
+
+    backbone = record(None, [4.0, 6.0, None], [1.0, 1.0, 1.0])  # no switch count in its third scenario
+    adapter = [record(0, [1.0, 2.0, 9.0], [0.5, 0.5, 0.5]), record(1, [3.0, 2.0, 9.0], [1.5, 1.5, 1.5])]
+    control = [record(1, [3.0, 3.0, 3.0], [1.5, 1.5, 1.5]), record(0, [2.0, 2.0, 2.0], [0.5, 0.5, 0.5])]
+    (summary,) = ablate.summarise([("adapter", adapter)], backbone)
+    mean, (delta, lo, hi) = summary.consistency["mode_switches_per_10s", "R"]  # type: ignore[misc]
+    assert mean == pytest.approx(26.0 / 6)  # over every seed and scenario it applies to
+    assert delta == pytest.approx(((1 - 4) + (2 - 6) + (3 - 4) + (2 - 6)) / 4)  # where the backbone has it too
+    assert lo <= delta <= hi
+    mean, (delta, lo, hi) = summary.consistency["plan_disagreement_m", "NR"]  # type: ignore[misc]
+    assert (mean, delta) == (1.0, 0.0) and lo == -0.5 and hi == 0.5  # seeds 0.5 and 1.5 against the backbone's 1
+    table = ablate.consistency_markdown([summary], backbone)
+    assert "| backbone | - | 5.00 | 5.00 | 1.00 | 1.00 |" in table
+    assert "| adapter | 2 | 4.33 (-3.00 (" in table
+    versus = ablate.comparison([("adapter", adapter), ("control", control)], "control")
+    assert "R Switches/10s" in versus.splitlines()[0]
+    assert versus.endswith("| +0.00 (+0.00 .. +0.00) | +0.00 (+0.00 .. +0.00) |")  # paired by seed, not by order
+    silent = {k: v for k, v in backbone.items() if k != "consistency"}  # a planner that recorded none
+    (none,) = ablate.summarise([("adapter", adapter)], silent)
+    assert none.consistency["plan_disagreement_m", "R"] is None
+    assert "| backbone | - | n/a | n/a | n/a | n/a |" in ablate.consistency_markdown([none], silent)
+
+
+def test_records_of_the_format_before_the_consistency_metrics_are_recomputed(monkeypatch: pytest.MonkeyPatch) -> None:
+    import stplug.recipes.ablate as ablate
+
+    run = Run(FinetuneSettings(), EvalSet(("changing_lane",), (300,)), ("changing_lane",), "sha")
+    now = run.key()
+    monkeypatch.setattr(ablate, "FORMAT", 2)
+    assert run.key() != now  # a format-2 record is another run's: never read for this one

@@ -58,6 +58,8 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     assert "adapter - backbone" in table and "adapter - adapter without history" in table
     assert "adapter - backbone shown no acceleration" in table
     assert "paired bootstrap interval" in table
+    assert "| SCT | Switches/10s | Disagreement m | errors |" in table  # the consistency beside the score
+    assert "consistency (not in the score): Switches/10s " in table  # with paired intervals
     points = table.split("## Where the points go")[1].split("## Per scenario type")[0]
     assert "| Score | Collisions |" in points and all(f"| {planner} | R |" in points for planner in planners)
     assert (out / "closed_loop.csv").read_text().count("\n") == 1 + len(planners) * 2 * 3
@@ -150,6 +152,7 @@ def test_pgp_demo_quick_writes_the_commonroad_table(tmp_path: Path) -> None:
     for planner in ("CA", "N-CA", "PGP", "L-PGP"):
         assert f"| {planner} | R | 3 |" in table
     assert "DIST: L-PGP - PGP" in table and "JERK: L-PGP - PGP" in table and "exact two-sided binomial" in table
+    assert "mode_switches_per_10s: L-PGP - PGP" in table and "plan_disagreement_m: L-PGP - PGP" in table
     assert (out / "closed_loop.csv").read_text().count("\n") == 1 + 4 * (3 + 1)  # --quick: the first shipped file
     assert done.stdout.splitlines()[-1] == f"report: {out / 'closed_loop.md'} (every scene in closed_loop.csv)"
     config = json.loads((out / "adapter" / "adapter_config.json").read_text())

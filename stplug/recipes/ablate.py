@@ -27,7 +27,8 @@ and report the chosen one on the test seeds once.
 
 Output in --out: ablation.md and ablation.csv (per configuration: fine-tuning seeds, mean NR / R
 score, and the difference to the backbone with a 95 % interval that resamples both the scenarios
-and the fine-tuning seeds), and with matplotlib the paper's plots (score vs interval, vs epochs,
+and the fine-tuning seeds; the same for the temporal consistency of the plans, stplug.sim.metrics.consistency,
+reported beside the score and not part of it), and with matplotlib the paper's plots (score vs interval, vs epochs,
 fusion x comfort bars, a per-type heatmap of the difference to the backbone).
 """
 
@@ -45,13 +46,14 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, cached_logs
+from stplug.sim.report import CONSISTENCY_COLUMNS, NOT_APPLICABLE
 from stplug.utils import atomic_folder, write_file_atomic
 from stplug.utils.arguments import CommandParser, command_line, output_folder, positive_int, seeds_text
 
@@ -64,7 +66,9 @@ from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
 
-FORMAT = 2  # of the run records; part of every run's key
+# the temporal-consistency metrics (stplug.sim.metrics.consistency) a run records per scenario: label -> name
+CONSISTENCY = CONSISTENCY_COLUMNS
+FORMAT = 3  # of the run records; part of every run's key (3: records carry the consistency metrics)
 ADAPTERS = "adapters"  # under --out: each fine-tuned adapter, in a folder named by its fine-tuning key
 TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoch
 # what ablate writes under --out: records, kept adapters, the tables and the paper's plots
@@ -315,6 +319,12 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
 
     rows = evaluate({"planner": driven}, logs, duration=run.evaluation.duration, progress=False)
     scores = {mode: {r.scenario: r.metrics["score"] for r in rows if r.reactive == (mode == "R")} for mode in MODES}
+    consistency = {  # None: not applicable (a planner that reports no choice)
+        metric: {
+            mode: {r.scenario: r.metrics.get(metric) for r in rows if r.reactive == (mode == "R")} for mode in MODES
+        }
+        for metric in CONSISTENCY.values()
+    }
     record = {
         "format": FORMAT,
         "key": run.key(),
@@ -336,6 +346,7 @@ def execute(run: Run, folder: Path, command: str, adapters: Path) -> Path:
         "seconds": time.perf_counter() - started,
         "training": training,
         "scores": scores,
+        "consistency": consistency,
         "adapter": None if kept is None else str(kept),
         "adapter_reused": reused,
         "types": {r.scenario: r.scenario_type for r in rows},
@@ -372,13 +383,49 @@ def run_all(
 
 
 # --------------------------------------------------------------------------------------- tables
+Interval = tuple[float, float, float]  # (mean, lo, hi)
+
+
 @dataclass
 class Summary:
     label: str
     seeds: int
     score: dict[str, float]  # mode -> mean score (x100)
-    delta: dict[str, tuple[float, float, float]]  # mode -> (mean, lo, hi) vs the backbone (x100)
+    delta: dict[str, Interval]  # mode -> (mean, lo, hi) vs the backbone (x100)
     per_type: dict[str, dict[str, float]]  # mode -> type -> mean difference (x100)
+    # (metric, mode) -> (mean value, (difference to the backbone, lo, hi)) in the metric's unit; None: not applicable
+    consistency: dict[tuple[str, str], tuple[float, Interval] | None] = field(default_factory=dict)
+
+
+def consistency_values(record: dict[str, Any], metric: str, mode: str) -> dict[str, float]:
+    """{scenario: value} of a consistency metric in one run record, the scenarios where it applies."""
+    found = (record.get("consistency") or {}).get(metric, {}).get(mode, {})
+    return {scenario: float(v) for scenario, v in found.items() if v is not None}
+
+
+def consistency_difference(
+    pairs: Sequence[tuple[dict[str, Any], dict[str, Any]]], metric: str, mode: str
+) -> Interval | None:
+    """Mean and interval of (record - reference) of a consistency metric in its own unit, over the (record,
+    reference) pairs (fine-tuning seeds) and the scenarios where every record of them has it; None where none has."""
+    values = [(consistency_values(a, metric, mode), consistency_values(b, metric, mode)) for a, b in pairs]
+    common = sorted(set.intersection(*(set(a) & set(b) for a, b in values))) if values else []
+    if not common:
+        return None
+    return seed_scenario_interval(np.array([[a[k] - b[k] for k in common] for a, b in values]))
+
+
+def consistency_summary(
+    records: Sequence[dict[str, Any]], backbone: dict[str, Any]
+) -> dict[tuple[str, str], tuple[float, Interval] | None]:
+    """(metric, mode) -> (the mean over seeds and scenarios, the difference to the backbone) or None."""
+    out: dict[tuple[str, str], tuple[float, Interval] | None] = {}
+    for metric in CONSISTENCY.values():
+        for mode in MODES:
+            known = [v for r in records for v in consistency_values(r, metric, mode).values()]
+            delta = consistency_difference([(r, backbone) for r in records], metric, mode)
+            out[metric, mode] = (float(np.mean(known)), delta) if known and delta is not None else None
+    return out
 
 
 def summarise(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], backbone: dict[str, Any]) -> list[Summary]:
@@ -396,7 +443,7 @@ def summarise(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], backbone
             per_type[mode] = {
                 t: float(diff[:, [i for i, x in enumerate(types) if x == t]].mean()) for t in sorted(set(types))
             }
-        out.append(Summary(label, len(records), score, delta, per_type))
+        out.append(Summary(label, len(records), score, delta, per_type, consistency_summary(records, backbone)))
     return out
 
 
@@ -418,16 +465,45 @@ def comparison(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], referen
     records = dict(labelled)
     if reference not in records:
         raise ValueError(f"--versus {reference!r} is not a configuration of this grid: {sorted(records)}")
-    lines = [f"| configuration - {reference} | seeds | NR (95 % interval) | R (95 % interval) |", "|---|---|---|---|"]
+    lines = [
+        f"| configuration - {reference} | seeds | NR (95 % interval) | R (95 % interval) | "
+        + " | ".join(f"{m} {name}" for name in CONSISTENCY for m in MODES)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(CONSISTENCY) * len(MODES),
+    ]
     for label, runs in labelled:
         if label == reference:
             continue
         cells = [paired_difference(runs, records[reference], m) for m in MODES]
-        lines.append(
-            f"| {label} | {len(runs)} | "
-            + " | ".join(f"{c[0]:+.2f} ({c[1]:+.2f} .. {c[2]:+.2f})" for c in cells)
-            + " |"
-        )
+        by_seed = {r["seed"]: r for r in records[reference]}
+        pairs = [(r, by_seed[r["seed"]]) for r in runs if r["seed"] in by_seed]
+        steady = [consistency_difference(pairs, metric, m) for metric in CONSISTENCY.values() for m in MODES]
+        lines.append(f"| {label} | {len(runs)} | " + " | ".join(_interval_text(c) for c in [*cells, *steady]) + " |")
+    return "\n".join(lines)
+
+
+def _interval_text(interval: Interval | None) -> str:
+    return NOT_APPLICABLE if interval is None else f"{interval[0]:+.2f} ({interval[1]:+.2f} .. {interval[2]:+.2f})"
+
+
+def consistency_markdown(summaries: Sequence[Summary], backbone: dict[str, Any]) -> str:
+    """The temporal consistency of each configuration's plans (stplug.sim.metrics.consistency, not part of the
+    score): the mean over seeds and scenarios and, in brackets, the difference to the backbone with its interval."""
+    head = ["configuration", "seeds", *(f"{m} {name}" for name in CONSISTENCY for m in MODES)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    base = []
+    for metric in CONSISTENCY.values():
+        for mode in MODES:
+            known = list(consistency_values(backbone, metric, mode).values())
+            base.append(f"{np.mean(known):.2f}" if known else NOT_APPLICABLE)
+    lines.append("| backbone | - | " + " | ".join(base) + " |")
+    for s in summaries:
+        cells = []
+        for metric in CONSISTENCY.values():
+            for mode in MODES:
+                entry = s.consistency.get((metric, mode))
+                cells.append(NOT_APPLICABLE if entry is None else f"{entry[0]:.2f} ({_interval_text(entry[1])})")
+        lines.append(f"| {s.label} | {s.seeds} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -447,9 +523,17 @@ def markdown(summaries: Sequence[Summary], backbone: dict[str, Any]) -> str:
 def write_csv(summaries: Sequence[Summary], path: Path) -> None:
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["configuration", "seeds", *(f"{k}_{m}" for m in MODES for k in ("score", "delta", "lo", "hi"))])
+    steady = [(metric, m) for metric in CONSISTENCY.values() for m in MODES]
+    writer.writerow(
+        ["configuration", "seeds", *(f"{k}_{m}" for m in MODES for k in ("score", "delta", "lo", "hi"))]
+        + [f"{metric}_{m}{k}" for metric, m in steady for k in ("", "_delta", "_lo", "_hi")]
+    )
     for s in summaries:
-        writer.writerow([s.label, s.seeds, *(f"{v:.4f}" for m in MODES for v in (s.score[m], *s.delta[m]))])
+        cells = []
+        for key in steady:
+            entry = s.consistency.get(key)
+            cells += ["nan"] * 4 if entry is None else [f"{v:.4f}" for v in (entry[0], *entry[1])]
+        writer.writerow([s.label, s.seeds, *(f"{v:.4f}" for m in MODES for v in (s.score[m], *s.delta[m])), *cells])
     write_file_atomic(path, buffer.getvalue().encode())
 
 
@@ -679,6 +763,12 @@ def main(argv: list[str] | None = None) -> None:
     labelled = [(label, [by_key[r.key()] for r in rs]) for label, rs in runs.items()]
     summaries = summarise(labelled, backbone)
     table = markdown(summaries, backbone)
+    table += (
+        "\n\nTemporal consistency of the plans (not part of the score; stplug.sim.metrics.consistency): decision "
+        "switches per 10 s and the disagreement of consecutive plans in m, the mean and, in brackets, the "
+        f"difference to the backbone with its 95 % interval ({NOT_APPLICABLE}: the planner reports no choice):\n\n"
+        + consistency_markdown(summaries, backbone)
+    )
     if args.versus:
         table += "\n\n" + comparison(labelled, args.versus)
     which = (

@@ -19,7 +19,9 @@ second experiment instead (recipes/demo_commonroad.py); with the Pluto-like back
 5. write the report (closed_loop.md with the full tables, closed_loop.csv, the training curves,
    and a GIF of one scenario driven by the backbone and the adapter) and print its headline: each
    planner's score and the paired bootstrap 95 % intervals of the adapter's score difference from
-   the backbone and from the control (what history itself adds).
+   the backbone and from the control (what history itself adds), and the same differences of the
+   temporal consistency of the plans (stplug.sim.metrics.consistency: decision switches per 10 s,
+   disagreement of consecutive plans in m; reported beside the score, not part of it).
 """
 
 from __future__ import annotations
@@ -34,7 +36,15 @@ import numpy as np
 
 from stplug.sim import SCENARIO_TYPES, ExpertPlanner, IDMPlanner, Log, LogReplayPlanner, cached_logs, run_closed_loop
 from stplug.sim.perception import Perceiving
-from stplug.sim.report import Row, evaluate, markdown_table, points_lost_table, score_table, write_csv
+from stplug.sim.report import (
+    CONSISTENCY_COLUMNS,
+    Row,
+    evaluate,
+    markdown_table,
+    points_lost_table,
+    score_table,
+    write_csv,
+)
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import CommandParser, command_line, existing_file, output_folder, seeds_text
 
@@ -117,8 +127,28 @@ def learned_rows(
     return evaluate({name: planner}, cached_logs(jobs, duration), modes=(reactive,), progress=False)
 
 
-def _scores(rows: list[Row], planner: str, reactive: bool) -> dict[str, float]:
-    return {r.scenario: r.metrics["score"] for r in rows if r.planner == planner and r.reactive == reactive}
+def _scores(rows: list[Row], planner: str, reactive: bool, metric: str = "score") -> dict[str, float]:
+    """{scenario: the planner's ``metric``} in one mode, the scenarios where it has that metric."""
+    return {
+        r.scenario: r.metrics[metric]
+        for r in rows
+        if r.planner == planner and r.reactive == reactive and metric in r.metrics
+    }
+
+
+def consistency_line(rows: list[Row], planner: str, other: str, reactive: bool) -> str:
+    """``planner`` - ``other`` of each consistency metric, paired over the scenarios where both have it, in the
+    metric's own unit with its paired bootstrap interval ("n/a" where they have none in common)."""
+    cells = []
+    for label, metric in CONSISTENCY_COLUMNS.items():
+        a, b = _scores(rows, planner, reactive, metric), _scores(rows, other, reactive, metric)
+        keys = sorted(set(a) & set(b))
+        if not keys:
+            cells.append(f"{label} n/a")
+            continue
+        mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]), scale=1.0)
+        cells.append(f"{label} {mean:+.2f} ({lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)")
+    return ", ".join(cells)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,7 +259,8 @@ def main(argv: list[str] | None = None) -> None:
             mean, lo, hi = paired_bootstrap(np.array([a[k] for k in keys]), np.array([b[k] for k in keys]))
             lines.append(
                 f"{'reactive' if reactive else 'non-reactive'}: {name} = {mean:+.2f} "
-                f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios)"
+                f"({CONFIDENCE:.0%} paired bootstrap interval {lo:+.2f} .. {hi:+.2f}, {len(keys)} scenarios); "
+                f"consistency (not in the score): {consistency_line(rows, 'backbone+adapter', other, reactive)}"
             )
     command = command_line("stplug demo", sys.argv[2:] if argv is None else argv)
     hidden_note = (

@@ -81,14 +81,22 @@ def learned_rows(
     )
 
 
+CONSISTENCY_UNITS = {"mode_switches_per_10s": " per 10 s", "plan_disagreement_m": " m"}  # metric -> unit
+
+
 def _per_scene(rows: list[Row], planner: str, metric: str, names: set[str]) -> dict[str, float]:
-    return {r.scenario: r.metrics[metric] for r in rows if r.planner == planner and r.scenario in names}
+    return {
+        r.scenario: r.metrics[metric]
+        for r in rows
+        if r.planner == planner and r.scenario in names and metric in r.metrics
+    }
 
 
 def comparison(rows: list[Row], names: set[str]) -> list[str]:
-    """L-PGP minus PGP on the scenes ``names``: bootstrap intervals of DIST and JERK, exact tests of FCT and SCT."""
+    """L-PGP minus PGP on the scenes ``names``: bootstrap intervals of DIST, JERK and the temporal consistency of the
+    plans (stplug.sim.metrics.consistency, not part of any score), exact tests of FCT and SCT."""
     lines = []
-    for metric, unit in (("DIST", " m"), ("JERK", "")):
+    for metric, unit in (("DIST", " m"), ("JERK", ""), *CONSISTENCY_UNITS.items()):
         a, b = _per_scene(rows, ADAPTER_ROW, metric, names), _per_scene(rows, BACKBONE_ROW, metric, names)
         keys = sorted(set(a) & set(b))
         if not keys:
