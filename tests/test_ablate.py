@@ -24,6 +24,10 @@ def test_grid_axes_are_settings_and_their_product_has_no_repeats() -> None:
         parse_axis("speed=1,2")
     with pytest.raises(ValueError, match="name=value"):
         parse_axis("fusion")
+    with pytest.raises(ValueError, match=r"grid axis 'interval': an empty value in '10,,5'"):
+        parse_axis("interval=10,,5")  # a typo, never a value skipped in silence
+    with pytest.raises(ValueError, match=r"grid axis 'interval' lists 10 more than once \('10,10'\)"):
+        parse_axis("interval=10,10")
     base = FinetuneSettings()
     grids = [{"interval": ("10", "20")}, {"fusion": ("sum", "attention"), "comfort": ("off", "relative")}]
     configs = configurations(base, grids)

@@ -191,9 +191,14 @@ def parse_axis(text: str) -> tuple[str, tuple[str, ...]]:
     name = name.strip().replace("-", "_")
     if name not in AXES:
         raise ValueError(f"grid axis {name!r} is not a fine-tuning setting; known: {', '.join(AXES)}")
-    parsed = tuple(v.strip() for v in values.split(",") if v.strip())
-    if not parsed:
+    parsed = tuple(v.strip() for v in values.split(","))
+    if not any(parsed):
         raise ValueError(f"grid axis {name!r} has no values")
+    if not all(parsed):
+        raise ValueError(f"grid axis {name!r}: an empty value in {values.strip()!r}; expected name=value1,value2,...")
+    repeated = sorted({v for i, v in enumerate(parsed) if v in parsed[:i]})
+    if repeated:
+        raise ValueError(f"grid axis {name!r} lists {', '.join(repeated)} more than once ({values.strip()!r})")
     return name, parsed
 
 
