@@ -29,8 +29,9 @@ def stdout_reader_gone() -> bool:
         return False
 
 
-def info(_: list[str]) -> None:
-    """``stplug info``: the version and what is registered."""
+def info(argv: list[str]) -> None:
+    """``stplug info``: the version and what is registered (it takes no arguments)."""
+    info_parser().parse_args(argv)
     import torch
 
     import stplug

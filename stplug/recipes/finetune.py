@@ -45,7 +45,14 @@ from stplug.sim.perception import occluded_logs, perception_at
 from stplug.training import distributed
 from stplug.training.finetuning import FinetuneResult
 from stplug.utils import recover_outputs, write_file_atomic
-from stplug.utils.arguments import CommandParser, existing_file, non_negative_int, output_folder, positive_int
+from stplug.utils.arguments import (
+    CommandParser,
+    epoch_count,
+    existing_file,
+    non_negative_int,
+    output_folder,
+    positive_int,
+)
 
 from .backbone import Backbone, get_backbone
 from .frozen_frames import with_past_frames
@@ -116,7 +123,7 @@ def add_axis_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--window", type=positive_int, default=None, help="frames of history the pool spans (default: the recipe's)"
     )
-    parser.add_argument("--epochs", type=positive_int, default=None, help="fine-tuning epochs (default: the recipe's)")
+    parser.add_argument("--epochs", type=epoch_count, default=None, help="fine-tuning epochs (default: the recipe's)")
     parser.add_argument(
         "--comfort",
         choices=("off",) + COMFORT_CHOICES,

@@ -13,12 +13,13 @@ and ``--grid`` all resolve settings here.
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass, field, fields
 from dataclasses import replace as replace_fields
 from typing import Any
 
 from stplug.sim.scenarios import SCENARIO_TYPES
-from stplug.utils.arguments import YES_NO_WORDS, parse_seeds, yes_no
+from stplug.utils.arguments import MAX_EPOCHS, YES_NO_WORDS, parse_seeds, yes_no
 
 from .backbone import backbone_names, get_backbone
 from .catalogue import (
@@ -103,8 +104,12 @@ class FinetuneSettings:
     def _check(self) -> None:
         from stplug.fusion import FUSIONS  # the registry as it is now (a user's fusions included)
 
-        checks = [
-            ("epochs", self.epochs >= 1),
+        numbers = [
+            n for n in SETTINGS if isinstance(getattr(self, n), (int, float)) and not isinstance(getattr(self, n), bool)
+        ]
+        checks = [(name, math.isfinite(getattr(self, name))) for name in numbers]  # nan, inf: never a setting
+        checks += [
+            ("epochs", 1 <= self.epochs <= MAX_EPOCHS),
             ("lr", self.lr > 0),
             ("interval", self.interval >= 1),
             ("window", self.window >= 1),
@@ -129,7 +134,7 @@ class FinetuneSettings:
                     f"FinetuneSettings: finetune_types={self.finetune_types!r} names no scenario type "
                     f"or unknown ones ({', '.join(unknown)}); known: {', '.join(SCENARIO_TYPES)}"
                 )
-        bad = [name for name, ok in checks if not ok]
+        bad = list(dict.fromkeys(name for name, ok in checks if not ok))
         if bad:
             hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
             raise ValueError(f"FinetuneSettings: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}{hint}")

@@ -18,6 +18,7 @@ from stplug.sim import SCENARIO_TYPES
 from stplug.utils.arguments import (
     CommandParser,
     command_line,
+    epoch_count,
     field_assignment,
     new_file,
     non_negative_int,
@@ -87,7 +88,7 @@ def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentPars
     )
     parser.add_argument(
         "--epochs",
-        type=positive_int,
+        type=epoch_count,
         default=backbone.train_epochs,
         help=f"training epochs (default {backbone.train_epochs})",
     )
