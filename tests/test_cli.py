@@ -60,6 +60,9 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["finetune", "--set", "epochs=20000"], "invalid epochs=20000"),
         (["train-backbone", "--epochs", "99999"], "--epochs: '99999' is not an epoch count in \\[1, 10000\\]"),
         (["info", "extra"], "unrecognized arguments: extra"),
+        (["openloop", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),
+        (["eval", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),
+        (["sim-eval", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),
         (["finetune", "--set", "speed_weight=-1"], "invalid speed_weight=-1"),
         (["finetune", "--set", "lr=0"], "invalid lr=0"),
         (["finetune", "--set", "adapter_dropout=1.5"], "invalid adapter_dropout=1.5"),
@@ -428,3 +431,11 @@ def test_a_reader_that_goes_away_ends_a_command_quietly() -> None:
     finally:
         os.close(write)
     assert (done.returncode, done.stderr) == (BROKEN_PIPE_STATUS, "")
+
+
+def test_a_file_named_twice_in_one_option_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--files a.xml ./a.xml would drive (and count) one file twice."""
+    scenario = tmp_path / "a.xml"
+    scenario.write_text("<commonRoad/>")
+    line = fails(["sim-eval", "--files", str(scenario), f"{tmp_path}/./a.xml"], capsys)
+    assert f"--files: {tmp_path}/a.xml given more than once" in line, line

@@ -27,6 +27,22 @@ class CommandParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # type: ignore[override]
         self.exit(USAGE_ERROR, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
+    def parse_known_args(self, args: Sequence[str] | None = None, namespace: Any = None) -> tuple[Any, list[str]]:  # type: ignore[override]
+        """argparse's, and an option of several values (``--types A B``, ``--files X Y``) that names one twice is
+        an error: it would be counted twice, never what was meant."""
+        parsed, rest = super().parse_known_args(args, namespace)
+        for action in self._actions:
+            values = getattr(parsed, action.dest, None)
+            if action.nargs not in ("+", "*") or not isinstance(values, list) or values is action.default:
+                continue
+            if not all(isinstance(v, (str, os.PathLike)) for v in values):
+                continue  # an appended list of lists (--grid): checked by its own parser
+            same = [os.path.realpath(v) if isinstance(v, os.PathLike) else v for v in values]
+            repeated = list(dict.fromkeys(str(v) for i, v in enumerate(values) if same[i] in same[:i]))
+            if repeated:
+                self.error(f"argument {'/'.join(action.option_strings)}: {', '.join(repeated)} given more than once")
+        return parsed, rest
+
 
 MAX_SEEDS = 100_000  # seeds one list may name: more is a typo, not a run
 MAX_DURATION_S = 3600.0  # s of closed loop a command may be asked for (a scenario is 15 s)
