@@ -10,7 +10,7 @@ import pytest
 from stplug.adapters.pluto import BACKBONE as PLUTO
 from stplug.adapters.pluto import TAP
 
-from stplug.recipes.backbone import get_backbone
+from stplug.recipes.backbone import backbone_names, get_backbone
 from stplug.recipes.settings import FinetuneSettings
 
 USER_MODULE = """
@@ -40,7 +40,9 @@ def test_a_record_is_imported_by_module_and_attribute_and_named_by_that_text(use
 
 
 def test_unknown_or_wrong_backbones_are_refused_naming_what_was_found(user_package: Path) -> None:
-    with pytest.raises(ValueError, match=r"no backbone 'nope' is registered \(registered: pgp, pluto; or name"):
+    registered = ", ".join(backbone_names())  # the bundled ones, and any a package installed here announces
+    assert {"pgp", "pluto"} <= set(registered.split(", "))
+    with pytest.raises(ValueError, match=rf"no backbone 'nope' is registered \(registered: {registered}; or name"):
         get_backbone("nope")
     with pytest.raises(ValueError, match="module 'no_such_module' cannot be imported"):
         get_backbone("no_such_module:X")

@@ -253,8 +253,7 @@ def test_a_bundled_planner_reports_its_choices_in_an_eval_style_run() -> None:
 
 def test_the_pgp_like_planner_names_a_plan_by_the_lanes_under_it() -> None:
     """Its modes re-sort every call, so its choice is the lanes its plan follows, read from the plan's geometry."""
-    from stplug.backbones.pgp.planner import lanes_followed
-
+    from stplug.sim.choices import lanes_followed
     from stplug.sim.geometry import Polyline, to_frame
 
     log = cached_log("following_lane_with_lead", 0)  # two lanes: the route's lane 1 and lane 0 to its left

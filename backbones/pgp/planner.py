@@ -9,7 +9,7 @@ velocity to the world's PLAN_STEPS, with headings along the path (the last one h
 plan stands still). Plans are [x, y, heading] in the ego frame, as stplug.sim expects.
 
 What each plan chose (``choose``, stplug.sim.choices): the lanes the plan follows, read from its geometry
-(``lanes_followed``), and no mode: the modes are K-means clusters sorted by probability afresh at every
+(stplug.sim.choices.lanes_followed), and no mode: the modes are K-means clusters sorted by probability afresh at every
 call, so a mode's index names no decision from one call to the next.
 """
 
@@ -21,10 +21,9 @@ import numpy as np
 import torch
 from stplug.backbones.sim_planner import BatchedSimPlanner
 
-from stplug.sim.choices import Choice
+from stplug.sim.choices import Choice, lanes_followed
 from stplug.sim.ego import PLAN_STEPS, plans_to_world
 from stplug.sim.observation import Observation
-from stplug.sim.roadmap import LANE_REACH
 
 from .data import FUTURE_STRIDE
 from .features import FeatureConfig, build_features
@@ -61,21 +60,6 @@ def on_route(obs: Observation, modes: np.ndarray) -> np.ndarray:
     return ok.reshape(modes.shape[:2]).all(axis=1)
 
 
-def lanes_followed(obs: Observation, plan: np.ndarray, stride: int = FUTURE_STRIDE) -> tuple[int, ...]:
-    """The lanes an ego-frame plan (T, 3) follows: the lane nearest the ego now and every ``stride``-th plan point
-    (heading-aware, the route's lanes preferred, as ``RoadMap.nearest_lane``), in order, each lane once."""
-    now = obs.ego_now
-    points = np.concatenate([np.zeros((1, 3)), plan[stride - 1 :: stride]])  # (1 + T / stride, 3), ego frame
-    world = plans_to_world(points[None], now[None])[0]
-    s, d, ids = obs.roadmap.lane_offsets(world[:, :2], LANE_REACH)
-    lanes: list[int] = []
-    for row, heading in enumerate(world[:, 2]):
-        lane = obs.roadmap.nearest_of(s[row], d[row], ids, float(heading), prefer=obs.route)
-        if lane not in lanes:
-            lanes.append(lane)
-    return tuple(lanes)
-
-
 class PGPSimPlanner(BatchedSimPlanner):
     build = staticmethod(build_features)
     default_features = FeatureConfig()
@@ -98,4 +82,4 @@ class PGPSimPlanner(BatchedSimPlanner):
         observations: Sequence[Observation],
         plans: np.ndarray,
     ) -> list[Choice]:
-        return [Choice(lanes=lanes_followed(obs, plan)) for obs, plan in zip(observations, plans)]
+        return [Choice(lanes=lanes_followed(obs, plan, FUTURE_STRIDE)) for obs, plan in zip(observations, plans)]

@@ -34,7 +34,13 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from .roadmap import RoadMap
+import numpy as np
+
+from .ego import plans_to_world
+from .observation import Observation
+from .roadmap import LANE_REACH, RoadMap
+
+LANE_STRIDE = 5  # plan steps between the points whose lanes lanes_followed reads (0.5 s at 10 Hz)
 
 
 @dataclass(frozen=True)
@@ -96,3 +102,19 @@ def planner_choices(planner: object, stream_ids: Sequence[str]) -> list[Choice |
 
 
 __all__ = ["Choice", "Successors", "lane_successors", "one_path", "planner_choices", "same_decision"]
+
+
+def lanes_followed(obs: Observation, plan: np.ndarray, stride: int = LANE_STRIDE) -> tuple[int, ...]:
+    """The lanes an ego-frame plan (T, 3) of ``obs`` follows, read from its geometry: the lane nearest the ego now
+    and then nearest every ``stride``-th plan point (heading-aware, the route's lanes preferred, as
+    ``RoadMap.nearest_lane``), in order, each lane once. For a planner whose candidates carry no lanes of their own."""
+    now = obs.ego_now
+    points = np.concatenate([np.zeros((1, 3)), plan[stride - 1 :: stride]])  # (1 + T / stride, 3), ego frame
+    world = plans_to_world(points[None], now[None])[0]
+    s, d, ids = obs.roadmap.lane_offsets(world[:, :2], LANE_REACH)
+    lanes: list[int] = []
+    for row, heading in enumerate(world[:, 2]):
+        lane = obs.roadmap.nearest_of(s[row], d[row], ids, float(heading), prefer=obs.route)
+        if lane not in lanes:
+            lanes.append(lane)
+    return tuple(lanes)
