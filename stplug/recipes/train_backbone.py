@@ -28,7 +28,7 @@ from stplug.utils.arguments import (
     with_fields,
 )
 
-from .backbone import backbone_names, get_backbone
+from .backbone import get_backbone
 from .logs import logs_for, parse_seeds
 
 DEFAULT_BACKBONE = "pluto"
@@ -49,8 +49,8 @@ def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
         type=backbone_spec,
         default=DEFAULT_BACKBONE,
         metavar="NAME",
-        help=f"the planner: a registered backbone ({', '.join(backbone_names())}; default {DEFAULT_BACKBONE}) or "
-        "package.module:attribute naming a Backbone record",
+        help=f"the planner: a registered backbone (default {DEFAULT_BACKBONE}; bundled: pluto, pgp; `stplug info` "
+        "lists every one installed) or package.module:attribute naming a Backbone record",
     )
 
 
