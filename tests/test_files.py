@@ -428,3 +428,23 @@ def test_saving_through_a_symlink_keeps_the_link_and_updates_its_target(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["current", "v1"]  # no stale copy left beside either
     saved = stplug.adapter_files.read_adapter(target).state
     assert all(torch.equal(saved[k], v) for k, v in model.adapter_state_dict().items())
+
+
+def test_a_cache_root_that_is_a_file_is_named_in_one_error(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from stplug.utils import cache_dir
+
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setenv("STPLUG_CACHE", str(tmp_path / "afile"))
+    with pytest.raises(OSError, match=rf"cannot be made \({tmp_path}/afile is a file\); set STPLUG_CACHE to a folder"):
+        cache_dir("logs", "v1")
+
+
+def test_a_progress_line_before_its_first_step_has_no_nan() -> None:
+    import io
+
+    from stplug.utils import Progress
+
+    stream = io.StringIO()
+    with Progress(3, "logs", stream=stream):
+        pass
+    assert "nan" not in stream.getvalue() and "eta ?" in stream.getvalue()

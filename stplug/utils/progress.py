@@ -38,11 +38,11 @@ class Progress:
         done = int(_WIDTH * self.count / self.total)
         elapsed = time.perf_counter() - self.start
         rate = self.count / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - self.count) / rate if rate > 0 else float("nan")
+        eta = f"{(self.total - self.count) / rate:.1f}s" if rate > 0 else "?"  # unknown before the first step
         extra = " ".join(f"{k}={v:.4g}" for k, v in self.fields.items())
         return (
             f"{self.label} [{'#' * done}{'.' * (_WIDTH - done)}] {self.count}/{self.total} "
-            f"{elapsed:.1f}s eta {eta:.1f}s {extra}"
+            f"{elapsed:.1f}s eta {eta} {extra}"
         )
 
     def update(self, n: int = 1, **fields: float) -> None:
