@@ -11,6 +11,8 @@ from typing import Any, Literal
 DEFAULT_WINDOW = 20  # frames: 2 s of history at 10 Hz
 DEFAULT_INTERVAL = 10  # frames: slots at now and 1 s ago (the paper's best)
 DEFAULT_DT = 0.1  # s between planning steps (nuPlan's 10 Hz)
+MAX_WINDOW = 3000  # frames a stream may keep (5 min at 10 Hz): more is a typo, and the pool holds them all
+MAX_SLOTS = 256  # slots (window / interval) the fusion may attend over: each is one more embedding per query
 DEFAULT_MAX_STREAMS = 4096  # episodes the pool keeps at once (about 80 MB with the shipped Pluto-like backbone)
 
 MissingSlots = Literal["mask", "repeat"]
@@ -126,6 +128,13 @@ class STConfig:
                 raise ConfigError(f"STConfig.{name} must be a positive integer, got {value!r}")
         if not isinstance(self.decoder_layers, int) or self.decoder_layers < 0:
             raise ConfigError(f"STConfig.decoder_layers must be >= 0, got {self.decoder_layers!r}")
+        if self.window > MAX_WINDOW:
+            raise ConfigError(f"STConfig.window must be at most {MAX_WINDOW} frames, got {self.window}")
+        if self.interval <= self.window and self.n_slots > MAX_SLOTS:
+            raise ConfigError(
+                f"STConfig: window {self.window} at interval {self.interval} gives {self.n_slots} slots; at most "
+                f"{MAX_SLOTS} (raise the interval)"
+            )
         if self.interval > self.window:
             raise ConfigError(
                 f"STConfig.interval ({self.interval}) cannot exceed the window ({self.window}): "

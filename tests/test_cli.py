@@ -60,6 +60,8 @@ def fails(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
         (["finetune", "--set", "epochs=20000"], "invalid epochs=20000"),
         (["train-backbone", "--epochs", "99999"], "--epochs: '99999' is not an epoch count in \\[1, 10000\\]"),
         (["info", "extra"], "unrecognized arguments: extra"),
+        (["finetune", "--window", "1000000000"], "STConfig.window must be at most 3000 frames, got 1000000000"),
+        (["ablate", "--grid", "window=100000"], "STConfig.window must be at most 3000 frames, got 100000"),
         (["openloop", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),
         (["eval", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),
         (["sim-eval", "--types", "changing_lane", "changing_lane"], "--types: changing_lane given more than once"),

@@ -31,6 +31,19 @@ def test_interval_larger_than_window_is_an_error() -> None:
         stplug.STConfig(interval=30, window=20)
 
 
+def test_a_window_or_slot_count_beyond_its_bound_is_an_error_at_once() -> None:
+    """window=10**9 once built a tuple of 10**8 slot offsets and ran out of memory at the first call."""
+    from stplug.config import MAX_SLOTS, MAX_WINDOW
+
+    with pytest.raises(
+        stplug.ConfigError, match=f"STConfig.window must be at most {MAX_WINDOW} frames, got 1000000000"
+    ):
+        stplug.STConfig(window=10**9)
+    with pytest.raises(stplug.ConfigError, match=f"window 3000 at interval 1 gives 3000 slots; at most {MAX_SLOTS}"):
+        stplug.STConfig(window=3000, interval=1)
+    assert stplug.STConfig(window=MAX_WINDOW, interval=MAX_WINDOW // MAX_SLOTS + 1).n_slots <= MAX_SLOTS
+
+
 # One operation: ("step", streams in batch order) or ("end", streams).
 operation = st.one_of(
     st.tuples(st.just("step"), st.lists(st.integers(0, 4), min_size=1, max_size=5, unique=True)),

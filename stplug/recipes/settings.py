@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, fields
 from dataclasses import replace as replace_fields
 from typing import Any
 
+from stplug.config import ConfigError, STConfig
 from stplug.sim.scenarios import SCENARIO_TYPES
 from stplug.utils.arguments import MAX_EPOCHS, YES_NO_WORDS, parse_seeds, yes_no
 
@@ -138,6 +139,10 @@ class FinetuneSettings:
         if bad:
             hint = f" (registered fusions: {', '.join(sorted(FUSIONS))})" if "fusion" in bad else ""
             raise ValueError(f"FinetuneSettings: invalid {', '.join(f'{n}={getattr(self, n)!r}' for n in bad)}{hint}")
+        try:  # the pool these settings make (its bounds: stplug.config.MAX_WINDOW, MAX_SLOTS)
+            STConfig(interval=min(self.interval, self.window), window=self.window)
+        except ConfigError as err:
+            raise ValueError(f"FinetuneSettings: {err}") from None
         if self.slot_motion and self.past_view != "own":
             raise ValueError(
                 f"FinetuneSettings: slot_motion conditions past frames seen in their own ego frame on the "
