@@ -55,7 +55,13 @@ import numpy as np
 from stplug.sim import SCENARIO_TYPES, cached_logs
 from stplug.sim.report import CONSISTENCY_COLUMNS, NOT_APPLICABLE
 from stplug.utils import atomic_folder, write_file_atomic
-from stplug.utils.arguments import CommandParser, command_line, output_folder, positive_int, seeds_text
+from stplug.utils.arguments import (
+    CommandParser,
+    command_line,
+    output_folder,
+    seeds_text,
+    worker_count,
+)
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments, perception_note
@@ -648,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=VALUE",
         help="a fine-tuning setting for every run (repeatable; stplug finetune --list-settings)",
     )
-    parser.add_argument("--workers", type=positive_int, default=2, help="processes of one torch thread (default 2)")
+    parser.add_argument("--workers", type=worker_count, default=2, help="processes of one torch thread (default 2)")
     parser.add_argument(
         "--shard",
         type=shard_text,

@@ -18,9 +18,9 @@ from stplug.utils.arguments import (
     existing_file,
     existing_folder,
     new_file,
-    positive_int,
     seeds_text,
     share,
+    worker_count,
 )
 
 from .backbone import DrivenPlanner, get_backbone
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--workers",
-        type=positive_int,
+        type=worker_count,
         default=EVAL_WORKERS,
         help=f"processes of one torch thread the scenarios are dealt to (default {EVAL_WORKERS})",
     )

@@ -46,6 +46,7 @@ class CommandParser(argparse.ArgumentParser):
 
 MAX_SEEDS = 100_000  # seeds one list may name: more is a typo, not a run
 MAX_DURATION_S = 3600.0  # s of closed loop a command may be asked for (a scenario is 15 s)
+WORKERS_PER_CORE = 4  # processes a command may start per CPU core (each is one torch thread, about 400 MB)
 MAX_EPOCHS = 10_000  # training epochs a command may be asked for (the recipes train 5 to 30): more is a typo
 _RANGE = re.compile(r"^(\d+)(?:-(\d+))?$")
 
@@ -105,6 +106,14 @@ positive_float = _number(float, lambda v: v > 0, "a number > 0")
 non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
 share = _number(float, lambda v: 0 <= v < 1, "a share in [0, 1)")
 duration_s = _number(float, lambda v: 0 < v <= MAX_DURATION_S, f"a duration in (0, {MAX_DURATION_S:g}] s")
+
+
+def worker_count(text: str) -> int:
+    """--workers: processes of one torch thread, at least 1 and at most WORKERS_PER_CORE per CPU core (8 at least)."""
+    limit = max(8, WORKERS_PER_CORE * (os.cpu_count() or 1))
+    return int(_number(int, lambda v: 1 <= v <= limit, f"a process count in [1, {limit}]")(text))
+
+
 epoch_count = _number(int, lambda v: 1 <= v <= MAX_EPOCHS, f"an epoch count in [1, {MAX_EPOCHS}]")
 
 
