@@ -22,8 +22,8 @@ with ``--hide-ego-acceleration``.
 Runs execute in --workers processes with one torch thread each (two threads per process fight
 over two cores); ``--shard K/N`` runs only the K-th of N shares of the grid (one call per cluster node, one
 --out on a shared file system), and the call that finds every record writes the tables. Evaluation is on
-the validation seeds (300-309 per type) unless --test (0-9): choose configurations on validation seeds
-and report the chosen one on the test seeds once.
+the validation seeds (300-309 per type) unless --split names another (stplug.recipes.splits; test: the held-out
+500-509): choose configurations on validation seeds and report the chosen one on the test seeds once.
 
 Output in --out: ablation.md and ablation.csv (per configuration: fine-tuning seeds, mean NR / R
 score, and the difference to the backbone with a 95 % interval that resamples both the scenarios
@@ -68,6 +68,7 @@ from .evaluation import add_perception_arguments, perception_note
 from .finetune import add_weights_argument, condition_defaults, finetune_adapter, resolve
 from .logs import parse_seeds
 from .settings import DATA_SETTINGS, SETTINGS, FinetuneSettings, parse_set, setting_changes
+from .splits import SPLITS, TEST_SEEDS, VALIDATION_SEEDS
 from .stats import BOOTSTRAP_SAMPLES, PERCENT, seed_scenario_interval
 from .train_backbone import add_backbone_argument
 from .workers import worker_pool
@@ -81,8 +82,6 @@ TRAINING_RECORD = "training.json"  # beside a kept adapter/: its losses per epoc
 OUTPUT_NAMES = {"runs", ADAPTERS, "ablation.md", "ablation.csv", "score_vs_interval.png", "score_vs_epochs.png",
                 "fusion_comfort.png", "per_type_reactive.png"}  # fmt: skip
 AXES = ("recipe", *DATA_SETTINGS, *SETTINGS)  # what a --grid axis may name
-VALIDATION_SEEDS = "300-309"
-TEST_SEEDS = "0-9"
 MODES = ("NR", "R")
 PAPER_GRIDS: tuple[dict[str, tuple[str, ...]], ...] = (  # the paper's ablation study, on our world
     {"interval": ("1", "2", "5", "10", "20")},  # its interval figure
@@ -640,10 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"fine-tuning seeds of every configuration (default {PAPER_SEEDS}; --quick 0-1)",
     )
     parser.add_argument(
-        "--test",
-        action="store_true",
-        help=f"evaluate on the test seeds {TEST_SEEDS} instead of the validation seeds "
-        f"{VALIDATION_SEEDS}: choose on validation, report the chosen configuration once",
+        "--split",
+        choices=tuple(SPLITS),
+        default="validation",
+        help=f"the scenarios to evaluate on (stplug.recipes.splits; default validation, {VALIDATION_SEEDS} per type): "
+        f"choose on validation, report the chosen configuration once on test ({TEST_SEEDS})",
     )
     add_backbone_argument(parser)
     add_weights_argument(parser)
@@ -715,13 +715,7 @@ def main(argv: list[str] | None = None) -> None:
         except ValueError as err:
             parser.error(str(err))
     seeds = parse_seeds(args.seeds or ("0-1" if args.quick else PAPER_SEEDS))
-    eval_seeds = parse_seeds(
-        QUICK["eval_seeds"]
-        if args.quick  # type: ignore[arg-type]
-        else TEST_SEEDS
-        if args.test
-        else VALIDATION_SEEDS
-    )
+    eval_seeds = parse_seeds(QUICK["eval_seeds"] if args.quick else SPLITS[args.split])  # type: ignore[arg-type]
     evaluation = EvalSet(
         types,
         tuple(eval_seeds),
@@ -782,9 +776,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     if args.versus:
         table += "\n\n" + comparison(labelled, args.versus)
-    which = (
-        "test" if args.test else "validation" if eval_seeds == parse_seeds(VALIDATION_SEEDS) else "evaluation"
-    )  # --eval-seeds of another set (e.g. a development set) are not called validation
+    which = "quick" if args.quick else args.split
     text = (
         f"# stplug ablate\n\n`{command}`: {len(evaluation.jobs())} {which} scenarios (seeds "
         f"{eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "

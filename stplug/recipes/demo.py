@@ -53,6 +53,7 @@ from .backbone import Backbone, DrivenPlanner
 from .evaluation import add_perception_arguments, perception_note
 from .finetune import OUTPUT_NAMES, add_arguments, condition_defaults, finetune_adapter, resolve, settings_or_exit
 from .logs import logs_for, parse_seeds
+from .splits import DEVELOPMENT_SEEDS
 from .stats import CONFIDENCE, paired_bootstrap
 from .workers import worker_pool
 
@@ -65,7 +66,7 @@ DEMO_OUTPUT_NAMES = OUTPUT_NAMES | {
 }
 EVAL_WORKERS = 2  # processes of one torch thread each that drive the learned planners (this machine: 2 cores)
 
-EVAL_SEEDS = "0-9"
+EVAL_SEEDS = DEVELOPMENT_SEEDS  # the development split (stplug.recipes.splits)
 NO_HISTORY_INTERVAL = 20  # a slot interval as long as the window: no past slot, only the present
 QUICK_TYPES = ("following_lane_with_lead", "starting_left_turn", "waiting_for_pedestrian_to_cross")
 QUICK_DURATION = 6.0  # s of closed loop in --quick
@@ -159,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-seeds",
         type=seeds_text,
         default=None,
-        help=f"held-out scenario seeds per type (default {EVAL_SEEDS}; "
+        help=f"scenario seeds per type to drive (default {EVAL_SEEDS}, the development split; "
         f"{demo_commonroad.EVAL_SEEDS} for a CommonRoad backbone)",
     )
     add_perception_arguments(parser, fine_tunes=True, hide=False)

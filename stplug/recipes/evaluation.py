@@ -25,6 +25,7 @@ from stplug.utils.arguments import (
 
 from .backbone import DrivenPlanner, get_backbone
 from .logs import logs_for, parse_seeds
+from .splits import DEVELOPMENT_SEEDS, TEST_SEEDS, VALIDATION_SEEDS
 from .train_backbone import add_backbone_argument
 from .workers import evaluate_in_workers
 
@@ -99,7 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds",
         type=seeds_text,
         default=EVAL_SEEDS,
-        help=f"scenario seeds per type (default {EVAL_SEEDS}; test seeds 0-9, validation 300-309)",
+        help=f"scenario seeds per type (default {EVAL_SEEDS}; the splits: validation {VALIDATION_SEEDS}, development "
+        f"{DEVELOPMENT_SEEDS}, held-out test {TEST_SEEDS})",
     )
     parser.add_argument(
         "--types",
