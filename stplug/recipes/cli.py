@@ -1,5 +1,5 @@
 """The ``stplug`` command line: ``stplug demo`` and its stages (train-backbone, finetune, eval), ablate, openloop,
-sim-eval, info. Each command's module has ``build_parser()`` (its options, which docs/reference/cli.md lists) and
+headline, sim-eval, info. Each command's module has ``build_parser()`` (its options, which docs/reference/cli.md lists) and
 ``main(argv)``."""
 
 from __future__ import annotations
@@ -59,6 +59,10 @@ COMMANDS = {
     "ablate": (
         "stplug.recipes.ablate",
         "a grid of fine-tuning configurations x seeds in closed loop, cached, resumable",
+    ),
+    "headline": (
+        "stplug.recipes.headline",
+        "the headline table: backbone, default and paper recipes beside their no-memory controls, every condition",
     ),
     "openloop": (
         "stplug.recipes.openloop",
