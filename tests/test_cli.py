@@ -443,3 +443,19 @@ def test_a_file_named_twice_in_one_option_is_refused(tmp_path: Path, capsys: pyt
     scenario.write_text("<commonRoad/>")
     line = fails(["sim-eval", "--files", str(scenario), f"{tmp_path}/./a.xml"], capsys)
     assert f"--files: {tmp_path}/a.xml given more than once" in line, line
+
+
+def test_finetune_names_the_eval_line_for_the_weights_it_fine_tuned_on(tmp_path: Path) -> None:
+    """The hint finetune prints drives the adapter on its own weights (another file's adapter would not load)."""
+    from stplug.recipes.finetune import evaluate_command
+    from stplug.recipes.settings import FinetuneSettings
+
+    shipped = FinetuneSettings(backbone="pluto")
+    assert (
+        evaluate_command(shipped, tmp_path / "a")
+        == f"stplug eval --backbone pluto --adapter {tmp_path / 'a' / 'adapter'}"
+    )
+    mine = FinetuneSettings(backbone="pluto", weights="my weights.safetensors")
+    assert evaluate_command(mine, Path("out")) == (
+        "stplug eval --backbone pluto --weights 'my weights.safetensors' --adapter out/adapter"
+    )

@@ -83,7 +83,11 @@ class Recipe:
 
 
 RECIPES: dict[str, Recipe] = {
-    "default": Recipe("default", "the shipped best: chosen on validation scenarios, reported on held-out ones", {}),
+    "default": Recipe(
+        "default",
+        "the shipped best: each backbone's part chosen on the development scenarios (docs/results says how)",
+        {},
+    ),
     "paper": Recipe(
         "paper",
         "LHPF as published: a 4-layer decoder, the relative comfort term at weight 1 on raw "

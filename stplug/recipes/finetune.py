@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import shlex
 import shutil
 import sys
 from collections.abc import Iterable, Mapping, Sequence
@@ -454,6 +455,11 @@ def main(argv: list[str] | None = None) -> None:
     last = done.result.history[-1]
     print(
         f"{done.samples} samples from {done.logs} logs, {settings.epochs} epochs ({settings.recipe} recipe): "
-        f"loss {last['loss']:.3f}; adapter in {args.out / 'adapter'} (evaluate it: stplug eval --backbone "
-        f"{settings.backbone} --adapter {args.out / 'adapter'})"
+        f"loss {last['loss']:.3f}; adapter in {args.out / 'adapter'} (evaluate it: {evaluate_command(settings, args.out)})"
     )
+
+
+def evaluate_command(settings: FinetuneSettings, out: Path) -> str:
+    """The ``stplug eval`` line that drives a fine-tuned adapter on the weights it was fine-tuned on."""
+    weights = "" if settings.weights is None else f" --weights {shlex.quote(str(settings.weights))}"
+    return f"stplug eval --backbone {settings.backbone}{weights} --adapter {shlex.quote(str(out / 'adapter'))}"

@@ -148,6 +148,7 @@ def main(argv: list[str] | None = None) -> None:
         {"command": command, "samples": len(samples), "history": history, "seconds": time.perf_counter() - started},
     )
     print(
-        f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} -> {history[-1]['loss']:.3f}; "
+        f"{len(samples)} samples from {len(logs)} logs; loss {history[0]['loss']:.3f} (epoch 1) -> "
+        f"{history[-1]['loss']:.3f} (epoch {len(history)}); "
         f"wrote {args.out} in {time.perf_counter() - started:.0f} s"
     )
