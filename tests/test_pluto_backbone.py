@@ -345,6 +345,18 @@ def test_cached_encodings_change_nothing_but_the_work(
         assert all(torch.allclose(results[0][k], other[k], atol=1e-5) for k in results[0])
 
 
+def test_examples_that_differ_in_one_row_are_cached_apart(samples: list) -> None:
+    """The cache key reads every example: another perception that changes a single row is another cache."""
+    from stplug.backbones.pluto.encoder_cache import _fingerprint
+
+    planner = PlutoPlanner(TINY).eval()
+    many = [dict(s, inputs=dict(s["inputs"])) for s in samples * 3]  # enough rows for a stride over them to skip one
+    other = [dict(s, inputs=dict(s["inputs"])) for s in many]
+    other[1]["inputs"]["agents"] = other[1]["inputs"]["agents"] + 1.0
+    assert len(many) >= 32 and _fingerprint(planner, other) != _fingerprint(planner, many)
+    assert _fingerprint(planner, [dict(s) for s in many]) == _fingerprint(planner, many)
+
+
 def test_eval_mode_encodes_only_valid_tokens_with_the_same_outputs() -> None:
     from stplug.backbones.pluto import model as pluto_model
 

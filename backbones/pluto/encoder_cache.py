@@ -38,7 +38,7 @@ def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) ->
         h.update(name.encode())
         h.update(tensor.detach().cpu().numpy().tobytes())
     h.update(str(len(samples)).encode())
-    for sample in samples[:: max(len(samples) // 16, 1)]:
+    for sample in samples:  # every one: examples that differ in a few rows only (another perception) differ here
         h.update(sample["target"].numpy().tobytes())  # type: ignore[union-attr]
         views = [("inputs", sample["inputs"])] + [(f"past{o}", v) for o, v in sorted(sample.get("past", {}).items())]
         for name, inputs in views:  # what is encoded, not only the targets: past views in another frame differ
