@@ -68,7 +68,7 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     assert control["config"]["observation_views"] == ["ego-acceleration-hidden"]  # driven so wherever it goes
     assert (out / "adapter" / "adapter_config.json").is_file()
     assert (out / "training.png").is_file() and (out / "backbone_vs_adapter.gif").is_file()
-    assert "trainable params:" in done.stdout
+    assert f"{out}: trainable params:" in done.stdout and f"{out / 'no_history'}: trainable params:" in done.stdout
     printed = done.stdout.splitlines()  # the headline, not the full tables: those are in the report
     assert printed[-1] == f"report: {out / 'closed_loop.md'} (full tables; every scenario in closed_loop.csv)"
     assert any(line.startswith("backbone+adapter ") for line in printed)

@@ -387,7 +387,8 @@ def finetune_adapter(
     groups = (backbone.samples([log], offsets, 0, config.past_view) for log in seen)
     torch.manual_seed(settings.seed)
     model = backbone.attached(backbone.load(weights), config).to(group.device)
-    if progress:
+    if progress:  # named by its folder: the demo fine-tunes two (the adapter, and the control in no_history/)
+        print(f"{out}: ", end="")
         model.print_trainable_parameters()
     # every rank builds its samples at once (the same ones: a rank trains on its share of each batch); a cache
     # file two ranks write is written whole by each (stplug.utils.write_file_atomic), with the same content
