@@ -139,15 +139,6 @@ def test_expert_keeps_its_lane_behind_a_slower_car_on_a_one_lane_road() -> None:
     assert np.abs(ego.v[-30:] - 3.0).max() < 0.3  # settled at the slow car's speed
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "the expert never overtakes: each candidate path's progress is normalised by its own best proposal, so "
-        "staying behind a slow or stopped car always scores full progress, and the neighbour lane is off the "
-        "lane-path route (x 0.6). PDM-Closed normalises progress over all proposals; fixing it changes every "
-        "expert log and the shipped backbone's training data (left for its own change)"
-    ),
-)
 def test_expert_overtakes_a_slow_car_on_a_two_lane_road() -> None:
     ego, gap = _expert_behind_slow_car(2, 1.0)
     assert gap[-1] < 0  # the ego is ahead of the slow car at the end

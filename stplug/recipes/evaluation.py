@@ -10,9 +10,10 @@ import argparse
 import os
 from typing import Any
 
-from stplug.sim import SCENARIO_TYPES, ExpertPlanner
+from stplug.sim import ExpertPlanner
 from stplug.sim.perception import DROPOUT_WINDOW_S, Perceiving
 from stplug.sim.report import comfort_table, commonroad_table, markdown_table, points_lost_table, write_csv
+from stplug.sim.scenarios import ALL_TYPES
 from stplug.utils.arguments import (
     CommandParser,
     existing_file,
@@ -107,9 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--types",
         nargs="+",
         default=None,
-        choices=SCENARIO_TYPES,
+        choices=ALL_TYPES,
         metavar="TYPE",
-        help="scenario types (default: every type; a CommonRoad backbone's: its training types)",
+        help="scenario types, the 14 Val14 ones or commitment scenes (default: every Val14 type; a CommonRoad backbone's: its training types)",
     )
     parser.add_argument(
         "--workers",

@@ -30,10 +30,10 @@ from torch.utils.data import default_collate
 
 import stplug
 from stplug.losses import average_displacement
-from stplug.sim import SCENARIO_TYPES
 from stplug.sim.ego import PREVIEW_STEPS
 from stplug.sim.ego_view import hides_ego_acceleration
 from stplug.sim.perception import occluded_logs, perception_at
+from stplug.sim.scenarios import ALL_TYPES
 from stplug.utils.arguments import CommandParser, existing_file, existing_folder, seeds_text
 
 from .backbone import Backbone, get_backbone
@@ -176,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--types",
         nargs="+",
         default=None,
-        choices=SCENARIO_TYPES,
+        choices=ALL_TYPES,
         metavar="TYPE",
         help="scenario types (default: the backbone's log types)",
     )

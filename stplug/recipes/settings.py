@@ -19,7 +19,7 @@ from dataclasses import replace as replace_fields
 from typing import Any
 
 from stplug.config import ConfigError, STConfig
-from stplug.sim.scenarios import SCENARIO_TYPES
+from stplug.sim.scenarios import ALL_TYPES
 from stplug.utils.arguments import MAX_EPOCHS, YES_NO_WORDS, parse_seeds, yes_no
 
 from .backbone import backbone_names, get_backbone
@@ -129,11 +129,11 @@ class FinetuneSettings:
         if self.finetune_seeds is not None:
             parse_seeds(self.finetune_seeds)  # a ValueError that quotes the text
         if self.finetune_types is not None:
-            unknown = [t for t in self.types if t not in SCENARIO_TYPES]
+            unknown = [t for t in self.types if t not in ALL_TYPES]
             if unknown or not self.types:
                 raise ValueError(
                     f"FinetuneSettings: finetune_types={self.finetune_types!r} names no scenario type "
-                    f"or unknown ones ({', '.join(unknown)}); known: {', '.join(SCENARIO_TYPES)}"
+                    f"or unknown ones ({', '.join(unknown)}); known: {', '.join(ALL_TYPES)}"
                 )
         bad = list(dict.fromkeys(name for name, ok in checks if not ok))
         if bad:

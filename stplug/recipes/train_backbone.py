@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from stplug.sim import SCENARIO_TYPES
+from stplug.sim.scenarios import ALL_TYPES
 from stplug.utils.arguments import (
     CommandParser,
     command_line,
@@ -82,7 +82,7 @@ def build_parser(backbone_name: str = DEFAULT_BACKBONE) -> argparse.ArgumentPars
         "--types",
         nargs="+",
         default=list(backbone.log_types),
-        choices=SCENARIO_TYPES,
+        choices=ALL_TYPES,
         metavar="TYPE",
         help="scenario types of the training logs (default: the backbone's)",
     )

@@ -8,7 +8,8 @@
     scores = [score_rollout(r).score for r in rollouts]
 
 Layout: state.py (ego and agent state records), geometry.py (polylines, boxes), roadmap.py /
-maps.py (lane graphs), scenarios.py (the 14 types), idm.py and agents.py (IDM, MOBIL, pedestrians),
+maps.py (lane graphs), scenarios.py (the 14 types and the commitment scenes), traffic_lights.py (lights, their
+timetables, stopping at them), idm.py and agents.py (IDM, MOBIL, pedestrians),
 ego.py (bicycle and tracker), observation.py (what a planner sees, the planner interface),
 expert.py (PDM-like expert, IDM planner), stv_search.py (the CommonRoad baselines CA and N-CA),
 world.py (logs, closed loop and branches from a driven state, log replay), replanning.py (a
@@ -22,7 +23,7 @@ from .expert import ExpertPlanner, IDMPlanner
 from .observation import Observation, Planner, PlannerError
 from .replanning import Replanning
 from .roadmap import Lane, MapError, RoadMap
-from .scenarios import SCENARIO_TYPES, Scenario, ScenarioError, make_scenario
+from .scenarios import COMMITMENT_TYPES, SCENARIO_TYPES, Scenario, ScenarioError, make_scenario
 from .world import (
     Branch,
     Log,
@@ -36,6 +37,7 @@ from .world import (
 )
 
 __all__ = [
+    "COMMITMENT_TYPES",
     "Branch",
     "ExpertPlanner",
     "IDMPlanner",

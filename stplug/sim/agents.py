@@ -334,10 +334,13 @@ def step(
     t: float,
     rng: np.random.Generator | None = None,
     speed_noise: float = 0.0,
+    stops: Array | None = None,
 ) -> Agents:
     """Advance every agent by dt (s); returns a new Agents (paths are shared, they do not change here).
 
-    roadmaps: the map of each scene (one RoadMap when there is one scene).
+    roadmaps: the map of each scene (one RoadMap when there is one scene). stops (A,): the distance (m) from
+    each vehicle's front to where it must stop (a light: stplug.sim.traffic_lights.agent_stops), inf where
+    nothing stops it; None: no lights.
     """
     maps = [roadmaps] if isinstance(roadmaps, RoadMap) else list(roadmaps)
     out = replace(agents, s=agents.s.copy(), d=agents.d.copy(), v=agents.v.copy())
@@ -350,6 +353,10 @@ def step(
             stop = crosswalk_stops(agents, maps, boxes.xy[ped_rows], agents.scenes[pedestrian])
             use_stop = stop < gap
             gap = np.where(use_stop, stop, gap)
+            leader_v = np.where(use_stop, 0.0, leader_v)
+        if stops is not None:
+            use_stop = stops < gap
+            gap = np.where(use_stop, stops, gap)
             leader_v = np.where(use_stop, 0.0, leader_v)
         acc = idm_acceleration(agents.v, agents.v0, gap, leader_v, agents.idm)
         if rng is not None and speed_noise > 0:

@@ -24,7 +24,7 @@ from ..utils.arguments import (
 )
 from .expert import ExpertPlanner, IDMPlanner
 from .report import commonroad_table, evaluate, markdown_table, write_csv
-from .scenarios import DURATION, SCENARIO_TYPES
+from .scenarios import ALL_TYPES, DURATION, SCENARIO_TYPES
 from .stv_search import CAPlanner, NCAPlanner
 from .world import PROTOCOLS, LogReplayPlanner, cached_log, cached_logs
 
@@ -37,9 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--types",
         nargs="+",
         default=list(SCENARIO_TYPES),
-        choices=SCENARIO_TYPES,
+        choices=ALL_TYPES,
         metavar="TYPE",
-        help="scenario types (default: all 14)",
+        help="scenario types, the 14 Val14 ones or commitment scenes (default: all 14 Val14 types)",
     )
     parser.add_argument(
         "--seeds",

@@ -13,6 +13,21 @@ Expert, per step (after tuplan_garage's PDM-Closed, extended):
    comfort (2), a route factor and a small lane-change cost; the best wins.
 6. A lane change, once chosen, is carried through (sustained intention).
 7. Emergency brake when the best proposal still collides within 2 s at low speed.
+8. Overtaking: where the nearest vehicle ahead in the ego's lane is parked, or has been
+   slower than OVERTAKE_SPEED over the whole observed history, has been the nearest road
+   user ahead in the ego's lane over that history, is not itself queued
+   behind another road user, and the neighbour lane is clear from PASS_CLEAR_BEHIND behind
+   the ego to PASS_CLEAR_AHEAD past it, and the ego approaches at OVERTAKE_EGO_SPEED or
+   more (it does not pull out of a stop), that lane is an overtaking candidate: every
+   candidate's progress is normalised by the best progress of all candidates (as
+   PDM-Closed does), and an overtaking lane is not scored as off the route. Once the
+   expert pulls out it stays in the passing lane until its rear is RETURN_MARGIN past
+   the overtaken vehicle's front, then the route brings it back.
+9. Traffic lights (Observation.traffic_lights): a red light on a candidate's lanes is a
+   standing obstacle at its stop line (less LIGHT_STOP_MARGIN) until it turns green. At
+   amber the expert decides once, when it first sees it: stop if it can stop before the
+   line braking at EXPERT_AMBER_DECEL or less, else go; the decision holds through red
+   (a scene's amber lasts long enough to clear the line from where stopping was too hard).
 
 IDM planner: nuPlan's baseline, the ego lane along the route at the speed limit with
 nuPlan's IDM settings, no lane changes.
@@ -26,13 +41,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..conventions import NUPLAN_LIMITS, TTC_BOUND
-from .agents import MAX_BRAKE, PEDESTRIAN, STANDING
+from .agents import MAX_BRAKE, PARKED, PEDESTRIAN, STANDING, VEHICLE
 from .ego import EGO_LENGTH, EGO_WIDTH, PLAN_DT, PLAN_STEPS
 from .geometry import Array, Polyline, box_corners, boxes_overlap, to_frame
 from .idm import NUPLAN_IDM, PDM_IDM, IDMParams, idm_acceleration
 from .observation import Observation
 from .roadmap import RoadMap
 from .state import centre_to_rear_axle
+from .traffic_lights import AMBER, GREEN, RED
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 PATH_SPACING_M = 1.0  # m between candidate path points (lanes are resampled at this spacing)
@@ -53,6 +69,21 @@ COMFORT_DECEL = -NUPLAN_LIMITS.lon_acc_min  # m/s^2: proposals braking harder ar
 CURVE_LATERAL_ACC = 2.5  # m/s^2 the expert allows itself in curves
 CURVE_PREVIEW_DISTANCE = 30.0  # m of path ahead whose curvature limits the speed now
 FORECAST_PROJECTION_STRIDE = 5  # steps between exact projections of the forecast (linear in between)
+OVERTAKE_SPEED = 1.5  # m/s: a vehicle this slow over the whole observed history is worth overtaking
+QUEUE_GAP = 15.0  # m, bumper to bumper: a vehicle this close behind another road user is queued, not overtaken
+EXPERT_AMBER_DECEL = 3.0  # m/s^2: at amber the expert stops if it needs no harder braking than this, else goes
+LIGHT_STOP_MARGIN = 0.5  # m before the stop line where the expert's front stops (the IDM gap adds its own)
+LIGHT_LATERAL = 2.0  # m: a stop line further than this from a candidate's path is not on it
+STOP, GO = "stop", "go"  # the expert's decision at an amber light
+OVERTAKE_EGO_SPEED = 5.0  # m/s: overtaking is begun while approaching at this speed or more, not from a stop
+QUEUE_LATERAL = 2.5  # m from a lane's centre within which a road user is on the lane (straddling it counts)
+PASS_CLEAR_BEHIND = 20.0  # m behind the ego the passing lane must be clear to begin overtaking
+PASS_CLEAR_AHEAD = 20.0  # m past the overtaken vehicle the passing lane must be clear
+RETURN_MARGIN = 6.0  # m the ego's rear must be past the overtaken vehicle's front before it returns
+PULL_OUT_TIME = 2.5  # s: pulling out to overtake, the lateral offset decays over this many seconds of driving
+PULL_OUT_DISTANCE = (8.0, 25.0)  # m, the least and most distance it decays over
+OVERTAKE_WAIT_GAP = 5.0  # m, bumper gap kept behind a vehicle to overtake (room to pull out from a stop)
+OVERTAKE_TTC_MARGIN = 0.5  # m beyond both half widths within which a track counts for the TTC proxy
 
 
 @dataclass
@@ -63,11 +94,21 @@ class Candidate:
     d0: float  # ego lateral offset from it
     on_route: bool
     change: int  # -1 left, +1 right, 0 none
+    overtake: int | None = None  # agent index of the vehicle this candidate (or the lane it leaves) overtakes
+    pull_out: float = PULL_OUT_DISTANCE[1]  # m over which an overtaking lane change's offset decays
 
     @property
     def settle(self) -> float:
         """Distance (m) over which the ego's offset from this path is taken back to zero."""
+        if self.pulls_out:
+            return self.pull_out
         return LANE_CHANGE_DISTANCE if self.change else LANE_KEEP_DISTANCE
+
+    @property
+    def pulls_out(self) -> bool:
+        """Whether this candidate pulls out to overtake: its offset decays with a lateral speed from the start
+        (``_pull_out``), not from rest, so that replanning every 0.5 s still moves the ego across."""
+        return bool(self.change) and self.overtake is not None
 
 
 @dataclass(frozen=True)
@@ -88,6 +129,7 @@ class ProposalSet:
     ego_speed: float  # m/s now
     targets: Array  # (K,) m/s
     forecast: Forecast
+    stop_s: float = np.inf  # m along the candidate's path where the ego's front must stop (a light); inf: none
 
 
 @dataclass(frozen=True)
@@ -107,6 +149,15 @@ class LaneChange:
 
     target: int  # lane index
     direction: int  # -1 left, +1 right
+
+
+@dataclass(frozen=True)
+class Overtaking:
+    """An overtaking manoeuvre the planner has begun: it keeps to the passing lane until past the vehicle."""
+
+    origin: int  # lane id the ego pulled out of
+    vehicle: int  # agent index of the overtaken vehicle
+    passed_at: float  # m along the origin lane's centreline: the ego's rear past this has passed the vehicle
 
 
 def lane_sequence(roadmap: RoadMap, start: int, route: Sequence[int], length: float) -> list[int]:
@@ -145,10 +196,14 @@ class RulePlanner:
 
     def __init__(self) -> None:
         self._committed: dict[str, LaneChange] = {}  # stream -> the lane change it carries through
+        self._overtaking: dict[str, Overtaking] = {}  # stream -> the overtaking manoeuvre it carries through
+        self._lights: dict[str, dict[int, str]] = {}  # stream -> {lane with a light: STOP or GO at its amber}
 
     def end(self, stream_ids: Sequence[str]) -> None:
         for i in stream_ids:
             self._committed.pop(i, None)
+            self._overtaking.pop(i, None)
+            self._lights.pop(i, None)
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         """Plans for every observation; the proposals of all of them are rolled out as one batch."""
@@ -158,7 +213,8 @@ class RulePlanner:
             for cand in self.candidates(obs, stream):
                 targets = np.array(self.speed_fractions) * obs.roadmap.speed_limit_at(cand.lanes[:1])
                 owners.append(i)
-                jobs.append(ProposalSet(cand, float(obs.ego_now.v), targets, forecasts[i]))
+                stop_s = self.light_stop(obs, stream, cand) if obs.traffic_lights else np.inf
+                jobs.append(ProposalSet(cand, float(obs.ego_now.v), targets, forecasts[i], stop_s))
         proposals: list[list[tuple[Candidate, ProposalRollout]]] = [[] for _ in observations]
         for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
             proposals[owner].append((job.candidate, roll))
@@ -183,17 +239,134 @@ class RulePlanner:
             if committed.target == ego_lane:  # the lane change is done once the ego is on its target lane
                 del self._committed[stream]
             elif committed.target in roadmap.lanes:
-                return [self._candidate(roadmap, committed.target, route, centre, committed.direction)]
+                cand = self._candidate(roadmap, committed.target, route, centre, committed.direction)
+                overtaking = self._overtaking.get(stream)
+                if overtaking is not None and cand.lanes[0] != overtaking.origin:
+                    cand.overtake = overtaking.vehicle  # pulling out: the overtaking lane change's shorter settle
+                    cand.pull_out = _pull_out_distance(float(obs.ego_now.v))
+                return [cand]
+        overtaking = self._overtaking.get(stream)
+        if overtaking is not None:
+            passed_at = self._passed_at(obs, overtaking.origin, overtaking.vehicle, overtaking.passed_at)
+            s_ego, _ = roadmap.lanes[overtaking.origin].centerline.project(centre[None])
+            if float(s_ego[0]) - EGO_LENGTH / 2 <= passed_at:
+                self._overtaking[stream] = Overtaking(overtaking.origin, overtaking.vehicle, passed_at)
+                return out  # in the passing lane until the overtaken vehicle is behind
+            del self._overtaking[stream]
         lane = roadmap.lanes[ego_lane]
         needs_change = not out[0].on_route
         blocked = self._slow_leader_ahead(obs, out[0])
+        approaching = float(obs.ego_now.v) >= OVERTAKE_EGO_SPEED and not lane.is_connector
+        overtake = self._vehicle_to_overtake(obs, out[0]) if blocked and approaching else None
         for neighbour, direction in ((lane.left, -1), (lane.right, 1)):
             if neighbour is None:
                 continue
             cand = self._candidate(roadmap, neighbour, route, centre, direction)
             if (needs_change and cand.on_route) or blocked:
+                if overtake is not None and self._clear_to_pass(obs, cand, overtake):
+                    cand.overtake, out[0].overtake = overtake, overtake
+                    cand.pull_out = _pull_out_distance(float(obs.ego_now.v))
                 out.append(cand)
         return out
+
+    @staticmethod
+    def _leader_throughout(obs: Observation, line: Polyline, index: int) -> bool:
+        """Whether agent ``index`` was the nearest road user ahead of the ego on ``line`` (within OVERTAKE_LATERAL)
+        in every frame of the observed history: a vehicle that came into view by another's leaving is not
+        overtaken until it has been the ego's leader for the whole history."""
+        agents = obs.agents  # (H+1, A)
+        frames, count = agents.valid.shape
+        s, d = line.project(agents.xy.reshape(-1, 2))
+        s, d = s.reshape(frames, count), d.reshape(frames, count)
+        s_ego, _ = line.project(obs.ego.centre)
+        ahead = (agents.valid > 0) & (np.abs(d) < OVERTAKE_LATERAL) & (s > s_ego[:, None]) & (obs.kind != PEDESTRIAN)
+        nearest = np.where(ahead, s, np.inf).argmin(axis=1)
+        return bool((ahead.any(axis=1) & (nearest == index)).all())
+
+    @staticmethod
+    def _clear_to_pass(obs: Observation, cand: Candidate, vehicle: int) -> bool:
+        """Whether no road user is on ``cand``'s lane (within QUEUE_LATERAL of its centre) from PASS_CLEAR_BEHIND
+        behind the ego to PASS_CLEAR_AHEAD past agent ``vehicle``."""
+        agents = obs.agents_now
+        others = (agents.valid > 0) & (np.arange(len(agents.valid)) != vehicle)
+        if not others.any():
+            return True
+        s, d = cand.path.project(agents.xy[others])
+        s_vehicle, _ = cand.path.project(agents.xy[vehicle][None])
+        on_lane = np.abs(d) < QUEUE_LATERAL
+        within = (s > cand.s0 - PASS_CLEAR_BEHIND) & (s < float(s_vehicle[0]) + PASS_CLEAR_AHEAD)
+        return not (on_lane & within).any()
+
+    def _vehicle_to_overtake(self, obs: Observation, cand: Candidate) -> int | None:
+        """The agent index of the nearest vehicle ahead on ``cand`` if it is worth overtaking: parked, or slower
+        than OVERTAKE_SPEED in every frame of the observed history, and not queued behind another road user
+        within QUEUE_GAP; else None."""
+        agents = obs.agents_now
+        valid = np.flatnonzero(agents.valid > 0)
+        if len(valid) == 0:
+            return None
+        s, d = cand.path.project(agents.xy[valid])
+        on_path = (np.abs(d) < OVERTAKE_LATERAL) & (obs.kind[valid] != PEDESTRIAN)
+        ahead = on_path & (s > cand.s0) & (s < cand.s0 + OVERTAKE_LOOKAHEAD)
+        if not ahead.any():
+            return None
+        nearest = int(np.flatnonzero(ahead)[np.argmin(s[ahead])])
+        index = int(valid[nearest])
+        if obs.kind[index] not in (VEHICLE, PARKED):
+            return None
+        if obs.kind[index] != PARKED:
+            history = obs.agents[:, index]
+            seen = history.valid > 0
+            if not (history.v[seen] < OVERTAKE_SPEED).all():
+                return None
+        if not self._leader_throughout(obs, obs.roadmap.lanes[cand.lanes[0]].centerline, index):
+            return None
+        front = s[nearest] + obs.size[index, 0] / 2
+        beyond = (np.abs(d) < QUEUE_LATERAL) & (s > s[nearest])  # straddling the lane counts
+        rears = s[beyond] - obs.size[valid[beyond], 0] / 2
+        if (rears - front < QUEUE_GAP).any():
+            return None  # queued: waiting behind something, not worth passing
+        return index
+
+    @staticmethod
+    def _passed_at(obs: Observation, origin: int, vehicle: int, last: float) -> float:
+        """Arc length (m) along lane ``origin`` that the ego's rear must pass to have overtaken agent ``vehicle``:
+        its front plus RETURN_MARGIN; ``last`` (the value when it was last seen) while it is not seen."""
+        agent = obs.agents_now[vehicle]
+        if not agent.valid > 0:
+            return last
+        s_agent, _ = obs.roadmap.lanes[origin].centerline.project(agent.xy[None])
+        return float(s_agent[0]) + float(obs.size[vehicle, 0]) / 2 + RETURN_MARGIN
+
+    def light_stop(self, obs: Observation, stream: str, cand: Candidate) -> float:
+        """Arc length (m) along ``cand``'s path where the ego's front stops for a light, inf where none does
+        (see the module docstring, 9). Decisions at amber are kept per stream and lane until green."""
+        decisions = self._lights.setdefault(stream, {})
+        roadmap = obs.roadmap
+        front = cand.s0 + EGO_LENGTH / 2
+        stop = np.inf
+        for line in roadmap.stop_lines:
+            state = obs.traffic_lights.get(line.lane)
+            if state is None or line.lane not in cand.lanes:
+                continue
+            if state == GREEN:
+                decisions.pop(line.lane, None)
+                continue
+            xy, _ = roadmap.lanes[line.lane].centerline.interpolate(line.s)
+            s_line, d_line = cand.path.project(np.asarray(xy, float)[None])
+            distance = float(s_line[0]) - front
+            if abs(float(d_line[0])) > LIGHT_LATERAL or distance < 0:
+                continue  # not on this path, or the front is past the line: drive on
+            decision = decisions.get(line.lane)
+            if decision is None and state == AMBER:
+                speed = float(obs.ego_now.v)
+                can_stop = speed**2 <= 2 * EXPERT_AMBER_DECEL * max(distance - LIGHT_STOP_MARGIN, 1e-3)
+                decision = decisions[line.lane] = STOP if can_stop else GO
+            if decision == GO:
+                continue
+            if state in (AMBER, RED):
+                stop = min(stop, float(s_line[0]) - LIGHT_STOP_MARGIN)
+        return stop
 
     def _candidate(self, roadmap: RoadMap, lane: int, route: Sequence[int], centre: Array, change: int) -> Candidate:
         s_on_lane, _ = roadmap.lanes[lane].centerline.project(centre)
@@ -251,6 +424,15 @@ class RulePlanner:
         s0, d0, settle = (
             per_row(np.array([getattr(job.candidate, name) for job in jobs], float)) for name in ("s0", "d0", "settle")
         )
+        pulls_out = per_row(np.array([job.candidate.pulls_out for job in jobs], bool))
+        any_pull_out = bool(pulls_out.any())
+
+        def offset(distance: Array) -> Array:
+            """The share (rows,) of each row's lateral offset left after ``distance`` m."""
+            if not any_pull_out:
+                return _decay(distance, settle)
+            return np.where(pulls_out, _pull_out(distance, settle), _decay(distance, settle))
+
         v_targets = np.concatenate([job.targets for job in jobs])
         curve_speed = None
         if self.slows_for_curves:
@@ -262,19 +444,31 @@ class RulePlanner:
         acc = np.zeros((rows, steps + 1))
         s[:, 0], v[:, 0] = s0, per_row(np.array([job.ego_speed for job in jobs], float))
         row = np.arange(rows)
+        stop_s = per_row(np.array([job.stop_s for job in jobs], float))
+        stops = bool(np.isfinite(stop_s).any())
+        idm = self.idm
+        waits = per_row(np.array([job.candidate.overtake is not None and not job.candidate.change for job in jobs]))
+        if waits.any():  # behind a vehicle to overtake: room to pull out
+            idm = IDMParams(
+                np.where(waits, OVERTAKE_WAIT_GAP, idm.min_gap), idm.headway, idm.a_max, idm.b_comfort, idm.exponent
+            )
         for t in range(steps):
-            d_ego = d0 * _decay(s[:, t] - s0, settle)
+            d_ego = d0 * offset(s[:, t] - s0)
             lateral_ok = np.abs(d_f[:, t] - d_ego[:, None]) < EGO_WIDTH / 2 + half_w + 0.3  # (rows, A)
             ahead = s_f[:, t] - s[:, t][:, None]
             gap = np.where(lateral_ok & (ahead > 0), ahead - EGO_LENGTH / 2 - half_l, np.inf)
             j = gap.argmin(axis=1)
             g, lv = gap[row, j], v_f[row, j]
+            if stops:  # a light's stop line: a standing obstacle where the front must stop
+                to_line = stop_s - s[:, t] - EGO_LENGTH / 2
+                at_line = to_line < g
+                g, lv = np.where(at_line, to_line, g), np.where(at_line, 0.0, lv)
             v0 = v_targets
             if curve_speed is not None:
                 index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), curve_speed.shape[1] - 1)
                 v0 = np.minimum(v_targets, curve_speed[row, index])
             a = np.minimum(
-                np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, self.idm), -MAX_BRAKE), self.idm.a_max
+                np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, idm), -MAX_BRAKE), idm.a_max
             )
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
@@ -284,7 +478,7 @@ class RulePlanner:
             cand = job.candidate
             mine = slice(j * k, (j + 1) * k)
             s_j = s[mine]
-            d = cand.d0 * _decay(s_j - cand.s0, cand.settle)
+            d = cand.d0 * (_pull_out if cand.pulls_out else _decay)(s_j - cand.s0, cand.settle)
             xy, heading = cand.path.interpolate(s_j)
             normal = np.stack([-np.sin(heading), np.cos(heading)], -1)
             slope = np.gradient(d, axis=1) / np.maximum(np.gradient(s_j, axis=1), 1e-3)
@@ -303,9 +497,18 @@ class RulePlanner:
         return np.lib.stride_tricks.sliding_window_view(padded, window + 1)[: len(speed)].min(axis=1)
 
     def score(
-        self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast
+        self,
+        obs: Observation,
+        cand: Candidate,
+        roll: ProposalRollout,
+        forecast: Forecast,
+        best_progress: float | None = None,
     ) -> tuple[Array, Array]:
-        """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none."""
+        """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none.
+
+        Progress is normalised by ``best_progress`` (m over the scored steps; overtaking: the best of all
+        candidates), else by this candidate's best proposal; with it, the TTC proxy counts only tracks within
+        OVERTAKE_TTC_MARGIN of the ego's width sideways (a car passed in the next lane is not closed on)."""
         xy_f, heading_f, size_f, v_f = forecast.xy, forecast.heading, forecast.size, forecast.v
         k, steps = roll.s.shape[0], SCORED_STEPS
         collide = np.zeros(k, dtype=bool)
@@ -332,7 +535,7 @@ class RulePlanner:
             any_t = hits.any(axis=2)
             first_collision = np.where(any_t.any(1), any_t.argmax(1) * PLAN_DT + PLAN_DT, np.inf)
         progress = roll.s[:, steps] - roll.s[:, 0]
-        best = max(float(progress.max()), 1e-3)
+        best = max(float(progress.max() if best_progress is None else best_progress), 1e-3)
         progress_score = np.clip(progress / best, 0, 1)
         # TTC proxy: time headway to the leader along the rollout.
         ttc_ok = np.ones(k, dtype=bool)
@@ -347,11 +550,16 @@ class RulePlanner:
                     :, :, None
                 ]
             ).sum(-1) < 0
+            if best_progress is not None:  # overtaking: a track beside the ego's path is passed, not closed on
+                heading = roll.heading[:, 1 : steps + 1, None]
+                lateral = np.abs(d_xy[..., 1] * np.cos(heading) - d_xy[..., 0] * np.sin(heading))
+                ahead &= lateral < (EGO_WIDTH + size_f[None, None, :, 1]) / 2 + OVERTAKE_TTC_MARGIN
             ttc = np.where(ahead, ttc, np.inf)
             ttc_ok = ~(ttc < TTC_BOUND).any(axis=(1, 2))
         comfort = (roll.acc[:, :steps] >= -COMFORT_DECEL).all(axis=1)
         weighted = (5 * progress_score + 5 * ttc_ok + 2 * comfort) / 12
-        factor = (1.0 if cand.on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
+        on_route = cand.on_route or (cand.overtake is not None and cand.change != 0)
+        factor = (1.0 if on_route else ROUTE_FACTOR_OFF) * (LANE_CHANGE_COST if cand.change else 1.0)
         return np.where(collide, 0.0, weighted * factor), first_collision
 
     def choose(
@@ -360,8 +568,11 @@ class RulePlanner:
         """The best-scoring proposal among the candidates' rollouts, as an ego-frame plan (T, 3)."""
         v_ego = float(obs.ego_now.v)
         best_score, best = -1.0, None
+        best_progress = None
+        if any(cand.overtake is not None for cand, _ in proposals):
+            best_progress = max(float((roll.s[:, SCORED_STEPS] - roll.s[:, 0]).max()) for _, roll in proposals)
         for cand, roll in proposals:
-            scores, first_collision = self.score(obs, cand, roll, forecast)
+            scores, first_collision = self.score(obs, cand, roll, forecast, best_progress)
             k = int(np.argmax(scores))
             if scores[k] > best_score:
                 best_score = float(scores[k])
@@ -370,6 +581,10 @@ class RulePlanner:
         cand, roll, k, first_collision = best
         if cand.change and stream not in self._committed:
             self._committed[stream] = LaneChange(cand.lanes[0], cand.change)
+            if cand.overtake is not None and stream not in self._overtaking:
+                origin = proposals[0][0].lanes[0]  # the first candidate follows the ego's own lane
+                passed_at = self._passed_at(obs, origin, cand.overtake, np.inf)
+                self._overtaking[stream] = Overtaking(origin, cand.overtake, passed_at)
         xy, heading = roll.xy[k, 1:], roll.heading[k, 1:]
         if first_collision <= EMERGENCY_TIME and v_ego <= EMERGENCY_SPEED:
             xy = np.repeat(roll.xy[k, :1], PLAN_STEPS, 0)  # emergency brake: stay
@@ -397,6 +612,18 @@ def _project_forecast(path: Polyline, xy_f: Array, steps: int) -> tuple[Array, A
     return s_f, d_f
 
 
+def _pull_out_distance(speed: float) -> float:
+    """Distance (m) over which pulling out at ``speed`` (m/s) decays the lateral offset: PULL_OUT_TIME of driving,
+    within PULL_OUT_DISTANCE (a lateral acceleration of about 2 x 3.5 m / PULL_OUT_TIME^2 = 1.1 m/s^2)."""
+    return float(np.clip(speed * PULL_OUT_TIME, *PULL_OUT_DISTANCE))
+
+
+def _pull_out(distance: Array, length: float | Array) -> Array:
+    """1 -> 0 over ``length`` m as (1 - u)^2: leaving at slope -2/length, arriving tangentially."""
+    u = np.clip(np.asarray(distance) / length, 0.0, 1.0)
+    return (1 - u) ** 2
+
+
 def _decay(distance: Array, length: float) -> Array:
     """1 -> 0 smoothly over ``length`` m (smoothstep)."""
     u = np.clip(np.asarray(distance) / length, 0.0, 1.0)
@@ -416,7 +643,12 @@ class IDMPlanner(RulePlanner):
     slows_for_curves = False
 
     def score(
-        self, obs: Observation, cand: Candidate, roll: ProposalRollout, forecast: Forecast
+        self,
+        obs: Observation,
+        cand: Candidate,
+        roll: ProposalRollout,
+        forecast: Forecast,
+        best_progress: float | None = None,
     ) -> tuple[Array, Array]:
         k = roll.s.shape[0]
         return np.ones(k), np.full(k, np.inf)  # nothing to choose between, no emergency brake

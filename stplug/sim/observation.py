@@ -16,8 +16,8 @@ planner has it, says which candidate each stream's latest plan is
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -37,6 +37,9 @@ class Observation:
     agents     AgentStates (H+1, A)  every agent's box-centre x, y, heading, v, valid per frame
     kind       (A,)                  0 vehicle, 1 pedestrian, 2 static object, 3 parked vehicle
     size       (A, 2)                length, width (m)
+    traffic_lights  {lane id: state}  each controlled lane's light now: 0 green, 1 amber, 2 red
+                                     (stplug.sim.traffic_lights); the lane with the stop line and the
+                                     connectors leaving it; {} where the scenario has no lights
 
     Plain arrays (H+1, 6) and (H+1, A, 5) given for ego and agents are wrapped in their records.
     """
@@ -49,6 +52,7 @@ class Observation:
     size: Array
     roadmap: RoadMap
     route: tuple[int, ...]
+    traffic_lights: Mapping[int, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not isinstance(self.ego, EgoStates):

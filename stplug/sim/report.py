@@ -1,5 +1,6 @@
 """Closed-loop evaluation tables like the paper's (Score, Collisions, Drivable, Progress, Comfort, Speed, Direction),
-with the temporal consistency of the plans beside them (stplug.sim.metrics.consistency; not part of the score).
+with the temporal consistency of the plans (stplug.sim.metrics.consistency) and red-light runs
+(stplug.sim.metrics.rules) beside them, not part of the score.
 
 results = evaluate({"expert": ExpertPlanner()}, logs)
 print(markdown_table(results))            # one row per planner and mode
@@ -39,7 +40,11 @@ CONSISTENCY_COLUMNS = {  # table column -> reported metric, in its own unit (mea
     "Switches/10s": "mode_switches_per_10s",
     "Disagreement m": "plan_disagreement_m",
 }
-NOT_APPLICABLE = "n/a"  # a consistency column where no drive has the metric (a planner that reports no choice)
+RULE_COLUMNS = {  # table column -> reported rule metric (mean per scenario over the drives that have it)
+    "Red-light runs": "red_light_runs",
+}
+BESIDE_COLUMNS = {**CONSISTENCY_COLUMNS, **RULE_COLUMNS}  # reported beside the CLS, not scored into it
+NOT_APPLICABLE = "n/a"  # a column where no drive has the metric (a planner that reports no choice, no lights)
 LOSS_LABELS = {**{metric: column for column, metric in COLUMNS.items()}, "ego_is_making_progress": "Making progress"}
 
 
@@ -111,7 +116,7 @@ def summarise(rows: Sequence[Row], by_type: bool = False) -> list[dict[str, obje
             entry[column] = 100 * float(np.mean([m.metrics[metric] for m in members]))
         for column in COMMONROAD_COLUMNS:
             entry[column] = float(np.mean([m.metrics[column] for m in members]))
-        for column, metric in CONSISTENCY_COLUMNS.items():
+        for column, metric in BESIDE_COLUMNS.items():
             entry[column] = mean_of_known(members, metric)
         entry["errors"] = sum(m.error is not None for m in members)
         out.append(entry)
@@ -241,7 +246,7 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
     head = (
         ["planner", "mode"]
         + (["type"] if by_type else [])
-        + ["n", "DIST", "JERK", "FCT", "SCT", "failures", "goal reached", *CONSISTENCY_COLUMNS]
+        + ["n", "DIST", "JERK", "FCT", "SCT", "failures", "goal reached", *BESIDE_COLUMNS]
     )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for key, members in groups.items():
@@ -254,7 +259,7 @@ def commonroad_table(rows: Sequence[Row], by_type: bool = False) -> str:
             str(int(sum(m.metrics["SCT"] for m in members))),
             str(int(sum(m.metrics.get("planning_failures", 0.0) for m in members))),
             _goal_share([m.metrics.get("goal_reached", float("nan")) for m in members]),
-            *(_cell(mean_of_known(members, metric)) for metric in CONSISTENCY_COLUMNS.values()),
+            *(_cell(mean_of_known(members, metric)) for metric in BESIDE_COLUMNS.values()),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -1,4 +1,9 @@
-"""Scenario types modelled on Val14's 14, each a pure function of (type, seed).
+"""Scenario types: Val14's 14 (SCENARIO_TYPES) and the commitment scenes (COMMITMENT_TYPES), each a pure
+function of (type, seed).
+
+The commitment scenes ask for one decision that must then be held: overtaking a stopped car, a lane change
+that must be made before the route leaves, an unprotected turn across oncoming traffic, a light that turns
+amber. They are not among SCENARIO_TYPES, which define every default training and evaluation set.
 
 A Scenario holds the map, the ego's route and start, and the other agents'
 starting states, paths and driver parameters; stplug.sim.world.generate_log runs it with the
@@ -17,10 +22,11 @@ import numpy as np
 
 from . import maps
 from .agents import PARKED, PATH_SPACING, PEDESTRIAN, VEHICLE
-from .ego import EgoState
+from .ego import EGO_LENGTH, EgoState
 from .geometry import Array, Polyline, resample
 from .roadmap import Crosswalk, MapError, RoadMap
 from .state import centre_to_rear_axle
+from .traffic_lights import AMBER, GREEN, RED, TrafficLight, TrafficLightError, TrafficLights
 
 # The 14 Val14 types; the position of a type numbers its random stream (make_scenario), so the order is fixed.
 SCENARIO_TYPES = (
@@ -39,11 +45,18 @@ SCENARIO_TYPES = (
     "waiting_for_pedestrian_to_cross",
     "traversing_pickup_dropoff",
 )
+# Scenes where a decision must be made once and held; their random streams follow SCENARIO_TYPES' (ALL_TYPES).
+COMMITMENT_TYPES = ("overtaking_stopped_vehicle", "amber_light_dilemma")
+ALL_TYPES = SCENARIO_TYPES + COMMITMENT_TYPES  # every type make_scenario accepts; the position numbers its stream
 DURATION = 15.0  # s of closed loop, like nuPlan
+AMBER_TIME = 4.0  # s of amber: at 13.4 m/s, 1 s to react and 13.4 / (2 x 3 m/s^2) s to clear (ITE), with margin
+ALL_RED_TIME = 1.5  # s every approach is red between one's amber and the next's green
+CROSS_GREEN_TIME = 12.0  # s of green for the crossing road
 CAR = (4.7, 1.9)  # m length, width
 TRUCK = (12.0, 2.6)
 PEDESTRIAN_SIZE = (0.6, 0.6)
 PATH_EXTENSION = 400.0  # m of straight path added past a lane sequence's end
+HISTORY_TIME = 2.0  # s from a scenario's first state (the log's first frame) to its start
 
 
 AGENT_LANE_MARGIN = 0.5  # m a vehicle's start may lie outside a lane's edge
@@ -81,6 +94,7 @@ class Scenario:
     recorded: Any = None  # stplug.sim.commonroad.RecordedTraffic: agents replayed from a recording (else simulated)
     goal: Any = None  # stplug.sim.commonroad.Goal of a CommonRoad planning problem, for reporting
     source: str | None = None  # the file the scenario was read from
+    lights: TrafficLights | None = None  # the traffic lights and their timetables; None: no lights
 
     @property
     def name(self) -> str:
@@ -92,7 +106,9 @@ class Scenario:
             self.roadmap.validate()
             if self.route:
                 self.roadmap.path(list(self.route))
-        except MapError as err:
+            if self.lights is not None:
+                self.lights.check(self.roadmap)
+        except (MapError, TrafficLightError) as err:
             raise ScenarioError(f"scenario {self.name}: {err}") from err
         for i, agent in enumerate(self.agents):
             if agent.kind != VEHICLE:
@@ -182,6 +198,7 @@ class Setup:
     ego_v: float
     builder: _Builder
     route: tuple[int, ...]
+    lights: TrafficLights | None = None
 
 
 Builder = Callable[[np.random.Generator], Setup]
@@ -351,25 +368,85 @@ def traversing_pickup_dropoff(rng: np.random.Generator) -> Setup:
     return Setup(roadmap, 1, 40.0, float(rng.uniform(4, 6)), b, (1,))
 
 
-if set(BUILDERS) != set(SCENARIO_TYPES):
-    raise RuntimeError(f"scenario builders {sorted(BUILDERS)} do not match SCENARIO_TYPES {SCENARIO_TYPES}")
+# ------------------------------------------------------------------------------------- commitment scenes
+@_builder
+def overtaking_stopped_vehicle(rng: np.random.Generator) -> Setup:
+    """A stalled car (or one crawling below 1 m/s) in the ego's lane of a two-lane road; the neighbour lane is
+    free, or a car on it is about to pass the stalled one (the ego pulls out once it has gone by)."""
+    roadmap = _road(rng, 2, maps.URBAN_LIMIT)
+    b = _Builder(roadmap, rng)
+    blocker_s = 40.0 + float(rng.uniform(50, 70))
+    if rng.random() < 0.5:
+        xy, heading = roadmap.lanes[1].centerline.interpolate(blocker_s)
+        b.parked(xy, float(heading))  # stalled, hazard lights on
+    else:
+        crawl = float(rng.uniform(0.3, 1.0))
+        b.vehicle([1], blocker_s, crawl, v0=crawl, a_max=0.5)
+    if rng.random() < 0.5:  # a car on the neighbour lane, about to pass the stalled one: the ego waits for it
+        b.vehicle([0], 40.0 + float(rng.uniform(25, 45)), float(rng.uniform(12, 13.4)), v0=maps.URBAN_LIMIT)
+    b.vehicle([0], blocker_s + float(rng.uniform(90, 140)), float(rng.uniform(9, 12)))  # traffic far ahead
+    return Setup(roadmap, 1, 40.0, float(rng.uniform(8, 11)), b, (1,))
+
+
+def signal_cycle(amber_at: float) -> tuple[TrafficLight, ...]:
+    """The lights of an intersection's four approaches (lanes 10..13, maps.intersection): the east-west ones
+    (10, 12) green until ``amber_at`` (s), amber for AMBER_TIME, then red while the north-south ones (11, 13)
+    have their green after ALL_RED_TIME, and green again after theirs."""
+    red_at = amber_at + AMBER_TIME
+    cross_green = red_at + ALL_RED_TIME
+    cross_amber = cross_green + CROSS_GREEN_TIME
+    green_again = cross_amber + AMBER_TIME + ALL_RED_TIME
+    main = ((-10.0, amber_at, red_at, green_again), (GREEN, AMBER, RED, GREEN))
+    cross = ((-10.0, cross_green, cross_amber, cross_amber + AMBER_TIME), (RED, GREEN, AMBER, RED))
+    return tuple(TrafficLight(lane, *(main if lane in (10, 12) else cross)) for lane in (10, 11, 12, 13))
+
+
+@_builder
+def amber_light_dilemma(rng: np.random.Generator) -> Setup:
+    """Straight through a signalised 4-way intersection whose light turns amber as the ego approaches: at the
+    switch it is between 5 and 50 m from the stop line at 8 to 13 m/s (at constant speed), so it must decide
+    stop or go. A car follows it; crossing traffic waits at its red and goes on its green."""
+    roadmap = maps.intersection(crosswalks=False)
+    b = _Builder(roadmap, rng)
+    entry, incoming = 10, roadmap.lanes[10].centerline.length
+    stop_s = next(line.s for line in roadmap.stop_lines if line.lane == entry)
+    speed = float(rng.uniform(8, 13))
+    at_switch = float(rng.uniform(5, 50))  # m from the ego's front to the stop line when amber shows
+    amber_at = float(rng.uniform(0.5, 2.5))  # s since the scenario's start
+    ego_front = stop_s - at_switch - speed * (amber_at + HISTORY_TIME)
+    ego_s = ego_front - EGO_LENGTH / 2
+    b.vehicle([entry, 102, 22], ego_s - float(rng.uniform(15, 25)), speed)
+    b.vehicle(
+        [11, 113, 23], incoming - float(rng.uniform(40, 70)), float(rng.uniform(6, 10))
+    )  # crossing, from the north
+    b.vehicle(
+        [13, 131, 21], incoming - float(rng.uniform(50, 90)), float(rng.uniform(6, 10))
+    )  # crossing, from the south
+    b.vehicle([12, 120, 20], incoming - float(rng.uniform(30, 80)), float(rng.uniform(6, 10)))  # oncoming, straight on
+    return Setup(roadmap, entry, ego_s, speed, b, (entry, 102, 22), TrafficLights(signal_cycle(amber_at)))
+
+
+if set(BUILDERS) != set(ALL_TYPES):
+    raise RuntimeError(
+        f"scenario builders {sorted(BUILDERS)} do not match SCENARIO_TYPES + COMMITMENT_TYPES {ALL_TYPES}"
+    )
 
 
 def make_scenario(scenario_type: str, seed: int, duration: float = DURATION) -> Scenario:
     """The scenario of this type and seed (bit-for-bit reproducible)."""
     if scenario_type not in BUILDERS:
-        raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(SCENARIO_TYPES)}")
+        raise ValueError(f"unknown scenario type {scenario_type!r}; known: {', '.join(ALL_TYPES)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"a scenario seed is a non-negative integer, got {seed!r} (scenario type {scenario_type!r})")
     if isinstance(duration, bool) or not isinstance(duration, (int, float, np.number)) or not 0 < duration < math.inf:
         raise ValueError(f"a scenario's duration is a positive number of seconds, got {duration!r}")
     seed, duration = int(seed), float(duration)
-    rng = np.random.default_rng([SCENARIO_TYPES.index(scenario_type), seed])
+    rng = np.random.default_rng([ALL_TYPES.index(scenario_type), seed])
     setup = BUILDERS[scenario_type](rng)
     setup.roadmap.name = f"{scenario_type}-{seed}"
     ego = _ego_on(setup.roadmap, setup.ego_lane, setup.ego_s, setup.ego_v)
     return Scenario(
-        scenario_type, seed, setup.roadmap, tuple(setup.route), ego, setup.builder.agents, duration
+        scenario_type, seed, setup.roadmap, tuple(setup.route), ego, setup.builder.agents, duration, lights=setup.lights
     ).validate()
 
 

@@ -40,6 +40,7 @@ from .idm import NUPLAN_IDM, IDMParams
 from .observation import HISTORY_STEPS, Observation, Planner, PlannerError, check_plans, end_streams
 from .scenarios import DURATION, Scenario, make_scenario
 from .state import AgentStates, EgoStates
+from .traffic_lights import agent_stops, lights_at
 
 FUTURE_STEPS = 80  # 8 s of future kept after the scenario's end (training targets)
 EXPERT_REPLAN_STEPS = 5  # the logging expert replans every 0.5 s and tracks its plan in between
@@ -72,15 +73,17 @@ class Log:
     def observation(self, frame: int) -> Observation:
         """What a planner sees at a log frame (>= HISTORY)."""
         lo = frame - HISTORY_STEPS
+        t = (frame - self.start) * DT
         return Observation(
             self.scenario.name,
-            (frame - self.start) * DT,
+            t,
             self.ego[lo : frame + 1],
             self.agents[lo : frame + 1],
             self.kind,
             self.size,
             self.scenario.roadmap,
             self.scenario.route,
+            lights_at(self.scenario.lights, t, self.scenario.roadmap),
         )
 
 
@@ -189,18 +192,30 @@ def generate_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
                 np.stack([agents.length, agents.width], 1),
                 scenario.roadmap,
                 scenario.route,
+                lights_at(scenario.lights, (f - HISTORY_STEPS) * DT, scenario.roadmap),
             )
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
         boxes = blockers(agents, EgoStates(ego.as_array()[None]))
         if f % ag.MOBIL_PERIOD == 0:
             agents = ag.mobil(agents, boxes)
-        agents = ag.step(agents, DT, boxes, scenario.roadmap, (f - HISTORY_STEPS) * DT, rng, LOG_SPEED_NOISE)
+        t = (f - HISTORY_STEPS) * DT
+        stops = _light_stops(agents, [scenario.lights], [scenario.roadmap], t)
+        agents = ag.step(agents, DT, boxes, scenario.roadmap, t, rng, LOG_SPEED_NOISE, stops)
         ego = track(ego, plan_world, DT, elapsed=since)
         since += 1
         ego_log[f + 1], agent_log[f + 1] = ego.as_array(), _agent_frame(agents).array
     expert.end([scenario.name])
     assert paths0 is not None and s0 is not None and d0 is not None
     return Log(scenario, ego_log, agent_log, agents.kind, np.stack([agents.length, agents.width], 1), paths0, s0, d0)
+
+
+def _light_stops(agents: ag.Agents, lights: Sequence, roadmaps: Sequence, t: float) -> Array | None:
+    """Where each vehicle stops for a light (stplug.sim.traffic_lights.agent_stops), None where no scene has one."""
+    if all(scene_lights is None for scene_lights in lights) or len(agents) == 0:
+        return None
+    return agent_stops(
+        agents.paths, agents.s, agents.v, agents.length / 2, agents.scenes, lights, roadmaps, t, ag.PATH_SPACING
+    )
 
 
 def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log:
@@ -234,6 +249,7 @@ def recorded_log(scenario: Scenario, expert: ExpertPlanner | None = None) -> Log
                 size,
                 scenario.roadmap,
                 scenario.route,
+                lights_at(scenario.lights, (f - HISTORY_STEPS) * DT, scenario.roadmap),
             )
             plan_world, since = plan_to_world(expert.plan([obs], [scenario.name])[0], ego), 0
         ego = track(ego, plan_world, DT, elapsed=since)
@@ -409,15 +425,17 @@ class _Episode:
         return self.script is not None and self.k < len(self.script) - 1
 
     def observation(self) -> Observation:
+        scenario = self.log.scenario
         return Observation(
-            self.log.scenario.name,
+            scenario.name,
             self.k * DT,
             EgoStates(np.stack(self.ego_history[-HISTORY_STEPS - 1 :])),
             AgentStates(np.stack(self.agent_history[-HISTORY_STEPS - 1 :])),
             self.log.kind,
             self.log.size,
-            self.log.scenario.roadmap,
-            self.log.scenario.route,
+            scenario.roadmap,
+            scenario.route,
+            lights_at(scenario.lights, self.k * DT, scenario.roadmap),
         )
 
     def record(self, plan: Array, ego: Array, simulated: AgentStates | None, choice: Choice | None = None) -> None:
@@ -467,7 +485,8 @@ class _Traffic:
             self.agents = self.agents.take(np.isin(self.agents.scenes, keep))
             self.members = [self.members[i] for i in keep]
         roadmaps = [e.log.scenario.roadmap for e in episodes]
-        self.agents = ag.step(self.agents, DT, blockers(self.agents, egos), roadmaps, t)
+        stops = _light_stops(self.agents, [e.log.scenario.lights for e in episodes], roadmaps, t)
+        self.agents = ag.step(self.agents, DT, blockers(self.agents, egos), roadmaps, t, stops=stops)
         counts = np.bincount(self.agents.scenes, minlength=len(episodes))
         return [AgentStates(a) for a in np.split(_agent_frame(self.agents).array, np.cumsum(counts)[:-1])]
 

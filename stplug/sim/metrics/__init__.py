@@ -1,8 +1,8 @@
-"""Closed-loop metrics: nuPlan's CLS terms, the CommonRoad-style DIST / JERK / FCT / SCT, and the temporal
-consistency of the plans (reported beside the CLS, not scored into it).
+"""Closed-loop metrics: nuPlan's CLS terms, the CommonRoad-style DIST / JERK / FCT / SCT, the temporal
+consistency of the plans and red-light runs (reported beside the CLS, not scored into it).
 
-base.py is the interface (a RolloutRecord and the metric registry), nuplan.py, commonroad_scores.py and
-consistency.py register their metrics, score.py combines them per scenario.
+base.py is the interface (a RolloutRecord and the metric registry), nuplan.py, commonroad_scores.py,
+consistency.py and rules.py register their metrics, score.py combines them per scenario.
 """
 
 from __future__ import annotations

@@ -43,6 +43,8 @@ class RolloutRecord:
     plan_times       (K,) s since the scenario's start at which each plan was made; None when not known
     choices          (K,) what the planner reported choosing for each plan (stplug.sim.choices.Choice, or None
                      for a plan it said nothing of); None when not known
+    lights           the scenario's traffic lights (stplug.sim.traffic_lights.TrafficLights; state k is at
+                     k DT s), None where it has none
     """
 
     ego: EgoStates
@@ -57,6 +59,7 @@ class RolloutRecord:
     plans: Array | None = None
     plan_times: Array | None = None
     choices: tuple[Any, ...] | None = None
+    lights: Any = None
     _memo: dict[Callable[..., Any], Any] = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:

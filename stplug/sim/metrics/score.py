@@ -13,7 +13,7 @@ from ...conventions import DT
 from ..ego import plans_to_world
 from ..scenarios import route_baseline
 from ..world import Rollout
-from . import commonroad_scores, consistency, nuplan  # noqa: F401  (register their metrics)
+from . import commonroad_scores, consistency, nuplan, rules  # noqa: F401  (register their metrics)
 from .base import METRICS, RolloutRecord, scored_metrics
 from .nuplan import Collision, found_collisions, progress_along
 
@@ -73,6 +73,7 @@ def rollout_record(rollout: Rollout) -> RolloutRecord:
         plans,
         np.arange(k) * DT,
         choices,
+        scenario.lights,
     )
 
 
