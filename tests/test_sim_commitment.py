@@ -268,3 +268,19 @@ def test_agents_of_the_amber_scene_wait_at_their_red() -> None:
                 crossing = np.flatnonzero((along[:-1] < 0) & (along[1:] >= 0) & (lateral[1:] < 2.0)) + 1
                 for k in crossing:
                     assert light.state_at(times[k]) != RED, (seed, a, times[k])
+
+
+# ------------------------------------------------------------------------------------ lane change before an exit
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_expert_changes_into_the_exit_lane_before_the_exit(seed: int) -> None:
+    log = generate_log(make_scenario("lane_change_before_exit", seed))
+    roadmap = log.scenario.roadmap
+    exit_at = roadmap.lanes[1].centerline.length  # where the right lane becomes the exit ramp
+    ego = log.ego[log.start :]
+    lanes = np.array([roadmap.nearest_lane(c, float(h)) for c, h in zip(ego.centre, ego.heading)])
+    assert (log.kind == ag.VEHICLE).sum() >= 4  # in a stream of traffic
+    first_on_exit_lane = int(np.flatnonzero(lanes != 0)[0])
+    assert ego.centre[first_on_exit_lane, 0] < exit_at - 10.0  # changed before the exit
+    assert (lanes[first_on_exit_lane:] != 0).all()  # and never went back
+    assert _lanes_driven(log)[:2] == [0, 1]
+    assert not _at_fault(log)

@@ -129,3 +129,26 @@ def on_ramp(
     lanes[1].successors.append(2)
     lanes[3].successors.append(2)
     return RoadMap(lanes, name="on_ramp").validate()
+
+
+def exit_ramp(
+    length: float = 500.0, exit_at: float = 220.0, ramp_length: float = 100.0, speed_limit: float = URBAN_LIMIT
+) -> RoadMap:
+    """A two-lane road whose right lane leaves as an exit: ids 0 (left, through, ``length`` m) and 1 (right, ending
+    at ``exit_at`` m), and the exit ramp 3 that continues lane 1, curving off to the right over ``ramp_length`` m
+    (one lane width to the side in its first half, then straight on, away from the road)."""
+    xs_all = np.linspace(0, length, int(length) + 1)
+    xs_before = np.linspace(0, exit_at, int(exit_at) + 1)
+    lanes = {
+        0: Lane.from_points(0, np.stack([xs_all, np.zeros_like(xs_all)], -1), LANE_WIDTH, speed_limit),
+        1: Lane.from_points(
+            1, np.stack([xs_before, np.full_like(xs_before, -LANE_WIDTH)], -1), LANE_WIDTH, speed_limit
+        ),
+    }
+    t = np.linspace(0, 1, int(ramp_length) + 1)
+    ramp_x = exit_at + ramp_length * t
+    ramp_y = -LANE_WIDTH - 2 * LANE_WIDTH * t**2  # leaves lane 1 tangentially
+    lanes[3] = Lane.from_points(3, np.stack([ramp_x, ramp_y], -1), LANE_WIDTH, speed_limit)
+    lanes[0].right, lanes[1].left = 1, 0
+    lanes[1].successors.append(3)
+    return RoadMap(lanes, name="exit_ramp").validate()

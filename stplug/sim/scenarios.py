@@ -46,7 +46,7 @@ SCENARIO_TYPES = (
     "traversing_pickup_dropoff",
 )
 # Scenes where a decision must be made once and held; their random streams follow SCENARIO_TYPES' (ALL_TYPES).
-COMMITMENT_TYPES = ("overtaking_stopped_vehicle", "amber_light_dilemma")
+COMMITMENT_TYPES = ("overtaking_stopped_vehicle", "amber_light_dilemma", "lane_change_before_exit")
 ALL_TYPES = SCENARIO_TYPES + COMMITMENT_TYPES  # every type make_scenario accepts; the position numbers its stream
 DURATION = 15.0  # s of closed loop, like nuPlan
 AMBER_TIME = 4.0  # s of amber: at 13.4 m/s, 1 s to react and 13.4 / (2 x 3 m/s^2) s to clear (ITE), with margin
@@ -424,6 +424,22 @@ def amber_light_dilemma(rng: np.random.Generator) -> Setup:
     )  # crossing, from the south
     b.vehicle([12, 120, 20], incoming - float(rng.uniform(30, 80)), float(rng.uniform(6, 10)))  # oncoming, straight on
     return Setup(roadmap, entry, ego_s, speed, b, (entry, 102, 22), TrafficLights(signal_cycle(amber_at)))
+
+
+@_builder
+def lane_change_before_exit(rng: np.random.Generator) -> Setup:
+    """The route leaves by an exit that the right lane becomes, 110 to 170 m ahead; the ego is on the left lane
+    and the right lane carries a stream of cars with gaps, so it must find one and take it before the exit."""
+    exit_at = 40.0 + float(rng.uniform(110, 170))
+    roadmap = maps.exit_ramp(exit_at=exit_at)
+    b = _Builder(roadmap, rng)
+    speed = float(rng.uniform(8, 11))
+    s = 40.0 + float(rng.uniform(-30, 0))
+    while s < exit_at - 10.0:  # the stream on the right lane, leaving by the exit
+        b.vehicle([1, 3], s, float(rng.uniform(0.9, 1.1) * speed), v0=float(rng.uniform(0.9, 1.1) * speed))
+        s += float(rng.uniform(12, 30))
+    b.vehicle([0], 40.0 + float(rng.uniform(25, 40)), speed, v0=float(rng.uniform(1.0, 1.2) * speed))  # a car ahead
+    return Setup(roadmap, 0, 40.0, speed, b, (1, 3))
 
 
 if set(BUILDERS) != set(ALL_TYPES):
