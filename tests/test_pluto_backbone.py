@@ -566,3 +566,20 @@ def test_a_damaged_encoder_cache_shard_is_named_and_recomputed(
     assert all(torch.equal(a["inputs"]["encoding"], b["inputs"]["encoding"]) for a, b in zip(again, clean))
     with_encodings(planner, samples)  # rewritten whole: read back without a word
     assert capsys.readouterr().err == ""
+
+
+def test_lane_pieces_carry_their_light_state_under_a_key_of_their_own() -> None:
+    from stplug.sim import generate_log, make_scenario
+    from stplug.sim.traffic_lights import AMBER, UNCONTROLLED
+
+    log = generate_log(make_scenario("amber_light_dilemma", 0))
+    amber_at = log.scenario.lights.lights[0].times[1]
+    obs = log.observation(log.start + int(round(amber_at / 0.1)) + 1)
+    f = build_features(obs)
+    live = ~f["polylines_mask"]
+    assert f["polylines_light"].shape == f["polylines_mask"].shape and f["polylines_light"].dtype == np.int64
+    assert (f["polylines_light"][~live] == UNCONTROLLED).all()
+    assert AMBER in set(f["polylines_light"][live].tolist())
+    plain = build_features(known_scene())  # a scene without lights: every piece uncontrolled, the other keys as before
+    assert (plain["polylines_light"] == UNCONTROLLED).all()
+    assert plain["polylines"].shape[0] == plain["polyline_attr"].shape[0] == plain["polylines_light"].shape[0]

@@ -284,3 +284,60 @@ def test_expert_changes_into_the_exit_lane_before_the_exit(seed: int) -> None:
     assert (lanes[first_on_exit_lane:] != 0).all()  # and never went back
     assert _lanes_driven(log)[:2] == [0, 1]
     assert not _at_fault(log)
+
+
+# ------------------------------------------------------------------------------------------ unprotected left turn
+def _turn_phases(log: Log) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ego's front minus the stop line along the entry lane (m), its speeds (m/s), and whether it is on the
+    exit lane, per frame from the start."""
+    ego = log.ego[log.start :]
+    roadmap = log.scenario.roadmap
+    lanes = np.array(
+        [roadmap.nearest_lane(c, float(h), prefer=log.scenario.route) for c, h in zip(ego.centre, ego.heading)]
+    )
+    return _front_along(ego, roadmap), ego.v, lanes == 23
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5])
+def test_expert_never_stops_in_the_junction_once_it_turns_and_never_collides(seed: int) -> None:
+    log = generate_log(make_scenario("unprotected_left_turn", seed))
+    front, v, on_exit = _turn_phases(log)
+    inside = np.flatnonzero((front >= 0) & ~np.maximum.accumulate(on_exit))  # past the line, not yet out
+    if len(inside):
+        assert v[inside].min() > 1.0  # it goes once: no start-and-stop in the conflict zone
+        assert (front[inside[0] :] >= 0).all()  # and never back behind the line
+    ego = log.ego[log.start :]
+    assert not collisions(ego, log.agents[log.start :], log.kind, log.size, log.scenario.roadmap)
+
+
+@pytest.mark.parametrize("seed", [8, 9])
+def test_expert_waits_at_the_line_for_a_gap_then_turns(seed: int) -> None:
+    log = generate_log(make_scenario("unprotected_left_turn", seed))
+    front, v, on_exit = _turn_phases(log)
+    entered = int(np.flatnonzero(front >= 0)[0])
+    assert v[:entered].min() < 0.1 and front[:entered].max() < 0.0  # waited, before the line
+    assert on_exit.any()  # and then turned into the exit lane
+    # the gap it took: while it crosses, every oncoming car still to come (eastbound, west of the junction's
+    # middle) is more than two car lengths away
+    crossing = np.arange(entered, int(np.flatnonzero(on_exit)[0]))
+    agents = log.agents[log.start :][crossing]
+    centre = log.ego[log.start :].centre[crossing]
+    to_come = (np.cos(agents.heading) > 0.7) & (agents.x < 0.0) & (log.kind == ag.VEHICLE)
+    gaps = np.linalg.norm(agents.xy - centre[:, None], axis=-1)
+    assert gaps[to_come].min() > 2 * CAR[0]
+
+
+def test_red_light_runs_are_reported_beside_the_score_in_closed_loop() -> None:
+    from stplug.sim import ExpertPlanner, cached_log
+    from stplug.sim.report import NOT_APPLICABLE, evaluate, summarise
+
+    logs = [cached_log("amber_light_dilemma", 0, duration=8.0), cached_log("following_lane_with_lead", 0, duration=8.0)]
+    rows = evaluate({"expert": ExpertPlanner}, logs, progress=False)
+    for row in rows:
+        if row.scenario_type == "amber_light_dilemma":
+            assert row.metrics["red_light_runs"] == 0.0
+        else:
+            assert "red_light_runs" not in row.metrics  # no lights: no value
+    by_type = {(e["type"], e["mode"]): e for e in summarise(rows, by_type=True)}
+    assert by_type[("amber_light_dilemma", "R")]["Red-light runs"] == 0.0
+    assert by_type[("following_lane_with_lead", "NR")]["Red-light runs"] == NOT_APPLICABLE

@@ -19,6 +19,8 @@ is still what the observation's own ego sees. Per sample (numpy float32 unless n
     polylines      (P, 3, L, 2)   centre, left and right line, L points each (lanes cut in pieces)
     polyline_attr  (P, 3)         is_connector, on_route, speed limit (m/s)
     polylines_mask (P,)   bool
+    polylines_light (P,)  int64   the piece's lane's traffic light now (Observation.traffic_lights): 0 green,
+                                  1 amber, 2 red, -1 none (and padding); not read by the shipped weights
     refs           (R, Q, 3)      reference lines: x, y, heading every REF_SPACING m
     refs_mask      (R,)   bool    True = no such line
     refs_ids       (R,)   int64   the first lane's id (stable across frames; -1 for padding)
@@ -31,7 +33,7 @@ Targets, when the future is known (from a log):
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +45,7 @@ from stplug.sim.geometry import Polyline, points_to_frame, to_frame
 from stplug.sim.observation import Observation
 from stplug.sim.roadmap import LANE_REACH, RoadMap
 from stplug.sim.state import EgoStates, as_ego_states
+from stplug.sim.traffic_lights import UNCONTROLLED
 
 REF_SPACING = 1.0  # m between reference-line points
 REF_EXTENSION = 150.0  # m a reference line is extended straight past its last lane
@@ -156,10 +159,16 @@ def map_pieces(roadmap: RoadMap, cfg: FeatureConfig) -> tuple[np.ndarray, np.nda
 
 
 def _polylines(
-    roadmap: RoadMap, route: Sequence[int], cfg: FeatureConfig, centre: np.ndarray, origin: np.ndarray, heading: float
+    roadmap: RoadMap,
+    route: Sequence[int],
+    cfg: FeatureConfig,
+    centre: np.ndarray,
+    origin: np.ndarray,
+    heading: float,
+    lights: Mapping[int, int] | None = None,
 ) -> dict[str, np.ndarray]:
     """The lane pieces nearest ``centre`` within cfg.radius (by their centre line's closest point), in the frame
-    (origin, heading)."""
+    (origin, heading), with each piece's light state from ``lights`` (lane id -> state; none: UNCONTROLLED)."""
     points, attrs, ids = map_pieces(roadmap, cfg)
     key = ("pluto_on_route", cfg.polyline_points, cfg.polyline_length, tuple(route))
     if key not in roadmap.derived:  # which pieces lie on the route: fixed per map and route
@@ -175,7 +184,10 @@ def _polylines(
     out[:n] = points_to_frame(points[chosen], origin, heading)
     attr[:n] = np.column_stack([attrs[chosen, 0], on_route[chosen], attrs[chosen, 1]])
     mask[:n] = False
-    return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask}
+    light = np.full(cfg.max_polylines, UNCONTROLLED, np.int64)
+    if lights:
+        light[:n] = [lights.get(int(lane), UNCONTROLLED) for lane in ids[chosen]]
+    return {"polylines": out, "polyline_attr": attr, "polylines_mask": mask, "polylines_light": light}
 
 
 def reference_lanes(obs: Observation) -> list[list[int]]:
@@ -244,7 +256,7 @@ def build_features(
     features = {"ego_state": ego_state(obs, frame), "ego_pose": world_pose(obs)}
     features.update(_agents(obs, cfg, origin, heading))
     features.update(_static(obs, cfg, origin, heading))
-    features.update(_polylines(obs.roadmap, obs.route, cfg, obs.ego_now.xy, origin, heading))
+    features.update(_polylines(obs.roadmap, obs.route, cfg, obs.ego_now.xy, origin, heading, obs.traffic_lights))
     features.update(_refs(obs, cfg, origin, heading))
     return features
 

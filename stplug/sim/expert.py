@@ -28,6 +28,13 @@ Expert, per step (after tuplan_garage's PDM-Closed, extended):
    amber the expert decides once, when it first sees it: stop if it can stop before the
    line braking at EXPERT_AMBER_DECEL or less, else go; the decision holds through red
    (a scene's amber lasts long enough to clear the line from where stopping was too hard).
+10. Giving way (a connector's ``Lane.yield_to``, e.g. an unprotected left turn): the stop
+    line before the connector is a standing obstacle until the expert accepts a gap, which
+    it judges within GAP_DECISION_DISTANCE of the line: every vehicle of the approaches it
+    yields to reaches the conflict point (where its paths come within CONFLICT_DISTANCE of
+    the connector) at least GAP_MARGIN after the ego would clear it, accelerating at
+    GAP_ACCEL from its speed. A gap once accepted is taken: the expert does not stop for
+    those approaches again before the junction is behind it.
 
 IDM planner: nuPlan's baseline, the ego lane along the route at the speed limit with
 nuPlan's IDM settings, no lane changes.
@@ -75,6 +82,11 @@ EXPERT_AMBER_DECEL = 3.0  # m/s^2: at amber the expert stops if it needs no hard
 LIGHT_STOP_MARGIN = 0.5  # m before the stop line where the expert's front stops (the IDM gap adds its own)
 LIGHT_LATERAL = 2.0  # m: a stop line further than this from a candidate's path is not on it
 STOP, GO = "stop", "go"  # the expert's decision at an amber light
+GAP_DECISION_DISTANCE = 15.0  # m: the expert judges a gap to give way for from this close to the stop line
+CONFLICT_DISTANCE = 2.5  # m: a yielded approach's path this close to the connector conflicts with it there
+GAP_ACCEL = 1.5  # m/s^2 the expert assumes it accelerates at to clear a conflict point
+GAP_MARGIN = 1.5  # s: a yielded vehicle must arrive this long after the ego has cleared the conflict point
+CLEAR_MARGIN = 2.0  # m past the conflict point that the ego's rear must reach to have cleared it
 OVERTAKE_EGO_SPEED = 5.0  # m/s: overtaking is begun while approaching at this speed or more, not from a stop
 QUEUE_LATERAL = 2.5  # m from a lane's centre within which a road user is on the lane (straddling it counts)
 PASS_CLEAR_BEHIND = 20.0  # m behind the ego the passing lane must be clear to begin overtaking
@@ -198,12 +210,14 @@ class RulePlanner:
         self._committed: dict[str, LaneChange] = {}  # stream -> the lane change it carries through
         self._overtaking: dict[str, Overtaking] = {}  # stream -> the overtaking manoeuvre it carries through
         self._lights: dict[str, dict[int, str]] = {}  # stream -> {lane with a light: STOP or GO at its amber}
+        self._gaps: dict[str, set[int]] = {}  # stream -> the give-way connectors whose gap it has accepted
 
     def end(self, stream_ids: Sequence[str]) -> None:
         for i in stream_ids:
             self._committed.pop(i, None)
             self._overtaking.pop(i, None)
             self._lights.pop(i, None)
+            self._gaps.pop(i, None)
 
     def plan(self, observations: Sequence[Observation], stream_ids: Sequence[str]) -> np.ndarray:
         """Plans for every observation; the proposals of all of them are rolled out as one batch."""
@@ -214,6 +228,8 @@ class RulePlanner:
                 targets = np.array(self.speed_fractions) * obs.roadmap.speed_limit_at(cand.lanes[:1])
                 owners.append(i)
                 stop_s = self.light_stop(obs, stream, cand) if obs.traffic_lights else np.inf
+                if any(obs.roadmap.lanes[lane].yield_to for lane in cand.lanes):
+                    stop_s = min(stop_s, self.give_way_stop(obs, stream, cand))
                 jobs.append(ProposalSet(cand, float(obs.ego_now.v), targets, forecasts[i], stop_s))
         proposals: list[list[tuple[Candidate, ProposalRollout]]] = [[] for _ in observations]
         for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
@@ -367,6 +383,57 @@ class RulePlanner:
             if state in (AMBER, RED):
                 stop = min(stop, float(s_line[0]) - LIGHT_STOP_MARGIN)
         return stop
+
+    def give_way_stop(self, obs: Observation, stream: str, cand: Candidate) -> float:
+        """Arc length (m) along ``cand``'s path where the ego's front stops to give way, inf where it need not
+        (see the module docstring, 10). Accepted gaps are kept per stream and connector."""
+        accepted = self._gaps.setdefault(stream, set())
+        roadmap = obs.roadmap
+        front = cand.s0 + EGO_LENGTH / 2
+        stop = np.inf
+        for k, lane in enumerate(cand.lanes):
+            connector = roadmap.lanes[lane]
+            if not connector.yield_to or k == 0 or lane in accepted:
+                continue  # no right of way to give, on the connector already, or the gap is taken
+            entry = cand.lanes[k - 1]
+            line_s = next((line.s for line in roadmap.stop_lines if line.lane == entry), None)
+            end_xy = roadmap.lanes[entry].centerline.points[-1] if line_s is None else None
+            xy = end_xy if line_s is None else roadmap.lanes[entry].centerline.interpolate(line_s)[0]
+            s_line, _ = cand.path.project(np.asarray(xy, float)[None])
+            distance = float(s_line[0]) - front
+            if distance < 0:
+                accepted.add(lane)  # past the line: committed
+                continue
+            if distance <= GAP_DECISION_DISTANCE and self._gap_is_clear(obs, cand, lane, front):
+                accepted.add(lane)
+                continue
+            stop = min(stop, float(s_line[0]) - LIGHT_STOP_MARGIN)
+        return stop
+
+    @staticmethod
+    def _gap_is_clear(obs: Observation, cand: Candidate, connector: int, front: float) -> bool:
+        """Whether every vehicle of the approaches ``connector`` yields to reaches its conflict point GAP_MARGIN
+        after the ego, from its front at ``front`` m along ``cand``'s path, has cleared it."""
+        agents = obs.agents_now
+        vehicles = np.flatnonzero((agents.valid > 0) & (obs.kind == VEHICLE))
+        speed = float(obs.ego_now.v)
+        for ego_xy, path, s_conflict in conflicts(obs.roadmap, connector):
+            s_ego, _ = cand.path.project(ego_xy[None])
+            to_clear = max(float(s_ego[0]) - front, 0.0) + EGO_LENGTH + CLEAR_MARGIN
+            t_clear = (np.sqrt(speed**2 + 2 * GAP_ACCEL * to_clear) - speed) / GAP_ACCEL
+            if len(vehicles) == 0:
+                continue
+            s, d = path.project(agents.xy[vehicles])
+            _, heading = path.interpolate(np.clip(s, 0.0, path.length))
+            on = (np.abs(d) < CONFLICT_DISTANCE) & (np.cos(agents.heading[vehicles] - heading) > 0.5)
+            half = obs.size[vehicles, 0] / 2
+            coming = on & (s - half < s_conflict + CONFLICT_DISTANCE)  # not yet past the conflict point
+            t_arrive = np.maximum(s_conflict - CONFLICT_DISTANCE - (s + half), 0.0) / np.maximum(
+                agents.v[vehicles], 0.1
+            )
+            if (coming & (t_arrive < t_clear + GAP_MARGIN)).any():
+                return False
+        return True
 
     def _candidate(self, roadmap: RoadMap, lane: int, route: Sequence[int], centre: Array, change: int) -> Candidate:
         s_on_lane, _ = roadmap.lanes[lane].centerline.project(centre)
@@ -598,6 +665,27 @@ class RulePlanner:
         now = obs.ego_now
         local, local_h = to_frame(rear, heading, now.xy, float(now.heading))
         return np.concatenate([local, local_h[:, None]], axis=1)
+
+
+def conflicts(roadmap: RoadMap, connector: int) -> list[tuple[Array, Polyline, float]]:
+    """Where the paths of the approaches ``connector`` yields to meet it, once per map: for each path through a
+    yielded approach lane and one of its successors, the connector's point nearest to it (2,), the path, and
+    the arc length (m) along the path there; paths that come no nearer than CONFLICT_DISTANCE are left out."""
+    key = ("conflicts", connector)
+    cached = roadmap.derived.get(key)
+    if cached is not None:
+        return cached
+    points = roadmap.lanes[connector].centerline.points
+    out = []
+    for approach in roadmap.lanes[connector].yield_to:
+        for succ in roadmap.lanes[approach].successors or [None]:
+            path = roadmap.path([approach] if succ is None else [approach, succ])
+            gaps = np.linalg.norm(points[:, None] - path.points[None], axis=-1)  # (P, Q)
+            i, j = np.unravel_index(int(gaps.argmin()), gaps.shape)
+            if gaps[i, j] < CONFLICT_DISTANCE:
+                out.append((points[i].copy(), path, float(path.s[j])))
+    roadmap.derived[key] = out
+    return out
 
 
 def _project_forecast(path: Polyline, xy_f: Array, steps: int) -> tuple[Array, Array]:

@@ -58,12 +58,18 @@ def curved_road(
 
 
 def intersection(
-    arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: float = URBAN_LIMIT, crosswalks: bool = True
+    arm: float = 250.0,
+    half: float = 2 * LANE_WIDTH,
+    speed_limit: float = URBAN_LIMIT,
+    crosswalks: bool = True,
+    left_turns_yield: bool = False,
 ) -> RoadMap:
     """A 4-way intersection of two-lane roads (one lane each way) around a square of side 2*half.
 
     Arms k = 0..3 point east, north, west, south. Ids: incoming lane of arm k = 10 + k,
     outgoing = 20 + k; connector from arm i to arm j = 100 + 10 i + j (straight, left, right).
+    With ``left_turns_yield`` each left turn gives way to the oncoming approach (``Lane.yield_to``):
+    an unprotected left turn.
     """
     lanes: dict[int, Lane] = {}
     stop_lines, walks = [], []
@@ -100,6 +106,8 @@ def intersection(
             )
             cid = 100 + 10 * i + j
             lanes[cid] = Lane.from_points(cid, curve, LANE_WIDTH, speed_limit, is_connector=True)
+            if left_turns_yield and turn == "left":
+                lanes[cid].yield_to = (10 + (i + 2) % 4,)  # the oncoming approach
             lanes[10 + i].successors.append(cid)
             lanes[cid].successors.append(20 + j)
     flare = half + CORNER_FLARE  # kerbs are rounded: a little more than the lanes is drivable

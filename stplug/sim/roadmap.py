@@ -42,6 +42,7 @@ class Lane:
     is_connector: bool = False
     left_oncoming: int | None = None  # a neighbour driven the other way (CommonRoad's opposite-direction adjacency)
     right_oncoming: int | None = None
+    yield_to: tuple[int, ...] = ()  # a connector: the approach lanes whose traffic it gives way to (right of way)
 
     @classmethod
     def from_points(cls, id: int, points: Array, width: float, speed_limit: float, **kwargs: object) -> "Lane":

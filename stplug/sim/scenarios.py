@@ -46,7 +46,12 @@ SCENARIO_TYPES = (
     "traversing_pickup_dropoff",
 )
 # Scenes where a decision must be made once and held; their random streams follow SCENARIO_TYPES' (ALL_TYPES).
-COMMITMENT_TYPES = ("overtaking_stopped_vehicle", "amber_light_dilemma", "lane_change_before_exit")
+COMMITMENT_TYPES = (
+    "overtaking_stopped_vehicle",
+    "amber_light_dilemma",
+    "lane_change_before_exit",
+    "unprotected_left_turn",
+)
 ALL_TYPES = SCENARIO_TYPES + COMMITMENT_TYPES  # every type make_scenario accepts; the position numbers its stream
 DURATION = 15.0  # s of closed loop, like nuPlan
 AMBER_TIME = 4.0  # s of amber: at 13.4 m/s, 1 s to react and 13.4 / (2 x 3 m/s^2) s to clear (ITE), with margin
@@ -440,6 +445,25 @@ def lane_change_before_exit(rng: np.random.Generator) -> Setup:
         s += float(rng.uniform(12, 30))
     b.vehicle([0], 40.0 + float(rng.uniform(25, 40)), speed, v0=float(rng.uniform(1.0, 1.2) * speed))  # a car ahead
     return Setup(roadmap, 0, 40.0, speed, b, (1, 3))
+
+
+@_builder
+def unprotected_left_turn(rng: np.random.Generator) -> Setup:
+    """A left turn at an intersection without lights, giving way to a stream of oncoming cars going straight on
+    (maps.intersection with left_turns_yield): the ego waits at the stop line for a gap, then turns."""
+    roadmap = maps.intersection(crosswalks=False, left_turns_yield=True)
+    b = _Builder(roadmap, rng)
+    entry, incoming = 10, roadmap.lanes[10].centerline.length
+    s = incoming - float(rng.uniform(5, 25))
+    for _ in range(int(rng.integers(4, 7))):  # oncoming from the west arm, straight on
+        if s < 10.0:
+            break
+        speed = float(rng.uniform(8, 11))
+        b.vehicle([12, 120, 20], s, speed, v0=speed)
+        s -= float(rng.uniform(15, 100))
+    ego_s = incoming - float(rng.uniform(25, 40))
+    b.vehicle([entry, 103, 23], ego_s - float(rng.uniform(15, 25)), float(rng.uniform(4, 7)))  # a car behind
+    return Setup(roadmap, entry, ego_s, float(rng.uniform(5, 8)), b, (entry, 103, 23))
 
 
 if set(BUILDERS) != set(ALL_TYPES):
