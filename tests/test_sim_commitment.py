@@ -226,17 +226,17 @@ def test_at_amber_the_expert_either_stops_before_the_line_or_clears_it_before_re
     crossed = np.flatnonzero(front >= 0)
     if len(crossed) and times[crossed[0]] < red_at:  # went: through on amber, never having stopped for it
         assert v[: crossed[0]].min() > 1.0
-    else:  # stopped: before the line, and stays there until green
-        waiting = times < green_again
+    else:  # stopping: it stays before the line until green, braking from its speed at the switch
+        waiting = (times >= 0) & (times < green_again)
         assert front[waiting].max() < 0.0
-        assert v[waiting].min() < 0.05
+        assert v[waiting][-1] < max(speed, 0.5) and np.diff(v[waiting]).max() < 1e-6  # never speeds up again
     assert red_light_runs(_record(log.ego[log.start :], log.scenario.roadmap, log.scenario.lights)) == 0.0
 
 
 def test_amber_decision_follows_the_stopping_distance() -> None:
     """Far and slow: it stops; close and fast: it goes."""
-    front, _, times, log = _amber_drive(60.0, 10.0)
-    assert front.max() < 0.0
+    front, v, times, log = _amber_drive(60.0, 10.0)
+    assert front.max() < 0.0 and v[-1] < 0.05  # stopped, before the line
     front, _, times, log = _amber_drive(8.0, 12.0)
     assert times[np.flatnonzero(front >= 0)[0]] < log.scenario.lights.lights[0].times[2]
 

@@ -6,7 +6,8 @@ Expert, per step (after tuplan_garage's PDM-Closed, extended):
    stopped vehicle ahead is worth overtaking. A lateral offset from the lane
    centre decays smoothly over LANE_CHANGE_DISTANCE.
 2. Proposals: each path x IDM target speeds (0.2 .. 1.0 x the speed limit).
-3. Forecast: other agents at constant velocity, static objects fixed.
+3. Forecast: other agents at constant velocity, static objects fixed; a vehicle that a red
+   light (or an amber it can stop for) stops is forecast to stop at its line.
 4. Each proposal is rolled out with IDM (gap 1 m, headway 1.5 s, a 1.5, b 3, exponent 10)
    for 4 s against the forecast; the chosen one is extended to 8 s.
 5. Score: at-fault collision and drivable-area multipliers, progress (5), TTC (5),
@@ -23,13 +24,15 @@ Expert, per step (after tuplan_garage's PDM-Closed, extended):
    PDM-Closed does), and an overtaking lane is not scored as off the route. Once the
    expert pulls out it stays in the passing lane until its rear is RETURN_MARGIN past
    the overtaken vehicle's front, then the route brings it back.
-9. Traffic lights (Observation.traffic_lights): a red light on a candidate's lanes is a
-   standing obstacle at its stop line (less LIGHT_STOP_MARGIN) until it turns green. At
+9. Traffic lights (Observation.traffic_lights): a red light on a candidate's lanes stops the
+   ego LIGHT_STOP_MARGIN before its stop line, braking evenly (the constant deceleration that
+   stops it there), until it turns green; a forecast that would run into it from behind
+   meanwhile is not its collision (a follower's to avoid, as nuPlan scores it). At
    amber the expert decides once, when it first sees it: stop if it can stop before the
    line braking at EXPERT_AMBER_DECEL or less, else go; the decision holds through red
    (a scene's amber lasts long enough to clear the line from where stopping was too hard).
-10. Giving way (a connector's ``Lane.yield_to``, e.g. an unprotected left turn): the stop
-    line before the connector is a standing obstacle until the expert accepts a gap, which
+10. Giving way (a connector's ``Lane.yield_to``, e.g. an unprotected left turn): the ego
+    stops at the line before the connector, as for a red light, until it accepts a gap, which
     it judges within GAP_DECISION_DISTANCE of the line: every vehicle of the approaches it
     yields to reaches the conflict point (where its paths come within CONFLICT_DISTANCE of
     the connector) at least GAP_MARGIN after the ego would clear it, accelerating at
@@ -54,8 +57,8 @@ from .geometry import Array, Polyline, box_corners, boxes_overlap, to_frame
 from .idm import NUPLAN_IDM, PDM_IDM, IDMParams, idm_acceleration
 from .observation import Observation
 from .roadmap import RoadMap
-from .state import centre_to_rear_axle
-from .traffic_lights import AMBER, GREEN, RED
+from .state import AgentStates, centre_to_rear_axle
+from .traffic_lights import AGENT_AMBER_DECEL, AMBER, GREEN, RED, STOP_LINE_GAP, STOP_LINE_HEADING, STOP_LINE_SEARCH
 
 SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 PATH_SPACING_M = 1.0  # m between candidate path points (lanes are resampled at this spacing)
@@ -79,7 +82,8 @@ FORECAST_PROJECTION_STRIDE = 5  # steps between exact projections of the forecas
 OVERTAKE_SPEED = 1.5  # m/s: a vehicle this slow over the whole observed history is worth overtaking
 QUEUE_GAP = 15.0  # m, bumper to bumper: a vehicle this close behind another road user is queued, not overtaken
 EXPERT_AMBER_DECEL = 3.0  # m/s^2: at amber the expert stops if it needs no harder braking than this, else goes
-LIGHT_STOP_MARGIN = 0.5  # m before the stop line where the expert's front stops (the IDM gap adds its own)
+LIGHT_STOP_MARGIN = 1.0  # m before the stop line where the expert's front stops
+STOP_REACHED = 0.05  # m: a front this close to its stop point has reached it (and holds there)
 LIGHT_LATERAL = 2.0  # m: a stop line further than this from a candidate's path is not on it
 STOP, GO = "stop", "go"  # the expert's decision at an amber light
 GAP_DECISION_DISTANCE = 15.0  # m: the expert judges a gap to give way for from this close to the stop line
@@ -108,6 +112,8 @@ class Candidate:
     change: int  # -1 left, +1 right, 0 none
     overtake: int | None = None  # agent index of the vehicle this candidate (or the lane it leaves) overtakes
     pull_out: float = PULL_OUT_DISTANCE[1]  # m over which an overtaking lane change's offset decays
+    committed: bool = False  # it goes through a light it decided to go at, or a gap it accepted
+    stops_at: float = np.inf  # m along the path where its front stops at a line (a light, giving way); inf: none
 
     @property
     def settle(self) -> float:
@@ -230,6 +236,8 @@ class RulePlanner:
                 stop_s = self.light_stop(obs, stream, cand) if obs.traffic_lights else np.inf
                 if any(obs.roadmap.lanes[lane].yield_to for lane in cand.lanes):
                     stop_s = min(stop_s, self.give_way_stop(obs, stream, cand))
+                cand.committed = self._goes_through(obs, stream, cand)
+                cand.stops_at = stop_s
                 jobs.append(ProposalSet(cand, float(obs.ego_now.v), targets, forecasts[i], stop_s))
         proposals: list[list[tuple[Candidate, ProposalRollout]]] = [[] for _ in observations]
         for owner, job, roll in zip(owners, jobs, self.rollouts(jobs, PLAN_STEPS)):
@@ -371,8 +379,11 @@ class RulePlanner:
             xy, _ = roadmap.lanes[line.lane].centerline.interpolate(line.s)
             s_line, d_line = cand.path.project(np.asarray(xy, float)[None])
             distance = float(s_line[0]) - front
-            if abs(float(d_line[0])) > LIGHT_LATERAL or distance < 0:
-                continue  # not on this path, or the front is past the line: drive on
+            if abs(float(d_line[0])) > LIGHT_LATERAL:
+                continue  # not on this path
+            if distance < 0:  # the front is past the line: drive on, through the junction
+                decisions.setdefault(line.lane, GO)
+                continue
             decision = decisions.get(line.lane)
             if decision is None and state == AMBER:
                 speed = float(obs.ego_now.v)
@@ -383,6 +394,18 @@ class RulePlanner:
             if state in (AMBER, RED):
                 stop = min(stop, float(s_line[0]) - LIGHT_STOP_MARGIN)
         return stop
+
+    def _goes_through(self, obs: Observation, stream: str, cand: Candidate) -> bool:
+        """Whether ``cand`` has the right of way through a junction ahead or under it: it starts on a connector
+        with a light or an accepted gap (in the junction, clearing it), or follows a lane whose light is green or
+        whose amber the expert decided to go at, or a connector whose gap it accepted. Committed so, it is not
+        held back by a track passing beside it (the TTC proxy's lateral test)."""
+        first = obs.roadmap.lanes[cand.lanes[0]]
+        if first.is_connector and (first.id in obs.traffic_lights or first.id in self._gaps.get(stream, set())):
+            return True  # in the junction: clearing it
+        went = {lane for lane, decision in self._lights.get(stream, {}).items() if decision == GO}
+        green = {lane for lane, state in obs.traffic_lights.items() if state == GREEN}
+        return bool(set(cand.lanes) & (went | green | self._gaps.get(stream, set())))
 
     def give_way_stop(self, obs: Observation, stream: str, cand: Candidate) -> float:
         """Arc length (m) along ``cand``'s path where the ego's front stops to give way, inf where it need not
@@ -463,8 +486,36 @@ class RulePlanner:
         a = agents[near]
         v = np.where(np.isin(obs.kind[near], STANDING), 0.0, a.v)
         t = np.arange(1, steps + 1)[:, None, None] * PLAN_DT
-        xy = a.xy[None] + t * (v[:, None] * a.direction)[None]
+        if obs.traffic_lights:  # (T, A, 1) m along each agent's heading, up to where a light stops it
+            travel = np.minimum(t * v[:, None], self._light_reach(obs, a, obs.size[near], obs.kind[near])[:, None])
+            xy = a.xy[None] + travel * a.direction[None]
+        else:
+            xy = a.xy[None] + t * (v[:, None] * a.direction)[None]
         return Forecast(xy, a.heading, obs.size[near], v)
+
+    @staticmethod
+    def _light_reach(obs: Observation, agents: AgentStates, size: Array, kind: Array) -> Array:
+        """How far (m) each vehicle (A,) drives before it stops for a light, as stplug.sim.traffic_lights'
+        vehicles do (at red, and at an amber they can stop for); inf where no light stops it. The forecast
+        of a car approaching its red stops at the line instead of crossing the ego's path."""
+        reach = np.full(len(kind), np.inf)
+        for line in obs.roadmap.stop_lines:
+            state = obs.traffic_lights.get(line.lane)
+            if state not in (AMBER, RED):
+                continue
+            lane = obs.roadmap.lanes[line.lane]
+            point, heading = lane.centerline.interpolate(line.s)
+            direction = np.array([np.cos(heading), np.sin(heading)])
+            rel = np.asarray(point, float) - agents.xy
+            along = rel @ direction - size[:, 0] / 2  # (A,) m from each front to the line
+            lateral = np.abs(rel[:, 0] * direction[1] - rel[:, 1] * direction[0])
+            aligned = np.cos(agents.heading - float(heading)) > np.cos(STOP_LINE_HEADING)
+            stops = (kind == VEHICLE) & aligned & (lateral < lane.width / 2 + 0.5) & (along > 0)
+            stops &= along < STOP_LINE_SEARCH
+            if state == AMBER:
+                stops &= agents.v**2 <= 2 * AGENT_AMBER_DECEL * np.maximum(along - STOP_LINE_GAP, 1e-3)
+            reach = np.where(stops, np.minimum(reach, np.maximum(along - STOP_LINE_GAP, 0.0)), reach)
+        return reach
 
     def rollouts(self, jobs: Sequence[ProposalSet], steps: int) -> list[ProposalRollout]:
         """IDM along each job's path for each of its target speeds, all jobs stepped together.
@@ -526,10 +577,6 @@ class RulePlanner:
             gap = np.where(lateral_ok & (ahead > 0), ahead - EGO_LENGTH / 2 - half_l, np.inf)
             j = gap.argmin(axis=1)
             g, lv = gap[row, j], v_f[row, j]
-            if stops:  # a light's stop line: a standing obstacle where the front must stop
-                to_line = stop_s - s[:, t] - EGO_LENGTH / 2
-                at_line = to_line < g
-                g, lv = np.where(at_line, to_line, g), np.where(at_line, 0.0, lv)
             v0 = v_targets
             if curve_speed is not None:
                 index = np.minimum(np.maximum(s[:, t] / PATH_SPACING_M, 0).astype(int), curve_speed.shape[1] - 1)
@@ -537,6 +584,8 @@ class RulePlanner:
             a = np.minimum(
                 np.maximum(idm_acceleration(v[:, t], v0, np.maximum(g, 0.0), lv, idm), -MAX_BRAKE), idm.a_max
             )
+            if stops:  # a stop line (a light, giving way): the constant deceleration that stops the front at it
+                a = np.minimum(a, _stopping_acceleration(v[:, t], stop_s - s[:, t] - EGO_LENGTH / 2))
             acc[:, t] = a
             v[:, t + 1] = np.maximum(v[:, t] + a * PLAN_DT, 0.0)
             s[:, t + 1] = s[:, t] + (v[:, t] + v[:, t + 1]) / 2 * PLAN_DT
@@ -574,8 +623,9 @@ class RulePlanner:
         """Per proposal: the PDM-like score (K,) and the time (s) of its first collision (K,), inf if none.
 
         Progress is normalised by ``best_progress`` (m over the scored steps; overtaking: the best of all
-        candidates), else by this candidate's best proposal; with it, the TTC proxy counts only tracks within
-        OVERTAKE_TTC_MARGIN of the ego's width sideways (a car passed in the next lane is not closed on)."""
+        candidates), else by this candidate's best proposal; with it, and for a committed candidate, the TTC
+        proxy counts only tracks within OVERTAKE_TTC_MARGIN of the ego's width sideways (a car passed in the
+        next lane is not closed on)."""
         xy_f, heading_f, size_f, v_f = forecast.xy, forecast.heading, forecast.size, forecast.v
         k, steps = roll.s.shape[0], SCORED_STEPS
         collide = np.zeros(k, dtype=bool)
@@ -598,6 +648,13 @@ class RulePlanner:
             hits = boxes_overlap(ego_boxes[:, :, None], other[None])  # (K, T, A)
             moving = roll.v[:, 1 : steps + 1, None] > 0.05  # a stopped ego is never at fault
             hits &= moving
+            if np.isfinite(cand.stops_at):  # stopping at a line: a forecast running into the ego from behind is
+                heading = roll.heading[:, 1 : steps + 1, None]  # that track's to avoid (nuPlan: not at fault)
+                rel = xy_f[None, :steps] - roll.xy[:, 1 : steps + 1, None]  # (K, T, A, 2)
+                behind = rel[..., 0] * np.cos(heading) + rel[..., 1] * np.sin(heading) < -EGO_LENGTH / 2
+                first = hits.argmax(axis=1)  # (K, A): each track's first contact
+                from_behind = np.take_along_axis(behind, first[:, None], axis=1)  # (K, 1, A)
+                hits &= ~from_behind
             collide = hits.any(axis=(1, 2))
             any_t = hits.any(axis=2)
             first_collision = np.where(any_t.any(1), any_t.argmax(1) * PLAN_DT + PLAN_DT, np.inf)
@@ -617,7 +674,7 @@ class RulePlanner:
                     :, :, None
                 ]
             ).sum(-1) < 0
-            if best_progress is not None:  # overtaking: a track beside the ego's path is passed, not closed on
+            if best_progress is not None or cand.committed:  # a track beside the ego's path is passed, not closed on
                 heading = roll.heading[:, 1 : steps + 1, None]
                 lateral = np.abs(d_xy[..., 1] * np.cos(heading) - d_xy[..., 0] * np.sin(heading))
                 ahead &= lateral < (EGO_WIDTH + size_f[None, None, :, 1]) / 2 + OVERTAKE_TTC_MARGIN
@@ -698,6 +755,18 @@ def _project_forecast(path: Polyline, xy_f: Array, steps: int) -> tuple[Array, A
     s_f = np.stack([np.interp(t, exact, s_k[:, a]) for a in range(xy_f.shape[1])], axis=1)
     d_f = np.stack([np.interp(t, exact, d_k[:, a]) for a in range(xy_f.shape[1])], axis=1)
     return s_f, d_f
+
+
+def _stopping_acceleration(speed: Array, to_stop: Array) -> Array:
+    """The acceleration (m/s^2, <= 0) that stops a front ``to_stop`` m (rows,) before its stop point at constant
+    deceleration from ``speed`` (rows,) m/s: -v^2 / (2 d); -MAX_BRAKE at or past the point (holding there); inf
+    where there is no stop point (to_stop inf). A planner that decided to stop brakes evenly, not as the IDM
+    does near a standing obstacle (harder than its comfortable deceleration towards the end)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        need = -(speed**2) / (2 * np.maximum(to_stop, STOP_REACHED))
+    return np.where(
+        np.isfinite(to_stop), np.where(to_stop > STOP_REACHED, np.maximum(need, -MAX_BRAKE), -MAX_BRAKE), np.inf
+    )
 
 
 def _pull_out_distance(speed: float) -> float:

@@ -409,16 +409,17 @@ def signal_cycle(amber_at: float) -> tuple[TrafficLight, ...]:
 @_builder
 def amber_light_dilemma(rng: np.random.Generator) -> Setup:
     """Straight through a signalised 4-way intersection whose light turns amber as the ego approaches: at the
-    switch it is between 5 and 50 m from the stop line at 8 to 13 m/s (at constant speed), so it must decide
-    stop or go. A car follows it; crossing traffic waits at its red and goes on its green."""
+    switch it is about 5 to 55 m from the stop line near the speed limit (driving at the limit from a start at
+    11 m/s or more), so it must decide stop or go. A car follows it; crossing traffic waits at its red and goes
+    on its green."""
     roadmap = maps.intersection(crosswalks=False)
     b = _Builder(roadmap, rng)
     entry, incoming = 10, roadmap.lanes[10].centerline.length
     stop_s = next(line.s for line in roadmap.stop_lines if line.lane == entry)
-    speed = float(rng.uniform(8, 13))
-    at_switch = float(rng.uniform(5, 50))  # m from the ego's front to the stop line when amber shows
+    speed = float(rng.uniform(11, maps.URBAN_LIMIT))
+    at_switch = float(rng.uniform(5, 55))  # m from the ego's front to the stop line when amber shows
     amber_at = float(rng.uniform(0.5, 2.5))  # s since the scenario's start
-    ego_front = stop_s - at_switch - speed * (amber_at + HISTORY_TIME)
+    ego_front = stop_s - at_switch - maps.URBAN_LIMIT * (amber_at + HISTORY_TIME)  # the expert keeps to the limit
     ego_s = ego_front - EGO_LENGTH / 2
     b.vehicle([entry, 102, 22], ego_s - float(rng.uniform(15, 25)), speed)
     b.vehicle(
