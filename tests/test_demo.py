@@ -58,7 +58,7 @@ def test_demo_quick_writes_its_report(tmp_path: Path) -> None:
     assert "adapter - backbone" in table and "adapter - adapter without history" in table
     assert "adapter - backbone shown no acceleration" in table
     assert "paired bootstrap interval" in table
-    assert "| SCT | Switches/10s | Disagreement m | errors |" in table  # the consistency beside the score
+    assert "| SCT | Switches/10s | Disagreement m | Red-light runs | errors |" in table  # beside the score
     assert "consistency (not in the score): Switches/10s " in table  # with paired intervals
     points = table.split("## Where the points go")[1].split("## Per scenario type")[0]
     assert "| Score | Collisions |" in points and all(f"| {planner} | R |" in points for planner in planners)

@@ -54,6 +54,7 @@ def _at_fault(log: Log) -> list:
 def test_commitment_types_are_apart_from_the_val14_types() -> None:
     assert len(SCENARIO_TYPES) == 14 and not set(COMMITMENT_TYPES) & set(SCENARIO_TYPES)
     assert set(BUILDERS) == set(ALL_TYPES) == set(SCENARIO_TYPES) | set(COMMITMENT_TYPES)
+    assert ALL_TYPES[: len(SCENARIO_TYPES)] == SCENARIO_TYPES  # the Val14 types keep their random streams
     for scenario_type in COMMITMENT_TYPES:
         assert make_scenario(scenario_type, 3).type == scenario_type
 
