@@ -58,12 +58,18 @@ def curved_road(
 
 
 def intersection(
-    arm: float = 250.0, half: float = 2 * LANE_WIDTH, speed_limit: float = URBAN_LIMIT, crosswalks: bool = True
+    arm: float = 250.0,
+    half: float = 2 * LANE_WIDTH,
+    speed_limit: float = URBAN_LIMIT,
+    crosswalks: bool = True,
+    left_turns_yield: bool = False,
 ) -> RoadMap:
     """A 4-way intersection of two-lane roads (one lane each way) around a square of side 2*half.
 
     Arms k = 0..3 point east, north, west, south. Ids: incoming lane of arm k = 10 + k,
     outgoing = 20 + k; connector from arm i to arm j = 100 + 10 i + j (straight, left, right).
+    With ``left_turns_yield`` each left turn gives way to the oncoming approach (``Lane.yield_to``):
+    an unprotected left turn.
     """
     lanes: dict[int, Lane] = {}
     stop_lines, walks = [], []
@@ -100,6 +106,8 @@ def intersection(
             )
             cid = 100 + 10 * i + j
             lanes[cid] = Lane.from_points(cid, curve, LANE_WIDTH, speed_limit, is_connector=True)
+            if left_turns_yield and turn == "left":
+                lanes[cid].yield_to = (10 + (i + 2) % 4,)  # the oncoming approach
             lanes[10 + i].successors.append(cid)
             lanes[cid].successors.append(20 + j)
     flare = half + CORNER_FLARE  # kerbs are rounded: a little more than the lanes is drivable
@@ -129,3 +137,26 @@ def on_ramp(
     lanes[1].successors.append(2)
     lanes[3].successors.append(2)
     return RoadMap(lanes, name="on_ramp").validate()
+
+
+def exit_ramp(
+    length: float = 500.0, exit_at: float = 220.0, ramp_length: float = 100.0, speed_limit: float = URBAN_LIMIT
+) -> RoadMap:
+    """A two-lane road whose right lane leaves as an exit: ids 0 (left, through, ``length`` m) and 1 (right, ending
+    at ``exit_at`` m), and the exit ramp 3 that continues lane 1, curving off to the right over ``ramp_length`` m
+    (one lane width to the side in its first half, then straight on, away from the road)."""
+    xs_all = np.linspace(0, length, int(length) + 1)
+    xs_before = np.linspace(0, exit_at, int(exit_at) + 1)
+    lanes = {
+        0: Lane.from_points(0, np.stack([xs_all, np.zeros_like(xs_all)], -1), LANE_WIDTH, speed_limit),
+        1: Lane.from_points(
+            1, np.stack([xs_before, np.full_like(xs_before, -LANE_WIDTH)], -1), LANE_WIDTH, speed_limit
+        ),
+    }
+    t = np.linspace(0, 1, int(ramp_length) + 1)
+    ramp_x = exit_at + ramp_length * t
+    ramp_y = -LANE_WIDTH - 2 * LANE_WIDTH * t**2  # leaves lane 1 tangentially
+    lanes[3] = Lane.from_points(3, np.stack([ramp_x, ramp_y], -1), LANE_WIDTH, speed_limit)
+    lanes[0].right, lanes[1].left = 1, 0
+    lanes[1].successors.append(3)
+    return RoadMap(lanes, name="exit_ramp").validate()
