@@ -9,6 +9,7 @@ import pytest
 
 import stplug.recipes.headline as headline
 from stplug.recipes.ablate import Run
+from stplug.sim import COMMITMENT_TYPES, SCENARIO_TYPES
 
 SCORE = {  # (recipe, has a past slot) -> every scenario's score, so that each table cell is known
     ("default", True): 0.60,
@@ -56,10 +57,14 @@ def test_every_condition_drives_the_backbone_twice_and_both_recipes_beside_their
 ) -> None:
     runs, _ = ran
     assert len(runs) == len(headline.CONDITIONS) * (2 + 4 * 2)
+    assert any(c.types == COMMITMENT_TYPES for c in headline.CONDITIONS)  # the scenes where commitment matters
     assert len({run.key() for run in runs}) == len(runs)
     for condition in headline.CONDITIONS:
+        driven = condition.types or SCENARIO_TYPES
         mine = [r for r in runs if r.evaluation.perception_dropout == condition.perception_dropout
-                and r.evaluation.perception_occlusion == condition.perception_occlusion]  # fmt: skip
+                and r.evaluation.perception_occlusion == condition.perception_occlusion
+                and r.evaluation.types == tuple(driven)]  # fmt: skip
+        assert len(mine) == 2 + 4 * 2 and all(r.train_types == tuple(SCENARIO_TYPES) for r in mine)
         tuned = [r for r in mine if r.fine_tune]
         assert sorted({(r.settings.recipe, r.settings.interval) for r in tuned}) == [
             ("default", 10), ("default", 20), ("paper", 10), ("paper", 20)

@@ -5,7 +5,7 @@
     stplug headline --quick               # a smoke run: 3 short scenarios, 1 fine-tuning seed
 
 Under every evaluation condition (CONDITIONS: clean perception, perception that loses objects at 0.3, line-of-sight
-occlusion) it drives the frozen backbone (as it is, and shown the ego's acceleration as 0), the ``default`` and the
+occlusion, and the commitment scenes of stplug.sim.COMMITMENT_TYPES with clean perception) it drives the frozen backbone (as it is, and shown the ego's acceleration as 0), the ``default`` and the
 ``paper`` recipe, and each recipe's control without memory (the same fine-tuning at interval 20: no past slot),
 each recipe fine-tuned once per seed on logs seen as it is driven; the table gives R and NR, the temporal
 consistency of the plans (switches per 10 s, disagreement in m), the difference to the backbone with 95 % intervals
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from stplug.sim import SCENARIO_TYPES, cached_logs
+from stplug.sim import COMMITMENT_TYPES, SCENARIO_TYPES, cached_logs
 from stplug.utils import write_file_atomic
 from stplug.utils.arguments import CommandParser, command_line, output_folder, seeds_text, worker_count
 
@@ -55,17 +55,20 @@ OUTPUT_NAMES = {"runs", ADAPTERS, "headline.md"}
 
 @dataclass(frozen=True)
 class Condition:
-    """How the learned planners perceive the world while driven (and fine-tuned): stplug.sim.perception."""
+    """Where and how the learned planners drive: the scenario types (None: the 14 of the split) and how they perceive
+    the world while driven and fine-tuned (stplug.sim.perception). Fine-tuning always reads the backbone's logs."""
 
     name: str
     perception_dropout: float | None = None
     perception_occlusion: bool = False
+    types: tuple[str, ...] | None = None
 
 
 CONDITIONS = (
     Condition("clean perception"),
     Condition("perception dropout 0.3", perception_dropout=0.3),
     Condition("line-of-sight occlusion", perception_occlusion=True),
+    Condition("commitment scenes", types=COMMITMENT_TYPES),
 )
 
 
@@ -105,12 +108,14 @@ def plan(
     duration: float | None = None,
     fine_tuning: dict[str, Any] | None = None,
 ) -> Plan:
-    """The runs of one condition (``fine_tuning``: settings every recipe row takes, e.g. the smoke run's epochs)."""
+    """The runs of one condition, driven on its types (else ``types``) and fine-tuned on the logs of ``types``
+    (``fine_tuning``: settings every recipe row takes, e.g. the smoke run's epochs)."""
     dropout, occlusion = condition.perception_dropout, condition.perception_occlusion
     base = FinetuneSettings(backbone=backbone, weights=weights, **condition_defaults(dropout, occlusion))
     base = base.replace(**(fine_tuning or {}))
-    evaluation = EvalSet(types, tuple(eval_seeds), duration, dropout, occlusion)
-    hidden = EvalSet(types, tuple(eval_seeds), duration, dropout, occlusion, hide_ego_acceleration=True)
+    driven = condition.types or types
+    evaluation = EvalSet(driven, tuple(eval_seeds), duration, dropout, occlusion)
+    hidden = EvalSet(driven, tuple(eval_seeds), duration, dropout, occlusion, hide_ego_acceleration=True)
     frozen = FinetuneSettings(backbone=backbone, weights=weights)
     rows = {
         label: [Run(settings.replace(seed=seed), evaluation, types, weights_sha) for seed in seeds]
@@ -195,7 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     if record.protocol != "nuplan":
         parser.error(f"backbone {args.backbone!r} is evaluated in the {record.protocol} protocol, not nuPlan's")
     started = time.perf_counter()
-    cached_logs([(t, s) for t in types for s in eval_seeds], duration, workers=2)
+    cached_logs(sorted({job for p in plans for job in p.evaluation.jobs()}), duration, workers=2)
     finetune_seeds = parse_seeds(fine_tuning["finetune_seeds"]) if fine_tuning else train_seeds
     cached_logs([(t, s) for t in types for s in finetune_seeds], None, workers=2)
     command = command_line("stplug headline", argv)
@@ -205,8 +210,9 @@ def main(argv: list[str] | None = None) -> None:
     by_key = {r["key"]: r for r in records}
     which = "quick" if args.quick else args.split
     text = (
-        f"# stplug headline\n\n`{command}`: {len(plans[0].evaluation.jobs())} {which} scenarios per condition "
-        f"(seeds {eval_seeds[0]}..{eval_seeds[-1]} per type), fine-tuning seeds {seeds}; intervals resample "
+        f"# stplug headline\n\n`{command}`: {which} scenarios, seeds {eval_seeds[0]}..{eval_seeds[-1]} per type "
+        f"({len(plans[0].evaluation.jobs())} of the 14 types per perception condition, "
+        f"{len(plans[-1].evaluation.jobs())} commitment scenes), fine-tuning seeds {seeds}; intervals resample "
         f"scenarios and fine-tuning seeds ({BOOTSTRAP_SAMPLES} draws); {time.perf_counter() - started:.0f} s this "
         "call.\n\n" + "\n\n".join(condition_table(p, by_key) for p in plans) + "\n"
     )
