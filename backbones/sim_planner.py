@@ -32,7 +32,8 @@ from stplug.sim.observation import Observation
 Features = Mapping[str, np.ndarray]
 
 
-def _collate(features: Sequence[Features]) -> dict[str, torch.Tensor]:
+def collate_features(features: Sequence[Features]) -> dict[str, torch.Tensor]:
+    """Per-observation feature arrays -> one batch of tensors (stacked along a new first axis)."""
     return default_collate([{k: torch.as_tensor(v) for k, v in f.items()} for f in features])
 
 
@@ -63,7 +64,7 @@ class BatchedSimPlanner:
         self.chosen: dict[str, Choice | None] = {}  # per stream: what its latest plan chose (choose)
 
     def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
-        return _collate([type(self).build(o, self.features) for o in observations])
+        return collate_features([type(self).build(o, self.features) for o in observations])
 
     def recentred_past(
         self, observations: Sequence[Observation], stream_ids: Sequence[str]
@@ -81,7 +82,7 @@ class BatchedSimPlanner:
             rows = [self.seen[s][offset - 1] if len(self.seen[s]) >= 1 - offset else None for s in stream_ids]
             valid[offset] = torch.tensor([row is not None for row in rows])
             past[offset] = (
-                _collate(
+                collate_features(
                     [
                         build(row if row is not None else now, self.features, now)  # type: ignore[misc]
                         for row, now in zip(rows, observations)

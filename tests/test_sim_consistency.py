@@ -271,3 +271,29 @@ def test_the_pgp_like_planner_names_a_plan_by_the_lanes_under_it() -> None:
     assert lanes_followed(obs, plan_along(0)) == (1, 0)  # from the ego's lane into its left neighbour
     successors = lane_successors(obs.roadmap)
     assert not one_path(lanes_followed(obs, plan_along(1)), lanes_followed(obs, plan_along(0)), successors)
+
+
+def test_the_pluto_like_planner_finds_each_rows_reference_lines_once_a_step(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Its features and its choice read the same lines: found once per row and step, not again to name the choice."""
+    import stplug.backbones.pluto.features as features
+    import stplug.backbones.pluto.planner as planner_module
+
+    from stplug.recipes.backbone import get_backbone
+
+    found = features.reference_lanes
+    calls: list[object] = []
+
+    def counted(obs: object) -> list[list[int]]:
+        calls.append(obs)
+        return found(obs)
+
+    monkeypatch.setattr(features, "reference_lanes", counted)
+    monkeypatch.setattr(planner_module, "reference_lanes", counted)
+    backbone = get_backbone("pluto")
+    planner = backbone.drive(backbone.load(backbone.weight_file()))
+    logs = [cached_log("changing_lane", 0), cached_log("following_lane_with_lead", 0)]
+    observations = [log.observation(log.start) for log in logs]
+    planner.plan(observations, ["a", "b"])
+    assert calls == observations
+    for choice, obs in zip(planner.choices(["a", "b"]), observations):
+        assert choice is not None and list(choice.lanes) in found(obs)

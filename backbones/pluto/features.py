@@ -216,11 +216,13 @@ def _reference_path(roadmap: RoadMap, lanes: Sequence[int]) -> Polyline:
     return roadmap.derived[key]
 
 
-def _refs(obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float) -> dict[str, np.ndarray]:
+def _refs(
+    obs: Observation, cfg: FeatureConfig, origin: np.ndarray, heading: float, lines: list[list[int]] | None = None
+) -> dict[str, np.ndarray]:
     out = np.zeros((cfg.max_refs, cfg.ref_points, 3), np.float32)
     mask = np.ones(cfg.max_refs, bool)
     ids = np.full(cfg.max_refs, -1, np.int64)
-    for row, lanes in enumerate(reference_lanes(obs)[: cfg.max_refs]):
+    for row, lanes in enumerate((reference_lanes(obs) if lines is None else lines)[: cfg.max_refs]):
         path = _reference_path(obs.roadmap, lanes)
         s0, _ = path.project(obs.ego_now.xy)
         s = float(s0) + np.arange(cfg.ref_points) * REF_SPACING
@@ -249,15 +251,19 @@ def world_pose(obs: Observation) -> np.ndarray:
 
 
 def build_features(
-    obs: Observation, cfg: FeatureConfig = FeatureConfig(), frame: Frame | None = None
+    obs: Observation,
+    cfg: FeatureConfig = FeatureConfig(),
+    frame: Frame | None = None,
+    lines: list[list[int]] | None = None,
 ) -> dict[str, np.ndarray]:
-    """One sample's inputs (see the module docstring), in the observation's ego frame or in ``frame``."""
+    """One sample's inputs (see the module docstring), in the observation's ego frame or in ``frame``; ``lines``:
+    the observation's ``reference_lanes`` when the caller has them already."""
     origin, heading = ego_frame(obs) if frame is None else (np.asarray(frame[0], float), float(frame[1]))
     features = {"ego_state": ego_state(obs, frame), "ego_pose": world_pose(obs)}
     features.update(_agents(obs, cfg, origin, heading))
     features.update(_static(obs, cfg, origin, heading))
     features.update(_polylines(obs.roadmap, obs.route, cfg, obs.ego_now.xy, origin, heading, obs.traffic_lights))
-    features.update(_refs(obs, cfg, origin, heading))
+    features.update(_refs(obs, cfg, origin, heading, lines))
     return features
 
 

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from stplug.backbones.sim_planner import BatchedSimPlanner
+from stplug.backbones.sim_planner import BatchedSimPlanner, collate_features
 
 from stplug.sim.choices import Choice
 from stplug.sim.observation import Observation
@@ -34,6 +34,13 @@ class PlutoSimPlanner(BatchedSimPlanner):
     build = staticmethod(build_features)
     build_in_frame = staticmethod(features_in_present_frame)
     default_features = FeatureConfig()
+
+    def batch(self, observations: Sequence[Observation]) -> dict[str, torch.Tensor]:
+        """The step's batch; each row's reference lines are kept (``lines``) for ``choose`` to name the chosen one."""
+        self.lines = [reference_lanes(obs) for obs in observations]
+        return collate_features(
+            [build_features(obs, self.features, lines=lines) for obs, lines in zip(observations, self.lines)]
+        )
 
     def plans(
         self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], observations: Sequence[Observation]
@@ -58,10 +65,10 @@ class PlutoSimPlanner(BatchedSimPlanner):
         best = best_candidates(batch, out).tolist()
         no_line = batch["refs_mask"].all(dim=1).tolist()
         chosen = []
-        for obs, index, free in zip(observations, best, no_line):
+        for lines, index, free in zip(self.lines, best, no_line):
             if free:
                 chosen.append(Choice())
                 continue
-            line = reference_lanes(obs)[: self.features.max_refs][index // modes]
+            line = lines[: self.features.max_refs][index // modes]
             chosen.append(Choice(mode=index % modes, lanes=tuple(int(lane) for lane in line)))
         return chosen
