@@ -65,7 +65,14 @@ from stplug.utils.arguments import (
 
 from .backbone import Backbone, get_backbone
 from .evaluation import add_perception_arguments, perception_note
-from .finetune import add_weights_argument, condition_defaults, finetune_adapter, resolve
+from .finetune import (
+    add_weights_argument,
+    checked_weights,
+    condition_defaults,
+    finetune_adapter,
+    resolve,
+    weights_digest,
+)
 from .logs import parse_seeds
 from .settings import DATA_SETTINGS, SETTINGS, FinetuneSettings, parse_set, setting_changes
 from .splits import SPLITS, TEST_SEEDS, VALIDATION_SEEDS
@@ -470,26 +477,33 @@ def paired_difference(
     return seed_scenario_interval(PERCENT * diff)
 
 
+def comparison_header(title: str) -> list[str]:
+    """The two header lines of a paired-difference table whose first column is ``title``."""
+    return [
+        f"| {title} | seeds | NR (95 % interval) | R (95 % interval) | "
+        + " | ".join(f"{m} {name}" for name in CONSISTENCY for m in MODES)
+        + " |",
+        "|---|---|---|---|" + "---|" * len(CONSISTENCY) * len(MODES),
+    ]
+
+
+def comparison_row(label: str, runs: Sequence[dict[str, Any]], reference: Sequence[dict[str, Any]]) -> str:
+    """One row of a paired-difference table: ``runs`` minus ``reference`` (paired by seed and scenario), the score
+    x100 and the consistency metrics in their units."""
+    cells = [paired_difference(runs, reference, m) for m in MODES]
+    by_seed = {r["seed"]: r for r in reference}
+    pairs = [(r, by_seed[r["seed"]]) for r in runs if r["seed"] in by_seed]
+    steady = [consistency_difference(pairs, metric, m) for metric in CONSISTENCY.values() for m in MODES]
+    return f"| {label} | {len(runs)} | " + " | ".join(_interval_text(c) for c in [*cells, *steady]) + " |"
+
+
 def comparison(labelled: Sequence[tuple[str, Sequence[dict[str, Any]]]], reference: str) -> str:
     """A markdown table of every configuration minus ``reference`` (paired by seed and scenario)."""
     records = dict(labelled)
     if reference not in records:
         raise ValueError(f"--versus {reference!r} is not a configuration of this grid: {sorted(records)}")
-    lines = [
-        f"| configuration - {reference} | seeds | NR (95 % interval) | R (95 % interval) | "
-        + " | ".join(f"{m} {name}" for name in CONSISTENCY for m in MODES)
-        + " |",
-        "|---|---|---|---|" + "---|" * len(CONSISTENCY) * len(MODES),
-    ]
-    for label, runs in labelled:
-        if label == reference:
-            continue
-        cells = [paired_difference(runs, records[reference], m) for m in MODES]
-        by_seed = {r["seed"]: r for r in records[reference]}
-        pairs = [(r, by_seed[r["seed"]]) for r in runs if r["seed"] in by_seed]
-        steady = [consistency_difference(pairs, metric, m) for metric in CONSISTENCY.values() for m in MODES]
-        lines.append(f"| {label} | {len(runs)} | " + " | ".join(_interval_text(c) for c in [*cells, *steady]) + " |")
-    return "\n".join(lines)
+    rows = [comparison_row(label, runs, records[reference]) for label, runs in labelled if label != reference]
+    return "\n".join(comparison_header(f"configuration - {reference}") + rows)
 
 
 def _interval_text(interval: Interval | None) -> str:
@@ -725,11 +739,10 @@ def main(argv: list[str] | None = None) -> None:
         hide,
     )
     try:
-        backbone_record, weights_file, train_seeds = resolve(base)
-        backbone_record.check_files(weights_file)  # the weight file loads, before any log is written
+        _, weights_file, train_seeds = checked_weights(base)
     except ValueError as err:
         parser.error(str(err))
-    sha = hashlib.sha256(weights_file.read_bytes()).hexdigest()
+    sha = weights_digest(weights_file)
     try:  # every grid value is checked as FinetuneSettings before any work starts
         configs = configurations(base, grids)
     except ValueError as err:

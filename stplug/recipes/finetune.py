@@ -182,8 +182,7 @@ def settings_or_exit(
     they reject ends the command (exit 2)."""
     try:
         settings = settings_from_args(args, defaults)
-        backbone, weights, _ = resolve(settings)
-        backbone.check_files(weights)  # the weight file loads, before any log is written
+        checked_weights(settings)
     except (ValueError, KeyError) as err:
         parser.error(str(err.args[0] if err.args else err))
     return settings
@@ -211,6 +210,19 @@ def resolve(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
     if not weights.is_file():
         raise ValueError(f"no backbone weights at {weights}; train some with `stplug train-backbone`")
     return backbone, weights, parse_seeds(settings.finetune_seeds or backbone.train_seeds)
+
+
+def checked_weights(settings: FinetuneSettings) -> tuple[Backbone, Path, list[int]]:
+    """``resolve(settings)`` with the weight file loaded now: a wrong or corrupt file is a ValueError naming it
+    before any log is written."""
+    backbone, weights, seeds = resolve(settings)
+    backbone.check_files(weights)
+    return backbone, weights, seeds
+
+
+def weights_digest(weights: Path) -> str:
+    """The SHA-256 of a weight file's bytes: what run records and resumes know the frozen weights by."""
+    return hashlib.sha256(weights.read_bytes()).hexdigest()
 
 
 def adapter_config(settings: FinetuneSettings, backbone: Backbone) -> stplug.STConfig:
@@ -339,7 +351,7 @@ def run_description(
         "seeds": [int(s) for s in seeds],
         "epochs": int(epochs),
         "duration_s": duration,
-        "weights_sha256": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "weights_sha256": weights_digest(weights),
         "world_size": world_size,
     }
 

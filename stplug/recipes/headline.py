@@ -16,7 +16,6 @@ over scenarios and fine-tuning seeds, and memory's share: each recipe minus its 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,14 +32,14 @@ from .ablate import (
     QUICK,
     EvalSet,
     Run,
-    comparison,
-    configurations,
+    comparison_header,
+    comparison_row,
     consistency_markdown,
     markdown,
     run_all,
     summarise,
 )
-from .finetune import add_weights_argument, condition_defaults, resolve
+from .finetune import add_weights_argument, checked_weights, condition_defaults, weights_digest
 from .logs import parse_seeds
 from .settings import FinetuneSettings
 from .splits import SPLITS
@@ -48,7 +47,7 @@ from .train_backbone import add_backbone_argument
 
 HEADLINE_SEEDS = "0-4"  # fine-tuning seeds of every recipe and control
 RECIPE_NAMES = ("default", "paper")
-CONTROL_INTERVAL = "20"  # frames: interval >= window leaves no past slot, the control without memory
+CONTROL_INTERVAL = 20  # frames: interval >= window leaves no past slot, the control without memory
 HIDDEN_BACKBONE = "backbone, acceleration hidden"
 OUTPUT_NAMES = {"runs", ADAPTERS, "headline.md"}
 
@@ -76,10 +75,8 @@ def recipe_rows(base: FinetuneSettings) -> list[tuple[str, FinetuneSettings]]:
     """(label, settings) of each recipe and its control: "default", "default without memory", "paper", ..."""
     rows = []
     for recipe in RECIPE_NAMES:
-        for label, settings in configurations(
-            base, [{"recipe": (recipe,)}, {"recipe": (recipe,), "interval": (CONTROL_INTERVAL,)}]
-        ):
-            rows.append((recipe if "interval" not in label else f"{recipe} without memory", settings))
+        settings = base.replace(recipe=recipe)
+        rows += [(recipe, settings), (f"{recipe} without memory", settings.replace(interval=CONTROL_INTERVAL))]
     return rows
 
 
@@ -136,14 +133,10 @@ def condition_table(plan: Plan, by_key: dict[str, dict[str, Any]]) -> str:
     labelled = [(HIDDEN_BACKBONE, [by_key[plan.hidden.key()]])]
     labelled += [(label, [by_key[run.key()] for run in runs]) for label, runs in plan.rows.items()]
     summaries = summarise(labelled, backbone)
-    share = []
-    for recipe in RECIPE_NAMES:
-        control = f"{recipe} without memory"
-        lines = comparison([(recipe, dict(labelled)[recipe]), (control, dict(labelled)[control])], control)
-        share += lines.splitlines()[2:] if share else lines.splitlines()
-    share[0] = share[0].replace(
-        f"configuration - {RECIPE_NAMES[0]} without memory", "memory's share: recipe - its control"
-    )
+    records = dict(labelled)
+    share = comparison_header("memory's share: recipe - its control") + [
+        comparison_row(recipe, records[recipe], records[f"{recipe} without memory"]) for recipe in RECIPE_NAMES
+    ]
     return (
         f"## {plan.condition.name}\n\n{markdown(summaries, backbone)}\n\n"
         f"{consistency_markdown(summaries, backbone)}\n\n" + "\n".join(share)
@@ -188,9 +181,10 @@ def main(argv: list[str] | None = None) -> None:
         types, duration, eval_seeds = tuple(QUICK["types"]), float(QUICK["duration"]), parse_seeds(QUICK["eval_seeds"])  # type: ignore[arg-type]
         fine_tuning = {"finetune_seeds": QUICK["finetune_seeds"], "epochs": int(QUICK["epochs"])}  # type: ignore[arg-type]
     try:
-        record, weights_file, train_seeds = resolve(FinetuneSettings(backbone=args.backbone, weights=args.weights))
-        record.check_files(weights_file)
-        sha = hashlib.sha256(weights_file.read_bytes()).hexdigest()
+        record, weights_file, train_seeds = checked_weights(
+            FinetuneSettings(backbone=args.backbone, weights=args.weights)
+        )
+        sha = weights_digest(weights_file)
         plans = [
             plan(c, args.backbone, args.weights, types, eval_seeds, seeds, sha, duration, fine_tuning)
             for c in CONDITIONS
