@@ -2,7 +2,7 @@
 
 With the backbone frozen, its scene encoding of a sample never changes, so it is
 computed once and kept (in memory, and as safetensors shards under the cache
-directory, keyed by the weights' and the samples' fingerprints, each shard carrying its key, row count, a digest
+directory, keyed by the weights and every shard's inputs digest, each shard carrying its key, row count, a digest
 of the inputs it encodes and a checksum, all checked on every read: a shard that does not match is recomputed,
 with one line on stderr naming it); the model then
 skips its encoder for batches that carry it (PlutoPlanner.forward). Past frames
@@ -32,21 +32,42 @@ SHARD = 512  # samples per cache file
 SHARD_FORMAT = "1"  # of a shard's metadata: what it was computed from, checked on every read
 
 
-def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) -> str:
+# (past offset, None for the present inputs; file index; the sample rows it holds; their inputs)
+Shard = tuple[int | None, int, list[int], list[Mapping[str, torch.Tensor]]]
+
+
+def _shard_name(offset: int | None, index: int) -> str:
+    return f"{'inputs' if offset is None else f'past{offset}'}-{index:05d}"
+
+
+def _shards(samples: Sequence[Mapping[str, Any]]) -> list[Shard]:
+    """What the cache holds, shard by shard: the present inputs, then each past offset's, SHARD rows a file."""
+    offsets = sorted({o for s in samples for o in s.get("past", {})})
+    out = []
+    for offset in [None, *offsets]:
+        have = [i for i, s in enumerate(samples) if offset is None or offset in s.get("past", {})]
+        for start in range(0, len(have), SHARD):
+            rows = have[start : start + SHARD]
+            inputs = [samples[i]["inputs"] if offset is None else samples[i]["past"][offset] for i in rows]
+            out.append((offset, start // SHARD, rows, inputs))
+    return out
+
+
+def _cache_key(planner: PlutoPlanner, shards: Sequence[Shard], digests: Sequence[str]) -> str:
+    """The cache folder's name: the weights, and every shard's rows and inputs digest (every example counts)."""
     h = hashlib.sha256()
     for name, tensor in sorted(planner.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().numpy().tobytes())
-    h.update(str(len(samples)).encode())
-    for sample in samples:  # every one: examples that differ in a few rows only (another perception) differ here
-        h.update(sample["target"].numpy().tobytes())  # type: ignore[union-attr]
-        views = [("inputs", sample["inputs"])] + [(f"past{o}", v) for o, v in sorted(sample.get("past", {}).items())]
-        for name, inputs in views:  # what is encoded, not only the targets: past views in another frame differ
-            h.update(name.encode())
-            for key in sorted(inputs):  # type: ignore[call-overload]
-                h.update(key.encode())
-                h.update(inputs[key].numpy().tobytes())  # type: ignore[index]
+    for (offset, index, rows, _), digest in zip(shards, digests):
+        h.update(f"{_shard_name(offset, index)}/{rows}/{digest}".encode())
     return h.hexdigest()[:20]
+
+
+def _fingerprint(planner: PlutoPlanner, samples: Sequence[Mapping[str, Any]]) -> str:
+    """The cache key of ``samples`` on ``planner``'s weights."""
+    shards = _shards(samples)
+    return _cache_key(planner, shards, [_inputs_digest(inputs) for *_, inputs in shards])
 
 
 @torch.no_grad()
@@ -116,29 +137,19 @@ def with_encodings(
     """Samples whose inputs (and past inputs) carry the frozen encoder's output."""
     if planner.training:
         raise RuntimeError("encodings are cached from the frozen planner in eval mode; call planner.eval() first")
-    key = _fingerprint(planner, samples)
+    shards = _shards(samples)
+    digests = [_inputs_digest(inputs) for *_, inputs in shards] if use_disk else [""] * len(shards)
+    key = _cache_key(planner, shards, digests) if use_disk else ""
     folder = cache_dir("encodings", key) if use_disk else None
-    keys = [("inputs", None)] + [("past", o) for o in sorted({o for s in samples for o in s.get("past", {})})]
     result = [dict(s) for s in samples]
-    for field, offset in keys:
-        name = field if offset is None else f"past{offset}"
-        have = [i for i, s in enumerate(samples) if (offset is None or offset in s.get("past", {}))]
-        encoded: list[tuple[torch.Tensor, torch.Tensor]] = []
-        for start in range(0, len(have), SHARD):
-            rows = have[start : start + SHARD]
-            file = folder / f"{name}-{start // SHARD:05d}.safetensors" if folder is not None else None
-            inputs = [samples[i]["inputs"] if offset is None else samples[i]["past"][offset] for i in rows]
-            digest = _inputs_digest(inputs) if file is not None else ""
-            if file is not None and file.is_file():
-                cached = _read_shard(file, key, digest, len(rows))
-                if cached is not None:
-                    encoded += cached
-                    continue
+    for (offset, index, rows, inputs), digest in zip(shards, digests):
+        file = folder / f"{_shard_name(offset, index)}.safetensors" if folder is not None else None
+        chunk = _read_shard(file, key, digest, len(rows)) if file is not None and file.is_file() else None
+        if chunk is None:
             chunk = _encode(planner, inputs)
             if file is not None:
                 _write_shard(file, key, digest, chunk)
-            encoded += chunk
-        for i, (enc, mask) in zip(have, encoded):
+        for i, (enc, mask) in zip(rows, chunk):
             if offset is None:
                 result[i]["inputs"] = dict(samples[i]["inputs"], encoding=enc, encoding_mask=mask)
             else:
