@@ -17,6 +17,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from .atomic import leftover_of
+
 USAGE_ERROR = 2  # argparse's exit status for bad input
 
 
@@ -146,9 +148,6 @@ def output_folder(allowed: set[str]) -> Callable[[str], Path]:
     ``allowed`` names (an earlier run's output) and the half-written files of an earlier run that was killed
     while saving one of them (``.NAME.tmp-*``, ``.NAME.old-*``: stplug.utils.atomic, recovered on the next save)."""
 
-    def _own_leftover(name: str) -> bool:
-        return any(name.startswith((f".{own}.tmp-", f".{own}.old-")) for own in allowed)
-
     def convert(text: str) -> Path:
         path = Path(text)
         if path.exists() and not path.is_dir():
@@ -159,7 +158,9 @@ def output_folder(allowed: set[str]) -> Callable[[str], Path]:
         if not os.access(ancestor, os.W_OK | os.X_OK):
             raise argparse.ArgumentTypeError(f"{text}: {ancestor} cannot be written to")
         if path.is_dir():
-            foreign = sorted(p.name for p in path.iterdir() if p.name not in allowed and not _own_leftover(p.name))
+            foreign = sorted(
+                p.name for p in path.iterdir() if p.name not in allowed and leftover_of(p.name) not in allowed
+            )
             if foreign:
                 raise argparse.ArgumentTypeError(
                     f"{text} holds files this command does not write ({', '.join(foreign[:5])}); "

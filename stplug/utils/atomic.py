@@ -108,18 +108,23 @@ def recover_folder(path: str | os.PathLike[str]) -> list[str]:
     return done
 
 
+def leftover_of(entry: str) -> str | None:
+    """The NAME whose save left the entry ``entry`` (``.NAME.tmp-*`` or ``.NAME.old-*``), else None."""
+    if not entry.startswith("."):
+        return None
+    for kind in (".tmp-", ".old-"):
+        name, sep, _ = entry[1:].rpartition(kind)
+        if sep and name:
+            return name
+    return None
+
+
 def leftover_names(folder: str | os.PathLike[str]) -> set[str]:
     """The NAMEs of ``folder``'s entries that a save left behind (``.NAME.tmp-*``, ``.NAME.old-*``)."""
     folder = Path(folder)
     if not folder.is_dir():
         return set()
-    found = set()
-    for entry in folder.iterdir():
-        for kind in (".tmp-", ".old-"):
-            name, sep, _ = entry.name[1:].rpartition(kind)
-            if entry.name.startswith(".") and sep and name:
-                found.add(name)
-    return found
+    return {name for entry in folder.iterdir() if (name := leftover_of(entry.name)) is not None}
 
 
 def recover_outputs(folder: str | os.PathLike[str], names: set[str] | None = None) -> list[str]:
